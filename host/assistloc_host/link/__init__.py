@@ -1,0 +1,1 @@
+"""Host side of the wire: fast codec, serial link, device clock."""
