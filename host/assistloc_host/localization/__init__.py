@@ -1,0 +1,45 @@
+"""Localization core: GoT multilateration, magnetometer calibration, wheel odometry and the fusion EKF.
+
+Every object here is fed with data and timestamps; none reads a clock, a port or a socket.
+"""
+
+from assistloc_host.localization.beacons import (
+    AAU_LAB_BEACONS,
+    THESIS_SIM_BEACONS,
+    Beacon,
+    BeaconTable,
+    load_beacons,
+    speed_of_sound,
+)
+from assistloc_host.localization.ekf import FusionConfig, FusionEKF, PoseEstimate, SensorConfig, default_config
+from assistloc_host.localization.got_ranges import RangeWindow
+from assistloc_host.localization.mag_calibration import MagCalibration, MagCalibrationError
+from assistloc_host.localization.multilateration import FixRefused, GotFix, Multilaterator, Range, position_crlb
+from assistloc_host.localization.odometry import OdometryConfig, OdometryStep, WheelOdometry
+from assistloc_host.localization.sphere_projection import ThesisSphereProjection
+
+__all__ = [
+    "AAU_LAB_BEACONS",
+    "THESIS_SIM_BEACONS",
+    "Beacon",
+    "BeaconTable",
+    "FixRefused",
+    "FusionConfig",
+    "FusionEKF",
+    "GotFix",
+    "MagCalibration",
+    "MagCalibrationError",
+    "Multilaterator",
+    "OdometryConfig",
+    "OdometryStep",
+    "PoseEstimate",
+    "Range",
+    "RangeWindow",
+    "SensorConfig",
+    "ThesisSphereProjection",
+    "WheelOdometry",
+    "default_config",
+    "load_beacons",
+    "position_crlb",
+    "speed_of_sound",
+]

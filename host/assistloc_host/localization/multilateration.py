@@ -1,0 +1,269 @@
+"""GoT position fix: weighted nonlinear least squares on beacon ranges at a known receiver height.
+
+Model: d_i = |(x, y, z_r) - b_i| + noise(sigma_i). Start from the closed-form linearised solution (differences
+of squared ranges), refine with Gauss-Newton (step halving when the cost grows), covariance (J^T W J)^-1.
+With >= 4 ranges, a chi-square test on the weighted residuals detects an inconsistent (NLOS) range; the fix is
+then recomputed without each range in turn and the best consistent subset is kept.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+from scipy.stats import chi2
+
+from assistloc_host.localization.beacons import Beacon, BeaconTable
+
+
+class Range(NamedTuple):
+    """One beacon range. (dx, dy): receiver position when the range was taken minus receiver position at
+    the fix time, map frame (motion compensation); zero for a static receiver."""
+
+    beacon_id: int
+    distance: float
+    t: float = 0.0
+    dx: float = 0.0
+    dy: float = 0.0
+
+
+# Refusal reasons (FixRefused.reason).
+TOO_FEW_RANGES = "too_few_ranges"
+COLLINEAR = "collinear_geometry"
+GDOP_LIMIT = "gdop_limit"
+INCONSISTENT = "inconsistent_ranges"
+NO_CONVERGENCE = "no_convergence"
+
+# Range gate reasons (GotFix.gated / FixRefused.gated).
+GATE_UNKNOWN_BEACON = "unknown_beacon"
+GATE_NOT_FINITE = "not_finite"
+GATE_TOO_SHORT = "too_short"
+GATE_TOO_LONG = "too_long"
+GATE_BELOW_HEIGHT = "shorter_than_height_difference"
+
+
+@dataclass(frozen=True, slots=True)
+class GotFix:
+    """A position fix in the map frame at time t."""
+
+    t: float
+    x: float
+    y: float
+    cov: np.ndarray  # 2x2, m^2
+    gdop: float  # horizontal dilution of precision at the fix, sqrt(trace((J^T J)^-1))
+    residuals: dict[int, float]  # beacon id -> measured minus predicted range, m (used beacons)
+    used: tuple[int, ...]
+    excluded: tuple[int, ...] = ()  # beacons dropped as inconsistent (NLOS)
+    gated: tuple[tuple[int, str], ...] = ()  # ranges refused before solving
+    chi2: float = 0.0  # sum of squared weighted residuals of the used ranges
+
+    def __bool__(self) -> bool:
+        return True
+
+
+@dataclass(frozen=True, slots=True)
+class FixRefused:
+    """No fix at time t, with the reason (one of the module's refusal constants) and a readable detail."""
+
+    t: float
+    reason: str
+    detail: str
+    gated: tuple[tuple[int, str], ...] = field(default=())
+
+    def __bool__(self) -> bool:
+        return False
+
+
+def position_crlb(beacons_xyz: np.ndarray, receiver_xyz: np.ndarray, sigma: float | np.ndarray) -> np.ndarray:
+    """Cramer-Rao bound of (x, y) for ranges with Gaussian noise sigma: (J^T diag(1/sigma^2) J)^-1."""
+    diff = np.asarray(receiver_xyz, float)[None, :] - np.asarray(beacons_xyz, float)
+    jac = diff[:, :2] / np.linalg.norm(diff, axis=1)[:, None]
+    w = np.broadcast_to(1.0 / np.asarray(sigma, float) ** 2, (len(jac),))
+    return np.linalg.inv(jac.T @ (w[:, None] * jac))
+
+
+class Multilaterator:
+    """Turns a set of beacon ranges into a GotFix, or a FixRefused saying why not."""
+
+    def __init__(
+        self,
+        beacons: BeaconTable | Iterable[Beacon],
+        receiver_z: float = 0.0,
+        range_sigma: float = 0.05,
+        range_sigma_per_m: float = 0.0,
+        min_range: float = 1.0,
+        max_range: float = 11.0,
+        max_gdop: float = 6.0,
+        outlier_alpha: float = 0.01,
+        max_iterations: int = 12,
+        tolerance: float = 1e-7,
+    ):
+        if not isinstance(beacons, BeaconTable):
+            beacons = BeaconTable(beacons)
+        if range_sigma <= 0.0 or range_sigma_per_m < 0.0:
+            raise ValueError("range_sigma must be > 0 and range_sigma_per_m >= 0")
+        if not 0.0 < min_range < max_range:
+            raise ValueError(f"need 0 < min_range < max_range, got {min_range}, {max_range}")
+        self.beacons = beacons
+        self.receiver_z = float(receiver_z)
+        self.range_sigma = float(range_sigma)
+        self.range_sigma_per_m = float(range_sigma_per_m)
+        self.min_range = float(min_range)
+        self.max_range = float(max_range)
+        self.max_gdop = float(max_gdop)
+        self.max_iterations = int(max_iterations)
+        self.tolerance = float(tolerance)
+        # Per beacon: x, y and squared height difference to the receiver plane.
+        self._geometry = {b.id: (b.x, b.y, (b.z - self.receiver_z) ** 2) for b in beacons.values()}
+        # chi-square acceptance threshold indexed by degrees of freedom.
+        self._chi2_limit = [math.inf] + [float(chi2.ppf(1.0 - outlier_alpha, k)) for k in range(1, 65)]
+
+    # -- public -------------------------------------------------------------------------------------------
+    def solve(self, ranges: Iterable[Range | tuple], t: float = 0.0) -> GotFix | FixRefused:
+        """Fix from ranges: Range objects or (beacon_id, distance[, t, dx, dy]) tuples; the last range of a
+        beacon wins."""
+        gated: list[tuple[int, str]] = []
+        rows: dict[int, tuple[float, float, float, float, float]] = {}
+        geometry = self._geometry
+        for r in ranges:
+            bid, d = r[0], float(r[1])
+            g = geometry.get(bid)
+            if g is None:
+                gated.append((bid, GATE_UNKNOWN_BEACON))
+                continue
+            if not math.isfinite(d):
+                gated.append((bid, GATE_NOT_FINITE))
+                continue
+            if d < self.min_range:
+                gated.append((bid, GATE_TOO_SHORT))
+                continue
+            if d > self.max_range:
+                gated.append((bid, GATE_TOO_LONG))
+                continue
+            sigma = self.range_sigma + self.range_sigma_per_m * d
+            if d * d < g[2] and math.sqrt(g[2]) - d > 4.0 * sigma:
+                gated.append((bid, GATE_BELOW_HEIGHT))
+                continue
+            if len(r) > 3:
+                dx, dy = float(r[3]), float(r[4])
+                if not (math.isfinite(dx) and math.isfinite(dy)):
+                    gated.append((bid, GATE_NOT_FINITE))
+                    continue
+                rows[bid] = (g[0] - dx, g[1] - dy, g[2], d, 1.0 / (sigma * sigma))
+            else:
+                rows[bid] = (g[0], g[1], g[2], d, 1.0 / (sigma * sigma))
+        gated_t = tuple(gated)
+        n = len(rows)
+        if n < 3:
+            return FixRefused(t, TOO_FEW_RANGES, f"{n} usable range(s), need 3", gated_t)
+        ids = list(rows)
+        data = list(rows.values())
+        start = _linear_start(data)
+        if start is None:
+            return FixRefused(t, COLLINEAR, f"beacons {ids} are collinear in the horizontal plane", gated_t)
+        sol = self._refine(data, start[0], start[1])
+        if sol is None:
+            return FixRefused(t, NO_CONVERGENCE, "Gauss-Newton did not converge", gated_t)
+        excluded: tuple[int, ...] = ()
+        if sol[2] > self._chi2_limit[n - 2]:
+            if n < 4:
+                return FixRefused(
+                    t, INCONSISTENT, f"ranges disagree (chi2 {sol[2]:.1f}, 3 beacons cannot isolate a bad one)", gated_t
+                )
+            best = None
+            for k in range(n):
+                subset = data[:k] + data[k + 1 :]
+                cand = self._refine(subset, sol[0], sol[1])
+                if cand is not None and (best is None or cand[2] < best[1][2]):
+                    best = (k, cand, subset)
+            if best is None or best[1][2] > self._chi2_limit[n - 3]:
+                return FixRefused(
+                    t, INCONSISTENT, f"ranges disagree (chi2 {sol[2]:.1f}) and no single beacon explains it", gated_t
+                )
+            k, sol, data = best
+            excluded = (ids[k],)
+            ids = ids[:k] + ids[k + 1 :]
+        x, y, cost, axx, axy, ayy, gdop, res = sol
+        if gdop > self.max_gdop:
+            return FixRefused(t, GDOP_LIMIT, f"GDOP {gdop:.2f} above the limit {self.max_gdop:.2f}", gated_t)
+        det = axx * ayy - axy * axy
+        cov = np.array([[ayy / det, -axy / det], [-axy / det, axx / det]])
+        return GotFix(t, x, y, cov, gdop, dict(zip(ids, res)), tuple(ids), excluded, gated_t, cost)
+
+    # -- maths --------------------------------------------------------------------------------------------
+    def _refine(self, data, x, y):
+        """Gauss-Newton with step halving; returns (x, y, cost, Axx, Axy, Ayy, gdop, residuals) or None."""
+        cost, axx, axy, ayy, gx, gy, jxx, jxy, jyy, res = _normal_equations(data, x, y)
+        for _ in range(self.max_iterations):
+            det = axx * ayy - axy * axy
+            if det <= 0.0:
+                return None
+            sx = (ayy * gx - axy * gy) / det
+            sy = (axx * gy - axy * gx) / det
+            step = 1.0
+            while True:
+                nx, ny = x + step * sx, y + step * sy
+                trial = _normal_equations(data, nx, ny)
+                if trial[0] <= cost * (1.0 + 1e-12) or step < 1e-3:
+                    break
+                step *= 0.5
+            x, y = nx, ny
+            cost, axx, axy, ayy, gx, gy, jxx, jxy, jyy, res = trial
+            if (step * step) * (sx * sx + sy * sy) < self.tolerance * self.tolerance:
+                break
+        else:
+            return None
+        det_j = jxx * jyy - jxy * jxy
+        gdop = math.sqrt((jxx + jyy) / det_j) if det_j > 0.0 else math.inf
+        return x, y, cost, axx, axy, ayy, gdop, res
+
+
+def _normal_equations(data, x, y):
+    """Weighted cost, normal matrix J^T W J, gradient J^T W r, unweighted J^T J and residuals at (x, y)."""
+    cost = axx = axy = ayy = gx = gy = jxx = jxy = jyy = 0.0
+    res = []
+    for bx, by, dz2, d, w in data:
+        ex = x - bx
+        ey = y - by
+        rho = math.sqrt(ex * ex + ey * ey + dz2)
+        r = d - rho
+        ux = ex / rho
+        uy = ey / rho
+        wr = w * r
+        cost += wr * r
+        gx += wr * ux
+        gy += wr * uy
+        jxx += ux * ux
+        jxy += ux * uy
+        jyy += uy * uy
+        axx += w * ux * ux
+        axy += w * ux * uy
+        ayy += w * uy * uy
+        res.append(r)
+    return cost, axx, axy, ayy, gx, gy, jxx, jxy, jyy, res
+
+
+def _linear_start(data):
+    """Closed-form start: differences of squared ranges from their mean are linear in (x, y)."""
+    n = len(data)
+    mbx = sum(r[0] for r in data) / n
+    mby = sum(r[1] for r in data) / n
+    a = [r[3] * r[3] - r[2] - r[0] * r[0] - r[1] * r[1] for r in data]
+    ma = sum(a) / n
+    suu = suv = svv = su = sv = 0.0
+    for (bx, by, _, _, _), ai in zip(data, a):
+        u = -2.0 * (bx - mbx)
+        v = -2.0 * (by - mby)
+        rhs = ai - ma
+        suu += u * u
+        suv += u * v
+        svv += v * v
+        su += u * rhs
+        sv += v * rhs
+    det = suu * svv - suv * suv
+    if det <= 1e-9 * (suu + svv) ** 2:
+        return None
+    return (svv * su - suv * sv) / det, (suu * sv - suv * su) / det
