@@ -1,0 +1,300 @@
+"""GoT error fingerprint map: cells of e = reference - GoT, Gaussian-kernel interpolation between them.
+
+Cells are keyed by the reference pose by default and looked up at the client's predicted position (its EKF
+prior). Keying by the GoT fix needs no prior but is ambiguous where GoT folds space: at the edge of a faulty
+beacon's zone, fixes from inside and outside the zone land on the same spot with different errors.
+Corrections between visited cells come from a Nadaraya-Watson (Gaussian kernel) average over nearby cells,
+precomputed per tile into a dense grid so that a lookup is an index into a list.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from scipy.ndimage import correlate1d
+
+from .cell import CellStats
+
+REFERENCES = ("fused_slam", "fused", "odometry")
+KEYS = ("got", "reference")
+
+CellKey = tuple[int, int]
+TileKey = tuple[int, int]
+
+
+@dataclass(frozen=True)
+class FingerprintConfig:
+    """Parameters of the fingerprint map (metres, seconds)."""
+
+    resolution: float = 0.1        # cell edge
+    tile_size: float = 2.0         # tile edge, a whole number of cells
+    reference: str = "fused_slam"  # which lead estimate the errors are measured against
+    key_by: str = "reference"      # cells keyed by the reference pose (looked up at a prior) or by the GoT fix
+    kernel_sigma: float = 0.2      # interpolation kernel standard deviation
+    kernel_radius: float = 0.6     # kernel truncation: no correction further than this from any visited cell
+    max_ref_std: float = 0.15      # samples whose reference is less certain than this (largest axis) are dropped
+    max_error: float = 3.0         # |e| above this is a GoT blunder, never a systematic error
+    floor_std: float = 0.05        # scatter floor: a cell with few samples still has GoT noise
+    gate_min_n: int = 3            # outlier gate applies once a cell has this many samples
+    restart_after: int = 8         # this many outliers in a row mean the error changed: start the cell over
+    n_cap: int = 200               # after this many samples, old ones are forgotten exponentially
+    n_half: float = 1.0            # a cell with n_half samples has reliability 0.5
+    w0: float = 0.25               # kernel mass at which confidence is 0.5
+    prior_std: float = 0.3         # GoT error spread assumed where the map knows nothing
+
+    def __post_init__(self) -> None:
+        if self.reference not in REFERENCES:
+            raise ValueError(f"reference must be one of {REFERENCES}, got {self.reference!r}")
+        if self.key_by not in KEYS:
+            raise ValueError(f"key_by must be one of {KEYS}, got {self.key_by!r}")
+        if not self.resolution > 0:
+            raise ValueError(f"resolution must be > 0, got {self.resolution}")
+        n = self.tile_size / self.resolution
+        if abs(n - round(n)) > 1e-6 or round(n) < 1:
+            raise ValueError(f"tile_size {self.tile_size} must be a whole number of cells of {self.resolution}")
+        if not (self.kernel_sigma > 0 and self.kernel_radius >= 0):
+            raise ValueError("kernel_sigma must be > 0 and kernel_radius >= 0")
+
+    @property
+    def tile_cells(self) -> int:
+        return int(round(self.tile_size / self.resolution))
+
+
+class Correction(NamedTuple):
+    """Correction to add to a GoT fix, its 2x2 covariance (m^2) and a confidence in [0, 1]."""
+
+    dx: float
+    dy: float
+    cov: np.ndarray
+    confidence: float
+
+
+class PatchedFix(NamedTuple):
+    """A GoT fix with the correction applied; cov is the fix covariance plus the correction covariance."""
+
+    x: float
+    y: float
+    cov: np.ndarray
+    confidence: float
+
+
+@dataclass
+class SampleCounters:
+    accepted: int = 0
+    rejected_reference: int = 0
+    rejected_blunder: int = 0
+    rejected_outlier: int = 0
+    restarted_cells: int = 0
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
+
+
+class FingerprintMap:
+    """The lead's (or a replica's) error map. Feed `add_sample`, ask `correction` / `patch`."""
+
+    def __init__(self, config: FingerprintConfig | None = None) -> None:
+        self.config = config or FingerprintConfig()
+        c = self.config
+        self.version = 0
+        self.counters = SampleCounters()
+        self._n = c.tile_cells
+        self._inv_res = 1.0 / c.resolution
+        self._by_got = c.key_by == "got"
+        self._floor_var = c.floor_std ** 2
+        self._max_ref_var = c.max_ref_std ** 2
+        self._margin = int(math.ceil(c.kernel_radius / c.resolution))
+        offs = np.arange(-self._margin, self._margin + 1) * c.resolution
+        self._kernel = np.exp(-0.5 * (offs / c.kernel_sigma) ** 2)
+        prior = c.prior_std ** 2
+        self._prior_var = prior
+        self._none = Correction(0.0, 0.0, _frozen(np.diag([prior, prior])), 0.0)
+        self._tiles: dict[TileKey, dict[CellKey, CellStats]] = {}
+        self._grids: dict[TileKey, list[Correction]] = {}
+        self._dirty: set[TileKey] = set()
+        self._changed: set[CellKey] = set()
+
+    # ----- feeding -----------------------------------------------------------------------------------------
+    def add_sample(self, t: float, got_xy, ref_xy, ref_cov) -> bool:
+        """Fold one (GoT fix, reference position, reference 2x2 covariance) pair in; False if rejected."""
+        gx, gy = _xy(got_xy, "got_xy")
+        rx, ry = _xy(ref_xy, "ref_xy")
+        rc = np.asarray(ref_cov, dtype=float)
+        if rc.shape != (2, 2) or not np.all(np.isfinite(rc)):
+            raise ValueError(f"ref_cov must be a finite 2x2 matrix, got {ref_cov!r}")
+        if not math.isfinite(t):
+            raise ValueError(f"t must be finite, got {t!r}")
+        c = self.config
+        counters = self.counters
+        if np.linalg.eigvalsh(rc)[-1] > self._max_ref_var:
+            counters.rejected_reference += 1
+            return False
+        ex, ey = rx - gx, ry - gy
+        if ex * ex + ey * ey > c.max_error ** 2:
+            counters.rejected_blunder += 1
+            return False
+        kx, ky = (gx, gy) if self._by_got else (rx, ry)
+        key = (math.floor(kx * self._inv_res), math.floor(ky * self._inv_res))
+        cell = self._cell(key)
+        if cell.is_outlier(ex, ey, self._floor_var, c.gate_min_n):
+            cell.streak += 1
+            if cell.streak < c.restart_after:
+                counters.rejected_outlier += 1
+                return False
+            cell.restart()
+            counters.restarted_cells += 1
+        self.version += 1
+        cell.add(ex, ey, rc, t, c.n_cap, self.version)
+        counters.accepted += 1
+        self._touch(key)
+        return True
+
+    def _cell(self, key: CellKey) -> CellStats:
+        tile = self._tiles.setdefault(self.tile_of(key), {})
+        cell = tile.get(key)
+        if cell is None:
+            cell = tile[key] = CellStats()
+        return cell
+
+    def _touch(self, key: CellKey) -> None:
+        """Mark the cell changed and every tile whose kernel reaches it for a grid rebuild."""
+        self._changed.add(key)
+        n, m = self._n, self._margin
+        ix, iy = key
+        for tx in range((ix - m) // n, (ix + m) // n + 1):
+            for ty in range((iy - m) // n, (iy + m) // n + 1):
+                self._dirty.add((tx, ty))
+
+    # ----- lookup ------------------------------------------------------------------------------------------
+    def correction(self, x: float, y: float) -> Correction:
+        """Correction for a GoT fix at (x, y); zero with confidence 0 and the prior covariance where unknown."""
+        ix = math.floor(x * self._inv_res)
+        iy = math.floor(y * self._inv_res)
+        n = self._n
+        key = (ix // n, iy // n)
+        if key in self._dirty:
+            self._rebuild(key)
+        grid = self._grids.get(key)
+        if grid is None:
+            return self._none
+        return grid[(ix - key[0] * n) * n + (iy - key[1] * n)]
+
+    def patch(self, got_xy, got_cov, prior_xy=None) -> PatchedFix:
+        """GoT fix plus correction; covariance = fix covariance + correction covariance (independent errors).
+
+        A map keyed by the reference pose is looked up at `prior_xy` (the client's predicted position);
+        a GoT-keyed map at the fix itself.
+        """
+        gx, gy = got_xy
+        if self._by_got or prior_xy is None:
+            c = self.correction(gx, gy)
+        else:
+            c = self.correction(prior_xy[0], prior_xy[1])
+        return PatchedFix(gx + c.dx, gy + c.dy, np.asarray(got_cov, dtype=float) + c.cov, c.confidence)
+
+    def _rebuild(self, key: TileKey) -> None:
+        """Dense Nadaraya-Watson grid for one tile: separable Gaussian sums of cell weight, mean, second moment."""
+        self._dirty.discard(key)
+        n, m = self._n, self._margin
+        size = n + 2 * m
+        x0, y0 = key[0] * n - m, key[1] * n - m
+        acc = np.zeros((6, size, size))     # a, a*mx, a*my, a*(mx^2+vxx), a*(mx*my+vxy), a*(my^2+vyy)
+        reach = (m + n - 1) // n
+        found = False
+        for tx in range(key[0] - reach, key[0] + reach + 1):
+            for ty in range(key[1] - reach, key[1] + reach + 1):
+                for (ix, iy), cell in self._tiles.get((tx, ty), {}).items():
+                    i, j = ix - x0, iy - y0
+                    if 0 <= i < size and 0 <= j < size and cell.n:
+                        a = cell.reliability(self.config.n_half)
+                        vxx, vxy, vyy = cell.mean_cov(self._floor_var)
+                        acc[:, i, j] = (a, a * cell.mx, a * cell.my, a * (cell.mx * cell.mx + vxx),
+                                        a * (cell.mx * cell.my + vxy), a * (cell.my * cell.my + vyy))
+                        found = True
+        if not found:
+            self._grids.pop(key, None)
+            return
+        acc = correlate1d(correlate1d(acc, self._kernel, axis=1, mode="constant"),
+                          self._kernel, axis=2, mode="constant")[:, m:m + n, m:m + n]
+        self._grids[key] = self._grid_from_sums(acc)
+
+    def _grid_from_sums(self, acc: np.ndarray) -> list[Correction]:
+        s0 = acc[0]
+        live = s0 > 1e-9
+        safe = np.where(live, s0, 1.0)
+        mx, my = acc[1] / safe, acc[2] / safe
+        conf = s0 / (s0 + self.config.w0)
+        blind = (1.0 - conf) * self._prior_var
+        cxx = acc[3] / safe - mx * mx + blind
+        cxy = acc[4] / safe - mx * my
+        cyy = acc[5] / safe - my * my + blind
+        grid = []
+        for i, j in np.ndindex(s0.shape):
+            if live[i, j]:
+                cov = _frozen(np.array([[cxx[i, j], cxy[i, j]], [cxy[i, j], cyy[i, j]]]))
+                grid.append(Correction(float(mx[i, j]), float(my[i, j]), cov, float(conf[i, j])))
+            else:
+                grid.append(self._none)
+        return grid
+
+    # ----- cells, tiles, versions --------------------------------------------------------------------------
+    def tile_of(self, key: CellKey) -> TileKey:
+        return (key[0] // self._n, key[1] // self._n)
+
+    def cell_key(self, x: float, y: float) -> CellKey:
+        return (math.floor(x * self._inv_res), math.floor(y * self._inv_res))
+
+    def cell_centre(self, key: CellKey) -> tuple[float, float]:
+        r = self.config.resolution
+        return ((key[0] + 0.5) * r, (key[1] + 0.5) * r)
+
+    def cells(self) -> dict[CellKey, CellStats]:
+        return {k: c for tile in self._tiles.values() for k, c in tile.items() if c.n}
+
+    def tiles(self) -> list[TileKey]:
+        return list(self._tiles)
+
+    def tile_cells(self, key: TileKey) -> dict[CellKey, CellStats]:
+        return {k: c for k, c in self._tiles.get(key, {}).items() if c.n}
+
+    def tile_version(self, key: TileKey) -> int:
+        return max((c.version for c in self._tiles.get(key, {}).values()), default=0)
+
+    def changed_since(self, version: int) -> dict[CellKey, CellStats]:
+        """Cells changed after map version `version`."""
+        return {k: c for tile in self._tiles.values() for k, c in tile.items() if c.version > version}
+
+    def take_changed(self) -> list[tuple[CellKey, CellStats]]:
+        """Cells changed since the last call (for the store); clears the set."""
+        keys, self._changed = self._changed, set()
+        return [(k, self._tiles[self.tile_of(k)][k]) for k in keys]
+
+    def put_cell(self, key: CellKey, cell: CellStats) -> None:
+        """Install a cell as is (loading from the store or a tile); the map version follows the newest cell."""
+        self._tiles.setdefault(self.tile_of(key), {})[key] = cell
+        self.version = max(self.version, cell.version)
+        self._touch(key)
+
+    def replace_tile(self, key: TileKey, cells: dict[CellKey, CellStats]) -> None:
+        """Make a tile exactly `cells` (a replica applying a tile snapshot)."""
+        for k in self._tiles.pop(key, {}):
+            self._touch(k)
+        self._tiles[key] = {}
+        for k, cell in cells.items():
+            if self.tile_of(k) != key:
+                raise ValueError(f"cell {k} does not belong to tile {key}")
+            self.put_cell(k, cell)
+
+
+def _xy(value, name: str) -> tuple[float, float]:
+    try:
+        x, y = float(value[0]), float(value[1])
+    except (TypeError, ValueError, IndexError) as exc:
+        raise ValueError(f"{name} must be an (x, y) pair of numbers, got {value!r}") from exc
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return x, y
