@@ -1,0 +1,1 @@
+"""Navigation: waypoint controllers, differential-drive conversion, global planning and the Navigator."""

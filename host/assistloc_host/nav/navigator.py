@@ -1,0 +1,220 @@
+"""Navigator: goals (order nodes) + map + pose + lidar scan in, speed command and progress out."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from .costmap import Costmap
+from .occupancy import OccupancyMap
+from .planner import GlobalPlanner, NoPathError
+from .pure_pursuit import PurePursuit
+from .safety import SafetyMonitor
+from .waypoints import Point, Pose, as_points
+
+IDLE = "idle"
+DRIVING = "driving"
+BLOCKED = "blocked"
+DONE = "done"
+FAILED = "failed"
+
+
+class Controller(Protocol):
+    """What the Navigator needs of a waypoint controller (PurePursuit and GoToPoint both fit)."""
+
+    reached: list[int]
+    index: int
+
+    def follow(self, path: Iterable[Sequence[float]], checkpoints: Iterable[int] | None = None) -> None: ...
+
+    def update(self, t: float, pose: Pose) -> tuple[float, float]: ...
+
+    def halt(self) -> None: ...
+
+    @property
+    def done(self) -> bool: ...
+
+
+@dataclass(frozen=True)
+class NavigatorConfig:
+    """Footprint and margins (m), lidar handling, and how often a blocked navigator retries planning (s)."""
+
+    robot_radius: float = 0.15
+    padding: float = 0.1  # extra clearance so the controller may cut planner corners
+    unknown_is_obstacle: bool = False
+    safety_distance: float = 0.2
+    max_decel: float = 0.5
+    mark_scan_obstacles: bool = True  # write lidar hits that the map lacks into the costmap and replan
+    mark_range: float = 1.5
+    map_match_distance: float = 0.1  # a hit this close to a mapped obstacle is that obstacle
+    replan_period: float = 1.0
+
+
+@dataclass
+class NavProgress:
+    """state: idle | driving | blocked | done | failed; node_index: the node being driven to (len(goals) when
+    done); reached: node indices passed, in order; error: why blocked or failed, else None."""
+
+    state: str = IDLE
+    node_index: int = 0
+    reached: list[int] = field(default_factory=list)
+    error: str | None = None
+
+
+class Navigator:
+    """Plans through the goal nodes on the costmap (straight lines without a map), follows with the controller,
+    replans when the map or the lidar shows the path blocked, and overrides the command with the safety stop."""
+
+    def __init__(self, config: NavigatorConfig | None = None, controller: Controller | None = None,
+                 occupancy: OccupancyMap | None = None) -> None:
+        self.config = config or NavigatorConfig()
+        self.controller = controller or PurePursuit()
+        self.safety = SafetyMonitor(self.config.robot_radius, self.config.safety_distance, self.config.max_decel)
+        self.progress = NavProgress()
+        self.goals: list[Point] = []
+        self.path: list[Point] = []
+        self.costmap: Costmap | None = None
+        self._occupancy: OccupancyMap | None = None
+        self._static_obstacle: np.ndarray | None = None
+        self._node_of: dict[int, int] = {}  # path index of a checkpoint -> goal node index
+        self._reached_before: list[int] = []  # nodes reached on earlier plans
+        self._replan = False
+        self._next_replan = -math.inf
+        self.set_map(occupancy)
+
+    # ------------------------------------------------------------------ inputs
+    def set_map(self, occupancy: OccupancyMap | None) -> None:
+        """New or updated map (None: drive straight between nodes); replans if the path crosses an obstacle."""
+        self._occupancy = occupancy
+        self._fresh_costmap()
+        if self.progress.state in (DRIVING, BLOCKED) and self.path and self.costmap is not None and \
+                not self.costmap.path_free(self.path[max(self.controller.index - 1, 0):]):
+            self._replan = True
+            self._next_replan = -math.inf
+
+    def set_goals(self, nodes: Iterable[Sequence[float]]) -> None:
+        """Drive through these map-frame (x, y) nodes in order; planning happens on the next update."""
+        self.goals = as_points(nodes, "nodes")
+        self.progress = NavProgress(state=DRIVING)
+        self.path = []
+        self._reached_before = []
+        self._replan = True
+        self._next_replan = -math.inf
+
+    def cancel(self) -> None:
+        """Drop the goals; the next updates command a standstill."""
+        self.goals, self.path = [], []
+        self.progress = NavProgress()
+        self._replan = False
+        self.controller.halt()
+
+    # ------------------------------------------------------------------ step
+    def update(self, t: float, pose: Pose, scan: np.ndarray | None = None) -> tuple[float, float]:
+        """Speed command (v m/s, w rad/s) at time t; scan: lidar points (N, 2) in base_link, if the robot has one."""
+        prog = self.progress
+        if prog.state in (IDLE, FAILED):
+            return 0.0, 0.0
+        if scan is not None:
+            scan = np.asarray(scan, float).reshape(-1, 2)
+            if self.config.mark_scan_obstacles and self.costmap is not None and prog.state != DONE:
+                self._mark_scan(pose, scan)
+        if self._replan and t >= self._next_replan:
+            self._plan(t, pose)
+        if not self.path:
+            return 0.0, 0.0
+        v, w = self.controller.update(t, pose)  # after the last node the controller brakes to a standstill
+        self._sync_progress()
+        if scan is not None and self.safety.should_stop(v, w, scan):
+            self.controller.halt()
+            if prog.state != DONE:
+                prog.state, prog.error = BLOCKED, "blocked: obstacle inside the safety distance"
+            return 0.0, 0.0
+        if prog.state == BLOCKED and not self._replan:
+            prog.state, prog.error = DRIVING, None
+        return v, w
+
+    # ------------------------------------------------------------------ internals
+    def _fresh_costmap(self) -> None:
+        cfg = self.config
+        self.costmap = None if self._occupancy is None else Costmap(
+            self._occupancy, cfg.robot_radius, cfg.padding, cfg.unknown_is_obstacle)
+        self._static_obstacle = None if self.costmap is None else self.costmap.obstacle.copy()
+
+    def _plan(self, t: float, pose: Pose) -> None:
+        """Path from the pose through the remaining nodes; on failure wait, then retry without old lidar marks."""
+        prog = self.progress
+        first = prog.node_index
+        try:
+            path, checkpoints = self._route(pose, self.goals[first:])
+        except NoPathError as exc:
+            marked = self.costmap is not None and bool((self.costmap.obstacle != self._static_obstacle).any())
+            if not marked:
+                prog.state, prog.error = FAILED, f"no path: {exc}"
+                self._replan = False
+                return
+            self._fresh_costmap()  # the lidar marks may be stale; the next scans add the real ones again
+            prog.state, prog.error = BLOCKED, f"no path: {exc}"
+            self._next_replan = t + self.config.replan_period
+            self.path = []
+            return
+        self.path = path
+        self._node_of = {c: first + k for k, c in enumerate(checkpoints)}
+        self._reached_before = list(prog.reached)
+        self.controller.follow(path, checkpoints)
+        self._replan = False
+        if prog.state == BLOCKED:
+            prog.state, prog.error = DRIVING, None
+
+    def _route(self, pose: Pose, nodes: list[Point]) -> tuple[list[Point], list[int]]:
+        """Concatenated plans pose -> node 0 -> node 1 ..., and the path index of every node."""
+        if self.costmap is None:
+            return list(nodes), list(range(len(nodes)))
+        planner = GlobalPlanner(self.costmap)
+        path: list[Point] = [(float(pose[0]), float(pose[1]))]
+        checkpoints = []
+        for node in nodes:
+            leg = planner.plan(path[-1], node)
+            path.extend(leg[1:])
+            checkpoints.append(len(path) - 2)  # index in the path without the leading pose
+        return path[1:], checkpoints
+
+    def _mark_scan(self, pose: Pose, scan: np.ndarray) -> None:
+        """Add lidar hits within mark_range that no mapped obstacle explains; replan if the path is now blocked."""
+        cfg = self.config
+        r = np.hypot(scan[:, 0], scan[:, 1])
+        near = scan[np.isfinite(r) & (r <= cfg.mark_range) & (r >= self.safety.min_range)]
+        if near.size == 0:
+            return
+        x, y, yaw = pose
+        c, s = math.cos(yaw), math.sin(yaw)
+        mx = x + c * near[:, 0] - s * near[:, 1]
+        my = y + s * near[:, 0] + c * near[:, 1]
+        cm = self.costmap
+        reach = int(math.ceil(cfg.map_match_distance / cm.resolution))
+        row, col = cm.world_to_cell(mx, my)
+        explained = np.zeros(row.shape, bool)
+        for dr in range(-reach, reach + 1):
+            for dc in range(-reach, reach + 1):
+                rr, cc = row + dr, col + dc
+                ok = cm.occupancy.inside(rr, cc)
+                explained[ok] |= self._static_obstacle[rr[ok], cc[ok]]
+        if not cm.add_obstacles(mx[~explained], my[~explained]):
+            return
+        if self.path and not self._replan:
+            rest = self.path[self.controller.index:]
+            start = [(x, y)] if not cm.is_blocked(x, y) else []
+            if not cm.path_free(start + rest):
+                self._replan = True
+
+    def _sync_progress(self) -> None:
+        prog = self.progress
+        prog.reached = self._reached_before + [self._node_of[i] for i in self.controller.reached
+                                               if i in self._node_of]
+        if prog.reached:
+            prog.node_index = prog.reached[-1] + 1
+        if self.controller.done and prog.node_index >= len(self.goals) and prog.state != DONE:
+            prog.state, prog.error = DONE, None
