@@ -1,0 +1,1 @@
+"""Occupancy-grid SLAM for the lead robot: scan matching, keyframes and loop closure, map files."""

@@ -1,0 +1,224 @@
+"""Online 2-D SLAM: de-skewed scan-to-map matching, keyframes, submap loop closure on a pose graph."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from assistloc_host.slam.geometry import compose, relative, transform_points
+from assistloc_host.slam.grid import OccupancyGrid
+from assistloc_host.slam.matcher import MatcherConfig, ScanMatcher, correlative_search, gauss_newton, score
+from assistloc_host.slam.pose_graph import PoseGraph
+from assistloc_host.slam.scan import OdometryBuffer, Scan, scan_points
+
+
+@dataclass
+class SlamConfig:
+    resolution: float = 0.05
+    levels: int = 3  # matching resolutions: 0.05, 0.1, 0.2 m
+    min_range: float = 0.15
+    max_range: float = 12.0
+    laser_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)  # laser in base_link
+    update_distance: float = 0.2  # map update + keyframe after this much motion (m)
+    update_yaw: float = 0.15  # (rad)
+    max_match_points: int = 500  # denser scans are strided down for matching (the map still gets all)
+    matcher: MatcherConfig = field(default_factory=MatcherConfig)
+    loop_closure: bool = True
+    submap_keyframes: int = 10  # consecutive keyframes per loop-closure submap
+    loop_every: int = 3  # try place recognition every n keyframes
+    loop_min_gap: int = 40  # a submap must end this many keyframes before the current one
+    loop_radius: float = 4.0  # submaps anchored within this distance of the estimate are candidates (m)
+    loop_window_xy: float = 1.0  # correlative search half-width around the estimate (m)
+    loop_window_yaw: float = 0.2  # (rad)
+    loop_min_score: float = 0.6
+    loop_max_sigma: float = 0.03  # reject a match whose translation is less certain than this (m)
+    edge_sigma_xy: float = 0.02  # odometry-chain edges between keyframes
+    edge_sigma_yaw: float = 0.01
+    loop_sigma_xy: float = 0.03
+    loop_sigma_yaw: float = 0.01
+    rebuild_tolerance: float = 0.02  # rebuild the map when optimisation moves a keyframe by more (m)
+
+
+@dataclass
+class SlamResult:
+    t: float
+    pose: np.ndarray
+    covariance: np.ndarray
+    score: float
+    fallback: bool
+    map_updated: bool
+    loop_closed: bool
+
+
+@dataclass
+class Keyframe:
+    t: float
+    points: np.ndarray  # base frame, de-skewed
+    sensor: np.ndarray  # laser position in the base frame
+
+
+class Slam:
+    """Feed `process(scan, odom_pose, t)` once per revolution; optionally `add_odometry(t, pose)` in between for a
+    finer de-skew. The map frame starts at the first odometry pose."""
+
+    def __init__(self, config: SlamConfig | None = None) -> None:
+        self.config = cfg = config or SlamConfig()
+        self.grid = OccupancyGrid(cfg.resolution)
+        self.matcher = ScanMatcher(cfg.matcher)
+        self.odometry = OdometryBuffer()
+        self.graph = PoseGraph()
+        self.keyframes: list[Keyframe] = []
+        self.pose: np.ndarray | None = None
+        self.covariance = np.zeros((3, 3))
+        self._last_odom: np.ndarray | None = None
+        self._scan_refs: list[tuple[float, int, np.ndarray]] = []  # (t, keyframe, pose relative to it)
+        self._online: list[tuple[float, np.ndarray]] = []
+        self._submap_cache: dict[int, tuple[int, object]] = {}
+        self._graph_version = 0
+        self._last_loop_kf = -10**9
+        self.loop_closures = 0
+        self.fallbacks = 0
+        self.rebuilds = 0
+
+    # ---------------------------------------------------------------- input
+    def add_odometry(self, t: float, pose) -> None:
+        self.odometry.add(t, pose)
+
+    def process(self, scan, odom_pose, t: float) -> SlamResult:
+        cfg = self.config
+        odom_pose = np.asarray(odom_pose, float)
+        self.odometry.add(t, odom_pose)
+        pts = scan_points(Scan.of(scan), cfg.min_range, cfg.max_range, cfg.laser_pose, self.odometry, t)
+        if self.pose is None:
+            self.pose = odom_pose.copy()
+            self._last_odom = odom_pose
+            self._insert_keyframe(t, pts)
+            return self._result(t, 1.0, False, True, False)
+        guess = compose(self.pose, relative(self._last_odom, odom_pose))
+        self._last_odom = odom_pose
+        stride = max(1, int(math.ceil(len(pts) / cfg.max_match_points)))
+        if len(pts) < 10:  # nothing to match: dead-reckon
+            self.pose = guess
+            self._reference_scan(t)
+            return self._result(t, 0.0, False, False, False)
+        res = self.matcher.match(self.grid.likelihood_fields(cfg.levels), pts[::stride], guess)
+        self.pose, self.covariance = res.pose, res.covariance
+        self.fallbacks += int(res.fallback)
+        kf_pose = self.graph.nodes[-1]
+        moved = relative(kf_pose, self.pose)
+        updated = loop = False
+        if math.hypot(moved[0], moved[1]) >= cfg.update_distance or abs(moved[2]) >= cfg.update_yaw:
+            self._insert_keyframe(t, pts)
+            updated = True
+            if cfg.loop_closure:
+                loop = self._try_loop_closure()
+        else:
+            self._reference_scan(t)
+        return self._result(t, res.score, res.fallback, updated, loop)
+
+    # ---------------------------------------------------------------- output
+    def trajectory(self, corrected: bool = True) -> np.ndarray:
+        """(t, x, y, yaw) per processed scan; corrected re-expresses each scan on its keyframe's optimised pose."""
+        if corrected:
+            rows = [(t, *compose(self.graph.nodes[k], rel)) for t, k, rel in self._scan_refs]
+        else:
+            rows = [(t, *p) for t, p in self._online]
+        return np.array(rows, float).reshape(-1, 4)
+
+    # ---------------------------------------------------------------- internals
+    def _result(self, t, sc, fallback, updated, loop) -> SlamResult:
+        self._online.append((t, self.pose.copy()))
+        return SlamResult(t, self.pose.copy(), self.covariance.copy(), sc, fallback, updated, loop)
+
+    def _reference_scan(self, t: float) -> None:
+        k = len(self.graph.nodes) - 1
+        self._scan_refs.append((t, k, relative(self.graph.nodes[k], self.pose)))
+
+    def _insert_keyframe(self, t: float, pts: np.ndarray) -> None:
+        sensor = np.array(self.config.laser_pose[:2], float)
+        self.keyframes.append(Keyframe(t, pts.astype(np.float32), sensor))
+        k = self.graph.add_node(self.pose)
+        if k > 0:
+            cfg = self.config
+            info = np.diag([cfg.edge_sigma_xy ** -2, cfg.edge_sigma_xy ** -2, cfg.edge_sigma_yaw ** -2])
+            self.graph.add_edge(k - 1, k, relative(self.graph.nodes[k - 1], self.pose), info)
+        self._integrate(self.grid, self.pose, self.keyframes[-1])
+        self._scan_refs.append((t, k, np.zeros(3)))
+
+    @staticmethod
+    def _integrate(grid: OccupancyGrid, pose, kf: Keyframe) -> None:
+        grid.integrate(transform_points(pose, kf.sensor[None, :])[0], transform_points(pose, kf.points))
+
+    def rebuild_map(self) -> None:
+        """Re-integrate every keyframe at its (optimised) pose, in order, into a fresh grid."""
+        grid = OccupancyGrid(self.config.resolution)
+        for pose, kf in zip(self.graph.nodes, self.keyframes):
+            self._integrate(grid, pose, kf)
+        self.grid = grid
+
+    def _submap_fields(self, s: int):
+        """Likelihood fields of submap s, built in the frame of its first keyframe."""
+        cached = self._submap_cache.get(s)
+        if cached and cached[0] == self._graph_version:
+            return cached[1]
+        k0 = s * self.config.submap_keyframes
+        anchor = self.graph.nodes[k0]
+        grid = OccupancyGrid(self.config.resolution)
+        for k in range(k0, k0 + self.config.submap_keyframes):
+            self._integrate(grid, relative(anchor, self.graph.nodes[k]), self.keyframes[k])
+        fields = grid.likelihood_fields(self.config.levels)
+        self._submap_cache[s] = (self._graph_version, fields)
+        return fields
+
+    def _try_loop_closure(self) -> bool:
+        cfg = self.config
+        cur = len(self.graph.nodes) - 1
+        if cur % cfg.loop_every or cur - self._last_loop_kf < cfg.loop_every:
+            return False
+        n_sub = (cur - cfg.loop_min_gap) // cfg.submap_keyframes
+        if n_sub <= 0:
+            return False
+        anchors = np.array([self.graph.nodes[s * cfg.submap_keyframes] for s in range(n_sub)])
+        centre = np.array([np.mean([self.graph.nodes[s * cfg.submap_keyframes + k][:2]
+                                    for k in range(cfg.submap_keyframes)], axis=0) for s in range(n_sub)])
+        dist = np.hypot(centre[:, 0] - self.pose[0], centre[:, 1] - self.pose[1])
+        pts = self.keyframes[cur].points.astype(float)
+        stride = max(1, int(math.ceil(len(pts) / cfg.max_match_points)))
+        pts = pts[::stride]
+        closed = False
+        for s in np.argsort(dist)[:2]:
+            if dist[s] > cfg.loop_radius:
+                break
+            fields = self._submap_fields(int(s))
+            guess = relative(anchors[s], self.pose)
+            seed, _ = correlative_search(fields[-1], pts[:: max(1, len(pts) // 180)], guess,
+                                         cfg.loop_window_xy, cfg.loop_window_yaw)
+            rel, h = gauss_newton(fields, pts, seed, cfg.matcher)
+            sc = score(fields[0], pts, rel)
+            if sc < cfg.loop_min_score:
+                continue
+            try:
+                cov = np.linalg.inv(h)
+            except np.linalg.LinAlgError:
+                continue
+            if math.sqrt(max(np.linalg.eigvalsh(cov[:2, :2]))) > cfg.loop_max_sigma:
+                continue
+            info = np.diag([cfg.loop_sigma_xy ** -2, cfg.loop_sigma_xy ** -2, cfg.loop_sigma_yaw ** -2])
+            self.graph.add_edge(int(s) * cfg.submap_keyframes, cur, rel, info)
+            closed = True
+        if not closed:
+            return False
+        self.loop_closures += 1
+        self._last_loop_kf = cur
+        before = np.array(self.graph.nodes)
+        self.graph.optimize()
+        after = np.array(self.graph.nodes)
+        self.pose = after[-1].copy()
+        shift = np.hypot(*(after[:, :2] - before[:, :2]).T).max()
+        if shift > cfg.rebuild_tolerance:
+            self._graph_version += 1
+            self.rebuild_map()
+            self.rebuilds += 1
+        return True

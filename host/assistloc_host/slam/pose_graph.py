@@ -1,0 +1,110 @@
+"""2-D pose graph: relative-pose constraints between nodes, optimised by sparse Gauss-Newton (scipy.sparse)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.linalg import spsolve
+
+from assistloc_host.slam.geometry import wrap
+
+
+class PoseGraph:
+    """Nodes are poses (x, y, yaw); an edge (i, j, z, Ω) says node j seen from node i is z with information Ω.
+
+    Error per edge e = t2v(Z⁻¹ X_i⁻¹ X_j); minimise Σ eᵀΩe with node 0 held fixed.
+    """
+
+    def __init__(self) -> None:
+        self.nodes: list[np.ndarray] = []
+        self.edges: list[tuple[int, int, np.ndarray, np.ndarray]] = []
+
+    def add_node(self, pose) -> int:
+        self.nodes.append(np.asarray(pose, float).copy())
+        return len(self.nodes) - 1
+
+    def add_edge(self, i: int, j: int, z, information) -> None:
+        if not (0 <= i < len(self.nodes) and 0 <= j < len(self.nodes)) or i == j:
+            raise ValueError(f"edge ({i}, {j}) needs two distinct existing nodes (have {len(self.nodes)})")
+        self.edges.append((i, j, np.asarray(z, float), np.asarray(information, float)))
+
+    def _linearise(self, x: np.ndarray):
+        ii = np.array([e[0] for e in self.edges])
+        jj = np.array([e[1] for e in self.edges])
+        z = np.array([e[2] for e in self.edges])
+        om = np.array([e[3] for e in self.edges])
+        xi, xj = x[ii], x[jj]
+        ci, si = np.cos(xi[:, 2]), np.sin(xi[:, 2])
+        cz, sz = np.cos(z[:, 2]), np.sin(z[:, 2])
+        dx, dy = xj[:, 0] - xi[:, 0], xj[:, 1] - xi[:, 1]
+        # Rᵢᵀ(tⱼ - tᵢ), then Rzᵀ(· - tz)
+        lx, ly = ci * dx + si * dy, -si * dx + ci * dy
+        ex = cz * (lx - z[:, 0]) + sz * (ly - z[:, 1])
+        ey = -sz * (lx - z[:, 0]) + cz * (ly - z[:, 1])
+        et = wrap(xj[:, 2] - xi[:, 2] - z[:, 2])
+        err = np.column_stack([ex, ey, et])
+        m = len(self.edges)
+        # RzᵀRᵢᵀ as (m, 2, 2)
+        rzri = np.empty((m, 2, 2))
+        rzri[:, 0, 0] = cz * ci - sz * si
+        rzri[:, 0, 1] = cz * si + sz * ci
+        rzri[:, 1, 0] = -(sz * ci + cz * si)
+        rzri[:, 1, 1] = -sz * si + cz * ci
+        # d(Rᵢᵀ(tⱼ - tᵢ))/dθᵢ = (-sᵢdx + cᵢdy, -cᵢdx - sᵢdy) = (ly, -lx), rotated by Rzᵀ
+        dth = np.column_stack([cz * ly + sz * (-lx), -sz * ly + cz * (-lx)])
+        a = np.zeros((m, 3, 3))
+        b = np.zeros((m, 3, 3))
+        a[:, :2, :2] = -rzri
+        a[:, :2, 2] = dth
+        a[:, 2, 2] = -1.0
+        b[:, :2, :2] = rzri
+        b[:, 2, 2] = 1.0
+        return ii, jj, err, om, a, b
+
+    def chi2(self) -> float:
+        if not self.edges:
+            return 0.0
+        _, _, err, om, _, _ = self._linearise(np.array(self.nodes))
+        return float(np.einsum("mi,mij,mj->", err, om, err))
+
+    def optimize(self, iterations: int = 10, tol: float = 1e-6) -> float:
+        """Gauss-Newton on the sparse normal equations; returns the final χ²."""
+        if not self.edges or len(self.nodes) < 2:
+            return 0.0
+        x = np.array(self.nodes)
+        n = len(x)
+        for _ in range(iterations):
+            ii, jj, err, om, a, b = self._linearise(x)
+            blocks = {
+                (0, 0): np.einsum("mki,mkl,mlj->mij", a, om, a),
+                (0, 1): np.einsum("mki,mkl,mlj->mij", a, om, b),
+                (1, 1): np.einsum("mki,mkl,mlj->mij", b, om, b),
+            }
+            blocks[(1, 0)] = np.transpose(blocks[(0, 1)], (0, 2, 1))
+            idx = (ii, jj)
+            rows, cols, vals = [], [], []
+            r3 = np.arange(3)
+            for (p, q), blk in blocks.items():
+                rr = (3 * idx[p])[:, None, None] + r3[None, :, None]
+                cc = (3 * idx[q])[:, None, None] + r3[None, None, :]
+                rows.append(np.broadcast_to(rr, blk.shape).ravel())
+                cols.append(np.broadcast_to(cc, blk.shape).ravel())
+                vals.append(blk.ravel())
+            # Anchor node 0 where it is.
+            rows.append(r3)
+            cols.append(r3)
+            vals.append(np.full(3, 1e9))
+            h = coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                           shape=(3 * n, 3 * n)).tocsc()
+            ga = np.einsum("mki,mkl,ml->mi", a, om, err)
+            gb = np.einsum("mki,mkl,ml->mi", b, om, err)
+            g = np.zeros(3 * n)
+            np.add.at(g, (3 * ii[:, None] + r3).ravel(), ga.ravel())
+            np.add.at(g, (3 * jj[:, None] + r3).ravel(), gb.ravel())
+            dx = spsolve(h, -g).reshape(n, 3)
+            x = x + dx
+            x[:, 2] = wrap(x[:, 2])
+            if np.abs(dx).max() < tol:
+                break
+        self.nodes = [row for row in x]
+        return self.chi2()

@@ -1,0 +1,86 @@
+"""Scans as SLAM sees them, the odometry history, and de-skewing a revolution to one instant."""
+
+from __future__ import annotations
+
+from bisect import bisect_left
+from dataclasses import dataclass
+
+import numpy as np
+
+from assistloc_host.slam.geometry import inverse, wrap
+
+
+@dataclass
+class Scan:
+    """One revolution: angles rad CCW in the laser frame, ranges m (0 or non-finite = no return), point times s."""
+
+    angles: np.ndarray
+    ranges: np.ndarray
+    times: np.ndarray | None = None
+
+    @classmethod
+    def of(cls, obj) -> "Scan":
+        """Accept any object with angles, ranges and optional times (the driver's and simulator's revolutions)."""
+        if isinstance(obj, Scan):
+            return obj
+        times = getattr(obj, "times", None)
+        return cls(np.asarray(obj.angles, float), np.asarray(obj.ranges, float),
+                   None if times is None else np.asarray(times, float))
+
+
+class OdometryBuffer:
+    """Recent odometry poses by time; interpolates (linear in x, y and shortest-way in yaw), extrapolates flat."""
+
+    def __init__(self, horizon_s: float = 2.0) -> None:
+        self.horizon_s = horizon_s
+        self._t: list[float] = []
+        self._p: list[np.ndarray] = []
+
+    def add(self, t: float, pose) -> None:
+        if self._t and t <= self._t[-1]:
+            if t == self._t[-1]:
+                self._p[-1] = np.asarray(pose, float)
+            return  # out-of-order odometry is dropped; the buffer only moves forward
+        self._t.append(float(t))
+        self._p.append(np.asarray(pose, float))
+        cut = bisect_left(self._t, t - self.horizon_s)
+        if cut > 0 and len(self._t) - cut >= 2:
+            del self._t[:cut], self._p[:cut]
+
+    def __len__(self) -> int:
+        return len(self._t)
+
+    def at(self, times: np.ndarray) -> np.ndarray:
+        """Poses (N, 3) at the given times."""
+        t = np.asarray(self._t)
+        p = np.asarray(self._p)
+        if len(t) == 1:
+            return np.repeat(p, len(times), axis=0)
+        yaw = np.unwrap(p[:, 2])
+        tt = np.clip(times, t[0], t[-1])
+        return np.column_stack([np.interp(tt, t, p[:, 0]), np.interp(tt, t, p[:, 1]), np.interp(tt, t, yaw)])
+
+
+def scan_points(scan: Scan, min_range: float, max_range: float, laser_pose=(0.0, 0.0, 0.0),
+                odometry: OdometryBuffer | None = None, t_ref: float | None = None) -> np.ndarray:
+    """Valid returns as points (N, 2) in the base frame at t_ref, each moved by the odometry motion between its own
+    time and t_ref (de-skew). Without times or odometry the points are taken as simultaneous."""
+    r = scan.ranges
+    ok = np.isfinite(r) & (r >= min_range) & (r <= max_range)
+    a = scan.angles[ok] + laser_pose[2]
+    rr = r[ok]
+    pts = np.column_stack([laser_pose[0] + rr * np.cos(a), laser_pose[1] + rr * np.sin(a)])
+    if scan.times is None or odometry is None or len(odometry) < 2 or t_ref is None:
+        return pts
+    poses = odometry.at(scan.times[ok])
+    ref = inverse(odometry.at(np.array([t_ref]))[0])
+    # Pose of the robot at each point's time, seen from the robot at t_ref.
+    rel = _compose_many(ref, poses)
+    c, s = np.cos(rel[:, 2]), np.sin(rel[:, 2])
+    return np.column_stack([rel[:, 0] + c * pts[:, 0] - s * pts[:, 1], rel[:, 1] + s * pts[:, 0] + c * pts[:, 1]])
+
+
+def _compose_many(a: np.ndarray, bs: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a[2]), np.sin(a[2])
+    return np.column_stack([a[0] + c * bs[:, 0] - s * bs[:, 1], a[1] + s * bs[:, 0] + c * bs[:, 1],
+                            wrap(a[2] + bs[:, 2])])
