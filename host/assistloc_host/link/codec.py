@@ -18,13 +18,17 @@ class ProtocolError(ValueError):
 
 @dataclass(slots=True)
 class Message:
-    """One decoded frame; ``fields`` hold SI values (scales applied), ``t_host`` the receive time."""
+    """One decoded frame; ``fields`` hold SI values (scales applied), ``t_host`` the receive time.
+
+    ``t_device`` is the unwrapped device time in seconds of a message with ``t_us``, set by the link.
+    """
 
     name: str
     type_id: int
     seq: int
     fields: dict[str, Any]
     t_host: float | None = field(default=None, compare=False)
+    t_device: float | None = field(default=None, compare=False)
 
     def __getitem__(self, key: str) -> Any:
         return self.fields[key]
