@@ -84,6 +84,7 @@ class Navigator:
         self._reached_before: list[int] = []  # nodes reached on earlier plans
         self._replan = False
         self._next_replan = -math.inf
+        self._pose: Pose | None = None
         self.set_map(occupancy)
 
     # ------------------------------------------------------------------ inputs
@@ -91,8 +92,7 @@ class Navigator:
         """New or updated map (None: drive straight between nodes); replans if the path crosses an obstacle."""
         self._occupancy = occupancy
         self._fresh_costmap()
-        if self.progress.state in (DRIVING, BLOCKED) and self.path and self.costmap is not None and \
-                not self.costmap.path_free(self.path[max(self.controller.index - 1, 0):]):
+        if self.progress.state in (DRIVING, BLOCKED) and self._path_blocked():
             self._replan = True
             self._next_replan = -math.inf
 
@@ -116,6 +116,7 @@ class Navigator:
     def update(self, t: float, pose: Pose, scan: np.ndarray | None = None) -> tuple[float, float]:
         """Speed command (v m/s, w rad/s) at time t; scan: lidar points (N, 2) in base_link, if the robot has one."""
         prog = self.progress
+        self._pose = pose
         if prog.state in (IDLE, FAILED):
             return 0.0, 0.0
         if scan is not None:
@@ -202,13 +203,18 @@ class Navigator:
                 rr, cc = row + dr, col + dc
                 ok = cm.occupancy.inside(rr, cc)
                 explained[ok] |= self._static_obstacle[rr[ok], cc[ok]]
-        if not cm.add_obstacles(mx[~explained], my[~explained]):
-            return
-        if self.path and not self._replan:
-            rest = self.path[self.controller.index:]
-            start = [(x, y)] if not cm.is_blocked(x, y) else []
-            if not cm.path_free(start + rest):
-                self._replan = True
+        if cm.add_obstacles(mx[~explained], my[~explained]) and not self._replan and self._path_blocked():
+            self._replan = True
+
+    def _path_blocked(self) -> bool:
+        """True if the rest of the path (from the robot, unless it stands in the inflation) crosses an obstacle."""
+        cm = self.costmap
+        if cm is None or not self.path:
+            return False
+        rest = self.path[self.controller.index:]
+        if self._pose is not None and not cm.is_blocked(self._pose[0], self._pose[1]):
+            rest = [(self._pose[0], self._pose[1])] + rest
+        return not cm.path_free(rest)
 
     def _sync_progress(self) -> None:
         prog = self.progress
