@@ -1,0 +1,48 @@
+"""Ground-truth route driver for robots no agent drives: the thesis go_to_point (turn, then drive) on the true
+pose, sent to the emulated board as CMD_WHEELS frames over its serial port, like an agent would."""
+
+from __future__ import annotations
+
+import serial
+
+from assistloc_host.link.codec import StreamDecoder, encode
+from assistloc_host.nav.diff_drive import DiffDrive as Kinematics
+from assistloc_host.nav.go_to_point import GoToPoint
+from assistloc_host.sim.robot import SimRobot
+
+COMMAND_TIMEOUT = 0.5  # s, board watchdog for our commands
+
+
+class RouteDriver:
+    """Commands wheel speeds at `rate` Hz from the robot's true pose; drains and decodes what the board sends."""
+
+    def __init__(self, robot: SimRobot, port: serial.Serial, rate: float = 20.0) -> None:
+        route = robot.cfg.route
+        self.robot = robot
+        self.port = port
+        self.period = 1.0 / rate
+        self.controller = GoToPoint(route.speed, route.turn_rate, route.yaw_tolerance, route.goal_tolerance)
+        self.controller.follow(route.waypoints)
+        d = robot.cfg.drive
+        self.kinematics = Kinematics(d.wheel_radius, d.wheel_base)
+        self.decoder = StreamDecoder()
+        self.received: dict[str, int] = {}
+        self._next = 0.0
+        self._seq = 0
+
+    @property
+    def done(self) -> bool:
+        return self.controller.done
+
+    def update(self, t: float) -> None:
+        waiting = self.port.in_waiting
+        if waiting:
+            for m in self.decoder.feed(self.port.read(waiting), t):
+                self.received[m.name] = self.received.get(m.name, 0) + 1
+        if t + 1e-9 < self._next:
+            return
+        self._next += self.period
+        v, w = self.controller.update(t, self.robot.pose)
+        left, right = self.kinematics.wheel_speeds(v, w)
+        self._seq = (self._seq + 1) & 0xFF
+        self.port.write(encode("CMD_WHEELS", self._seq, left=left, right=right, timeout_ms=COMMAND_TIMEOUT))

@@ -1,0 +1,406 @@
+"""Scenario files (TOML): world, GoT beacons and error model, robots with their sensors and routes, run settings.
+
+`load_scenario("thesis-maze")` loads a built-in from `sim/scenarios/`, anything else is read as a path.
+Every key is checked: a missing, misspelt or mistyped key raises ScenarioError naming it (docs/scenarios.md).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from assistloc_host.sim import world as geo
+from assistloc_host.sim.battery import BatteryParams
+from assistloc_host.sim.got import Beacon, GotParams, InterferenceZone, TallObstacles
+from assistloc_host.sim.magnetometer import Disturbance, MagnetometerParams
+from assistloc_host.sim.physics import DriveParams, MotorParams
+from assistloc_host.sim.zones import Area, Circle, Polygon
+
+BUILTIN_DIR = Path(__file__).with_name("scenarios")
+SENSORS = frozenset({"encoders", "magnetometer", "got", "lidar"})
+ROLES = frozenset({"lead", "client"})
+# Obstacle heights by CSV kind (maze_bug3 header: walls 0.25 m, boxes 0.3 m, cinder blocks 0.2 m).
+DEFAULT_HEIGHTS = {"wall": 0.25, "cardboard_box": 0.3, "cinder_block": 0.2, "cinder": 0.2,
+                   "barrel_cylinder": 0.9, "barrel": 0.9}
+DEFAULT_HEIGHT = 0.5
+# go_to_point speeds of the thesis (FACTS 3): lead 0.25 m/s, 0.4 rad/s; client 0.5 m/s, 0.7 rad/s.
+ROUTE_DEFAULTS = {"lead": {"speed": 0.25, "turn_rate": 0.4}, "client": {"speed": 0.5, "turn_rate": 0.7}}
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be used; the message names the file and the key."""
+
+
+@dataclass
+class LidarParams:
+    points_per_rev: int = 360
+    rate_hz: float = 5.5
+    rate_jitter: float = 0.02
+    range_sigma_abs: float = 0.002
+    range_sigma_rel: float = 0.005
+    dropout: float = 0.01
+    min_range: float = 0.15
+    max_range: float = 12.0
+    mount: tuple[float, float, float] = (0.0, 0.0, 0.0)  # x, y, yaw on base_link
+
+
+@dataclass
+class RouteParams:
+    waypoints: tuple[tuple[float, float], ...] = ()
+    speed: float = 0.25  # m/s while driving
+    turn_rate: float = 0.4  # rad/s while turning in place
+    yaw_tolerance: float = math.pi / 30  # turn until the heading error is below this (FACTS 3)
+    goal_tolerance: float = 0.1  # m, waypoint reached
+
+
+@dataclass
+class RobotConfig:
+    id: str
+    role: str
+    sensors: frozenset[str]
+    start: tuple[float, float, float]
+    drive: DriveParams
+    counts_per_rev: int
+    battery: BatteryParams
+    magnetometer: MagnetometerParams
+    lidar: LidarParams
+    receiver_id: int
+    receiver_offset: tuple[float, float, float]  # GoT receiver on base_link: x, y, height above the floor
+    route: RouteParams
+
+
+@dataclass
+class RunConfig:
+    duration: float = 60.0  # s of sim time
+    step: float = 0.01  # s, lockstep step (boards, lidars and consumers are synchronised once per step)
+    physics_step: float = 0.002  # s, fixed physics grid inside each robot
+    seed: int = 1
+    pose_rate: float = 50.0  # Hz, ground-truth pose rows
+
+
+@dataclass
+class Scenario:
+    name: str
+    source: Path
+    world: geo.World
+    obstacle_heights: tuple[float, ...]  # per box, then per circle, then per segment of world
+    beacons: tuple[Beacon, ...]
+    got: GotParams
+    robots: tuple[RobotConfig, ...]
+    run: RunConfig
+
+    def tall_obstacles(self, above: float) -> TallObstacles:
+        """Edges of the obstacles higher than `above` (m), for the GoT line-of-sight test."""
+        shapes: list[np.ndarray] = []
+        for b in self.world.boxes:
+            c = b.corners()
+            shapes.append(np.hstack([c, np.roll(c, -1, axis=0)]))
+        for c in self.world.circles:
+            a = np.linspace(0.0, 2.0 * math.pi, 17)
+            ring = np.stack([c.cx + c.r * np.cos(a), c.cy + c.r * np.sin(a)], axis=1)
+            shapes.append(np.hstack([ring[:-1], ring[1:]]))
+        for s in self.world.segments:
+            shapes.append(np.array([[s.x0, s.y0, s.x1, s.y1]]))
+        keep = [(e, np.full(len(e), h)) for e, h in zip(shapes, self.obstacle_heights) if h > above]
+        if not keep:
+            return TallObstacles(np.zeros((0, 4)), np.zeros(0))
+        return TallObstacles(np.vstack([e for e, _ in keep]), np.concatenate([h for _, h in keep]))
+
+    def robot(self, robot_id: str) -> RobotConfig:
+        for r in self.robots:
+            if r.id == robot_id:
+                return r
+        raise KeyError(f"scenario {self.name!r} has no robot {robot_id!r}; robots: {[r.id for r in self.robots]}")
+
+
+# ---------------------------------------------------------------------------- checked TOML access
+_MISSING = object()
+
+
+class _Table:
+    """A TOML table whose keys are consumed one by one; leftovers are reported as unknown."""
+
+    def __init__(self, data: Any, where: str, source: Path) -> None:
+        if not isinstance(data, dict):
+            raise ScenarioError(f"{source}: {where} must be a table, got {type(data).__name__}")
+        self.data = data
+        self.where = where
+        self.source = source
+        self.used: set[str] = set()
+
+    def _err(self, key: str, msg: str) -> ScenarioError:
+        return ScenarioError(f"{self.source}: {self.where}.{key}: {msg}" if self.where else
+                             f"{self.source}: {key}: {msg}")
+
+    def raw(self, key: str, default: Any = _MISSING) -> Any:
+        self.used.add(key)
+        if key not in self.data:
+            if default is _MISSING:
+                raise self._err(key, "required key is missing")
+            return default
+        return self.data[key]
+
+    def num(self, key: str, default: Any = _MISSING, lo: float = -math.inf, hi: float = math.inf) -> float:
+        v = self.raw(key, default)
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise self._err(key, f"expected a number, got {v!r}")
+        if not lo <= v <= hi:
+            raise self._err(key, f"{v} is outside [{lo}, {hi}]")
+        return float(v)
+
+    def int(self, key: str, default: Any = _MISSING, lo: int = -2**63, hi: int = 2**63) -> int:
+        v = self.raw(key, default)
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise self._err(key, f"expected an integer, got {v!r}")
+        if not lo <= v <= hi:
+            raise self._err(key, f"{v} is outside [{lo}, {hi}]")
+        return v
+
+    def str(self, key: str, default: Any = _MISSING, choices: frozenset[str] | None = None) -> str:
+        v = self.raw(key, default)
+        if not isinstance(v, str):
+            raise self._err(key, f"expected a string, got {v!r}")
+        if choices is not None and v not in choices:
+            raise self._err(key, f"{v!r} is not one of {sorted(choices)}")
+        return v
+
+    def vec(self, key: str, n: int, default: Any = _MISSING) -> tuple[float, ...]:
+        v = self.raw(key, default)
+        if (not isinstance(v, (list, tuple)) or len(v) != n
+                or any(isinstance(e, bool) or not isinstance(e, (int, float)) for e in v)):
+            raise self._err(key, f"expected {n} numbers, got {v!r}")
+        return tuple(float(e) for e in v)
+
+    def points(self, key: str, default: Any = _MISSING, min_len: int = 0) -> tuple[tuple[float, float], ...]:
+        v = self.raw(key, default)
+        ok = isinstance(v, (list, tuple)) and all(
+            isinstance(p, (list, tuple)) and len(p) == 2
+            and all(not isinstance(e, bool) and isinstance(e, (int, float)) for e in p) for p in v)
+        if not ok or len(v) < min_len:
+            raise self._err(key, f"expected a list of at least {min_len} [x, y] pairs, got {v!r}")
+        return tuple((float(p[0]), float(p[1])) for p in v)
+
+    def sub(self, key: str) -> "_Table":
+        return _Table(self.raw(key, {}), f"{self.where}.{key}" if self.where else key, self.source)
+
+    def subs(self, key: str) -> list["_Table"]:
+        v = self.raw(key, [])
+        if not isinstance(v, list):
+            raise self._err(key, "expected an array of tables ([[...]])")
+        base = f"{self.where}.{key}" if self.where else key
+        return [_Table(e, f"{base}[{i}]", self.source) for i, e in enumerate(v)]
+
+    def done(self) -> None:
+        extra = sorted(set(self.data) - self.used)
+        if extra:
+            where = self.where or "top level"
+            raise ScenarioError(f"{self.source}: {where}: unknown key(s) {extra}; known: {sorted(self.used)}")
+
+    def fill(self, obj: Any, skip: frozenset[str] = frozenset()) -> Any:
+        """Override a parameter dataclass's defaults with the numbers/vectors given in this table."""
+        for f in fields(obj):
+            cur = getattr(obj, f.name)
+            if f.name not in self.data or f.name in skip or is_dataclass(cur):
+                continue
+            if isinstance(cur, int):
+                setattr(obj, f.name, self.int(f.name))
+            elif isinstance(cur, float):
+                setattr(obj, f.name, self.num(f.name))
+            elif isinstance(cur, tuple) and cur and isinstance(cur[0], tuple):
+                rows = self.raw(f.name)
+                if not isinstance(rows, list) or len(rows) != len(cur):
+                    raise self._err(f.name, f"expected {len(cur)} rows")
+                sub = _Table({str(i): r for i, r in enumerate(rows)}, f"{self.where}.{f.name}", self.source)
+                setattr(obj, f.name, tuple(sub.vec(str(i), len(cur[i])) for i in range(len(cur))))
+            elif isinstance(cur, tuple):
+                setattr(obj, f.name, self.vec(f.name, len(cur)))
+        return obj
+
+
+def _area(t: _Table) -> Area:
+    shape = t.str("shape", choices=frozenset({"circle", "polygon"}))
+    if shape == "circle":
+        cx, cy = t.vec("center", 2)
+        return Circle(cx, cy, t.num("radius", lo=0.0))
+    return Polygon(t.points("points", min_len=3))
+
+
+def _world(t: _Table, base: Path) -> tuple[geo.World, tuple[float, ...]]:
+    boxes: list[geo.Box] = []
+    circles: list[geo.Circle] = []
+    segments: list[geo.Segment] = []
+    box_h: list[float] = []
+    circ_h: list[float] = []
+    seg_h: list[float] = []
+    csv_name = t.raw("csv", None)
+    if csv_name is not None:
+        path = (base / t.str("csv")).resolve()
+        if not path.is_file():
+            raise ScenarioError(f"{t.source}: world.csv: no such file {path}")
+        try:
+            imported = geo.World.from_csv(path)
+        except geo.WorldFormatError as exc:
+            raise ScenarioError(f"{t.source}: world.csv: {exc}") from exc
+        boxes += imported.boxes
+        circles += imported.circles
+        box_h += [DEFAULT_HEIGHTS.get(b.kind, DEFAULT_HEIGHT) for b in imported.boxes]
+        circ_h += [DEFAULT_HEIGHTS.get(c.kind, DEFAULT_HEIGHT) for c in imported.circles]
+    for b in t.subs("boxes"):
+        cx, cy = b.vec("center", 2)
+        sx, sy = b.vec("size", 2)
+        boxes.append(geo.Box(cx, cy, sx, sy, b.num("yaw", 0.0), b.str("kind", "box")))
+        box_h.append(b.num("height", DEFAULT_HEIGHT, lo=0.0))
+        b.done()
+    for c in t.subs("circles"):
+        cx, cy = c.vec("center", 2)
+        circles.append(geo.Circle(cx, cy, c.num("radius", lo=0.0), c.str("kind", "circle")))
+        circ_h.append(c.num("height", DEFAULT_HEIGHT, lo=0.0))
+        c.done()
+    for s in t.subs("segments"):
+        (x0, y0), (x1, y1) = s.points("points", min_len=2)[:2]
+        segments.append(geo.Segment(x0, y0, x1, y1, s.str("kind", "segment")))
+        seg_h.append(s.num("height", DEFAULT_HEIGHT, lo=0.0))
+        s.done()
+    t.done()
+    return geo.World(boxes, circles, segments), tuple(box_h + circ_h + seg_h)
+
+
+def _beacons(tables: list[_Table]) -> tuple[Beacon, ...]:
+    out = []
+    for b in tables:
+        zones = []
+        for z in b.subs("zones"):
+            zones.append(InterferenceZone(_area(z), z.num("scale", 1.0, lo=0.0), z.num("bias", 0.0)))
+            z.done()
+        x, y, zc = b.vec("position", 3)
+        out.append(Beacon(b.int("id", lo=0, hi=0xFFFFFF), x, y, zc, tuple(zones)))
+        b.done()
+    if not out:
+        raise ScenarioError(f"{tables and tables[0].source or ''}: at least one [[beacons]] entry is needed")
+    ids = [b.id for b in out]
+    if len(set(ids)) != len(ids):
+        raise ScenarioError(f"{tables[0].source}: beacons: duplicate ids in {ids}")
+    return tuple(out)
+
+
+def _got(t: _Table) -> GotParams:
+    p = t.fill(GotParams())
+    if p.quiet_time is not None and not 0 <= p.quiet_time <= 254:
+        raise t._err("quiet_time", f"expected 0..254, got {p.quiet_time}")
+    omit = t.raw("omit_quiet_time", False)
+    if not isinstance(omit, bool):
+        raise t._err("omit_quiet_time", f"expected true or false, got {omit!r}")
+    if omit:
+        p.quiet_time = None
+    lo, hi = p.range_gate
+    if not 0.0 <= lo < hi:
+        raise t._err("range_gate", f"expected 0 <= min < max, got {p.range_gate}")
+    if p.poll_interval <= 0.0 or p.sigma < 0.0 or not 0.0 <= p.dropout <= 1.0 or not 0.0 <= p.multipath_rate <= 1.0:
+        raise ScenarioError(f"{t.source}: got: need poll_interval > 0, sigma >= 0, dropout and multipath_rate in [0, 1]")
+    t.done()
+    return p
+
+
+def _robot(t: _Table, index: int, role: str) -> RobotConfig:
+    defaults = ROUTE_DEFAULTS[role]
+    rid = t.str("id")
+    sensors = t.raw("sensors", ["encoders", "magnetometer", "got"])
+    if not isinstance(sensors, list) or not set(sensors) <= SENSORS:
+        raise t._err("sensors", f"expected a list drawn from {sorted(SENSORS)}, got {sensors!r}")
+    start = t.vec("start", 3)
+
+    dt = t.sub("drive")
+    drive = dt.fill(DriveParams())
+    drive.motor = dt.sub("motor").fill(MotorParams())
+    counts = dt.int("counts_per_rev", 1920, lo=1)
+    dt.done()
+    if drive.wheel_radius <= 0 or drive.wheel_base <= 0 or drive.footprint_radius < 0:
+        raise ScenarioError(f"{t.source}: {t.where}.drive: wheel_radius and wheel_base must be > 0")
+
+    bt = t.sub("battery")
+    battery = bt.fill(BatteryParams())
+    bt.done()
+
+    mt = t.sub("magnetometer")
+    mag = mt.fill(MagnetometerParams(), skip=frozenset({"disturbances"}))
+    dist = []
+    for z in mt.subs("disturbances"):
+        dist.append(Disturbance(_area(z), z.vec("field", 3)))
+        z.done()
+    mag.disturbances = tuple(dist)
+    mt.done()
+
+    lt = t.sub("lidar")
+    lidar = lt.fill(LidarParams())
+    lt.done()
+    if not 360 <= lidar.points_per_rev <= 1450:
+        raise ScenarioError(f"{t.source}: {t.where}.lidar.points_per_rev: an RPLidar A1 gives 360..1450")
+
+    gt = t.sub("got")
+    receiver_id = gt.int("receiver_id", 0x100000 + index, lo=0, hi=0xFFFFFF)
+    offset = gt.vec("offset", 3, (0.0, 0.0, 0.2))
+    gt.done()
+
+    rt = t.sub("route")
+    route = rt.fill(RouteParams(speed=defaults["speed"], turn_rate=defaults["turn_rate"]), skip=frozenset({"waypoints"}))
+    laps = rt.int("repeat", 1, lo=1)
+    legs: list[tuple[float, float]] = []
+    for leg in rt.subs("legs"):
+        legs += list(leg.points("waypoints", min_len=1)) * leg.int("repeat", 1, lo=1)
+        leg.done()
+    if "waypoints" in rt.data:
+        legs += list(rt.points("waypoints"))
+    route.waypoints = tuple(legs * laps)
+    rt.done()
+    t.done()
+    return RobotConfig(rid, role, frozenset(sensors), start, drive, counts, battery, mag, lidar,
+                       receiver_id, offset, route)
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Load a built-in scenario by name or a TOML file by path."""
+    path = Path(name_or_path)
+    builtin = BUILTIN_DIR / f"{name_or_path}.toml"
+    if not path.suffix and builtin.is_file():
+        path = builtin
+    if not path.is_file():
+        names = sorted(p.stem for p in BUILTIN_DIR.glob("*.toml"))
+        raise ScenarioError(f"no scenario {str(name_or_path)!r}: not a file and not a built-in ({', '.join(names)})")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from exc
+    return parse_scenario(data, path)
+
+
+def parse_scenario(data: dict[str, Any], source: Path) -> Scenario:
+    top = _Table(data, "", source)
+    name = top.str("name", source.stem)
+    top.str("description", "")
+    rt = top.sub("run")
+    run = rt.fill(RunConfig())
+    rt.done()
+    if run.step <= 0 or run.physics_step <= 0 or run.physics_step > run.step or run.duration <= 0:
+        raise ScenarioError(f"{source}: run: need duration > 0 and 0 < physics_step <= step")
+    world, heights = _world(top.sub("world"), source.parent)
+    got = _got(top.sub("got"))
+    beacons = _beacons(top.subs("beacons"))
+    robots = []
+    for i, rtab in enumerate(top.subs("robots")):
+        role = rtab.str("role", choices=ROLES)
+        robots.append(_robot(rtab, i, role))
+    top.done()
+    if not robots:
+        raise ScenarioError(f"{source}: at least one [[robots]] entry is needed")
+    ids = [r.id for r in robots]
+    if len(set(ids)) != len(ids):
+        raise ScenarioError(f"{source}: robots: duplicate ids in {ids}")
+    for r in robots:
+        if bool(world.disc_collides(r.start[0], r.start[1], r.drive.footprint_radius)):
+            raise ScenarioError(f"{source}: robot {r.id!r}: start {r.start[:2]} is inside or touching an obstacle")
+    return Scenario(name, source, world, heights, beacons, got, tuple(robots), run)
