@@ -1,0 +1,152 @@
+"""Fingerprint sharing over MQTT: the lead publishes retained tile snapshots, clients keep a SQLite replica.
+
+Core objects (`TileOutbox`, `FingerprintReplica`) take and return bytes; the paho shells
+(`TilePublisher`, `ReplicaSubscriber`) move them. A client corrects every GoT fix from its replica, so it
+needs no network per fix and keeps working from the last map while the broker is unreachable; when the
+broker returns, the re-subscription delivers the retained tiles and every newer tile is applied.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..fingerprint import (Correction, FingerprintConfig, FingerprintMap, FingerprintStore, PatchedFix,
+                           TileFormatError, decode_tile, encode_tile)
+from ..fingerprint.map import TileKey
+from .mqtt import BrokerAddress, make_client
+from .topics import tile_filter, tile_topic
+
+
+class TileOutbox:
+    """Lead side core: every tile whose version grew since it was last taken, as (topic, payload)."""
+
+    def __init__(self, fmap: FingerprintMap, fleet: str) -> None:
+        self.fmap = fmap
+        self.fleet = fleet
+        self._sent: dict[TileKey, int] = {}
+        self._res_mm = int(round(fmap.config.resolution * 1000))
+
+    def take(self) -> list[tuple[str, bytes]]:
+        out = []
+        for key in self.fmap.tiles():
+            version = self.fmap.tile_version(key)
+            if version > self._sent.get(key, 0):
+                payload = encode_tile(key, self.fmap.tile_cells(key), self.fmap.config, version)
+                out.append((tile_topic(self.fleet, self._res_mm, key[0], key[1]), payload))
+                self._sent[key] = version
+        return out
+
+
+@dataclass
+class ReplicaCounters:
+    applied: int = 0
+    stale: int = 0
+    refused: int = 0
+    last_error: str = ""
+
+
+class FingerprintReplica:
+    """Client side core: a FingerprintMap mirrored from tiles and persisted in SQLite. Thread-safe."""
+
+    def __init__(self, path: str | Path, config: FingerprintConfig | None = None) -> None:
+        self.store = FingerprintStore(path, config, commit_period=0.0)
+        self.map = self.store.load()
+        self.config = self.map.config
+        self.counters = ReplicaCounters()
+        self._lock = threading.Lock()
+
+    def apply(self, payload: bytes) -> TileKey | None:
+        """Install a tile snapshot if it is valid, matches this map and is newer; returns its key if applied."""
+        try:
+            tile = decode_tile(payload)
+        except TileFormatError as exc:
+            return self._refuse(str(exc))
+        c = self.config
+        if (abs(tile.resolution - c.resolution) > 1e-9 or tile.tile_cells != c.tile_cells
+                or tile.reference != c.reference):
+            return self._refuse(f"tile {tile.key} is {tile.resolution} m / {tile.tile_cells} cells / "
+                                f"{tile.reference}, replica is {c.resolution} m / {c.tile_cells} / {c.reference}")
+        with self._lock:
+            if tile.version <= self.map.tile_version(tile.key):
+                self.counters.stale += 1
+                return None
+            self.map.replace_tile(tile.key, tile.cells)
+            self.store.sync(self.map)
+            self.counters.applied += 1
+        return tile.key
+
+    def _refuse(self, reason: str) -> None:
+        self.counters.refused += 1
+        self.counters.last_error = reason
+        return None
+
+    def tile_version(self, key: TileKey) -> int:
+        with self._lock:
+            return self.map.tile_version(key)
+
+    def correction(self, x: float, y: float) -> Correction:
+        with self._lock:
+            return self.map.correction(x, y)
+
+    def patch(self, got_xy, got_cov, prior_xy=None) -> PatchedFix:
+        with self._lock:
+            return self.map.patch(got_xy, got_cov, prior_xy)
+
+    def close(self) -> None:
+        self.store.close()
+
+
+class TilePublisher:
+    """Lead side shell: publishes the outbox retained with QoS 1 on every `publish_changed()`."""
+
+    def __init__(self, fmap: FingerprintMap, fleet: str, address: BrokerAddress, client_id: str = "lead") -> None:
+        self.outbox = TileOutbox(fmap, fleet)
+        self.client = make_client(address, client_id)
+        self.client.connect_async(address.host, address.port, keepalive=30)
+        self.client.loop_start()
+
+    def publish_changed(self) -> int:
+        """Queue every changed tile; paho delivers (and redelivers after a reconnect) in the background."""
+        items = self.outbox.take()
+        for topic, payload in items:
+            self.client.publish(topic, payload, qos=1, retain=True)
+        return len(items)
+
+    def close(self) -> None:
+        self.client.loop_stop()
+        self.client.disconnect()
+
+
+class ReplicaSubscriber:
+    """Client side shell: subscribes to the fleet's tiles and feeds the replica; reconnects by itself."""
+
+    def __init__(self, replica: FingerprintReplica, fleet: str, address: BrokerAddress, client_id: str,
+                 on_tile: Callable[[TileKey, float], None] | None = None) -> None:
+        self.replica = replica
+        self.connected = threading.Event()
+        self._filter = tile_filter(fleet)
+        self._on_tile = on_tile
+        self.client = make_client(address, client_id)
+        self.client.on_connect = self._connected
+        self.client.on_disconnect = lambda *a: self.connected.clear()
+        self.client.on_message = self._message
+        self.client.connect_async(address.host, address.port, keepalive=30)
+        self.client.loop_start()
+
+    def _connected(self, client, userdata, flags, reason_code, properties) -> None:
+        if not reason_code.is_failure:
+            client.subscribe(self._filter, qos=1)
+            self.connected.set()
+
+    def _message(self, client, userdata, message) -> None:
+        received = time.perf_counter()
+        key = self.replica.apply(message.payload)
+        if key is not None and self._on_tile is not None:
+            self._on_tile(key, received)
+
+    def close(self) -> None:
+        self.client.loop_stop()
+        self.client.disconnect()
