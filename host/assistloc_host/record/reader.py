@@ -36,8 +36,8 @@ def iter_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iter
     except OSError as exc:
         raise RecordingError(f"{path}: cannot read: {exc}") from exc
     with f:
-        reader = make_reader(f)
         try:
+            reader = make_reader(f)
             summary = reader.get_summary()
         except McapError:
             summary = None
