@@ -84,7 +84,9 @@ class FusionConfig:
     """Process noise q (per state, variance per second), initial state and covariance, rewind history."""
 
     sensors: Mapping[str, SensorConfig] = field(default_factory=default_sensors)
-    process_noise: tuple[float, float, float, float, float] = (1e-4, 1e-4, 1e-4, 0.05, 0.1)
+    # x, y, yaw: small unmodelled motion; v, w: random walks sized for ~1 m/s^2 and ~3 rad/s^2 manoeuvres
+    # (q ~ accel^2 * ramp time).
+    process_noise: tuple[float, float, float, float, float] = (1e-4, 1e-4, 1e-4, 0.5, 2.0)
     initial_state: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
     initial_covariance: tuple[float, float, float, float, float] = (100.0, 100.0, math.pi**2, 1.0, 1.0)
     history_s: float = 1.0
@@ -170,7 +172,7 @@ class _Sensor:
         self.H = np.zeros((len(measured), 5))
         self.H[range(len(measured)), self.indices] = 1.0
         self.yaw_row = measured.index("yaw") if "yaw" in measured else None
-        self.fixed_R = None if config.differential else config.fixed_covariance()
+        self.fixed_R = config.fixed_covariance()  # of the message itself (a pose, for a differential sensor)
         self.k = len(config.components)
 
     def hjacobian(self, x):
@@ -207,6 +209,7 @@ class FusionEKF:
         self._keys: list[tuple] = []
         self._seq = 0
         self._base: tuple[float, np.ndarray, np.ndarray] | None = None  # (t, x, P) before the oldest record
+        self._base_is_prior = True
         self._diff_ref: dict[str, _Record] = {}  # newest trimmed message of each differential sensor
         self._newest = -math.inf
         self._last_seen: dict[str, float] = {}
@@ -238,10 +241,11 @@ class FusionEKF:
         if t < self._newest - s.config.timeout:
             stats[REJECTED_TIMEOUT] += 1
             return REJECTED_TIMEOUT
-        if self._base is not None and t < self._base[0]:
+        if self._base is not None and t < self._base[0] and not self._base_is_prior:
             stats[REJECTED_TOO_OLD] += 1
             return REJECTED_TOO_OLD
-        if self._base is None:
+        if self._base is None or (self._base_is_prior and t < self._base[0]):
+            # The prior holds at whichever time the oldest message has, so start-up order does not matter.
             c = self.config
             self._base = (t, np.asarray(c.initial_state, float).reshape(5, 1), np.diag(c.initial_covariance))
 
@@ -352,4 +356,5 @@ class FusionEKF:
             if r.sensor.config.differential:
                 self._diff_ref[r.sensor.name] = r
         self._base = (last.t, last.x, last.P)
+        self._base_is_prior = False
         del self._records[:n], self._keys[:n]

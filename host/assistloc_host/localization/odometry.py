@@ -18,7 +18,7 @@ class OdometryConfig:
     wheel_base: float = 0.2
     counts_per_rev: int = 1920  # thesis motors, 4x quadrature decoding
     counter_bits: int = 32  # the wire carries i32 cumulative counts
-    slip_sigma: float = 0.02  # sigma of the wheel travel grows as slip_sigma * sqrt(|travel| / 1 m)
+    slip_sigma: float = 0.01  # sigma of the wheel travel grows as slip_sigma * sqrt(|travel| / 1 m)
     max_wheel_speed: float = 3.0  # m/s; faster count jumps are glitches, not motion
 
     def __post_init__(self):
