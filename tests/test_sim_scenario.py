@@ -1,0 +1,106 @@
+"""Scenario files: built-ins are usable as documented, bad files fail with a message naming the key."""
+
+import math
+import textwrap
+
+import pytest
+
+from assistloc_host.sim.scenario import ScenarioError, load_scenario
+
+THESIS_CLIENT = [(0, 0), (0, 3), (2, 3), (4, 4), (6, 3), (6, -2), (4.5, -3)]
+
+
+@pytest.mark.parametrize("name", ["thesis-maze", "aau-lab", "empty"])
+def test_builtin_routes_are_collision_free(name):
+    sc = load_scenario(name)
+    for r in sc.robots:
+        pts = [r.start[:2]] + list(r.route.waypoints)
+        for (x0, y0), (x1, y1) in zip(pts, pts[1:]):
+            assert not sc.world.path_collides(x0, y0, x1, y1, r.drive.footprint_radius + 0.05), (r.id, (x1, y1))
+
+
+def test_thesis_maze_matches_the_thesis_setup():
+    sc = load_scenario("thesis-maze")
+    assert [(b.x, b.y, b.z) for b in sc.beacons] == [(-2, 4, 5), (-2, -4, 5), (2, 0, 5), (6, 4, 5), (6, -4, 5)]
+    zone = sc.beacons[0].zones[0]
+    assert zone.scale == 1.1 and zone.area.contains(-2.0, 4.0) and not zone.area.contains(2.0, 0.0)
+    assert all(not b.zones for b in sc.beacons[1:])
+    lead, client = sc.robot("lead"), sc.robot("client")
+    assert lead.start == (0, 0, 0) and "lidar" in lead.sensors and "lidar" not in client.sensors
+    assert client.start[:2] == (-1, -1) and list(client.route.waypoints) == THESIS_CLIENT
+    assert (lead.route.speed, lead.route.turn_rate, client.route.speed, client.route.turn_rate) == (0.25, 0.4, 0.5, 0.7)
+    square = list(lead.route.waypoints[:4])
+    assert lead.route.waypoints[4:8] == tuple(square)  # twice
+    sides = [math.dist(a, b) for a, b in zip([(0, 0)] + square, square)]
+    assert sides == pytest.approx([2, 2, 2, 2])
+    pts = [(0.0, 0.0)] + list(lead.route.waypoints)
+    length = sum(math.dist(a, b) for a, b in zip(pts, pts[1:]))
+    assert length / lead.route.speed < 200  # driving time; turns add about a minute
+    assert len(sc.world.boxes) + len(sc.world.circles) == 81
+
+
+def test_aau_lab_has_the_five_lab_beacons_and_a_five_lap_square():
+    sc = load_scenario("aau-lab")
+    assert {b.id: (b.x, b.y, b.z) for b in sc.beacons}[42867] == (6.195, 0.0, 5.499)
+    assert len(sc.beacons) == 5
+    route = sc.robot("lead").route.waypoints
+    assert len(route) == 20 and route[:4] == route[16:]
+    assert len(sc.tall_obstacles(0.2).edges) > 4  # the shelf, column and cabinet block the ultrasound
+
+
+def write(tmp_path, text, name="s.toml"):
+    p = tmp_path / name
+    p.write_text(textwrap.dedent(text))
+    return p
+
+
+MINIMAL = """
+[[beacons]]
+id = 1
+position = [0.0, 0.0, 3.0]
+[[robots]]
+id = "r"
+role = "client"
+start = [1.0, 1.0, 0.0]
+"""
+
+
+def test_minimal_file_gets_defaults(tmp_path):
+    sc = load_scenario(write(tmp_path, MINIMAL))
+    r = sc.robots[0]
+    assert sc.name == "s" and r.counts_per_rev == 1920 and r.route.waypoints == ()
+    assert r.sensors == {"encoders", "magnetometer", "got"} and sc.got.poll_interval == 0.08
+
+
+@pytest.mark.parametrize("extra, fragment", [
+    ("[run]\nduraton = 3\n", "run: unknown key(s) ['duraton']"),
+    ("[run]\nseed = 'x'\n", "run.seed: expected an integer"),
+    ("[got]\nsigma = -1\n", "sigma >= 0"),
+    ("[got]\nrange_gate = [5, 1]\n", "got.range_gate"),
+    ("[world]\ncsv = 'nope.csv'\n", "world.csv: no such file"),
+    ("[world]\nboxes = [{center = [1.0, 1.0], size = [0.5, 0.5]}]\n", "start (1.0, 1.0) is inside"),
+    ("[world]\nboxes = [{centre = [1.0, 1.0]}]\n", "world.boxes[0].center: required key is missing"),
+])
+def test_bad_files_name_the_key(tmp_path, extra, fragment):
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(write(tmp_path, MINIMAL + extra))
+    assert fragment in str(exc.value)
+
+
+@pytest.mark.parametrize("text, fragment", [
+    (MINIMAL.replace('"client"', '"boss"'), "robots[0].role: 'boss' is not one of"),
+    (MINIMAL.replace("start = [1.0, 1.0, 0.0]", "start = [1.0, 1.0]"), "robots[0].start: expected 3 numbers"),
+    (MINIMAL + "[[robots]]\nid = \"r\"\nrole = \"lead\"\nstart = [2.0, 2.0, 0.0]\n", "duplicate ids"),
+    (MINIMAL.replace("[[robots]]", "[[robots]]\nsensors = [\"sonar\"]"), "robots[0].sensors"),
+    ("[[robots", "not valid TOML"),
+])
+def test_bad_robot_tables(tmp_path, text, fragment):
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(write(tmp_path, text))
+    assert fragment in str(exc.value)
+
+
+def test_unknown_name_lists_the_builtins():
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario("thesis-maez")
+    assert "aau-lab, empty, thesis-maze" in str(exc.value)
