@@ -1,53 +1,70 @@
-"""The config.json written to the board: the board's profile from device/, overridden by the user's file."""
+"""The config.json written to the board: the firmware's own profile for the board, merged with --config.
+
+The profiles and the key checks live in the firmware (device/lib/profiles.py, device/lib/config.py);
+they are plain Python, so the host runs the same `resolve` before flashing and refuses a config the
+board would refuse.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import importlib
 import json
+import sys
+from collections.abc import Iterator
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 from assistloc_host.flashing.errors import FlashError
 
-PROFILES_FILE = "config.json"  # in device/: {"profiles": {"pico": {...}, ...}}
 REMOTE = "/config.json"
+_FIRMWARE_MODULES = ("config", "profiles")
 
 
-def _load_json(path: Path, what: str) -> Any:
+@contextlib.contextmanager
+def _firmware_lib(device_dir: Path) -> Iterator[ModuleType]:
+    """device/lib/config.py imported under its own name, with the host's sys.path and modules restored after."""
+    lib = str(device_dir / "lib")
+    saved = {name: sys.modules.pop(name) for name in _FIRMWARE_MODULES if name in sys.modules}
+    sys.path.insert(0, lib)
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        yield importlib.import_module("config")
+    except ImportError as e:
+        raise FlashError("config", f"cannot load the firmware's config checker from {lib}: {e}") from None
+    finally:
+        sys.path.remove(lib)
+        for name in _FIRMWARE_MODULES:
+            sys.modules.pop(name, None)
+        sys.modules.update(saved)
+
+
+def read_override(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise FlashError("config", f"{what} {path} does not exist") from None
+        raise FlashError("config", f"--config file {path} does not exist") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise FlashError("config", f"--config file {path} cannot be read: {e}") from None
     except json.JSONDecodeError as e:
-        raise FlashError("config", f"{what} {path}: not JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+        raise FlashError("config", f"--config file {path} is not JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+    if not isinstance(data, dict):
+        raise FlashError("config", f"--config file {path} must hold a JSON object, not {type(data).__name__}")
+    return data
 
 
-def merge(base: dict, override: dict) -> dict:
-    """Deep merge: objects merge key by key, anything else in the override replaces the base value."""
-    out = dict(base)
-    for key, value in override.items():
-        if isinstance(value, dict) and isinstance(base.get(key), dict):
-            out[key] = merge(base[key], value)
-        else:
-            out[key] = value
-    return out
+def board_from(override: dict[str, Any], board: str | None) -> str | None:
+    """The board named by --board and/or the --config file; they must agree."""
+    named = override.get("board")
+    if board and named and named != board:
+        raise FlashError("config", f"--board {board} but the --config file says board {named!r}")
+    return board or named
 
 
-def profiles_path(device_dir: Path) -> Path:
-    return device_dir / PROFILES_FILE
-
-
-def board_config(device_dir: Path, board: str, override_file: Path | None) -> dict:
-    """The profile of this board merged with the --config file."""
-    data = _load_json(profiles_path(device_dir), "profile file")
-    profiles = data.get("profiles") if isinstance(data, dict) else None
-    if not isinstance(profiles, dict):
-        raise FlashError("config", f"{profiles_path(device_dir)} has no 'profiles' object")
-    if board not in profiles:
-        raise FlashError("config", f"no profile {board!r} in {profiles_path(device_dir)}; there are {', '.join(profiles)}")
-    config = profiles[board]
-    if override_file is not None:
-        override = _load_json(override_file, "--config file")
-        if not isinstance(override, dict):
-            raise FlashError("config", f"--config file {override_file} must hold a JSON object, not {type(override).__name__}")
-        config = merge(config, override)
-    return config
+def board_config(device_dir: Path, board: str, override: dict[str, Any]) -> dict[str, Any]:
+    """The board's full profile with the override applied, checked by the firmware's own rules."""
+    with _firmware_lib(device_dir) as firmware_config:
+        cfg, errors = firmware_config.resolve({**override, "board": board})
+    if errors:
+        raise FlashError("config", "; ".join(errors))
+    return cfg

@@ -28,11 +28,12 @@ class FlashOptions:
 
 def flash(opts: FlashOptions, say: Callable[[str], None] = print) -> list[manifest.FileCopy]:
     """Flash the board; returns the files written. Raises FlashError naming the failed step."""
-    kind = boards.board_kind(opts.board) if opts.board else None
+    override = config.read_override(opts.config_file) if opts.config_file else {}
+    named = config.board_from(override, opts.board)
+    kind = boards.board_kind(named) if named else None
     if kind is not None:
-        cfg = config.board_config(opts.device_dir, kind.name, opts.config_file)
-    skip = {config.profiles_path(opts.device_dir)}
-    files = manifest.firmware_files(opts.device_dir, opts.protocol_dir, skip)
+        cfg = config.board_config(opts.device_dir, kind.name, override)
+    files = [f for f in manifest.firmware_files(opts.device_dir, opts.protocol_dir) if f.remote != config.REMOTE]
 
     with BoardSession(opts.port, opts.timeout) as board, tempfile.TemporaryDirectory() as tmp:
         say(f"port: {opts.port} open")
@@ -42,7 +43,7 @@ def flash(opts: FlashOptions, say: Callable[[str], None] = print) -> list[manife
             machine = str(board.eval("__import__('sys').implementation._machine", "board"))
             kind = boards.detect(machine)
             say(f"board: {machine} -> {kind.name}")
-            cfg = config.board_config(opts.device_dir, kind.name, opts.config_file)
+            cfg = config.board_config(opts.device_dir, kind.name, override)
         if opts.mpy:
             files = manifest.compile_mpy(files, kind.mpy_arch, Path(tmp))
             say(f"compile: {sum(f.remote.endswith('.mpy') for f in files)} modules for {kind.mpy_arch}")

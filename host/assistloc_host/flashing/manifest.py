@@ -22,10 +22,10 @@ class FileCopy:
     remote: str  # absolute path on the board
 
 
-def _tree(local_root: Path, remote_root: str, skip: set[Path]) -> list[FileCopy]:
+def _tree(local_root: Path, remote_root: str) -> list[FileCopy]:
     out = []
     for path in sorted(local_root.rglob("*")):
-        if not path.is_file() or path.suffix not in COPIED_SUFFIXES or path in skip:
+        if not path.is_file() or path.suffix not in COPIED_SUFFIXES:
             continue
         rel = path.relative_to(local_root)
         if "__pycache__" in rel.parts:
@@ -34,13 +34,13 @@ def _tree(local_root: Path, remote_root: str, skip: set[Path]) -> list[FileCopy]
     return out
 
 
-def firmware_files(device_dir: Path, protocol_dir: Path, skip: set[Path] = frozenset()) -> list[FileCopy]:
+def firmware_files(device_dir: Path, protocol_dir: Path) -> list[FileCopy]:
     """device/ to the board root (main.py, lib/...), the protocol package to /lib/assistloc_protocol."""
     if not (device_dir / "main.py").is_file():
         raise FlashError("file copy", f"{device_dir} has no main.py: is this the firmware folder?")
     if not (protocol_dir / "__init__.py").is_file():
         raise FlashError("file copy", f"{protocol_dir} is not the assistloc_protocol package")
-    return _tree(device_dir, "/", set(skip)) + _tree(protocol_dir, PROTOCOL_REMOTE, set())
+    return _tree(device_dir, "/") + _tree(protocol_dir, PROTOCOL_REMOTE)
 
 
 def remote_dirs(files: list[FileCopy]) -> list[str]:

@@ -1,0 +1,246 @@
+"""`assistloc flash` against a virtual board (real MicroPython under Node behind a raw-REPL socket).
+
+After a flash, an independent client (the mpremote CLI) loads every flashed module inside that
+MicroPython with the firmware's stand-in `machine` (tests/mp_stubs/), proving the tree is complete and
+loads. Failures must name their step: port (nothing listening, busy), raw REPL (a silent board), config.
+The HELLO step runs over real pseudo-terminals: a scripted board and the emulator.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import socket
+import subprocess
+import sys
+import threading
+import time
+import tty
+from pathlib import Path
+
+import pytest
+import serial
+
+from assistloc_host.flashing.errors import FlashError
+from assistloc_host.flashing.hello import check_protocol, wait_for_hello
+from assistloc_host.link.codec import StreamDecoder, encode
+from assistloc_protocol import schema
+from micropython_runner import NODE_DIR, ROOT, require_node
+
+VIRTUAL_BOARD = NODE_DIR / "virtual_board.mjs"
+STUBS = ROOT / "tests" / "mp_stubs"
+MPREMOTE = Path(sys.executable).with_name("mpremote")
+ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "host"), str(ROOT / "protocol")])}
+
+# Runs inside the flashed MicroPython: import every module under /lib, compile main.py, check config.json.
+CHECK_TREE = """
+import sys, os, json
+sys.path.insert(0, '/stubs')
+loaded = []
+for folder, package in (('/lib', ''), ('/lib/assistloc_protocol', 'assistloc_protocol')):
+    for name in sorted(os.listdir(folder)):
+        if name.endswith('.py') or name.endswith('.mpy'):
+            stem = name.rsplit('.', 1)[0]
+            module = package if stem == '__init__' else (package + '.' if package else '') + stem
+            __import__(module)
+            loaded.append(name)
+compile(open('/main.py').read(), '/main.py', 'exec')
+import config
+cfg, errors = config.load('/config.json')
+print(json.dumps({'loaded': loaded, 'errors': errors, 'config': cfg}))
+"""
+
+
+def local_modules(suffix: str) -> list[str]:
+    lib = sorted(p.stem + suffix for p in (ROOT / "device" / "lib").glob("*.py"))
+    proto = sorted(p.stem + suffix for p in (ROOT / "protocol" / "assistloc_protocol").glob("*.py"))
+    return lib + proto
+
+
+@pytest.fixture
+def virtual_board():
+    node = require_node()
+    proc = subprocess.Popen([node, str(VIRTUAL_BOARD), "--port", "0"], cwd=NODE_DIR,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        line = proc.stdout.readline().decode()
+        m = re.match(r"listening ([\d.]+):(\d+)", line)
+        assert m, f"virtual board did not start: {line!r} {proc.stderr.read1().decode() if proc.poll() else ''}"
+        yield f"socket://127.0.0.1:{m.group(2)}"
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def assistloc_flash(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "assistloc_host.cli", "flash", *args], cwd=ROOT, env=ENV,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def mpremote(url: str, *args: str) -> str:
+    proc = subprocess.run([str(MPREMOTE), "connect", url, *args], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc.stdout
+
+
+def check_tree(url: str) -> dict:
+    """Put the stand-in machine on the board and run CHECK_TREE there; its JSON report."""
+    stubs = sorted(str(p) for p in STUBS.glob("*.py"))
+    assert stubs, f"no MicroPython stand-ins in {STUBS}"
+    out = mpremote(url, "fs", "mkdir", ":/stubs", "+", "fs", "cp", *stubs, ":/stubs/", "+", "exec", CHECK_TREE)
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.micropython
+def test_flashed_tree_is_complete_and_loads_then_mpy_replaces_it(virtual_board, tmp_path):
+    override = tmp_path / "robot.json"
+    override.write_text(json.dumps({"pid": {"kp": 0.07}, "watchdog": {"cmd_timeout_s": 0.3}}))
+    proc = assistloc_flash("--port", virtual_board, "--board", "pico", "--config", str(override), "--no-hello")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    for step in ("port:", "raw REPL:", "file copy:", "reset:"):
+        assert step in proc.stdout
+
+    report = check_tree(virtual_board)
+    assert report["errors"] == []
+    assert report["loaded"] == local_modules(".py")
+    cfg = report["config"]
+    assert cfg["board"] == "pico" and cfg["pid"]["kp"] == 0.07 and cfg["watchdog"]["cmd_timeout_s"] == 0.3
+    assert cfg["encoders"]["backend"] == "pio"  # the rest comes from the firmware's pico profile
+
+    # Reflash precompiled: every module becomes .mpy and no stale .py is left to shadow it.
+    proc = assistloc_flash("--port", virtual_board, "--board", "pico", "--mpy", "--no-hello")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "compile:" in proc.stdout and "armv6m" in proc.stdout
+    report = check_tree(virtual_board)
+    assert report["errors"] == []
+    assert report["loaded"] == local_modules(".mpy")
+    assert report["config"]["pid"]["kp"] != 0.07  # no --config this time: the plain profile
+
+
+@pytest.mark.micropython
+def test_nothing_listening_fails_at_the_port_step():
+    proc = assistloc_flash("--port", f"socket://127.0.0.1:{free_port()}", "--board", "pico", "--no-hello")
+    assert proc.returncode == 1
+    assert "step 'port'" in proc.stderr and "refused" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.micropython
+def test_a_port_held_by_another_program_is_reported_busy():
+    master, slave = os.openpty()
+    path = os.ttyname(slave)
+    holder = serial.Serial(path, exclusive=True)
+    try:
+        proc = assistloc_flash("--port", path, "--board", "pico", "--no-hello")
+    finally:
+        holder.close()
+        os.close(master)
+        os.close(slave)
+    assert proc.returncode == 1
+    assert "step 'port'" in proc.stderr and "busy" in proc.stderr
+
+
+@pytest.mark.micropython
+def test_a_board_that_never_answers_fails_at_the_raw_repl_step():
+    """A TCP peer that swallows every byte, like a board whose firmware holds the console."""
+    server = socket.create_server(("127.0.0.1", 0))
+    received = bytearray()
+
+    def swallow():
+        conn, _ = server.accept()
+        with conn:
+            while chunk := conn.recv(1024):
+                received.extend(chunk)
+
+    t = threading.Thread(target=swallow, daemon=True)
+    t.start()
+    try:
+        proc = assistloc_flash("--port", f"socket://127.0.0.1:{server.getsockname()[1]}", "--board", "pico",
+                               "--no-hello", "--timeout", "1")
+    finally:
+        server.close()
+    t.join(timeout=5)
+    assert proc.returncode == 1
+    assert "step 'raw REPL'" in proc.stderr
+    assert b"\x03" in received and b"\x01" in received  # it did try Ctrl-C then Ctrl-A
+
+
+@pytest.mark.micropython
+def test_a_bad_config_fails_at_the_config_step_before_touching_the_port(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"pid": {"kp": 5.0}, "wheels": {}}))
+    port = f"socket://127.0.0.1:{free_port()}"  # nothing there: the config must fail first
+    proc = assistloc_flash("--port", port, "--board", "pico", "--config", str(bad), "--no-hello")
+    assert proc.returncode == 1
+    assert "step 'config'" in proc.stderr
+    assert "unknown key wheels" in proc.stderr and "pid.kp" in proc.stderr
+    bad.write_text("{not json")
+    proc = assistloc_flash("--port", port, "--board", "esp32", "--config", str(bad), "--no-hello")
+    assert "step 'config'" in proc.stderr and "not JSON" in proc.stderr
+
+
+class ScriptedBoard:
+    """The board end of a pty that answers each REQUEST_HELLO with a HELLO of a given protocol major."""
+
+    def __init__(self, major: int | None) -> None:
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        self.path = os.ttyname(self.slave)
+        self.major = major
+        self.requests = 0
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    def _serve(self) -> None:
+        decoder = StreamDecoder()
+        os.set_blocking(self.master, False)
+        while not self.stop.is_set():
+            try:
+                data = os.read(self.master, 256)
+            except BlockingIOError:
+                time.sleep(0.01)
+                continue
+            for m in decoder.feed(data):
+                if m.name != "REQUEST_HELLO":
+                    continue
+                self.requests += 1
+                if self.major is not None:
+                    os.write(self.master, b"line noise\x00" + encode(
+                        "HELLO", 7, proto_major=self.major, proto_minor=3, fw_major=0, fw_minor=1, fw_patch=2,
+                        tick_bits=30, caps=0, board="pico"))
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join()
+        os.close(self.master)
+        os.close(self.slave)
+
+
+@pytest.mark.parametrize("major", [schema.PROTO_MAJOR, schema.PROTO_MAJOR + 1, None])
+def test_hello_step_over_a_pty(major):
+    board = ScriptedBoard(major)
+    try:
+        with serial.Serial(board.path) as port:
+            if major == schema.PROTO_MAJOR:
+                hello = wait_for_hello(port, timeout=5)
+                assert check_protocol(hello) == f"protocol {major}.3, firmware 0.1.2, board 'pico'"
+            else:
+                t0 = time.monotonic()
+                with pytest.raises(FlashError) as e:
+                    check_protocol(wait_for_hello(port, timeout=1.2))
+                assert e.value.step == "HELLO"
+                if major is None:
+                    assert "no HELLO within 1.2 s" in str(e.value) and time.monotonic() - t0 >= 1.2
+                    assert board.requests >= 2  # it keeps asking, in case the boot HELLO was missed
+                else:
+                    assert f"board speaks protocol {major}.3" in str(e.value)
+    finally:
+        board.close()
