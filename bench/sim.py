@@ -1,0 +1,82 @@
+"""Simulator figures: lidar scans per second (360 beams, thesis-maze) and lockstep speed-up over real time.
+
+    PYTHONPATH=host:protocol .venv/bin/python bench/sim.py --json OUT
+
+lidar_scans_per_s: whole revolutions produced by the emulated RPLidar (ray casting, noise, node encoding) for a
+robot moving through the maze. speedup: sim seconds per wall second of a lockstep thesis-maze run with both
+robots, their emulated boards (when the emulator is installed), the lead's lidar and the route drivers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+for sub in ("host", "protocol"):
+    sys.path.insert(0, str(ROOT / sub))
+
+from assistloc_host.sim.lidar_device import RPLidarA1Device  # noqa: E402
+from assistloc_host.sim.lidar_model import RPLidarA1Model  # noqa: E402
+from assistloc_host.sim.runner import Simulation  # noqa: E402
+from assistloc_host.sim.scenario import load_scenario  # noqa: E402
+
+
+def lidar_scans_per_s(seconds: float) -> float:
+    sc = load_scenario("thesis-maze")
+    model = RPLidarA1Model(sc.world, np.random.default_rng(1), points_per_rev=360)
+
+    def pose_at(t):
+        t = np.asarray(t, float)
+        return 0.25 * np.mod(t, 8.0), 0.5 * np.sin(t), 0.4 * t
+
+    device = RPLidarA1Device(model, pose_at, spin_up=0.0)
+    device.receive(b"\xa5\x20", 0.0)
+    t, wall0 = 0.0, time.perf_counter()
+    nbytes = 0
+    while time.perf_counter() - wall0 < seconds:
+        t += 0.1
+        nbytes += len(device.produce(t))
+    wall = time.perf_counter() - wall0
+    assert nbytes > 0
+    return (device.revolutions - 1) / wall
+
+
+def lockstep_speedup(sim_seconds: float) -> tuple[float, bool]:
+    try:
+        sim = Simulation.from_name("thesis-maze", boards=True)
+        boards = True
+    except RuntimeError:
+        sim = Simulation.from_name("thesis-maze", boards=False)
+        boards = False
+    with sim:
+        wall0 = time.perf_counter()
+        sim.run_for(sim_seconds)
+        wall = time.perf_counter() - wall0
+    return sim_seconds / wall, boards
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", type=Path, help="write the figures here")
+    ap.add_argument("--lidar-seconds", type=float, default=3.0, help="wall time for the lidar figure")
+    ap.add_argument("--sim-seconds", type=float, default=30.0, help="sim time for the speed-up figure")
+    args = ap.parse_args(argv)
+    scans = lidar_scans_per_s(args.lidar_seconds)
+    speedup, boards = lockstep_speedup(args.sim_seconds)
+    out = {"lidar_scans_per_s": round(scans, 1), "lidar_scans_goal": 200,
+           "speedup": round(speedup, 2), "speedup_goal": 10, "speedup_with_emulated_boards": boards,
+           "robots": 2, "sim_seconds": args.sim_seconds}
+    print(json.dumps(out, indent=2))
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
