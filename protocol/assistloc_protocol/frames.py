@@ -71,9 +71,13 @@ class _Type:
         return 0 if extra == 0 else -1
 
 
-TYPES = {}
-for _e in schema.MESSAGES:
-    TYPES[_e[0]] = _Type(_e)
+def _tables():
+    """One _Type per message; each encoder and decoder owns its own, so several boards in one process
+    (the emulator, tests) never share field buffers."""
+    types = {}
+    for e in schema.MESSAGES:
+        types[e[0]] = _Type(e)
+    return types
 
 
 def _read_int(buf, off, size, signed):
@@ -94,6 +98,7 @@ class FrameEncoder:
     """Fill ``values(type)`` (and ``items(type)`` for groups), then ``encode`` returns the framed bytes."""
 
     def __init__(self):
+        self._types = _tables()
         self._payload = bytearray(schema.MAX_PAYLOAD)
         self._frame = bytearray(schema.MAX_FRAME)
         mv = memoryview(self._frame)
@@ -102,15 +107,15 @@ class FrameEncoder:
 
     def values(self, type_id):
         """The pre-allocated field list of a type, in schema order."""
-        return TYPES[type_id].values
+        return self._types[type_id].values
 
     def items(self, type_id):
         """The pre-allocated item lists of a type's repeated group."""
-        return TYPES[type_id].items
+        return self._types[type_id].items
 
     def set_tail(self, type_id, data, n=-1):
         """Copy text bytes into the type's tail buffer (truncated to its maximum); return the length kept."""
-        ty = TYPES[type_id]
+        ty = self._types[type_id]
         if n < 0:
             n = len(data)
         if n > ty.tail_max:
@@ -122,7 +127,7 @@ class FrameEncoder:
 
     def encode(self, type_id, seq, count=0, tail_len=0):
         """Frame the current values of type_id; return a memoryview of exactly the frame's bytes."""
-        ty = TYPES[type_id]
+        ty = self._types[type_id]
         p = self._payload
         p[0] = type_id
         p[1] = seq & 0xFF
@@ -169,7 +174,8 @@ class FrameDecoder:
 
     def __init__(self, handler):
         self.handler = handler
-        self._raw = bytearray(schema.MAX_FRAME)
+        self._types = _tables()
+        self._raw = bytearray(schema.MAX_FRAME - 2)  # the COBS bytes between the delimiters
         self._payload = bytearray(schema.MAX_FRAME)
         self._n = 0
         self._overflow = False
@@ -186,10 +192,10 @@ class FrameDecoder:
         return self.cobs_errors + self.crc_errors + self.oversize + self.unknown_type + self.bad_length
 
     def items(self, type_id):
-        return TYPES[type_id].items
+        return self._types[type_id].items
 
     def tail(self, type_id):
-        return TYPES[type_id].tail
+        return self._types[type_id].tail
 
     def feed(self, data, n=-1):
         """Consume data[:n] (n=-1: all of it)."""
@@ -227,7 +233,7 @@ class FrameDecoder:
         if crc16(p, 0, m - 2) != (p[m - 2] << 8) | p[m - 1]:
             self.crc_errors += 1
             return
-        ty = TYPES.get(p[0])
+        ty = self._types.get(p[0])
         if ty is None:
             self.unknown_type += 1
             return
