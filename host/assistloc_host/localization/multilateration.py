@@ -3,7 +3,8 @@
 Model: d_i = |(x, y, z_r) - b_i| + noise(sigma_i). Start from the closed-form linearised solution (differences
 of squared ranges), refine with Gauss-Newton (step halving when the cost grows), covariance (J^T W J)^-1.
 With >= 4 ranges, a chi-square test on the weighted residuals detects an inconsistent (NLOS) range; the fix is
-then recomputed without each range in turn and the best consistent subset is kept.
+then recomputed without each range in turn and the most probable consistent subset is kept (likelihood times
+a prior from each beacon's recent exclusion rate, since NLOS faults persist).
 """
 
 from __future__ import annotations
@@ -36,6 +37,9 @@ COLLINEAR = "collinear_geometry"
 GDOP_LIMIT = "gdop_limit"
 INCONSISTENT = "inconsistent_ranges"
 NO_CONVERGENCE = "no_convergence"
+
+# Prior weight of a beacon without fault history, relative to its exclusion rate.
+FAULT_PRIOR_FLOOR = 0.05
 
 # Range gate reasons (GotFix.gated / FixRefused.gated).
 GATE_UNKNOWN_BEACON = "unknown_beacon"
@@ -98,6 +102,7 @@ class Multilaterator:
         max_range: float = 11.0,
         max_gdop: float = 6.0,
         outlier_alpha: float = 0.01,
+        fault_memory: float = 0.05,
         max_iterations: int = 12,
         tolerance: float = 1e-7,
     ):
@@ -114,6 +119,10 @@ class Multilaterator:
         self.min_range = float(min_range)
         self.max_range = float(max_range)
         self.max_gdop = float(max_gdop)
+        # NLOS faults persist (a beacon behind an obstacle stays behind it): each beacon's exclusion rate,
+        # an exponential average with this weight per fix, breaks ties between equally good subsets.
+        self.fault_memory = float(fault_memory)
+        self._fault_rate: dict[int, float] = {}
         self.max_iterations = int(max_iterations)
         self.tolerance = float(tolerance)
         # Per beacon: x, y and squared height difference to the receiver plane.
@@ -177,21 +186,38 @@ class Multilaterator:
             for k in range(n):
                 subset = data[:k] + data[k + 1 :]
                 cand = self._refine(subset, sol[0], sol[1])
-                if cand is not None and (best is None or cand[2] < best[1][2]):
-                    best = (k, cand, subset)
-            if best is None or best[1][2] > self._chi2_limit[n - 3]:
+                if cand is None or cand[2] > self._chi2_limit[n - 3]:
+                    continue
+                # Posterior of "beacon k is the faulty one": prior from its fault history x likelihood.
+                score = math.log(FAULT_PRIOR_FLOOR + self._fault_rate.get(ids[k], 0.0)) - 0.5 * cand[2]
+                if best is None or score > best[0]:
+                    best = (score, k, cand, subset)
+            if best is None:
                 return FixRefused(
                     t, INCONSISTENT, f"ranges disagree (chi2 {sol[2]:.1f}) and no single beacon explains it", gated_t
                 )
-            k, sol, data = best
+            _, k, sol, data = best
             excluded = (ids[k],)
             ids = ids[:k] + ids[k + 1 :]
+        if n >= 4 and self.fault_memory > 0.0:
+            self._remember_faults(ids, excluded)
         x, y, cost, axx, axy, ayy, gdop, res = sol
         if gdop > self.max_gdop:
             return FixRefused(t, GDOP_LIMIT, f"GDOP {gdop:.2f} above the limit {self.max_gdop:.2f}", gated_t)
         det = axx * ayy - axy * axy
         cov = np.array([[ayy / det, -axy / det], [-axy / det, axx / det]])
         return GotFix(t, x, y, cov, gdop, dict(zip(ids, res)), tuple(ids), excluded, gated_t, cost)
+
+    def _remember_faults(self, used, excluded) -> None:
+        a = self.fault_memory
+        rate = self._fault_rate
+        for bid in used:
+            rate[bid] = (1.0 - a) * rate.get(bid, 0.0)
+        for bid in excluded:
+            rate[bid] = (1.0 - a) * rate.get(bid, 0.0) + a
+
+    def reset_fault_memory(self) -> None:
+        self._fault_rate.clear()
 
     # -- maths --------------------------------------------------------------------------------------------
     def _refine(self, data, x, y):
