@@ -1,0 +1,84 @@
+"""The hardware layer: the only module that imports ``machine`` (and ``rp2``); drivers get objects from here."""
+
+import machine
+
+PIN_IN = machine.Pin.IN
+PIN_OUT = machine.Pin.OUT
+PULL_UP = machine.Pin.PULL_UP
+IRQ_BOTH = machine.Pin.IRQ_RISING | machine.Pin.IRQ_FALLING
+
+
+def pin_in(pin_id, pull_up=True):
+    return machine.Pin(pin_id, PIN_IN, PULL_UP if pull_up else None)
+
+
+def pin_out(pin_id, value=0):
+    return machine.Pin(pin_id, PIN_OUT, value=value)
+
+
+def pwm(pin_id, freq):
+    p = machine.PWM(machine.Pin(pin_id, PIN_OUT))
+    p.freq(freq)
+    p.duty_u16(0)
+    return p
+
+
+def adc(pin_id):
+    return machine.ADC(machine.Pin(pin_id))
+
+
+def i2c(bus, scl, sda, freq):
+    return machine.I2C(bus, scl=machine.Pin(scl), sda=machine.Pin(sda), freq=freq)
+
+
+def uart(bus, baud, rx, tx):
+    if tx is None:
+        return machine.UART(bus, baudrate=baud, rx=machine.Pin(rx), rxbuf=512)
+    return machine.UART(bus, baudrate=baud, rx=machine.Pin(rx), tx=machine.Pin(tx), rxbuf=512)
+
+
+def has_hw_encoder():
+    return hasattr(machine, "Encoder")
+
+
+def hw_encoder(unit, pin_a, pin_b, filter_ns):
+    """machine.Encoder with 4x decoding (ESP32 PCNT, MIMXRT QDEC)."""
+    return machine.Encoder(unit, machine.Pin(pin_a, PIN_IN, PULL_UP), machine.Pin(pin_b, PIN_IN, PULL_UP),
+                           phases=4, filter_ns=filter_ns)
+
+
+def irq(pin, handler):
+    """Hard IRQ on both edges where the port allows it (ESP32 rejects hard=True)."""
+    try:
+        pin.irq(handler, IRQ_BOTH, hard=True)
+    except (TypeError, ValueError):
+        pin.irq(handler, IRQ_BOTH)
+
+
+def pio_state_machine(sm_id, program, freq, in_base):
+    import rp2
+    return rp2.StateMachine(sm_id, program, freq=freq, in_base=machine.Pin(in_base, PIN_IN, PULL_UP))
+
+
+def pio_module():
+    import rp2
+    return rp2
+
+
+def wdt(timeout_ms):
+    return machine.WDT(timeout=timeout_ms)
+
+
+def reset_was_wdt():
+    try:
+        return machine.reset_cause() == machine.WDT_RESET
+    except AttributeError:
+        return False
+
+
+def disable_irq():
+    return machine.disable_irq()
+
+
+def enable_irq(state):
+    machine.enable_irq(state)

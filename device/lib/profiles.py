@@ -1,0 +1,86 @@
+"""Board profiles: every config key with the board's pins and defaults; config.json overrides them.
+
+Teensy 4.1 keeps the thesis pin map (Teensy 3.6) where the 4.1 allows: pin 30 has no PWM on the 4.1,
+so motor B PWM moved to 29; GoT RX 21 is Serial5 (UART 5) on the 4.1.
+"""
+
+
+def _common():
+    return {
+        "board": "",
+        "motors": {
+            "pwm_freq": 20000,
+            "left": {"pwm": 0, "ina": 0, "inb": 0, "en": None, "invert": False},
+            "right": {"pwm": 0, "ina": 0, "inb": 0, "en": None, "invert": True},
+        },
+        "encoders": {
+            "backend": "irq",
+            "counts_per_rev": 1920,
+            "filter_ns": 1000,
+            "left": {"a": 0, "b": 0, "unit": 0, "invert": False},
+            "right": {"a": 0, "b": 0, "unit": 1, "invert": True},
+        },
+        "wheel": {"radius_m": 0.0425, "base_m": 0.26},
+        "pid": {"kp": 0.05, "ki": 0.8, "kd": 0.0, "kff": 0.025, "accel_limit": 40.0, "stop_decel": 400.0},
+        "rates": {"control_hz": 100, "odom_hz": 100, "mag_hz": 75, "battery_hz": 1, "status_hz": 1},
+        "mag": {"enabled": True, "i2c_bus": 0, "scl": 0, "sda": 0, "freq": 400000,
+                "gain": 1, "averaging": 3, "mpu6050_bypass": False},
+        "got": {"enabled": True, "uart": 1, "rx": 0, "tx": None, "baud": 115200},
+        "battery": {"enabled": True, "pin": 0, "divider_ratio": 4.0, "vref": 3.3, "low_v": 10.5},
+        "watchdog": {"cmd_timeout_s": 0.25, "wdt_ms": 2000},
+    }
+
+
+def _set(cfg, path, value):
+    keys = path.split(".")
+    d = cfg
+    for k in keys[:-1]:
+        d = d[k]
+    d[keys[-1]] = value
+
+
+def _profile(board, values):
+    cfg = _common()
+    cfg["board"] = board
+    for path, value in values:
+        _set(cfg, path, value)
+    return cfg
+
+
+_TEENSY41 = (
+    ("motors.left.pwm", 10), ("motors.left.ina", 11), ("motors.left.inb", 12),
+    ("motors.right.pwm", 29), ("motors.right.ina", 28), ("motors.right.inb", 26),
+    ("encoders.backend", "machine"),  # MIMXRT QDEC, MicroPython >= 1.28; "irq" before that
+    ("encoders.left.a", 2), ("encoders.left.b", 3), ("encoders.right.a", 5), ("encoders.right.b", 6),
+    ("mag.i2c_bus", 0), ("mag.sda", 18), ("mag.scl", 19),
+    ("got.uart", 5), ("got.rx", 21),
+    ("battery.pin", 23),
+)
+
+_PICO = (
+    ("motors.left.pwm", 2), ("motors.left.ina", 3), ("motors.left.inb", 4),
+    ("motors.right.pwm", 6), ("motors.right.ina", 7), ("motors.right.inb", 8),
+    ("encoders.backend", "pio"),  # PIO needs b = a + 1
+    ("encoders.left.a", 10), ("encoders.left.b", 11), ("encoders.right.a", 12), ("encoders.right.b", 13),
+    ("mag.i2c_bus", 0), ("mag.sda", 16), ("mag.scl", 17),
+    ("got.uart", 1), ("got.rx", 5),
+    ("battery.pin", 26), ("battery.divider_ratio", 5.0),
+)
+
+_ESP32 = (
+    ("motors.left.pwm", 25), ("motors.left.ina", 26), ("motors.left.inb", 27),
+    ("motors.right.pwm", 32), ("motors.right.ina", 33), ("motors.right.inb", 14),
+    ("encoders.backend", "machine"),  # PCNT, MicroPython >= 1.26
+    ("encoders.left.a", 18), ("encoders.left.b", 19), ("encoders.right.a", 23), ("encoders.right.b", 4),
+    ("mag.i2c_bus", 0), ("mag.sda", 21), ("mag.scl", 22),
+    ("got.uart", 2), ("got.rx", 16),
+    ("battery.pin", 34), ("battery.divider_ratio", 5.0),  # an ADC1 pin: ADC2 is unusable with Wi-Fi on
+)
+
+PROFILES = {"teensy41": _TEENSY41, "pico": _PICO, "esp32": _ESP32}
+
+
+def profile(board):
+    """The full default config of a board, or None for an unknown board."""
+    values = PROFILES.get(board)
+    return None if values is None else _profile(board, values)

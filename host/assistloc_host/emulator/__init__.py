@@ -1,0 +1,1 @@
+"""The unmodified device/ firmware under CPython: machine stand-ins, an emulated clock, a pty as its USB serial."""

@@ -1,0 +1,308 @@
+"""EmulatedBoard: the unmodified firmware stepped on an emulated clock against a hardware model, over a pty.
+
+Lockstep use (single thread, deterministic)::
+
+    board = EmulatedBoard(model)              # model implements HardwareModel (docs/architecture.md)
+    port = serial.Serial(board.device_path)   # any host program talks to board.device_path
+    board.run_until(0.5)                      # firmware runs up to t = 0.5 s of emulated time
+    board.close()
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+import traceback
+import types
+from typing import Any
+
+from assistloc_host.emulator import i2c_devices
+from assistloc_host.emulator.clock import EmulatedClock, time_module
+from assistloc_host.emulator.loader import FirmwareModules
+from assistloc_host.emulator.machine_stub import GRAY, PWRON_RESET, WDT_RESET, make_machine
+from assistloc_host.emulator.pty_port import PtyPort, select_module, sys_module
+from assistloc_host.emulator.robot_model import HardwareModel
+
+DEFAULT_BOARD = "teensy41"
+MAG_CHIPS = ("hmc5883l", "gy88", "qmc5883l", "none")
+EMULATED_HEAP = 180_000  # what gc.mem_free() reports: a Teensy 4.1's MicroPython heap after boot
+
+
+def _micropython_module() -> types.ModuleType:
+    m = types.ModuleType("micropython")
+    m.const = lambda x: x
+    m.kbd_intr = lambda c: None
+    m.alloc_emergency_exception_buf = lambda n: None
+    m.schedule = lambda f, arg: f(arg)
+    m.opt_level = lambda *a: 0
+    m.native = m.viper = lambda f: f
+    return m
+
+
+def _gc_module() -> types.ModuleType:
+    m = types.ModuleType("gc")
+    m.mem_free = lambda: EMULATED_HEAP
+    m.mem_alloc = lambda: 0
+    m.collect = m.enable = m.disable = lambda: None
+    m.isenabled = lambda: True
+    m.threshold = lambda *a: -1
+    return m
+
+
+class BoardIO:
+    """The board's electrical state: what each pin is wired to, per the resolved config."""
+
+    def __init__(self, clock: EmulatedClock, model: HardwareModel, mag_chip: str) -> None:
+        self.clock = clock
+        self.model = model
+        self.levels: dict[Any, int] = {}
+        self.irq_pins: dict[Any, Any] = {}
+        self.roles: dict[Any, tuple] = {}
+        self.uart = None
+        self.reset_cause = PWRON_RESET
+        self.wdt_timeout_us = 0
+        self.wdt_last_us = 0
+        self._enc_zero = [0, 0]
+        self._enc_sign = [1, 1]
+        self._enc_state = [0, 0]
+        self._enc_pos = [0, 0]
+        self._motor_sign = [1, 1]
+        self._motor_pins: list[dict[str, Any]] = [{}, {}]
+        self._last_motor: list[tuple | None] = [None, None]
+        self._battery_scale = 0.0
+        self._mag_bus = 0
+        self.mag_chip = mag_chip
+        self.hmc = i2c_devices.HMC5883LModel(model.mag_field)
+        self.mpu = i2c_devices.MPU6050Model()
+        self.qmc = i2c_devices.QMC5883LModel()
+
+    def wire(self, cfg: dict | None) -> None:
+        """Mount the hardware as the config describes it (mirrored motor and encoder included)."""
+        self.roles.clear()
+        self.levels.clear()
+        self.irq_pins.clear()
+        self.uart = None
+        self.wdt_timeout_us = 0
+        if cfg is None:
+            return
+        counts = self.model.encoder_counts()
+        for i, side in enumerate(("left", "right")):
+            m = cfg["motors"][side]
+            self._motor_sign[i] = -1 if m["invert"] else 1
+            self._motor_pins[i] = {k: m[k] for k in ("pwm", "ina", "inb", "en")}
+            for k in ("pwm", "ina", "inb", "en"):
+                if m[k] is not None:
+                    self.roles[m[k]] = ("motor", i, k)
+            e = cfg["encoders"][side]
+            self._enc_sign[i] = -1 if e["invert"] else 1
+            self.roles[e["a"]] = ("enc", i, "a")
+            self.roles[e["b"]] = ("enc", i, "b")
+            # Counters start at zero on every boot; the quadrature pins show the wheel's real phase.
+            self._enc_zero[i] = counts[i]
+            self._enc_pos[i] = counts[i] * self._enc_sign[i]
+            self._enc_state[i] = GRAY[self._enc_pos[i] % 4]
+        bc = cfg["battery"]
+        self.roles[bc["pin"]] = ("battery",)
+        self._battery_scale = 65535.0 / (bc["divider_ratio"] * bc["vref"])
+        self._mag_bus = cfg["mag"]["i2c_bus"]
+        self._last_motor = [None, None]
+
+    # ---- pins --------------------------------------------------------------------------------------
+    def drive(self, pin_id: Any, value: int) -> None:
+        self.levels[pin_id] = value
+
+    def pin_level(self, pin_id: Any) -> int:
+        role = self.roles.get(pin_id)
+        if role is not None and role[0] == "enc":
+            s = self._enc_state[role[1]]
+            return (s >> 1) & 1 if role[2] == "a" else s & 1
+        return self.levels.get(pin_id, 1)  # inputs have pull-ups
+
+    def encoder_side(self, pin_a: Any) -> int:
+        role = self.roles.get(pin_a)
+        if role is None or role[0] != "enc":
+            raise ValueError(f"pin {pin_a!r} is not wired to an encoder")
+        return role[1]
+
+    def encoder_value(self, side: int) -> int:
+        return self._enc_sign[side] * (self.model.encoder_counts()[side] - self._enc_zero[side])
+
+    def sync_encoder_pins(self) -> None:
+        """Walk the quadrature pins through every state between the last and the new count, firing IRQs."""
+        if not self.irq_pins:
+            return
+        counts = self.model.encoder_counts()
+        for i in range(2):
+            target = counts[i] * self._enc_sign[i]
+            pos = self._enc_pos[i]
+            step = 1 if target > pos else -1
+            pins = [p for p, r in self.roles.items() if r[:2] == ("enc", i)]
+            a_pin = next(p for p in pins if self.roles[p][2] == "a")
+            b_pin = next(p for p in pins if self.roles[p][2] == "b")
+            while pos != target:
+                pos += step
+                new = GRAY[pos % 4]
+                old = self._enc_state[i]
+                self._enc_state[i] = new
+                if (old ^ new) & 2 and a_pin in self.irq_pins:
+                    self.irq_pins[a_pin].fire((new >> 1) & 1)
+                if (old ^ new) & 1 and b_pin in self.irq_pins:
+                    self.irq_pins[b_pin].fire(new & 1)
+            self._enc_pos[i] = pos
+
+    def apply_motors(self) -> None:
+        """VNH5019 truth table -> (duty, brake) for the model; only changes are passed on."""
+        for i in range(2):
+            p = self._motor_pins[i]
+            if not p:
+                continue
+            lv = self.levels
+            pwm = lv.get(p["pwm"], 0) / 65535.0
+            ina, inb = lv.get(p["ina"], 0), lv.get(p["inb"], 0)
+            enabled = p["en"] is None or lv.get(p["en"], 0)
+            if not enabled:
+                state = (0.0, False)
+            elif ina == inb:
+                state = (0.0, pwm > 0)
+            else:
+                state = ((pwm if ina else -pwm) * self._motor_sign[i], False)
+            if state != self._last_motor[i]:
+                self._last_motor[i] = state
+                self.model.set_motor(i, state[0], state[1])
+
+    def adc_u16(self, pin_id: Any) -> int:
+        if self.roles.get(pin_id) != ("battery",):
+            return 0
+        return max(0, min(65535, int(self.model.battery_voltage() * self._battery_scale)))
+
+    # ---- buses -------------------------------------------------------------------------------------
+    def i2c_devices(self, bus: int) -> dict[int, Any]:
+        if bus != self._mag_bus:
+            return {}
+        return {"hmc5883l": {0x1E: self.hmc}, "gy88": {0x1E: self.hmc, 0x68: self.mpu},
+                "qmc5883l": {0x0D: self.qmc}, "none": {}}[self.mag_chip]
+
+    def i2c_present(self, addr: int) -> bool:
+        if addr == 0x1E and self.mag_chip == "gy88":
+            return self.mpu.bypass  # the HMC5883L hides behind the MPU6050 until bypass is on
+        return True
+
+    def feed_got(self) -> None:
+        data = self.model.got_bytes()
+        if data and self.uart is not None:
+            self.uart.inject(data)
+
+    # ---- machine.WDT -------------------------------------------------------------------------------
+    def wdt_started(self, timeout_ms: int) -> None:
+        self.wdt_timeout_us = timeout_ms * 1000
+        self.wdt_last_us = self.clock.us
+
+    def wdt_fed(self) -> None:
+        self.wdt_last_us = self.clock.us
+
+    def wdt_expired(self) -> bool:
+        return bool(self.wdt_timeout_us) and self.clock.us - self.wdt_last_us > self.wdt_timeout_us
+
+
+class EmulatedBoard:
+    """One emulated microcontroller; ``config`` overrides the default profile (teensy41)."""
+
+    def __init__(self, model: HardwareModel, config: dict | None = None, *, mag_chip: str = "hmc5883l",
+                 step_us: int = 1000) -> None:
+        if mag_chip not in MAG_CHIPS:
+            raise ValueError(f"mag_chip {mag_chip!r}: use one of {', '.join(MAG_CHIPS)}")
+        if step_us < 10:
+            raise ValueError("step_us must be at least 10")
+        self.model = model
+        self.overrides = {"board": DEFAULT_BOARD, **(config or {})}
+        if mag_chip == "gy88":
+            self.overrides.setdefault("mag", {}).setdefault("mpu6050_bypass", True)
+        self.step_us = step_us
+        self.clock = EmulatedClock()
+        self.port = PtyPort()
+        self.device_path = self.port.device_path
+        self.io = BoardIO(self.clock, model, mag_chip)
+        self.resets = 0
+        self.crash: str | None = None  # traceback of the exception that stopped the loop
+        self.steps = 0
+        self.step_s_total = 0.0
+        self.step_s_max = 0.0
+        self._boot()
+
+    @property
+    def t(self) -> float:
+        return self.clock.t
+
+    def _boot(self) -> None:
+        standins = {
+            "machine": make_machine(self.io),
+            "micropython": _micropython_module(),
+            "time": time_module(self.clock),
+            "utime": time_module(self.clock),
+            "gc": _gc_module(),
+            "sys": sys_module(self.port),
+            "select": select_module(),
+        }
+        self.modules = FirmwareModules(standins)
+        cfg, _ = self.modules.load("config").resolve(dict(self.overrides))
+        self.io.wire(cfg)
+        self.crash = None
+        self.firmware = None
+        try:
+            self.firmware = self.modules.load("firmware").Firmware(dict(self.overrides))
+        except Exception:
+            self._crashed()
+        self.io.apply_motors()
+        self.port.flush()
+
+    def _crashed(self) -> None:
+        self.crash = traceback.format_exc()
+        print(f"emulated firmware stopped at t={self.t:.3f}s:\n{self.crash}", file=sys.stderr)
+
+    def run_until(self, t: float) -> None:
+        """Run the firmware loop on the emulated clock up to t seconds (one step per step_us)."""
+        end = int(round(t * 1e6))
+        io = self.io
+        while self.clock.us < end:
+            self.clock.advance_to(min((self.clock.us // self.step_us + 1) * self.step_us, end))
+            self.model.advance(self.clock.t)
+            io.sync_encoder_pins()
+            io.feed_got()
+            self.port.pump_in()
+            fw = self.firmware
+            if fw is not None and self.crash is None:
+                t0 = time.perf_counter()
+                try:
+                    fw.step()
+                    fw.feed_watchdog()
+                except Exception:
+                    self._crashed()
+                dt = time.perf_counter() - t0
+                self.steps += 1
+                self.step_s_total += dt
+                self.step_s_max = max(self.step_s_max, dt)
+            io.apply_motors()
+            self.port.flush()
+            if io.wdt_expired():
+                self.resets += 1
+                io.reset_cause = WDT_RESET
+                self._boot()
+
+    def loop_stats(self) -> dict[str, float]:
+        """Host CPU time per firmware loop iteration (us), since the last reset_loop_stats()."""
+        mean = self.step_s_total / self.steps if self.steps else 0.0
+        return {"steps": self.steps, "loop_us_mean": mean * 1e6, "loop_us_max": self.step_s_max * 1e6}
+
+    def reset_loop_stats(self) -> None:
+        self.steps = 0
+        self.step_s_total = 0.0
+        self.step_s_max = 0.0
+
+    def close(self) -> None:
+        self.port.close()
+
+    def __enter__(self) -> EmulatedBoard:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
