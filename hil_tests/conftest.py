@@ -1,0 +1,107 @@
+"""HIL suite options and fixtures: `pytest hil_tests --port /dev/ttyACM0` (a robot) or `--port emulator`.
+
+The robot stands on blocks (wheels free). Without --port every test is skipped with a message, so the
+suite can sit beside the unit tests without hardware.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+for sub in ("host", "protocol"):  # run from a checkout before `pip install -e`
+    if str(ROOT / sub) not in sys.path:
+        sys.path.insert(0, str(ROOT / sub))
+
+from assistloc_host.link import Link  # noqa: E402
+from hil_tests.robot import Robot  # noqa: E402
+
+EMULATOR = "emulator"
+NO_PORT = "HIL tests need a robot: pytest hil_tests --port /dev/ttyACM0 (or --port emulator for the emulated board)"
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    group = parser.getgroup("hil", "hardware-in-the-loop")
+    group.addoption("--port", help="the robot's serial port or pyserial URL, or 'emulator'")
+    group.addoption("--long", action="store_true", help="also run the soak test (zero CRC errors at full rate)")
+    group.addoption("--long-seconds", type=float, default=600.0, help="soak duration (default 600 s)")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    port = config.getoption("--port")
+    for item in items:
+        item.add_marker(pytest.mark.hil)
+        if not port:
+            item.add_marker(pytest.mark.skip(reason=NO_PORT))
+
+
+@contextlib.contextmanager
+def emulated_robot() -> Iterator[str]:
+    """The emulator with its built-in robot, paced by the wall clock in a thread; yields its pty path."""
+    from assistloc_host.emulator import EmulatedBoard
+
+    board = EmulatedBoard(None)
+    stop = threading.Event()
+    failure: list[BaseException] = []
+
+    def pace() -> None:
+        t0 = time.monotonic()
+        try:
+            while not stop.is_set():
+                board.run_until(time.monotonic() - t0)
+                stop.wait(0.001)
+        except BaseException as e:  # surfaced by the fixture: a dead emulator must not look like a dead robot
+            failure.append(e)
+
+    thread = threading.Thread(target=pace, name="emulator pacing", daemon=True)
+    thread.start()
+    try:
+        yield board.device_path
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+        close = getattr(board, "close", None)
+        if close is not None:
+            close()
+    if failure:
+        raise failure[0]
+
+
+@pytest.fixture(scope="session")
+def robot_url(request: pytest.FixtureRequest) -> Iterator[str]:
+    port = request.config.getoption("--port")
+    if port == EMULATOR:
+        with emulated_robot() as path:
+            yield path
+    else:
+        yield port
+
+
+@pytest.fixture(scope="session")
+def link(robot_url: str) -> Iterator[Link]:
+    with Link.open(robot_url, handshake_timeout=5.0, ping_interval=0.5) as link:
+        yield link
+
+
+@pytest.fixture
+def robot(link: Link) -> Iterator[Robot]:
+    """The robot at rest before and after each test."""
+    r = Robot(link)
+    r.settle(0.3)
+    r.drain()
+    yield r
+    r.settle()
+
+
+@pytest.fixture
+def long_seconds(request: pytest.FixtureRequest) -> float:
+    if not request.config.getoption("--long"):
+        pytest.skip("soak test: add --long (and --long-seconds N to shorten it)")
+    return request.config.getoption("--long-seconds")
