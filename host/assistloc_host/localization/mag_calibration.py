@@ -151,8 +151,8 @@ def _fit_ellipse(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     returns centre and the shape matrix A of (m - c)^T A (m - c) = 1."""
     mean = m.mean(axis=0)
     scale = float(np.sqrt(np.mean(np.sum((m - mean) ** 2, axis=1))))
-    if not scale > 0.0:
-        raise MagCalibrationError("all samples are identical: the sensor is not turning or not reading")
+    if not scale > 1e-3:  # gauss; about one LSB
+        raise MagCalibrationError("the samples barely change: the sensor is not turning or not reading")
     x, y = ((m - mean) / scale).T
     design = np.column_stack([x * y, y * y, x, y, np.ones_like(x)])
     (b, c, d, e, f), *_ = np.linalg.lstsq(design, -x * x, rcond=None)
