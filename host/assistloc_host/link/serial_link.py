@@ -65,22 +65,34 @@ class LinkDown(LinkError):
 
 @dataclass
 class LinkStats:
-    """Counters of one link, cumulative over reconnects."""
+    """Counters of one link, cumulative over reconnects.
+
+    bytes_rx, bytes_tx, frames_rx, frames_tx: traffic (frames_rx counts messages delivered or matched)
+    tx_dropped: sends while the link was not up, or whose write failed
+    connects: handshakes completed; disconnects: gaps, times the port went away
+    gap_s: wall seconds between losing the port and the next completed handshake
+    open_failures: reopen attempts that failed
+    seq_lost: board frames missing by their running seq numbers
+    unsolicited_hello: HELLO while up, without a request: the board rebooted
+    callback_errors: listener exceptions (logged, never raised into the reader)
+    queue_dropped: oldest queued messages dropped because nobody polled
+    rejected: the decoder's rejections by kind (cobs_errors, crc_errors, oversize, unknown_type, bad_length)
+    """
 
     bytes_rx: int = 0
     bytes_tx: int = 0
     frames_rx: int = 0
     frames_tx: int = 0
-    tx_dropped: int = 0       # sends while the link was not up, or whose write failed
-    connects: int = 0         # handshakes completed
-    disconnects: int = 0      # gaps: the port went away
-    gap_s: float = 0.0        # wall seconds between losing the port and the next completed handshake
-    open_failures: int = 0    # reopen attempts that failed
-    seq_lost: int = 0         # board frames missing by their running seq numbers
-    unsolicited_hello: int = 0  # HELLO without a request: the board rebooted
+    tx_dropped: int = 0
+    connects: int = 0
+    disconnects: int = 0
+    gap_s: float = 0.0
+    open_failures: int = 0
+    seq_lost: int = 0
+    unsolicited_hello: int = 0
     callback_errors: int = 0
-    queue_dropped: int = 0    # oldest queued messages dropped because nobody polled
-    rejected: dict[str, int] = field(default_factory=dict)  # decoder rejections by kind
+    queue_dropped: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
 
 
 class _Waiter:
