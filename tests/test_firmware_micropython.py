@@ -1,0 +1,217 @@
+"""device/ under the real MicroPython 1.27 (WebAssembly) with the MicroPython stand-in hardware layer."""
+
+from __future__ import annotations
+
+import pytest
+
+from assistloc_host.link.codec import StreamDecoder, encode
+from assistloc_host.sim.got import encode_distances
+from mp_device import DEVICE, run_device
+
+pytestmark = pytest.mark.micropython
+
+MODULES = sorted(p.stem for p in (DEVICE / "lib").glob("*.py"))
+
+
+def test_every_device_module_imports_and_main_compiles():
+    code = f"""
+import json
+ok = []
+for name in {MODULES!r}:
+    __import__(name)
+    ok.append(name)
+with open('/device/main.py') as f:
+    compile(f.read(), 'main.py', 'exec')
+print(json.dumps({{"imported": ok}}))
+"""
+    assert run_device(code)["imported"] == MODULES
+    assert {"hw", "firmware", "encoders", "got_receiver", "hmc5883l", "vnh5019", "wheel_pid"} <= set(MODULES)
+
+
+def test_main_loop_allocates_nothing_in_steady_state():
+    wheels = encode("CMD_WHEELS", 3, left=4.0, right=-2.0, timeout_ms=0)
+    ping = encode("PING", 4, token=123456)
+    got = encode_distances(0x010203, 77, 12, [(200, 42929, 19000), (180, 0x021003, 0x1002)])
+    code = f"""
+import gc, json
+import machine
+from loopback import LoopbackSerial
+import hw
+from firmware import Firmware
+
+WHEELS = {wheels!r}
+PING = {ping!r}
+GOT = {got!r}
+ser = LoopbackSerial()
+fw = Firmware({{"board": "pico", "encoders": {{"backend": "machine"}}}}, hw, ser)
+sim = machine.SIM
+
+def run(n, step, adv, enc, inject, uart_inject):
+    for i in range(n):
+        adv(1000)
+        enc[0] += 1  # 3.3 rad/s: below the 4 rad/s target, so the PID drives forward
+        enc[1] -= 1
+        if i % 50 == 0:
+            inject(WHEELS)
+        elif i % 50 == 25:
+            inject(PING)
+        if i % 80 == 0:
+            uart_inject(GOT)
+        step()
+
+args = (fw.step, __import__('emu_time').advance_us, sim.encoder, ser.inject, sim.uart_inject)
+run(2500, *args)  # warm up: every task has run, every path taken once
+gc.collect()
+gc.disable()
+
+def measure(n):
+    a0 = gc.mem_alloc()
+    run(n, *args)
+    return gc.mem_alloc() - a0
+
+f0 = ser.tx_frames
+got0 = fw.got.ok
+rx0 = fw.link.decoder.ok
+alloc = measure(1000)
+print(json.dumps({{"alloc": alloc, "frames": ser.tx_frames - f0, "got": fw.got.ok - got0,
+                  "rx": fw.link.decoder.ok - rx0, "errors": fw.errors, "target": fw.pids[0].target,
+                  "duty": fw.motors[0].duty}}))
+"""
+    r = run_device(code)
+    assert r["errors"] == []
+    assert r["alloc"] == 0, f"{r['alloc']} bytes allocated in 1000 iterations"
+    # One second of emulated time: 100 ODOM + 75 MAG + GoT + PONG + BATTERY + STATUS frames were sent.
+    assert r["frames"] >= 100 + 75 + 12 + 20 + 2
+    assert r["got"] >= 12
+    assert r["rx"] == 40
+    assert r["target"] == 4000 and r["duty"] > 0
+
+
+def test_quadrature_table_all_sixteen_transitions():
+    code = """
+import json
+from encoders import QuadDecoder, IrqEncoder, TRANSITIONS
+import machine
+
+res = []
+for prev in range(4):
+    for new in range(4):
+        d = QuadDecoder(prev)
+        d.update(new)
+        res.append([prev, new, d.counts, d.illegal])
+
+# The IRQ backend through stand-in pins: a full forward cycle, then back, then a skipped state.
+a = machine.Pin(2)
+b = machine.Pin(3)
+enc = IrqEncoder(a, b, 1, lambda pin, h: pin.irq(h))
+def to(state):
+    na, nb = state >> 1, state & 1
+    if a.value() != na:
+        a.value(na)
+        a.handler(a)
+    if b.value() != nb:
+        b.value(nb)
+        b.handler(b)
+for s in (2, 3, 1, 0, 2, 3, 1, 0):
+    to(s)
+fwd = enc.count()
+for s in (1, 3, 2, 0):
+    to(s)
+a.value(1); b.value(1); a.handler(a)  # both changed between two interrupts
+print(json.dumps({"res": res, "fwd": fwd, "back": enc.count(), "illegal": enc.illegal()}))
+"""
+    r = run_device(code)
+    seq = [0b00, 0b10, 0b11, 0b01]
+    for prev, new, counts, illegal in r["res"]:
+        if prev == new:
+            assert (counts, illegal) == (0, 0)
+        elif seq[(seq.index(prev) + 1) % 4] == new:
+            assert (counts, illegal) == (1, 0), (prev, new)
+        elif seq[(seq.index(prev) - 1) % 4] == new:
+            assert (counts, illegal) == (-1, 0), (prev, new)
+        else:
+            assert (counts, illegal) == (0, 1), (prev, new)
+    assert sum(x[3] for x in r["res"]) == 4
+    assert r["fwd"] == 8 and r["back"] == 4 and r["illegal"] == 1
+
+
+def _got_vectors():
+    with_quiet = encode_distances(0x010203, 77, 12, [(200, 42929, 19000), (180, 0x021003, 0x1002)])
+    old = encode_distances(0x0A0B0C, 50, None, [(99, 42531, 12345)])
+    assert len(old) == 17 or b"\x10" in old  # 17 bytes with one master when nothing needs escaping
+    bad_ck = bytearray(old)
+    bad_ck[-2] ^= 0x01  # flip a checksum bit
+    return [
+        ("escapes, 18-byte variant", with_quiet, 1, 0),
+        ("17-byte variant", old, 1, 0),
+        ("bad checksum", bytes(bad_ck), 0, 1),
+        ("truncated then good", with_quiet[:9] + old, 1, 1),
+        ("truncated at the end", old[:-3], 0, 0),
+        ("line noise around", b"\xff\x55\x03\x10\x00" + old + b"\x7e\x03\x99" + with_quiet, 2, 0),
+        ("escape before ETX", b"\x02\x01\x10\x03", 0, 1),
+        ("wrong length byte", b"\x02\x05\x01\x04\x05\x03", 0, 1),
+    ]
+
+
+def test_got_parser_vectors():
+    vectors = _got_vectors()
+    code = f"""
+import json
+from got_receiver import GotParser
+out = []
+frames = []
+def on_frame():
+    frames.append([p.receiver_id, p.level, p.quiet_time, p.count,
+                   [[p.tx_id[k], p.rssi[k], p.time_us[k]] for k in range(p.count)]])
+for name, data, ok, bad in {vectors!r}:
+    p = GotParser(on_frame)
+    frames = []
+    p.feed(data)
+    out.append([name, p.ok, p.bad(), frames])
+# byte by byte must give the same as all at once
+p = GotParser(on_frame)
+frames = []
+data = {vectors[5][1]!r}
+for i in range(len(data)):
+    p.feed(data[i:i + 1])
+out.append(["byte by byte", p.ok, p.bad(), frames])
+print(json.dumps(out))
+"""
+    r = run_device(code)
+    for (name, _, ok, bad), (rname, rok, rbad, _) in zip(vectors, r):
+        assert (rname, rok, rbad) == (name, ok, bad)
+    frames = {name: fr for name, _, _, fr in r}
+    assert frames["escapes, 18-byte variant"] == [[0x010203, 77, 12, 2, [[42929, 200, 19000], [0x021003, 180, 0x1002]]]]
+    assert frames["17-byte variant"] == [[0x0A0B0C, 50, 255, 1, [[42531, 99, 12345]]]]
+    assert r[-1][1:3] == [2, 0] and r[-1][3] == frames["line noise around"]
+
+
+def test_bad_config_is_reported_once_and_keeps_motors_off():
+    wheels = encode("CMD_WHEELS", 9, left=4.0, right=4.0, timeout_ms=0)
+    code = f"""
+import json
+import machine
+from loopback import LoopbackSerial
+import emu_time
+import hw
+from firmware import Firmware
+ser = LoopbackSerial(record=True)
+fw = Firmware({{"board": "pico", "motors": {{"pwm_freq": "fast"}}, "pid": {{"kq": 1}}}}, hw, ser)
+for i in range(3000):
+    emu_time.advance_us(1000)
+    if i == 100:
+        ser.inject({wheels!r})
+    fw.step()
+print(json.dumps({{"out": list(ser.record), "motors": fw.motors is None}}))
+"""
+    r = run_device(code)
+    assert r["motors"]
+    msgs = StreamDecoder().feed(bytes(r["out"]))
+    logs = [m["text"] for m in msgs if m.name == "LOG"]
+    assert any("motors.pwm_freq" in t for t in logs) and any("unknown key pid.kq" in t for t in logs)
+    assert len(logs) == 2  # once each, not every loop
+    nacks = [m for m in msgs if m.name == "NACK"]
+    assert [(m["ack_seq"], m["code"]) for m in nacks] == [(9, 3)]
+    statuses = [m for m in msgs if m.name == "STATUS"]
+    assert statuses and all(m["flags"] & 0x0008 for m in statuses)
+    assert not any(m.name == "ODOM" for m in msgs)
