@@ -11,6 +11,10 @@ from assistloc_host.nav.go_to_point import GoToPoint
 from assistloc_host.sim.robot import SimRobot
 
 COMMAND_TIMEOUT = 0.5  # s, board watchdog for our commands
+# Stop this long whenever the controller switches between turning and driving: the firmware ramps each wheel
+# separately, so going straight from a 0.7 rad/s turn to 0.5 m/s keeps turning for ~0.3 s and overshoots the
+# pi/30 heading window, and the client would oscillate instead of following its route.
+SETTLE = 0.2
 
 
 class RouteDriver:
@@ -29,6 +33,8 @@ class RouteDriver:
         self.received: dict[str, int] = {}
         self._next = 0.0
         self._seq = 0
+        self._state = self.controller.state
+        self._settle_until = 0.0
 
     @property
     def done(self) -> bool:
@@ -43,6 +49,11 @@ class RouteDriver:
             return
         self._next += self.period
         v, w = self.controller.update(t, self.robot.pose)
+        if self.controller.state != self._state:
+            self._state = self.controller.state
+            self._settle_until = t + SETTLE
+        if t < self._settle_until:
+            v = w = 0.0
         left, right = self.kinematics.wheel_speeds(v, w)
         self._seq = (self._seq + 1) & 0xFF
         self.port.write(encode("CMD_WHEELS", self._seq, left=left, right=right, timeout_ms=COMMAND_TIMEOUT))

@@ -1,0 +1,87 @@
+"""Lockstep runs of whole scenarios with the emulated boards: routes driven through the firmware, ground truth
+written, reproducible bit for bit, and a consumer driving a robot over its pty like an agent."""
+
+import csv
+import math
+
+import numpy as np
+import pytest
+import serial
+
+from assistloc_host.link.codec import StreamDecoder, encode
+from assistloc_host.sim.runner import Simulation
+from assistloc_host.sim.scenario import load_scenario
+
+pytestmark = pytest.mark.emulator
+
+
+def test_two_robot_thesis_maze_60s_lockstep_writes_ground_truth(tmp_path):
+    """Acceptance 3."""
+    sc = load_scenario("thesis-maze")
+    with Simulation(sc) as sim:
+        assert sim.run_for(60.0) == pytest.approx(60.0)
+        paths = sim.write_ground_truth(tmp_path)
+        lead, client = sim.truth.pose_array("lead"), sim.truth.pose_array("client")
+        drivers = sim.drivers
+        assert all(b.crash is None for b in sim.boards.values())
+    assert lead[-1, 0] == pytest.approx(60.0) and len(lead) == 60 * 50 + 1
+    # Both followed their routes through the firmware: the lead finished its first square.
+    assert drivers["lead"].controller.index >= 4 and drivers["client"].controller.index >= 3
+    for rows, cfg in ((lead, sc.robot("lead")), (client, sc.robot("client"))):
+        step = np.hypot(np.diff(rows[:, 1]), np.diff(rows[:, 2])) / np.diff(rows[:, 0])
+        assert step.max() < cfg.route.speed * 1.3  # the wheel loop holds the commanded speed
+        assert np.percentile(step[step > 0.05], 50) == pytest.approx(cfg.route.speed, rel=0.15)
+    with paths["poses"].open() as f:
+        rows = list(csv.DictReader(f))
+    assert {r["robot"] for r in rows} == {"lead", "client"} and len(rows) == 2 * (60 * 50 + 1)
+    with paths["got"].open() as f:
+        pings = list(csv.DictReader(f))
+    assert len(pings) == pytest.approx(2 * 60 / 0.08, abs=4)
+    # Each ping's true receiver position lies on the robot's ground-truth track at that time.
+    p = next(r for r in pings if r["robot"] == "client" and float(r["t"]) > 30)
+    i = np.searchsorted(client[:, 0], float(p["t"]))
+    assert math.dist((float(p["x"]), float(p["y"])), client[i, 1:3]) < 0.02
+    with paths["collisions"].open() as f:
+        assert list(csv.DictReader(f)) == []  # the routes are collision-free
+
+
+def _track(seed):
+    with Simulation(load_scenario("thesis-maze"), seed=seed) as sim:
+        sim.run_for(8.0)
+        return (sim.truth.pose_array("lead"), sim.truth.pose_array("client"),
+                [(p.t, p.range) for p in sim.truth.pings["lead"]])
+
+
+def test_same_seed_same_run_bit_for_bit():
+    a, b, c = _track(5), _track(5), _track(6)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    assert np.array_equal(np.array(a[2]), np.array(b[2]), equal_nan=True)
+    assert not np.array_equal(np.array(a[2]), np.array(c[2]), equal_nan=True)
+
+
+def test_an_agent_drives_its_robot_over_the_pty_in_lockstep():
+    sc = load_scenario("empty")
+    with Simulation(sc, agents=frozenset({"lead"})) as sim:
+        assert sim.drivers == {}
+        port = serial.Serial(sim.paths()["lead"]["device"], 115200, timeout=0)
+        lidar = serial.Serial(sim.paths()["lead"]["lidar"], 115200, timeout=0)
+        decoder = StreamDecoder()
+        seen = {}
+        lidar.write(b"\xa5\x20")
+        lidar_bytes = bytearray()
+
+        def agent(t):
+            for m in decoder.feed(port.read(port.in_waiting or 1), t):
+                seen[m.name] = seen.get(m.name, 0) + 1
+            lidar_bytes.extend(lidar.read(lidar.in_waiting or 1))
+            if round(t * 100) % 5 == 0:  # 20 Hz: forward at about 0.2 m/s
+                port.write(encode("CMD_WHEELS", 1, left=6.0, right=6.0, timeout_ms=0.3))
+
+        sim.add_consumer(agent)
+        sim.run_for(5.0)
+        x, y, _ = sim.robots["lead"].pose
+        port.close()
+        lidar.close()
+    assert seen.get("ODOM", 0) > 100 and seen.get("GOT", 0) > 40 and seen.get("MAG", 0) > 100
+    assert 0.7 < x < 1.2 and abs(y) < 0.05  # 6 rad/s x 0.035 m for ~4.5 s after spin-up
+    assert len(lidar_bytes) > 5 * 1900 * 4.5
