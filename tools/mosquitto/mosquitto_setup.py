@@ -7,6 +7,7 @@ then:  mosquitto -c OUT_DIR/mosquitto.conf
 from __future__ import annotations
 
 import argparse
+import getpass
 import shutil
 import subprocess
 import sys
@@ -38,7 +39,7 @@ def write_broker_files(out_dir: Path, port: int, users: dict[str, str], fleet: s
     write_password_file(pw, users)
     acl.write_text(render_mosquitto_acl(fleet_rules(fleet, lead_user, master_user)))
     conf.write_text(Template((HERE / "mosquitto.conf.template").read_text())
-                    .substitute(port=port, password_file=pw, acl_file=acl))
+                    .substitute(port=port, password_file=pw, acl_file=acl, user=getpass.getuser()))
     return conf
 
 

@@ -29,6 +29,10 @@ class TileOutbox:
         self._sent: dict[TileKey, int] = {}
         self._res_mm = int(round(fmap.config.resolution * 1000))
 
+    def resend_all(self) -> None:
+        """Forget what was sent (the broker restarted and may have lost its retained tiles)."""
+        self._sent.clear()
+
     def take(self) -> list[tuple[str, bytes]]:
         out = []
         for key in self.fmap.tiles():
@@ -100,24 +104,46 @@ class FingerprintReplica:
 
 
 class TilePublisher:
-    """Lead side shell: publishes the outbox retained with QoS 1 on every `publish_changed()`."""
+    """Lead side shell: publishes changed tiles retained with QoS 1, and all tiles again on every (re)connect.
+
+    Call `publish_changed()` from the lead's loop after feeding the map (the map is not locked: call it from the
+    thread that feeds the map). Republishing on connect restores the retained tiles of a broker that restarted
+    without persistence.
+    """
 
     def __init__(self, fmap: FingerprintMap, fleet: str, address: BrokerAddress, client_id: str = "lead") -> None:
         self.outbox = TileOutbox(fmap, fleet)
+        self.connected = threading.Event()
+        self._lock = threading.Lock()
+        self._resend = False
         self.client = make_client(address, client_id)
+        self.client.on_connect = self._connected
+        self.client.on_disconnect = lambda *a: self.connected.clear()
         self.client.connect_async(address.host, address.port, keepalive=30)
         self.client.loop_start()
 
+    def _connected(self, client, userdata, flags, reason_code, properties) -> None:
+        if not reason_code.is_failure:
+            with self._lock:
+                self._resend = True
+            self.connected.set()
+
     def publish_changed(self) -> int:
-        """Queue every changed tile; paho delivers (and redelivers after a reconnect) in the background."""
+        """Publish every tile changed since the last call (every tile after a reconnect); returns how many."""
+        if not self.connected.is_set():
+            return 0                      # keep them pending: the outbox still holds them as unsent
+        with self._lock:
+            if self._resend:
+                self.outbox.resend_all()
+                self._resend = False
         items = self.outbox.take()
         for topic, payload in items:
             self.client.publish(topic, payload, qos=1, retain=True)
         return len(items)
 
     def close(self) -> None:
-        self.client.loop_stop()
         self.client.disconnect()
+        self.client.loop_stop()
 
 
 class ReplicaSubscriber:
@@ -148,5 +174,5 @@ class ReplicaSubscriber:
             self._on_tile(key, received)
 
     def close(self) -> None:
-        self.client.loop_stop()
         self.client.disconnect()
+        self.client.loop_stop()

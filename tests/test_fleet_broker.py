@@ -1,0 +1,244 @@
+"""Fleet over a real broker: Mosquitto (CI) and the embedded amqtt broker, same users and ACL."""
+import json
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from assistloc_host.fingerprint import FingerprintMap
+from assistloc_host.fleet import (BrokerAddress, EmbeddedBroker, FingerprintReplica, ReplicaSubscriber,
+                                  TilePublisher, fleet_rules)
+from assistloc_host.fleet.mqtt import make_client
+from assistloc_host.fleet.vda5050 import RobotStatus, Vda5050Agent, Vda5050Client, Vda5050Schemas
+from fleet_fixtures import FLEET, USERS, free_port, mosquitto  # noqa: F401
+
+pytestmark = pytest.mark.broker
+
+
+class Embedded:
+    """The embedded broker behind the same start/stop/password interface as the Mosquitto fixture."""
+
+    host = "127.0.0.1"
+
+    def __init__(self) -> None:
+        self.port = free_port()
+        self._broker = None
+
+    def start(self) -> None:
+        self._broker = EmbeddedBroker(self.host, self.port, USERS, fleet_rules(FLEET)).start()
+
+    def stop(self) -> None:
+        if self._broker:
+            self._broker.stop()
+            self._broker = None
+
+    def password(self, user):
+        return USERS[user]
+
+
+@pytest.fixture(params=["mosquitto", "embedded"])
+def broker(request):
+    if request.param == "mosquitto":
+        yield request.getfixturevalue("mosquitto")
+        return
+    b = Embedded()
+    b.start()
+    yield b
+    b.stop()
+
+
+def address(broker, user):
+    return BrokerAddress(broker.host, broker.port, user, broker.password(user))
+
+
+def wait_until(predicate, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return predicate()
+
+
+def lead_map(err=(0.3, -0.2), area=((0.0, 3.9), (0.0, 1.9)), n=1500, seed=0, fmap=None):
+    rng = np.random.default_rng(seed)
+    fmap = fmap or FingerprintMap()
+    for i in range(n):
+        ref = np.array([rng.uniform(*area[0]), rng.uniform(*area[1])])
+        fmap.add_sample(i * 0.1, ref - err, ref, np.eye(2) * 1e-4)
+    return fmap
+
+
+class Collector:
+    """A raw paho client recording (topic, payload, retain) for everything on its subscriptions."""
+
+    def __init__(self, broker, user, *filters):
+        self.messages = []
+        self._lock = threading.Lock()
+        self.client = make_client(address(broker, user), f"collector-{user}-{time.monotonic_ns()}")
+        self.client.on_message = self._message
+        ready = threading.Event()
+        self.client.on_subscribe = lambda *a: ready.set() if a[2] and len(self.messages) >= 0 else None
+        self.client.on_connect = lambda c, *a: [c.subscribe(f, qos=1) for f in filters]
+        self.client.connect(broker.host, broker.port)
+        self.client.loop_start()
+        assert ready.wait(5), "collector did not subscribe"
+        time.sleep(0.2)
+
+    def _message(self, client, userdata, m):
+        with self._lock:
+            self.messages.append((m.topic, bytes(m.payload), m.retain))
+
+    def topics(self):
+        with self._lock:
+            return [t for t, _, _ in self.messages]
+
+    def close(self):
+        self.client.disconnect()
+        self.client.loop_stop()
+
+
+def test_twenty_clients_receive_tile_updates(broker, tmp_path):
+    fmap = lead_map()
+    lead = TilePublisher(fmap, FLEET, address(broker, "lead"))
+    replicas = [FingerprintReplica(tmp_path / f"r{i}.sqlite") for i in range(1, 21)]
+    subs = [ReplicaSubscriber(r, FLEET, address(broker, f"r{i}"), f"r{i}") for i, r in enumerate(replicas, 1)]
+    try:
+        assert wait_until(lambda: all(s.connected.is_set() for s in subs) and lead.connected.is_set())
+        assert lead.publish_changed() == len(fmap.tiles()) == 2
+        assert wait_until(lambda: all(r.counters.applied == 2 for r in replicas))
+        lead_map(err=(0.1, 0.1), area=((0.0, 1.9), (0.0, 1.9)), n=3000, seed=1, fmap=fmap)   # errors changed
+        assert lead.publish_changed() == 1
+        key = fmap.tile_of(fmap.cell_key(1.0, 1.0))
+        assert wait_until(lambda: all(r.tile_version(key) == fmap.tile_version(key) for r in replicas))
+        want = fmap.correction(1.0, 1.0)
+        for r in replicas:
+            got = r.correction(1.0, 1.0)
+            assert got.dx == pytest.approx(want.dx, abs=1e-3) and got.confidence > 0.9
+            assert r.counters.refused == 0
+    finally:
+        for s in subs:
+            s.close()
+        lead.close()
+
+
+def test_client_restarted_while_broker_down_uses_replica_then_catches_up(broker, tmp_path):
+    fmap = lead_map()
+    lead = TilePublisher(fmap, FLEET, address(broker, "lead"))
+    replica = FingerprintReplica(tmp_path / "r1.sqlite")
+    sub = ReplicaSubscriber(replica, FLEET, address(broker, "r1"), "r1")
+    assert wait_until(lambda: sub.connected.is_set() and lead.connected.is_set())
+    lead.publish_changed()
+    assert wait_until(lambda: replica.counters.applied == 2)
+    before = replica.correction(1.0, 1.0)
+    sub.close()
+    replica.close()
+
+    broker.stop()
+    restarted = FingerprintReplica(tmp_path / "r1.sqlite")           # the client reboots, no broker
+    fix = restarted.patch((0.7, 1.2), np.eye(2) * 0.01, prior_xy=(1.0, 1.0))
+    assert (fix.x, fix.y) == pytest.approx((0.7 + before.dx, 1.2 + before.dy))
+    assert fix.confidence > 0.9
+    sub = ReplicaSubscriber(restarted, FLEET, address(broker, "r1"), "r1")
+    lead_map(err=(0.1, 0.1), area=((5.0, 5.9), (0.0, 1.9)), n=500, seed=2, fmap=fmap)  # the lead maps on
+    time.sleep(0.5)
+    assert not sub.connected.is_set() and restarted.correction(5.5, 1.0).confidence == 0.0
+    try:
+        broker.start()
+        assert wait_until(lambda: sub.connected.is_set() and lead.connected.is_set(), 15)
+        assert wait_until(lambda: lead.publish_changed() >= 0 and restarted.correction(5.5, 1.0).confidence > 0.9,
+                          15)
+        assert restarted.correction(5.5, 1.0).dx == pytest.approx(0.1, abs=1e-3)
+        assert restarted.correction(1.0, 1.0).dx == pytest.approx(before.dx, abs=1e-9)
+    finally:
+        sub.close()
+        lead.close()
+        restarted.close()
+
+
+def test_acl_refuses_tiles_from_robots_and_foreign_state(broker, tmp_path):
+    master = Collector(broker, "master", "uagv/v2/#", f"assistloc/{FLEET}/fingerprints/#")
+    r1 = make_client(address(broker, "r1"), "r1")
+    r1.connect(broker.host, broker.port)
+    r1.loop_start()
+    spy = Collector(broker, "r1", "uagv/v2/acme/r2/order")            # r1 listening to r2's orders
+    r2 = Collector(broker, "r2", "uagv/v2/acme/r2/order")
+    try:
+        r1.publish(f"assistloc/{FLEET}/fingerprints/100/0/0", b"forged tile", qos=1, retain=True).wait_for_publish(5)
+        r1.publish("uagv/v2/acme/r2/state", b"{}", qos=1).wait_for_publish(5)
+        r1.publish("uagv/v2/acme/r1/state", b"{}", qos=1).wait_for_publish(5)   # allowed: its own state
+        master.client.publish("uagv/v2/acme/r2/order", b"{}", qos=1).wait_for_publish(5)
+        assert wait_until(lambda: "uagv/v2/acme/r1/state" in master.topics())
+        assert wait_until(lambda: "uagv/v2/acme/r2/order" in r2.topics())
+        time.sleep(0.3)
+        assert [t for t in master.topics() if not t.endswith("/order")] == ["uagv/v2/acme/r1/state"]
+        assert spy.topics() == []
+        late = Collector(broker, "r3", f"assistloc/{FLEET}/fingerprints/#")   # no forged retained tile either
+        time.sleep(0.3)
+        assert late.topics() == []
+        late.close()
+        bad = make_client(BrokerAddress(broker.host, broker.port, "r1", "wrong"), "intruder")
+        with pytest.raises(Exception):
+            bad.connect(broker.host, broker.port)
+            bad.loop_start()
+            assert wait_until(lambda: bad.is_connected(), 1.5), "refused"
+        bad.loop_stop()
+    finally:
+        r1.disconnect()
+        r1.loop_stop()
+        for c in (master, spy, r2):
+            c.close()
+
+
+def test_vda5050_traffic_validates_and_invalid_order_is_rejected(broker):
+    schemas = Vda5050Schemas()
+    master = Collector(broker, "master", "uagv/v2/#")
+    agent = Vda5050Agent("acme", "r1", "maze", schemas)
+    robot = Vda5050Client(agent, address(broker, "r1"))
+    header = {"timestamp": "2026-01-01T00:00:00.000Z", "version": "2.0.0", "manufacturer": "acme",
+              "serialNumber": "r1"}
+    good = {**header, "headerId": 2, "orderId": "o1", "orderUpdateId": 0, "edges": [],
+            "nodes": [{"nodeId": "n1", "sequenceId": 0, "released": True, "actions": [],
+                       "nodePosition": {"x": 2.0, "y": 1.0, "mapId": "maze"}}]}
+    bad = {**header, "headerId": 1, "orderId": "o0", "orderUpdateId": 0, "edges": [],
+           "nodes": [{"nodeId": "n1", "sequenceId": "zero", "released": True, "actions": []}]}
+    try:
+        assert wait_until(robot.connected.is_set)
+        master.client.publish("uagv/v2/acme/r1/order", json.dumps(bad), qos=1)
+        goals, sent_good = [], False
+        start = time.monotonic()
+        while time.monotonic() - start < 2.6:
+            if time.monotonic() - start > 1.2 and not sent_good:
+                assert all(g is None for g in goals)                    # the invalid order was not acted on
+                master.client.publish("uagv/v2/acme/r1/order", json.dumps(good), qos=1)
+                sent_good = True
+            goals.append(robot.step(RobotStatus(x=0.0, y=0.0, vx=0.2, battery_charge=87.0)))
+            time.sleep(0.1)
+        assert goals[-1] is not None and (goals[-1].x, goals[-1].y) == (2.0, 1.0)
+        sock = robot.client.socket()
+        sock.shutdown(socket.SHUT_RDWR)                                 # connection lost without DISCONNECT
+        assert wait_until(lambda: any(b'"CONNECTIONBROKEN"' in p for _, p, _ in master.messages), 10)
+        assert wait_until(robot.connected.is_set, 10)                   # paho reconnects by itself
+        robot.close()
+        assert wait_until(lambda: any(b'"OFFLINE"' in p for _, p, _ in master.messages), 10)
+    finally:
+        master.close()
+    kinds = {}
+    for topic, payload, _ in master.messages:
+        kind = topic.rsplit("/", 1)[1]
+        message = json.loads(payload)
+        if message == bad:
+            continue                                                    # the deliberately invalid order
+        assert schemas.errors(kind, message) == [], (topic, message)
+        kinds.setdefault(kind, []).append(message)
+    assert [c["connectionState"] for c in kinds["connection"]] == ["ONLINE", "CONNECTIONBROKEN", "ONLINE", "OFFLINE"]
+    assert len(kinds["visualization"]) >= 15
+    states = kinds["state"]
+    assert len(states) >= 3
+    rejected = [s for s in states if any(e["errorType"] == "validationError" for e in s["errors"])]
+    assert rejected and rejected[0]["orderId"] == ""
+    assert "sequenceId" in rejected[0]["errors"][0]["errorDescription"]
+    assert any(s["orderId"] == "o1" and s["batteryState"]["batteryCharge"] == 87.0 and s["nodeStates"]
+               for s in states)
