@@ -80,8 +80,8 @@ class Firmware:
         if not errors:
             try:
                 self._build(cfg, now)
-            except (ValueError, TypeError, OSError) as e:
-                # A pin the port refuses or a bus that does not exist: a config error, motors stay off.
+            except (ValueError, TypeError, OSError, ImportError) as e:
+                # A pin the port refuses, a bus or module (rp2) that does not exist: motors stay off.
                 self.errors = ["hardware setup failed (check the pins in config.json): %s" % e]
                 self._safe()
         if self.errors:

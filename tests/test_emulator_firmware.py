@@ -1,0 +1,210 @@
+"""The unmodified firmware in the emulator, driven over the pty exactly as a host drives a real board."""
+
+from __future__ import annotations
+
+import pytest
+
+from assistloc_host.emulator.board import EmulatedBoard
+from assistloc_host.emulator.robot_model import SimpleRobot
+from assistloc_protocol import schema as S
+from emulator_host import Host
+
+pytestmark = pytest.mark.emulator
+
+
+@pytest.fixture
+def robot():
+    return SimpleRobot()
+
+
+def _host(model, config=None, **kw):
+    return Host(EmulatedBoard(model, config, **kw))
+
+
+def test_hello_announces_protocol_ticks_and_board(robot):
+    h = _host(robot)
+    try:
+        h.send("REQUEST_HELLO")
+        hello = h.of("HELLO", h.run(0.05))
+        assert len(hello) == 1
+        f = hello[0].fields
+        assert (f["proto_major"], f["tick_bits"], f["board"]) == (S.PROTO_MAJOR, 30, "teensy41")
+        assert f["caps"] & S.CAP_MAG and f["caps"] & S.CAP_GOT and f["caps"] & S.CAP_WDT
+        assert h.board.crash is None
+    finally:
+        h.close()
+
+
+def test_stream_rates_in_emulated_time(robot):
+    h = _host(robot)
+    try:
+        h.run(0.5)
+        msgs = h.run(3.0)
+        for name, rate in (("ODOM", 100), ("MAG", 75)):
+            t = [m["t_us"] for m in h.of(name, msgs)]
+            measured = (len(t) - 1) / ((t[-1] - t[0]) * 1e-6)
+            assert abs(measured - rate) <= 5, (name, measured)
+        assert 2 <= len(h.of("STATUS", msgs)) <= 4 and 2 <= len(h.of("BATTERY", msgs)) <= 4
+        got = h.of("GOT", msgs)
+        assert 30 <= len(got) <= 40 and len(got[0]["beacons"]) == 5  # one packet per 80 ms
+        status = h.of("STATUS", msgs)[-1]
+        assert status["rx_bad"] == 0 and status["got_bad"] == 0 and status["loop_hz"] >= 900
+        assert abs(h.of("BATTERY", msgs)[-1]["mv"] - 12.2) < 0.1
+        assert h.decoder.rejected == 0
+    finally:
+        h.close()
+
+
+@pytest.mark.parametrize("backend", ["machine", "irq"])
+def test_cmd_wheels_reaches_setpoint_within_half_a_second(robot, backend):
+    h = _host(robot, {"encoders": {"backend": backend}})
+    try:
+        h.run(0.2)
+        t_cmd = h.board.t
+        target = (5.0, -3.0)
+        msgs = h.run(1.0, every=0.05, name="CMD_WHEELS", left=target[0], right=target[1], timeout_ms=0)
+        odom = h.of("ODOM", msgs)
+
+        def within(m):
+            return (abs(m["left_speed"] - target[0]) <= 0.05 * abs(target[0])
+                    and abs(m["right_speed"] - target[1]) <= 0.05 * abs(target[1]))
+
+        first = next(m for m in odom if within(m))
+        assert first.t_host - t_cmd < 0.5
+        settled = [m for m in odom if t_cmd + 0.5 <= m.t_host]
+        assert settled and all(within(m) for m in settled)
+        assert abs(robot.omega[0] - 5.0) < 0.25 and abs(robot.omega[1] + 3.0) < 0.15  # the wheels, not the estimate
+        assert h.of("NACK", msgs) == [] and h.board.crash is None
+        assert h.of("STATUS", msgs)[-1]["enc_illegal"] == 0
+    finally:
+        h.close()
+
+
+def test_command_watchdog_stops_wheels_within_300_ms(robot):
+    h = _host(robot)
+    try:
+        h.run(0.1)
+        h.run(0.6, every=0.05, name="CMD_WHEELS", left=5.0, right=5.0, timeout_ms=0)
+        t_last = h.board.t - 0.05  # the last command went out one period before the end
+        assert robot.omega[0] > 4.5
+        msgs = h.run(0.15)
+        assert robot.omega[0] > 4.5, "the watchdog fired before its 250 ms"
+        trace = []
+        while h.board.t < t_last + 0.30 - 1e-9:
+            h.run(0.005)
+            trace.append(abs(robot.omega[0]) + abs(robot.omega[1]))
+        assert trace[-1] < 0.05 * 10.0, f"wheels still at {trace[-1]:.2f} rad/s 300 ms after the last command"
+        msgs = h.run(0.1)
+        odom = h.of("ODOM", msgs)
+        assert all(m["left_duty"] == 0 and m["right_duty"] == 0 for m in odom)
+        assert odom[-1]["left_speed"] == 0 and odom[-1]["right_speed"] == 0
+        h.run(1.0)
+        assert h.of("STATUS")[-1]["flags"] & S.ST_WATCHDOG
+    finally:
+        h.close()
+
+
+def test_stop_latches_until_cleared(robot):
+    h = _host(robot)
+    try:
+        h.run(0.1)
+        h.run(0.5, every=0.05, name="CMD_WHEELS", left=4.0, right=4.0, timeout_ms=0)
+        seq = h.send("STOP", latch=1)
+        msgs = h.run(0.05)
+        assert [m["ack_seq"] for m in h.of("ACK", msgs)] == [seq]
+        msgs = h.run(0.3, every=0.05, name="CMD_WHEELS", left=4.0, right=4.0, timeout_ms=0)
+        assert {m["code"] for m in h.of("NACK", msgs)} == {S.NACK_STOPPED}
+        assert abs(robot.omega[0]) < 0.05 and robot.brake[0]
+        h.send("STOP", latch=0)
+        msgs = h.run(0.6, every=0.05, name="CMD_WHEELS", left=4.0, right=4.0, timeout_ms=0)
+        assert h.of("NACK", msgs) == [] and robot.omega[0] > 3.5
+    finally:
+        h.close()
+
+
+def test_set_param_ping_and_unknown_param(robot):
+    h = _host(robot)
+    try:
+        ok = h.send("SET_PARAM", param=S.PARAM_BY_NAME["odom_rate_hz"][0], value=50)
+        bad = h.send("SET_PARAM", param=999, value=1)
+        out_of_range = h.send("SET_PARAM", param=S.PARAM_BY_NAME["kp"][0], value=-5)
+        h.send("PING", token=0xC0FFEE)
+        msgs = h.run(2.0)
+        assert [m["ack_seq"] for m in h.of("ACK", msgs)] == [ok]
+        assert [(m["ack_seq"], m["code"]) for m in h.of("NACK", msgs)] == [
+            (bad, S.NACK_UNKNOWN_PARAM), (out_of_range, S.NACK_BAD_VALUE)]
+        assert h.of("PONG", msgs)[0]["token"] == 0xC0FFEE
+        t = [m["t_us"] for m in h.of("ODOM", msgs) if m["t_us"] > 500_000]
+        assert abs((len(t) - 1) / ((t[-1] - t[0]) * 1e-6) - 50) <= 2
+    finally:
+        h.close()
+
+
+def test_bad_config_reported_once_motors_stay_off(robot):
+    h = _host(robot, {"motors": {"left": {"pwm": -3}}, "rates": {"odom_hz": "fast"}})
+    try:
+        h.send("REQUEST_HELLO")
+        msgs = h.run(0.1)
+        logs = [m["text"] for m in h.of("LOG", msgs)]
+        assert any("motors.left.pwm" in t for t in logs) and any("rates.odom_hz" in t for t in logs)
+        msgs = h.run(1.5, every=0.1, name="CMD_WHEELS", left=4.0, right=4.0, timeout_ms=0)
+        assert len(h.of("NACK", msgs)) == 15 and {m["code"] for m in h.of("NACK", msgs)} == {S.NACK_CONFIG_ERROR}
+        assert h.of("LOG", msgs) == [] and h.of("ODOM", msgs) == []
+        assert h.of("STATUS", msgs)[-1]["flags"] & S.ST_CONFIG_ERROR
+        assert robot.duty == [0.0, 0.0] and robot.omega == [0.0, 0.0]
+    finally:
+        h.close()
+
+
+def test_missing_rp2_on_this_board_is_a_config_error_not_a_crash(robot):
+    h = _host(robot, {"board": "pico"})  # pico defaults to the PIO backend; the emulator has no rp2
+    try:
+        h.send("REQUEST_HELLO")
+        msgs = h.run(0.1)
+        assert any("hardware setup failed" in m["text"] for m in h.of("LOG", msgs))
+        assert h.board.crash is None
+    finally:
+        h.close()
+
+
+def test_magnetometer_variants():
+    overflow = SimpleRobot(field=(3.0, 0.0, 0.1))  # 3 gauss: beyond the +-1.9 gauss of gain code 1
+    h = _host(overflow)
+    try:
+        mag = h.of("MAG", h.run(0.2))
+        assert mag and all(m["x"] == -4096 and m["flags"] & S.MAG_OVERFLOW for m in mag)
+    finally:
+        h.close()
+    h = _host(SimpleRobot(), mag_chip="gy88")
+    try:
+        mag = h.of("MAG", h.run(0.2))
+        assert mag and mag[-1]["x"] == round(0.2 * 1090) and mag[-1]["flags"] == 0
+        assert h.board.io.mpu.bypass
+    finally:
+        h.close()
+    h = _host(SimpleRobot(), mag_chip="qmc5883l")
+    try:
+        h.send("REQUEST_HELLO")
+        msgs = h.run(1.1)
+        assert any("QMC5883L" in m["text"] and "0x0D" in m["text"] for m in h.of("LOG", msgs))
+        assert h.of("MAG", msgs) == [] and h.of("STATUS", msgs)[-1]["flags"] & S.ST_MAG_ERROR
+        assert len(h.of("ODOM", msgs)) > 90  # the rest of the robot keeps working
+    finally:
+        h.close()
+
+
+def test_two_boards_in_one_process_are_isolated():
+    a = _host(SimpleRobot())
+    b = _host(SimpleRobot(), {"board": "esp32", "encoders": {"backend": "irq"}})
+    try:
+        for h in (a, b):
+            h.send("REQUEST_HELLO")
+        a.run(0.05)
+        b.run(0.05)
+        assert a.of("HELLO")[0]["board"] == "teensy41" and b.of("HELLO")[0]["board"] == "esp32"
+        a.run(0.5, every=0.05, name="CMD_WHEELS", left=3.0, right=3.0, timeout_ms=0)
+        b.run(0.5)
+        assert a.board.model.omega[0] > 2.5 and b.board.model.omega[0] == 0.0
+    finally:
+        a.close()
+        b.close()
