@@ -14,6 +14,7 @@ from assistloc_host.localization.beacons import (
 from assistloc_host.localization.ekf import FusionConfig, FusionEKF, PoseEstimate, SensorConfig, default_config
 from assistloc_host.localization.got_ranges import RangeWindow
 from assistloc_host.localization.mag_calibration import MagCalibration, MagCalibrationError
+from assistloc_host.localization.mag_spin import MagSpinCalibration
 from assistloc_host.localization.multilateration import FixRefused, GotFix, Multilaterator, Range, position_crlb
 from assistloc_host.localization.odometry import OdometryConfig, OdometryStep, WheelOdometry
 from assistloc_host.localization.sphere_projection import ThesisSphereProjection
@@ -29,6 +30,7 @@ __all__ = [
     "GotFix",
     "MagCalibration",
     "MagCalibrationError",
+    "MagSpinCalibration",
     "Multilaterator",
     "OdometryConfig",
     "OdometryStep",
