@@ -18,3 +18,64 @@ def run_device(code: str) -> dict:
     out = run_micropython(PRELUDE + code, MOUNTS + [(DEVICE, "/device")])
     lines = out.decode().strip().splitlines()
     return json.loads(lines[-1])
+
+
+def steady_state_loop(iterations: int) -> str:
+    """MicroPython code: warm the firmware up, then run ``iterations`` loop steps (1 ms each) with the GC off.
+
+    Every path of a running robot is taken inside the measured window: control, ODOM, MAG, GoT frames,
+    CMD_WHEELS and PING commands, and once per emulated second BATTERY and STATUS. Prints alloc (bytes).
+    """
+    from assistloc_host.link.codec import encode
+    from assistloc_host.sim.got import encode_distances
+
+    wheels = encode("CMD_WHEELS", 3, left=4.0, right=-2.0, timeout_ms=0)
+    ping = encode("PING", 4, token=123456)
+    got = encode_distances(0x010203, 77, 12, [(200, 42929, 19000), (180, 0x021003, 0x1002)])
+    return f"""
+import gc, json
+import machine
+import emu_time
+from loopback import LoopbackSerial
+import hw
+from firmware import Firmware
+
+WHEELS = {wheels!r}
+PING = {ping!r}
+GOT = {got!r}
+ser = LoopbackSerial()
+fw = Firmware({{"board": "pico", "encoders": {{"backend": "machine"}}}}, hw, ser)
+sim = machine.SIM
+
+def run(n, step, adv, enc, inject, uart_inject):
+    for i in range(n):
+        adv(1000)
+        enc[0] += 1  # 3.3 rad/s: below the 4 rad/s target, so the PID drives forward
+        enc[1] -= 1
+        if i % 50 == 0:
+            inject(WHEELS)
+        elif i % 50 == 25:
+            inject(PING)
+        if i % 80 == 0:
+            uart_inject(GOT)
+        step()
+
+# Bound methods made once, here: making them inside the measured call would allocate.
+args = (fw.step, emu_time.advance_us, sim.encoder, ser.inject, sim.uart_inject)
+run(2500, *args)  # warm up: every task has run and every path was taken once
+gc.collect()
+gc.disable()
+
+def measure(n):
+    a0 = gc.mem_alloc()
+    run(n, *args)
+    return gc.mem_alloc() - a0
+
+f0 = ser.tx_frames
+got0 = fw.got.ok
+rx0 = fw.link.decoder.ok
+alloc = measure({iterations})
+print(json.dumps({{"alloc": alloc, "iterations": {iterations}, "frames": ser.tx_frames - f0,
+                  "got": fw.got.ok - got0, "rx": fw.link.decoder.ok - rx0, "errors": fw.errors,
+                  "target": fw.pids[0].target, "duty": fw.motors[0].duty}}))
+"""

@@ -6,7 +6,7 @@ import pytest
 
 from assistloc_host.link.codec import StreamDecoder, encode
 from assistloc_host.sim.got import encode_distances
-from mp_device import DEVICE, run_device
+from mp_device import DEVICE, run_device, steady_state_loop
 
 pytestmark = pytest.mark.micropython
 
@@ -29,55 +29,7 @@ print(json.dumps({{"imported": ok}}))
 
 
 def test_main_loop_allocates_nothing_in_steady_state():
-    wheels = encode("CMD_WHEELS", 3, left=4.0, right=-2.0, timeout_ms=0)
-    ping = encode("PING", 4, token=123456)
-    got = encode_distances(0x010203, 77, 12, [(200, 42929, 19000), (180, 0x021003, 0x1002)])
-    code = f"""
-import gc, json
-import machine
-from loopback import LoopbackSerial
-import hw
-from firmware import Firmware
-
-WHEELS = {wheels!r}
-PING = {ping!r}
-GOT = {got!r}
-ser = LoopbackSerial()
-fw = Firmware({{"board": "pico", "encoders": {{"backend": "machine"}}}}, hw, ser)
-sim = machine.SIM
-
-def run(n, step, adv, enc, inject, uart_inject):
-    for i in range(n):
-        adv(1000)
-        enc[0] += 1  # 3.3 rad/s: below the 4 rad/s target, so the PID drives forward
-        enc[1] -= 1
-        if i % 50 == 0:
-            inject(WHEELS)
-        elif i % 50 == 25:
-            inject(PING)
-        if i % 80 == 0:
-            uart_inject(GOT)
-        step()
-
-args = (fw.step, __import__('emu_time').advance_us, sim.encoder, ser.inject, sim.uart_inject)
-run(2500, *args)  # warm up: every task has run, every path taken once
-gc.collect()
-gc.disable()
-
-def measure(n):
-    a0 = gc.mem_alloc()
-    run(n, *args)
-    return gc.mem_alloc() - a0
-
-f0 = ser.tx_frames
-got0 = fw.got.ok
-rx0 = fw.link.decoder.ok
-alloc = measure(1000)
-print(json.dumps({{"alloc": alloc, "frames": ser.tx_frames - f0, "got": fw.got.ok - got0,
-                  "rx": fw.link.decoder.ok - rx0, "errors": fw.errors, "target": fw.pids[0].target,
-                  "duty": fw.motors[0].duty}}))
-"""
-    r = run_device(code)
+    r = run_device(steady_state_loop(1000))
     assert r["errors"] == []
     assert r["alloc"] == 0, f"{r['alloc']} bytes allocated in 1000 iterations"
     # One second of emulated time: 100 ODOM + 75 MAG + GoT + PONG + BATTERY + STATUS frames were sent.
