@@ -1,0 +1,123 @@
+"""`assistloc teleop --port PORT`: drive a board from the keyboard or a gamepad, the board watchdog as dead-man."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import select
+import sys
+import termios
+import time
+import tty
+from collections.abc import Callable, Iterator
+from typing import TextIO
+
+from assistloc_host.link import Link, LinkError
+from assistloc_host.nav.diff_drive import DiffDrive
+from assistloc_host.nav.teleop import JoystickConfig, JoystickTeleop, KeyTeleop
+
+HELP = "drive a robot from the keyboard (w/s/a/d, space stop, +/- speed, q quit) or a gamepad"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--port", required=True, help="pyserial URL of the board: /dev/ttyACM0, socket://host:port")
+    parser.add_argument("--max-speed", type=float, default=0.3, help="m/s at full scale (default 0.3)")
+    parser.add_argument("--max-turn-rate", type=float, default=1.5, help="rad/s at full scale (default 1.5)")
+    parser.add_argument("--rate", type=float, default=10.0, help="command rate while active, Hz (default 10)")
+    parser.add_argument("--hold", type=float, default=0.6, help="s a key stays active after its last press")
+    parser.add_argument("--wheel-radius", type=float, default=0.035, help="m (default 0.035)")
+    parser.add_argument("--wheel-base", type=float, default=0.21, help="m between the wheels (default 0.21)")
+    parser.add_argument("--max-wheel-speed", type=float, default=36.6, help="rad/s (default 36.6: 350 rpm)")
+    parser.add_argument("--joystick", default="/dev/input/js0", help="gamepad device, used when present")
+    parser.add_argument("--enable-button", type=int, default=None, help="gamepad button that must be held")
+    parser.add_argument("--no-handshake", action="store_true", help="do not wait for HELLO (simulator lockstep)")
+
+
+def run(args: argparse.Namespace) -> int:
+    for name in ("max_speed", "max_turn_rate", "rate", "hold", "wheel_radius", "wheel_base", "max_wheel_speed"):
+        if not getattr(args, name) > 0:
+            print(f"teleop: --{name.replace('_', '-')} must be > 0", file=sys.stderr)
+            return 2
+    if not sys.stdin.isatty():
+        print("teleop: needs a terminal on stdin to read keys", file=sys.stderr)
+        return 2
+    drive = DiffDrive(args.wheel_radius, args.wheel_base, args.max_wheel_speed)
+    keys = KeyTeleop(drive, args.max_speed, args.max_turn_rate, args.hold)
+    joy, js_fd = None, None
+    if os.path.exists(args.joystick):
+        try:
+            js_fd = os.open(args.joystick, os.O_RDONLY | os.O_NONBLOCK)
+            joy = JoystickTeleop(drive, args.max_speed, args.max_turn_rate, JoystickConfig(enable_button=args.enable_button))
+        except OSError as exc:
+            print(f"teleop: gamepad {args.joystick} not usable ({exc}); keyboard only", file=sys.stderr)
+    try:
+        link = Link.open(args.port, handshake=not args.no_handshake)
+    except LinkError as exc:
+        print(f"teleop: {exc}", file=sys.stderr)
+        return 1
+    print("teleop: w/s forward/back, a/d turn, space stop, +/- speed, q quit", file=sys.stderr)
+    try:
+        with link, raw_keys(sys.stdin.fileno()):
+            drive_loop(link, sys.stdin.fileno(), keys, joy, js_fd, args.rate)
+    finally:
+        if js_fd is not None:
+            os.close(js_fd)
+    print(file=sys.stderr)
+    return 0
+
+
+@contextlib.contextmanager
+def raw_keys(fd: int) -> Iterator[None]:
+    """Unbuffered key input without echo (Ctrl-C still interrupts); the terminal is restored on every exit."""
+    saved = termios.tcgetattr(fd)
+    try:
+        tty.setcbreak(fd)
+        yield
+    finally:
+        termios.tcsetattr(fd, termios.TCSADRAIN, saved)
+
+
+def drive_loop(link: Link, key_fd: int, keys: KeyTeleop, joy: JoystickTeleop | None = None,
+               js_fd: int | None = None, rate: float = 10.0, now: Callable[[], float] = time.monotonic,
+               status: TextIO | None = sys.stderr) -> None:
+    """Read keys and gamepad events, send CMD_WHEELS at `rate` while active; always ends with a zero command."""
+    period = 1.0 / rate
+    watchdog = 3.0 * period  # the board stops by itself three missed commands after the operator lets go
+    next_tick = now()
+    shown = ""
+    try:
+        while not keys.quit:
+            fds = [key_fd] + ([js_fd] if js_fd is not None else [])
+            ready, _, _ = select.select(fds, [], [], max(0.0, next_tick - now()))
+            t = now()
+            if key_fd in ready:
+                data = os.read(key_fd, 64)
+                if not data:
+                    break
+                for ch in data.decode("utf-8", "ignore"):
+                    keys.press(t, ch)
+            if js_fd is not None and js_fd in ready:
+                try:
+                    joy.feed(os.read(js_fd, 64 * 8))
+                except OSError:
+                    js_fd, joy = None, None
+                    link.send("CMD_WHEELS", left=0.0, right=0.0, timeout_ms=watchdog)
+            if t < next_tick:
+                continue
+            next_tick = max(next_tick + period, t)
+            if keys.stop_requested:
+                keys.stop_requested = False
+                link.send("CMD_WHEELS", left=0.0, right=0.0, timeout_ms=watchdog)
+            cmd = keys.command(t) or (joy.command() if joy is not None else None)
+            if cmd is not None:
+                link.send("CMD_WHEELS", left=cmd[0], right=cmd[1], timeout_ms=watchdog)
+            v, w = keys.drive.body_speeds(*cmd) if cmd else (0.0, 0.0)
+            line = (f"\rv {v:+.2f} m/s  w {w:+.2f} rad/s  scale {keys.scale:.1f}  "
+                    f"{'link up' if link.connected else 'LINK DOWN'}   ")
+            if status is not None and line != shown:
+                status.write(line)
+                status.flush()
+                shown = line
+    finally:
+        link.send("CMD_WHEELS", left=0.0, right=0.0, timeout_ms=watchdog)
