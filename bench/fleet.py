@@ -58,12 +58,11 @@ def bench_lookup(fmap: FingerprintMap, n: int = 200_000) -> dict:
         fmap.patch((x, y), cov, (x, y))
     patch = (time.perf_counter() - t0) / 50_000 * 1e6
     t0 = time.perf_counter()
-    key = fmap.tiles()[0]
-    for _ in range(20):
-        fmap._dirty.add(key)
-        fmap.correction(*fmap.cell_centre((key[0] * 20, key[1] * 20)))
+    for k in range(20):                         # one new sample, then the lookup that rebuilds its tiles
+        fmap.add_sample(k, (1.0, 1.0), (1.2, 0.9), np.eye(2) * 4e-4)
+        corr(1.0, 1.0)
     rebuild = (time.perf_counter() - t0) / 20 * 1e3
-    return {"lookup_us": lookup, "patch_us": patch, "tile_rebuild_ms": rebuild}
+    return {"lookup_us": lookup, "patch_us": patch, "update_and_rebuild_ms": rebuild}
 
 
 class Mosquitto:

@@ -80,7 +80,7 @@ class Collector:
         self.client = make_client(address(broker, user), f"collector-{user}-{time.monotonic_ns()}")
         self.client.on_message = self._message
         ready = threading.Event()
-        self.client.on_subscribe = lambda *a: ready.set() if a[2] and len(self.messages) >= 0 else None
+        self.client.on_subscribe = lambda *a: ready.set()
         self.client.on_connect = lambda c, *a: [c.subscribe(f, qos=1) for f in filters]
         self.client.connect(broker.host, broker.port)
         self.client.loop_start()
@@ -180,11 +180,14 @@ def test_acl_refuses_tiles_from_robots_and_foreign_state(broker, tmp_path):
         assert late.topics() == []
         late.close()
         bad = make_client(BrokerAddress(broker.host, broker.port, "r1", "wrong"), "intruder")
-        with pytest.raises(Exception):
-            bad.connect(broker.host, broker.port)
-            bad.loop_start()
-            assert wait_until(lambda: bad.is_connected(), 1.5), "refused"
+        answers = []
+        bad.on_connect = lambda c, u, f, reason_code, p: answers.append(reason_code)
+        bad.connect(broker.host, broker.port)
+        bad.loop_start()
+        assert wait_until(lambda: answers, 5)
+        bad.disconnect()
         bad.loop_stop()
+        assert answers[0].is_failure and not bad.is_connected()
     finally:
         r1.disconnect()
         r1.loop_stop()
