@@ -22,6 +22,7 @@ from assistloc_host.localization import (
 )
 from assistloc_host.localization.ekf import (
     APPLIED,
+    REJECTED_BAD_COVARIANCE,
     REJECTED_MAHALANOBIS,
     REJECTED_NOT_FINITE,
     REJECTED_TIMEOUT,
@@ -236,8 +237,10 @@ def test_non_finite_and_late_messages_are_rejected_and_counted():
     before = ekf.pose_at(ekf.time)
     assert ekf.process("got", 0.99, (math.nan, 2.0), np.eye(2) * 0.01) == REJECTED_NOT_FINITE
     assert ekf.process("got", 0.99, (1.0, 2.0), np.diag([math.inf, 0.01])) == REJECTED_NOT_FINITE
+    assert ekf.process("got", 0.99, (1.0, 2.0), np.diag([0.01, -0.01])) == REJECTED_BAD_COVARIANCE
+    assert ekf.process("got", 0.99, (1.0, 2.0), [[0.01, 0.005], [0.0, 0.01]]) == REJECTED_BAD_COVARIANCE
     assert ekf.process("odometry", 0.2, (0.0, 0.0), np.eye(2)) == REJECTED_TIMEOUT  # 0.78 s late > 0.5 s
-    assert ekf.stats["got"][REJECTED_NOT_FINITE] == 2
+    assert ekf.stats["got"][REJECTED_NOT_FINITE] == 2 and ekf.stats["got"][REJECTED_BAD_COVARIANCE] == 2
     assert ekf.stats["odometry"][REJECTED_TIMEOUT] == 1
     after = ekf.pose_at(ekf.time)
     assert (before.x, before.y, before.yaw) == (after.x, after.y, after.yaw)

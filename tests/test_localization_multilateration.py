@@ -185,8 +185,8 @@ def test_window_keeps_latest_range_per_beacon_and_consumes_them():
     window = RangeWindow(window_s=0.45)
     window.add_ping(0.00, 7, 10000)
     window.add_ping(0.08, 7, 11000)
-    window.add_ping(0.10, 8, 12000)
-    window.add_ping(0.11, 9, -5)  # garbage
+    window.add_packet(0.10, [(8, 200, 12000)])
+    window.add_packet(0.11, [{"tx_id": 9, "rssi": 200, "time_us": -5}])  # garbage
     assert window.rejected["bad_ping"] == 1
     got = {r.beacon_id: r.distance for r in window.collect(0.2)}
     assert got == pytest.approx({7: 11000e-6 * 343.0, 8: 12000e-6 * 343.0})

@@ -23,11 +23,12 @@ YAW = 2
 # Outcomes of `FusionEKF.process` (also the keys of `FusionEKF.stats[sensor]`).
 APPLIED = "applied"
 REJECTED_NOT_FINITE = "not_finite"
+REJECTED_BAD_COVARIANCE = "bad_covariance"  # R not symmetric or a variance <= 0
 REJECTED_TIMEOUT = "timed_out"
 REJECTED_TOO_OLD = "older_than_history"
 REJECTED_MAHALANOBIS = "mahalanobis"
 REFERENCE_ONLY = "differential_reference"  # first message of a differential sensor, or after a gap
-OUTCOMES = (APPLIED, REJECTED_NOT_FINITE, REJECTED_TIMEOUT, REJECTED_TOO_OLD, REJECTED_MAHALANOBIS, REFERENCE_ONLY)
+OUTCOMES = (APPLIED, REJECTED_NOT_FINITE, REJECTED_BAD_COVARIANCE, REJECTED_TIMEOUT, REJECTED_TOO_OLD, REJECTED_MAHALANOBIS, REFERENCE_ONLY)
 
 
 def wrap_angle(a: float) -> float:
@@ -238,6 +239,9 @@ class FusionEKF:
         if not (math.isfinite(t) and np.isfinite(zc).all() and np.isfinite(Rm).all()):
             stats[REJECTED_NOT_FINITE] += 1
             return REJECTED_NOT_FINITE
+        if Rm is not s.fixed_R and (Rm.diagonal().min() <= 0.0 or abs(Rm - Rm.T).max() > 1e-9 * abs(Rm).max()):
+            stats[REJECTED_BAD_COVARIANCE] += 1
+            return REJECTED_BAD_COVARIANCE
         if t < self._newest - s.config.timeout:
             stats[REJECTED_TIMEOUT] += 1
             return REJECTED_TIMEOUT

@@ -49,6 +49,15 @@ class RangeWindow:
             return
         self.add_range(t, beacon_id, time_us * 1e-6 * self.speed_of_sound)
 
+    def add_packet(self, t: float, blocks) -> None:
+        """Every beacon block of one GoT packet: dicts with tx_id, rssi, time_us (the GOT message's `beacons`)
+        or (tx_id, rssi, time_us) tuples."""
+        for b in blocks:
+            if isinstance(b, dict):
+                self.add_ping(t, b["tx_id"], b["time_us"], b.get("rssi"))
+            else:
+                self.add_ping(t, b[0], b[2], b[1])
+
     def add_range(self, t: float, beacon_id: int, distance: float) -> None:
         previous = self._latest.get(beacon_id)
         if previous is None or t >= previous[0]:
