@@ -7,13 +7,13 @@ import serial
 
 from assistloc_host.link.codec import StreamDecoder, encode
 from assistloc_host.nav.diff_drive import DiffDrive as Kinematics
-from assistloc_host.nav.go_to_point import GoToPoint
+from assistloc_host.nav.go_to_point import TURN, GoToPoint
 from assistloc_host.sim.robot import SimRobot
 
 COMMAND_TIMEOUT = 0.5  # s, board watchdog for our commands
-# Stop this long whenever the controller switches between turning and driving: the firmware ramps each wheel
-# separately, so going straight from a 0.7 rad/s turn to 0.5 m/s keeps turning for ~0.3 s and overshoots the
-# pi/30 heading window, and the client would oscillate instead of following its route.
+# Stop this long when the controller switches from turning to driving: the firmware ramps each wheel separately,
+# so going straight from a 0.7 rad/s turn to 0.5 m/s keeps turning for ~0.3 s and overshoots the pi/30 heading
+# window, and the client would oscillate instead of following its route.
 SETTLE = 0.2
 
 
@@ -50,8 +50,9 @@ class RouteDriver:
         self._next += self.period
         v, w = self.controller.update(t, self.robot.pose)
         if self.controller.state != self._state:
+            if self._state == TURN:
+                self._settle_until = t + SETTLE
             self._state = self.controller.state
-            self._settle_until = t + SETTLE
         if t < self._settle_until:
             v = w = 0.0
         left, right = self.kinematics.wheel_speeds(v, w)
