@@ -55,9 +55,9 @@ def test_stream_rates_in_emulated_time(robot):
         h.close()
 
 
-@pytest.mark.parametrize("backend", ["machine", "irq"])
-def test_cmd_wheels_reaches_setpoint_within_half_a_second(robot, backend):
-    h = _host(robot, {"encoders": {"backend": backend}})
+@pytest.mark.parametrize("board, backend", [("teensy41", "machine"), ("esp32", "irq"), ("pico", "pio")])
+def test_cmd_wheels_reaches_setpoint_within_half_a_second(robot, board, backend):
+    h = _host(robot, {"board": board, "encoders": {"backend": backend}})
     try:
         h.run(0.2)
         t_cmd = h.board.t
@@ -156,13 +156,34 @@ def test_bad_config_reported_once_motors_stay_off(robot):
         h.close()
 
 
-def test_missing_rp2_on_this_board_is_a_config_error_not_a_crash(robot):
-    h = _host(robot, {"board": "pico"})  # pico defaults to the PIO backend; the emulator has no rp2
+def test_pio_backend_needs_consecutive_pins(robot):
+    h = _host(robot, {"board": "pico", "encoders": {"left": {"b": 14}}})
     try:
         h.send("REQUEST_HELLO")
         msgs = h.run(0.1)
-        assert any("hardware setup failed" in m["text"] for m in h.of("LOG", msgs))
-        assert h.board.crash is None
+        assert any("encoders.left.b must be a + 1" in m["text"] for m in h.of("LOG", msgs))
+        assert h.board.crash is None and h.of("ODOM", msgs) == []
+    finally:
+        h.close()
+
+
+@pytest.mark.parametrize("step_us, lossless", [(100, True), (2000, False)])
+def test_pio_fifo_sized_for_eight_edges_per_iteration(step_us, lossless):
+    """Full speed is ~11 k edges/s: an iteration every 0.1 ms keeps up, every 2 ms (22 edges) overflows the FIFO."""
+    robot = SimpleRobot()
+    h = Host(EmulatedBoard(robot, {"board": "pico"}, step_us=step_us), slice_s=0.01)
+    try:
+        h.run(0.1)
+        h.run(1.0, every=0.05, name="CMD_PWM", left=1.0, right=1.0, timeout_ms=0)
+        msgs = h.run(1.0)  # the watchdog stops the wheels; STATUS reports the count of the run
+        true = robot.encoder_counts()[0]
+        counted = h.of("ODOM", msgs)[-1]["left_counts"]
+        illegal = h.of("STATUS", msgs)[-1]["enc_illegal"]
+        assert true > 8000
+        if lossless:
+            assert counted == true and illegal == 0
+        else:
+            assert illegal > 0 and counted < true  # lost edges are visible, not silent
     finally:
         h.close()
 

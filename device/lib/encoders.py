@@ -3,7 +3,7 @@
 Backends and the edge rate each was designed for (edges per second on one wheel, both channels):
 - ``HwEncoder``: machine.Encoder (ESP32 PCNT, MIMXRT QDEC). Counting is in silicon; the limit is the
   input filter (filter_ns=1000 passes ~500 k edges/s). Illegal transitions are not visible: illegal() is 0.
-- ``PioEncoder``: an RP2040 PIO program (1 MHz clock, 5-instruction loop) samples both pins at 200 kHz
+- ``PioEncoder``: an RP2040 PIO program (1 MHz clock, 5-instruction idle loop) samples both pins at 200 kHz
   and pushes each new 2-bit state into the 8-deep joined RX FIFO; the firmware drains it every loop
   iteration through the transition table.
   Designed for 8 edges per loop iteration: ~2.5 k edges/s with a 3 ms worst iteration, ~40 k/s idle.
@@ -88,16 +88,16 @@ def pio_program(rp2):
     """PIO: push the 2-bit pin state whenever it differs from the last one pushed (kept in Y)."""
     @rp2.asm_pio(in_shiftdir=rp2.PIO.SHIFT_LEFT, fifo_join=rp2.PIO.JOIN_RX)
     def quad_states():
-        wrap_target()  # noqa: F821 - names exist inside rp2.asm_pio only
+        label("top")  # noqa: F821 - these names exist inside rp2.asm_pio only
+        wrap_target()  # noqa: F821
         mov(isr, null)  # noqa: F821
         in_(pins, 2)  # noqa: F821
         mov(x, isr)  # noqa: F821
         jmp(x_not_y, "changed")  # noqa: F821
-        jmp("skip")  # noqa: F821
+        jmp("top")  # noqa: F821
         label("changed")  # noqa: F821
         push(block)  # noqa: F821
         mov(y, x)  # noqa: F821
-        label("skip")  # noqa: F821
         wrap()  # noqa: F821
     return quad_states
 

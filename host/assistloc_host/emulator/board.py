@@ -21,6 +21,7 @@ from assistloc_host.emulator.clock import EmulatedClock, time_module
 from assistloc_host.emulator.loader import FirmwareModules
 from assistloc_host.emulator.machine_stub import GRAY, PWRON_RESET, WDT_RESET, make_machine
 from assistloc_host.emulator.pty_port import PtyPort, select_module, sys_module
+from assistloc_host.emulator.rp2_stub import make_rp2
 from assistloc_host.emulator.robot_model import HardwareModel
 
 DEFAULT_BOARD = "teensy41"
@@ -57,6 +58,7 @@ class BoardIO:
         self.model = model
         self.levels: dict[Any, int] = {}
         self.irq_pins: dict[Any, Any] = {}
+        self.pio_machines: list[Any] = []
         self.roles: dict[Any, tuple] = {}
         self.uart = None
         self.reset_cause = PWRON_RESET
@@ -66,6 +68,7 @@ class BoardIO:
         self._enc_sign = [1, 1]
         self._enc_state = [0, 0]
         self._enc_pos = [0, 0]
+        self._enc_pins: list[tuple] = [(None, None), (None, None)]
         self._motor_sign = [1, 1]
         self._motor_pins: list[dict[str, Any]] = [{}, {}]
         self._last_motor: list[tuple | None] = [None, None]
@@ -81,6 +84,7 @@ class BoardIO:
         self.roles.clear()
         self.levels.clear()
         self.irq_pins.clear()
+        self.pio_machines.clear()
         self.uart = None
         self.wdt_timeout_us = 0
         if cfg is None:
@@ -95,6 +99,7 @@ class BoardIO:
                     self.roles[m[k]] = ("motor", i, k)
             e = cfg["encoders"][side]
             self._enc_sign[i] = -1 if e["invert"] else 1
+            self._enc_pins[i] = (e["a"], e["b"])
             self.roles[e["a"]] = ("enc", i, "a")
             self.roles[e["b"]] = ("enc", i, "b")
             # Counters start at zero on every boot; the quadrature pins show the wheel's real phase.
@@ -128,17 +133,18 @@ class BoardIO:
         return self._enc_sign[side] * (self.model.encoder_counts()[side] - self._enc_zero[side])
 
     def sync_encoder_pins(self) -> None:
-        """Walk the quadrature pins through every state between the last and the new count, firing IRQs."""
-        if not self.irq_pins:
+        """Walk the quadrature pins through every state between the last and the new count.
+
+        Each change fires the pin IRQs and lets the PIO state machines see it: a decoder in the firmware
+        observes every edge, as on the wire."""
+        if not self.irq_pins and not self.pio_machines:
             return
         counts = self.model.encoder_counts()
         for i in range(2):
             target = counts[i] * self._enc_sign[i]
             pos = self._enc_pos[i]
             step = 1 if target > pos else -1
-            pins = [p for p, r in self.roles.items() if r[:2] == ("enc", i)]
-            a_pin = next(p for p in pins if self.roles[p][2] == "a")
-            b_pin = next(p for p in pins if self.roles[p][2] == "b")
+            a_pin, b_pin = self._enc_pins[i]
             while pos != target:
                 pos += step
                 new = GRAY[pos % 4]
@@ -148,6 +154,8 @@ class BoardIO:
                     self.irq_pins[a_pin].fire((new >> 1) & 1)
                 if (old ^ new) & 1 and b_pin in self.irq_pins:
                     self.irq_pins[b_pin].fire(new & 1)
+                for sm in self.pio_machines:
+                    sm.settle()
             self._enc_pos[i] = pos
 
     def apply_motors(self) -> None:
@@ -234,8 +242,10 @@ class EmulatedBoard:
         return self.clock.t
 
     def _boot(self) -> None:
+        machine = make_machine(self.io)
         standins = {
-            "machine": make_machine(self.io),
+            "machine": machine,
+            "rp2": make_rp2(self.io),
             "micropython": _micropython_module(),
             "time": time_module(self.clock),
             "utime": time_module(self.clock),
