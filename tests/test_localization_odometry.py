@@ -61,8 +61,9 @@ def test_glitches_and_time_going_back_are_rejected():
     assert odo.update(0.02, 50000, 0) is None
     assert odo.update(0.01, 50000, 0) is None
     assert odo.update(0.5, 1.5, 0) is None
-    assert odo.rejected == {"time_not_increasing": 2, "count_jump": 1, "bad_input": 1}
-    assert odo.update(0.04, 50010, 10) is not None and odo.x > 0.0
+    assert odo.update(0.5, math.nan, 0) is None
+    assert odo.rejected == {"time_not_increasing": 2, "count_jump": 1, "bad_input": 2}
+    assert odo.update(0.04, 50010.0, 10) is not None and odo.x > 0.0  # an integral float is a count
 
 
 def test_twist_covariance_matches_the_wheel_noise_model():

@@ -68,8 +68,7 @@ class WheelOdometry:
 
     def update(self, t: float, left_counts: int, right_counts: int) -> OdometryStep | None:
         """Integrate up to t; None for the first sample after start/reset and for rejected samples."""
-        if not (isinstance(left_counts, (int, np.integer)) and isinstance(right_counts, (int, np.integer))
-                and math.isfinite(t)):
+        if not (_is_count(left_counts) and _is_count(right_counts) and math.isfinite(t)):
             self.rejected["bad_input"] += 1
             return None
         left_counts, right_counts = int(left_counts), int(right_counts)
@@ -123,3 +122,10 @@ class WheelOdometry:
         vw = 0.5 * (var_r - var_l) / b
         ww = (var_l + var_r) / (b * b)
         return np.array([[vv, vw], [vw, ww]]) / (dt * dt)
+
+
+def _is_count(value) -> bool:
+    """An integer, or a float holding one (counts that went through JSON or a recording)."""
+    if isinstance(value, (int, np.integer)):
+        return True
+    return isinstance(value, (float, np.floating)) and math.isfinite(value) and float(value).is_integer()
