@@ -45,9 +45,10 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 @contextlib.contextmanager
 def emulated_robot() -> Iterator[str]:
     """The emulator with its built-in robot, paced by the wall clock in a thread; yields its pty path."""
-    from assistloc_host.emulator import EmulatedBoard
+    from assistloc_host.emulator.board import EmulatedBoard
+    from assistloc_host.emulator.robot_model import SimpleRobot
 
-    board = EmulatedBoard(None)
+    board = EmulatedBoard(SimpleRobot())
     stop = threading.Event()
     failure: list[BaseException] = []
 
@@ -91,13 +92,12 @@ def link(robot_url: str) -> Iterator[Link]:
 
 
 @pytest.fixture
-def robot(link: Link) -> Iterator[Robot]:
-    """The robot at rest before and after each test."""
+def robot(link: Link) -> Robot:
+    """The robot at rest, STOP cleared, before each test (commands end themselves: every one has a timeout)."""
     r = Robot(link)
-    r.settle(0.3)
-    r.drain()
-    yield r
     r.settle()
+    r.drain()
+    return r
 
 
 @pytest.fixture

@@ -62,8 +62,9 @@ class Robot:
         """Device time (s) at which the board handled a PING: a timestamp for host-side events."""
         return self.link.request("PING", timeout=2.0).t_device
 
-    def settle(self, device_seconds: float = 0.6) -> None:
-        """Stop driving and clear a STOP latch; wait for the wheels to come to rest."""
+    def settle(self, device_seconds: float = 0.3) -> None:
+        """Brake (STOP), clear the latch, and give the wheels time to come to rest."""
+        self.link.request("STOP", latch=1, timeout=2.0)
         self.link.request("STOP", latch=0, timeout=2.0)
         self.record(device_seconds)
 

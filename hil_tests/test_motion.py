@@ -14,10 +14,29 @@ SPEED_TOL = 0.10
 SETTLE_S, MEASURE_S = 1.5, 1.0
 WATCHDOG_S = 0.300
 STOPPED = 0.05  # a wheel below 5 % of the speed it had is stopped
+REST_COUNTS = 2  # a wheel that moves no more than this from some frame on has come to rest there
 
 
 def wheel_speeds(odom):
     return [m["left_speed"] for m in odom], [m["right_speed"] for m in odom]
+
+
+def came_to_rest(odom):
+    """The first ODOM from which on neither wheel's count moves more than REST_COUNTS, or None.
+
+    Counts, not the board's speed estimate: that one averages over a window and lags the wheel.
+    """
+    last = odom[-1]
+    lo = [last["left_counts"], last["right_counts"]]
+    hi = list(lo)
+    rest = None
+    for m in reversed(odom):
+        for i, c in enumerate((m["left_counts"], m["right_counts"])):
+            lo[i], hi[i] = min(lo[i], c), max(hi[i], c)
+        if max(hi[0] - lo[0], hi[1] - lo[1]) > REST_COUNTS:
+            break
+        rest = m
+    return rest
 
 
 @pytest.mark.parametrize("direction", [1, -1], ids=["forward", "backward"])
@@ -49,17 +68,16 @@ def test_watchdog_stops_the_wheels_within_300_ms_of_silence(robot):
     robot.record(SETTLE_S, lambda: robot.wheels(setpoint, setpoint, timeout=0))  # 0: the board's own timeout
     robot.wheels(setpoint, setpoint, timeout=0)
     t_last = robot.device_now()  # handled with (or just after) the last command
-    odom = named(robot.record(1.0), "ODOM")
-    after = [m for m in odom if m.t_device >= t_last]
+    msgs = robot.record(1.6)  # long enough for a STATUS after the stop
+    after = [m for m in named(msgs, "ODOM") if m.t_device >= t_last]
     assert after and min(abs(after[0]["left_speed"]), abs(after[0]["right_speed"])) > 0.5 * setpoint, \
         "the wheels were not turning when the host fell silent"
-    stopped = next((m for m in after if abs(m["left_speed"]) <= STOPPED * setpoint
-                    and abs(m["right_speed"]) <= STOPPED * setpoint), None)
-    assert stopped is not None, "the wheels never stopped"
+    stopped = came_to_rest(after)
+    assert stopped is not None and stopped is not after[-1], "the wheels never stopped"
     delay = stopped.t_device - t_last
     assert delay <= WATCHDOG_S, f"wheels stopped {delay * 1000:.0f} ms after the last command"
-    flags = [m["flags"] for m in named(robot.record(1.2), "STATUS")]
-    assert flags and flags[-1] & schema.ST_WATCHDOG, "STATUS does not report the watchdog"
+    later = named(msgs[msgs.index(stopped):], "STATUS")
+    assert later and later[-1]["flags"] & schema.ST_WATCHDOG, "STATUS does not report the watchdog"
 
 
 def test_stop_latches_until_cleared(robot):

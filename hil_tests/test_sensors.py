@@ -22,7 +22,7 @@ def at_rest(link):
     from hil_tests.robot import Robot
 
     r = Robot(link)
-    r.settle(0.3)
+    r.settle()
     r.drain()
     return r.record(WINDOW_S)
 

@@ -84,11 +84,16 @@ def mpremote(url: str, *args: str) -> str:
     return proc.stdout
 
 
-def check_tree(url: str) -> dict:
-    """Put the stand-in machine on the board and run CHECK_TREE there; its JSON report."""
+def push_stubs(url: str) -> None:
+    """The stand-in machine into /stubs on the board, outside the flashed tree."""
     stubs = sorted(str(p) for p in STUBS.glob("*.py"))
     assert stubs, f"no MicroPython stand-ins in {STUBS}"
-    out = mpremote(url, "fs", "mkdir", ":/stubs", "+", "fs", "cp", *stubs, ":/stubs/", "+", "exec", CHECK_TREE)
+    mpremote(url, "fs", "mkdir", ":/stubs", "+", "fs", "cp", *stubs, ":/stubs/")
+
+
+def check_tree(url: str) -> dict:
+    """Run CHECK_TREE on the board; its JSON report."""
+    out = mpremote(url, "exec", CHECK_TREE)
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -107,6 +112,7 @@ def test_flashed_tree_is_complete_and_loads_then_mpy_replaces_it(virtual_board, 
     for step in ("port:", "raw REPL:", "file copy:", "reset:"):
         assert step in proc.stdout
 
+    push_stubs(virtual_board)
     report = check_tree(virtual_board)
     assert report["errors"] == []
     assert report["loaded"] == local_modules(".py")
@@ -244,3 +250,28 @@ def test_hello_step_over_a_pty(major):
                     assert f"board speaks protocol {major}.3" in str(e.value)
     finally:
         board.close()
+
+
+@pytest.mark.emulator
+def test_hello_step_against_the_emulated_firmware():
+    """The unmodified firmware answers the flash step's REQUEST_HELLO over the emulator's pty."""
+    from assistloc_host.emulator.board import EmulatedBoard
+    from assistloc_host.emulator.robot_model import SimpleRobot
+
+    stop = threading.Event()
+    with EmulatedBoard(SimpleRobot(), {"board": "pico"}) as board, serial.Serial(board.device_path) as port:
+
+        def run() -> None:  # emulated time runs on while the host waits
+            while not stop.is_set():
+                board.run_until(board.t + 0.01)
+                stop.wait(0.002)
+
+        runner = threading.Thread(target=run, daemon=True)
+        runner.start()
+        try:
+            hello = wait_for_hello(port, timeout=5)
+        finally:
+            stop.set()
+            runner.join()
+        assert check_protocol(hello).endswith("board 'pico'")
+        assert (hello["proto_major"], hello["proto_minor"]) == (schema.PROTO_MAJOR, schema.PROTO_MINOR)

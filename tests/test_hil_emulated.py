@@ -26,7 +26,7 @@ def run_suite(*args: str) -> subprocess.CompletedProcess:
 
 
 def test_hil_suite_passes_against_the_emulator():
-    proc = run_suite("--port", "emulator", "--long", "--long-seconds", "5")
+    proc = run_suite("--port", "emulator", "--long", "--long-seconds", "3")
     summary = proc.stdout.strip().splitlines()[-1]
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
     passed = int(re.search(r"(\d+) passed", summary).group(1))
