@@ -26,11 +26,12 @@ def astar(blocked: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) ->
     parent = [-1] * (rows * cols)
     closed = bytearray(rows * cols)
     cost[s] = 0.0
-    heap = [(0.0, 0.0, s)]
+    heap = [(0.0, -0.0, s)]  # ties in f go to the deeper node (larger g): far fewer expansions on open ground
     steps = ((-1, 0, 1.0), (1, 0, 1.0), (0, -1, 1.0), (0, 1, 1.0),
              (-1, -1, _SQRT2), (-1, 1, _SQRT2), (1, -1, _SQRT2), (1, 1, _SQRT2))
     while heap:
-        _, g, i = heapq.heappop(heap)
+        _, neg_g, i = heapq.heappop(heap)
+        g = -neg_g
         if closed[i]:
             continue
         if i == g_idx:
@@ -52,7 +53,7 @@ def astar(blocked: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) ->
                 parent[j] = i
                 ddr, ddc = abs(nr - gr), abs(nc - gc)
                 h = max(ddr, ddc) + (_SQRT2 - 1.0) * min(ddr, ddc)
-                heapq.heappush(heap, (ng + h, ng, j))
+                heapq.heappush(heap, (ng + h, -ng, j))
     else:
         return None
     path = [g_idx]
