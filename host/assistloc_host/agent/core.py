@@ -1,0 +1,258 @@
+"""The functional core of one robot's agent.
+
+Device messages, lidar revolutions and fingerprint data go in with their timestamps; wheel commands, pose
+estimates, fingerprint samples and tracks come out. No clock, port, socket or thread in here: the shells
+(`shell.py` for a real robot, `assistloc_host.experiment` for the lockstep simulation) feed it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from assistloc_host.agent.config import AgentConfig
+from assistloc_host.agent.estimators import DRIVE_VARIANT, REFERENCE_VARIANT, ROLE_VARIANTS, EstimatorBank
+from assistloc_host.fingerprint.map import FingerprintMap
+from assistloc_host.link.codec import Message
+from assistloc_host.localization import (
+    MagCalibration,
+    MagCalibrationError,
+    Multilaterator,
+    RangeWindow,
+    WheelOdometry,
+    default_config,
+)
+from assistloc_host.localization.mag_spin import SPINNING, MagSpinCalibration
+from assistloc_host.nav.diff_drive import DiffDrive
+from assistloc_host.nav.go_to_point import GoToPoint
+from assistloc_host.nav.navigator import NavigatorConfig, Navigator
+from assistloc_host.nav.pure_pursuit import PurePursuit, PurePursuitLimits
+from assistloc_host.slam.geometry import compose, transform_points
+from assistloc_host.slam.mapper import Slam
+
+log = logging.getLogger(__name__)
+
+# Start-up magnetometer calibration: hold still (heading reference at the known start pose), then spin.
+CAL_HOLD_S = 0.6
+CAL_TURN_RATE = 0.5  # rad/s
+
+STARTING, CALIBRATING, READY = "starting", "calibrating", "ready"
+
+
+@dataclass
+class WheelCommand:
+    left: float  # rad/s
+    right: float
+    timeout_s: float
+
+
+@dataclass
+class AgentCounters:
+    odom: int = 0
+    mag: int = 0
+    got_packets: int = 0
+    fixes: int = 0
+    fixes_refused: dict[str, int] = field(default_factory=dict)
+    scans: int = 0
+    fingerprint_samples: int = 0
+    board_resets: int = 0
+
+
+class RobotAgent:
+    """One robot: odometry, magnetometer, GoT multilateration, the estimator bank, SLAM and fingerprinting
+    (lead), patching (client), and navigation along goal nodes."""
+
+    def __init__(self, cfg: AgentConfig, fingerprints: FingerprintMap | None = None) -> None:
+        self.cfg = cfg
+        self.role = cfg.role
+        self.counters = AgentCounters()
+        self.odometry = WheelOdometry(cfg.odometry)
+        self.window = RangeWindow(temperature_c=cfg.temperature_c)
+        self.solver = Multilaterator(cfg.beacons, receiver_z=cfg.receiver_z, range_sigma=cfg.range_sigma)
+        sx, sy, syaw = cfg.initial_sigma
+        fusion = default_config(initial_state=(*cfg.initial_pose, 0.0, 0.0),
+                                initial_covariance=(sx * sx, sy * sy, syaw * syaw, 0.01, 0.01))
+        self.bank = EstimatorBank(ROLE_VARIANTS[cfg.role], fusion)
+        self.drive_variant = DRIVE_VARIANT[cfg.role]
+        self.fingerprints = fingerprints if fingerprints is not None else FingerprintMap(cfg.fingerprint)
+        self.slam = Slam(cfg.slam) if cfg.role == "lead" else None
+        self.mag = MagCalibration.from_dict(cfg.magnetometer) if cfg.magnetometer else None
+        self.state = READY if self.mag is not None else STARTING
+        self._spin = MagSpinCalibration(cfg.odometry, turn_rate=CAL_TURN_RATE)
+        self._cal_hold: list[tuple[int, int, int]] = []
+        self._cal_t0: float | None = None
+        self._cycle_s = 0.08 * len(cfg.beacons) + 0.04
+        self._last_fix_t = -math.inf
+        self._origin = np.asarray(cfg.initial_pose, float)
+        self._dr_pose: np.ndarray | None = None  # dead-reckoned pose in the map frame (odom anchored at start)
+        self._scan_points: np.ndarray | None = None  # latest revolution in base_link, for the safety stop
+        self.navigator = self._navigator(cfg)
+        self.drive = DiffDrive(0.5 * (cfg.odometry.wheel_radius_left + cfg.odometry.wheel_radius_right),
+                               cfg.odometry.wheel_base)
+        self.battery_v: float | None = None
+        self.last_status: dict | None = None
+
+    @staticmethod
+    def _navigator(cfg: AgentConfig) -> Navigator:
+        n = cfg.nav
+        if n.controller == "go_to_point":
+            controller = GoToPoint(n.max_speed, n.max_turn_rate, goal_tolerance=n.goal_tolerance)
+        else:
+            controller = PurePursuit(PurePursuitLimits(max_speed=n.max_speed, max_turn_rate=n.max_turn_rate,
+                                                       goal_tolerance=n.goal_tolerance))
+        return Navigator(NavigatorConfig(robot_radius=n.robot_radius, safety_distance=n.safety_distance,
+                                         mark_scan_obstacles=False), controller)
+
+    # ------------------------------------------------------------------ inputs
+    def on_message(self, msg: Message, t: float) -> None:
+        """One device message, measured at t (host seconds)."""
+        f = msg.fields
+        name = msg.name
+        if name == "ODOM":
+            self.on_odometry(t, f["left_counts"], f["right_counts"])
+        elif name == "MAG":
+            self.on_magnetometer(t, f["x"], f["y"], f["z"], f["flags"])
+        elif name == "GOT":
+            self.on_got(t, [(b["tx_id"], b["rssi"], b["time_us"]) for b in f["beacons"]])
+        elif name == "BATTERY":
+            self.battery_v = f["mv"]
+        elif name == "STATUS":
+            self.last_status = f
+        elif name == "HELLO":
+            self.counters.board_resets += 1
+            self.odometry.reset()
+            self._spin.on_hello()
+
+    def on_odometry(self, t: float, left: int, right: int) -> None:
+        if self.state == CALIBRATING:
+            self._spin.add_odometry(t, left, right)
+        step = self.odometry.update(t, left, right)
+        if step is None:
+            return
+        self.counters.odom += 1
+        self._dr_pose = compose(self._origin, (step.x, step.y, step.yaw))
+        self.window.add_pose(t, *self._dr_pose)
+        self.bank.process("odometry", t - step.dt / 2, (step.v, step.w), step.twist_cov)
+        if self.slam is not None:
+            self.slam.add_odometry(t, self._dr_pose)
+
+    def on_magnetometer(self, t: float, x: int, y: int, z: int, flags: int) -> None:
+        if flags:
+            return  # overflow or read error: no heading from this sample
+        self.counters.mag += 1
+        if self.state != READY:
+            self._calibration_sample(t, (x, y, z))
+            return
+        yaw = self.mag.heading((x, y, z))
+        if yaw is not None:
+            self.bank.process("magnetometer", t, (yaw,))
+
+    def on_got(self, t: float, pings: list[tuple[int, int, int]]) -> None:
+        """One GoT packet: (tx id, rssi, time of flight µs) per beacon heard."""
+        self.counters.got_packets += 1
+        for tx_id, rssi, time_us in pings:
+            self.window.add_ping(t, tx_id, time_us, rssi)
+        pending = self.window.pending(t)
+        if pending < len(self.cfg.beacons) and not (pending >= 3 and t - self._last_fix_t >= self._cycle_s):
+            return
+        self._last_fix_t = t
+        est = self.bank.pose(self.drive_variant, t)
+        yaw_dr = self._dr_pose[2] if self._dr_pose is not None else est.yaw
+        fix = self.solver.solve(self.window.collect(t, map_from_odom_yaw=est.yaw - yaw_dr), t)
+        if not fix:
+            self.counters.fixes_refused[fix.reason] = self.counters.fixes_refused.get(fix.reason, 0) + 1
+            return
+        self.counters.fixes += 1
+        self.bank.tracks["got_raw"].add(t, fix.x, fix.y)
+        if self.role == "lead":
+            # The reference is taken before this fix enters the filter, so the error is not measured against itself.
+            ref = self.bank.pose(REFERENCE_VARIANT[self.fingerprints.config.reference], t)
+            if self.fingerprints.add_sample(t, (fix.x, fix.y), (ref.x, ref.y), ref.cov[:2, :2]):
+                self.counters.fingerprint_samples += 1
+            patched = self.fingerprints.patch((fix.x, fix.y), fix.cov, prior_xy=(ref.x, ref.y))
+            self.bank.process("got", t, (fix.x, fix.y), fix.cov)
+        else:
+            prior = self.bank.pose("odom_mag_patched", t)
+            patched = self.fingerprints.patch((fix.x, fix.y), fix.cov, prior_xy=(prior.x, prior.y))
+            self.bank.process("got", t, (fix.x, fix.y), fix.cov)
+            self.bank.process("got_patched", t, (patched.x, patched.y), patched.cov)
+        self.bank.tracks["got_patched"].add(t, patched.x, patched.y)
+
+    def on_scan(self, scan, t: float) -> None:
+        """One lidar revolution (angles, ranges, per-point times) ending at t (lead)."""
+        if self.slam is None or self._dr_pose is None:
+            return
+        self.counters.scans += 1
+        res = self.slam.process(scan, self._dr_pose, t)
+        pose = res.pose
+        self.bank.tracks["slam"].add(t, pose[0], pose[1], pose[2])
+        self.bank.process("slam", t, tuple(pose), res.covariance)
+        ranges = np.asarray(scan.ranges, float)
+        angles = np.asarray(scan.angles, float)
+        ok = np.isfinite(ranges) & (ranges > 0.0)
+        pts = np.column_stack([ranges[ok] * np.cos(angles[ok]), ranges[ok] * np.sin(angles[ok])])
+        self._scan_points = transform_points(self.cfg.slam.laser_pose, pts)
+
+    # ------------------------------------------------------------------ calibration
+    def _calibration_sample(self, t: float, raw: tuple[int, int, int]) -> None:
+        if self._cal_t0 is None:
+            self._cal_t0 = t
+        if self.state == STARTING:
+            self._cal_hold.append(raw)
+        else:
+            self._spin.add_mag(t, *raw)
+
+    def _calibration_command(self, t: float) -> tuple[float, float]:
+        """Hold still (heading reference), then the spin procedure; wheel speed targets (rad/s)."""
+        if self.state == STARTING:
+            if self._cal_t0 is None or t - self._cal_t0 < CAL_HOLD_S:
+                return 0.0, 0.0
+            self.state = CALIBRATING
+        left, right = self._spin.command(t)
+        if self._spin.state != SPINNING:
+            self._finish_calibration()
+        return left, right
+
+    def _finish_calibration(self) -> None:
+        """The spin's ellipse fit; the start pose's known yaw fixes the mounting offset (heading reference)."""
+        self.state = READY
+        try:
+            cal = self._spin.result()
+        except MagCalibrationError as e:
+            log.error("%s: magnetometer calibration failed (%s); heading from odometry only", self.cfg.robot_id, e)
+            return
+        headings = [h for h in (cal.heading(s) for s in self._cal_hold) if h is not None]
+        if headings:
+            mean = math.atan2(sum(math.sin(h) for h in headings), sum(math.cos(h) for h in headings))
+            cal.mounting_yaw += mean - self.cfg.initial_pose[2]
+        self.mag = cal
+        q = cal.quality
+        log.info("%s: magnetometer calibrated: %d samples, radius %.3f G, rms %.4f", self.cfg.robot_id,
+                 q.samples_used, q.radius_gauss, q.radius_rms)
+
+    # ------------------------------------------------------------------ outputs
+    @property
+    def ready(self) -> bool:
+        return self.state == READY
+
+    def set_goals(self, nodes) -> None:
+        self.navigator.set_goals(nodes)
+
+    def pose(self, t: float):
+        """The estimate this robot steers by and reports."""
+        return self.bank.pose(self.drive_variant, t)
+
+    def control(self, t: float) -> WheelCommand:
+        """Wheel speeds for now: the calibration spin, then the navigator on the driving estimate."""
+        if self.state != READY:
+            left, right = self._calibration_command(t)
+        else:
+            p = self.pose(t)
+            left, right = self.drive.wheel_speeds(*self.navigator.update(t, (p.x, p.y, p.yaw), self._scan_points))
+        return WheelCommand(left, right, self.cfg.cmd_timeout_s)
+
+    def record(self, t: float) -> None:
+        self.bank.record(t)
