@@ -180,3 +180,26 @@ def test_navigator_fails_cleanly_when_a_node_is_unreachable(maze_map):
     assert nav.update(0.0, (0.0, 0.0, 0.0)) == (0.0, 0.0)
     assert nav.progress.state == "failed"
     assert "no path" in nav.progress.error and "inside an obstacle" in nav.progress.error
+
+
+def test_reached_nodes_survive_a_replan(world, maze_map):
+    """A box dropped onto the second leg after the first node: the replan keeps node 0 as reached."""
+    nav = Navigator(occupancy=maze_map)
+    nav.set_goals([(0.0, 1.0), (0.0, 3.0)])
+    x, y, yaw, t = 0.0, 0.0, math.pi / 2, 0.0
+    box = Box(0.0, 2.0, 0.4, 0.4, 0.0)
+    dropped = False
+    trail = []
+    while t < 60.0 and nav.progress.state != "done":
+        if nav.progress.reached == [0] and not dropped:
+            occupied, origin = World(world.boxes + (box,), world.circles).rasterize(RES, maze_map.origin,
+                                                                                    maze_map.shape)
+            nav.set_map(OccupancyMap.from_occupied(occupied, RES, origin))
+            dropped = True
+        v, w = nav.update(t, (x, y, yaw))
+        x, y, yaw, t = x + v * math.cos(yaw) * 0.02, y + v * math.sin(yaw) * 0.02, yaw + w * 0.02, t + 0.02
+        trail.append((x, y))
+    assert dropped and nav.progress.state == "done" and nav.progress.reached == [0, 1]
+    trail = np.array(trail)
+    assert World([box]).clearance(trail[:, 0], trail[:, 1]).min() >= RADIUS
+    assert math.hypot(x, y - 3.0) <= 0.1
