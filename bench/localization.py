@@ -1,5 +1,6 @@
 """Localization core figures: GoT fix rate and accuracy against the Cramer-Rao bound, NLOS exclusion, the thesis
-sphere-projection baseline, and EKF update rate (in order and with late messages).
+sphere-projection baseline, magnetometer heading error by calibration method, EKF update rate (in order and
+with late messages).
 
 Run: PYTHONPATH=host:protocol .venv/bin/python bench/localization.py [--json OUT] [--quick]
 """
@@ -17,6 +18,7 @@ import numpy as np
 from assistloc_host.localization import (
     THESIS_SIM_BEACONS,
     FusionEKF,
+    MagCalibration,
     Multilaterator,
     RangeWindow,
     ThesisSphereProjection,
@@ -110,6 +112,33 @@ def baseline_comparison(rng, n, faulty):
     return float(np.sqrt(np.mean(np.square(ls_err)))), float(np.sqrt(np.mean(np.square(sp_err))))
 
 
+def heading_rmse_deg(rng):
+    """Level robot, HMC5883L with hard and soft iron (0.17 G horizontal, 2 LSB noise): heading RMSE uncalibrated,
+    with the thesis' per-axis min/max calibration, and with the ellipse fit."""
+    soft, hard = np.array([[1.18, 0.09], [0.09, 0.86]]), np.array([0.08, -0.11])
+
+    def raw(yaw):
+        a = math.pi / 2 - yaw
+        m = (soft @ (0.17 * np.array([math.cos(a), math.sin(a)])) + hard) * 1090 + rng.normal(0, 2.0, 2)
+        return int(round(m[0])), int(round(m[1])), -512
+
+    spin = np.array([raw(a) for a in np.linspace(0.0, 2.2 * math.pi, 200)], float)
+    fit = MagCalibration.fit(spin)
+    lo, hi = spin[:, :2].min(axis=0), spin[:, :2].max(axis=0)
+    centre, scale = (hi + lo) / 2, 2 / (hi - lo)
+    methods = {
+        "uncalibrated": lambda r: math.pi / 2 - math.atan2(r[1], r[0]),
+        "thesis_min_max": lambda r: math.pi / 2 - math.atan2((r[1] - centre[1]) * scale[1], (r[0] - centre[0]) * scale[0]),
+        "ellipse_fit": fit.heading,
+    }
+    yaws = rng.uniform(-math.pi, math.pi, 2000)
+    out = {}
+    for name, heading in methods.items():
+        err = [math.remainder(heading(raw(y)) - y, 2 * math.pi) for y in yaws]
+        out[name] = math.degrees(math.sqrt(np.mean(np.square(err))))
+    return out
+
+
 def ekf_stream(rng, seconds):
     """Messages of a 0.4 m/s, 0.2 rad/s circle: odometry 50 Hz, magnetometer 15 Hz, GoT fixes 2.5 Hz."""
     msgs = []
@@ -164,6 +193,7 @@ def main(argv=None) -> int:
         "moving_faulty_beacon_rmse_m": {"least_squares": ls_faulty, "thesis_sphere_projection": sp_faulty},
         "moving_clean_rmse_m": {"least_squares": ls_clean, "thesis_sphere_projection": sp_clean},
         "sphere_projection_rmse_m": sp_faulty,
+        "heading_rmse_deg": heading_rmse_deg(rng),
         "range_sigma_m": SIGMA,
     }
     print(json.dumps(out, indent=2))
