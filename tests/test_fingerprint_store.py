@@ -110,3 +110,17 @@ def test_store_refuses_a_map_with_another_configuration(tmp_path):
     reopened = FingerprintStore(tmp_path / "c.sqlite")
     assert reopened.config.resolution == 0.1 and reopened.config.reference == "fused_slam"
     reopened.close()
+
+
+def test_replacing_a_tile_removes_cells_it_no_longer_holds(tmp_path):
+    store = FingerprintStore(tmp_path / "t.sqlite")
+    fmap = store.load()
+    cov = np.eye(2) * 1e-4
+    fmap.add_sample(0.0, (0.05, 0.05), (0.25, 0.05), cov)
+    fmap.add_sample(0.1, (0.55, 0.55), (0.75, 0.55), cov)
+    store.sync(fmap)
+    key = fmap.cell_key(0.25, 0.05)
+    fmap.replace_tile(fmap.tile_of(key), {key: fmap.cells()[key]})
+    store.sync(fmap)
+    assert set(store.load().cells()) == {key}
+    store.close()

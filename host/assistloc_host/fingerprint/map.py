@@ -268,10 +268,10 @@ class FingerprintMap:
         """Cells changed after map version `version`."""
         return {k: c for tile in self._tiles.values() for k, c in tile.items() if c.version > version}
 
-    def take_changed(self) -> list[tuple[CellKey, CellStats]]:
-        """Cells changed since the last call (for the store); clears the set."""
+    def take_changed(self) -> list[tuple[CellKey, CellStats | None]]:
+        """Cells changed since the last call (None: the cell was removed by a tile replacement); clears the set."""
         keys, self._changed = self._changed, set()
-        return [(k, self._tiles[self.tile_of(k)][k]) for k in keys]
+        return [(k, self._tiles.get(self.tile_of(k), {}).get(k)) for k in keys]
 
     def put_cell(self, key: CellKey, cell: CellStats) -> None:
         """Install a cell as is (loading from the store or a tile); the map version follows the newest cell."""

@@ -82,7 +82,9 @@ class FingerprintStore:
             try:
                 self._db.executemany(f"INSERT OR REPLACE INTO cells (ix, iy, {_CELL_COLUMNS}) "
                                      f"VALUES ({', '.join('?' * 13)})",
-                                     [(k[0], k[1], *c.as_tuple()) for k, c in changed])
+                                     [(k[0], k[1], *c.as_tuple()) for k, c in changed if c is not None])
+                self._db.executemany("DELETE FROM cells WHERE ix = ? AND iy = ?",
+                                     [k for k, c in changed if c is None])
                 self._db.execute("UPDATE meta SET value = ? WHERE key = 'version'", (str(fmap.version),))
                 self._db.execute("COMMIT")
             except BaseException:

@@ -53,10 +53,14 @@ class ReplicaCounters:
 
 
 class FingerprintReplica:
-    """Client side core: a FingerprintMap mirrored from tiles and persisted in SQLite. Thread-safe."""
+    """Client side core: a FingerprintMap mirrored from tiles and persisted in SQLite. Thread-safe.
+
+    `apply` only updates the map; `flush` writes it to SQLite. Tiles applied but not yet flushed when the
+    client dies come back from the broker's retained copies on the next connect.
+    """
 
     def __init__(self, path: str | Path, config: FingerprintConfig | None = None) -> None:
-        self.store = FingerprintStore(path, config, commit_period=0.0)
+        self.store = FingerprintStore(path, config)
         self.map = self.store.load()
         self.config = self.map.config
         self.counters = ReplicaCounters()
@@ -78,9 +82,13 @@ class FingerprintReplica:
                 self.counters.stale += 1
                 return None
             self.map.replace_tile(tile.key, tile.cells)
-            self.store.sync(self.map)
             self.counters.applied += 1
         return tile.key
+
+    def flush(self) -> None:
+        """Write the tiles applied since the last flush to SQLite."""
+        with self._lock:
+            self.store.sync(self.map)
 
     def _refuse(self, reason: str) -> None:
         self.counters.refused += 1
@@ -100,6 +108,7 @@ class FingerprintReplica:
             return self.map.patch(got_xy, got_cov, prior_xy)
 
     def close(self) -> None:
+        self.flush()
         self.store.close()
 
 
@@ -147,11 +156,18 @@ class TilePublisher:
 
 
 class ReplicaSubscriber:
-    """Client side shell: subscribes to the fleet's tiles and feeds the replica; reconnects by itself."""
+    """Client side shell: subscribes to the fleet's tiles and feeds the replica; reconnects by itself.
+
+    The replica is flushed to SQLite `flush_delay` seconds after a tile arrives, so a burst of tiles costs one
+    commit and the receive path stays short.
+    """
 
     def __init__(self, replica: FingerprintReplica, fleet: str, address: BrokerAddress, client_id: str,
-                 on_tile: Callable[[TileKey, float], None] | None = None) -> None:
+                 on_tile: Callable[[TileKey, float], None] | None = None, flush_delay: float = 0.5) -> None:
         self.replica = replica
+        self.flush_delay = flush_delay
+        self._flush_timer: threading.Timer | None = None
+        self._timer_lock = threading.Lock()
         self.connected = threading.Event()
         self._filter = tile_filter(fleet)
         self._on_tile = on_tile
@@ -170,9 +186,26 @@ class ReplicaSubscriber:
     def _message(self, client, userdata, message) -> None:
         received = time.perf_counter()
         key = self.replica.apply(message.payload)
-        if key is not None and self._on_tile is not None:
+        if key is None:
+            return
+        if self._on_tile is not None:
             self._on_tile(key, received)
+        with self._timer_lock:
+            if self._flush_timer is None:
+                self._flush_timer = threading.Timer(self.flush_delay, self._flush)
+                self._flush_timer.daemon = True
+                self._flush_timer.start()
+
+    def _flush(self) -> None:
+        with self._timer_lock:
+            self._flush_timer = None
+        self.replica.flush()
 
     def close(self) -> None:
         self.client.disconnect()
         self.client.loop_stop()
+        with self._timer_lock:
+            timer, self._flush_timer = self._flush_timer, None
+        if timer is not None:
+            timer.cancel()
+            self.replica.flush()
