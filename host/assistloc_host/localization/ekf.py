@@ -169,9 +169,8 @@ class _Sensor:
             comps = set(config.components)
             measured = (("v",) if {"x", "y"} <= comps else ()) + (("w",) if "yaw" in comps else ())
         self.measured = measured
-        self.indices = [STATE.index(c) for c in measured]
         self.H = np.zeros((len(measured), 5))
-        self.H[range(len(measured)), self.indices] = 1.0
+        self.H[range(len(measured)), [STATE.index(c) for c in measured]] = 1.0
         self.yaw_row = measured.index("yaw") if "yaw" in measured else None
         self.fixed_R = config.fixed_covariance()  # of the message itself (a pose, for a differential sensor)
         self.k = len(config.components)
@@ -190,10 +189,12 @@ class _Sensor:
 
 
 class _Record:
-    __slots__ = ("key", "t", "sensor", "z", "R", "x", "P", "outcome")
+    """One message and the filter state right after it (its posterior, or its prior if it was rejected)."""
 
-    def __init__(self, key, t, sensor, z, R):
-        self.key, self.t, self.sensor, self.z, self.R = key, t, sensor, z, R
+    __slots__ = ("t", "sensor", "z", "R", "x", "P", "outcome")
+
+    def __init__(self, t, sensor, z, R):
+        self.t, self.sensor, self.z, self.R = t, sensor, z, R
         self.x = self.P = None
         self.outcome = None
 
@@ -255,7 +256,7 @@ class FusionEKF:
 
         key = (t, s.order, self._seq)
         self._seq += 1
-        record = _Record(key, t, s, zc, Rm)
+        record = _Record(t, s, zc, Rm)
         i = bisect.bisect(self._keys, key)
         self._keys.insert(i, key)
         self._records.insert(i, record)

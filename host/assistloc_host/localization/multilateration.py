@@ -110,6 +110,8 @@ class Multilaterator:
             beacons = BeaconTable(beacons)
         if range_sigma <= 0.0 or range_sigma_per_m < 0.0:
             raise ValueError("range_sigma must be > 0 and range_sigma_per_m >= 0")
+        if not 0.0 < outlier_alpha < 1.0:
+            raise ValueError(f"outlier_alpha must be within (0, 1), got {outlier_alpha}")
         if not 0.0 < min_range < max_range:
             raise ValueError(f"need 0 < min_range < max_range, got {min_range}, {max_range}")
         self.beacons = beacons
@@ -128,7 +130,7 @@ class Multilaterator:
         # Per beacon: x, y and squared height difference to the receiver plane.
         self._geometry = {b.id: (b.x, b.y, (b.z - self.receiver_z) ** 2) for b in beacons.values()}
         # chi-square acceptance threshold indexed by degrees of freedom.
-        self._chi2_limit = [math.inf] + [float(chi2.ppf(1.0 - outlier_alpha, k)) for k in range(1, 65)]
+        self._chi2_limit = [math.inf] + [float(chi2.ppf(1.0 - outlier_alpha, k)) for k in range(1, len(beacons) + 1)]
 
     # -- public -------------------------------------------------------------------------------------------
     def solve(self, ranges: Iterable[Range | tuple], t: float = 0.0) -> GotFix | FixRefused:
