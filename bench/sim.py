@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -27,7 +28,8 @@ from assistloc_host.sim.runner import Simulation  # noqa: E402
 from assistloc_host.sim.scenario import load_scenario  # noqa: E402
 
 
-def lidar_scans_per_s(seconds: float) -> float:
+def lidar_scans_per_s(seconds: float) -> tuple[float, float]:
+    """(per wall second, per CPU second of this process)."""
     sc = load_scenario("thesis-maze")
     model = RPLidarA1Model(sc.world, np.random.default_rng(1), points_per_rev=360)
 
@@ -37,17 +39,19 @@ def lidar_scans_per_s(seconds: float) -> float:
 
     device = RPLidarA1Device(model, pose_at, spin_up=0.0)
     device.receive(b"\xa5\x20", 0.0)
-    t, wall0 = 0.0, time.perf_counter()
+    t, wall0, cpu0 = 0.0, time.perf_counter(), time.process_time()
     nbytes = 0
     while time.perf_counter() - wall0 < seconds:
         t += 0.1
         nbytes += len(device.produce(t))
-    wall = time.perf_counter() - wall0
+    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
     assert nbytes > 0
-    return (device.revolutions - 1) / wall
+    return (device.revolutions - 1) / wall, (device.revolutions - 1) / cpu
 
 
-def lockstep_speedup(sim_seconds: float) -> tuple[float, bool]:
+def lockstep_speedup(sim_seconds: float) -> tuple[float, float, bool]:
+    """(sim s per wall s, sim s per CPU s of this process, with boards). Everything runs in this one thread, so
+    the CPU figure is what an unloaded machine would give; the wall figure includes other processes' load."""
     try:
         sim = Simulation.from_name("thesis-maze", boards=True)
         boards = True
@@ -55,10 +59,10 @@ def lockstep_speedup(sim_seconds: float) -> tuple[float, bool]:
         sim = Simulation.from_name("thesis-maze", boards=False)
         boards = False
     with sim:
-        wall0 = time.perf_counter()
+        wall0, cpu0 = time.perf_counter(), time.process_time()
         sim.run_for(sim_seconds)
-        wall = time.perf_counter() - wall0
-    return sim_seconds / wall, boards
+        wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    return sim_seconds / wall, sim_seconds / cpu, boards
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -67,11 +71,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lidar-seconds", type=float, default=3.0, help="wall time for the lidar figure")
     ap.add_argument("--sim-seconds", type=float, default=30.0, help="sim time for the speed-up figure")
     args = ap.parse_args(argv)
-    scans = lidar_scans_per_s(args.lidar_seconds)
-    speedup, boards = lockstep_speedup(args.sim_seconds)
-    out = {"lidar_scans_per_s": round(scans, 1), "lidar_scans_goal": 200,
-           "speedup": round(speedup, 2), "speedup_goal": 10, "speedup_with_emulated_boards": boards,
-           "robots": 2, "sim_seconds": args.sim_seconds}
+    scans, scans_cpu = lidar_scans_per_s(args.lidar_seconds)
+    speedup, speedup_cpu, boards = lockstep_speedup(args.sim_seconds)
+    out = {"lidar_scans_per_s": round(scans, 1), "lidar_scans_per_cpu_s": round(scans_cpu, 1),
+           "lidar_scans_goal": 200,
+           "speedup": round(speedup, 2), "speedup_cpu": round(speedup_cpu, 2), "speedup_goal": 10,
+           "speedup_with_emulated_boards": boards, "robots": 2, "sim_seconds": args.sim_seconds,
+           "load_average_1min": round(os.getloadavg()[0], 2), "cpus": os.cpu_count()}
     print(json.dumps(out, indent=2))
     if args.json:
         args.json.write_text(json.dumps(out, indent=2) + "\n")

@@ -67,12 +67,15 @@ def test_an_agent_drives_its_robot_over_the_pty_in_lockstep():
         lidar = serial.Serial(sim.paths()["lead"]["lidar"], 115200, timeout=0)
         decoder = StreamDecoder()
         seen = {}
+        mags = []
         lidar.write(b"\xa5\x20")
         lidar_bytes = bytearray()
 
         def agent(t):
             for m in decoder.feed(port.read(port.in_waiting or 1), t):
                 seen[m.name] = seen.get(m.name, 0) + 1
+                if m.name == "MAG":
+                    mags.append((m["x"] / m["gain"], m["y"] / m["gain"], sim.robots["lead"].pose[2]))
             lidar_bytes.extend(lidar.read(lidar.in_waiting or 1))
             if round(t * 100) % 5 == 0:  # 20 Hz: forward at about 0.2 m/s
                 port.write(encode("CMD_WHEELS", 1, left=6.0, right=6.0, timeout_ms=0.3))
@@ -85,3 +88,36 @@ def test_an_agent_drives_its_robot_over_the_pty_in_lockstep():
     assert seen.get("ODOM", 0) > 100 and seen.get("GOT", 0) > 40 and seen.get("MAG", 0) > 100
     assert 0.7 < x < 1.2 and abs(y) < 0.05  # 6 rad/s x 0.035 m for ~4.5 s after spin-up
     assert len(lidar_bytes) > 5 * 1900 * 4.5
+    # The HMC5883L registers the firmware read carry the simulated field: a clean compass reads the true yaw.
+    north = sc.robots[0].magnetometer.north_yaw
+    for mx, my, yaw in mags[-20:]:
+        err = north - math.atan2(my, mx) - yaw
+        assert abs(math.atan2(math.sin(err), math.cos(err))) < math.radians(1.0)
+
+
+def test_realtime_mode_is_paced_by_the_wall_clock():
+    import time
+    with Simulation(load_scenario("empty"), boards=False) as sim:
+        wall0 = time.monotonic()
+        sim.run_realtime(0.5, speed=2.0)
+        wall = time.monotonic() - wall0
+    assert sim.t == pytest.approx(0.5) and 0.24 < wall < 0.6
+
+
+def test_simulate_command_prints_the_paths_and_writes_ground_truth(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+    root = Path(__file__).resolve().parent.parent
+    env = {"PYTHONPATH": f"{root / 'host'}:{root / 'protocol'}", "PATH": "/usr/bin:/bin"}
+    out = subprocess.run([sys.executable, "-m", "assistloc_host.cli", "simulate", "--scenario", "thesis-maze",
+                          "--duration", "2", "--lockstep", "--agents", "none", "--truth", str(tmp_path)],
+                         capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr
+    lines = {line.split("\t")[0]: line for line in out.stdout.splitlines() if "\tdevice " in line}
+    assert "device /dev/pts/" in lines["lead"] and "lidar /dev/pts/" in lines["lead"]
+    assert "device /dev/pts/" in lines["client"] and "lidar -" in lines["client"]
+    assert (tmp_path / "poses.csv").read_text().count("\n") == 2 * (2 * 50 + 1) + 1
+    bad = subprocess.run([sys.executable, "-m", "assistloc_host.cli", "simulate", "--scenario", "nowhere"],
+                         capture_output=True, text=True, env=env, timeout=60)
+    assert bad.returncode == 2 and "no scenario 'nowhere'" in bad.stderr and "Traceback" not in bad.stderr
