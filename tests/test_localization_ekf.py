@@ -314,3 +314,12 @@ def test_stale_sensors_and_configuration_errors():
         SensorConfig(("x",), differential=True)
     with pytest.raises(ValueError, match="no measurement yet"):
         FusionEKF().pose_at(0.0)
+
+
+def test_patched_got_and_slam_pose_are_fused():
+    ekf = static_filter()
+    t = ekf.time
+    assert ekf.process("got_patched", t + 0.01, (1.05, 2.0), np.eye(2) * 0.01) == APPLIED
+    assert ekf.process("slam", t + 0.02, (1.05, 2.0, 0.52), np.diag([1e-4, 1e-4, 1e-4])) == APPLIED
+    est = ekf.pose_at(t + 0.02)
+    assert est.x == pytest.approx(1.05, abs=0.01) and est.yaw == pytest.approx(0.52, abs=0.01)
