@@ -56,9 +56,9 @@ def run(args: argparse.Namespace) -> int:
     except LinkError as exc:
         print(f"teleop: {exc}", file=sys.stderr)
         return 1
-    print("teleop: w/s forward/back, a/d turn, space stop, +/- speed, q quit", file=sys.stderr)
     try:
         with link, raw_keys(sys.stdin.fileno()):
+            print("teleop: w/s forward/back, a/d turn, space stop, +/- speed, q quit", file=sys.stderr)
             drive_loop(link, sys.stdin.fileno(), keys, joy, js_fd, args.rate)
     finally:
         if js_fd is not None:
@@ -100,7 +100,9 @@ def drive_loop(link: Link, key_fd: int, keys: KeyTeleop, joy: JoystickTeleop | N
             if js_fd is not None and js_fd in ready:
                 try:
                     joy.feed(os.read(js_fd, 64 * 8))
-                except OSError:
+                except BlockingIOError:
+                    pass
+                except OSError:  # gamepad unplugged: stop, carry on with the keyboard
                     js_fd, joy = None, None
                     link.send("CMD_WHEELS", left=0.0, right=0.0, timeout_ms=watchdog)
             if t < next_tick:
