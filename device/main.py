@@ -1,5 +1,10 @@
-"""Board entry point: load config.json, run the firmware forever."""
+"""Board entry point: run the firmware forever, unless the last reboot asked for the REPL (to reflash)."""
 
-from firmware import Firmware
+import hw
 
-Firmware().run()
+if hw.take_repl_flag():
+    print("assistloc: REPL boot requested; firmware not started")
+else:
+    from firmware import Firmware
+
+    Firmware().run()

@@ -229,3 +229,46 @@ def test_two_boards_in_one_process_are_isolated():
     finally:
         a.close()
         b.close()
+
+
+class _FailingMag(SimpleRobot):
+    """A bus fault that is not an OSError: the firmware loop dies, as a real bug would."""
+
+    def mag_field(self):
+        if 0.5 <= self.t < 0.6:
+            raise RuntimeError("injected fault")
+        return super().mag_field()
+
+
+def test_machine_wdt_reboots_a_dead_loop():
+    h = _host(_FailingMag())
+    try:
+        h.run(0.55)
+        assert h.board.crash is not None and "injected fault" in h.board.crash
+        h.run(1.0)
+        assert h.board.resets == 0  # the 2 s WDT has not expired yet
+        msgs = h.run(2.5)
+        assert h.board.resets == 1 and h.board.crash is None
+        assert h.of("HELLO", msgs)  # the boot HELLO of the new firmware
+        assert h.of("STATUS", msgs)[-1]["flags"] & S.ST_WDT_RESET
+    finally:
+        h.close()
+
+
+def test_reboot_param_and_repl_boot_for_reflashing(robot):
+    h = _host(robot, {"motors": {"pwm_freq": 0}})  # a bad config must not prevent it
+    reboot = S.PARAM_BY_NAME["reboot"][0]
+    try:
+        seq = h.send("SET_PARAM", param=reboot, value=1)
+        msgs = h.run(0.2)
+        assert [m["ack_seq"] for m in h.of("ACK", msgs)] == [seq]
+        assert h.board.resets == 1 and not h.board.in_repl and h.of("HELLO", msgs)
+        seq = h.send("SET_PARAM", param=reboot, value=2)
+        msgs = h.run(0.2)
+        assert [m["ack_seq"] for m in h.of("ACK", msgs)] == [seq]
+        assert h.board.resets == 2 and h.board.in_repl and h.board.firmware is None
+        h.run(3.0)
+        assert h.of("STATUS", h.msgs[-5:]) == [] and h.board.resets == 2  # no firmware, no WDT: stays in the REPL
+        assert h.board.fs.files == {}  # the flag is consumed: the next reset runs the firmware again
+    finally:
+        h.close()

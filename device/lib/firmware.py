@@ -252,10 +252,21 @@ class Firmware:
             self._pwm_right = values[1]
 
     def _set_param(self, seq, pid, value):
+        ids = _SET_PARAM_IDS
+        if pid == ids["reboot"]:
+            # Allowed with a bad config too: that is when a board needs reflashing.
+            if value != 1 and value != 2:
+                self._nack(seq, S.NACK_BAD_VALUE)
+                return
+            if self.motors is not None:
+                for m in self.motors:
+                    m.coast()
+            self._ack(seq)
+            self._hw.reboot(value == 2)
+            return
         if self.motors is None:
             self._nack(seq, S.NACK_CONFIG_ERROR)
             return
-        ids = _SET_PARAM_IDS
         if pid == ids["kp"] or pid == ids["ki"] or pid == ids["kd"] or pid == ids["kff"]:
             if not 0 <= value <= GAIN_MAX:
                 self._nack(seq, S.NACK_BAD_VALUE)

@@ -76,6 +76,29 @@ def reset_was_wdt():
         return False
 
 
+REPL_FLAG = "/repl_boot"  # present at boot: main.py leaves the board in the REPL
+
+
+def reboot(to_repl):
+    """Hard reset; with to_repl the next boot skips the firmware (no WDT, Ctrl-C works) for reflashing."""
+    import time
+    if to_repl:
+        with open(REPL_FLAG, "w") as f:
+            f.write("1")
+    time.sleep_ms(50)  # let the ACK leave the USB buffer
+    machine.reset()
+
+
+def take_repl_flag():
+    """True (once) when the last reboot asked for the REPL."""
+    import os
+    try:
+        os.remove(REPL_FLAG)
+        return True
+    except OSError:
+        return False
+
+
 def disable_irq():
     return machine.disable_irq()
 

@@ -181,6 +181,7 @@ PARAMS = (
     (8, "mag_gain", 1, "", "HMC5883L gain index 0..7"),
     (9, "battery_low_mv", 0.001, "V", "low-battery threshold"),
     (10, "kd", 0.0001, "1/(rad/s^2)", "speed PID derivative gain on the measured speed, duty per rad/s^2"),
+    (11, "reboot", 1, "", "1: reboot; 2: reboot into the REPL without starting the firmware (to reflash)"),
 )
 
 FRAME_OVERHEAD = const(4)  # type, seq, CRC

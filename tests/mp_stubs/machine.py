@@ -173,6 +173,14 @@ class WDT:
         SIM.wdt_feeds += 1
 
 
+class ResetRequested(Exception):
+    """machine.reset() was called (the stand-in cannot reboot the interpreter)."""
+
+
+def reset():
+    raise ResetRequested()
+
+
 def reset_cause():
     return SIM.reset_cause
 

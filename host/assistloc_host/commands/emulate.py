@@ -35,9 +35,6 @@ def run(args: argparse.Namespace) -> int:
             print(f"emulate: --config {args.config} must hold a JSON object", file=sys.stderr)
             return 2
     config.setdefault("board", args.board)
-    if config["board"] == "pico":
-        # The emulator has no rp2 module, so the PIO backend cannot run; the IRQ decoder takes its place.
-        config.setdefault("encoders", {}).setdefault("backend", "irq")
     if args.speed <= 0:
         print("emulate: --speed must be positive", file=sys.stderr)
         return 2

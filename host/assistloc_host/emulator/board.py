@@ -19,7 +19,8 @@ from typing import Any
 from assistloc_host.emulator import i2c_devices
 from assistloc_host.emulator.clock import EmulatedClock, time_module
 from assistloc_host.emulator.loader import FirmwareModules
-from assistloc_host.emulator.machine_stub import GRAY, PWRON_RESET, WDT_RESET, make_machine
+from assistloc_host.emulator.board_fs import BoardFS
+from assistloc_host.emulator.machine_stub import GRAY, HARD_RESET, PWRON_RESET, WDT_RESET, BoardReset, make_machine
 from assistloc_host.emulator.pty_port import PtyPort, select_module, sys_module
 from assistloc_host.emulator.rp2_stub import make_rp2
 from assistloc_host.emulator.robot_model import HardwareModel
@@ -230,7 +231,9 @@ class EmulatedBoard:
         self.port = PtyPort()
         self.device_path = self.port.device_path
         self.io = BoardIO(self.clock, model, mag_chip)
+        self.fs = BoardFS()
         self.resets = 0
+        self.in_repl = False  # booted with the REPL flag: no firmware runs, as main.py does
         self.crash: str | None = None  # traceback of the exception that stopped the loop
         self.steps = 0
         self.step_s_total = 0.0
@@ -252,16 +255,22 @@ class EmulatedBoard:
             "gc": _gc_module(),
             "sys": sys_module(self.port),
             "select": select_module(),
+            "os": self.fs.os_module(),
         }
-        self.modules = FirmwareModules(standins)
+        self.modules = FirmwareModules(standins, self.fs.open)
         cfg, _ = self.modules.load("config").resolve(dict(self.overrides))
         self.io.wire(cfg)
         self.crash = None
         self.firmware = None
-        try:
-            self.firmware = self.modules.load("firmware").Firmware(dict(self.overrides))
-        except Exception:
-            self._crashed()
+        # What device/main.py does, with the config handed in instead of read from config.json.
+        self.in_repl = self.modules.load("hw").take_repl_flag()
+        if self.in_repl:
+            self.port.write(b"assistloc: REPL boot requested; firmware not started\r\n")
+        else:
+            try:
+                self.firmware = self.modules.load("firmware").Firmware(dict(self.overrides))
+            except Exception:
+                self._crashed()
         self.io.apply_motors()
         self.port.flush()
 
@@ -285,6 +294,8 @@ class EmulatedBoard:
                 try:
                     fw.step()
                     fw.feed_watchdog()
+                except BoardReset:
+                    self._reboot(HARD_RESET)
                 except Exception:
                     self._crashed()
                 dt = time.perf_counter() - t0
@@ -294,9 +305,13 @@ class EmulatedBoard:
             io.apply_motors()
             self.port.flush()
             if io.wdt_expired():
-                self.resets += 1
-                io.reset_cause = WDT_RESET
-                self._boot()
+                self._reboot(WDT_RESET)
+
+    def _reboot(self, cause: int) -> None:
+        self.resets += 1
+        self.io.reset_cause = cause
+        self.port.flush()
+        self._boot()
 
     def loop_stats(self) -> dict[str, float]:
         """Host CPU time per firmware loop iteration (us), since the last reset_loop_stats()."""

@@ -1,7 +1,8 @@
 """Load the device/ firmware and the protocol package into a private module table per board.
 
 The modules are the unmodified files; only their imports are redirected: ``machine``, ``micropython``,
-``time``, ``gc``, ``sys`` and ``select`` resolve to the board's stand-ins, everything else to CPython.
+``time``, ``gc``, ``sys``, ``select``, ``os`` and ``rp2`` resolve to the board's stand-ins (and ``open``
+to the board's files), everything else to CPython.
 Each board gets its own copies, so several boards (a fleet in the simulator) never share state.
 """
 
@@ -18,7 +19,7 @@ PROTOCOL = ROOT / "protocol" / "assistloc_protocol"
 
 
 class FirmwareModules:
-    def __init__(self, standins: dict[str, types.ModuleType], device_lib: Path = DEVICE_LIB,
+    def __init__(self, standins: dict[str, types.ModuleType], open_fn: Any = None, device_lib: Path = DEVICE_LIB,
                  protocol: Path = PROTOCOL) -> None:
         self._standins = standins
         self._lib = device_lib
@@ -26,6 +27,8 @@ class FirmwareModules:
         self.modules: dict[str, types.ModuleType] = {}
         self._builtins = dict(vars(builtins))
         self._builtins["__import__"] = self._import
+        if open_fn is not None:
+            self._builtins["open"] = open_fn  # the board's files, not the host's
 
     def _path(self, name: str) -> Path | None:
         if name == "assistloc_protocol":

@@ -15,8 +15,13 @@ if TYPE_CHECKING:
 
 # Forward quadrature sequence 00 -> 10 -> 11 -> 01, AB = (A << 1) | B, indexed by count mod 4.
 GRAY = (0b00, 0b10, 0b11, 0b01)
-WDT_RESET = 3
 PWRON_RESET = 1
+HARD_RESET = 2
+WDT_RESET = 3
+
+
+class BoardReset(BaseException):
+    """machine.reset(): unwinds the firmware to the emulator, which boots it again."""
 
 
 class Pin:
@@ -176,8 +181,11 @@ class Encoder:
 
 
 class WDT:
-    def __init__(self, id: int = 0, timeout: int = 5000):
-        self._io_timeout = timeout
+    """Cannot be stopped; the board reboots the firmware when it is not fed within the timeout."""
+
+    def __init__(self, io: BoardIO, id: int = 0, timeout: int = 5000):
+        self._io = io
+        io.wdt_started(timeout)
 
     def feed(self) -> None:
         self._io.wdt_fed()
@@ -192,16 +200,15 @@ def make_machine(io: BoardIO) -> types.ModuleType:
     m.I2C = I2C
     m.UART = UART
     m.Encoder = Encoder
-
-    class BoundWDT(WDT):
-        def __init__(self, id: int = 0, timeout: int = 5000):
-            super().__init__(id, timeout)
-            self._io = io
-            io.wdt_started(timeout)
-
-    m.WDT = BoundWDT
+    m.WDT = _bind(WDT, io)
     m.WDT_RESET = WDT_RESET
     m.PWRON_RESET = PWRON_RESET
+    m.HARD_RESET = HARD_RESET
+
+    def reset() -> None:
+        raise BoardReset()
+
+    m.reset = reset
     m.reset_cause = lambda: io.reset_cause
     m.disable_irq = lambda: 0
     m.enable_irq = lambda state=0: None
