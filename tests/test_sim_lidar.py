@@ -124,7 +124,10 @@ def test_nodes_arrive_at_measurement_time_and_stop_on_stop(lidar):
     exchange(port, ser, b"\xa5\x20", 0.0)
     first = read_until(port, ser, 0.0, 0.5)
     assert len(first) // 5 == pytest.approx(0.5 * 5.5 * 360, abs=3)  # 1980 samples/s, streamed, not in bursts
-    exchange(port, ser, b"\xa5\x25", 0.5)
+    ser.write(b"\xa5\x25")  # STOP has no answer
+    time.sleep(0.02)
+    port.run_until(0.5)
+    ser.reset_input_buffer()
     assert read_until(port, ser, 0.5, 1.0) == b""
 
 
@@ -205,3 +208,32 @@ def test_dtr_drives_the_motor_over_rfc2217():
         stop.set()
         thread.join()
         port.close()
+
+
+def test_points_are_taken_from_the_pose_at_their_own_time(lidar):
+    """A spinning robot skews the scan: each node matches the pose at its measurement time, not the scan start."""
+    port, ser, robot = lidar
+    robot.set_motor(0, -0.3, False)
+    robot.set_motor(1, 0.3, False)
+    robot.advance(2.0)  # steady turn in place
+    t0 = 2.0
+    head = exchange(port, ser, b"\xa5\x20", t0, settle=0.0)
+    data = head[7:]
+    t = t0
+    while t < t0 + 1.0 / 5.5 + 0.02:
+        t += 0.005
+        robot.advance(t)
+        port.run_until(t)
+        data += ser.read(1 << 20)
+    time.sleep(0.02)
+    nodes = decode_scan_nodes(data + ser.read(1 << 20))[:360]
+    assert nodes[0][0] == 1
+    times = t0 + np.arange(360) / (5.5 * 360)
+    xs, ys, yaws = robot.pose_at(times)
+    assert yaws[-1] - yaws[0] > 0.3  # the robot turned ~20 degrees during the revolution
+    own, start = [], []
+    for (_, _, wire, dist), x, y, yaw in zip(nodes, xs, ys, yaws):
+        own.append(abs(dist - box_distance(x, y, yaw - math.radians(wire)) * 1000))
+        start.append(abs(dist - box_distance(x, y, yaws[0] - math.radians(wire)) * 1000))
+    assert max(own) <= 1.0
+    assert max(start) > 50.0

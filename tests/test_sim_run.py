@@ -12,9 +12,8 @@ from assistloc_host.link.codec import StreamDecoder, encode
 from assistloc_host.sim.runner import Simulation
 from assistloc_host.sim.scenario import load_scenario
 
-pytestmark = pytest.mark.emulator
-
-
+@pytest.mark.emulator
+@pytest.mark.slow
 def test_two_robot_thesis_maze_60s_lockstep_writes_ground_truth(tmp_path):
     """Acceptance 3."""
     sc = load_scenario("thesis-maze")
@@ -52,6 +51,7 @@ def _track(seed):
                 [(p.t, p.range) for p in sim.truth.pings["lead"]])
 
 
+@pytest.mark.emulator
 def test_same_seed_same_run_bit_for_bit():
     a, b, c = _track(5), _track(5), _track(6)
     assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
@@ -59,6 +59,7 @@ def test_same_seed_same_run_bit_for_bit():
     assert not np.array_equal(np.array(a[2]), np.array(c[2]), equal_nan=True)
 
 
+@pytest.mark.emulator
 def test_an_agent_drives_its_robot_over_the_pty_in_lockstep():
     sc = load_scenario("empty")
     with Simulation(sc, agents=frozenset({"lead"})) as sim:
@@ -104,6 +105,7 @@ def test_realtime_mode_is_paced_by_the_wall_clock():
     assert sim.t == pytest.approx(0.5) and 0.24 < wall < 0.6
 
 
+@pytest.mark.emulator
 def test_simulate_command_prints_the_paths_and_writes_ground_truth(tmp_path):
     import subprocess
     import sys
