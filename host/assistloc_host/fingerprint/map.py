@@ -281,13 +281,18 @@ class FingerprintMap:
 
     def replace_tile(self, key: TileKey, cells: dict[CellKey, CellStats]) -> None:
         """Make a tile exactly `cells` (a replica applying a tile snapshot)."""
-        for k in self._tiles.pop(key, {}):
-            self._touch(k)
-        self._tiles[key] = {}
-        for k, cell in cells.items():
-            if self.tile_of(k) != key:
+        n = self._n
+        for k in cells:
+            if (k[0] // n, k[1] // n) != key:
                 raise ValueError(f"cell {k} does not belong to tile {key}")
-            self.put_cell(k, cell)
+        self._changed.update(self._tiles.get(key, {}))
+        self._changed.update(cells)
+        self._tiles[key] = dict(cells)
+        self.version = max(self.version, max((c.version for c in cells.values()), default=0))
+        reach = (self._margin + n - 1) // n
+        for tx in range(key[0] - reach, key[0] + reach + 1):
+            for ty in range(key[1] - reach, key[1] + reach + 1):
+                self._dirty.add((tx, ty))
 
 
 def _xy(value, name: str) -> tuple[float, float]:

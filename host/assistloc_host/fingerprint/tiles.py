@@ -60,13 +60,12 @@ def decode_tile(payload: bytes) -> Tile:
     if ref >= len(REFERENCES) or n == 0 or res_mm == 0:
         raise TileFormatError(f"bad tile header (reference {ref}, cells {n}, resolution {res_mm} mm)")
     cells = {}
-    for off in range(_HEADER.size, len(body), _CELL.size):
-        li, cn, mx, my, cxx, cxy, cyy, rxx, rxy, ryy, t = _CELL.unpack_from(body, off)
-        if li >= n * n:
+    nn = n * n
+    for li, cn, mx, my, cxx, cxy, cyy, rxx, rxy, ryy, t in _CELL.iter_unpack(body[_HEADER.size:]):
+        if li >= nn:
             raise TileFormatError(f"cell index {li} outside a {n}x{n} tile")
-        c = CellStats.from_tuple((cn, mx / _MEAN_SCALE, my / _MEAN_SCALE, cxx, cxy, cyy, rxx, rxy, ryy, t,
-                                  version))
-        cells[(tx * n + li // n, ty * n + li % n)] = c
+        cells[(tx * n + li // n, ty * n + li % n)] = CellStats.from_tuple(
+            (cn, mx / _MEAN_SCALE, my / _MEAN_SCALE, cxx, cxy, cyy, rxx, rxy, ryy, t, version))
     return Tile((tx, ty), version, res_mm / 1000.0, n, REFERENCES[ref], cells)
 
 
