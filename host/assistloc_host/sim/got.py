@@ -10,7 +10,7 @@ tall obstacles, and occasional multipath jumps (a longer reflected path wins).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field, fields, is_dataclass
+from dataclasses import dataclass, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
@@ -261,16 +261,18 @@ def _world(t: _Table, base: Path) -> tuple[geo.World, tuple[float, ...]]:
         circles.append(geo.Circle(cx, cy, c.num("radius", lo=0.0), c.str("kind", "circle")))
         circ_h.append(c.num("height", DEFAULT_HEIGHT, lo=0.0))
         c.done()
-    for s in t.subs("segments"):
-        (x0, y0), (x1, y1) = s.points("points", min_len=2)[:2]
-        segments.append(geo.Segment(x0, y0, x1, y1, s.str("kind", "segment")))
-        seg_h.append(s.num("height", DEFAULT_HEIGHT, lo=0.0))
+    for s in t.subs("segments"):  # a polyline: one wall per consecutive pair of points
+        pts = s.points("points", min_len=2)
+        kind, height = s.str("kind", "segment"), s.num("height", DEFAULT_HEIGHT, lo=0.0)
+        for (x0, y0), (x1, y1) in zip(pts, pts[1:]):
+            segments.append(geo.Segment(x0, y0, x1, y1, kind))
+            seg_h.append(height)
         s.done()
     t.done()
     return geo.World(boxes, circles, segments), tuple(box_h + circ_h + seg_h)
 
 
-def _beacons(tables: list[_Table]) -> tuple[Beacon, ...]:
+def _beacons(tables: list[_Table], source: Path) -> tuple[Beacon, ...]:
     out = []
     for b in tables:
         zones = []
@@ -281,10 +283,10 @@ def _beacons(tables: list[_Table]) -> tuple[Beacon, ...]:
         out.append(Beacon(b.int("id", lo=0, hi=0xFFFFFF), x, y, zc, tuple(zones)))
         b.done()
     if not out:
-        raise ScenarioError(f"{tables and tables[0].source or ''}: at least one [[beacons]] entry is needed")
+        raise ScenarioError(f"{source}: at least one [[beacons]] entry is needed")
     ids = [b.id for b in out]
     if len(set(ids)) != len(ids):
-        raise ScenarioError(f"{tables[0].source}: beacons: duplicate ids in {ids}")
+        raise ScenarioError(f"{source}: beacons: duplicate ids in {ids}")
     return tuple(out)
 
 
@@ -389,7 +391,7 @@ def parse_scenario(data: dict[str, Any], source: Path) -> Scenario:
         raise ScenarioError(f"{source}: run: need duration > 0 and 0 < physics_step <= step")
     world, heights = _world(top.sub("world"), source.parent)
     got = _got(top.sub("got"))
-    beacons = _beacons(top.subs("beacons"))
+    beacons = _beacons(top.subs("beacons"), source)
     robots = []
     for i, rtab in enumerate(top.subs("robots")):
         role = rtab.str("role", choices=ROLES)
