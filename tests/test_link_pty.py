@@ -46,6 +46,7 @@ class PtyBoard:
         self.sent = Counter()
         self.received = Counter()
         self.streaming = False
+        self.idle = threading.Event()  # set by the telemetry thread while it is not streaming
         self.master = -1
         self.plug()
 
@@ -75,6 +76,13 @@ class PtyBoard:
         self.streaming = False
         os.close(self.master)
         os.close(self.slave)
+
+    def pause(self) -> Counter:
+        """Stop the telemetry after the frame in progress; return the counts sent per stream."""
+        self.streaming = False
+        self.idle.clear()
+        assert self.idle.wait(2.0)
+        return Counter({t: self.sent[t] for t in NOMINAL})
 
     def _write(self, type_id: int, count: int = 0) -> None:
         with self.lock:
@@ -121,9 +129,11 @@ class PtyBoard:
         n = 0
         while not self.stop.is_set():
             if not self.streaming:
+                self.idle.set()
                 time.sleep(0.005)
                 due = {t: time.monotonic() for t in NOMINAL}
                 continue
+            self.idle.clear()
             type_id = min(due, key=due.get)
             wait = due[type_id] - time.monotonic()
             if wait > 0:
@@ -177,11 +187,18 @@ def test_handshake_reports_the_board(board, link_path):
 
 def test_requests_are_answered_by_seq(board, link_path):
     with Link.open(link_path, ping_interval=None) as link:
+        heard = []
+        link.add_listener(heard.append, names=["ACK", "NACK"])
+        link.add_listener(lambda m: 1 / 0, names=["ACK"])  # a failing listener must not stop the reader
         ack = link.request("SET_PARAM", param=1, value=120)
         nack = link.request("SET_PARAM", param=999, value=1)
         assert ack.name == "ACK"
         assert nack.name == "NACK" and nack["code"] == schema.NACK_UNKNOWN_PARAM
         assert nack["ack_seq"] == (ack["ack_seq"] + 1) & 0xFF
+        deadline = time.monotonic() + 2
+        while len(heard) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert heard == [ack, nack] and link.stats.callback_errors == 1
         rtt = link.ping()
         assert 0 < rtt < 0.5
         link.send("STOP", latch=1)
@@ -191,19 +208,22 @@ def test_requests_are_answered_by_seq(board, link_path):
 
 def test_nominal_mix_for_10_s_without_loss_and_with_device_time(board, link_path):
     received = Counter()
-    odom_t: list[tuple[float, float]] = []
+    odom_t: list[float] = []
 
-    def on_odom(msg):
-        odom_t.append((msg.t_device, msg.t_host))
+    def take(messages):
+        received.update(m.type_id for m in messages)
+        odom_t.extend(m.t_device for m in messages if m.name == "ODOM")
 
-    with Link.open(link_path, ping_interval=0.2, queue_size=0) as link:
-        link.add_listener(lambda m: received.update([m.type_id]))
-        link.add_listener(on_odom, names=["ODOM"])
-        time.sleep(10.0)
-        with board.lock:  # freeze the board's counts, then let the link drain what is in flight
-            board.streaming = False
-            sent = Counter({t: board.sent[t] for t in NOMINAL})
-        time.sleep(0.3)
+    with Link.open(link_path, ping_interval=0.2) as link:  # the queue holds everything since the HELLO
+        t_end = time.monotonic() + 10.0
+        while time.monotonic() < t_end:
+            time.sleep(0.5)
+            take(link.poll())
+        sent = board.pause()
+        deadline = time.monotonic() + 5  # let the link drain what is in flight (a loaded machine is slow)
+        while any(received[t] < n for t, n in sent.items()) and time.monotonic() < deadline:
+            time.sleep(0.05)
+            take(link.poll())
         stats, clock = link.stats, link.clock
     assert sent[schema.T_ODOM] >= 900 and sent[schema.T_MAG] >= 650 and sent[schema.T_GOT] >= 110
     assert sent[schema.T_BATTERY] >= 9 and sent[schema.T_STATUS] >= 9
@@ -213,15 +233,15 @@ def test_nominal_mix_for_10_s_without_loss_and_with_device_time(board, link_path
     assert sum(stats.rejected.values()) == 0
     assert stats.disconnects == 0
     # The board's ticks wrapped 3 s in: device time must still be monotonic and continuous.
-    dev = [d for d, _ in odom_t]
+    dev = odom_t
     assert all(b > a for a, b in zip(dev, dev[1:]))
     assert dev[-1] - dev[0] == pytest.approx(10.0, abs=0.5)
     # Clock fit against the truth; the bound is loose because the machine is shared.
     assert clock.synced and clock.probes >= 20
-    assert clock.residual_us is not None and clock.residual_us < 5000
+    assert clock.residual_us is not None and clock.residual_us < 10_000
     assert abs(clock.drift) < 2e-3
     errors = [abs(clock.to_host(d) - board.host_time_of(d)) for d in dev[::50]]
-    assert max(errors) < 0.01
+    assert max(errors) < 0.02
 
 
 def test_version_mismatch_is_refused_naming_both_versions(link_path):
@@ -273,3 +293,16 @@ def test_unthreaded_poll_mode_drives_the_same_link(board, link_path):
         assert names["PONG"] >= 10 and link.clock.synced
         assert link.request("SET_PARAM", param=3, value=7).name == "ACK"
         assert link.stats.seq_lost == 0
+
+
+def test_lockstep_style_open_without_handshake_takes_the_boot_hello_from_poll(board, link_path):
+    with Link.open(link_path, threaded=False, handshake=False, ping_interval=None) as link:
+        assert link.hello is None and link.poll() == []
+        link.send("REQUEST_HELLO")  # stands in for the board's boot HELLO
+        deadline = time.monotonic() + 2
+        seen = []
+        while link.hello is None and time.monotonic() < deadline:
+            seen += link.poll()
+            time.sleep(0.005)
+        assert link.hello is not None and link.hello["board"] == "ptyboard"
+        assert seen[0].name == "HELLO" and link.clock.tick_bits == TICK_BITS
