@@ -19,8 +19,8 @@ HISTORY_S = 2.0  # pose history kept for lidar sample times
 
 
 class SimRobot:
-    """Physics on a fixed grid of `physics_step`: advance(t) runs every grid step up to t, so the state at a time
-    does not depend on how often the emulator asks (the run is reproducible whatever the call pattern)."""
+    """Physics on a fixed grid of `physics_step`: advance(t) runs every grid step up to t, so the motion does not
+    depend on how finely the emulator steps; motor commands take effect from the next grid step."""
 
     def __init__(self, cfg: RobotConfig, world: World, beacons: tuple[Beacon, ...], got: GotParams,
                  obstacles: TallObstacles, rng: np.random.SeedSequence, physics_step: float) -> None:
