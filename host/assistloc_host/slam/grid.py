@@ -32,14 +32,17 @@ class OccupancyGrid:
         self.l_free = _logit(p_free)
         self.l_occ = _logit(p_occ)
         self.clamp = clamp
-        self.version = 0  # bumped on every change; caches key on it
-        self._fields: tuple[int, list[LikelihoodField]] | None = None
+        self.version = 0  # bumped on every change
+        self._fields: list[LikelihoodField] | None = None
+        self._known: np.ndarray | None = None
+        self._dirty: tuple[int, int, int, int] | str | None = "all"  # cells changed since the fields were made
 
     @classmethod
     def from_logodds(cls, logodds: np.ndarray, resolution: float, origin) -> "OccupancyGrid":
         g = cls(resolution, size_m=resolution)
         g.logodds = np.ascontiguousarray(logodds, dtype=np.float32)
         g.origin = np.asarray(origin, float)[:2].copy()
+        g._dirty = "all"
         return g
 
     @property
@@ -76,79 +79,182 @@ class OccupancyGrid:
         self.logodds = np.pad(self.logodds, ((bottom, top), (left, right)))
         self.origin = self.origin - np.array([left * res, bottom * res])
         self.version += 1
+        self._dirty = "all"
 
-    def integrate(self, sensor_xy, endpoints: np.ndarray, free_only: np.ndarray | None = None) -> None:
+    def integrate(self, sensor_xy, endpoints: np.ndarray) -> None:
         """Add one scan: cells along each ray are observed free, end cells occupied (inverse sensor model).
 
-        endpoints (N, 2) in the map frame; rows flagged in free_only (no return within range, ray clipped) only
-        clear cells.
+        endpoints (N, 2) are the hits in the map frame, in scan order.
         """
         if len(endpoints) == 0:
             return
         sx, sy = float(sensor_xy[0]), float(sensor_xy[1])
         lo, hi = endpoints.min(axis=0), endpoints.max(axis=0)
-        self.ensure_contains(min(lo[0], sx), min(lo[1], sy), max(hi[0], sx), max(hi[1], sy))
+        self.ensure_contains(min(lo[0], sx) - 0.5, min(lo[1], sy) - 0.5, max(hi[0], sx) + 0.5, max(hi[1], sy) + 0.5)
         res = self.resolution
-        rows, cols = self.logodds.shape
         d = endpoints - np.array([sx, sy])
         length = np.hypot(d[:, 0], d[:, 1])
         step = res * 0.7
-        # Free samples stop one cell short of the hit so the hit cell itself is never cleared by its own ray.
-        n = np.maximum(((length - res) / step).astype(np.int64), 0)
+        # Free samples stop short of the hit: by one cell, and on surfaces seen at grazing incidence by the length
+        # over which the ray runs within 1.5 cells of the surface, or far walls erode under the rays sliding along
+        # them and the eroded pattern drags the matcher along corridors.
+        n = np.maximum(((length - _free_margin(endpoints, d, length, res)) / step).astype(np.int64), 0)
         ray = np.repeat(np.arange(len(n)), n)
         k = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
-        frac = (k * step / np.maximum(length[ray], 1e-9))
-        fx = sx + d[ray, 0] * frac
-        fy = sy + d[ray, 1] * frac
-        fc = ((fy - self.origin[1]) / res).astype(np.int64) * cols + ((fx - self.origin[0]) / res).astype(np.int64)
-        hits = endpoints if free_only is None else endpoints[~free_only]
-        hc = self.cell_of(hits)
-        # Each cell gets at most one update per scan, and a hit wins over a pass-through.
-        free = np.zeros(rows * cols, bool)
-        free[fc] = True
-        hit = np.zeros(rows * cols, bool)
-        hit[hc[:, 1] * cols + hc[:, 0]] = True
+        frac = k * step / np.maximum(length[ray], 1e-9)
+        free_xy = np.column_stack([sx + d[ray, 0] * frac, sy + d[ray, 1] * frac])
+        fc = self.cell_of(free_xy)
+        hc = self.cell_of(_surface_samples(endpoints, res))
+        # Work in the scan's window only; each cell gets at most one update per scan and a hit wins over a pass.
+        c0 = min(fc[:, 0].min(initial=hc[:, 0].min()), hc[:, 0].min())
+        r0 = min(fc[:, 1].min(initial=hc[:, 1].min()), hc[:, 1].min())
+        c1 = max(fc[:, 0].max(initial=hc[:, 0].max()), hc[:, 0].max()) + 1
+        r1 = max(fc[:, 1].max(initial=hc[:, 1].max()), hc[:, 1].max()) + 1
+        win = self.logodds[r0:r1, c0:c1]
+        free = np.zeros(win.shape, bool)
+        free[fc[:, 1] - r0, fc[:, 0] - c0] = True
+        hit = np.zeros(win.shape, bool)
+        hit[hc[:, 1] - r0, hc[:, 0] - c0] = True
         free &= ~hit
-        flat = self.logodds.reshape(-1)
-        flat[free] += self.l_free
-        flat[hit] += self.l_occ
-        np.clip(flat, -self.clamp, self.clamp, out=flat)
+        win[free] += self.l_free
+        win[hit] += self.l_occ
+        np.clip(win, -self.clamp, self.clamp, out=win)
+        self._mark_dirty(r0, c0, r1, c1)
+
+    def _mark_dirty(self, r0: int, c0: int, r1: int, c1: int) -> None:
         self.version += 1
+        if self._dirty is None:
+            self._dirty = (r0, c0, r1, c1)
+        elif self._dirty != "all":
+            d = self._dirty
+            self._dirty = (min(d[0], r0), min(d[1], c0), max(d[2], r1), max(d[3], c1))
 
     def likelihood_fields(self, levels: int = 3) -> list["LikelihoodField"]:
-        """Matching maps, finest first: level k has cells 2^k times larger (max-pooled occupancy)."""
-        if self._fields is not None and self._fields[0] == self.version and len(self._fields[1]) == levels:
-            return self._fields[1]
-        occ = self.occupied()
-        fields = [LikelihoodField.from_occupied(occ, self.resolution * (1 << k), self.origin, 1 << k)
-                  for k in range(levels)]
-        self._fields = (self.version, fields)
-        return fields
+        """Matching maps, finest first: level k has cells 2^k times larger (max-pooled occupancy).
+
+        Kept between calls and recomputed only around the cells changed since (plus the fields' reach).
+        """
+        if self._fields is None or len(self._fields) != levels or self._dirty == "all":
+            self._known = self.known()
+            occ = self.occupied()
+            self._fields = [LikelihoodField.from_occupied(occ, self.resolution * (1 << k), self.origin, 1 << k,
+                                                          known=self._known) for k in range(levels)]
+        elif self._dirty is not None:
+            r0, c0, r1, c1 = self._dirty
+            self._known[r0:r1, c0:c1] = self.logodds[r0:r1, c0:c1] != 0.0
+            for k, fld in enumerate(self._fields):
+                fld.refresh(self.logodds, r0, c0, r1, c1, 1 << k)
+        self._dirty = None
+        return self._fields
+
+
+_REACH_SIGMAS = 3  # the field is cut to 0 beyond 3 sigma, so a change reaches only that far
+
+
+def _pool(occ: np.ndarray, factor: int) -> np.ndarray:
+    """Max-pool a boolean raster by an integer factor (ragged edges padded free)."""
+    rows, cols = occ.shape
+    r2, c2 = -(-rows // factor) * factor, -(-cols // factor) * factor
+    padded = np.zeros((r2, c2), bool)
+    padded[:rows, :cols] = occ
+    return padded.reshape(r2 // factor, factor, c2 // factor, factor).any(axis=(1, 3))
+
+
+def _field_of(occ: np.ndarray, cell: float) -> np.ndarray:
+    """exp(-d²/2σ²) with σ = one cell, d = distance to the nearest occupied cell; 0 beyond the reach."""
+    if not occ.any():
+        return np.zeros(occ.shape)
+    dist = distance_transform_edt(~occ)
+    return np.where(dist <= _REACH_SIGMAS, np.exp(-0.5 * dist ** 2), 0.0)
+
+
+def _surface_samples(hits: np.ndarray, res: float, max_gap: float = 0.25) -> np.ndarray:
+    """Hit points plus samples on the segment to the next hit when the two are closer than max_gap.
+
+    Consecutive returns that close together lie on one surface; filling the gap keeps a wall seen at a shallow angle
+    continuous in the map instead of a row of dots the matcher would lock onto.
+    """
+    if len(hits) < 2:
+        return hits
+    seg = hits[1:] - hits[:-1]
+    gap = np.hypot(seg[:, 0], seg[:, 1])
+    use = (gap < max_gap) & (gap > res * 0.5)
+    n = np.ceil(gap[use] / (res * 0.5)).astype(np.int64)
+    if n.size == 0:
+        return hits
+    k = np.repeat(np.arange(n.size), n)
+    frac = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) / np.repeat(n, n)
+    start = hits[:-1][use]
+    fill = start[k] + seg[use][k] * frac[:, None]
+    return np.vstack([hits, fill])
+
+
+def _free_margin(endpoints: np.ndarray, d: np.ndarray, length: np.ndarray, res: float) -> np.ndarray:
+    """Per ray, how far before the hit free-space clearing stops: res / sin(incidence), capped to 20 cells.
+
+    The surface direction at each hit is taken from its neighbours in scan order; across a depth jump
+    (neighbours farther apart than 0.3 m) the hit counts as head-on.
+    """
+    if len(endpoints) < 3:
+        return np.full(len(endpoints), res)
+    tangent = np.empty_like(endpoints)
+    tangent[1:-1] = endpoints[2:] - endpoints[:-2]
+    tangent[0] = endpoints[1] - endpoints[0]
+    tangent[-1] = endpoints[-1] - endpoints[-2]
+    tl = np.hypot(tangent[:, 0], tangent[:, 1])
+    sin_inc = np.abs(d[:, 0] * tangent[:, 1] - d[:, 1] * tangent[:, 0]) / np.maximum(tl * length, 1e-12)
+    sin_inc = np.where(tl > 0.3, 1.0, sin_inc)
+    return np.minimum(1.5 * res / np.maximum(sin_inc, 1e-3), 20 * res).clip(min=res)
 
 
 class LikelihoodField:
-    """Smooth map M(x, y) = exp(-d² / 2σ²), d = distance to the nearest occupied cell; bilinear with gradient."""
+    """Smooth map M(x, y) = exp(-d² / 2σ²), d = distance to the nearest occupied cell; bilinear with gradient.
 
-    def __init__(self, field: np.ndarray, cell: float, origin) -> None:
+    `known` (at the fine resolution, cell size cell / factor) marks observed cells. Points landing in never-observed
+    cells carry no information: just past the end of a wall the map has not seen yet, the field's slope would pull
+    the scan back toward the mapped end and make the estimate lag along corridors.
+    """
+
+    def __init__(self, field: np.ndarray, cell: float, origin, known: np.ndarray | None = None,
+                 factor: int = 1) -> None:
         self.field = field
         self.cell = cell
         self.origin = np.asarray(origin, float)
+        self.known = known
+        self.known_cell = cell / factor
 
     @classmethod
-    def from_occupied(cls, occ: np.ndarray, cell: float, origin, factor: int = 1, sigma: float | None = None):
+    def from_occupied(cls, occ: np.ndarray, cell: float, origin, factor: int = 1, known: np.ndarray | None = None):
+        fine_factor = factor
         if factor > 1:
-            rows, cols = occ.shape
-            r2, c2 = -(-rows // factor) * factor, -(-cols // factor) * factor
-            padded = np.zeros((r2, c2), bool)
-            padded[:rows, :cols] = occ
-            occ = padded.reshape(r2 // factor, factor, c2 // factor, factor).any(axis=(1, 3))
-        sigma = sigma or cell
-        if occ.any():
-            dist = distance_transform_edt(~occ) * cell
-            field = np.exp(-0.5 * (dist / sigma) ** 2)
-        else:
-            field = np.zeros(occ.shape)
-        return cls(field, cell, origin)
+            occ = _pool(occ, factor)
+        return cls(_field_of(occ, cell), cell, origin, known, fine_factor)
+
+    def refresh(self, logodds: np.ndarray, r0: int, c0: int, r1: int, c1: int, factor: int) -> None:
+        """Recompute the field over the fine-cell box [r0:r1, c0:c1) and as far around it as the field reaches."""
+        reach = _REACH_SIGMAS + 1  # in own cells (sigma = one cell)
+        rows, cols = self.field.shape
+        a0, b0 = max(r0 // factor - reach, 0), max(c0 // factor - reach, 0)
+        a1, b1 = min((r1 - 1) // factor + 1 + reach, rows), min((c1 - 1) // factor + 1 + reach, cols)
+        e0, f0 = max(a0 - reach, 0), max(b0 - reach, 0)
+        e1, f1 = min(a1 + reach, rows), min(b1 + reach, cols)
+        occ = logodds[e0 * factor:e1 * factor, f0 * factor:f1 * factor] > 0.0
+        if factor > 1:
+            occ = _pool(occ, factor)
+        ctx = _field_of(occ, self.cell)
+        self.field[a0:a1, b0:b1] = ctx[a0 - e0:a1 - e0, b0 - f0:b1 - f0]
+
+    def observed(self, xy: np.ndarray) -> np.ndarray:
+        """True where the point lies in an observed map cell (all True without a known mask)."""
+        if self.known is None:
+            return np.ones(len(xy), bool)
+        j = np.floor((xy[:, 0] - self.origin[0]) / self.known_cell).astype(np.int64)
+        i = np.floor((xy[:, 1] - self.origin[1]) / self.known_cell).astype(np.int64)
+        rows, cols = self.known.shape
+        ok = (j >= 0) & (i >= 0) & (j < cols) & (i < rows)
+        out = np.zeros(len(xy), bool)
+        out[ok] = self.known[i[ok], j[ok]]
+        return out
 
     def sample(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Bilinear value and gradient (d/dx, d/dy) at points (N, 2); 0 outside the map."""

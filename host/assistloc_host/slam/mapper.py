@@ -21,6 +21,11 @@ class SlamConfig:
     min_range: float = 0.15
     max_range: float = 12.0
     laser_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)  # laser in base_link
+    # Far hits are sparse dots on walls seen at grazing incidence; mapping them makes fake along-wall structure.
+    map_max_range: float = 6.0
+    # Matching uses points this far at most: they land inside the area the last map update covered, so the edge of the
+    # mapped area (where a wall seems to end) cannot pull the estimate backwards.
+    match_max_range: float = 5.0
     update_distance: float = 0.2  # map update + keyframe after this much motion (m)
     update_yaw: float = 0.15  # (rad)
     max_match_points: int = 500  # denser scans are strided down for matching (the map still gets all)
@@ -30,9 +35,10 @@ class SlamConfig:
     loop_every: int = 3  # try place recognition every n keyframes
     loop_min_gap: int = 40  # a submap must end this many keyframes before the current one
     loop_radius: float = 4.0  # submaps anchored within this distance of the estimate are candidates (m)
-    loop_window_xy: float = 1.0  # correlative search half-width around the estimate (m)
+    loop_window_xy: float = 1.5  # correlative search half-width around the estimate (m)
     loop_window_yaw: float = 0.2  # (rad)
     loop_min_score: float = 0.6
+    loop_min_margin: float = 0.03  # best minus runner-up correlative score (mean per point) below this rejects
     loop_max_sigma: float = 0.03  # reject a match whose translation is less certain than this (m)
     edge_sigma_xy: float = 0.02  # odometry-chain edges between keyframes
     edge_sigma_yaw: float = 0.01
@@ -98,12 +104,11 @@ class Slam:
             return self._result(t, 1.0, False, True, False)
         guess = compose(self.pose, relative(self._last_odom, odom_pose))
         self._last_odom = odom_pose
-        stride = max(1, int(math.ceil(len(pts) / cfg.max_match_points)))
         if len(pts) < 10:  # nothing to match: dead-reckon
             self.pose = guess
             self._reference_scan(t)
             return self._result(t, 0.0, False, False, False)
-        res = self.matcher.match(self.grid.likelihood_fields(cfg.levels), pts[::stride], guess)
+        res = self.matcher.match(self.grid.likelihood_fields(cfg.levels), self._match_points(pts), guess)
         self.pose, self.covariance = res.pose, res.covariance
         self.fallbacks += int(res.fallback)
         kf_pose = self.graph.nodes[-1]
@@ -132,6 +137,11 @@ class Slam:
         self._online.append((t, self.pose.copy()))
         return SlamResult(t, self.pose.copy(), self.covariance.copy(), sc, fallback, updated, loop)
 
+    def _match_points(self, pts: np.ndarray) -> np.ndarray:
+        cfg = self.config
+        near = pts[np.hypot(*(pts - np.asarray(cfg.laser_pose[:2])).T) <= cfg.match_max_range]
+        return near[::max(1, int(math.ceil(len(near) / cfg.max_match_points)))]
+
     def _reference_scan(self, t: float) -> None:
         k = len(self.graph.nodes) - 1
         self._scan_refs.append((t, k, relative(self.graph.nodes[k], self.pose)))
@@ -147,9 +157,9 @@ class Slam:
         self._integrate(self.grid, self.pose, self.keyframes[-1])
         self._scan_refs.append((t, k, np.zeros(3)))
 
-    @staticmethod
-    def _integrate(grid: OccupancyGrid, pose, kf: Keyframe) -> None:
-        grid.integrate(transform_points(pose, kf.sensor[None, :])[0], transform_points(pose, kf.points))
+    def _integrate(self, grid: OccupancyGrid, pose, kf: Keyframe) -> None:
+        near = np.hypot(*(kf.points - kf.sensor).T) <= self.config.map_max_range
+        grid.integrate(transform_points(pose, kf.sensor[None, :])[0], transform_points(pose, kf.points[near]))
 
     def rebuild_map(self) -> None:
         """Re-integrate every keyframe at its (optimised) pose, in order, into a fresh grid."""
@@ -184,18 +194,21 @@ class Slam:
         centre = np.array([np.mean([self.graph.nodes[s * cfg.submap_keyframes + k][:2]
                                     for k in range(cfg.submap_keyframes)], axis=0) for s in range(n_sub)])
         dist = np.hypot(centre[:, 0] - self.pose[0], centre[:, 1] - self.pose[1])
-        pts = self.keyframes[cur].points.astype(float)
-        stride = max(1, int(math.ceil(len(pts) / cfg.max_match_points)))
-        pts = pts[::stride]
+        pts = self._match_points(self.keyframes[cur].points.astype(float))
         closed = False
         for s in np.argsort(dist)[:2]:
             if dist[s] > cfg.loop_radius:
                 break
             fields = self._submap_fields(int(s))
             guess = relative(anchors[s], self.pose)
-            seed, _ = correlative_search(fields[-1], pts[:: max(1, len(pts) // 180)], guess,
-                                         cfg.loop_window_xy, cfg.loop_window_yaw)
-            rel, h = gauss_newton(fields, pts, seed, cfg.matcher)
+            few = pts[:: max(1, len(pts) // 180)]
+            seed, best, runner_up = correlative_search(fields[-1], few, guess, cfg.loop_window_xy,
+                                                       cfg.loop_window_yaw)
+            seed2, best2, runner_up2 = correlative_search(fields[1], few, seed, 0.5, 0.05)
+            pass  # print('LC', round(best, 3), round(best - runner_up, 3), round(best2, 3), round(best2 - runner_up2, 3))
+            if best - runner_up < cfg.loop_min_margin or best2 - runner_up2 < cfg.loop_min_margin:
+                continue  # another place in the window fits almost as well: aliasing, not recognition
+            rel, h = gauss_newton(fields, pts, seed2, cfg.matcher)
             sc = score(fields[0], pts, rel)
             if sc < cfg.loop_min_score:
                 continue

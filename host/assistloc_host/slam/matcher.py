@@ -45,10 +45,12 @@ def gauss_newton(fields: list[LikelihoodField], pts: np.ndarray, guess: np.ndarr
             c, s = math.cos(xi[2]), math.sin(xi[2])
             wx = xi[0] + c * pts[:, 0] - s * pts[:, 1]
             wy = xi[1] + s * pts[:, 0] + c * pts[:, 1]
-            m, gx, gy = field.sample(np.column_stack([wx, wy]))
+            wxy = np.column_stack([wx, wy])
+            m, gx, gy = field.sample(wxy)
             dth = gx * (-s * pts[:, 0] - c * pts[:, 1]) + gy * (c * pts[:, 0] - s * pts[:, 1])
-            jac = np.column_stack([gx, gy, dth])
-            r = 1.0 - m
+            seen = field.observed(wxy)
+            jac = np.column_stack([gx, gy, dth])[seen]
+            r = (1.0 - m)[seen]
             h = w_scan * (jac.T @ jac)
             g = w_scan * (jac.T @ r)
             if prior is not None:
@@ -75,11 +77,15 @@ def score(field: LikelihoodField, pts: np.ndarray, pose) -> float:
 
 
 def correlative_search(field: LikelihoodField, pts: np.ndarray, center: np.ndarray, half_xy: float,
-                       half_yaw: float) -> tuple[np.ndarray, float]:
+                       half_yaw: float, exclusion: float = 0.3) -> tuple[np.ndarray, float, float]:
     """Exhaustive search over a (x, y, yaw) window on one field: translations on the field's cell lattice,
-    rotations at the step that moves the farthest point by one cell. Returns best pose and its mean score."""
+    rotations at the step that moves the farthest point by one cell.
+
+    Returns the best pose, its mean score, and the best score found farther than `exclusion` (m) from it (the
+    runner-up: close to the best when the place is ambiguous, e.g. along a featureless corridor).
+    """
     if len(pts) == 0:
-        return np.array(center, float), 0.0
+        return np.array(center, float), 0.0, 0.0
     cell = field.cell
     rmax = max(float(np.hypot(pts[:, 0], pts[:, 1]).max()), cell)
     dth = math.atan2(cell, rmax)
@@ -87,8 +93,9 @@ def correlative_search(field: LikelihoodField, pts: np.ndarray, center: np.ndarr
     k = int(math.ceil(half_xy / cell))
     f = np.pad(field.field, k + 1)
     offs = np.arange(-k, k + 1)
-    best = (-1.0, np.array(center, float))
-    for th in center[2] + dth * np.arange(-n_th, n_th + 1):
+    thetas = center[2] + dth * np.arange(-n_th, n_th + 1)
+    volume = np.zeros((len(thetas), 2 * k + 1, 2 * k + 1))
+    for n, th in enumerate(thetas):
         c, s = math.cos(th), math.sin(th)
         wx = center[0] + c * pts[:, 0] - s * pts[:, 1]
         wy = center[1] + s * pts[:, 0] + c * pts[:, 1]
@@ -96,14 +103,15 @@ def correlative_search(field: LikelihoodField, pts: np.ndarray, center: np.ndarr
         i = np.floor((wy - field.origin[1]) / cell).astype(np.int64) + k + 1
         inside = (j - k >= 0) & (i - k >= 0) & (j + k < f.shape[1]) & (i + k < f.shape[0])
         j, i = j[inside], i[inside]
-        if len(j) == 0:
-            continue
-        sc = f[i[:, None, None] + offs[None, :, None], j[:, None, None] + offs[None, None, :]].sum(axis=0)
-        b = np.unravel_index(int(np.argmax(sc)), sc.shape)
-        val = float(sc[b]) / len(pts)
-        if val > best[0]:
-            best = (val, np.array([center[0] + offs[b[1]] * cell, center[1] + offs[b[0]] * cell, wrap(th)]))
-    return best[1], best[0]
+        if len(j):
+            volume[n] = f[i[:, None, None] + offs[None, :, None], j[:, None, None] + offs[None, None, :]].sum(axis=0)
+    volume /= len(pts)
+    b = np.unravel_index(int(np.argmax(volume)), volume.shape)
+    best = float(volume[b])
+    far = np.hypot(offs[:, None] - offs[b[1]], offs[None, :] - offs[b[2]]) * cell > exclusion
+    runner_up = float(volume[:, far].max()) if far.any() else 0.0
+    pose = np.array([center[0] + offs[b[2]] * cell, center[1] + offs[b[1]] * cell, wrap(thetas[b[0]])])
+    return pose, best, runner_up
 
 
 class ScanMatcher:
@@ -123,7 +131,7 @@ class ScanMatcher:
         if force_search or sc < cfg.min_score:
             stride = max(1, len(pts) // cfg.search_points)
             coarse = fields[min(1, len(fields) - 1)]
-            seed, _ = correlative_search(coarse, pts[::stride], guess, cfg.search_xy, cfg.search_yaw)
+            seed, _, _ = correlative_search(coarse, pts[::stride], guess, cfg.search_xy, cfg.search_yaw)
             pose2, h2 = gauss_newton(fields[:2], pts, seed, cfg, None)
             sc2 = score(fields[0], pts, pose2)
             if sc2 > sc:
