@@ -167,3 +167,38 @@ print(json.dumps({{"out": list(ser.record), "motors": fw.motors is None}}))
     statuses = [m for m in msgs if m.name == "STATUS"]
     assert statuses and all(m["flags"] & 0x0008 for m in statuses)
     assert not any(m.name == "ODOM" for m in msgs)
+
+
+def test_frames_on_the_real_stdout_buffer_decode_on_the_host():
+    """UsbSerial: the firmware's own binary output through MicroPython's sys.stdout.buffer, no stand-in."""
+    from micropython_runner import run_micropython
+    from mp_device import MOUNTS, PRELUDE
+
+    code = PRELUDE + """
+import gc
+import emu_time
+import hw
+from firmware import Firmware
+fw = Firmware({"board": "pico", "encoders": {"backend": "machine"}}, hw)
+
+def run(n, step, adv):
+    for i in range(n):
+        adv(1000)
+        step()
+
+args = (fw.step, emu_time.advance_us)
+run(1500, *args)
+gc.disable()
+a0 = gc.mem_alloc()
+run(1000, *args)
+print("\\nALLOC", gc.mem_alloc() - a0)
+"""
+    out = run_micropython(code, MOUNTS)
+    frames, _, tail = out.rpartition(b"\nALLOC ")
+    assert int(tail) == 0
+    dec = StreamDecoder()
+    msgs = dec.feed(frames + b"\x00")
+    assert dec.rejected == 0
+    assert msgs[0].name == "HELLO" and msgs[0]["board"] == "pico"
+    odom = [m for m in msgs if m.name == "ODOM"]
+    assert 245 <= len(odom) <= 250 and [m.name for m in msgs].count("STATUS") == 2

@@ -70,7 +70,7 @@ def _lookup(cfg, path):
     return True, d
 
 
-def _check(path, kind, lo, hi, v):
+def _check(kind, lo, hi, v):
     """None when v fits, else the reason."""
     if isinstance(kind, tuple):
         return None if v in kind else "must be one of %s" % ", ".join(kind)
@@ -117,7 +117,7 @@ def resolve(overrides):
         if not found:
             errors.append("missing key %s" % path)
             continue
-        why = _check(path, kind, lo, hi, v)
+        why = _check(kind, lo, hi, v)
         if why:
             errors.append("config key %s=%r %s" % (path, v, why))
     if not errors and cfg["encoders"]["backend"] == "pio":

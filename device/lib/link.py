@@ -31,7 +31,8 @@ class UsbSerial:
         n = 0
         one = self._one
         while n < len(buf) and self._readable():
-            self._readinto(one)
+            if not self._readinto(one):
+                break  # end of input (a host-side stdin), nothing to wait for
             buf[n] = one[0]
             n += 1
         return n
