@@ -131,6 +131,13 @@ def test_flashed_tree_is_complete_and_loads_then_mpy_replaces_it(virtual_board, 
 
 
 @pytest.mark.micropython
+def test_an_unknown_board_without_board_option_fails_at_the_board_step(virtual_board):
+    proc = assistloc_flash("--port", virtual_board, "--no-hello")
+    assert proc.returncode == 1
+    assert "step 'board'" in proc.stderr and "JS with Emscripten" in proc.stderr and "--board" in proc.stderr
+
+
+@pytest.mark.micropython
 def test_nothing_listening_fails_at_the_port_step():
     proc = assistloc_flash("--port", f"socket://127.0.0.1:{free_port()}", "--board", "pico", "--no-hello")
     assert proc.returncode == 1

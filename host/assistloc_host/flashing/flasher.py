@@ -31,8 +31,7 @@ def flash(opts: FlashOptions, say: Callable[[str], None] = print) -> list[manife
     override = config.read_override(opts.config_file) if opts.config_file else {}
     named = config.board_from(override, opts.board)
     kind = boards.board_kind(named) if named else None
-    if kind is not None:
-        cfg = config.board_config(opts.device_dir, kind.name, override)
+    cfg = config.board_config(opts.device_dir, kind.name, override) if kind else None
     files = [f for f in manifest.firmware_files(opts.device_dir, opts.protocol_dir) if f.remote != config.REMOTE]
 
     with BoardSession(opts.port, opts.timeout) as board, tempfile.TemporaryDirectory() as tmp:
@@ -45,28 +44,41 @@ def flash(opts: FlashOptions, say: Callable[[str], None] = print) -> list[manife
             say(f"board: {machine} -> {kind.name}")
             cfg = config.board_config(opts.device_dir, kind.name, override)
         if opts.mpy:
-            files = manifest.compile_mpy(files, kind.mpy_arch, Path(tmp))
-            say(f"compile: {sum(f.remote.endswith('.mpy') for f in files)} modules for {kind.mpy_arch}")
-
-        board.make_dirs(manifest.remote_dirs(files))
-        board.remove(manifest.shadowed(files))
-        total = 0
-        for f in files:
-            data = f.local.read_bytes()
-            board.write_file(f.remote, data)
-            total += len(data)
-        config_bytes = json.dumps(cfg, sort_keys=True, separators=(",", ":")).encode()
-        board.write_file(config.REMOTE, config_bytes, step="config")
-        expected = [f.local.stat().st_size for f in files] + [len(config_bytes)]
-        remotes = [f.remote for f in files] + [config.REMOTE]
-        for remote, want, got in zip(remotes, expected, board.sizes(remotes)):
-            if want != got:
-                raise FlashError("file copy", f"{remote} is {got} bytes on the board, {want} expected")
-        say(f"file copy: {len(files)} files, {total} bytes, {config.REMOTE} for {kind.name}")
-
+            files = _compile(board, files, kind, Path(tmp), say)
+        _copy(board, files, cfg, say)
         after_reset = board.soft_reset_to_main()
         say("reset: soft reboot, main.py starting")
         if opts.hello:
             hello = wait_for_hello(board.serial, opts.timeout, after_reset)
             say("HELLO: " + check_protocol(hello))
     return files
+
+
+def _compile(board: BoardSession, files: list[manifest.FileCopy], kind: boards.BoardKind, out_dir: Path,
+             say: Callable[[str], None]) -> list[manifest.FileCopy]:
+    """The .mpy variants, after checking the board loads the .mpy version mpy-cross writes."""
+    compiled = manifest.compile_mpy(files, kind.mpy_arch, out_dir)
+    wrote = manifest.mpy_version(compiled)
+    loads = board.eval("getattr(__import__('sys').implementation, '_mpy', 0) & 0xFF", "compile")
+    if wrote is not None and loads and loads != wrote:
+        raise FlashError("compile", f"mpy-cross writes .mpy version {wrote}, the board loads version {loads}: "
+                         "update MicroPython on the board or flash without --mpy")
+    say(f"compile: {sum(f.remote.endswith('.mpy') for f in compiled)} modules for {kind.mpy_arch}, "
+        f".mpy version {wrote}")
+    return compiled
+
+
+def _copy(board: BoardSession, files: list[manifest.FileCopy], cfg: dict, say: Callable[[str], None]) -> None:
+    """Folders first, stale other forms removed, files and config.json written, sizes read back."""
+    board.make_dirs(manifest.remote_dirs(files))
+    board.remove(manifest.shadowed(files))
+    payloads = [(f.remote, f.local.read_bytes(), "file copy") for f in files]
+    payloads.append((config.REMOTE, json.dumps(cfg, sort_keys=True, separators=(",", ":")).encode(), "config"))
+    for remote, data, step in payloads:
+        board.write_file(remote, data, step)
+    remotes = [p[0] for p in payloads]
+    for (remote, data, _), got in zip(payloads, board.sizes(remotes)):
+        if got != len(data):
+            raise FlashError("file copy", f"{remote} is {got} bytes on the board, {len(data)} expected")
+    say(f"file copy: {len(files)} files, {sum(len(p[1]) for p in payloads[:-1])} bytes, "
+        f"{config.REMOTE} for {cfg['board']}")

@@ -73,6 +73,14 @@ def compile_mpy(files: list[FileCopy], arch: str, out_dir: Path) -> list[FileCop
     return out
 
 
+def mpy_version(files: list[FileCopy]) -> int | None:
+    """The .mpy format version these files were compiled to (header byte 1), None without .mpy files."""
+    for f in files:
+        if f.remote.endswith(".mpy"):
+            return f.local.read_bytes()[1]
+    return None
+
+
 def shadowed(files: list[FileCopy]) -> list[str]:
     """The other form of each module (X.py for X.mpy and back): a stale one on the board would win or confuse."""
     out = []
