@@ -9,7 +9,6 @@ from __future__ import annotations
 import contextlib
 import sys
 import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -46,6 +45,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 def emulated_robot() -> Iterator[str]:
     """The emulator with its built-in robot, paced by the wall clock in a thread; yields its pty path."""
     from assistloc_host.emulator.board import EmulatedBoard
+    from assistloc_host.emulator.realtime import run_realtime
     from assistloc_host.emulator.robot_model import SimpleRobot
 
     board = EmulatedBoard(SimpleRobot())
@@ -53,11 +53,8 @@ def emulated_robot() -> Iterator[str]:
     failure: list[BaseException] = []
 
     def pace() -> None:
-        t0 = time.monotonic()
         try:
-            while not stop.is_set():
-                board.run_until(time.monotonic() - t0)
-                stop.wait(0.001)
+            run_realtime(board, stop.is_set)
         except BaseException as e:  # surfaced by the fixture: a dead emulator must not look like a dead robot
             failure.append(e)
 
@@ -68,11 +65,11 @@ def emulated_robot() -> Iterator[str]:
     finally:
         stop.set()
         thread.join(timeout=5)
-        close = getattr(board, "close", None)
-        if close is not None:
-            close()
+        board.close()
     if failure:
         raise failure[0]
+    if board.crash:
+        raise RuntimeError(f"the emulated firmware crashed during the suite:\n{board.crash}")
 
 
 @pytest.fixture(scope="session")

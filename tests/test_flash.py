@@ -263,17 +263,12 @@ def test_hello_step_over_a_pty(major):
 def test_hello_step_against_the_emulated_firmware():
     """The unmodified firmware answers the flash step's REQUEST_HELLO over the emulator's pty."""
     from assistloc_host.emulator.board import EmulatedBoard
+    from assistloc_host.emulator.realtime import run_realtime
     from assistloc_host.emulator.robot_model import SimpleRobot
 
     stop = threading.Event()
     with EmulatedBoard(SimpleRobot(), {"board": "pico"}) as board, serial.Serial(board.device_path) as port:
-
-        def run() -> None:  # emulated time runs on while the host waits
-            while not stop.is_set():
-                board.run_until(board.t + 0.01)
-                stop.wait(0.002)
-
-        runner = threading.Thread(target=run, daemon=True)
+        runner = threading.Thread(target=run_realtime, args=(board, stop.is_set), daemon=True)
         runner.start()
         try:
             hello = wait_for_hello(port, timeout=5)
