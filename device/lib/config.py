@@ -40,15 +40,15 @@ SCHEMA += [
     ("rates.status_hz", INT, 1, 100),
     ("mag.enabled", BOOL, 0, 0),
     ("mag.i2c_bus", INT, 0, 7),
-    ("mag.scl", PIN, 0, 0),
-    ("mag.sda", PIN, 0, 0),
+    ("mag.scl", PIN_OPT, 0, 0),
+    ("mag.sda", PIN_OPT, 0, 0),
     ("mag.freq", INT, 10000, 1000000),
     ("mag.gain", INT, 0, 7),
     ("mag.averaging", INT, 0, 3),
     ("mag.mpu6050_bypass", BOOL, 0, 0),
     ("got.enabled", BOOL, 0, 0),
     ("got.uart", INT, 0, 8),
-    ("got.rx", PIN, 0, 0),
+    ("got.rx", PIN_OPT, 0, 0),
     ("got.tx", PIN_OPT, 0, 0),
     ("got.baud", INT, 1200, 1000000),
     ("battery.enabled", BOOL, 0, 0),
@@ -120,6 +120,10 @@ def resolve(overrides):
         why = _check(kind, lo, hi, v)
         if why:
             errors.append("config key %s=%r %s" % (path, v, why))
+    if not errors and (cfg["mag"]["scl"] is None) != (cfg["mag"]["sda"] is None):
+        errors.append("config keys mag.scl and mag.sda: give both pins or neither (the bus's fixed pins)")
+    if not errors and cfg["got"]["rx"] is None and cfg["got"]["tx"] is not None:
+        errors.append("config key got.tx needs got.rx")
     if not errors and cfg["encoders"]["backend"] == "pio":
         for side in ("left", "right"):
             e = cfg["encoders"][side]

@@ -28,10 +28,16 @@ def adc(pin_id):
 
 
 def i2c(bus, scl, sda, freq):
+    """Pins None: the bus's fixed pins (MIMXRT takes no pin arguments)."""
+    if scl is None:
+        return machine.I2C(bus, freq=freq)
     return machine.I2C(bus, scl=machine.Pin(scl), sda=machine.Pin(sda), freq=freq)
 
 
 def uart(bus, baud, rx, tx):
+    """Pins None: the UART's fixed or default pins (MIMXRT takes no pin arguments)."""
+    if rx is None:
+        return machine.UART(bus, baudrate=baud, rxbuf=512)
     if tx is None:
         return machine.UART(bus, baudrate=baud, rx=machine.Pin(rx), rxbuf=512)
     return machine.UART(bus, baudrate=baud, rx=machine.Pin(rx), tx=machine.Pin(tx), rxbuf=512)

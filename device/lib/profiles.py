@@ -1,7 +1,10 @@
 """Board profiles: every config key with the board's pins and defaults; config.json overrides them.
 
 Teensy 4.1 keeps the thesis pin map (Teensy 3.6) where the 4.1 allows: pin 30 has no PWM on the 4.1,
-so motor B PWM moved to 29; GoT RX 21 is Serial5 (UART 5) on the 4.1.
+so motor B PWM moved to 29. Its pins are named ("D10", "A9"); I2C 0 (SDA 18, SCL 19) and UART 5
+(Serial5: RX 21, TX 20) have fixed pins on MIMXRT, so their pin keys are null.
+On the Pico the GoT receiver is on UART 0 (RX GP1, TX GP0 claimed): UART 1's default TX pin would
+take a motor pin.
 """
 
 
@@ -48,13 +51,13 @@ def _profile(board, values):
 
 
 _TEENSY41 = (
-    ("motors.left.pwm", 10), ("motors.left.ina", 11), ("motors.left.inb", 12),
-    ("motors.right.pwm", 29), ("motors.right.ina", 28), ("motors.right.inb", 26),
+    ("motors.left.pwm", "D10"), ("motors.left.ina", "D11"), ("motors.left.inb", "D12"),
+    ("motors.right.pwm", "D29"), ("motors.right.ina", "D28"), ("motors.right.inb", "D26"),
     ("encoders.backend", "machine"),  # MIMXRT QDEC, MicroPython >= 1.28; "irq" before that
-    ("encoders.left.a", 2), ("encoders.left.b", 3), ("encoders.right.a", 5), ("encoders.right.b", 6),
-    ("mag.i2c_bus", 0), ("mag.sda", 18), ("mag.scl", 19),
-    ("got.uart", 5), ("got.rx", 21),
-    ("battery.pin", 23),
+    ("encoders.left.a", "D2"), ("encoders.left.b", "D3"), ("encoders.right.a", "D5"), ("encoders.right.b", "D6"),
+    ("mag.i2c_bus", 0), ("mag.sda", None), ("mag.scl", None),
+    ("got.uart", 5), ("got.rx", None),
+    ("battery.pin", "A9"),  # pin 23
 )
 
 _PICO = (
@@ -63,7 +66,7 @@ _PICO = (
     ("encoders.backend", "pio"),  # PIO needs b = a + 1
     ("encoders.left.a", 10), ("encoders.left.b", 11), ("encoders.right.a", 12), ("encoders.right.b", 13),
     ("mag.i2c_bus", 0), ("mag.sda", 16), ("mag.scl", 17),
-    ("got.uart", 1), ("got.rx", 5),
+    ("got.uart", 0), ("got.rx", 1), ("got.tx", 0),
     ("battery.pin", 26), ("battery.divider_ratio", 5.0),
 )
 

@@ -67,8 +67,8 @@ class Pin:
 
 
 class PWM:
-    def __init__(self, pin: Pin, freq: int = 1000, duty_u16: int = 0):
-        self._io = pin._io
+    def __init__(self, io: BoardIO, pin: Pin, freq: int = 1000, duty_u16: int = 0):
+        self._io = io
         self.id = pin.id
         self._freq = freq
         self.duty_u16(duty_u16)
@@ -92,8 +92,8 @@ class PWM:
 
 
 class ADC:
-    def __init__(self, pin: Pin):
-        self._io = pin._io
+    def __init__(self, io: BoardIO, pin: Pin):
+        self._io = io
         self.id = pin.id
 
     def read_u16(self) -> int:
@@ -101,9 +101,10 @@ class ADC:
 
 
 class I2C:
-    def __init__(self, bus: int, *, scl: Pin | None = None, sda: Pin | None = None, freq: int = 400000):
-        self._io = scl._io if scl is not None else None
-        self._devices = self._io.i2c_devices(bus) if self._io else {}
+    def __init__(self, io: BoardIO, bus: int, *, scl: Pin | None = None, sda: Pin | None = None,
+                 freq: int = 400000):
+        self._io = io
+        self._devices = io.i2c_devices(bus)
 
     def scan(self) -> list[int]:
         return sorted(a for a in self._devices if self._present(a))
@@ -128,10 +129,10 @@ class I2C:
 
 
 class UART:
-    def __init__(self, uart_id: int, baudrate: int = 9600, *, rx: Pin | None = None, tx: Pin | None = None,
-                 rxbuf: int = 256, **_: Any):
-        self._io = rx._io
-        self._io.uart = self
+    def __init__(self, io: BoardIO, uart_id: int, baudrate: int = 9600, *, rx: Pin | None = None,
+                 tx: Pin | None = None, rxbuf: int = 256, **_: Any):
+        self._io = io
+        io.uart = self
         self.rxbuf = rxbuf
         self._buf = bytearray()
         self.overruns = 0
@@ -170,11 +171,12 @@ class UART:
 class Encoder:
     """machine.Encoder(id, phase_a, phase_b, phases=4): value() is the wheel's 4x count."""
 
-    def __init__(self, unit: int, phase_a: Pin, phase_b: Pin, *, phases: int = 4, filter_ns: int = 0, **_: Any):
+    def __init__(self, io: BoardIO, unit: int, phase_a: Pin, phase_b: Pin, *, phases: int = 4, filter_ns: int = 0,
+                 **_: Any):
         if phases != 4:
             raise ValueError("the emulator models 4x decoding only")
-        self._io = phase_a._io
-        self._side = self._io.encoder_side(phase_a.id)
+        self._io = io
+        self._side = io.encoder_side(phase_a.id)
 
     def value(self, v: int | None = None) -> int:
         return self._io.encoder_value(self._side)
@@ -194,13 +196,8 @@ class WDT:
 def make_machine(io: BoardIO) -> types.ModuleType:
     """A fresh ``machine`` module bound to one board."""
     m = types.ModuleType("machine")
-    m.Pin = _bind(Pin, io)
-    m.PWM = PWM
-    m.ADC = ADC
-    m.I2C = I2C
-    m.UART = UART
-    m.Encoder = Encoder
-    m.WDT = _bind(WDT, io)
+    for cls in (Pin, PWM, ADC, I2C, UART, Encoder, WDT):
+        setattr(m, cls.__name__, _bind(cls, io))
     m.WDT_RESET = WDT_RESET
     m.PWRON_RESET = PWRON_RESET
     m.HARD_RESET = HARD_RESET
