@@ -57,6 +57,9 @@ class AgentConfig:
     slam: SlamConfig = field(default_factory=SlamConfig)
     nav: NavConfig = field(default_factory=NavConfig)
     broker: BrokerConfig = field(default_factory=BrokerConfig)
+    battery_empty_v: float = 6.4  # battery voltage reported as 0 % / 100 % charge (2S Li-ion)
+    battery_full_v: float = 8.4
+    score_sigma: float = 0.5  # m: position sigma at which the VDA 5050 localizationScore reaches 0
     control_rate_hz: float = 20.0
     cmd_timeout_s: float = 0.25
     record: str | None = None  # MCAP file

@@ -39,6 +39,10 @@ log = logging.getLogger(__name__)
 CAL_HOLD_S = 0.6
 CAL_TURN_RATE = 0.5  # rad/s
 
+# Odometry (100 Hz) and magnetometer (75 Hz) reach the filters averaged over this period: the thesis ran its
+# EKF at 50 Hz, and fewer, less noisy updates cost the estimator bank a third of the time.
+FUSION_PERIOD = 0.04
+
 STARTING, CALIBRATING, READY = "starting", "calibrating", "ready"
 
 
@@ -87,6 +91,9 @@ class RobotAgent:
         self._cycle_s = 0.08 * len(cfg.beacons) + 0.04
         self._last_fix_t = -math.inf
         self._origin = np.asarray(cfg.initial_pose, float)
+        self._odo_acc = np.zeros(3)  # dt, v dt, w dt
+        self._odo_cov = np.zeros((2, 2))
+        self._mag_acc = [0, 0.0, 0.0, 0.0, 0.0]  # n, sum sin, sum cos, first t, sum t
         self._dr_pose: np.ndarray | None = None  # dead-reckoned pose in the map frame (odom anchored at start)
         self._scan_points: np.ndarray | None = None  # latest revolution in base_link, for the safety stop
         self.navigator = self._navigator(cfg)
@@ -135,9 +142,37 @@ class RobotAgent:
         self.counters.odom += 1
         self._dr_pose = compose(self._origin, (step.x, step.y, step.yaw))
         self.window.add_pose(t, *self._dr_pose)
-        self.bank.process("odometry", t - step.dt / 2, (step.v, step.w), step.twist_cov)
+        self._fuse_odometry(step)
         if self.slam is not None:
             self.slam.add_odometry(t, self._dr_pose)
+
+    def _fuse_odometry(self, step) -> None:
+        """Feed the filters one twist per FUSION_PERIOD: the mean of the steps since, with its covariance."""
+        acc = self._odo_acc
+        acc[0] += step.dt
+        acc[1] += step.v * step.dt
+        acc[2] += step.w * step.dt
+        self._odo_cov += step.twist_cov * (step.dt * step.dt)
+        if acc[0] < FUSION_PERIOD:
+            return
+        T = acc[0]
+        self.bank.process("odometry", step.t - T / 2, (acc[1] / T, acc[2] / T), self._odo_cov / (T * T))
+        acc[:] = (0.0, 0.0, 0.0)
+        self._odo_cov = np.zeros((2, 2))
+
+    def _fuse_heading(self, t: float, yaw: float) -> None:
+        """Circular mean of the headings of one FUSION_PERIOD, stamped at their mean time."""
+        acc = self._mag_acc
+        if acc[0] == 0:
+            acc[3] = t
+        acc[0] += 1
+        acc[1] += math.sin(yaw)
+        acc[2] += math.cos(yaw)
+        acc[4] += t
+        if t - acc[3] < FUSION_PERIOD:
+            return
+        self.bank.process("magnetometer", acc[4] / acc[0], (math.atan2(acc[1], acc[2]),))
+        acc[:] = (0, 0.0, 0.0, 0.0, 0.0)
 
     def on_magnetometer(self, t: float, x: int, y: int, z: int, flags: int) -> None:
         if flags:
@@ -148,7 +183,7 @@ class RobotAgent:
             return
         yaw = self.mag.heading((x, y, z))
         if yaw is not None:
-            self.bank.process("magnetometer", t, (yaw,))
+            self._fuse_heading(t, yaw)
 
     def on_got(self, t: float, pings: list[tuple[int, int, int]]) -> None:
         """One GoT packet: (tx id, rssi, time of flight µs) per beacon heard."""

@@ -1,0 +1,133 @@
+"""The imperative shell of `assistloc agent`: a real board, lidar and broker around the RobotAgent core."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+
+from assistloc_host.agent.config import AgentConfig
+from assistloc_host.agent.core import RobotAgent
+from assistloc_host.agent.orders import GoalTracker, robot_status
+from assistloc_host.fingerprint.store import FingerprintStore
+from assistloc_host.fleet.broker import EmbeddedBroker
+from assistloc_host.fleet.mqtt import BrokerAddress
+from assistloc_host.fleet.sharing import FingerprintReplica, ReplicaSubscriber, TilePublisher
+from assistloc_host.fleet.vda5050.agent import Vda5050Agent
+from assistloc_host.fleet.vda5050.client import Vda5050Client
+from assistloc_host.fleet.vda5050.schemas import Vda5050Schemas
+from assistloc_host.lidar.rplidar import RPLidar
+from assistloc_host.link.serial_link import Link
+
+log = logging.getLogger(__name__)
+
+PUBLISH_PERIOD = 1.0  # s between fingerprint tile publications and database syncs (lead)
+EMBEDDED = "embedded"
+
+
+class AgentShell:
+    """Owns the ports and sockets; feeds the core in a fixed-rate loop; stops the motors on every exit path."""
+
+    def __init__(self, cfg: AgentConfig) -> None:
+        if not cfg.device:
+            raise ValueError("agent config: 'device' (the board's serial port) is required")
+        self.cfg = cfg
+        self._closers: list = []
+        self.broker = None
+        try:
+            self._open()
+        except BaseException:
+            self.close()
+            raise
+
+    def _open(self) -> None:
+        cfg = self.cfg
+        db = Path(cfg.fingerprint_db or f"fingerprints-{cfg.robot_id}.sqlite")
+        url = cfg.broker.url
+        if url == EMBEDDED:
+            self.broker = EmbeddedBroker("127.0.0.1", 1883).start()
+            self._closers.append(self.broker.stop)
+            address = BrokerAddress("127.0.0.1", 1883, cfg.broker.username, cfg.broker.password)
+        else:
+            address = BrokerAddress.from_url(url)
+            if cfg.broker.username:
+                address = BrokerAddress(address.host, address.port, cfg.broker.username, cfg.broker.password)
+        self.store = self.publisher = None
+        if cfg.role == "lead":
+            self.store = FingerprintStore(db, cfg.fingerprint)
+            self._closers.append(self.store.close)
+            self.agent = RobotAgent(cfg, self.store.load())
+            self.publisher = TilePublisher(self.agent.fingerprints, cfg.fleet, address, client_id=cfg.robot_id)
+            self._closers.append(self.publisher.close)
+        else:
+            replica = FingerprintReplica(db, cfg.fingerprint)
+            self._closers.append(replica.close)
+            self.agent = RobotAgent(cfg, replica)
+            sub = ReplicaSubscriber(replica, cfg.fleet, address, client_id=cfg.robot_id)
+            self._closers.append(sub.close)
+        self.vda = Vda5050Client(Vda5050Agent("assistloc", cfg.robot_id, cfg.fleet, Vda5050Schemas()), address)
+        self._closers.append(self.vda.close)
+        self.goals = GoalTracker()
+        self.link = Link.open(cfg.device)
+        self._closers.append(self.link.close)
+        self.link.request("STOP", latch=0)  # a STOP latched by the last run's exit would keep the wheels still
+        self.lidar = None
+        if cfg.lidar:
+            self.lidar = RPLidar.open(cfg.lidar)
+            self._closers.append(self.lidar.close)
+            self.lidar.start_scan()
+        log.info("%s (%s): board %s on %s", cfg.robot_id, cfg.role, self.link.hello["board"], cfg.device)
+
+    def _time(self, msg) -> float:
+        """Host time of a measurement: the device clock mapped by PING/PONG, else the receive time."""
+        if msg.t_device is not None:
+            t = self.link.clock.to_host(msg.t_device)
+            if t is not None:
+                return t
+        return msg.t_host
+
+    def step(self, now: float) -> None:
+        agent = self.agent
+        for msg in self.link.poll():
+            agent.on_message(msg, self._time(msg))
+        if self.lidar is not None:
+            for rev in self.lidar.poll():
+                agent.on_scan(rev, rev.t)
+        if agent.ready:
+            self.goals.apply(agent, self.vda.step(robot_status(agent, now)))
+        cmd = agent.control(now)
+        self.link.send("CMD_WHEELS", left=cmd.left, right=cmd.right, timeout_ms=cmd.timeout_s)
+
+    def run(self, stop: threading.Event | None = None, duration: float | None = None) -> None:
+        """The control loop at control_rate_hz until stop is set, duration passes or Ctrl-C."""
+        stop = stop or threading.Event()
+        period = 1.0 / self.cfg.control_rate_hz
+        start = next_publish = time.monotonic()
+        try:
+            while not stop.is_set() and (duration is None or time.monotonic() - start < duration):
+                now = time.monotonic()
+                self.step(now)
+                if self.publisher is not None and now >= next_publish:
+                    next_publish = now + PUBLISH_PERIOD
+                    self.store.maybe_sync(self.agent.fingerprints, now)
+                    self.publisher.publish_changed()
+                stop.wait(max(0.0, period - (time.monotonic() - now)))
+        finally:
+            self.stop_motors()
+
+    def stop_motors(self) -> None:
+        """Zero the wheels and latch STOP; the board's command watchdog is the backstop if this is lost."""
+        try:
+            self.link.send("CMD_WHEELS", left=0.0, right=0.0, timeout_ms=0.05)
+            self.link.send("STOP", latch=1)
+        except Exception:  # the device may be gone: its watchdog stops the motors by itself
+            log.warning("%s: could not send STOP; relying on the board's command watchdog", self.cfg.robot_id)
+
+    def close(self) -> None:
+        for close in reversed(self._closers):
+            try:
+                close()
+            except Exception:
+                log.exception("closing %r", close)
+        self._closers.clear()

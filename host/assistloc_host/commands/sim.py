@@ -1,0 +1,55 @@
+"""`assistloc sim`: the lead + client experiment in the simulator, with the thesis-style table."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+HELP = "run the lead + client experiment in a simulated scenario and print the thesis-style accuracy table"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="thesis-maze", help="built-in name (thesis-maze, aau-lab, empty) or TOML file")
+    p.add_argument("--seed", type=int, default=None, help="override the scenario's random seed")
+    p.add_argument("--report", metavar="OUT.json", help="write the figures as JSON")
+    p.add_argument("--plots", metavar="DIR", help="write PNG figures into DIR")
+    p.add_argument("--out", metavar="DIR", help="working folder (fingerprint databases, ground truth)")
+    p.add_argument("--max-sim-s", type=float, default=900.0, help="stop after this much sim time")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+
+
+def run(args: argparse.Namespace) -> int:
+    from assistloc_host.experiment.lockstep import LockstepExperiment
+    from assistloc_host.report.experiment_report import report_dict, robot_metrics, table_text, write_report
+    from assistloc_host.sim.scenario import ScenarioError, load_scenario
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        scenario = load_scenario(args.scenario)
+    except (ScenarioError, FileNotFoundError) as e:
+        print(f"assistloc sim: {e}", file=sys.stderr)
+        return 2
+    say = None if args.quiet else (lambda text: print(f"\r{text:<78}", file=sys.stderr))
+
+    def tick(t: float) -> None:
+        print(f"\rsim t = {t:6.1f} s", end="", file=sys.stderr, flush=True)
+
+    with LockstepExperiment(scenario, args.out, seed=args.seed, max_sim_s=args.max_sim_s, progress=say) as exp:
+        result = exp.run(None if args.quiet else tick)
+        if not args.quiet:
+            print(file=sys.stderr)
+        exp.sim.write_ground_truth(exp.out_dir / "ground_truth")
+        metrics = robot_metrics(result)
+        print(table_text(result, metrics))
+        print(f"\nsim {result.sim_s:.1f} s in {result.wall_s:.1f} s wall ({result.sim_s / result.wall_s:.1f}x real time)")
+        for note in result.notes:
+            print(f"note: {note}")
+        if args.report:
+            write_report(args.report, report_dict(result, metrics))
+        if args.plots:
+            from assistloc_host.report.plots import write_plots
+
+            for path in write_plots(result, scenario.world, args.plots):
+                print(f"wrote {path}")
+    return 0

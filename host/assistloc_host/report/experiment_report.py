@@ -1,0 +1,79 @@
+"""Figures of an experiment run: per robot and estimator, the thesis metrics against ground truth."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from assistloc_host.report.metrics import TrackMetrics, interpolate_truth, track_metrics
+from assistloc_host.report.thesis_tables import TABLE_8_1, TABLE_8_2, VARIANTS, format_table
+
+THESIS_TABLES = {"thesis-maze": ("Table 8.1 (simulation)", TABLE_8_1), "aau-lab": ("Table 8.2 (lab, 1st run)", TABLE_8_2)}
+
+
+def robot_metrics(result) -> dict[str, dict[str, TrackMetrics]]:
+    """robot id -> variant -> metrics over the robot's own route (from its start to its last waypoint)."""
+    out: dict[str, dict[str, TrackMetrics]] = {}
+    for rid, run in result.robots.items():
+        truth = result.truth[rid]
+        t0 = run.t_start if run.t_start is not None else 0.0
+        per: dict[str, TrackMetrics] = {}
+        for variant, track in run.agent.bank.tracks.items():
+            arr = track.array()
+            arr = arr[(arr[:, 0] >= t0) & (arr[:, 0] <= run.t_end)]
+            if len(arr) == 0:
+                continue
+            per[variant] = track_metrics(arr[:, 0], arr[:, 1:3], truth[:, 0], truth[:, 1:3])
+        out[rid] = per
+    return out
+
+
+def zone_error(result, zone_of) -> dict[str, float]:
+    """Mean client GoT error (raw and patched) inside the faulty beacon's zone and over its whole route."""
+    figures: dict[str, float] = {}
+    for run in result.robots.values():
+        if run.cfg.role != "client":
+            continue
+        truth = result.truth[run.cfg.id]
+        t0 = run.t_start or 0.0
+        for variant in ("got_raw", "got_patched"):
+            arr = run.agent.bank.tracks[variant].array()
+            arr = arr[(arr[:, 0] >= t0) & (arr[:, 0] <= run.t_end)]
+            if not len(arr):
+                continue
+            true_xy = interpolate_truth(truth[:, 0], truth[:, 1:3], arr[:, 0])
+            err = np.hypot(*(arr[:, 1:3] - true_xy).T)
+            inside = zone_of(true_xy)
+            figures[f"{variant}_mean_err"] = float(err.mean())
+            figures[f"{variant}_zone_mean_err"] = float(err[inside].mean()) if inside.any() else math.nan
+            figures["zone_fixes"] = int(inside.sum())
+    return figures
+
+
+def report_dict(result, metrics: dict[str, dict[str, TrackMetrics]], extra: dict | None = None) -> dict:
+    return {
+        "scenario": result.scenario,
+        "wall_s": round(result.wall_s, 2),
+        "sim_s": round(result.sim_s, 2),
+        "robots": {rid: {"role": result.robots[rid].cfg.role, **{v: m.as_dict() for v, m in per.items()}}
+                   for rid, per in metrics.items()},
+        "variants": VARIANTS,
+        "fingerprint_version": result.fingerprint_version,
+        "notes": result.notes,
+        **(extra or {}),
+    }
+
+
+def table_text(result, metrics) -> str:
+    title, thesis = THESIS_TABLES.get(result.scenario, ("(no thesis table for this scenario)", {}))
+    roles = {rid: run.cfg.role for rid, run in result.robots.items()}
+    return format_table(f"{result.scenario}: ours beside the thesis' {title}", metrics, roles, thesis)
+
+
+def write_report(path: str | Path, report: dict) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=2))
