@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import select
+import socket
 import threading
 import time
 import tty
@@ -63,17 +64,23 @@ class PtyBoard:
         tmp = self.link_path + ".new"
         os.symlink(os.ttyname(self.slave), tmp)
         os.replace(tmp, self.link_path)
+        self._start()
+
+    def _start(self) -> None:
         self.stop = threading.Event()
         self.threads = [threading.Thread(target=self._read_loop, daemon=True),
                         threading.Thread(target=self._telemetry_loop, daemon=True)]
         for t in self.threads:
             t.start()
 
-    def unplug(self) -> None:
+    def _halt(self) -> None:
         self.stop.set()
         for t in self.threads:
             t.join()
         self.streaming = False
+
+    def unplug(self) -> None:
+        self._halt()
         os.close(self.master)
         os.close(self.slave)
 
@@ -89,8 +96,12 @@ class PtyBoard:
             frame = bytes(self.enc.encode(type_id, self.seq, count))
             self.seq = (self.seq + 1) & 0xFF
             view = memoryview(frame)
-            while view:
-                view = view[os.write(self.master, view):]
+            try:
+                while view:
+                    view = view[os.write(self.master, view):]
+            except OSError:  # the far end hung up: stream again after the next REQUEST_HELLO
+                self.streaming = False
+                return
             self.sent[type_id] += 1
 
     def _read_loop(self) -> None:
@@ -101,6 +112,7 @@ class PtyBoard:
                     self.dec.feed(os.read(self.master, 4096))
                 except OSError:  # the link closed its end
                     time.sleep(0.01)
+                    continue
 
     def _on_frame(self, type_id: int, seq: int, vals: list) -> None:
         self.received[type_id] += 1
@@ -161,6 +173,29 @@ class PtyBoard:
                     item[:] = [42929 + k, 200 - k, 9000 + k]
             elif type_id == schema.T_BATTERY:
                 v[1] = 12345
+
+
+class SocketBoard(PtyBoard):
+    """The same board behind a TCP listener (pyserial ``socket://``); unplug drops the connection."""
+
+    def __init__(self) -> None:
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.conn: socket.socket | None = None
+        super().__init__(f"socket://127.0.0.1:{self.server.getsockname()[1]}")
+
+    def plug(self) -> None:
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        self.conn, _ = self.server.accept()
+        self.master = self.conn.fileno()
+        self._start()
+
+    def unplug(self) -> None:
+        if self.conn is not None:
+            self._halt()
+            self.conn.close()
+            self.conn = None
 
 
 @pytest.fixture
@@ -306,3 +341,21 @@ def test_lockstep_style_open_without_handshake_takes_the_boot_hello_from_poll(bo
             time.sleep(0.005)
         assert link.hello is not None and link.hello["board"] == "ptyboard"
         assert seen[0].name == "HELLO" and link.clock.tick_bits == TICK_BITS
+
+
+def test_socket_url_reconnects_when_the_far_side_drops():
+    board = SocketBoard()
+    try:
+        with Link.open(board.link_path, ping_interval=None, backoff_max=0.2) as link:
+            assert link.hello["board"] == "ptyboard"
+            assert link.request("SET_PARAM", param=1, value=1).name == "ACK"
+            board.unplug()
+            board.plug()  # listening again: the link's reopen connects to a fresh session
+            deadline = time.monotonic() + 5
+            while link.stats.connects < 2 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert link.stats.disconnects == 1 and link.stats.connects == 2
+            assert link.request("SET_PARAM", param=2, value=1).name == "ACK"
+    finally:
+        board.unplug()
+        board.server.close()

@@ -29,6 +29,7 @@ protocol major is refused with ``VersionMismatch`` naming both versions, and the
 from __future__ import annotations
 
 import logging
+import select
 import threading
 import time
 from collections import deque
@@ -45,6 +46,7 @@ from assistloc_protocol import schema
 log = logging.getLogger(__name__)
 
 DOWN, HANDSHAKING, UP = "down", "handshaking", "up"
+READ_CHUNK = 4096
 
 
 class LinkError(RuntimeError):
@@ -144,7 +146,9 @@ class Link:
         self.backoff_min = backoff_min
         self.backoff_max = backoff_max
         self._now = time_source  # stamps t_host and paces PINGs; the simulator passes its clock
-        self._serial_kwargs = {"baudrate": baudrate, "timeout": 0.05 if threaded else 0, "write_timeout": 1.0,
+        # Reads never block (timeout 0): the reader waits in select() instead, because pyserial's socket://
+        # reports only 0 or 1 as in_waiting and a blocking read(n) would hold received bytes back.
+        self._serial_kwargs = {"baudrate": baudrate, "timeout": 0, "write_timeout": 1.0,
                                **(serial_options or {})}
         self.clock = DeviceClock(window=clock_window)
         self.stats = LinkStats()
@@ -341,11 +345,14 @@ class Link:
     # -- the core ------------------------------------------------------------------------------
 
     def _run(self) -> None:
-        """Reader thread: the core in a loop; the port's read timeout paces it."""
+        """Reader thread: the core in a loop, sleeping in select() until bytes arrive."""
         while not self._closing.is_set():
             try:
-                if self._service() is None:
+                n = self._service()
+                if n is None:
                     self._closing.wait(0.01)  # no port yet: wait for the backoff without spinning
+                elif n == 0:
+                    self._wait_readable(0.05)
             except Exception:  # a bug in the core must not silently kill the reader
                 log.exception("link reader for %s", self.url)
                 self._closing.wait(0.1)
@@ -366,13 +373,7 @@ class Link:
             self._drop_port("write failed")
             return None
         try:
-            port = self._port
-            n = port.in_waiting
-            data = port.read(n if n else 1)
-            if data:
-                more = port.in_waiting
-                if more:
-                    data += port.read(more)
+            data = self._port.read(READ_CHUNK)
         except (serial.SerialException, OSError, TypeError, AttributeError) as e:
             # TypeError/AttributeError: pyserial internals after the fd vanished under it.
             self._drop_port(f"read failed: {e}")
@@ -527,7 +528,22 @@ class Link:
             if done() or time.monotonic() >= deadline:
                 return
             if not n:
-                time.sleep(0.0005)
+                self._wait_readable(0.005)
+
+    def _wait_readable(self, timeout: float) -> None:
+        """Block until the port has bytes (or timeout); ports without a file descriptor are polled."""
+        port = self._port
+        try:
+            fd = port.fileno() if port is not None else None
+        except (AttributeError, NotImplementedError, serial.SerialException, OSError, ValueError):
+            fd = None  # loop:// and other in-process ports
+        if fd is None:
+            time.sleep(min(timeout, 0.002))
+            return
+        try:
+            select.select([fd], [], [], timeout)
+        except (OSError, ValueError):
+            pass  # the port is going away: the next read says so
 
     def _raise_error(self) -> None:
         if self._error is not None:
