@@ -199,9 +199,10 @@ def test_speed_of_sound_follows_temperature():
     assert speed_of_sound() == 343.0
     assert speed_of_sound(0.0) == pytest.approx(331.3)
     assert speed_of_sound(30.0) == pytest.approx(349.48)
-    window = RangeWindow(temperature_c=30.0)
-    window.add_ping(0.0, 1, 10000)
-    assert window.collect(0.0)[0].distance == pytest.approx(3.4948)
+    window = RangeWindow(temperature_c=30.0, latency_s=0.002)
+    window.add_ping(0.01, 1, 10000)
+    (r,) = window.collect(0.01)
+    assert r.distance == pytest.approx(3.4948) and r.t == pytest.approx(0.008)
     with pytest.raises(ValueError, match="outside"):
         speed_of_sound(400.0)
 

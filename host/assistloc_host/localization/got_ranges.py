@@ -26,6 +26,7 @@ class RangeWindow:
         temperature_c: float | None = None,
         pose_history_s: float = 2.0,
         fresh_only: bool = True,
+        latency_s: float = 0.0,
     ):
         if not window_s > 0.0:
             raise ValueError("window_s must be > 0")
@@ -34,6 +35,8 @@ class RangeWindow:
         self.pose_history_s = float(pose_history_s)
         # fresh_only: each range feeds one fix only, so consecutive fixes are independent (what an EKF assumes).
         self.fresh_only = fresh_only
+        # Receiver processing + UART time between the sound's arrival and the frame's timestamp.
+        self.latency_s = float(latency_s)
         self._latest: dict[int, tuple[float, float]] = {}  # beacon id -> (t, distance)
         self._pose_t: list[float] = []
         self._pose: list[tuple[float, float, float]] = []
@@ -43,11 +46,12 @@ class RangeWindow:
         self.speed_of_sound = speed_of_sound(temperature_c)
 
     def add_ping(self, t: float, beacon_id: int, time_us: float, rssi: int | None = None) -> None:
-        """One beacon's flight time (µs) received at t (s). rssi is accepted for the record and not used."""
+        """One beacon's flight time (µs) in a frame stamped t (s); the range belongs to t - latency_s, when the
+        sound arrived. rssi is accepted for the record and not used."""
         if not (math.isfinite(t) and math.isfinite(time_us)) or time_us <= 0:
             self.rejected["bad_ping"] += 1
             return
-        self.add_range(t, beacon_id, time_us * 1e-6 * self.speed_of_sound)
+        self.add_range(t - self.latency_s, beacon_id, time_us * 1e-6 * self.speed_of_sound)
 
     def add_packet(self, t: float, blocks) -> None:
         """Every beacon block of one GoT packet: dicts with tx_id, rssi, time_us (the GOT message's `beacons`)
