@@ -202,3 +202,69 @@ print("\\nALLOC", gc.mem_alloc() - a0)
     assert msgs[0].name == "HELLO" and msgs[0]["board"] == "pico"
     odom = [m for m in msgs if m.name == "ODOM"]
     assert 245 <= len(odom) <= 250 and [m.name for m in msgs].count("STATUS") == 2
+
+
+def test_pid_ramp_antiwindup_battery_and_bridge_truth_table():
+    code = """
+import json
+import machine
+from wheel_pid import WheelPID
+from battery import Battery
+from vnh5019 import VNH5019
+
+# Ramp: 40 rad/s^2 over 10 ms periods moves the setpoint 400 mrad/s per period.
+p = WheelPID(500, 8000, 0, 250, 40000)
+p.target = 5000
+ramp = []
+for i in range(3):
+    p.update(0, 10, 40000)
+    ramp.append(p.setpoint)
+# Saturation: the wheel is blocked for 5 s; the integrator must not wind up.
+for i in range(500):
+    p.update(0, 10, 40000)
+saturated = p.duty
+p.target = 2000
+after = []
+for i in range(3):
+    after.append(p.update(2000, 10, 1000000))
+
+adc = machine.ADC(machine.Pin(26))
+b = Battery(adc, 4.0, 3300, 10500)
+machine.SIM.adc_u16 = int(12.0 / 4.0 / 3.3 * 65535)
+for i in range(30):
+    b.sample()
+high = [b.mv, b.low]
+machine.SIM.adc_u16 = int(10.45 / 4.0 / 3.3 * 65535)
+for i in range(30):
+    b.sample()
+low = [b.mv, b.low]
+machine.SIM.adc_u16 = int(10.55 / 4.0 / 3.3 * 65535)
+for i in range(30):
+    b.sample()
+hysteresis = b.low
+
+pwm = machine.PWM(machine.Pin(2))
+ina = machine.Pin(3)
+inb = machine.Pin(4)
+m = VNH5019(pwm, ina, inb)
+table = []
+for d in (5000, -10000, 0):
+    m.set(d)
+    table.append([pwm.duty_u16(), ina.value(), inb.value()])
+m.brake()
+table.append([pwm.duty_u16(), ina.value(), inb.value()])
+m.coast()
+table.append([pwm.duty_u16(), ina.value(), inb.value()])
+print(json.dumps({"ramp": ramp, "saturated": saturated, "after": after, "high": high, "low": low,
+                  "hysteresis": hysteresis, "table": table}))
+"""
+    r = run_device(code)
+    assert r["ramp"] == [400, 800, 1200]
+    assert r["saturated"] == 10000
+    # The integrator stopped where the output saturated: 10000 - ff 1250 - P 2500 = 6250, plus ff(2 rad/s) 500.
+    # Without anti-windup 5 s of error would have driven it to its clamp and the duty would stay at 100 %.
+    assert r["after"] == [6750, 6750, 6750]
+    assert abs(r["high"][0] - 12000) < 30 and r["high"][1] is False
+    assert abs(r["low"][0] - 10450) < 30 and r["low"][1] is True
+    assert r["hysteresis"] is True  # 10.55 V is inside the 100 mV band: still low
+    assert r["table"] == [[32767, 1, 0], [65535, 0, 1], [0, 1, 0], [65535, 0, 0], [0, 0, 0]]

@@ -1,4 +1,4 @@
-"""Integer PI(D) wheel speed control with feed-forward, conditional-integration anti-windup and a ramp.
+"""Integer PI(D) wheel speed control with feed-forward, clamping anti-windup and a ramp.
 
 Units: speeds mrad/s, duty 1e-4 (-10000..10000), gains in 1e-4 duty per rad/s (kp, kff), per rad (ki),
 per rad/s^2 (kd), acceleration mrad/s^2. Every product is bounded below 2**30 so MicroPython never
@@ -59,10 +59,12 @@ class WheelPID:
         self._last_speed = speed
         step = (self.ki * e // 1000) * dt_ms
         trial = self._i + step
-        total = u + trial // _I_SCALE
-        # Anti-windup: integrate only while the output is not pushed further into saturation.
-        if not ((total > DUTY_MAX and step > 0) or (total < -DUTY_MAX and step < 0)):
-            self._i = _clamp(trial, -DUTY_MAX * _I_SCALE, DUTY_MAX * _I_SCALE)
+        # Anti-windup: the integrator grows only up to where the output saturates, never beyond.
+        if step > 0 and u + trial // _I_SCALE > DUTY_MAX:
+            trial = max(self._i, (DUTY_MAX - u) * _I_SCALE)
+        elif step < 0 and u + trial // _I_SCALE < -DUTY_MAX:
+            trial = min(self._i, (-DUTY_MAX - u) * _I_SCALE)
+        self._i = _clamp(trial, -DUTY_MAX * _I_SCALE, DUTY_MAX * _I_SCALE)
         u += self._i // _I_SCALE
         self.duty = _clamp(u, -DUTY_MAX, DUTY_MAX)
         return self.duty
