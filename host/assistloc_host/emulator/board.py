@@ -10,6 +10,7 @@ Lockstep use (single thread, deterministic)::
 
 from __future__ import annotations
 
+import copy
 import sys
 import time
 import traceback
@@ -223,7 +224,7 @@ class EmulatedBoard:
         if step_us < 10:
             raise ValueError("step_us must be at least 10")
         self.model = model
-        self.overrides = {"board": DEFAULT_BOARD, **(config or {})}
+        self.overrides = {"board": DEFAULT_BOARD, **copy.deepcopy(config or {})}
         if mag_chip == "gy88":
             self.overrides.setdefault("mag", {}).setdefault("mpu6050_bypass", True)
         self.step_us = step_us
