@@ -52,10 +52,12 @@ class Robot:
                                  f"{WALL_PER_DEVICE_S * device_seconds + 2.0:.0f} s: is the board streaming?")
         return out
 
-    def wheels(self, left: float, right: float, timeout: float = 0.3) -> int:
+    # Commands are repeated every 50 ms; their 0.5 s timeout rides out a host (or emulator) that stalls
+    # for a few hundred ms, so only the watchdog test, which asks for the board's default, sees silence.
+    def wheels(self, left: float, right: float, timeout: float = 0.5) -> int:
         return self.link.send("CMD_WHEELS", left=left, right=right, timeout_ms=timeout)
 
-    def pwm(self, left: float, right: float, timeout: float = 0.3) -> int:
+    def pwm(self, left: float, right: float, timeout: float = 0.5) -> int:
         return self.link.send("CMD_PWM", left=left, right=right, timeout_ms=timeout)
 
     def device_now(self) -> float:

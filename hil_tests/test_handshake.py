@@ -24,4 +24,5 @@ def test_ping_is_answered_with_its_token_and_a_moving_device_clock(robot):
     rtt = time.monotonic() - t0
     assert (first["token"], second["token"]) == (0xC0FFEE, 0xBEEF)
     assert second.t_device > first.t_device
-    assert rtt < 0.25, f"PING round trip {rtt * 1000:.0f} ms"
+    # Loose on purpose: a wall-clock bound; a second means replies queue behind a blocked write.
+    assert rtt < 1.0, f"PING round trip {rtt * 1000:.0f} ms"

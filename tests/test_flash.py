@@ -103,6 +103,51 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+class RawRepl:
+    """A bare socket client of the virtual board: bytes in, bytes out, no mpremote in between."""
+
+    def __init__(self, url: str) -> None:
+        host, port = url.removeprefix("socket://").split(":")
+        self.sock = socket.create_connection((host, int(port)), timeout=10)
+
+    def send(self, data: bytes) -> None:
+        self.sock.sendall(data)
+
+    def until(self, ending: bytes) -> bytes:
+        data = b""
+        while not data.endswith(ending):
+            chunk = self.sock.recv(4096)
+            assert chunk, f"connection closed, got {data!r}"
+            data += chunk
+        return data
+
+    def run(self, code: bytes) -> bytes:
+        """Raw REPL: code and Ctrl-D give OK, stdout, 0x04, stderr, 0x04, '>'."""
+        self.send(code + b"\x04")
+        return self.until(b"\x04>")
+
+
+@pytest.mark.micropython
+def test_virtual_board_speaks_the_raw_repl_protocol(virtual_board):
+    repl = RawRepl(virtual_board)
+    repl.send(b"\r\x03\r\x01")
+    assert repl.until(b"raw REPL; CTRL-B to exit\r\n>")
+    repl.send(b"\x05A\x01")  # raw-paste request: refused, the client falls back to plain raw mode
+    assert repl.until(b"R\x00") == b"R\x00"
+    assert repl.run(b"x = 6 * 7\nprint(x)") == b"OK42\n\x04\x04>"
+    out = repl.run(b"import os\nos.stat('/nope')")
+    assert out.startswith(b"OK\x04Traceback") and out.endswith(b"OSError: [Errno 2] ENOENT\r\n\x04>")
+    assert repl.run(b"open('/kept.txt', 'w').write('flash')") == b"OK\x04\x04>"
+    repl.send(b"\x04")  # empty buffer: soft reset, a fresh interpreter on the same files
+    assert repl.until(b"MPY: soft reboot\r\nraw REPL; CTRL-B to exit\r\n>").startswith(b"OK\r\n")
+    assert repl.run(b"print(open('/kept.txt').read())") == b"OKflash\n\x04\x04>"
+    assert b"NameError" in repl.run(b"print(x)")
+    repl.send(b"\x02")  # friendly REPL: lines are echoed and expression values printed
+    repl.until(b">>> ")
+    repl.send(b"1 + 2\r")
+    assert repl.until(b">>> ").endswith(b"1 + 2\r\n3\r\n>>> ")
+
+
 @pytest.mark.micropython
 def test_flashed_tree_is_complete_and_loads_then_mpy_replaces_it(virtual_board, tmp_path):
     override = tmp_path / "robot.json"
