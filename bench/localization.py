@@ -128,7 +128,8 @@ def heading_rmse_deg(rng):
     centre, scale = (hi + lo) / 2, 2 / (hi - lo)
     methods = {
         "uncalibrated": lambda r: math.pi / 2 - math.atan2(r[1], r[0]),
-        "thesis_min_max": lambda r: math.pi / 2 - math.atan2((r[1] - centre[1]) * scale[1], (r[0] - centre[0]) * scale[0]),
+        "thesis_min_max": lambda r: math.pi / 2 - math.atan2((r[1] - centre[1]) * scale[1],
+                                                             (r[0] - centre[0]) * scale[0]),
         "ellipse_fit": fit.heading,
     }
     yaws = rng.uniform(-math.pi, math.pi, 2000)

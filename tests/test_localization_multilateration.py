@@ -161,7 +161,8 @@ def test_motion_compensation_removes_the_ping_lag():
         start = np.array([1.0, 0.0])
         for k in range(6):
             t = 0.02 * k * 4
-            window.add_pose(t, v * t * math.cos(heading - map_from_odom), v * t * math.sin(heading - map_from_odom), 0.0)
+            odom_heading = heading - map_from_odom
+            window.add_pose(t, v * t * math.cos(odom_heading), v * t * math.sin(odom_heading), 0.0)
         pings = []
         for j, i in enumerate(IDS):
             t = 0.08 * j

@@ -17,8 +17,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 from assistloc_host.link import Link, LinkError, Message
-from assistloc_host.localization.mag_spin import SPINNING, MagSpinCalibration
 from assistloc_host.localization.mag_calibration import MagCalibrationError
+from assistloc_host.localization.mag_spin import SPINNING, MagSpinCalibration
 from assistloc_host.localization.odometry import OdometryConfig
 from assistloc_protocol import schema
 
@@ -32,9 +32,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("sensor", choices=["mag"], help="what to calibrate")
     where = parser.add_mutually_exclusive_group(required=True)
     where.add_argument("--port", help="pyserial URL of the board: /dev/ttyACM0, socket://host:port")
-    where.add_argument("--emulate", action="store_true", help="run against the emulated board (faster than real time)")
+    where.add_argument("--emulate", action="store_true",
+                       help="run against the emulated board (faster than real time)")
     parser.add_argument("--config", default="assistloc-host.json",
-                        help="host config JSON to store the result in, key `magnetometer` (default ./assistloc-host.json)")
+                        help="host config JSON to store the result in, key `magnetometer`
+                             " (default ./assistloc-host.json)")
     parser.add_argument("--dry-run", action="store_true", help="fit and show, do not write the config")
     parser.add_argument("--turn-rate", type=float, default=0.5, help="rad/s while spinning (default 0.5)")
     parser.add_argument("--turns", type=float, default=1.25, help="turns to make, >= 1 (default 1.25)")
@@ -67,7 +69,11 @@ def run(args: argparse.Namespace) -> int:
         else:
             with Link.open(args.port) as link:
                 t0 = time.monotonic()
-                spin(link, procedure, lambda: time.monotonic() - t0, lambda t: time.sleep(max(0.0, t - (time.monotonic() - t0))))
+
+                def elapsed() -> float:
+                    return time.monotonic() - t0
+
+                spin(link, procedure, elapsed, lambda t: time.sleep(max(0.0, t - elapsed())))
     except LinkError as exc:
         print(f"calibrate: {exc}", file=sys.stderr)
         return 1
@@ -81,8 +87,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"magnetometer fit: {q.samples_used} samples ({q.samples_rejected} rejected), "
           f"{math.degrees(procedure.rotation):.0f} deg turned, sectors {q.sectors_covered}/12")
     print(f"  horizontal field {q.radius_gauss:.3f} gauss, radius RMS {100 * q.radius_rms:.2f} %")
-    print(f"  hard iron ({cal.center[0]:+.4f}, {cal.center[1]:+.4f}) gauss, soft iron "
-          f"[[{cal.soft_iron[0, 0]:.4f}, {cal.soft_iron[0, 1]:.4f}], [{cal.soft_iron[1, 0]:.4f}, {cal.soft_iron[1, 1]:.4f}]]")
+    (a, b), (c, d) = cal.soft_iron.tolist()
+    print(f"  hard iron ({cal.center[0]:+.4f}, {cal.center[1]:+.4f}) gauss, "
+          f"soft iron [[{a:.4f}, {b:.4f}], [{c:.4f}, {d:.4f}]]")
     if args.dry_run:
         return 0
     try:
@@ -94,7 +101,8 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def spin(link: Link, procedure: MagSpinCalibration, now: Callable[[], float], wait_until: Callable[[float], None]) -> None:
+def spin(link: Link, procedure: MagSpinCalibration, now: Callable[[], float],
+         wait_until: Callable[[float], None]) -> None:
     """Feed the link's messages to the procedure and send its wheel commands until it stops spinning."""
     t = now()
     try:
