@@ -35,8 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     where.add_argument("--emulate", action="store_true",
                        help="run against the emulated board (faster than real time)")
     parser.add_argument("--config", default="assistloc-host.json",
-                        help="host config JSON to store the result in, key `magnetometer`
-                             " (default ./assistloc-host.json)")
+                        help="host config JSON to store the result in, key `magnetometer` "
+                             "(default ./assistloc-host.json)")
     parser.add_argument("--dry-run", action="store_true", help="fit and show, do not write the config")
     parser.add_argument("--turn-rate", type=float, default=0.5, help="rad/s while spinning (default 0.5)")
     parser.add_argument("--turns", type=float, default=1.25, help="turns to make, >= 1 (default 1.25)")
