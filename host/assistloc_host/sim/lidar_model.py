@@ -1,8 +1,8 @@
 """RPLidar A1 measurement model: one revolution of timed, noisy range samples from a moving robot.
 
 Angles are returned counter-clockwise in the laser frame (REP-103). The real head spins clockwise seen from
-above and reports clockwise angles on the wire; `wire_angle_deg` / `laser_angle_rad` convert between the two
-(the emulated device uses them, and so does the driver, so a round trip is exact).
+above and reports clockwise angles on the wire; `wire_angle_deg` / `laser_angle_rad` (from the driver's protocol
+module, re-exported here) convert between the two, so an emulated device and the driver agree exactly.
 """
 
 from __future__ import annotations
@@ -12,21 +12,13 @@ from typing import Callable
 
 import numpy as np
 
+from assistloc_host.lidar.protocol import laser_angle_rad, wire_angle_deg
 from assistloc_host.sim.world import World
+
+__all__ = ["LidarRevolution", "RPLidarA1Model", "laser_angle_rad", "wire_angle_deg"]
 
 # pose_at(times) -> (x, y, yaw) arrays of the base_link in the map frame at those times.
 PoseAtTime = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
-
-
-def wire_angle_deg(angle_rad):
-    """Laser-frame CCW angle (rad) -> clockwise wire angle in degrees, [0, 360)."""
-    return np.mod(-np.degrees(angle_rad), 360.0)
-
-
-def laser_angle_rad(wire_deg):
-    """Clockwise wire angle (degrees) -> laser-frame CCW angle (rad), (-pi, pi]."""
-    a = -np.radians(wire_deg)
-    return np.arctan2(np.sin(a), np.cos(a))
 
 
 @dataclass

@@ -1,0 +1,1 @@
+"""RPLidar A1: wire protocol parser, revolution assembly, pyserial driver."""
