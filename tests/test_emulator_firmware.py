@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import pytest
+import serial
 
 from assistloc_host.emulator.board import EmulatedBoard
 from assistloc_host.emulator.robot_model import SimpleRobot
+from assistloc_host.link.codec import StreamDecoder, encode
 from assistloc_protocol import schema as S
 from emulator_host import Host
 
@@ -272,3 +274,56 @@ def test_reboot_param_and_repl_boot_for_reflashing(robot):
         assert h.board.fs.files == {}  # the flag is consumed: the next reset runs the firmware again
     finally:
         h.close()
+
+
+def test_lockstep_runs_are_deterministic():
+    def run_once() -> bytes:
+        board = EmulatedBoard(SimpleRobot(), {"board": "esp32", "encoders": {"backend": "irq"}})
+        port = serial.Serial(board.device_path, timeout=0)
+        out = bytearray()
+        try:
+            for k in range(150):
+                if k % 5 == 0:
+                    port.write(encode("CMD_WHEELS", k & 0xFF, left=3.0 + k * 0.01, right=-2.0, timeout_ms=0))
+                board.run_until((k + 1) * 0.01)
+                out += port.read(1 << 20)
+        finally:
+            port.close()
+            board.close()
+        return bytes(out)
+
+    first = run_once()
+    assert len(first) > 5000 and first == run_once()
+
+
+def test_emulate_command_serves_a_pty_in_real_time():
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    env = {**os.environ, "PYTHONPATH": f"{root / 'host'}{os.pathsep}{root / 'protocol'}"}
+    proc = subprocess.Popen([sys.executable, "-m", "assistloc_host.cli", "emulate", "--board", "pico"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=root)
+    try:
+        path = proc.stdout.readline().decode().strip()
+        assert path.startswith("/dev/"), proc.stderr.read().decode() if proc.poll() is not None else path
+        with serial.Serial(path, timeout=0.1) as port:
+            port.reset_input_buffer()
+            port.write(encode("REQUEST_HELLO", 1))
+            dec = StreamDecoder()
+            msgs = []
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 1.5:
+                msgs += dec.feed(port.read(4096))
+        names = [m.name for m in msgs]
+        assert "HELLO" in names and [m for m in msgs if m.name == "HELLO"][0]["board"] == "pico"
+        odom = [m["t_us"] for m in msgs if m.name == "ODOM"]
+        span = (odom[-1] - odom[0]) * 1e-6
+        assert 0.5 < span < 2.5  # paced by the wall clock, not run flat out
+    finally:
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=10) == 0
