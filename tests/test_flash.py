@@ -1,8 +1,8 @@
 """`assistloc flash` against a virtual board (real MicroPython under Node behind a raw-REPL socket).
 
 After a flash, an independent client (the mpremote CLI) loads every flashed module inside that
-MicroPython with the firmware's stand-in `machine` (tests/mp_stubs/), proving the tree is complete and
-loads. Failures must name their step: port (nothing listening, busy), raw REPL (a silent board), config.
+MicroPython with the firmware's stand-in `machine` (tests/mp_stubs/) and boots the firmware from the
+flashed config.json, proving the tree is complete and loads. Failures must name their step: port (nothing listening, busy), raw REPL (a silent board), config.
 The HELLO step runs over real pseudo-terminals: a scripted board and the emulator.
 """
 
@@ -22,6 +22,7 @@ from pathlib import Path
 import pytest
 import serial
 
+from assistloc_host.flashing.config import board_config
 from assistloc_host.flashing.errors import FlashError
 from assistloc_host.flashing.hello import check_protocol, wait_for_hello
 from assistloc_host.link.codec import StreamDecoder, encode
@@ -49,6 +50,19 @@ compile(open('/main.py').read(), '/main.py', 'exec')
 import config
 cfg, errors = config.load('/config.json')
 print(json.dumps({'loaded': loaded, 'errors': errors, 'config': cfg}))
+"""
+# Runs inside the flashed MicroPython: boot the firmware from the flashed /config.json on a loopback serial.
+BOOT = """
+import sys, json, binascii
+sys.path.insert(0, '/stubs')
+from loopback import LoopbackSerial
+import firmware
+serial = LoopbackSerial(record=True)
+fw = firmware.Firmware(serial=serial)
+fw.hello()
+for _ in range(100):
+    fw.step()
+print(json.dumps({'errors': fw.errors, 'sent': binascii.hexlify(serial.record).decode()}))
 """
 
 
@@ -91,9 +105,9 @@ def push_stubs(url: str) -> None:
     mpremote(url, "fs", "mkdir", ":/stubs", "+", "fs", "cp", *stubs, ":/stubs/")
 
 
-def check_tree(url: str) -> dict:
-    """Run CHECK_TREE on the board; its JSON report."""
-    out = mpremote(url, "exec", CHECK_TREE)
+def on_board(url: str, code: str) -> dict:
+    """Run code on the board; the JSON object it printed last."""
+    out = mpremote(url, "exec", code)
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -149,30 +163,38 @@ def test_virtual_board_speaks_the_raw_repl_protocol(virtual_board):
 
 
 @pytest.mark.micropython
-def test_flashed_tree_is_complete_and_loads_then_mpy_replaces_it(virtual_board, tmp_path):
+def test_flashed_tree_is_complete_and_boots_then_mpy_replaces_it(virtual_board, tmp_path):
     override = tmp_path / "robot.json"
-    override.write_text(json.dumps({"pid": {"kp": 0.07}, "watchdog": {"cmd_timeout_s": 0.3}}))
-    proc = assistloc_flash("--port", virtual_board, "--board", "pico", "--config", str(override), "--no-hello")
+    changes = {"pid": {"kp": 0.07}, "watchdog": {"cmd_timeout_s": 0.3}}
+    override.write_text(json.dumps(changes))
+    proc = assistloc_flash("--port", virtual_board, "--board", "teensy41", "--config", str(override), "--no-hello")
     assert proc.returncode == 0, proc.stdout + proc.stderr
     for step in ("port:", "raw REPL:", "file copy:", "reset:"):
         assert step in proc.stdout
 
     push_stubs(virtual_board)
-    report = check_tree(virtual_board)
+    report = on_board(virtual_board, CHECK_TREE)
     assert report["errors"] == []
     assert report["loaded"] == local_modules(".py")
     cfg = report["config"]
-    assert cfg["board"] == "pico" and cfg["pid"]["kp"] == 0.07 and cfg["watchdog"]["cmd_timeout_s"] == 0.3
-    assert cfg["encoders"]["backend"] == "pio"  # the rest comes from the firmware's pico profile
+    assert cfg["board"] == "teensy41" and cfg["pid"]["kp"] == 0.07 and cfg["watchdog"]["cmd_timeout_s"] == 0.3
+    # Everything else is the firmware's own teensy41 profile.
+    assert cfg == board_config(ROOT / "device", "teensy41", changes)
+    boot = on_board(virtual_board, BOOT)
+    assert boot["errors"] == []
+    sent = StreamDecoder().feed(bytes.fromhex(boot["sent"]))
+    hello = next(m for m in sent if m.name == "HELLO")
+    assert hello["board"] == "teensy41" and hello["caps"] & schema.CAP_CLOSED_LOOP
+    assert not [m for m in sent if m.name == "LOG"], "the firmware logged a problem at boot"
 
     # Reflash precompiled: every module becomes .mpy and no stale .py is left to shadow it.
     proc = assistloc_flash("--port", virtual_board, "--board", "pico", "--mpy", "--no-hello")
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "compile:" in proc.stdout and "armv6m" in proc.stdout
-    report = check_tree(virtual_board)
+    report = on_board(virtual_board, CHECK_TREE)
     assert report["errors"] == []
     assert report["loaded"] == local_modules(".mpy")
-    assert report["config"]["pid"]["kp"] != 0.07  # no --config this time: the plain profile
+    assert report["config"]["board"] == "pico" and report["config"]["pid"]["kp"] != 0.07  # plain pico profile
 
 
 @pytest.mark.micropython

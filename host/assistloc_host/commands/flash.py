@@ -28,7 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="do not wait for HELLO after the reset (boards without the firmware's data link)")
     parser.add_argument("--timeout", type=float, default=10.0, metavar="S",
                         help="seconds to wait for the raw REPL, the reset and HELLO (default 10)")
-    parser.add_argument("--device-dir", type=Path, default=DEFAULT_DEVICE_DIR, help=argparse.SUPPRESS)
+    parser.add_argument("--device-dir", type=Path, default=DEFAULT_DEVICE_DIR, metavar="DIR",
+                        help="firmware folder with main.py and lib/ (default: this checkout's device/)")
 
 
 def run(args: argparse.Namespace) -> int:
