@@ -17,7 +17,7 @@ from assistloc_host.fleet.sharing import FingerprintReplica, ReplicaSubscriber, 
 from assistloc_host.fleet.vda5050.agent import Vda5050Agent
 from assistloc_host.fleet.vda5050.client import Vda5050Client
 from assistloc_host.fleet.vda5050.schemas import Vda5050Schemas
-from assistloc_host.lidar.rplidar import RPLidar
+from assistloc_host.lidar.driver import RPLidarA1
 from assistloc_host.link.serial_link import Link
 
 log = logging.getLogger(__name__)
@@ -74,8 +74,11 @@ class AgentShell:
         self.link.request("STOP", latch=0)  # a STOP latched by the last run's exit would keep the wheels still
         self.lidar = None
         if cfg.lidar:
-            self.lidar = RPLidar.open(cfg.lidar)
+            self.lidar = RPLidarA1(cfg.lidar)
+            self.lidar.open()
             self._closers.append(self.lidar.close)
+            self.lidar.ensure_healthy()
+            self.lidar.start_motor()
             self.lidar.start_scan()
         log.info("%s (%s): board %s on %s", cfg.robot_id, cfg.role, self.link.hello["board"], cfg.device)
 
@@ -93,7 +96,7 @@ class AgentShell:
             agent.on_message(msg, self._time(msg))
         if self.lidar is not None:
             for rev in self.lidar.poll():
-                agent.on_scan(rev, rev.t)
+                agent.on_scan(rev, rev.end_time)
         if agent.ready:
             self.goals.apply(agent, self.vda.step(robot_status(agent, now)))
         cmd = agent.control(now)

@@ -1,0 +1,1 @@
+"""Experiments that run the agents against the simulator."""

@@ -1,0 +1,278 @@
+"""The thesis experiment in the simulator: every robot's agent core on its emulated board, in lockstep.
+
+The lead calibrates its magnetometer, drives its route while mapping (SLAM) and fingerprinting GoT against
+its fused pose, then shares the fingerprint map as MQTT tiles; the client, which has calibrated meanwhile,
+waits until its replica holds every tile and then drives its route, patching each GoT fix from the replica.
+Everything goes through the real framing, decoding and estimation code; the only shortcut is the clock: in
+lockstep the emulated boards tick in sim time, so a message's device time is its measurement time.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from assistloc_host.agent.config import AgentConfig, NavConfig
+from assistloc_host.agent.core import RobotAgent
+from assistloc_host.fingerprint.store import FingerprintStore
+from assistloc_host.fleet.broker import EmbeddedBroker
+from assistloc_host.fleet.mqtt import BrokerAddress
+from assistloc_host.fleet.sharing import FingerprintReplica, ReplicaSubscriber, TilePublisher
+from assistloc_host.lidar.driver import RPLidarA1
+from assistloc_host.link.serial_link import Link
+from assistloc_host.localization import Beacon, BeaconTable, OdometryConfig
+from assistloc_host.nav.navigator import DONE, FAILED
+from assistloc_host.sim.runner import Simulation
+from assistloc_host.sim.scenario import RobotConfig, Scenario
+
+log = logging.getLogger(__name__)
+
+# Thesis speeds (FACTS §3): lead 0.25 m/s, 0.4 rad/s; client 0.5 m/s, 0.7 rad/s.
+ROLE_NAV = {"lead": NavConfig(max_speed=0.25, max_turn_rate=0.4), "client": NavConfig(max_speed=0.5, max_turn_rate=0.7)}
+CONTROL_PERIOD = 0.05
+RECORD_PERIOD = 0.1
+REPLICATION_TIMEOUT_S = 20.0  # wall clock
+
+
+def agent_config(scenario: Scenario, robot: RobotConfig, out_dir: Path) -> AgentConfig:
+    """What a robot's agent is configured with: the surveyed beacons, nominal geometry, the start pose."""
+    d = robot.drive
+    return AgentConfig(
+        robot_id=robot.id, role=robot.role, fleet=scenario.name,
+        beacons=BeaconTable(Beacon(b.id, b.x, b.y, b.z) for b in scenario.beacons),
+        initial_pose=tuple(robot.start), receiver_z=robot.receiver_offset[2],
+        range_sigma=max(scenario.got.sigma, 0.01),
+        odometry=OdometryConfig(wheel_radius_left=d.wheel_radius, wheel_radius_right=d.wheel_radius,
+                                wheel_base=d.wheel_base, counts_per_rev=robot.counts_per_rev),
+        nav=ROLE_NAV[robot.role], fingerprint_db=str(out_dir / f"fingerprints-{robot.id}.sqlite"))
+
+
+@dataclass
+class RobotRun:
+    """One robot in the experiment: its config, agent, link, lidar and phase times."""
+
+    cfg: RobotConfig
+    agent: RobotAgent
+    link: Link
+    lidar: RPLidarA1 | None
+    route: tuple[tuple[float, float], ...]
+    t_start: float | None = None  # began driving its route
+    t_end: float | None = None  # reached its last waypoint
+    next_control: float = 0.0
+    next_record: float = 0.0
+    commands: int = 0
+
+
+@dataclass
+class ExperimentResult:
+    scenario: str
+    sim_s: float
+    wall_s: float
+    robots: dict[str, RobotRun]
+    truth: dict[str, object]
+    fingerprint_version: int
+    notes: list[str] = field(default_factory=list)
+
+
+class LockstepExperiment:
+    """Build with a scenario, `run()` it; the result holds each agent's tracks and the ground truth."""
+
+    def __init__(self, scenario: Scenario, out_dir: str | Path | None = None, *, seed: int | None = None,
+                 max_sim_s: float = 900.0, broker_port: int | None = None,
+                 progress: Callable[[str], None] | None = None, recorder=None) -> None:
+        self.scenario = scenario
+        self.out_dir = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="assistloc-sim-"))
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.max_sim_s = max_sim_s
+        self.progress = progress
+        self.recorder = recorder  # experiment.recording.ExperimentRecorder or None
+        self.notes: list[str] = []
+        ids = frozenset(r.id for r in scenario.robots)
+        self.sim = Simulation(scenario, agents=ids, seed=seed)
+        self.runs: dict[str, RobotRun] = {}
+        self.broker: EmbeddedBroker | None = None
+        self.publisher: TilePublisher | None = None
+        self.subscribers: list[ReplicaSubscriber] = []
+        self.replicas: dict[str, FingerprintReplica] = {}
+        self.store: FingerprintStore | None = None
+        self._phase = "lead"
+        self._broker_port = broker_port
+        try:
+            self._build()
+        except BaseException:
+            self.close()
+            raise
+
+    # ------------------------------------------------------------------ set-up
+    def _build(self) -> None:
+        paths = self.sim.paths()
+        lead_map = None
+        for robot in self.scenario.robots:
+            cfg = agent_config(self.scenario, robot, self.out_dir)
+            fingerprints = None
+            if robot.role == "client":
+                replica = FingerprintReplica(cfg.fingerprint_db, cfg.fingerprint)
+                self.replicas[robot.id] = replica
+                fingerprints = replica
+            agent = RobotAgent(cfg, fingerprints)
+            if robot.role == "lead":
+                lead_map = agent.fingerprints
+                self.store = FingerprintStore(cfg.fingerprint_db, cfg.fingerprint)
+            link = Link.open(paths[robot.id]["device"], threaded=False, handshake=False, ping_interval=None,
+                             time_source=lambda: self.sim.t)
+            lidar = None
+            if paths[robot.id]["lidar"]:
+                lidar = RPLidarA1(paths[robot.id]["lidar"], read_timeout=0.0, clock=lambda: self.sim.t)
+                lidar.open()
+                lidar.start_motor()
+                lidar.start_scan()
+            self.runs[robot.id] = RobotRun(robot, agent, link, lidar, robot.route.waypoints)
+        port = self._broker_port or _free_port()
+        self.broker = EmbeddedBroker("127.0.0.1", port).start()
+        address = BrokerAddress("127.0.0.1", port)
+        fleet = self.scenario.name
+        if lead_map is not None:
+            self.publisher = TilePublisher(lead_map, fleet, address, client_id="lead")
+        for rid, replica in self.replicas.items():
+            self.subscribers.append(ReplicaSubscriber(replica, fleet, address, client_id=rid))
+        self.sim.add_consumer(self._consume)
+
+    # ------------------------------------------------------------------ the lockstep consumer
+    def _consume(self, t: float) -> None:
+        rec = self.recorder
+        for rid, run in self.runs.items():
+            agent = run.agent
+            for msg in run.link.poll():
+                tm = msg.t_device if msg.t_device is not None else t
+                agent.on_message(msg, tm)
+                if rec is not None:
+                    rec.device(rid, tm, msg)
+            if run.lidar is not None:
+                for rev in run.lidar.poll():
+                    agent.on_scan(rev, rev.end_time)
+                    if rec is not None:
+                        rec.scan(rid, rev.end_time, rev)
+            if t >= run.next_control:
+                run.next_control = t + CONTROL_PERIOD
+                self._phase_step(run, t)
+                cmd = agent.control(t)
+                run.link.send("CMD_WHEELS", left=cmd.left, right=cmd.right, timeout_ms=cmd.timeout_s)
+                run.commands += 1
+                if rec is not None:
+                    rec.control(rid, t, cmd)
+            if t >= run.next_record and agent.ready:
+                run.next_record = t + RECORD_PERIOD
+                agent.record(t)
+                if rec is not None:
+                    rec.estimates(rid, t, agent)
+
+    def _phase_step(self, run: RobotRun, t: float) -> None:
+        agent = run.agent
+        nav = agent.navigator
+        if run.t_start is None:
+            if agent.ready and (run.cfg.role == "lead" or self._phase == "client"):
+                agent.set_goals(run.route)
+                run.t_start = t
+                if self.recorder is not None:
+                    self.recorder.goals(run.cfg.id, t, run.route)
+                self._say(f"t={t:6.1f} s  {run.cfg.id}: driving {len(run.route)} waypoints")
+        elif run.t_end is None and nav.progress.state in (DONE, FAILED):
+            run.t_end = t
+            self._say(f"t={t:6.1f} s  {run.cfg.id}: route {nav.progress.state}"
+                      + (f" ({nav.progress.error})" if nav.progress.error else ""))
+            if run.cfg.role == "lead":
+                self._share_fingerprints()
+                self._phase = "client"
+
+    def _share_fingerprints(self) -> None:
+        """Persist the lead's map, publish its tiles and wait (wall clock) until every replica holds them."""
+        lead = next(r for r in self.runs.values() if r.cfg.role == "lead")
+        fmap = lead.agent.fingerprints
+        if self.store is not None:
+            self.store.sync(fmap)
+        if self.publisher is None:
+            return
+        deadline = time.monotonic() + REPLICATION_TIMEOUT_S
+        while not self.publisher.connected.is_set() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        self.publisher.publish_changed()
+        if self.recorder is not None:
+            self.recorder.tiles(lead.cfg.id, self.sim.t, fmap)
+        tiles = {k: fmap.tile_version(k) for k in fmap.tiles()}
+        while time.monotonic() < deadline:
+            if all(rep.tile_version(k) >= v for rep in self.replicas.values() for k, v in tiles.items()):
+                self._say(f"fingerprint map shared: {len(tiles)} tiles, {len(fmap.cells())} cells")
+                return
+            time.sleep(0.01)
+        self.notes.append("fingerprint replication timed out: the client drove with a partial map")
+        self._say(self.notes[-1])
+
+    def _say(self, text: str) -> None:
+        log.info("%s", text)
+        if self.progress is not None:
+            self.progress(text)
+
+    # ------------------------------------------------------------------ run
+    def done(self) -> bool:
+        return all(r.t_end is not None for r in self.runs.values())
+
+    def run(self, tick: Callable[[float], None] | None = None) -> ExperimentResult:
+        wall0 = time.monotonic()
+        next_tick = 0.0
+        while not self.done() and self.sim.t < self.max_sim_s:
+            self.sim.step()
+            if tick is not None and self.sim.t >= next_tick:
+                next_tick = self.sim.t + 5.0
+                tick(self.sim.t)
+        if not self.done():
+            self.notes.append(f"stopped at the {self.max_sim_s:.0f} s sim-time limit before every route ended")
+        for run in self.runs.values():
+            run.t_end = run.t_end if run.t_end is not None else self.sim.t
+        wall = time.monotonic() - wall0
+        truth = {rid: self.sim.truth.pose_array(rid) for rid in self.runs}
+        if self.recorder is not None:
+            for rid, rows in truth.items():
+                self.recorder.truth(rid, rows)
+        lead = [r for r in self.runs.values() if r.cfg.role == "lead"]
+        version = lead[0].agent.fingerprints.version if lead else 0
+        return ExperimentResult(self.scenario.name, self.sim.t, wall, self.runs, truth, version, list(self.notes))
+
+    def close(self) -> None:
+        for run in self.runs.values():
+            try:
+                run.link.send("STOP", latch=1)
+            except Exception:  # the board may already be gone; closing must go on
+                log.debug("STOP to %s failed", run.cfg.id, exc_info=True)
+            run.link.close()
+            if run.lidar is not None:
+                run.lidar.close()
+        for sub in self.subscribers:
+            sub.close()
+        if self.publisher is not None:
+            self.publisher.close()
+        for rep in self.replicas.values():
+            rep.close()
+        if self.store is not None:
+            self.store.close()
+        if self.broker is not None:
+            self.broker.stop()
+        self.sim.close()
+
+    def __enter__(self) -> "LockstepExperiment":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

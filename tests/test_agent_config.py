@@ -1,0 +1,79 @@
+"""Agent TOML configuration: a full file loads; every mistake is named."""
+
+import math
+
+import pytest
+
+from assistloc_host.agent.config import ConfigError, load_agent_config
+
+GOOD = """
+robot_id = "client-1"
+role = "client"
+fleet = "lab"
+device = "/dev/ttyACM0"
+initial_pose = [-1.0, -1.0, 0.5]
+receiver_z = 0.25
+beacons = [
+  { id = 1, x = -2.0, y = 4.0, z = 5.0 },
+  { id = 2, x = -2.0, y = -4.0, z = 5.0 },
+  { id = 3, x = 2.0, y = 0.0, z = 5.0 },
+]
+
+[odometry]
+wheel_radius_left = 0.036
+wheel_radius_right = 0.035
+wheel_base = 0.21
+
+[nav]
+controller = "go_to_point"
+max_speed = 0.5
+
+[broker]
+url = "mqtt://127.0.0.1:1883"
+username = "client-1"
+password = "secret"
+
+[fingerprint]
+resolution = 0.2
+tile_size = 2.0
+"""
+
+
+def write(tmp_path, text):
+    p = tmp_path / "agent.toml"
+    p.write_text(text)
+    return p
+
+
+def test_a_complete_file_loads_with_its_values(tmp_path):
+    cfg = load_agent_config(write(tmp_path, GOOD))
+    assert cfg.robot_id == "client-1" and cfg.role == "client" and cfg.fleet == "lab"
+    assert cfg.initial_pose == (-1.0, -1.0, 0.5)
+    assert sorted(cfg.beacons) == [1, 2, 3] and cfg.beacons[3].x == 2.0
+    assert cfg.odometry.wheel_radius_left == 0.036 and cfg.odometry.counts_per_rev == 1920
+    assert cfg.nav.controller == "go_to_point" and cfg.nav.max_speed == 0.5
+    assert cfg.broker.username == "client-1"
+    assert cfg.fingerprint.resolution == 0.2
+    assert math.isclose(cfg.cmd_timeout_s, 0.25)
+
+
+@pytest.mark.parametrize("change, words", [
+    (("role = \"client\"", "role = \"boss\""), "role"),
+    (("controller = \"go_to_point\"", "controller = \"teleport\""), "nav.controller"),
+    (("wheel_base = 0.21", "wheel_base = -1"), "wheel_base"),
+    (("[nav]", "[nav]\nmax_sped = 1"), "max_sped"),
+    (("fleet = \"lab\"", "fleat = \"lab\""), "fleat"),
+    (("initial_pose = [-1.0, -1.0, 0.5]", "initial_pose = [1, 2]"), "initial_pose"),
+    (("resolution = 0.2", "resolution = 0.3"), "tile_size"),
+    (("robot_id = \"client-1\"\n", ""), "robot_id"),
+])
+def test_mistakes_are_named(tmp_path, change, words):
+    with pytest.raises(ConfigError, match=words):
+        load_agent_config(write(tmp_path, GOOD.replace(*change)))
+
+
+def test_missing_and_broken_files_are_reported(tmp_path):
+    with pytest.raises(ConfigError, match="no such file"):
+        load_agent_config(tmp_path / "nope.toml")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_agent_config(write(tmp_path, "role = [unclosed"))
