@@ -39,6 +39,24 @@ def test_main_loop_allocates_nothing_in_steady_state():
     assert r["target"] == 4000 and r["duty"] > 0
 
 
+def test_each_board_profile_boots_with_its_encoder_backend():
+    code = """
+import json
+import hw
+from loopback import LoopbackSerial
+from firmware import Firmware
+out = {}
+for board, backend in (("teensy41", "machine"), ("esp32", "irq"), ("pico", "pio")):
+    fw = Firmware({"board": board, "encoders": {"backend": backend}}, hw, LoopbackSerial())
+    out[board] = [fw.errors, type(fw.encoders[0]).__name__ if fw.motors else None]
+print(json.dumps(out))
+"""
+    r = run_device(code)
+    assert r["teensy41"] == [[], "HwEncoder"] and r["esp32"] == [[], "IrqEncoder"]
+    # No rp2 module on this port: a clear setup error, the board stays up with its motors off.
+    assert r["pico"][1] is None and "hardware setup failed" in r["pico"][0][0]
+
+
 def test_quadrature_table_all_sixteen_transitions():
     code = """
 import json

@@ -142,7 +142,9 @@ def make_encoder(hw, backend, unit, pin_a, pin_b, invert, filter_ns):
     b = hw.pin_in(pin_b)
     if backend == "irq":
         import micropython
-        micropython.alloc_emergency_exception_buf(100)  # a traceback from the ISR instead of a bare fault
+        reserve = getattr(micropython, "alloc_emergency_exception_buf", None)  # absent on the wasm port
+        if reserve:
+            reserve(100)  # a traceback from the ISR instead of a bare fault
         return IrqEncoder(a, b, sign, hw.irq)
     if backend == "pio":
         sm = hw.pio_state_machine(unit, pio_program(hw.pio_module()), 1000000, pin_a)

@@ -80,7 +80,7 @@ class Firmware:
         if not errors:
             try:
                 self._build(cfg, now)
-            except (ValueError, TypeError, OSError, ImportError) as e:
+            except Exception as e:
                 # A pin the port refuses, a bus or module (rp2) that does not exist: motors stay off.
                 self.errors = ["hardware setup failed (check the pins in config.json): %s" % e]
                 self._safe()
