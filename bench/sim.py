@@ -4,7 +4,8 @@
 
 lidar_scans_per_s: whole revolutions produced by the emulated RPLidar (ray casting, noise, node encoding) for a
 robot moving through the maze. speedup: sim seconds per wall second of a lockstep thesis-maze run with both
-robots, their emulated boards (when the emulator is installed), the lead's lidar and the route drivers.
+robots, their emulated boards (when the emulator is installed), the route drivers and the lead's lidar scanning
+into a pty that a consumer drains.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import serial
 
 ROOT = Path(__file__).resolve().parent.parent
 for sub in ("host", "protocol"):
@@ -59,9 +61,19 @@ def lockstep_speedup(sim_seconds: float) -> tuple[float, float, bool]:
         sim = Simulation.from_name("thesis-maze", boards=False)
         boards = False
     with sim:
+        lidar = serial.Serial(sim.paths()["lead"]["lidar"], 115200, timeout=0)
+        lidar.write(b"\xa5\x20")  # the lead's lidar scans and a consumer drains it, as the lead agent would
+        received = [0]
+
+        def drain(t: float) -> None:
+            received[0] += len(lidar.read(lidar.in_waiting or 1))
+
+        sim.add_consumer(drain)
         wall0, cpu0 = time.perf_counter(), time.process_time()
         sim.run_for(sim_seconds)
         wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+        lidar.close()
+        assert received[0] > 5 * 1900 * sim_seconds * 0.9, received
     return sim_seconds / wall, sim_seconds / cpu, boards
 
 

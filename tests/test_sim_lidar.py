@@ -237,3 +237,31 @@ def test_points_are_taken_from_the_pose_at_their_own_time(lidar):
         start.append(abs(dist - box_distance(x, y, yaws[0] - math.radians(wire)) * 1000))
     assert max(own) <= 1.0
     assert max(start) > 50.0
+
+
+def test_a_revolution_is_remeasured_when_the_robot_changes_speed_during_it(lidar):
+    """Measured at its start from an extrapolated pose, a revolution is measured again when the robot starts
+    turning mid-way, so every node still matches the pose at its own time (to the device's tolerance)."""
+    port, ser, robot = lidar
+    t0 = 1.0
+    robot.advance(t0)
+    head = exchange(port, ser, b"\xa5\x20", t0, settle=0.0)
+    data, t = head[7:], t0
+    while t < t0 + 1.0 / 5.5 + 0.02:
+        t += 0.005
+        if abs(t - (t0 + 0.03)) < 1e-9:
+            robot.set_motor(0, -0.4, False)
+            robot.set_motor(1, 0.4, False)
+        robot.advance(t)
+        port.run_until(t)
+        data += ser.read(1 << 20)
+    time.sleep(0.02)
+    nodes = decode_scan_nodes(data + ser.read(1 << 20))[:360]
+    assert port.device.remeasured >= 1
+    times = t0 + np.arange(360) / (5.5 * 360)
+    xs, ys, yaws = robot.pose_at(times)
+    assert yaws[-1] - yaws[0] > 0.2
+    for (_, _, wire, dist), x, y, yaw in zip(nodes, xs, ys, yaws):
+        expected = box_distance(x, y, yaw - math.radians(wire)) * 1000
+        # Tolerance 5 mm, 5 mrad: a yaw error e moves the hit by about r * e (more at grazing incidence: 3x).
+        assert abs(dist - expected) <= 3 * expected * 0.005 + 5 + 1

@@ -33,6 +33,12 @@ DESC_HEALTH = bytes((SYNC, SYNC2, 0x03, 0x00, 0x00, 0x00, 0x06))
 DESC_SAMPLERATE = bytes((SYNC, SYNC2, 0x04, 0x00, 0x00, 0x00, 0x15))
 EXPRESS_SAMPLES = 32  # per 84-byte legacy express packet (16 cabins x 2)
 IDLE, SCANNING, EXPRESS = "idle", "scan", "express"
+# A revolution is measured when it starts, with the pose extrapolated from the present; before its samples go out
+# their poses are compared with the true track and the revolution is measured again (same random draws) when
+# the track left the extrapolation by more than this: well below the A1's range noise (~1.5 cm at 2 m), and above
+# the heading jitter wheel slip adds within one revolution (a few mrad), which would otherwise force re-measuring
+# every revolution several times.
+POSE_TOLERANCE = (0.005, 0.005)  # m, rad
 
 PoseAt = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
@@ -89,11 +95,14 @@ class RPLidarA1Device:
         self._motor_ready = 0.0
         self._rx = bytearray()
         self._rev: LidarRevolution | None = None
+        self._rev_poses: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._rev_draws: tuple[dict, float] | None = None
         self._idx = 0
         self._next_start = 0.0
         self._express: list[tuple[float, float]] = []  # (wire deg, range m) waiting for a full packet
         self._express_new = False
         self.revolutions = 0
+        self.remeasured = 0
         self.bad_requests = 0
 
     def set_motor(self, on: bool, t: float) -> None:
@@ -181,11 +190,14 @@ class RPLidarA1Device:
                 start = max(self._next_start, self._motor_ready)
                 if start > t:
                     break
-                self._rev = self.model.revolution(start, self.pose_at)
+                self._measure(start, remeasure=False)
                 self._idx = 0
                 self.revolutions += 1
             rev = self._rev
             n = int(np.searchsorted(rev.times, t, side="right"))
+            if n > self._idx and self._off_track(self._idx, n):
+                self._measure(rev.times[0], remeasure=True)
+                rev = self._rev
             if n > self._idx:
                 out += self._emit(rev, self._idx, n)
                 self._idx = n
@@ -194,6 +206,33 @@ class RPLidarA1Device:
             self._next_start = rev.end_time
             self._rev = None
         return bytes(out)
+
+    def _measure(self, start: float, remeasure: bool) -> None:
+        """Measure the revolution starting at `start`; a re-measurement replays the first one's random draws."""
+        model = self.model
+        if remeasure:
+            state, phase = self._rev_draws
+            model.rng.bit_generator.state = state
+            model._wire_phase = phase  # the model advances its sampling phase per revolution
+            self.remeasured += 1
+        else:
+            self._rev_draws = (model.rng.bit_generator.state, model._wire_phase)
+        used = []
+
+        def recorded(times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            pose = self.pose_at(times)
+            used.append(pose)
+            return pose
+
+        self._rev = model.revolution(start, recorded)
+        self._rev_poses = used[0]
+
+    def _off_track(self, i: int, n: int) -> bool:
+        """True when samples i..n were measured from poses that differ from the track now known for their times."""
+        x, y, yaw = self.pose_at(self._rev.times[i:n])
+        ux, uy, uyaw = (a[i:n] for a in self._rev_poses)
+        return bool(np.max(np.hypot(x - ux, y - uy)) > POSE_TOLERANCE[0]
+                    or np.max(np.abs(np.mod(yaw - uyaw + np.pi, 2 * np.pi) - np.pi)) > POSE_TOLERANCE[1])
 
     def _emit(self, rev: LidarRevolution, i: int, n: int) -> bytes:
         wire = wire_angle_deg(rev.angles[i:n])

@@ -136,7 +136,9 @@ class DiffDrive:
         self.shaft[0] += wl * dt
         self.shaft[1] += wr * dt
         self.x, self.y, self.yaw = x, y, yaw
-        self.v, self.w = v, w
+        # The body twist without this step's slip: what the wheels are driving at, for extrapolating the pose.
+        rl, rr = self.true_radius
+        self.v, self.w = 0.5 * (wl * rl + wr * rr), (wr * rr - wl * rl) / self.true_base
         return False
 
     def _arc(self, v: float, w: float, dt: float) -> tuple[float, float, float]:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from collections import deque
 
 import numpy as np
 
@@ -37,8 +36,8 @@ class SimRobot:
         self._k = 0
         self.t = 0.0
         self.collisions: list[tuple[float, float, float]] = []  # (t, x, y) when a collision started
-        n = int(HISTORY_S / physics_step) + 2
-        self._hist = deque([(0.0, self.body.x, self.body.y, self.body.yaw)], maxlen=n)
+        self._hist = _PoseHistory(int(HISTORY_S / physics_step) + 2)
+        self._hist.append(0.0, self.body.x, self.body.y, self.body.yaw)
 
     # ------------------------------------------------------------------ HardwareModel
     def advance(self, t: float) -> None:
@@ -81,19 +80,17 @@ class SimRobot:
     def pose_at(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """True pose at the given times: interpolated from the history, extrapolated with the current body twist
         past the present (a lidar revolution is measured as a whole when it starts)."""
-        h = np.array(self._hist)
+        ht, hx, hy, hyaw = self._hist.arrays()
         times = np.asarray(times, float)
-        yaw_h = np.unwrap(h[:, 3])
-        x = np.interp(times, h[:, 0], h[:, 1])
-        y = np.interp(times, h[:, 0], h[:, 2])
-        yaw = np.interp(times, h[:, 0], yaw_h)
-        ahead = np.clip(times - h[-1, 0], 0.0, None)
+        x = np.interp(times, ht, hx)
+        y = np.interp(times, ht, hy)
+        yaw = np.interp(times, ht, hyaw)
+        ahead = np.clip(times - ht[-1], 0.0, None)
         b = self.body
-        yaw_f = yaw_h[-1] + b.w * ahead
-        mid = yaw_h[-1] + 0.5 * b.w * ahead
-        x = np.where(ahead > 0, h[-1, 1] + b.v * ahead * np.cos(mid), x)
-        y = np.where(ahead > 0, h[-1, 2] + b.v * ahead * np.sin(mid), y)
-        yaw = np.where(ahead > 0, yaw_f, yaw)
+        mid = hyaw[-1] + 0.5 * b.w * ahead
+        x = np.where(ahead > 0, hx[-1] + b.v * ahead * np.cos(mid), x)
+        y = np.where(ahead > 0, hy[-1] + b.v * ahead * np.sin(mid), y)
+        yaw = np.where(ahead > 0, hyaw[-1] + b.w * ahead, yaw)
         return x, y, yaw
 
     def _step(self, dt: float) -> None:
@@ -105,6 +102,36 @@ class SimRobot:
         b = self.body
         if started:
             self.collisions.append((self.t, b.x, b.y))
-        self._hist.append((self.t, b.x, b.y, b.yaw))
+        self._hist.append(self.t, b.x, b.y, b.yaw)
         if self.got is not None and self.got.poll_due(self.t):
             self.got.ping(*self.receiver_position())
+
+
+class _PoseHistory:
+    """The last `size` poses as numpy columns (t, x, y, continuous yaw), appended in O(1) amortised."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._buf = np.empty((2 * size, 4))
+        self._start = 0
+        self._end = 0
+        self._raw_yaw = 0.0
+
+    def append(self, t: float, x: float, y: float, yaw: float) -> None:
+        if self._end > self._start:
+            # Unwrapped as it comes: the yaw column never jumps by 2 pi, so it can be interpolated.
+            cont = self._buf[self._end - 1, 3] + math.remainder(yaw - self._raw_yaw, 2.0 * math.pi)
+        else:
+            cont = yaw
+        self._raw_yaw = yaw
+        if self._end == len(self._buf):
+            keep = self._buf[self._end - self.size + 1:self._end].copy()
+            self._buf[:len(keep)] = keep
+            self._start, self._end = 0, len(keep)
+        self._buf[self._end] = (t, x, y, cont)
+        self._end += 1
+        self._start = max(self._start, self._end - self.size)
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        h = self._buf[self._start:self._end]
+        return h[:, 0], h[:, 1], h[:, 2], h[:, 3]

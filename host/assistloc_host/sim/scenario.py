@@ -78,7 +78,7 @@ class RobotConfig:
 class RunConfig:
     duration: float = 60.0  # s of sim time
     step: float = 0.01  # s, lockstep step (boards, lidars and consumers are synchronised once per step)
-    physics_step: float = 0.002  # s, fixed physics grid inside each robot
+    physics_step: float = 0.005  # s, fixed physics grid inside each robot (the firmware loops run at multiples)
     seed: int = 1
     pose_rate: float = 50.0  # Hz, ground-truth pose rows
 
