@@ -87,11 +87,13 @@ def test_stop_latches_until_cleared(robot):
     t_stop = robot.device_now()
     seqs = []
     msgs = robot.record(1.5, lambda: seqs.append(robot.wheels(setpoint, setpoint)))
+    robot.device_now()  # answered after every command before it: their replies are in
+    msgs += robot.link.poll()
     odom = [m for m in named(msgs, "ODOM") if m.t_device >= t_stop + WATCHDOG_S]
     assert odom and all(abs(m["left_speed"]) <= STOPPED * setpoint and abs(m["right_speed"]) <= STOPPED * setpoint
                         for m in odom), "a wheel turned while STOP was latched"
     refused = {m["ack_seq"] for m in named(msgs, "NACK") if m["code"] == schema.NACK_STOPPED}
-    assert set(seqs[:-1]) <= refused, "CMD_WHEELS during STOP was not refused with NACK_STOPPED"
+    assert set(seqs) <= refused, "CMD_WHEELS during STOP was not refused with NACK_STOPPED"
     assert any(m["flags"] & schema.ST_STOP_LATCHED for m in named(msgs, "STATUS"))
 
     assert robot.link.request("STOP", latch=0, timeout=2.0).name == "ACK"
