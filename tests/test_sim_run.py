@@ -26,6 +26,9 @@ def test_two_robot_thesis_maze_60s_lockstep_writes_ground_truth(tmp_path):
     assert lead[-1, 0] == pytest.approx(60.0) and len(lead) == 60 * 50 + 1
     # Both followed their routes through the firmware: the lead finished its first square.
     assert drivers["lead"].controller.index >= 4 and drivers["client"].controller.index >= 3
+    for d in drivers.values():  # the firmware parsed every GoT frame and every command
+        status = d.last["STATUS"]
+        assert status["got_ok"] > 600 and status["got_bad"] == 0 and status["rx_bad"] == 0
     for rows, cfg in ((lead, sc.robot("lead")), (client, sc.robot("client"))):
         step = np.hypot(np.diff(rows[:, 1]), np.diff(rows[:, 2])) / np.diff(rows[:, 0])
         assert step.max() < cfg.route.speed * 1.3  # the wheel loop holds the commanded speed

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import serial
 
-from assistloc_host.link.codec import StreamDecoder, encode
+from assistloc_host.link.codec import Message, StreamDecoder, encode
 from assistloc_host.nav.diff_drive import DiffDrive as Kinematics
 from assistloc_host.nav.go_to_point import TURN, GoToPoint
 from assistloc_host.sim.robot import SimRobot
@@ -30,7 +30,8 @@ class RouteDriver:
         d = robot.cfg.drive
         self.kinematics = Kinematics(d.wheel_radius, d.wheel_base)
         self.decoder = StreamDecoder()
-        self.received: dict[str, int] = {}
+        self.received: dict[str, int] = {}  # messages from the board by name
+        self.last: dict[str, Message] = {}  # the newest of each
         self._next = 0.0
         self._seq = 0
         self._state = self.controller.state
@@ -45,6 +46,7 @@ class RouteDriver:
         if waiting:
             for m in self.decoder.feed(self.port.read(waiting), t):
                 self.received[m.name] = self.received.get(m.name, 0) + 1
+                self.last[m.name] = m
         if t + 1e-9 < self._next:
             return
         self._next += self.period
