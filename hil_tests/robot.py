@@ -14,6 +14,8 @@ WALL_PER_DEVICE_S = 5.0
 
 
 class Robot:
+    """Commands and recordings over one link; what the tests assert on."""
+
     def __init__(self, link: Link) -> None:
         self.link = link
 

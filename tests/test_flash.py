@@ -205,6 +205,18 @@ def test_an_unknown_board_without_board_option_fails_at_the_board_step(virtual_b
 
 
 @pytest.mark.micropython
+def test_a_board_that_refuses_the_files_fails_at_the_file_copy_step(virtual_board):
+    repl = RawRepl(virtual_board)
+    repl.send(b"\r\x03\r\x01")
+    repl.until(b"raw REPL; CTRL-B to exit\r\n>")
+    assert repl.run(b"open('/lib', 'w').write('a file where the folder goes')") == b"OK\x04\x04>"
+    repl.sock.close()
+    proc = assistloc_flash("--port", virtual_board, "--board", "esp32", "--no-hello")
+    assert proc.returncode == 1
+    assert "step 'file copy'" in proc.stderr and "ENOTDIR" in proc.stderr
+
+
+@pytest.mark.micropython
 def test_nothing_listening_fails_at_the_port_step():
     proc = assistloc_flash("--port", f"socket://127.0.0.1:{free_port()}", "--board", "pico", "--no-hello")
     assert proc.returncode == 1
