@@ -263,5 +263,5 @@ def test_a_revolution_is_remeasured_when_the_robot_changes_speed_during_it(lidar
     assert yaws[-1] - yaws[0] > 0.2
     for (_, _, wire, dist), x, y, yaw in zip(nodes, xs, ys, yaws):
         expected = box_distance(x, y, yaw - math.radians(wire)) * 1000
-        # Tolerance 5 mm, 5 mrad: a yaw error e moves the hit by about r * e (more at grazing incidence: 3x).
-        assert abs(dist - expected) <= 3 * expected * 0.005 + 5 + 1
+        # Tolerance 10 mm, 10 mrad: a yaw error e moves the hit by about r * e (more at grazing incidence: 3x).
+        assert abs(dist - expected) <= 3 * expected * 0.01 + 10 + 1

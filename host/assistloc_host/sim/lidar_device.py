@@ -33,12 +33,11 @@ DESC_HEALTH = bytes((SYNC, SYNC2, 0x03, 0x00, 0x00, 0x00, 0x06))
 DESC_SAMPLERATE = bytes((SYNC, SYNC2, 0x04, 0x00, 0x00, 0x00, 0x15))
 EXPRESS_SAMPLES = 32  # per 84-byte legacy express packet (16 cabins x 2)
 IDLE, SCANNING, EXPRESS = "idle", "scan", "express"
-# A revolution is measured when it starts, with the pose extrapolated from the present; before its samples go out
-# their poses are compared with the true track and the revolution is measured again (same random draws) when
-# the track left the extrapolation by more than this: well below the A1's range noise (~1.5 cm at 2 m), and above
-# the heading jitter wheel slip adds within one revolution (a few mrad), which would otherwise force re-measuring
-# every revolution several times.
-POSE_TOLERANCE = (0.005, 0.005)  # m, rad
+# A revolution is measured when it starts, with the pose ahead of "now" extrapolated from the wheels' twist;
+# before its samples go out their poses are compared with the true track and the revolution is measured again
+# (same random draws) when the track left the extrapolation by more than this (the robot accelerated or turned):
+# below the A1's 1 degree angular step and its range noise (2 mm + 0.5 %: 7 mm at 1 m).
+POSE_TOLERANCE = (0.01, 0.01)  # m, rad
 
 PoseAt = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
 
