@@ -28,7 +28,7 @@ class SimRobot:
         self.id = cfg.id
         self.dt = physics_step
         self.body = DiffDrive(cfg.drive, cfg.start, world, phys_rng)
-        self.encoder = QuadratureEncoder(cfg.counts_per_rev)
+        self.encoder = QuadratureEncoder(cfg.counts_per_rev) if "encoders" in cfg.sensors else None
         self.battery = Battery(cfg.battery)
         self.mag = Magnetometer(cfg.magnetometer, mag_rng) if "magnetometer" in cfg.sensors else None
         self.got = (GotReceiver(got, beacons, cfg.receiver_id, got_rng, obstacles)
@@ -46,6 +46,8 @@ class SimRobot:
             self._step(dt)
 
     def encoder_counts(self) -> tuple[int, int]:
+        if self.encoder is None:
+            return 0, 0
         return self.encoder.counts(self.body.shaft[0]), self.encoder.counts(self.body.shaft[1])
 
     def mag_field(self) -> tuple[float, float, float]:
