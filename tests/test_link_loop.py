@@ -53,3 +53,23 @@ def test_unopenable_url_is_named():
         Link.open("nosuchscheme://x")
     with pytest.raises(LinkError, match="/nonexistent/tty"):
         Link.open("/nonexistent/tty")
+
+
+def test_requested_hello_keeps_device_time_continuous_and_an_unrequested_one_starts_an_epoch():
+    with Link.open("loop://", threaded=False, handshake=False, ping_interval=None) as link:
+        link.send("HELLO", **HELLO)
+        link.poll()
+        for k in range(100):  # wrap the 16-bit ticks once
+            link.send("ODOM", t_us=(1000 * k) % 65536, **ODOM)
+        before = link.poll()[-1].t_device
+        link.send("REQUEST_HELLO")
+        link.send("HELLO", **HELLO)  # the answer
+        link.send("ODOM", t_us=(1000 * 100) % 65536, **ODOM)
+        msgs = link.poll()
+        assert msgs[-1].t_device == pytest.approx(before + 0.001)
+        assert link.clock.epoch == 1 and link.stats.unsolicited_hello == 0  # epoch 1 began at the first HELLO
+        link.send("HELLO", **HELLO)  # unasked: the board rebooted
+        link.send("ODOM", t_us=5000, **ODOM)
+        msgs = link.poll()
+        assert msgs[-1].t_device == pytest.approx(0.005)
+        assert link.clock.epoch == 2 and link.stats.unsolicited_hello == 1

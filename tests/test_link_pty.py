@@ -48,6 +48,8 @@ class PtyBoard:
         self.received = Counter()
         self.streaming = False
         self.idle = threading.Event()  # set by the telemetry thread while it is not streaming
+        self.stop = threading.Event()
+        self.threads: list[threading.Thread] = []
         self.master = -1
         self.plug()
 
@@ -68,10 +70,11 @@ class PtyBoard:
 
     def _start(self) -> None:
         self.stop = threading.Event()
-        self.threads = [threading.Thread(target=self._read_loop, daemon=True),
-                        threading.Thread(target=self._telemetry_loop, daemon=True)]
-        for t in self.threads:
+        threads = [threading.Thread(target=self._read_loop, daemon=True),
+                   threading.Thread(target=self._telemetry_loop, daemon=True)]
+        for t in threads:
             t.start()
+        self.threads = threads  # only started threads: unplug() may join them at any moment
 
     def _halt(self) -> None:
         self.stop.set()
@@ -81,6 +84,9 @@ class PtyBoard:
 
     def unplug(self) -> None:
         self._halt()
+        # Gone from the path first: the freed /dev/pts number may be reused at once by another pty
+        # (another test, another process), which the link must not reach through a stale symlink.
+        os.unlink(self.link_path)
         os.close(self.master)
         os.close(self.slave)
 
@@ -109,10 +115,13 @@ class PtyBoard:
             ready, _, _ = select.select([self.master], [], [], 0.02)
             if ready:
                 try:
-                    self.dec.feed(os.read(self.master, 4096))
-                except OSError:  # the link closed its end
+                    data = os.read(self.master, 4096)
+                except OSError:  # the link closed its end of the pty
+                    data = b""
+                if not data:  # ... or of the socket
                     time.sleep(0.01)
                     continue
+                self.dec.feed(data)
 
     def _on_frame(self, type_id: int, seq: int, vals: list) -> None:
         self.received[type_id] += 1

@@ -47,6 +47,7 @@ log = logging.getLogger(__name__)
 
 DOWN, HANDSHAKING, UP = "down", "handshaking", "up"
 READ_CHUNK = 4096
+POLL_READS_MAX = 64
 
 
 class LinkError(RuntimeError):
@@ -159,6 +160,7 @@ class Link:
         self.stats.rejected = self._decoder.counts  # live view, cumulative over reconnects
         self._write_lock = threading.Lock()
         self._write_failed = False
+        self._hello_requested = False
         self._seq = 0
         self._token = 0
         self._pings: dict[int, float] = {}  # token -> host send time
@@ -295,7 +297,9 @@ class Link:
                     waiter.error = LinkDown(f"link to {self.url!r} is {self.state}: {name} not sent")
                     waiter.event.set()
                 return seq
-            if name == "PING":
+            if name == "REQUEST_HELLO":
+                self._hello_requested = True
+            elif name == "PING":
                 self._pings[fields["token"]] = self._now()
                 if len(self._pings) > 64:  # unanswered probes: keep the newest
                     del self._pings[next(iter(self._pings))]
@@ -324,8 +328,9 @@ class Link:
         """
         self._raise_error()
         if not self.threaded:
-            while self._service():
-                pass
+            for _ in range(POLL_READS_MAX):  # bounded: a board streaming faster than we read cannot trap us
+                if not self._service():
+                    break
             self._raise_error()
         with self._queue_ready:
             out = list(self._queue)
@@ -435,11 +440,16 @@ class Link:
             self.state = DOWN
             self._fail_waiters(self._error)
             return
-        if self.state == UP and self.hello is not None:
+        requested, self._hello_requested = self._hello_requested, False
+        rebooted = self.state == UP and self.hello is not None and not requested
+        if rebooted:
             self.stats.unsolicited_hello += 1
+        # A new connection or a reboot may restart the board's ticks: start a new clock epoch. A HELLO we
+        # asked for on a live link keeps the epoch, so device time stays continuous.
+        if self.state != UP or rebooted or self.hello is None or f["tick_bits"] != self.clock.tick_bits:
+            self.clock.reset(f["tick_bits"])
+            self._pings.clear()
         self.hello = msg
-        self.clock.reset(f["tick_bits"])
-        self._pings.clear()
         self._rx_seq = msg.seq
         if self.state != UP:
             self.stats.connects += 1
