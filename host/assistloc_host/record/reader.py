@@ -24,8 +24,9 @@ class RecordedMessage:
     data: dict
 
 
-def iter_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iterator[RecordedMessage]:
-    """Messages of the given topics (all if None) in log-time order.
+def iter_messages(path: str | Path, topics: Iterable[str] | None = None,
+                  file_order: bool = False) -> Iterator[RecordedMessage]:
+    """Messages of the given topics (all if None) in log-time order, or in the order written if file_order.
 
     A recording cut short (no summary, e.g. the process was killed) is read up to its last complete chunk.
     """
@@ -42,10 +43,11 @@ def iter_messages(path: str | Path, topics: Iterable[str] | None = None) -> Iter
         except McapError:
             summary = None
         if summary is not None:
-            for schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
+            for schema, channel, message in reader.iter_messages(topics=topics, log_time_order=not file_order):
                 yield _decode(path, schema, channel, message)
             return
-    yield from sorted(_salvage(path, topics), key=lambda m: m.log_time_ns)
+    salvaged = _salvage(path, topics)
+    yield from salvaged if file_order else sorted(salvaged, key=lambda m: m.log_time_ns)
 
 
 def _salvage(path: Path, topics: list[str] | None) -> list[RecordedMessage]:

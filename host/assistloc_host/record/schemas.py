@@ -23,6 +23,9 @@ _QUATERNION = {"type": "object", "title": "foxglove.Quaternion", "properties": {
 _POSE = {"type": "object", "title": "foxglove.Pose", "properties": {"position": _VECTOR3, "orientation": _QUATERNION},
          "required": ["position", "orientation"]}
 _NUMBERS = {"type": "array", "items": {"type": "number"}}
+# Optional on every message an experiment recording replays: the exact time the agent was given (the stamp
+# rounds to ns) and the write order, which replay follows (measurement times are not in processing order).
+_REPLAY = {"t": {"type": "number"}, "seq": {"type": "integer", "minimum": 0}}
 
 SCHEMAS: dict[str, dict] = {
     "foxglove.PoseInFrame": {
@@ -30,12 +33,13 @@ SCHEMAS: dict[str, dict] = {
         "optional 3x3 (x, y, yaw) covariance, row-major, and the estimator name.",
         "type": "object", "properties": {
             "timestamp": _TIME, "frame_id": {"type": "string"}, "pose": _POSE,
-            "covariance": {**_NUMBERS, "minItems": 9, "maxItems": 9}, "source": {"type": "string"}},
+            "covariance": {**_NUMBERS, "minItems": 9, "maxItems": 9}, "source": {"type": "string"}, **_REPLAY},
         "required": ["timestamp", "frame_id", "pose"]},
     "foxglove.PosesInFrame": {
         "title": "foxglove.PosesInFrame", "description": "An array of poses in a frame (e.g. a planned path)",
         "type": "object", "properties": {
-            "timestamp": _TIME, "frame_id": {"type": "string"}, "poses": {"type": "array", "items": _POSE}},
+            "timestamp": _TIME, "frame_id": {"type": "string"}, "poses": {"type": "array", "items": _POSE},
+            "nodes": {"type": "array", "items": _NUMBERS}, **_REPLAY},
         "required": ["timestamp", "frame_id", "poses"]},
     "foxglove.LaserScan": {
         "title": "foxglove.LaserScan", "description": "Evenly spaced ranges from a planar lidar",
@@ -49,14 +53,14 @@ SCHEMAS: dict[str, dict] = {
         "type": "object", "properties": {
             "receive_time": {"type": "number"}, "source": {"type": "string"},
             "encoding": {"const": "base64"}, "data": {"type": "string", "contentEncoding": "base64"},
-            "size": {"type": "integer", "minimum": 0}},
+            "size": {"type": "integer", "minimum": 0}, **_REPLAY},
         "required": ["receive_time", "source", "encoding", "data", "size"]},
     "assistloc.LidarRevolution": {
         "title": "assistloc.LidarRevolution", "description": "One lidar revolution as measured: angles (rad, "
         "CCW in base_link), ranges (m, 0 = no return), qualities",
         "type": "object", "properties": {
             "timestamp": _TIME, "frame_id": {"type": "string"}, "angles": _NUMBERS, "ranges": _NUMBERS,
-            "qualities": {"type": "array", "items": {"type": "integer"}}},
+            "qualities": {"type": "array", "items": {"type": "integer"}}, "times": _NUMBERS, **_REPLAY},
         "required": ["timestamp", "frame_id", "angles", "ranges", "qualities"]},
     "assistloc.FingerprintUpdate": {
         "title": "assistloc.FingerprintUpdate", "description": "A GoT error measured at a map position (m)",
@@ -64,6 +68,24 @@ SCHEMAS: dict[str, dict] = {
             "timestamp": _TIME, "x": {"type": "number"}, "y": {"type": "number"},
             "err_x": {"type": "number"}, "err_y": {"type": "number"}},
         "required": ["timestamp", "x", "y", "err_x", "err_y"]},
+    "assistloc.WheelCommand": {
+        "title": "assistloc.WheelCommand", "description": "Wheel speed targets sent to a board (rad/s) and the "
+        "command watchdog timeout (s)",
+        "type": "object", "properties": {
+            "timestamp": _TIME, "left": {"type": "number"}, "right": {"type": "number"},
+            "timeout_s": {"type": "number", "minimum": 0}, **_REPLAY},
+        "required": ["timestamp", "left", "right", "timeout_s"]},
+    "assistloc.FingerprintTiles": {
+        "title": "assistloc.FingerprintTiles", "description": "Fingerprint map tiles as shared over MQTT "
+        "(assistloc_host.fingerprint.tiles snapshots, base64)",
+        "type": "object", "properties": {
+            "timestamp": _TIME, "source": {"type": "string"},
+            "tiles": {"type": "array", "items": {"type": "object", "properties": {
+                "tx": {"type": "integer"}, "ty": {"type": "integer"}, "version": {"type": "integer", "minimum": 0},
+                "cells": {"type": "integer", "minimum": 0},
+                "data": {"type": "string", "contentEncoding": "base64"}},
+                "required": ["tx", "ty", "version", "data"]}}, **_REPLAY},
+        "required": ["timestamp", "source", "tiles"]},
     "assistloc.Json": {"title": "assistloc.Json", "description": "Any JSON object", "type": "object"},
 }
 
@@ -134,6 +156,18 @@ def laser_scan(t: float, angles, ranges, beams: int = 360, frame_id: str = "lase
     out[~np.isfinite(out)] = 0.0
     return {"timestamp": stamp(t), "frame_id": frame_id, "pose": _pose(0.0, 0.0, 0.0), "start_angle": 0.0,
             "end_angle": 2.0 * math.pi * (beams - 1) / beams, "ranges": out.tolist(), "intensities": []}
+
+
+def wheel_command(t: float, left: float, right: float, timeout_s: float) -> dict:
+    """assistloc.WheelCommand."""
+    return {"timestamp": stamp(t), "left": float(left), "right": float(right), "timeout_s": float(timeout_s)}
+
+
+def fingerprint_tiles(t: float, source: str, tiles: Sequence[tuple[tuple[int, int], int, int, bytes]]) -> dict:
+    """assistloc.FingerprintTiles from (tile key, version, cell count, payload) tuples."""
+    return {"timestamp": stamp(t), "source": source, "tiles": [
+        {"tx": int(key[0]), "ty": int(key[1]), "version": int(version), "cells": int(cells),
+         "data": base64.b64encode(bytes(payload)).decode("ascii")} for key, version, cells, payload in tiles]}
 
 
 def fingerprint_update(t: float, x: float, y: float, err_x: float, err_y: float) -> dict:
