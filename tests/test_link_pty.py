@@ -17,7 +17,7 @@ from collections import Counter
 
 import pytest
 
-from assistloc_host.link import Link, LinkTimeout, VersionMismatch
+from assistloc_host.link import Link, LinkTimeout, VersionMismatch, codec
 from assistloc_protocol import schema
 from assistloc_protocol.frames import FrameDecoder, FrameEncoder
 
@@ -245,6 +245,9 @@ def test_requests_are_answered_by_seq(board, link_path):
         assert heard == [ack, nack] and link.stats.callback_errors == 1
         rtt = link.ping()
         assert 0 < rtt < 0.5
+        epoch = link.clock.epoch
+        assert link.request("REQUEST_HELLO").name == "HELLO"
+        assert link.clock.epoch == epoch and link.stats.unsolicited_hello == 0
         link.send("STOP", latch=1)
         with pytest.raises(LinkTimeout, match="STOP"):  # the board does not acknowledge STOP
             link.request("STOP", latch=0, timeout=0.1)
@@ -368,3 +371,19 @@ def test_socket_url_reconnects_when_the_far_side_drops():
     finally:
         board.unplug()
         board.server.close()
+
+
+def test_a_silent_port_times_out_naming_it():
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    path = os.ttyname(slave)
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(LinkTimeout, match=f"no HELLO from '{path}'"):
+            Link.open(path, handshake_timeout=0.3)
+        assert time.monotonic() - t0 < 2.0
+        sent = codec.StreamDecoder().feed(os.read(master, 256))
+        assert len(sent) >= 1 and {m.name for m in sent} == {"REQUEST_HELLO"}  # retried until the timeout
+    finally:
+        os.close(master)
+        os.close(slave)
