@@ -40,10 +40,13 @@ class SlamConfig:
     loop_min_score: float = 0.6
     loop_min_margin: float = 0.03  # best minus runner-up correlative score (mean per point) below this rejects
     loop_max_sigma: float = 0.03  # reject a match whose translation is less certain than this (m)
-    edge_sigma_xy: float = 0.02  # odometry-chain edges between keyframes
-    edge_sigma_yaw: float = 0.01
+    loop_agreement: float = 0.2  # candidates of one attempt must put the robot within this of each other (m)
+    loop_recent: int = 50  # keyframes after a closure during which ...
+    loop_recent_max_correction: float = 0.3  # ... a closure may move the estimate at most this much (m)
+    edge_sigma_xy: float = 0.005  # floor added to the match covariance of chain edges between keyframes
+    edge_sigma_yaw: float = 0.0005
     loop_sigma_xy: float = 0.03
-    loop_sigma_yaw: float = 0.01
+    loop_sigma_yaw: float = 0.02
     rebuild_tolerance: float = 0.02  # rebuild the map when optimisation moves a keyframe by more (m)
 
 
@@ -151,11 +154,23 @@ class Slam:
         self.keyframes.append(Keyframe(t, pts.astype(np.float32), sensor))
         k = self.graph.add_node(self.pose)
         if k > 0:
-            cfg = self.config
-            info = np.diag([cfg.edge_sigma_xy ** -2, cfg.edge_sigma_xy ** -2, cfg.edge_sigma_yaw ** -2])
-            self.graph.add_edge(k - 1, k, relative(self.graph.nodes[k - 1], self.pose), info)
+            self.graph.add_edge(k - 1, k, relative(self.graph.nodes[k - 1], self.pose), self._chain_information(k - 1))
         self._integrate(self.grid, self.pose, self.keyframes[-1])
         self._scan_refs.append((t, k, np.zeros(3)))
+
+    def _chain_information(self, prev: int) -> np.ndarray:
+        """Information of the edge from keyframe `prev` to the new one: the match covariance (for both ends) in
+        prev's frame plus a floor. It keeps the matcher's anisotropy: along a bare corridor the position is loose and
+        a loop correction goes there, instead of bending the corridors."""
+        cfg = self.config
+        c, s = math.cos(self.graph.nodes[prev][2]), math.sin(self.graph.nodes[prev][2])
+        rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        cov = 2.0 * rot @ self.covariance @ rot.T
+        # Consecutive keyframes match against the same walls, so their relative yaw is far better known than
+        # either absolute yaw: the edge's yaw gets only the floor, or loop corrections would bend corridors.
+        cov[2, :] = cov[:, 2] = 0.0
+        cov += np.diag([cfg.edge_sigma_xy ** 2, cfg.edge_sigma_xy ** 2, cfg.edge_sigma_yaw ** 2])
+        return np.linalg.inv(cov)
 
     def _integrate(self, grid: OccupancyGrid, pose, kf: Keyframe) -> None:
         near = np.hypot(*(kf.points - kf.sensor).T) <= self.config.map_max_range
@@ -182,6 +197,27 @@ class Slam:
         self._submap_cache[s] = (self._graph_version, fields)
         return fields
 
+    def _match_submap(self, sub: int, anchor: np.ndarray, pts: np.ndarray) -> np.ndarray | None:
+        """Place recognition: the current scan's pose in submap `sub`'s frame, or None if not found for sure."""
+        cfg = self.config
+        fields = self._submap_fields(sub)
+        guess = relative(anchor, self.pose)
+        few = pts[:: max(1, len(pts) // 180)]
+        seed, best, runner_up = correlative_search(fields[-1], few, guess, cfg.loop_window_xy, cfg.loop_window_yaw)
+        seed2, best2, runner_up2 = correlative_search(fields[1], few, seed, 0.5, 0.05)
+        if best - runner_up < cfg.loop_min_margin or best2 - runner_up2 < cfg.loop_min_margin:
+            return None  # another place in the window fits almost as well: aliasing, not recognition
+        rel, h = gauss_newton(fields, pts, seed2, cfg.matcher)
+        if score(fields[0], pts, rel) < cfg.loop_min_score:
+            return None
+        try:
+            cov = np.linalg.inv(h)
+        except np.linalg.LinAlgError:
+            return None
+        if math.sqrt(max(np.linalg.eigvalsh(cov[:2, :2]))) > cfg.loop_max_sigma:
+            return None
+        return rel
+
     def _try_loop_closure(self) -> bool:
         cfg = self.config
         cur = len(self.graph.nodes) - 1
@@ -195,34 +231,28 @@ class Slam:
                                     for k in range(cfg.submap_keyframes)], axis=0) for s in range(n_sub)])
         dist = np.hypot(centre[:, 0] - self.pose[0], centre[:, 1] - self.pose[1])
         pts = self._match_points(self.keyframes[cur].points.astype(float))
-        closed = False
-        for s in np.argsort(dist)[:2]:
-            if dist[s] > cfg.loop_radius:
+        found = []  # (correction, submap, relative pose) of the candidates that matched
+        for sub in np.argsort(dist)[:2]:
+            if dist[sub] > cfg.loop_radius:
                 break
-            fields = self._submap_fields(int(s))
-            guess = relative(anchors[s], self.pose)
-            few = pts[:: max(1, len(pts) // 180)]
-            seed, best, runner_up = correlative_search(fields[-1], few, guess, cfg.loop_window_xy,
-                                                       cfg.loop_window_yaw)
-            seed2, best2, runner_up2 = correlative_search(fields[1], few, seed, 0.5, 0.05)
-            pass  # print('LC', round(best, 3), round(best - runner_up, 3), round(best2, 3), round(best2 - runner_up2, 3))
-            if best - runner_up < cfg.loop_min_margin or best2 - runner_up2 < cfg.loop_min_margin:
-                continue  # another place in the window fits almost as well: aliasing, not recognition
-            rel, h = gauss_newton(fields, pts, seed2, cfg.matcher)
-            sc = score(fields[0], pts, rel)
-            if sc < cfg.loop_min_score:
-                continue
-            try:
-                cov = np.linalg.inv(h)
-            except np.linalg.LinAlgError:
-                continue
-            if math.sqrt(max(np.linalg.eigvalsh(cov[:2, :2]))) > cfg.loop_max_sigma:
-                continue
-            info = np.diag([cfg.loop_sigma_xy ** -2, cfg.loop_sigma_xy ** -2, cfg.loop_sigma_yaw ** -2])
-            self.graph.add_edge(int(s) * cfg.submap_keyframes, cur, rel, info)
-            closed = True
-        if not closed:
+            rel = self._match_submap(int(sub), anchors[sub], pts)
+            if rel is not None:
+                implied = compose(anchors[sub], rel)
+                found.append((math.hypot(implied[0] - self.pose[0], implied[1] - self.pose[1]), int(sub), rel,
+                              implied))
+        if not found:
             return False
+        # Trust the candidate that moves the estimate least, and others only where they agree with it: two
+        # submaps that put the robot in different places cannot both be right. Shortly after a closure the
+        # estimate is already corrected, so a large correction then is an alias.
+        found.sort(key=lambda f: f[0])
+        ref = found[0]
+        if cur - self._last_loop_kf <= cfg.loop_recent and ref[0] > cfg.loop_recent_max_correction:
+            return False
+        info = np.diag([cfg.loop_sigma_xy ** -2, cfg.loop_sigma_xy ** -2, cfg.loop_sigma_yaw ** -2])
+        for _, sub, rel, implied in found:
+            if math.hypot(implied[0] - ref[3][0], implied[1] - ref[3][1]) <= cfg.loop_agreement:
+                self.graph.add_edge(sub * cfg.submap_keyframes, cur, rel, info)
         self.loop_closures += 1
         self._last_loop_kf = cur
         before = np.array(self.graph.nodes)

@@ -69,6 +69,16 @@ def gauss_newton(fields: list[LikelihoodField], pts: np.ndarray, guess: np.ndarr
     return xi, h
 
 
+def scan_information(field: LikelihoodField, pts: np.ndarray, pose, cfg: MatcherConfig) -> np.ndarray:
+    """Gauss-Newton information JᵀJ/σ² of the scan at pose on one field (no prior)."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    wxy = transform_points(pose, pts)
+    _, gx, gy = field.sample(wxy)
+    dth = gx * (-s * pts[:, 0] - c * pts[:, 1]) + gy * (c * pts[:, 0] - s * pts[:, 1])
+    jac = np.column_stack([gx, gy, dth])[field.observed(wxy)]
+    return (jac.T @ jac) / cfg.residual_sigma ** 2
+
+
 def score(field: LikelihoodField, pts: np.ndarray, pose) -> float:
     """Mean field value of the scan points placed at pose."""
     if len(pts) == 0:
@@ -125,19 +135,24 @@ class ScanMatcher:
         cfg = self.config
         guess = np.asarray(guess, float)
         prior = guess if use_prior else None
-        pose, h = gauss_newton(fields, pts, guess, cfg, prior)
+        pose, _ = gauss_newton(fields, pts, guess, cfg, prior)
         sc = score(fields[0], pts, pose)
         fallback = False
         if force_search or sc < cfg.min_score:
             stride = max(1, len(pts) // cfg.search_points)
             coarse = fields[min(1, len(fields) - 1)]
             seed, _, _ = correlative_search(coarse, pts[::stride], guess, cfg.search_xy, cfg.search_yaw)
-            pose2, h2 = gauss_newton(fields[:2], pts, seed, cfg, None)
+            pose2, _ = gauss_newton(fields[:2], pts, seed, cfg, None)
             sc2 = score(fields[0], pts, pose2)
             if sc2 > sc:
-                pose, h, sc, fallback = pose2, h2, sc2, True
+                pose, sc, fallback = pose2, sc2, True
+        # Covariance from the next coarser field: on the finest one the cell pattern of a wall fakes information
+        # along it, which would make a bare corridor look as well constrained lengthwise as across.
+        info = scan_information(fields[min(1, len(fields) - 1)], pts, pose, cfg)
+        if use_prior:
+            info = info + np.diag([cfg.prior_sigma_xy ** -2, cfg.prior_sigma_xy ** -2, cfg.prior_sigma_yaw ** -2])
         try:
-            cov = np.linalg.inv(h)
+            cov = np.linalg.inv(info + 1e-9 * np.eye(3))
         except np.linalg.LinAlgError:
             cov = np.diag([1e3, 1e3, 1e3])
         return MatchResult(pose, cov, sc, fallback)

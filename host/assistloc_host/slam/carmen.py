@@ -1,0 +1,106 @@
+"""CARMEN log reader: ODOM, FLASER and ROBOTLASER1 lines (the format of the public 2-D SLAM benchmark logs).
+
+FLASER beams span 180 degrees from -90 to +90 (first and last beam on the ends); ROBOTLASER1 states its own start
+angle and resolution. Both carry the laser pose and the robot's odometry pose; the laser's mounting is the first
+seen from the second. Readings at or beyond the maximum range are no returns. Times are the ipc_timestamp.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from assistloc_host.slam.geometry import relative
+
+
+class CarmenFormatError(ValueError):
+    """A CARMEN line that cannot be read."""
+
+
+@dataclass
+class CarmenOdometry:
+    t: float
+    pose: np.ndarray
+
+
+@dataclass
+class CarmenScan:
+    t: float
+    angles: np.ndarray  # rad, laser frame
+    ranges: np.ndarray  # m; 0 = no return
+    odom_pose: np.ndarray  # robot odometry pose at the scan
+    laser_pose: np.ndarray  # laser in the robot frame
+    times: None = None  # CARMEN scans are treated as instantaneous
+
+
+def _floats(tokens: list[str], where: str) -> list[float]:
+    try:
+        return [float(t) for t in tokens]
+    except ValueError as exc:
+        raise CarmenFormatError(f"{where}: non-numeric field ({exc})") from exc
+
+
+def _scan(t, angles, ranges, max_range, laser, robot) -> CarmenScan:
+    r = np.asarray(ranges, float)
+    r = np.where((r >= max_range) | ~np.isfinite(r) | (r <= 0), 0.0, r)
+    return CarmenScan(t, np.asarray(angles, float), r, np.asarray(robot, float),
+                      relative(np.asarray(robot, float), np.asarray(laser, float)))
+
+
+def parse_line(line: str, lineno: int = 0, max_range: float = 50.0) -> CarmenOdometry | CarmenScan | None:
+    """One log line; None for lines of other kinds, comments and blanks."""
+    tok = line.split()
+    if not tok or tok[0].startswith("#"):
+        return None
+    kind, where = tok[0], f"line {lineno} ({tok[0]})"
+    if kind == "ODOM":
+        if len(tok) < 10:
+            raise CarmenFormatError(f"{where}: expected 9 fields after ODOM, got {len(tok) - 1}")
+        v = _floats(tok[1:7] + [tok[7]], where)
+        return CarmenOdometry(v[6], np.array(v[0:3]))
+    if kind == "FLASER":
+        n = int(_floats(tok[1:2], where)[0]) if len(tok) > 1 else -1
+        if n < 2 or len(tok) < 2 + n + 9:
+            raise CarmenFormatError(f"{where}: expected n, n ranges and 9 more fields, got {len(tok) - 1} fields")
+        v = _floats(tok[2:2 + n + 7], where)
+        angles = np.linspace(-math.pi / 2, math.pi / 2, n)
+        return _scan(v[n + 6], angles, v[:n], max_range, v[n:n + 3], v[n + 3:n + 6])
+    if kind == "ROBOTLASER1":
+        if len(tok) < 9:
+            raise CarmenFormatError(f"{where}: truncated header")
+        head = _floats(tok[2:9], where)
+        start, _fov, res, mr = head[0], head[1], head[2], head[3]
+        n = int(head[6])
+        k = 9 + n
+        if len(tok) < k + 1:
+            raise CarmenFormatError(f"{where}: says {n} ranges, line too short")
+        ranges = _floats(tok[9:k], where)
+        n_rem = int(_floats(tok[k:k + 1], where)[0])
+        k += 1 + n_rem
+        if len(tok) < k + 12:
+            raise CarmenFormatError(f"{where}: missing poses/timestamps after {n_rem} remissions")
+        v = _floats(tok[k:k + 12], where)
+        angles = start + res * np.arange(n)
+        return _scan(v[11], angles, ranges, min(max_range, mr) if mr > 0 else max_range, v[0:3], v[3:6])
+    return None
+
+
+def read_log(path: str | Path, max_range: float = 50.0) -> Iterator[CarmenOdometry | CarmenScan]:
+    """ODOM and laser records of a log in file order."""
+    path = Path(path)
+    try:
+        f = path.open()
+    except OSError as exc:
+        raise CarmenFormatError(f"{path}: cannot open ({exc.strerror})") from exc
+    with f:
+        for n, line in enumerate(f, 1):
+            try:
+                rec = parse_line(line, n, max_range)
+            except CarmenFormatError as exc:
+                raise CarmenFormatError(f"{path}: {exc}") from None
+            if rec is not None:
+                yield rec

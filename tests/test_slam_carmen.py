@@ -1,0 +1,111 @@
+"""CARMEN logs: line parsing, and `assistloc slam --carmen LOG --out DIR` on a log written from a simulated run."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from assistloc_host.cli import main
+from assistloc_host.sim.world import MAZE_LEAD_SQUARE, World
+from assistloc_host.slam.carmen import CarmenFormatError, CarmenOdometry, CarmenScan, parse_line
+from assistloc_host.slam.evaluation import DriveConfig, drive
+from assistloc_host.slam.map_io import load_map
+
+MAZE = Path(__file__).parent / "data" / "maze_bug3_obstacles.csv"
+
+
+def test_parse_odom_flaser_robotlaser1() -> None:
+    odom = parse_line("ODOM 1.5 -2.0 0.3 0.2 0.0 0.0 1234.5 host 1234.6", 1)
+    assert isinstance(odom, CarmenOdometry) and odom.t == 1234.5
+    np.testing.assert_allclose(odom.pose, [1.5, -2.0, 0.3])
+    fl = parse_line("FLASER 5 1.0 2.0 81.9 3.0 4.0 1.1 0.0 0.0 1.0 0.0 0.0 20.0 host 20.1", 2)
+    assert isinstance(fl, CarmenScan) and fl.t == 20.0
+    np.testing.assert_allclose(fl.angles, np.linspace(-math.pi / 2, math.pi / 2, 5))
+    np.testing.assert_allclose(fl.ranges, [1.0, 2.0, 0.0, 3.0, 4.0])  # 81.9 m = no return
+    np.testing.assert_allclose(fl.laser_pose, [0.1, 0.0, 0.0], atol=1e-12)  # laser 0.1 m ahead of the robot
+    rl = parse_line("ROBOTLASER1 0 -3.14159 6.28318 1.5708 12.0 0.01 0 4 1.0 2.0 3.0 12.0 2 9 9 "
+                    "0.0 0.0 0.5 0.0 0.0 0.5 0.1 0.0 0.0 0.0 0.0 30.0 host 30.1", 3)
+    assert isinstance(rl, CarmenScan) and rl.t == 30.0
+    np.testing.assert_allclose(rl.angles, -3.14159 + 1.5708 * np.arange(4))
+    np.testing.assert_allclose(rl.ranges, [1.0, 2.0, 3.0, 0.0])  # at max range: no return
+    np.testing.assert_allclose(rl.odom_pose, [0.0, 0.0, 0.5])
+    assert parse_line("PARAM robot_length 0.5 host 0.0", 4) is None
+    assert parse_line("# comment", 5) is None
+
+
+@pytest.mark.parametrize("line, message", [
+    ("ODOM 1 2 3", "line 7 \\(ODOM\\): expected 9 fields"),
+    ("FLASER 5 1 2 3", "line 7 \\(FLASER\\): expected n"),
+    ("ODOM 1 x 3 0 0 0 1 h 1", "line 7 \\(ODOM\\): non-numeric"),
+    ("ROBOTLASER1 0 0 3.14 0.01 12 0 0 100 1 2", "line 7 \\(ROBOTLASER1\\): says 100 ranges"),
+])
+def test_bad_lines_name_the_line(line: str, message: str) -> None:
+    with pytest.raises(CarmenFormatError, match=message):
+        parse_line(line, 7)
+
+
+def write_log(path: Path, world: World) -> tuple[np.ndarray, np.ndarray]:
+    """Drive the lifted lead square once; ODOM at 20 Hz (drifting), a scan at 5 Hz: ROBOTLASER1 (360 beams) for
+    the first half, FLASER (180 beams, front) after. Returns scan times and true poses at them."""
+    t, truth, odom = drive(MAZE_LEAD_SQUARE, cfg=DriveConfig(left_scale_error=0.02, right_scale_error=-0.01))
+    rng = np.random.default_rng(4)
+    times, poses = [], []
+    lines = []
+    half = t[-1] / 2
+    for k in np.arange(0, len(t), 5):  # dense steps are 10 ms
+        ox, oy, oth = odom[k]
+        lines.append(f"ODOM {ox:.5f} {oy:.5f} {oth:.6f} 0.25 0.0 0.0 {t[k]:.3f} sim {t[k]:.3f}")
+        if k % 20:
+            continue
+        x, y, th = truth[k]
+        if t[k] < half:
+            a = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+            r = world.raycast(x, y, th + a, 12.0) + rng.normal(0, 0.005, a.size)
+            r = np.where(np.isfinite(r), r, 12.0)
+            lines.append("ROBOTLASER1 0 %.6f %.6f %.6f 12.0 0.01 0 360 %s 0 %.5f %.5f %.6f %.5f %.5f %.6f "
+                         "0.25 0.0 0.0 0.0 0.0 %.3f sim %.3f" % (
+                             -math.pi, 2 * math.pi, 2 * math.pi / 360, " ".join(f"{v:.4f}" for v in r),
+                             ox, oy, oth, ox, oy, oth, t[k], t[k]))
+        else:
+            a = np.linspace(-math.pi / 2, math.pi / 2, 180)
+            r = world.raycast(x, y, th + a, 12.0) + rng.normal(0, 0.005, a.size)
+            r = np.where(np.isfinite(r), r, 81.91)
+            lines.append("FLASER 180 %s %.5f %.5f %.6f %.5f %.5f %.6f %.3f sim %.3f" % (
+                " ".join(f"{v:.4f}" for v in r), ox, oy, oth, ox, oy, oth, t[k], t[k]))
+        times.append(t[k])
+        poses.append(truth[k])
+    path.write_text("# written by test_slam_carmen\nPARAM robotlaser_max_range 12.0 sim 0\n" + "\n".join(lines) + "\n")
+    return np.array(times), np.array(poses)
+
+
+def test_command_writes_map_and_trajectory(tmp_path: Path, capsys) -> None:
+    world = World.from_csv(MAZE)
+    log = tmp_path / "run.log"
+    times, truth = write_log(log, world)
+    out = tmp_path / "out"
+    assert main(["slam", "--carmen", str(log), "--out", str(out)]) == 0
+    assert "scans" in capsys.readouterr().out
+    grid = load_map(out / "map.yaml")
+    assert grid.resolution == pytest.approx(0.05) and grid.occupied().sum() > 500
+    rows = np.loadtxt(out / "trajectory.csv", delimiter=",", skiprows=1)
+    assert (out / "trajectory.csv").read_text().startswith("t,x,y,yaw\n")
+    assert len(rows) == len(times)
+    np.testing.assert_allclose(rows[:, 0], times, atol=1e-3)
+    err = np.hypot(rows[:, 1] - truth[:, 0], rows[:, 2] - truth[:, 1])
+    yaw = np.arctan2(np.sin(rows[:, 3] - truth[:, 2]), np.cos(rows[:, 3] - truth[:, 2]))
+    assert np.sqrt(np.mean(err ** 2)) < 0.05 and np.degrees(np.abs(yaw)).max() < 2.0
+
+
+def test_command_reports_bad_input(tmp_path: Path, capsys) -> None:
+    log = tmp_path / "bad.log"
+    log.write_text("ODOM 0 0 0 0 0 0 1.0 h 1.0\nFLASER 3 1 2\n")
+    assert main(["slam", "--carmen", str(log), "--out", str(tmp_path / "o")]) == 2
+    assert "line 2 (FLASER)" in capsys.readouterr().err
+    log.write_text("ODOM 0 0 0 0 0 0 1.0 h 1.0\n")
+    assert main(["slam", "--carmen", str(log), "--out", str(tmp_path / "o")]) == 2
+    assert "no FLASER or ROBOTLASER1 lines" in capsys.readouterr().err
+    assert main(["slam", "--carmen", str(tmp_path / "missing.log"), "--out", str(tmp_path / "o")]) == 2
+    assert "cannot open" in capsys.readouterr().err

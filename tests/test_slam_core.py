@@ -1,0 +1,203 @@
+"""SLAM building blocks: grid updates and growth, fading, field gradients, matching, de-skew, pose graph, map files."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from assistloc_host.sim.lidar_model import RPLidarA1Model
+from assistloc_host.sim.world import Box, World
+from assistloc_host.slam.geometry import compose, relative
+from assistloc_host.slam.grid import LikelihoodField, OccupancyGrid
+from assistloc_host.slam.map_io import MapFormatError, load_map, save_map
+from assistloc_host.slam.matcher import MatcherConfig, ScanMatcher, gauss_newton
+from assistloc_host.slam.pose_graph import PoseGraph
+from assistloc_host.slam.scan import OdometryBuffer, Scan, scan_points
+
+# A 6 x 4 m room with an L-shaped block and a post, so every direction is constrained. It is placed off the cell
+# lattice (walls not on cell borders), as real walls are.
+_O = (0.013, 0.021)
+ROOM = World(boxes=[Box(_O[0] + b.cx, _O[1] + b.cy, b.sx, b.sy, b.yaw) for b in (
+    Box(0, 2.05, 6.1, 0.1), Box(0, -2.05, 6.1, 0.1), Box(3.05, 0, 0.1, 4.1), Box(-3.05, 0, 0.1, 4.1),
+    Box(1.5, 1.0, 1.0, 0.4), Box(1.2, 0.6, 0.4, 0.8), Box(-1.8, -1.2, 0.3, 0.3, 0.4))])
+
+
+def ring_scan(world: World, pose, n: int = 360, max_range: float = 12.0, sigma: float = 0.005,
+              seed: int = 0) -> np.ndarray:
+    """Hits with Gaussian range noise as points in the robot frame, in scan order."""
+    a = np.linspace(-math.pi, math.pi, n, endpoint=False)
+    r = world.raycast(pose[0], pose[1], pose[2] + a, max_range)
+    r = r + sigma * np.random.default_rng(seed).standard_normal(n)
+    ok = np.isfinite(r)
+    return np.column_stack([r[ok] * np.cos(a[ok]), r[ok] * np.sin(a[ok])])
+
+
+def mapped_room(poses=((0.0, 0.0, 0.0), (-1.0, 0.5, 0.3))) -> OccupancyGrid:
+    g = OccupancyGrid(0.05, size_m=4.0)
+    for k, p in enumerate(poses):
+        pts = ring_scan(ROOM, p, seed=k + 1)
+        c, s = math.cos(p[2]), math.sin(p[2])
+        g.integrate(p[:2], np.column_stack([p[0] + c * pts[:, 0] - s * pts[:, 1], p[1] + s * pts[:, 0] + c * pts[:, 1]]))
+    return g
+
+
+def test_grid_marks_hits_occupied_and_rays_free_and_grows() -> None:
+    g = OccupancyGrid(0.05, size_m=2.0)
+    g.integrate((0.0, 0.0), np.array([[3.0, 0.0], [0.0, -2.5]]))
+    assert g.shape[0] * 0.05 > 5.0  # grew to hold the hits
+    occ = g.occupied()
+    col, row = g.cell_of(np.array([[3.0, 0.0]]))[0]
+    assert occ[row, col]
+    c2, r2 = g.cell_of(np.array([[1.5, 0.0]]))[0]
+    assert g.logodds[r2, c2] < 0  # passed through: free
+    c3, r3 = g.cell_of(np.array([[-0.5, 0.5]]))[0]
+    assert g.logodds[r3, c3] == 0  # never seen: unknown
+    assert occ.sum() == 2
+
+
+def test_dynamic_obstacle_fades() -> None:
+    """A box seen for a while, then gone: rays through its cells clear it within a bounded number of updates."""
+    g = OccupancyGrid(0.05)
+    box = np.array([[2.0, 0.0]])
+    wall = np.array([[4.0, 0.0]])
+    for _ in range(10):
+        g.integrate((0.0, 0.0), box)
+    c, r = g.cell_of(box)[0]
+    assert g.occupied()[r, c]
+    for k in range(30):
+        g.integrate((0.0, 0.0), wall)
+        if not g.occupied()[r, c]:
+            break
+    assert k < 15  # clamped log-odds: about clamp / |l_free| passes
+
+
+def test_field_gradient_matches_finite_differences() -> None:
+    g = mapped_room()
+    fld = g.likelihood_fields(3)[1]
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([-2.5, -1.5], [2.5, 1.5], (200, 2))
+    v, gx, gy = fld.sample(pts)
+    h = 1e-5
+    vx = (fld.sample(pts + [h, 0])[0] - fld.sample(pts - [h, 0])[0]) / (2 * h)
+    vy = (fld.sample(pts + [0, h])[0] - fld.sample(pts - [0, h])[0]) / (2 * h)
+    np.testing.assert_allclose(gx, vx, atol=1e-3)
+    np.testing.assert_allclose(gy, vy, atol=1e-3)
+    assert v.max() > 0.5 and v.min() >= 0.0
+
+
+def test_incremental_fields_equal_full_recompute() -> None:
+    g = mapped_room()
+    g.likelihood_fields(3)
+    pts = ring_scan(ROOM, (1.0, -1.0, 0.0))
+    g.integrate((1.0, -1.0), pts + [1.0, -1.0])
+    inc = g.likelihood_fields(3)
+    for k, f in enumerate(inc):
+        full = LikelihoodField.from_occupied(g.occupied(), 0.05 * (1 << k), g.origin, 1 << k)
+        np.testing.assert_array_equal(f.field, full.field)
+
+
+@pytest.mark.parametrize("offset", [(0.12, -0.08, 0.06), (-0.2, 0.15, -0.1)])
+def test_gauss_newton_recovers_pose(offset) -> None:
+    g = mapped_room()
+    truth = np.array([0.4, -0.3, 0.2])
+    pts = ring_scan(ROOM, truth)
+    res = ScanMatcher().match(g.likelihood_fields(3), pts, truth + offset, use_prior=False)
+    assert np.hypot(*(res.pose[:2] - truth[:2])) < 0.02  # the map itself is only good to about 1 cm
+    assert abs(res.pose[2] - truth[2]) < math.radians(0.5)
+    assert not res.fallback
+    assert np.all(np.linalg.eigvalsh(res.covariance) > 0)
+
+
+def test_correlative_fallback_rescues_a_bad_guess() -> None:
+    """0.9 m and 34 deg off: Gauss-Newton alone ends in a wrong minimum, the correlative search finds the pose."""
+    g = mapped_room()
+    fields = g.likelihood_fields(3)
+    cfg = MatcherConfig(search_xy=0.8, search_yaw=0.8)
+    truth = np.array([0.4, -0.3, 0.2])
+    pts = ring_scan(ROOM, truth)
+    guess = truth + np.array([0.7, -0.6, 0.6])
+    alone, _ = gauss_newton(fields, pts, guess, cfg)
+    assert np.hypot(*(alone[:2] - truth[:2])) > 0.3
+    res = ScanMatcher(cfg).match(fields, pts, guess, use_prior=False)
+    assert res.fallback
+    assert np.hypot(*(res.pose[:2] - truth[:2])) < 0.02 and abs(res.pose[2] - truth[2]) < math.radians(0.5)
+
+
+def test_deskew_undoes_motion_during_the_revolution() -> None:
+    """Spinning at 1 rad/s and driving at 0.5 m/s: the raw scan is bent, the de-skewed one matches the map."""
+    g = mapped_room()
+    model = RPLidarA1Model(ROOM, np.random.default_rng(3), dropout=0.0)
+
+    def pose_at(t):
+        return 0.5 * t - 0.5, -0.2 + 0 * t, 1.0 * t
+
+    rev = model.revolution(0.0, pose_at)
+    t_ref = float(rev.times[-1])
+    odo = OdometryBuffer()
+    for t in np.linspace(-0.05, t_ref + 0.05, 30):
+        odo.add(float(t), np.array(pose_at(np.array(t)), float))
+    truth = np.array(pose_at(np.array(t_ref)), float)
+    fields = g.likelihood_fields(3)
+    errs = []
+    for buf in (None, odo):
+        pts = scan_points(Scan.of(rev), 0.15, 12.0, odometry=buf, t_ref=t_ref)
+        res = ScanMatcher().match(fields, pts, truth, use_prior=False)
+        errs.append((np.hypot(*(res.pose[:2] - truth[:2])), abs(res.pose[2] - truth[2]), res.score))
+    raw, fixed = errs
+    assert fixed[0] < 0.02 and fixed[1] < math.radians(0.3)
+    assert raw[1] > math.radians(3.0)  # the bent scan pulls the yaw off by degrees
+    assert fixed[2] > raw[2] + 0.1  # the de-skewed scan fits the map clearly better
+
+
+def test_pose_graph_closes_a_loop() -> None:
+    rng = np.random.default_rng(0)
+    n = 60
+    truth = [np.array([5 * math.cos(a), 5 * math.sin(a), a + math.pi / 2])
+             for a in np.linspace(0, 2 * math.pi, n, endpoint=False)]
+    g = PoseGraph()
+    g.add_node(truth[0])
+    info = np.diag([1 / 0.02 ** 2, 1 / 0.02 ** 2, 1 / 0.01 ** 2])
+    est = truth[0]
+    for k in range(1, n):
+        z = relative(truth[k - 1], truth[k]) + rng.normal(0, [0.02, 0.02, 0.01])
+        est = compose(est, z)
+        g.add_node(est)
+        g.add_edge(k - 1, k, z, info)
+    before = np.hypot(*(g.nodes[-1][:2] - truth[-1][:2]))
+    g.add_edge(0, n - 1, relative(truth[0], truth[-1]), info * 10)
+    chi_before = g.chi2()
+    chi_after = g.optimize()
+    after = np.hypot(*(g.nodes[-1][:2] - truth[-1][:2]))
+    assert before > 0.3 and after < 0.02 and chi_after < chi_before / 100
+    np.testing.assert_allclose(g.nodes[0], truth[0], atol=1e-6)  # the first node is the anchor
+    with pytest.raises(ValueError, match="distinct existing nodes"):
+        g.add_edge(0, 99, np.zeros(3), info)
+
+
+def test_map_files_round_trip(tmp_path: Path) -> None:
+    g = mapped_room()
+    yaml = save_map(g, tmp_path / "room.yaml")
+    text = yaml.read_text()
+    assert "image: room.pgm" in text and "resolution: 0.05" in text and "negate: 0" in text
+    assert (tmp_path / "room.pgm").read_bytes().startswith(b"P5\n")
+    back = load_map(yaml)
+    assert back.shape == g.shape
+    np.testing.assert_allclose(back.origin, g.origin)
+    np.testing.assert_array_equal(back.occupied(), g.probability() > 0.65)
+    np.testing.assert_array_equal(back.known(), (g.probability() > 0.65) | (g.probability() < 0.196))
+
+
+def test_map_file_errors_are_clear(tmp_path: Path) -> None:
+    (tmp_path / "a.yaml").write_text("image: missing.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n")
+    with pytest.raises(MapFormatError, match="missing.pgm: cannot read map image"):
+        load_map(tmp_path / "a.yaml")
+    (tmp_path / "b.yaml").write_text("image: b.pgm\norigin: [0, 0, 0]\n")
+    with pytest.raises(MapFormatError, match="missing 'resolution'"):
+        load_map(tmp_path / "b.yaml")
+    (tmp_path / "c.pgm").write_bytes(b"P2\n2 2\n255\n0 0 0 0\n")
+    (tmp_path / "c.yaml").write_text("image: c.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n")
+    with pytest.raises(MapFormatError, match="not a binary PGM"):
+        load_map(tmp_path / "c.yaml")

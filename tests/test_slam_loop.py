@@ -1,0 +1,71 @@
+"""Loop closure measurably helps: one long loop (a 30 x 20 m ring corridor, 90 m), with and without loop closure.
+
+The corridors are bare except the stretch around the start, which has irregular pillars: along bare corridors scan
+matching cannot see motion along the walls and the estimate drifts; back at the start, the drift is beyond the
+matcher's reach and only place recognition against the old submaps pulls it back.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from assistloc_host.sim.lidar_model import RPLidarA1Model
+from assistloc_host.sim.world import Box, World
+from assistloc_host.slam.evaluation import DriveConfig, map_iou, run_slam, simulate, trajectory_errors
+from assistloc_host.slam.mapper import Slam, SlamConfig
+
+X, Y, W = 15.0, 10.0, 2.0  # outer half sizes, corridor width
+C = W / 2
+
+
+def ring_world() -> World:
+    boxes = [Box(0, Y, 2 * X, 0.1), Box(0, -Y, 2 * X, 0.1), Box(X, 0, 0.1, 2 * Y), Box(-X, 0, 0.1, 2 * Y),
+             Box(0, 0, 2 * (X - W), 2 * (Y - W))]
+    rng = np.random.default_rng(5)
+    for y in (-Y + 0.15, -Y + W - 0.15):  # pillars on both walls of the start stretch, x in [-14, -1]
+        x = -X + 1.0
+        while x < -1.0:
+            boxes.append(Box(x, y, 0.3, 0.3, float(rng.uniform(0.0, 1.0))))
+            x += float(rng.uniform(2.0, 5.0))
+    return World(boxes=boxes)
+
+
+@pytest.fixture(scope="module")
+def runs():
+    world = ring_world()
+    route = [(X - C, -Y + C), (X - C, Y - C), (-X + C, Y - C), (-X + C, -Y + C), (-5.0, -Y + C)]
+    drive = DriveConfig(speed=0.5, turn_rate=0.6, left_scale_error=0.02, right_scale_error=0.015)
+    run = simulate(world, route, RPLidarA1Model(world, np.random.default_rng(2)), start=(-8.0, -Y + C, 0.0),
+                   cfg=drive, every=2)  # 2.75 Hz keeps the file fast
+    out = {}
+    for lc in (False, True):
+        slam = Slam(SlamConfig(loop_closure=lc))
+        run_slam(slam, run)
+        pos, yaw = trajectory_errors(slam.trajectory(corrected=False), run)
+        out[lc] = (slam, pos, yaw)
+    return world, run, out
+
+
+def test_loop_closure_reduces_final_error_threefold(runs) -> None:
+    _, _, out = runs
+    final_without = out[False][1][-1]
+    final_with = out[True][1][-1]
+    print(f"final error without loop closure {final_without:.3f} m, with {final_with:.3f} m")
+    assert out[True][0].loop_closures >= 1 and out[False][0].loop_closures == 0
+    assert final_with * 3.0 <= final_without
+    assert final_with < 0.05
+
+
+def test_loop_closure_corrects_the_map_too(runs) -> None:
+    """After the correction the map is rebuilt from the optimised keyframes, so it matches the world better."""
+    world, run, out = runs
+    slam = out[True][0]
+    assert slam.rebuilds >= 1
+    iou_with = map_iou(slam.grid, world, run)
+    iou_without = map_iou(out[False][0].grid, world, run)
+    print(f"map IoU without loop closure {iou_without:.3f}, with {iou_with:.3f}")
+    assert iou_with > iou_without
+    assert abs(math.degrees(out[True][2][-1])) < 1.0
