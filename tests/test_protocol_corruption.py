@@ -4,9 +4,11 @@ import binascii
 import random
 
 import pytest
+from cobs import cobs as c_cobs
 
 from assistloc_host.link import codec
 from assistloc_host.link.random_messages import random_message, si_fields
+from assistloc_protocol import schema
 from assistloc_protocol.frames import FrameDecoder
 
 CORRUPTED = 100_000
@@ -45,13 +47,14 @@ def noisy_stream(seed: int, n_corrupted: int):
     n_bad = 0
     while n_bad < n_corrupted:
         msg = random_message(rng)
-        frame = codec.encode(msg.type_id, msg.seq, **si_fields(msg))
-        k = key(codec.StreamDecoder().feed(frame)[0])
+        payload = codec.encode_payload(msg.type_id, msg.seq, si_fields(msg))
+        k = key(codec.decode_payload(payload))
         if k in seen:
             continue
         seen.add(k)
         ok = rng.random() < 0.5
         n_bad += not ok
+        frame = b"\x00" + c_cobs.encode(payload) + b"\x00"
         frames.append(frame if ok else corrupt(rng, frame))
         intact.append(ok)
         originals.append(k)
@@ -128,3 +131,18 @@ def test_every_wire_burst_up_to_16_bits_is_rejected(seed):
         frame = codec.encode(msg.type_id, msg.seq, **si_fields(msg))
         bad = b"\x00" + burst(rng, frame[1:-1]) + b"\x00"
         assert codec.StreamDecoder().feed(bad) == [], bad.hex()
+
+
+@pytest.mark.parametrize("type_id", [m[0] for m in schema.MESSAGES], ids=[m[1] for m in schema.MESSAGES])
+def test_every_single_bit_flip_including_delimiters_is_rejected(type_id):
+    """Exhaustive over the bits of a few frames per type. A 0x00 -> 0x01 flip of the trailing delimiter
+    appends 0x00 to the payload, which CRC-16/CCITT-FALSE alone does not catch: the length rules must."""
+    rng = random.Random(type_id)
+    for _ in range(4):
+        msg = random_message(rng, type_id)
+        frame = codec.encode(type_id, msg.seq, **si_fields(msg))
+        for bit in range(8 * len(frame)):
+            bad = bytearray(frame)
+            bad[bit // 8] ^= 1 << (bit % 8)
+            # Bytes before and after stand for the neighbouring frames' delimiters.
+            assert codec.StreamDecoder().feed(b"\x00" + bytes(bad) + b"\x00") == [], (bit, bad.hex())

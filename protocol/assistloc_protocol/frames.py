@@ -55,20 +55,14 @@ class _Type:
             self.ioffs = ioffs
             self.items = [[0] * len(entry[5][2]) for _ in range(self.group_max)]
             fixed += 1
-        self.fixed = fixed  # body bytes before any items or tail
         self.tail_max = entry[6][1] if entry[6] is not None else 0
         self.tail = bytearray(self.tail_max)
-
-    def body_ok(self, body_len):
-        """Length rule; returns the item count or tail length implied, or -1 when the length is wrong."""
-        if body_len < self.fixed:
-            return -1
-        extra = body_len - self.fixed
-        if self.items is not None:
-            return -1  # needs the count byte: checked by the caller
         if self.tail_max:
-            return extra if extra <= self.tail_max else -1
-        return 0 if extra == 0 else -1
+            fixed += 1
+        self.fixed = fixed  # body bytes before any items or text: fields and the count/length byte
+        # A text tail is a group of 1-byte items: one length rule, body == fixed + count * unit.
+        self.count_max = self.group_max or self.tail_max
+        self.unit = self.item_size or 1
 
 
 def _tables():
@@ -151,6 +145,10 @@ class FrameEncoder:
                     pack(ifmts[i], p, end + ioffs[i], item[i])
                 end += ty.item_size
         if ty.tail_max:
+            if tail_len > ty.tail_max:
+                tail_len = ty.tail_max
+            p[end] = tail_len
+            end += 1
             t = ty.tail
             for i in range(tail_len):
                 p[end] = t[i]
@@ -238,19 +236,17 @@ class FrameDecoder:
             self.unknown_type += 1
             return
         body = m - schema.FRAME_OVERHEAD
-        if ty.items is not None:
-            if body < ty.fixed:
-                self.bad_length += 1
-                return
+        if body < ty.fixed:
+            self.bad_length += 1
+            return
+        if ty.count_max:
             count = p[2 + ty.header]
-            if count > ty.group_max or body != ty.fixed + count * ty.item_size:
+            if count > ty.count_max or body != ty.fixed + count * ty.unit:
                 self.bad_length += 1
                 return
-        else:
-            count = ty.body_ok(body)
-            if count < 0:
-                self.bad_length += 1
-                return
+        elif body != ty.fixed:
+            self.bad_length += 1
+            return
         vals = ty.values
         offs = ty.offs
         sizes = ty.sizes
@@ -273,7 +269,7 @@ class FrameDecoder:
         elif ty.tail_max:
             self.tail_len = count
             t = ty.tail
-            pos = 2 + ty.header
+            pos = 3 + ty.header
             for i in range(count):
                 t[i] = p[pos + i]
         self.ok += 1

@@ -5,7 +5,10 @@ float; ``scale`` turns the wire integer into the SI value the host works with (v
 
 A frame is ``type u8 | seq u8 | body | CRC-16/CCITT-FALSE (big-endian)``, COBS-encoded and enclosed in
 0x00 delimiters. Body length rules: a fixed header; optionally a u8 count followed by that many items
-of a repeated group; optionally a variable-length text tail.
+of a repeated group; optionally a u8 length followed by that many bytes of text. Every variable part
+carries its own count so that each type has exactly one valid length: with CRC-16/CCITT-FALSE (no final
+XOR) a body that may simply run to the end would accept a frame whose trailing delimiter was hit by a
+single bit flip (0x00 -> 0x01 appends a 0x00 to the payload, and CRC(data | crc_hi) == crc_lo << 8).
 """
 
 try:
@@ -76,7 +79,7 @@ GOT_NO_QUIET_TIME = const(255)  # quiet_time value when the receiver sends the 1
 # Field: (name, struct code, scale, unit, description).
 # Message: (type id, name, direction, description, fields, group, tail)
 #   group: None or (name, max items, fields) -- encoded as a u8 count after the fields, then the items
-#   tail:  None or (name, max bytes, description) -- UTF-8 text filling the rest of the body
+#   tail:  None or (name, max bytes, description) -- a u8 length, then that many bytes of UTF-8 text
 MESSAGES = (
     (T_HELLO, "HELLO", DEVICE_TO_HOST, "Sent at boot and on REQUEST_HELLO.", (
         ("proto_major", "B", 1, "", "protocol major version; the host refuses another major"),
@@ -207,7 +210,7 @@ def body_size_max(entry):
     if entry[5] is not None:
         n += 1 + entry[5][1] * _fields_size(entry[5][2])
     if entry[6] is not None:
-        n += entry[6][1]
+        n += 1 + entry[6][1]
     return n
 
 

@@ -58,7 +58,7 @@ class _Spec:
                           tuple(f[2] for f in gfields), struct.Struct("<" + "".join(f[1] for f in gfields)))
         if tail is not None:
             self.tail = (tail[0], tail[1])
-        self.fixed = self.header.size + (1 if group is not None else 0)
+        self.fixed = self.header.size + (1 if group is not None or tail is not None else 0)  # + count/length
         self.plain = all(s == 1 for s in self.scales) and all(c[-1] != "s" for c in self.codes)
 
     def to_si(self, raw: tuple, names: tuple, scales: tuple) -> dict[str, Any]:
@@ -123,8 +123,8 @@ def encode_payload(msg_type: int | str, seq: int, fields: dict[str, Any]) -> byt
     if sp.tail is not None:
         tname, tmax = sp.tail
         text = fields.get(tname, b"")
-        text = text.encode("utf-8") if isinstance(text, str) else bytes(text)
-        body += text[:tmax]
+        text = (text.encode("utf-8") if isinstance(text, str) else bytes(text))[:tmax]
+        body += bytes((len(text),)) + text
     payload = bytes((sp.type_id, seq & 0xFF)) + body
     return payload + binascii.crc_hqx(payload, 0xFFFF).to_bytes(2, "big")
 
@@ -153,7 +153,10 @@ def decode_payload(payload: bytes) -> Message | str:
         if count > gmax or body_len != sp.fixed + count * gstruct.size:
             return "bad_length"
     elif sp.tail is not None:
-        if not sp.fixed <= body_len <= sp.fixed + sp.tail[1]:
+        if body_len < sp.fixed:
+            return "bad_length"
+        text_len = payload[2 + hsize]
+        if text_len > sp.tail[1] or body_len != sp.fixed + text_len:
             return "bad_length"
     elif body_len != sp.fixed:
         return "bad_length"
@@ -164,7 +167,7 @@ def decode_payload(payload: bytes) -> Message | str:
         fields[gname] = [sp.to_si(gstruct.unpack_from(payload, start + k * gstruct.size), gnames, gscales)
                          for k in range(count)]
     elif sp.tail is not None:
-        fields[sp.tail[0]] = payload[2 + hsize:-2].decode("utf-8", "replace")
+        fields[sp.tail[0]] = payload[3 + hsize:-2].decode("utf-8", "replace")
     return Message(sp.name, sp.type_id, payload[1], fields)
 
 

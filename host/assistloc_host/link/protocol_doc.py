@@ -48,7 +48,7 @@ def _body_rule(entry: tuple) -> str:
         item = sum(schema.field_size(f[1]) for f in entry[5][2])
         return f"{fixed} + 1 + n×{item}, n ≤ {entry[5][1]}"
     if entry[6] is not None:
-        return f"{fixed} .. {fixed + entry[6][1]}"
+        return f"{fixed} + 1 + n, n ≤ {entry[6][1]}"
     return str(fixed)
 
 
@@ -140,7 +140,11 @@ def generate() -> str:
         "dropped.", "",
         "- fixed: the body is exactly the fields' size;",
         "- group: the fields, a u8 item count n (at most the group's maximum), then exactly n items;",
-        "- text tail: the fields, then 0 up to the maximum bytes of UTF-8 text filling the rest of the body.", "",
+        "- text: the fields, a u8 length n (at most the text's maximum), then exactly n bytes of UTF-8 text.", "",
+        "Every type therefore has exactly one valid body length for a given count. A body allowed to run to "
+        "the end would be unsafe: CRC-16/CCITT-FALSE has no final XOR, so a bit flip 0x00 -> 0x01 of the "
+        "trailing delimiter appends 0x00 to the payload, and CRC(data | crc_hi) = crc_lo << 8 makes that "
+        "longer frame valid.", "",
         "## Messages", "",
         "| id | name | direction | body bytes | meaning |", "|---|---|---|---|---|",
     ]
@@ -155,7 +159,7 @@ def generate() -> str:
             gname, gmax, gfields = e[5]
             out += [f"Then a u8 count and up to {gmax} `{gname}` items:", ""] + _fields_table(gfields) + [""]
         if e[6] is not None:
-            out += [f"Then `{e[6][0]}`: {e[6][2]}, at most {e[6][1]} bytes, filling the rest of the body.", ""]
+            out += [f"Then a u8 length n and `{e[6][0]}`: {e[6][2]}, n ≤ {e[6][1]} bytes.", ""]
     out += ["## Parameters (SET_PARAM)", "",
             "`value` is the wire integer; the SI value is `value × scale`.", "",
             "| id | name | scale | SI unit | meaning |", "|---|---|---|---|---|"]

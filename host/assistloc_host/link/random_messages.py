@@ -7,7 +7,7 @@ from typing import Any, NamedTuple
 
 from assistloc_protocol import schema
 
-_TEXT = bytes(range(0x20, 0x7F))  # printable ASCII: one UTF-8 byte per character
+_TO_TEXT = bytes(0x20 + b % 95 for b in range(256))  # any byte -> printable ASCII (one UTF-8 byte each)
 
 
 class WireMessage(NamedTuple):
@@ -28,9 +28,13 @@ def int_range(code: str) -> tuple[int, int]:
     return 0, (1 << bits) - 1
 
 
+def _text(rng: random.Random, max_len: int) -> bytes:
+    return rng.randbytes(rng.randint(0, max_len)).translate(_TO_TEXT)
+
+
 def _value(rng: random.Random, code: str) -> int | bytes:
     if code[-1] == "s":
-        return bytes(rng.choice(_TEXT) for _ in range(rng.randint(0, schema.field_size(code))))
+        return _text(rng, schema.field_size(code))
     lo, hi = int_range(code)
     # One draw in five is an edge value: that is where sign and width mistakes show.
     return rng.choice((lo, hi, 0)) if rng.random() < 0.2 else rng.randint(lo, hi)
@@ -44,7 +48,7 @@ def random_message(rng: random.Random, type_id: int | None = None) -> WireMessag
         items = [[_value(rng, f[1]) for f in entry[5][2]] for _ in range(rng.randint(0, entry[5][1]))]
     tail = b""
     if entry[6] is not None:
-        tail = bytes(rng.choice(_TEXT) for _ in range(rng.randint(0, entry[6][1])))
+        tail = _text(rng, entry[6][1])
     return WireMessage(entry[0], rng.randrange(256), values, items, tail)
 
 
