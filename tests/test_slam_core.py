@@ -201,3 +201,10 @@ def test_map_file_errors_are_clear(tmp_path: Path) -> None:
     (tmp_path / "c.yaml").write_text("image: c.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n")
     with pytest.raises(MapFormatError, match="not a binary PGM"):
         load_map(tmp_path / "c.yaml")
+
+
+def test_bad_scan_is_rejected_with_a_clear_error() -> None:
+    from assistloc_host.slam.mapper import Slam
+
+    with pytest.raises(ValueError, match="equally long: angles \\(3,\\), ranges \\(2,\\)"):
+        Slam().process(Scan(np.zeros(3), np.ones(2)), np.zeros(3), 0.0)

@@ -73,7 +73,7 @@ def parse_line(line: str, lineno: int = 0, max_range: float = 50.0) -> CarmenOdo
         if len(tok) < 9:
             raise CarmenFormatError(f"{where}: truncated header")
         head = _floats(tok[2:9], where)
-        start, _fov, res, mr = head[0], head[1], head[2], head[3]
+        start, res, mr = head[0], head[2], head[3]
         n = int(head[6])
         k = 9 + n
         if len(tok) < k + 1:

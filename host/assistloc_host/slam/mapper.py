@@ -70,7 +70,7 @@ class Keyframe:
 
 class Slam:
     """Feed `process(scan, odom_pose, t)` once per revolution; optionally `add_odometry(t, pose)` in between for a
-    finer de-skew. The map frame starts at the first odometry pose."""
+    finer de-skew. The map frame coincides with the odometry frame at the first scan (which gets its odometry pose)."""
 
     def __init__(self, config: SlamConfig | None = None) -> None:
         self.config = cfg = config or SlamConfig()

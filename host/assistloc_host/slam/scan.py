@@ -22,10 +22,16 @@ class Scan:
     def of(cls, obj) -> "Scan":
         """Accept any object with angles, ranges and optional times (the driver's and simulator's revolutions)."""
         if isinstance(obj, Scan):
-            return obj
-        times = getattr(obj, "times", None)
-        return cls(np.asarray(obj.angles, float), np.asarray(obj.ranges, float),
-                   None if times is None else np.asarray(times, float))
+            scan = obj
+        else:
+            times = getattr(obj, "times", None)
+            scan = cls(np.asarray(obj.angles, float), np.asarray(obj.ranges, float),
+                       None if times is None else np.asarray(times, float))
+        n = scan.angles.shape
+        if scan.angles.ndim != 1 or scan.ranges.shape != n or (scan.times is not None and scan.times.shape != n):
+            raise ValueError(f"scan arrays must be 1-D and equally long: angles {scan.angles.shape}, ranges "
+                             f"{scan.ranges.shape}, times {None if scan.times is None else scan.times.shape}")
+        return scan
 
 
 class OdometryBuffer:
