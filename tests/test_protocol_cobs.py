@@ -35,9 +35,15 @@ def test_encode_into_writes_only_its_frame(data):
     assert dst[:3] == b"\xaa" * 3 and set(dst[end:]) <= {0xAA}
 
 
+def _no_zero(b: bytes) -> bytes:
+    return b.replace(b"\x00", b"\x01")
+
+
 @settings(max_examples=1000, deadline=None)
-@given(st.binary(min_size=1, max_size=300).map(lambda b: b.replace(b"\x00", b"\x01")) | st.binary(max_size=40))
+@given(st.binary(min_size=1, max_size=300).map(_no_zero) | st.binary(max_size=40).map(_no_zero)
+       | st.lists(st.integers(1, 12), max_size=12).map(bytes))  # short codes: many malformed chunks
 def test_pure_decode_accepts_and_rejects_what_c_does(chunk):
+    """On what the framer hands it: the bytes between two delimiters, so never a 0x00."""
     try:
         expected = c_cobs.decode(chunk)
     except c_cobs.DecodeError:

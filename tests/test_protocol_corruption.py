@@ -36,7 +36,7 @@ def key(m: codec.Message) -> tuple:
 
 
 def noisy_stream(seed: int, n_corrupted: int):
-    """Random messages, each sent intact or corrupted at even odds, until n_corrupted were corrupted.
+    """Random messages, each sent intact (3 in 10) or corrupted, until n_corrupted were corrupted.
 
     Returns the frames as sent, whether each is intact, and each one's original decoded key; keys are
     unique (a repeat is drawn again), so every decoded message names the frame it came from.
@@ -52,7 +52,7 @@ def noisy_stream(seed: int, n_corrupted: int):
         if k in seen:
             continue
         seen.add(k)
-        ok = rng.random() < 0.5
+        ok = rng.random() < 0.3
         n_bad += not ok
         frame = b"\x00" + c_cobs.encode(payload) + b"\x00"
         frames.append(frame if ok else corrupt(rng, frame))
