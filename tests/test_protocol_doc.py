@@ -33,7 +33,7 @@ def test_every_message_field_and_param_is_documented():
 def test_documented_example_frames_decode():
     text = protocol_doc.generate()
     frames = [line.split("`")[1] for line in text.splitlines() if line.startswith("- frame on the wire:")]
-    assert len(frames) >= 3
     decoded = codec.StreamDecoder().feed(b"".join(bytes.fromhex(f) for f in frames))
-    assert [m.name for m in decoded] == ["PING", "BATTERY", "CMD_WHEELS"]
+    assert [m.name for m in decoded] == ["PING", "BATTERY", "CMD_WHEELS", "LOG"]
     assert decoded[1]["mv"] == 12.34 and decoded[0]["token"] == 0x01020304
+    assert decoded[3]["text"] == "boot ok"

@@ -170,6 +170,7 @@ def generate() -> str:
     out += _example("PING", 7, token=0x01020304)
     out += _example("BATTERY", 200, t_us=1000000, mv=12.34)
     out += _example("CMD_WHEELS", 0, left=1.5, right=-1.5, timeout_ms=0.2)
+    out += _example("LOG", 3, level=schema.LOG_INFO, text="boot ok")
     out += _link_section()
     return "\n".join(out).rstrip("\n") + "\n"
 
