@@ -21,7 +21,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from assistloc_host.experiment.lockstep import LockstepExperiment
-    from assistloc_host.report.experiment_report import report_dict, robot_metrics, table_text, write_report
+    from assistloc_host.report.experiment_report import (interference_zone_mask, report_dict, robot_metrics,
+                                                         table_text, write_report, zone_error)
     from assistloc_host.sim.scenario import ScenarioError, load_scenario
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -42,11 +43,17 @@ def run(args: argparse.Namespace) -> int:
         exp.sim.write_ground_truth(exp.out_dir / "ground_truth")
         metrics = robot_metrics(result)
         print(table_text(result, metrics))
+        zone = zone_error(result, interference_zone_mask(scenario))
+        if zone:
+            print(f"\nclient GoT mean error, raw -> patched: whole route {zone['got_raw_mean_err']:.3f} -> "
+                  f"{zone['got_patched_mean_err']:.3f} m; inside the interference zone "
+                  f"{zone['got_raw_zone_mean_err']:.3f} -> {zone['got_patched_zone_mean_err']:.3f} m "
+                  f"({zone['zone_fixes']} fixes)")
         print(f"\nsim {result.sim_s:.1f} s in {result.wall_s:.1f} s wall ({result.sim_s / result.wall_s:.1f}x real time)")
         for note in result.notes:
             print(f"note: {note}")
         if args.report:
-            write_report(args.report, report_dict(result, metrics))
+            write_report(args.report, report_dict(result, metrics, {"client_got_error": zone}))
         if args.plots:
             from assistloc_host.report.plots import write_plots
 

@@ -304,9 +304,10 @@ class EmulatedBoard:
                 self.step_s_total += dt
                 self.step_s_max = max(self.step_s_max, dt)
             io.apply_motors()
-            self.port.flush()
             if io.wdt_expired():
                 self._reboot(WDT_RESET)
+        # One write per call, not per firmware step: pty writes cost more than the steps under load.
+        self.port.flush()
 
     def _reboot(self, cause: int) -> None:
         self.resets += 1

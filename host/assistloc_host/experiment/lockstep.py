@@ -1,8 +1,9 @@
 """The thesis experiment in the simulator: every robot's agent core on its emulated board, in lockstep.
 
 The lead calibrates its magnetometer, drives its route while mapping (SLAM) and fingerprinting GoT against
-its fused pose, then shares the fingerprint map as MQTT tiles; the client, which has calibrated meanwhile,
-waits until its replica holds every tile and then drives its route, patching each GoT fix from the replica.
+its fused pose, then shares the fingerprint map as MQTT tiles. The client's board is powered all along, but its
+agent is started only once its replica holds every tile (as a client switched on in a mapped building gets the
+retained tiles at once): it calibrates its magnetometer and drives its route, patching each GoT fix.
 Everything goes through the real framing, decoding and estimation code; the only shortcut is the clock: in
 lockstep the emulated boards tick in sim time, so a message's device time is its measurement time.
 """
@@ -26,14 +27,17 @@ from assistloc_host.fleet.sharing import FingerprintReplica, ReplicaSubscriber, 
 from assistloc_host.lidar.driver import RPLidarA1
 from assistloc_host.link.serial_link import Link
 from assistloc_host.localization import Beacon, BeaconTable, OdometryConfig
-from assistloc_host.nav.navigator import DONE, FAILED
+from assistloc_host.nav.navigator import BLOCKED, DONE, FAILED
 from assistloc_host.sim.runner import Simulation
 from assistloc_host.sim.scenario import RobotConfig, Scenario
 
 log = logging.getLogger(__name__)
 
-# Thesis speeds (FACTS §3): lead 0.25 m/s, 0.4 rad/s; client 0.5 m/s, 0.7 rad/s.
-ROLE_NAV = {"lead": NavConfig(max_speed=0.25, max_turn_rate=0.4), "client": NavConfig(max_speed=0.5, max_turn_rate=0.7)}
+# The thesis' go_to_point controller and speeds (FACTS §3): lead 0.25 m/s, 0.4 rad/s; client 0.5 m/s, 0.7 rad/s.
+# Turning in place at each waypoint keeps the robots on the straight legs the maze routes were laid out for.
+ROLE_NAV = {"lead": NavConfig(controller="go_to_point", max_speed=0.25, max_turn_rate=0.4),
+            "client": NavConfig(controller="go_to_point", max_speed=0.5, max_turn_rate=0.7)}
+BLOCKED_GIVE_UP_S = 30.0  # a robot blocked this long (sim time) ends its route as failed
 CONTROL_PERIOD = 0.05
 RECORD_PERIOD = 0.1
 REPLICATION_TIMEOUT_S = 20.0  # wall clock
@@ -63,6 +67,8 @@ class RobotRun:
     route: tuple[tuple[float, float], ...]
     t_start: float | None = None  # began driving its route
     t_end: float | None = None  # reached its last waypoint
+    active: bool = False  # the agent is fed (the client's starts after the map is shared)
+    blocked_since: float | None = None
     next_control: float = 0.0
     next_record: float = 0.0
     commands: int = 0
@@ -100,7 +106,7 @@ class LockstepExperiment:
         self.subscribers: list[ReplicaSubscriber] = []
         self.replicas: dict[str, FingerprintReplica] = {}
         self.store: FingerprintStore | None = None
-        self._phase = "lead"
+        self._phase = "lead" if any(r.role == "lead" for r in scenario.robots) else "client"
         self._broker_port = broker_port
         try:
             self._build()
@@ -131,7 +137,8 @@ class LockstepExperiment:
                 lidar.open()
                 lidar.start_motor()
                 lidar.start_scan()
-            self.runs[robot.id] = RobotRun(robot, agent, link, lidar, robot.route.waypoints)
+            self.runs[robot.id] = RobotRun(robot, agent, link, lidar, robot.route.waypoints,
+                                           active=robot.role == "lead")
         port = self._broker_port or _free_port()
         self.broker = EmbeddedBroker("127.0.0.1", port).start()
         address = BrokerAddress("127.0.0.1", port)
@@ -147,6 +154,12 @@ class LockstepExperiment:
         rec = self.recorder
         for rid, run in self.runs.items():
             agent = run.agent
+            if not run.active:
+                run.link.poll()  # the agent is not running yet: what the board says is not heard
+                if self._phase == "client":
+                    run.active = True
+                    self._say(f"t={t:6.1f} s  {rid}: agent started")
+                continue
             for msg in run.link.poll():
                 tm = msg.t_device if msg.t_device is not None else t
                 agent.on_message(msg, tm)
@@ -181,9 +194,17 @@ class LockstepExperiment:
                 if self.recorder is not None:
                     self.recorder.goals(run.cfg.id, t, run.route)
                 self._say(f"t={t:6.1f} s  {run.cfg.id}: driving {len(run.route)} waypoints")
-        elif run.t_end is None and nav.progress.state in (DONE, FAILED):
+        elif run.t_end is None:
+            state = nav.progress.state
+            run.blocked_since = (run.blocked_since or t) if state == BLOCKED else None
+            gave_up = run.blocked_since is not None and t - run.blocked_since >= BLOCKED_GIVE_UP_S
+            if state not in (DONE, FAILED) and not gave_up:
+                return
             run.t_end = t
-            self._say(f"t={t:6.1f} s  {run.cfg.id}: route {nav.progress.state}"
+            if state != DONE:
+                self.notes.append(f"{run.cfg.id} did not finish its route: {nav.progress.error or state} "
+                                  f"at node {nav.progress.node_index} of {len(run.route)}")
+            self._say(f"t={t:6.1f} s  {run.cfg.id}: route {'done' if state == DONE else 'failed'}"
                       + (f" ({nav.progress.error})" if nav.progress.error else ""))
             if run.cfg.role == "lead":
                 self._share_fingerprints()

@@ -31,6 +31,15 @@ def robot_metrics(result) -> dict[str, dict[str, TrackMetrics]]:
     return out
 
 
+def interference_zone_mask(scenario):
+    """A function xy (N, 2) -> bool (N,): inside any beacon interference zone of the scenario."""
+    areas = [z.area for b in scenario.beacons for z in b.zones]
+
+    def inside(xy: np.ndarray) -> np.ndarray:
+        return np.array([any(a.contains(x, y) for a in areas) for x, y in xy], dtype=bool)
+    return inside
+
+
 def zone_error(result, zone_of) -> dict[str, float]:
     """Mean client GoT error (raw and patched) inside the faulty beacon's zone and over its whole route."""
     figures: dict[str, float] = {}
