@@ -197,13 +197,13 @@ class Slam:
         self._submap_cache[s] = (self._graph_version, fields)
         return fields
 
-    def _match_submap(self, sub: int, anchor: np.ndarray, pts: np.ndarray) -> np.ndarray | None:
+    def _match_submap(self, sub: int, anchor: np.ndarray, pts: np.ndarray, window: float) -> np.ndarray | None:
         """Place recognition: the current scan's pose in submap `sub`'s frame, or None if not found for sure."""
         cfg = self.config
         fields = self._submap_fields(sub)
         guess = relative(anchor, self.pose)
         few = pts[:: max(1, len(pts) // 180)]
-        seed, best, runner_up = correlative_search(fields[-1], few, guess, cfg.loop_window_xy, cfg.loop_window_yaw)
+        seed, best, runner_up = correlative_search(fields[-1], few, guess, window, cfg.loop_window_yaw)
         seed2, best2, runner_up2 = correlative_search(fields[1], few, seed, 0.5, 0.05)
         if best - runner_up < cfg.loop_min_margin or best2 - runner_up2 < cfg.loop_min_margin:
             return None  # another place in the window fits almost as well: aliasing, not recognition
@@ -231,11 +231,14 @@ class Slam:
                                     for k in range(cfg.submap_keyframes)], axis=0) for s in range(n_sub)])
         dist = np.hypot(centre[:, 0] - self.pose[0], centre[:, 1] - self.pose[1])
         pts = self._match_points(self.keyframes[cur].points.astype(float))
-        found = []  # (correction, submap, relative pose) of the candidates that matched
+        recent = cur - self._last_loop_kf <= cfg.loop_recent
+        # Shortly after a closure only small corrections are accepted, so a small window is searched.
+        window = cfg.loop_recent_max_correction + 0.2 if recent else cfg.loop_window_xy
+        found = []  # (correction, submap, relative pose, implied current pose) of the candidates that matched
         for sub in np.argsort(dist)[:2]:
             if dist[sub] > cfg.loop_radius:
                 break
-            rel = self._match_submap(int(sub), anchors[sub], pts)
+            rel = self._match_submap(int(sub), anchors[sub], pts, window)
             if rel is not None:
                 implied = compose(anchors[sub], rel)
                 found.append((math.hypot(implied[0] - self.pose[0], implied[1] - self.pose[1]), int(sub), rel,
@@ -247,7 +250,7 @@ class Slam:
         # estimate is already corrected, so a large correction then is an alias.
         found.sort(key=lambda f: f[0])
         ref = found[0]
-        if cur - self._last_loop_kf <= cfg.loop_recent and ref[0] > cfg.loop_recent_max_correction:
+        if recent and ref[0] > cfg.loop_recent_max_correction:
             return False
         info = np.diag([cfg.loop_sigma_xy ** -2, cfg.loop_sigma_xy ** -2, cfg.loop_sigma_yaw ** -2])
         for _, sub, rel, implied in found:
