@@ -10,6 +10,7 @@ import pytest
 
 from assistloc_host.sim.lidar_model import RPLidarA1Model
 from assistloc_host.sim.world import Box, World
+from assistloc_host.slam.evaluation import trajectory_errors
 from assistloc_host.slam.geometry import compose, relative
 from assistloc_host.slam.grid import LikelihoodField, OccupancyGrid
 from assistloc_host.slam.map_io import MapFormatError, load_map, save_map
@@ -208,3 +209,33 @@ def test_bad_scan_is_rejected_with_a_clear_error() -> None:
 
     with pytest.raises(ValueError, match="equally long: angles \\(3,\\), ranges \\(2,\\)"):
         Slam().process(Scan(np.zeros(3), np.ones(2)), np.zeros(3), 0.0)
+
+
+def test_moved_obstacle_fades_from_the_slam_map() -> None:
+    """A box stands in the room while the robot drives the first lap and is gone for the second: the map forgets
+    it, and tracking stays good throughout."""
+    from assistloc_host.slam.evaluation import Run, drive, run_slam
+    from assistloc_host.slam.mapper import Slam
+
+    box = Box(_O[0] - 0.5, _O[1] - 1.0, 0.4, 0.4)
+    with_box = World(boxes=list(ROOM.boxes) + [box])
+    lap = [(1.5, -1.3), (2.2, 0.0), (1.5, 1.4), (-2.0, 1.4), (-2.3, -0.2), (-1.0, -1.5)]
+    t, truth, odom = drive(lap * 2, start=(-1.0, -1.5, 0.0))
+    model = RPLidarA1Model(with_box, np.random.default_rng(8))
+    pose_at = lambda ts: tuple(np.column_stack([np.interp(ts, t, truth[:, k]) for k in range(3)]).T)  # noqa: E731
+    revs, t0 = [], 0.0
+    while t0 < t[-1] - 0.2:
+        model.world = with_box if t0 < t[-1] / 2 else ROOM
+        revs.append(model.revolution(t0, pose_at))
+        t0 = revs[-1].end_time
+    run = Run(t, truth, odom, revs)
+    slam = Slam()
+    half = [r for r in revs if r.end_time < t[-1] / 2]
+    run_slam(slam, Run(t, truth, odom, half))
+    faces = np.array([[box.cx, box.cy - box.sy / 2 - 0.02], [box.cx + box.sx / 2 + 0.02, box.cy]])  # just outside
+    face_cells = slam.grid.cell_of(faces)
+    assert slam.grid.occupied()[face_cells[:, 1], face_cells[:, 0]].any()  # the box's faces are in the map
+    run_slam(slam, Run(t, truth, odom, revs[len(half):]))
+    assert not slam.grid.occupied()[face_cells[:, 1], face_cells[:, 0]].any()  # and faded once it is gone
+    pos, _ = trajectory_errors(slam.trajectory(corrected=False), run)
+    assert np.sqrt(np.mean(pos ** 2)) < 0.03 and pos.max() < 0.08  # a blip while the map still shows the box
