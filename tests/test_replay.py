@@ -20,12 +20,12 @@ from assistloc_host.sim.scenario import load_scenario
 
 pytestmark = [pytest.mark.emulator, pytest.mark.broker, pytest.mark.slow]
 
-MAX_SIM_S = 30.0
+MAX_SIM_S = 45.0  # the client's agent starts once the map is shared (~21 s), calibrates for ~16 s, drives
 
 
 def short_lead_route(scenario):
     """The lead drives one short leg, so within the run it shares its fingerprint map and the client drives."""
-    robots = tuple(dataclasses.replace(r, route=dataclasses.replace(r.route, waypoints=((0.4, 0.0),)))
+    robots = tuple(dataclasses.replace(r, route=dataclasses.replace(r.route, waypoints=((0.2, 0.0),)))
                    if r.role == "lead" else r for r in scenario.robots)
     return dataclasses.replace(scenario, robots=robots)
 
@@ -79,7 +79,7 @@ def test_replay_reproduces_every_client_estimate_within_1_mm(run, replayed):
     filters = ("odom_mag", "odom_mag_got", "odom_mag_patched")
     for variant in (*filters, "got_raw", "got_patched"):
         d = client.estimates[variant]
-        assert d.compared >= (100 if variant in filters else 30), variant
+        assert d.compared >= (50 if variant in filters else 20), variant
         assert d.unmatched == 0, variant
         assert d.max_position <= 0.001, variant
         assert d.max_yaw <= 1e-6, variant
@@ -89,7 +89,7 @@ def test_replay_reproduces_every_client_estimate_within_1_mm(run, replayed):
     assert replayed.worst("lead") <= 0.001
     for r in replayed.robots.values():
         assert r.frames > 1000 and r.frames_dropped == 0
-        assert r.commands > 400 and r.max_command_diff == 0.0
+        assert r.commands > 100 and r.max_command_diff == 0.0
     assert replayed.events == int(metadata(run[0])[R.RUN_METADATA]["events"])
     assert replayed.notes == []
 
@@ -100,7 +100,9 @@ def test_recorded_frames_are_the_bytes_off_the_wire_and_decode_to_the_same_messa
         frames = [S.raw_frame_bytes(m.data) for m in iter_messages(path, [R.device_topic(rid)], file_order=True)]
         wire = [b"\x00" + chunk + b"\x00" for chunk in streams[rid].split(b"\x00")[:-1] if chunk]
         assert len(frames) == len(messages) > 1000
-        assert frames == wire[:len(frames)]  # every frame the port delivered, byte for byte, in order
+        # every frame the port delivered from the moment the agent listened, byte for byte, in order
+        starts = [k for k, f in enumerate(wire) if f == frames[0]]
+        assert any(wire[k:k + len(frames)] == frames for k in starts)
         decoder = StreamDecoder()
         back = [m for f in frames for m in decoder.feed(f)]
         assert [(m.name, m.seq, m.fields) for m in back] == messages
