@@ -18,11 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from assistloc_host.sim.lidar_model import RPLidarA1Model
-from assistloc_host.sim.world import MAZE_LEAD_ROUTE, MAZE_LEAD_SQUARE, World
+from assistloc_host.sim.world import MAZE_CSV, MAZE_LEAD_ROUTE, MAZE_LEAD_SQUARE, World
 from assistloc_host.slam.evaluation import ate_rmse, map_iou, simulate
 from assistloc_host.slam.mapper import Slam, SlamConfig
 
-MAZE = Path(__file__).resolve().parent.parent / "tests" / "data" / "maze_bug3_obstacles.csv"
 
 
 def timed_run(world: World, route, points: int, seed: int) -> tuple[Slam, object, np.ndarray, np.ndarray]:
@@ -48,7 +47,7 @@ def main() -> int:
     ap.add_argument("--json", type=Path, help="write the figures here")
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
-    world = World.from_csv(MAZE)
+    world = World.from_csv(MAZE_CSV)
 
     slam, run, ms, upd = timed_run(world, MAZE_LEAD_ROUTE, 360, args.seed)
     ate, yaw = ate_rmse(slam.trajectory(corrected=False), run)

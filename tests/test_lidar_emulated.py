@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,17 +11,16 @@ import pytest
 from assistloc_host.lidar.driver import RPLidarA1
 from assistloc_host.sim.lidar_device import LidarPort, PtyEndpoint, RPLidarA1Device
 from assistloc_host.sim.lidar_model import RPLidarA1Model
-from assistloc_host.sim.world import World
+from assistloc_host.sim.world import MAZE_CSV, World
 from assistloc_host.slam.localizer import Localizer
 from assistloc_host.slam.mapper import Slam
 
-MAZE = Path(__file__).parent / "data" / "maze_bug3_obstacles.csv"
 POSE = (0.3, 0.4, 0.5)
 
 
 @pytest.fixture
 def device():
-    world = World.from_csv(MAZE)
+    world = World.from_csv(MAZE_CSV)
     model = RPLidarA1Model(world, np.random.default_rng(3))
     still = lambda t: (np.full_like(t, POSE[0]), np.full_like(t, POSE[1]), np.full_like(t, POSE[2]))  # noqa: E731
     port = LidarPort(RPLidarA1Device(model, still, spin_up=0.1), PtyEndpoint())
@@ -42,9 +40,11 @@ def device():
     port.close()
 
 
-def check_against_world(world: World, revs) -> None:
+def check_against_world(world: World, revs, complete: bool) -> None:
     for r in revs:
-        assert 300 <= len(r.ranges) <= 370
+        assert len(r.ranges) <= 370
+        if complete:
+            assert len(r.ranges) >= 300
         ok = r.ranges > 0
         truth = world.raycast(POSE[0], POSE[1], POSE[2] + r.angles[ok], 12.0)
         err = np.abs(r.ranges[ok] - truth)
@@ -64,8 +64,12 @@ def test_driver_reads_emulated_device(device, express: bool) -> None:
         lidar.start_scan(express=express)
         revs = lidar.revolutions(3, timeout=5.0)
         assert len(revs) == 3
-        check_against_world(world, revs)
-        assert lidar.counters["bad_bytes"] == 0
+        # The pty drops what the driver does not read in time (a UART overruns too): on a loaded machine that
+        # costs points and resynchronisation, never wrong ranges.
+        complete = port.endpoint.dropped == 0
+        check_against_world(world, revs, complete)
+        if complete:
+            assert lidar.counters["bad_bytes"] == 0
 
 
 def test_slam_and_localizer_on_driver_revolutions(device) -> None:

@@ -9,13 +9,10 @@ import numpy as np
 import pytest
 
 from assistloc_host.cli import main
-from assistloc_host.sim.world import MAZE_LEAD_SQUARE, World
+from assistloc_host.sim.world import MAZE_CSV, MAZE_LEAD_SQUARE, World
 from assistloc_host.slam.carmen import CarmenFormatError, CarmenOdometry, CarmenScan, parse_line
 from assistloc_host.slam.evaluation import DriveConfig, drive
 from assistloc_host.slam.map_io import load_map
-
-MAZE = Path(__file__).parent / "data" / "maze_bug3_obstacles.csv"
-
 
 def test_parse_odom_flaser_robotlaser1() -> None:
     odom = parse_line("ODOM 1.5 -2.0 0.3 0.2 0.0 0.0 1234.5 host 1234.6", 1)
@@ -82,7 +79,7 @@ def write_log(path: Path, world: World) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_command_writes_map_and_trajectory(tmp_path: Path, capsys) -> None:
-    world = World.from_csv(MAZE)
+    world = World.from_csv(MAZE_CSV)
     log = tmp_path / "run.log"
     times, truth = write_log(log, world)
     out = tmp_path / "out"

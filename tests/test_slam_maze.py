@@ -8,13 +8,12 @@ start guess off by 0.3 m and 10 deg converges within 5 scans.
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from assistloc_host.sim.lidar_model import RPLidarA1Model
-from assistloc_host.sim.world import MAZE_LEAD_ROUTE, MAZE_LEAD_SQUARE, World
+from assistloc_host.sim.world import MAZE_CSV, MAZE_LEAD_ROUTE, MAZE_LEAD_SQUARE, World
 from assistloc_host.slam.evaluation import ate_rmse, map_iou, run_slam, simulate, trajectory_errors
 from assistloc_host.slam.localizer import Localizer
 from assistloc_host.slam.map_io import load_map, save_map
@@ -22,12 +21,10 @@ from assistloc_host.slam.mapper import Slam, SlamConfig
 
 pytestmark = pytest.mark.slow
 
-MAZE = Path(__file__).parent / "data" / "maze_bug3_obstacles.csv"
-
 
 @pytest.fixture(scope="module")
 def world() -> World:
-    return World.from_csv(MAZE)
+    return World.from_csv(MAZE_CSV)
 
 
 @pytest.fixture(scope="module")

@@ -8,14 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from assistloc_host.sim.world import Box, Circle, Segment, World, WorldFormatError
-
-MAZE = Path(__file__).parent / "data" / "maze_bug3_obstacles.csv"
-
+from assistloc_host.sim.world import MAZE_CSV, Box, Circle, Segment, World, WorldFormatError
 
 @pytest.fixture(scope="module")
 def maze() -> World:
-    return World.from_csv(MAZE)
+    return World.from_csv(MAZE_CSV)
 
 
 def test_csv_import_counts_and_bounds(maze: World) -> None:

@@ -231,6 +231,9 @@ class World:
         return occ, (float(origin[0]), float(origin[1]))
 
 
+# The thesis maze "maze_bug3" as shipped with the scenarios.
+MAZE_CSV = Path(__file__).resolve().parent / "scenarios" / "maze_bug3_obstacles.csv"
+
 # Lead robot route in the thesis maze (maze_bug3), map frame, metres. The thesis square (2,0),(2,2),(0,2),(0,0)
 # crosses the wall at x = 0.97 (y -2.02..0.96), so the 2 x 2 m square is lifted 1.3 m to clear the wall end by
 # 0.34 m; the lead drives it twice from its start (0, 0), then covers the maze (inner enclosure, left hall, bottom
