@@ -28,6 +28,7 @@ class RPLidarA1:
     `poll()` reads whatever bytes have arrived and returns finished revolutions; call it in a loop (it blocks at
     most `read_timeout`). If the port disappears (USB unplugged) `poll()` returns nothing and keeps trying to
     reopen it every `reconnect_interval` seconds; after a reopen the motor and the last scan mode are restored.
+    `clock` stamps the data (pass the simulation's clock in lockstep); timeouts always run on the wall clock.
     """
 
     def __init__(self, port: str, baudrate: int = 115200, read_timeout: float = 0.05,
@@ -132,8 +133,8 @@ class RPLidarA1:
         """RESET the core; its boot text is discarded."""
         self._write(request(CMD_RESET))
         self._scan_mode = None
-        deadline = self.clock() + wait
-        while self.clock() < deadline:
+        deadline = time.monotonic() + wait
+        while time.monotonic() < deadline:
             self._read()
         self.parser.reset()
 
@@ -142,8 +143,8 @@ class RPLidarA1:
             self.stop()
         self.parser.expect(rtype)
         self._write(request(cmd))
-        deadline = self.clock() + timeout
-        while self.clock() < deadline:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
             for item in self.parser.feed(self._read()):
                 if isinstance(item, want):
                     return item
@@ -184,8 +185,8 @@ class RPLidarA1:
     def revolutions(self, count: int, timeout: float) -> list[Revolution]:
         """Poll until `count` revolutions arrived or `timeout` seconds passed."""
         out: list[Revolution] = []
-        deadline = self.clock() + timeout
-        while len(out) < count and self.clock() < deadline:
+        deadline = time.monotonic() + timeout
+        while len(out) < count and time.monotonic() < deadline:
             out += self.poll()
         return out[:count] if len(out) > count else out
 
@@ -214,10 +215,10 @@ class RPLidarA1:
         log.warning("lidar %s disconnected", self.port)
         self._resume_mode = self._scan_mode or self._resume_mode
         self.close()
-        self._next_reconnect = self.clock() + self.reconnect_interval
+        self._next_reconnect = time.monotonic() + self.reconnect_interval
 
     def _try_reconnect(self) -> None:
-        now = self.clock()
+        now = time.monotonic()
         if now < self._next_reconnect:
             time.sleep(min(self.read_timeout, self._next_reconnect - now))
             return
