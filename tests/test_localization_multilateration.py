@@ -230,3 +230,40 @@ def test_load_beacons_from_files_and_data(tmp_path):
     bad.write_text("beacons = [ {id = 1, x = 0, y = 0} ]\n")
     with pytest.raises(ValueError, match="needs id, x, y, z"):
         load_beacons(bad)
+
+
+def test_beacons_on_a_line_need_a_prior_to_pick_the_mirror_side():
+    # Thesis beacons 0, 2, 4 lie on y = -x + 2; motion compensation moves them a little off the line, so the
+    # closed-form start works but may land on the mirror image across the line.
+    m = solver()
+    rng = np.random.default_rng(3)
+    for p in [(4.0, 2.0), (0.0, -1.0), (5.0, -0.5)]:
+        shifts = rng.uniform(-0.1, 0.1, (3, 2))
+        # With beacons moved by -(dx, dy), the true receiver is where the shifted beacons' ranges meet.
+        shifted = BEACONS[[0, 2, 4]].astype(float)
+        shifted[:, :2] -= shifts
+        d_shift = np.linalg.norm(shifted - np.array([p[0], p[1], RECEIVER_Z]), axis=1)
+        ranges = [ml.Range(i, float(d_shift[k]), 0.0, *shifts[k]) for k, i in enumerate((0, 2, 4))]
+        refused = m.solve(ranges, 0.0)
+        assert not refused and refused.reason == ml.AMBIGUOUS
+        mirror = (2.0 - p[1], 2.0 - p[0])  # reflection across y = -x + 2 (the shifted beacons are near it)
+        for guess, want, tol in ((p, p, 0.05), (mirror, mirror, 0.2)):
+            fix = m.solve(ranges, 0.0, prior=(guess[0] + 0.3, guess[1] - 0.2, np.eye(2) * 0.25))
+            assert fix and math.hypot(fix.x - want[0], fix.y - want[1]) < tol, (p, guess, fix)
+
+
+def test_a_prior_picks_the_faulty_beacon_where_fault_memory_would_not():
+    # Beacon 0 has been excluded often (an NLOS zone elsewhere); now beacon 4 jumps by 0.8 m. Without the prior,
+    # the remembered fault of beacon 0 can win the exclusion with a consistent but wrong subset.
+    m = solver()
+    p = (0.0, -3.0)
+    d = true_ranges(p)
+    for _ in range(200):
+        biased = d.copy()
+        biased[0] *= 1.1
+        m.solve(list(zip(IDS, biased)), 0.0)
+    jump = d.copy()
+    jump[4] += 0.8
+    fix = m.solve(list(zip(IDS, jump)), 0.0, prior=(p[0] + 0.1, p[1] - 0.05, np.eye(2) * 0.04))
+    assert fix and fix.excluded == (4,), fix
+    assert math.hypot(fix.x - p[0], fix.y - p[1]) < 0.05

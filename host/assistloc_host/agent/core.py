@@ -43,6 +43,8 @@ CAL_TURN_RATE = 0.5  # rad/s
 # EKF at 50 Hz, and fewer, less noisy updates cost the estimator bank a third of the time.
 FUSION_PERIOD = 0.04
 
+PRIOR_WIDEN = np.eye(2) * 0.1**2  # m^2 added to the filter covariance handed to the GoT solver
+
 STARTING, CALIBRATING, READY = "starting", "calibrating", "ready"
 
 
@@ -196,7 +198,10 @@ class RobotAgent:
         self._last_fix_t = t
         est = self.bank.pose(self.drive_variant, t)
         yaw_dr = self._dr_pose[2] if self._dr_pose is not None else est.yaw
-        fix = self.solver.solve(self.window.collect(t, map_from_odom_yaw=est.yaw - yaw_dr), t)
+        # The prediction settles the solver's discrete choices (mirror side, which beacon to drop), widened so
+        # that an overconfident filter cannot lock in a wrong one.
+        prior = (est.x, est.y, est.cov[:2, :2] + PRIOR_WIDEN)
+        fix = self.solver.solve(self.window.collect(t, map_from_odom_yaw=est.yaw - yaw_dr), t, prior)
         if not fix:
             self.counters.fixes_refused[fix.reason] = self.counters.fixes_refused.get(fix.reason, 0) + 1
             return

@@ -5,6 +5,13 @@ of squared ranges), refine with Gauss-Newton (step halving when the cost grows),
 With >= 4 ranges, a chi-square test on the weighted residuals detects an inconsistent (NLOS) range; the fix is
 then recomputed without each range in turn and the most probable consistent subset is kept (likelihood times
 a prior from each beacon's recent exclusion rate, since NLOS faults persist).
+
+Beacons on one line in the horizontal plane (three of a cross-shaped layout, say) fit the receiver and its
+mirror image across that line equally well, and the closed-form start cannot tell them apart. With a prior
+position (the caller's filter prediction) both mirror solutions are refined and the prior picks one; without,
+such a set is refused as ambiguous, except as a subset in the exclusion search, which starts from the full
+set's solution and so stays on its side. The prior only ever makes discrete choices (which mirror, which
+beacon to exclude); it never pulls the fix.
 """
 
 from __future__ import annotations
@@ -34,12 +41,16 @@ class Range(NamedTuple):
 # Refusal reasons (FixRefused.reason).
 TOO_FEW_RANGES = "too_few_ranges"
 COLLINEAR = "collinear_geometry"
+AMBIGUOUS = "ambiguous_mirror"
 GDOP_LIMIT = "gdop_limit"
 INCONSISTENT = "inconsistent_ranges"
 NO_CONVERGENCE = "no_convergence"
 
 # Prior weight of a beacon without fault history, relative to its exclusion rate.
 FAULT_PRIOR_FLOOR = 0.05
+# Beacons whose horizontal spread across their best-fit line is below this fraction of the spread along it
+# have a mirror solution.
+MIRROR_RATIO = 0.1
 
 # Range gate reasons (GotFix.gated / FixRefused.gated).
 GATE_UNKNOWN_BEACON = "unknown_beacon"
@@ -133,9 +144,10 @@ class Multilaterator:
         self._chi2_limit = [math.inf] + [float(chi2.ppf(1.0 - outlier_alpha, k)) for k in range(1, len(beacons) + 1)]
 
     # -- public -------------------------------------------------------------------------------------------
-    def solve(self, ranges: Iterable[Range | tuple], t: float = 0.0) -> GotFix | FixRefused:
+    def solve(self, ranges: Iterable[Range | tuple], t: float = 0.0, prior=None) -> GotFix | FixRefused:
         """Fix from ranges: Range objects or (beacon_id, distance[, t, dx, dy]) tuples; the last range of a
-        beacon wins."""
+        beacon wins. prior: optional (x, y, 2x2 covariance) of the receiver, used only to choose between
+        discrete alternatives (mirror solutions, which beacon to exclude)."""
         gated: list[tuple[int, str]] = []
         rows: dict[int, tuple[float, float, float, float, float]] = {}
         geometry = self._geometry
@@ -175,9 +187,11 @@ class Multilaterator:
         start = _linear_start(data)
         if start is None:
             return FixRefused(t, COLLINEAR, f"beacons {ids} are collinear in the horizontal plane", gated_t)
-        sol = self._refine(data, start[0], start[1])
+        sol = self._solution(data, start[0], start[1], prior, trusted_start=False)
         if sol is None:
             return FixRefused(t, NO_CONVERGENCE, "Gauss-Newton did not converge", gated_t)
+        if sol is AMBIGUOUS:
+            return FixRefused(t, AMBIGUOUS, f"beacons {ids} lie on a line: the fix has a mirror image", gated_t)
         excluded: tuple[int, ...] = ()
         if sol[2] > self._chi2_limit[n - 2]:
             if n < 4:
@@ -187,11 +201,14 @@ class Multilaterator:
             best = None
             for k in range(n):
                 subset = data[:k] + data[k + 1 :]
-                cand = self._refine(subset, sol[0], sol[1])
-                if cand is None or cand[2] > self._chi2_limit[n - 3]:
+                cand = self._solution(subset, sol[0], sol[1], prior, trusted_start=True)
+                if cand is None or cand is AMBIGUOUS or cand[2] > self._chi2_limit[n - 3]:
                     continue
-                # Posterior of "beacon k is the faulty one": prior from its fault history x likelihood.
+                # Posterior of "beacon k is the faulty one": prior from its fault history x likelihood,
+                # x the agreement with the prior position when there is one.
                 score = math.log(FAULT_PRIOR_FLOOR + self._fault_rate.get(ids[k], 0.0)) - 0.5 * cand[2]
+                if prior is not None:
+                    score -= 0.5 * _prior_distance2(cand, prior)
                 if best is None or score > best[0]:
                     best = (score, k, cand, subset)
             if best is None:
@@ -222,6 +239,24 @@ class Multilaterator:
         self._fault_rate.clear()
 
     # -- maths --------------------------------------------------------------------------------------------
+    def _solution(self, data, x, y, prior, trusted_start: bool):
+        """Refined solution from (x, y); for beacons on a line also from the mirror start, the prior choosing.
+        None when it does not converge, AMBIGUOUS for a mirror pair with neither a prior nor a trusted start."""
+        sol = self._refine(data, x, y)
+        line = _mirror_line(data)
+        if line is None or sol is None:
+            return sol
+        if prior is None:
+            return sol if trusted_start else AMBIGUOUS
+        (px, py), (ux, uy) = line
+        # Reflect the solution across the beacons' line: keep the along-line part, negate the across part.
+        ex, ey = sol[0] - px, sol[1] - py
+        along = ex * ux + ey * uy
+        other = self._refine(data, px + 2.0 * along * ux - ex, py + 2.0 * along * uy - ey)
+        if other is None:
+            return sol
+        return min((sol, other), key=lambda c: _prior_distance2(c, prior))
+
     def _refine(self, data, x, y):
         """Gauss-Newton with step halving; returns (x, y, cost, Axx, Axy, Ayy, gdop, residuals) or None."""
         cost, axx, axy, ayy, gx, gy, jxx, jxy, jyy, res = _normal_equations(data, x, y)
@@ -272,6 +307,35 @@ def _normal_equations(data, x, y):
         ayy += w * uy * uy
         res.append(r)
     return cost, axx, axy, ayy, gx, gy, jxx, jxy, jyy, res
+
+
+def _prior_distance2(sol, prior) -> float:
+    """Squared Mahalanobis distance of a solution from the prior, with both covariances."""
+    x, y, _, axx, axy, ayy = sol[:6]
+    det = axx * ayy - axy * axy
+    px, py, pc = prior
+    sxx = ayy / det + pc[0][0]
+    sxy = -axy / det + pc[0][1]
+    syy = axx / det + pc[1][1]
+    dx, dy = x - px, y - py
+    d = sxx * syy - sxy * sxy
+    return (syy * dx * dx - 2.0 * sxy * dx * dy + sxx * dy * dy) / d
+
+
+def _mirror_line(data):
+    """(point, unit direction) of the line the beacons lie on in the horizontal plane, or None if they spread."""
+    n = len(data)
+    mx = sum(r[0] for r in data) / n
+    my = sum(r[1] for r in data) / n
+    sxx = sum((r[0] - mx) ** 2 for r in data) / n
+    sxy = sum((r[0] - mx) * (r[1] - my) for r in data) / n
+    syy = sum((r[1] - my) ** 2 for r in data) / n
+    half = 0.5 * (sxx + syy)
+    root = math.sqrt(max(0.25 * (sxx - syy) ** 2 + sxy * sxy, 0.0))
+    if half - root > MIRROR_RATIO * MIRROR_RATIO * (half + root):
+        return None
+    angle = 0.5 * math.atan2(2.0 * sxy, sxx - syy)  # direction of largest spread
+    return (mx, my), (math.cos(angle), math.sin(angle))
 
 
 def _linear_start(data):
