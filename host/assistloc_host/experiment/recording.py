@@ -8,6 +8,7 @@ topics and schemas are listed in docs/recording.md.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
@@ -17,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+import assistloc_host
+import assistloc_protocol
 from assistloc_host.agent.config import AgentConfig
 from assistloc_host.agent.core import RobotAgent, WheelCommand
 from assistloc_host.fingerprint import FingerprintMap, encode_tile
@@ -68,6 +71,17 @@ def config_fields(cfg: AgentConfig) -> dict[str, str]:
     return {f.name: repr(getattr(cfg, f.name)) for f in fields(cfg) if f.name not in IO_FIELDS}
 
 
+def source_digest() -> str:
+    """SHA-256 (16 hex digits) of the host and protocol packages' Python sources: the code that made a run."""
+    h = hashlib.sha256()
+    for package in (assistloc_host, assistloc_protocol):
+        root = Path(package.__file__).parent
+        for f in sorted(root.rglob("*.py")):
+            h.update(f.relative_to(root).as_posix().encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
 class ExperimentRecorder:
     """MCAP recorder of one experiment run; pass it as `LockstepExperiment(..., recorder=...)`, close it after."""
 
@@ -76,6 +90,7 @@ class ExperimentRecorder:
         self.path = Path(path)
         self.scenario_name = scenario_name
         self.seed = seed
+        self._source = source_digest()  # now, close to when the code was imported
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._rec = Recorder(self.path, compression=compression)
         self._seq = 0
@@ -177,7 +192,7 @@ class ExperimentRecorder:
             self._rec.add_metadata(RUN_METADATA, {
                 "format": FORMAT, "scenario": self.scenario_name, "seed": json.dumps(self.seed),
                 "robots": json.dumps(sorted(self._robots | set(robots))), "roles": json.dumps(robots),
-                "events": str(self._seq), "unencodable_frames": str(self.unencodable)})
+                "events": str(self._seq), "unencodable_frames": str(self.unencodable), "source": self._source})
             for rid, agent in self._agents.items():
                 self._rec.add_metadata(CONFIG_METADATA + rid, config_fields(agent.cfg))
         finally:

@@ -127,9 +127,7 @@ def replay(path: str | Path, scenario: Scenario | None = None, check_config: boo
         meta = metadata(path)
     except RecordingError as exc:
         raise ReplayError(str(exc)) from None
-    run = meta.get(R.RUN_METADATA)
-    if run is None or run.get("format") != R.FORMAT:
-        raise ReplayError(f"{path}: not an experiment recording (no {R.RUN_METADATA} metadata of format {R.FORMAT})")
+    run = _run_info(path, meta)
     if scenario is None:
         try:
             scenario = load_scenario(run["scenario"])
@@ -141,19 +139,21 @@ def replay(path: str | Path, scenario: Scenario | None = None, check_config: boo
     unknown = sorted(recorded - set(by_id))
     if unknown:
         raise ReplayError(f"{path}: robots {unknown} are not in scenario {scenario.name!r} ({sorted(by_id)})")
-    _check_roles(path, run, by_id)
-    result = ReplayResult(str(path), scenario.name, json.loads(run.get("seed", "null")), 0, {})
+    for rid, role in run["roles"].items():
+        if rid in by_id and by_id[rid].role != role:
+            raise ReplayError(f"{path}: robot {rid} was recorded as {role}, scenario has it as {by_id[rid].role}")
+    result = ReplayResult(str(path), scenario.name, run["seed"], 0, {})
+    robots: dict[str, _Robot] = {}
     with tempfile.TemporaryDirectory(prefix="assistloc-replay-") as tmp:
-        robots = {}
-        for rid in sorted(recorded):
-            robots[rid], differ = _build(scenario, by_id[rid], meta, Path(tmp))
-            if differ:
-                text = (f"robot {rid}'s agent configuration differs from the recorded one in {differ} "
-                        f"(scenario {scenario.name!r} or the defaults changed since recording)")
-                if check_config:
-                    raise ReplayError(f"{path}: {text}")
-                result.notes.append(text)
         try:
+            for rid in sorted(recorded):
+                robots[rid], differ = _build(scenario, by_id[rid], meta, Path(tmp))
+                if differ:
+                    text = (f"robot {rid}'s agent configuration differs from the recorded one in {differ} "
+                            f"(scenario {scenario.name!r} or the defaults changed since recording)")
+                    if check_config:
+                        raise ReplayError(f"{path}: {text}")
+                    result.notes.append(text)
             _feed(path, routes, robots, result)
             _compare_direct_tracks(path, routes, robots)
         finally:
@@ -163,12 +163,30 @@ def replay(path: str | Path, scenario: Scenario | None = None, check_config: boo
     for rid, r in robots.items():
         r.result.decoder = dict(r.decoder.counts)
         result.robots[rid] = r.result
-    expected = int(run.get("events", result.events))
-    if result.events != expected:
-        result.notes.append(f"{expected - result.events} of {expected} recorded events were missing")
-    if int(run.get("unencodable_frames", 0)):
+    if result.events != run["events"]:
+        result.notes.append(f"{run['events'] - result.events} of {run['events']} recorded events were missing")
+    if run["source"] and run["source"] != R.source_digest():
+        result.notes.append(f"recorded by other code (source digest {run['source']}, now {R.source_digest()}): "
+                            "deviations may come from code changes since")
+    if run["unencodable_frames"]:
         result.notes.append(f"{run['unencodable_frames']} device messages could not be recorded (re-encoding failed)")
     return result
+
+
+def _run_info(path: Path, meta: dict[str, dict[str, str]]) -> dict:
+    """The run metadata, parsed: scenario, seed, roles, events, unencodable_frames."""
+    run = meta.get(R.RUN_METADATA)
+    if run is None or run.get("format") != R.FORMAT:
+        raise ReplayError(f"{path}: not an experiment recording (no {R.RUN_METADATA} metadata of format {R.FORMAT})")
+    try:
+        info = {"scenario": run["scenario"], "seed": json.loads(run["seed"]), "roles": json.loads(run["roles"]),
+                "events": int(run["events"]), "unencodable_frames": int(run["unencodable_frames"]),
+                "source": run.get("source", "")}
+    except (KeyError, ValueError) as exc:
+        raise ReplayError(f"{path}: bad {R.RUN_METADATA} metadata ({type(exc).__name__}: {exc})") from None
+    if not isinstance(info["roles"], dict):
+        raise ReplayError(f"{path}: bad {R.RUN_METADATA} metadata: roles is not a JSON object")
+    return info
 
 
 # --------------------------------------------------------------------------------------------------- set-up
@@ -211,16 +229,6 @@ def _routes(path: Path, schemas: dict[str, str]) -> dict[str, tuple[str, str, st
     if not any(kind == "device" for _, kind, _ in out.values()):
         raise ReplayError(f"{path}: no device frames in the recording: nothing to replay")
     return out
-
-
-def _check_roles(path: Path, run: dict[str, str], by_id: dict) -> None:
-    try:
-        roles = json.loads(run.get("roles", "{}"))
-    except json.JSONDecodeError as exc:
-        raise ReplayError(f"{path}: run metadata 'roles' is not JSON: {exc}") from None
-    for rid, role in roles.items():
-        if rid in by_id and by_id[rid].role != role:
-            raise ReplayError(f"{path}: robot {rid} was recorded as {role}, scenario has it as {by_id[rid].role}")
 
 
 def _build(scenario: Scenario, robot, meta: dict, tmp: Path) -> tuple[_Robot, list[str]]:
