@@ -229,3 +229,15 @@ def test_a_damaged_frame_inside_a_good_file_is_counted_and_dropped(run, tmp_path
     lead = result.robots["lead"]
     assert lead.frames_dropped == 1 and sum(lead.decoder.values()) == 1
     assert result.reproduced()  # the lead lost one message; the client's inputs are untouched
+
+
+def test_cli_prints_the_table_and_exits_0_on_a_faithful_replay(run, tmp_path, capsys):
+    args = argparse.Namespace(file=str(run[0]), json=str(tmp_path / "ok.json"), scenario="thesis-maze",
+                              tolerance=None, allow_config_change=False)
+    assert replay_cmd.run(args) == 0
+    out = capsys.readouterr().out
+    assert "client estimates reproduced within 1 mm" in out
+    assert "odom_mag_patched" in out and "lidar revolutions" in out
+    report = json.loads((tmp_path / "ok.json").read_text())
+    assert report["reproduced"] is True and report["tolerance"] == 0.001
+    assert report["robots"]["client"]["estimates"]["odom_mag_patched"]["max_position"] <= 0.001

@@ -36,8 +36,9 @@ def run(args: argparse.Namespace) -> int:
     ok = result.reproduced(tolerance)
     for note in result.notes:
         print(f"note: {note}")
-    print(f"\nclient estimates {'reproduced' if ok else 'NOT reproduced'} within {tolerance * 1000:g} mm "
-          f"(worst {result.worst('client') * 1000:.4f} mm)")
+    role = "client" if any(r.role == "client" for r in result.robots.values()) else "lead"
+    print(f"\n{role} estimates {'reproduced' if ok else 'NOT reproduced'} within {tolerance * 1000:g} mm "
+          f"(worst {result.worst(role) * 1000:.4f} mm)")
     if args.json:
         out = result.to_dict()
         out.update(tolerance=tolerance, reproduced=ok)

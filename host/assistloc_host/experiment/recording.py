@@ -83,7 +83,11 @@ def source_digest() -> str:
 
 
 class ExperimentRecorder:
-    """MCAP recorder of one experiment run; pass it as `LockstepExperiment(..., recorder=...)`, close it after."""
+    """MCAP recorder of one experiment run; pass it as `LockstepExperiment(..., recorder=...)`, close it after.
+
+    scenario_name: what `load_scenario` takes to give this scenario back (a built-in name, or the TOML path of
+    a scenario file), so that replay can rebuild the agents.
+    """
 
     def __init__(self, path: str | Path, scenario_name: str, seed: int | None = None,
                  compression: str = "zstd") -> None:

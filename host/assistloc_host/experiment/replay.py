@@ -82,10 +82,12 @@ class ReplayResult:
                    default=0.0)
 
     def reproduced(self, tolerance: float = DEFAULT_TOLERANCE) -> bool:
-        """Every client estimate within tolerance and matched one to one, and there was at least one."""
-        clients = [d for r in self.robots.values() if r.role == "client" for d in r.estimates.values()]
-        return (bool(clients) and sum(d.compared for d in clients) > 0
-                and all(d.max_position <= tolerance and d.unmatched == 0 for d in clients))
+        """Every client estimate (every estimate, in a run without clients) within tolerance and matched one to
+        one, and at least one compared."""
+        judged = [r for r in self.robots.values() if r.role == "client"] or list(self.robots.values())
+        devs = [d for r in judged for d in r.estimates.values()]
+        return (sum(d.compared for d in devs) > 0
+                and all(d.max_position <= tolerance and d.unmatched == 0 for d in devs))
 
     def to_dict(self) -> dict:
         return asdict(self)
