@@ -15,6 +15,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--report", metavar="OUT.json", help="write the figures as JSON")
     p.add_argument("--plots", metavar="DIR", help="write PNG figures into DIR")
     p.add_argument("--out", metavar="DIR", help="working folder (fingerprint databases, ground truth)")
+    p.add_argument("--record", metavar="FILE.mcap", help="record every agent input and estimate (see assistloc replay)")
     p.add_argument("--max-sim-s", type=float, default=900.0, help="stop after this much sim time")
     p.add_argument("--quiet", action="store_true", help="no progress line")
 
@@ -36,8 +37,19 @@ def run(args: argparse.Namespace) -> int:
     def tick(t: float) -> None:
         print(f"\rsim t = {t:6.1f} s", end="", file=sys.stderr, flush=True)
 
-    with LockstepExperiment(scenario, args.out, seed=args.seed, max_sim_s=args.max_sim_s, progress=say) as exp:
-        result = exp.run(None if args.quiet else tick)
+    recorder = None
+    if args.record:
+        from assistloc_host.experiment.recording import ExperimentRecorder
+
+        # The scenario as typed (name or file), so that replay can load it again.
+        recorder = ExperimentRecorder(args.record, args.scenario, args.seed)
+    with LockstepExperiment(scenario, args.out, seed=args.seed, max_sim_s=args.max_sim_s, progress=say,
+                            recorder=recorder) as exp:
+        try:
+            result = exp.run(None if args.quiet else tick)
+        finally:
+            if recorder is not None:
+                recorder.close()
         if not args.quiet:
             print(file=sys.stderr)
         exp.sim.write_ground_truth(exp.out_dir / "ground_truth")

@@ -22,6 +22,9 @@ class PtyPort:
         self._out = bytearray()
         self.tx_bytes = 0
         self.tx_dropped = 0
+        # Bytes that crossed the pty fd, each way: a lockstep host waits on these to read everything written.
+        self.delivered = 0
+        self.received = 0
 
     def pump_in(self) -> None:
         """Move whatever the host wrote into the firmware's stdin buffer."""
@@ -32,6 +35,7 @@ class PtyPort:
                 return
             if not data:
                 return
+            self.received += len(data)
             self.rx += data
 
     def write(self, data) -> int:
@@ -49,6 +53,7 @@ class PtyPort:
                 n = os.write(self.master, self._out)
             except (BlockingIOError, OSError):
                 return
+            self.delivered += n
             del self._out[:n]
 
     def close(self) -> None:

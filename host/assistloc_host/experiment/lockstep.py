@@ -11,7 +11,6 @@ lockstep the emulated boards tick in sim time, so a message's device time is its
 from __future__ import annotations
 
 import logging
-import math
 import tempfile
 import time
 from collections.abc import Callable
@@ -20,6 +19,7 @@ from pathlib import Path
 
 from assistloc_host.agent.config import AgentConfig, NavConfig
 from assistloc_host.agent.core import RobotAgent
+from assistloc_host.fingerprint.map import FingerprintConfig
 from assistloc_host.fingerprint.store import FingerprintStore
 from assistloc_host.fleet.broker import EmbeddedBroker
 from assistloc_host.fleet.mqtt import BrokerAddress
@@ -37,10 +37,15 @@ log = logging.getLogger(__name__)
 # Turning in place at each waypoint keeps the robots on the straight legs the maze routes were laid out for.
 ROLE_NAV = {"lead": NavConfig(controller="go_to_point", max_speed=0.25, max_turn_rate=0.4),
             "client": NavConfig(controller="go_to_point", max_speed=0.5, max_turn_rate=0.7)}
+# The sim's systematic GoT error varies smoothly (the speed of sound): a wider kernel averages more cells.
+FINGERPRINTS = FingerprintConfig(kernel_sigma=0.3, kernel_radius=0.9)
 BLOCKED_GIVE_UP_S = 30.0  # a robot blocked this long (sim time) ends its route as failed
 CONTROL_PERIOD = 0.05
 RECORD_PERIOD = 0.1
 REPLICATION_TIMEOUT_S = 20.0  # wall clock
+# A pty hands written bytes to the reader through a kernel worker, a moment later. Lockstep waits (wall clock,
+# at most this long) until every byte written in a step has arrived, so a seed fixes the whole run.
+PTY_BARRIER_S = 2.0
 
 
 def agent_config(scenario: Scenario, robot: RobotConfig, out_dir: Path) -> AgentConfig:
@@ -53,7 +58,7 @@ def agent_config(scenario: Scenario, robot: RobotConfig, out_dir: Path) -> Agent
         range_sigma=max(scenario.got.sigma, 0.01),
         odometry=OdometryConfig(wheel_radius_left=d.wheel_radius, wheel_radius_right=d.wheel_radius,
                                 wheel_base=d.wheel_base, counts_per_rev=robot.counts_per_rev),
-        nav=ROLE_NAV[robot.role], fingerprint_db=str(out_dir / f"fingerprints-{robot.id}.sqlite"))
+        nav=ROLE_NAV[robot.role], fingerprint=FINGERPRINTS, fingerprint_db=str(out_dir / f"fingerprints-{robot.id}.sqlite"))
 
 
 @dataclass
@@ -68,6 +73,8 @@ class RobotRun:
     t_start: float | None = None  # began driving its route
     t_end: float | None = None  # reached its last waypoint
     active: bool = False  # the agent is fed (the client's starts after the map is shared)
+    barriers: dict[str, _PtyBarrier] = field(default_factory=dict)  # "rx", "tx", "lidar"
+    pending: list = field(default_factory=list)  # messages read while settling, before the first step
     blocked_since: float | None = None
     next_control: float = 0.0
     next_record: float = 0.0
@@ -137,8 +144,17 @@ class LockstepExperiment:
                 lidar.open()
                 lidar.start_motor()
                 lidar.start_scan()
-            self.runs[robot.id] = RobotRun(robot, agent, link, lidar, robot.route.waypoints,
-                                           active=robot.role == "lead")
+            run = RobotRun(robot, agent, link, lidar, robot.route.waypoints, active=robot.role == "lead")
+            port = self.sim.boards[robot.id].port
+            run.barriers["rx"] = _PtyBarrier(lambda p=port: p.delivered, lambda l=link: l.stats.bytes_rx)
+            run.barriers["tx"] = _PtyBarrier(lambda l=link: l.stats.bytes_tx, lambda p=port: p.received)
+            run.pending = run.barriers["rx"].settle(link.poll)
+            run.barriers["tx"].settle(port.pump_in)
+            if lidar is not None:
+                ep = self.sim.lidars[robot.id].endpoint
+                run.barriers["lidar"] = _PtyBarrier(lambda e=ep: e.delivered, lambda d=lidar: d.bytes_rx)
+                run.barriers["lidar"].settle(lidar.poll)
+            self.runs[robot.id] = run
         port = self._broker_port or _free_port()
         self.broker = EmbeddedBroker("127.0.0.1", port).start()
         address = BrokerAddress("127.0.0.1", port)
@@ -154,19 +170,21 @@ class LockstepExperiment:
         rec = self.recorder
         for rid, run in self.runs.items():
             agent = run.agent
+            messages = run.pending + run.barriers["rx"].drain(run.link.poll)
+            run.pending = []
             if not run.active:
-                run.link.poll()  # the agent is not running yet: what the board says is not heard
+                # The agent is not running yet: what the board says is not heard.
                 if self._phase == "client":
                     run.active = True
                     self._say(f"t={t:6.1f} s  {rid}: agent started")
                 continue
-            for msg in run.link.poll():
+            for msg in messages:
                 tm = msg.t_device if msg.t_device is not None else t
                 agent.on_message(msg, tm)
                 if rec is not None:
                     rec.device(rid, tm, msg)
             if run.lidar is not None:
-                for rev in run.lidar.poll():
+                for rev in run.barriers["lidar"].drain(run.lidar.poll):
                     agent.on_scan(rev, rev.end_time)
                     if rec is not None:
                         rec.scan(rid, rev.end_time, rev)
@@ -176,6 +194,7 @@ class LockstepExperiment:
                 cmd = agent.control(t)
                 run.link.send("CMD_WHEELS", left=cmd.left, right=cmd.right, timeout_ms=cmd.timeout_s)
                 run.commands += 1
+                run.barriers["tx"].drain(self.sim.boards[rid].port.pump_in)
                 if rec is not None:
                     rec.control(rid, t, cmd)
             if t >= run.next_record and agent.ready:
@@ -289,6 +308,42 @@ class LockstepExperiment:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class _PtyBarrier:
+    """Bytes written into one direction of a pty against bytes read out of it: lockstep waits until they agree."""
+
+    def __init__(self, written: Callable[[], int], read: Callable[[], int]) -> None:
+        self.written, self.read = written, read
+        self.lost = 0
+
+    def settle(self, poll: Callable[[], list | None], quiet_s: float = 0.05) -> list:
+        """Before the run: read until nothing arrives for quiet_s. What never arrives (opening a serial port
+        flushes its input) is written off once, here."""
+        out: list = []
+        seen, last = self.read(), time.monotonic()
+        while time.monotonic() - last < quiet_s:
+            out += poll() or []
+            if self.read() != seen:
+                seen, last = self.read(), time.monotonic()
+            time.sleep(0.002)
+        self.lost = self.written() - self.read()
+        return out
+
+    def drain(self, poll: Callable[[], list | None]) -> list:
+        """Poll until every byte written so far has been read (or PTY_BARRIER_S passes)."""
+        out = list(poll() or [])
+        deadline = None
+        while self.read() + self.lost < self.written():
+            if deadline is None:
+                deadline = time.monotonic() + PTY_BARRIER_S
+            elif time.monotonic() > deadline:
+                log.warning("pty barrier: %d bytes still in flight after %.1f s",
+                            self.written() - self.read() - self.lost, PTY_BARRIER_S)
+                break
+            time.sleep(0)
+            out += poll() or []
+        return out
 
 
 def _free_port() -> int:

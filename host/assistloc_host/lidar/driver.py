@@ -48,6 +48,7 @@ class RPLidarA1:
         self._motor_on = False
         self._next_reconnect = 0.0
         self.reconnects = 0
+        self.bytes_rx = 0
         self.motor_control = True  # False once DTR turned out not to be settable (e.g. on a pty)
 
     # ---------------------------------------------------------------- port
@@ -163,11 +164,9 @@ class RPLidarA1:
         self._write(request(CMD_STOP))
         self._scan_mode = None
         time.sleep(0.002)  # the A1 needs ~1 ms before the next request
-        if self._ser is not None:
-            try:
-                self._ser.reset_input_buffer()
-            except (serial.SerialException, OSError):
-                self._disconnected()
+        # Discard what the scan left in the input by reading it, so bytes_rx counts every byte that arrived.
+        while self._ser is not None and self._ser.in_waiting:
+            self._read()
         self.parser.expect(None)
         self.parser.reset()
 
@@ -204,10 +203,12 @@ class RPLidarA1:
         if self._ser is None:
             return b""
         try:
-            return self._ser.read(max(1, self._ser.in_waiting))
+            data = self._ser.read(max(1, self._ser.in_waiting))
         except (serial.SerialException, OSError):
             self._disconnected()
             return b""
+        self.bytes_rx += len(data)
+        return data
 
     def _disconnected(self) -> None:
         if self._ser is None:

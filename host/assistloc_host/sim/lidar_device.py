@@ -257,6 +257,7 @@ class PtyEndpoint:
         os.set_blocking(self.master, False)
         self.path = os.ttyname(self._slave)
         self.dropped = 0
+        self.delivered = 0  # bytes written to the pty (a lockstep reader waits until it has read as many)
 
     def read(self) -> bytes:
         try:
@@ -275,6 +276,7 @@ class PtyEndpoint:
             n = os.write(self.master, data)
         except BlockingIOError:
             n = 0
+        self.delivered += n
         self.dropped += len(data) - n
 
     def dtr(self) -> bool | None:
