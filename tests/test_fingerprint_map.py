@@ -126,3 +126,25 @@ def test_thesis_baseline_tolerance_weight_and_holes():
     th.add_sample(1, (0.9, 1.0), (1.52, 1.12))                               # same cell, larger error
     assert th.correction(1.5, 1.1)[0] == pytest.approx(ex)                   # the smaller one is kept
     assert th.correction(3.0, 3.0) is None and th.patch((3.0, 3.0)) == (3.0, 3.0)
+
+
+def test_a_lone_blunder_does_not_spread_to_the_neighbourhood():
+    fm = FingerprintMap(FingerprintConfig())
+    cov = np.eye(2) * 1e-4
+    # The lead drives along y = 0 and measures a smooth 0.15 m error everywhere, one fix every 0.1 m.
+    for i in range(40):
+        x = 0.05 + 0.1 * i
+        assert fm.add_sample(i * 0.4, (x - 0.15, 0.0), (x, 0.0), cov)
+    before = fm.correction(2.0, 0.0)
+    # A 1.3 m blunder lands at an unvisited cell beside the path: refused, the corrections stay put.
+    assert not fm.add_sample(20.0, (2.05 + 0.9, 0.15 - 0.9), (2.05, 0.15), cov)
+    assert fm.counters.rejected_outlier == 1
+    after = fm.correction(2.0, 0.0)
+    assert math.hypot(after.dx - before.dx, after.dy - before.dy) < 1e-9
+    assert abs(after.dx - 0.15) < 0.01
+    # The same error seen again and again is real (the world changed there): it is learnt after all.
+    for k in range(8):
+        fm.add_sample(30.0 + k, (2.05 + 0.9, 0.15 - 0.9), (2.05, 0.15), cov)
+    cell = fm.cells()[fm.cell_key(2.05, 0.15)]
+    assert abs(cell.mx + 0.9) < 1e-6 and abs(cell.my - 0.9) < 1e-6
+    assert fm.correction(2.05, 0.15).dx < before.dx - 0.1

@@ -49,6 +49,9 @@ class AgentConfig:
     initial_sigma: tuple[float, float, float] = (0.05, 0.05, math.radians(3.0))
     receiver_z: float = 0.2  # GoT receiver height above the floor (m)
     range_sigma: float = 0.05  # GoT range noise assumed by the solver (m)
+    # Ranges outside this gate are dropped (thesis: 1..10 m). Set it past the receiver's own reporting limit:
+    # a beacon that is sometimes in and sometimes out changes the fix's systematic error from pass to pass.
+    range_gate: tuple[float, float] = (1.0, 11.0)
     temperature_c: float | None = None  # for the speed of sound; None: 343 m/s
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     magnetometer: dict[str, Any] | None = None  # MagCalibration.to_dict(); None: calibrate at start-up
@@ -124,6 +127,11 @@ def parse_agent_config(data: dict[str, Any], where: str = "config") -> AgentConf
     unknown = sorted(set(data) - known)
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {unknown}")
+    if "range_gate" in data:
+        gate = data["range_gate"]
+        if not (isinstance(gate, list) and len(gate) == 2 and all(isinstance(v, (int, float)) for v in gate)):
+            raise ConfigError(f"{where}: range_gate must be [min, max] metres, got {gate!r}")
+        data["range_gate"] = (float(gate[0]), float(gate[1]))
     for key in ("initial_pose", "initial_sigma"):
         if key in data:
             value = data[key]

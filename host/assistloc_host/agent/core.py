@@ -77,7 +77,8 @@ class RobotAgent:
         self.counters = AgentCounters()
         self.odometry = WheelOdometry(cfg.odometry)
         self.window = RangeWindow(temperature_c=cfg.temperature_c)
-        self.solver = Multilaterator(cfg.beacons, receiver_z=cfg.receiver_z, range_sigma=cfg.range_sigma)
+        self.solver = Multilaterator(cfg.beacons, receiver_z=cfg.receiver_z, range_sigma=cfg.range_sigma,
+                                     min_range=cfg.range_gate[0], max_range=cfg.range_gate[1])
         sx, sy, syaw = cfg.initial_sigma
         fusion = default_config(initial_state=(*cfg.initial_pose, 0.0, 0.0),
                                 initial_covariance=(sx * sx, sy * sy, syaw * syaw, 0.01, 0.01))

@@ -55,7 +55,8 @@ def agent_config(scenario: Scenario, robot: RobotConfig, out_dir: Path) -> Agent
         robot_id=robot.id, role=robot.role, fleet=scenario.name,
         beacons=BeaconTable(Beacon(b.id, b.x, b.y, b.z) for b in scenario.beacons),
         initial_pose=tuple(robot.start), receiver_z=robot.receiver_offset[2],
-        range_sigma=max(scenario.got.sigma, 0.01),
+        # Every range the receiver reports is used: its own gate (plus the 1 % the speed of sound may add).
+        range_gate=(1.0, scenario.got.range_gate[1] * 1.02),
         odometry=OdometryConfig(wheel_radius_left=d.wheel_radius, wheel_radius_right=d.wheel_radius,
                                 wheel_base=d.wheel_base, counts_per_rev=robot.counts_per_rev),
         nav=ROLE_NAV[robot.role], fingerprint=FINGERPRINTS, fingerprint_db=str(out_dir / f"fingerprints-{robot.id}.sqlite"))
@@ -123,6 +124,10 @@ class LockstepExperiment:
 
     # ------------------------------------------------------------------ set-up
     def _build(self) -> None:
+        # A run starts from no map: fingerprint databases left in the folder by an earlier run would be
+        # taken for this run's (a replica refuses tiles older than what it holds).
+        for old in self.out_dir.glob("fingerprints-*.sqlite*"):
+            old.unlink()
         paths = self.sim.paths()
         lead_map = None
         for robot in self.scenario.robots:

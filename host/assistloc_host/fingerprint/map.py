@@ -38,6 +38,9 @@ class FingerprintConfig:
     max_error: float = 3.0         # |e| above this is a GoT blunder, never a systematic error
     floor_std: float = 0.05        # scatter floor: a cell with few samples still has GoT noise
     gate_min_n: int = 3            # outlier gate applies once a cell has this many samples
+    # Until then a sample is checked against its neighbourhood: farther than this from the interpolated error of
+    # a well-known neighbourhood (confidence >= 0.5) it is a blunder, unless restart_after of them agree.
+    neighbour_gate: float = 0.4
     restart_after: int = 8         # this many outliers in a row mean the error changed: start the cell over
     n_cap: int = 200               # after this many samples, old ones are forgotten exponentially
     n_half: float = 1.0            # a cell with n_half samples has reliability 0.5
@@ -140,7 +143,7 @@ class FingerprintMap:
         kx, ky = (gx, gy) if self._by_got else (rx, ry)
         key = (math.floor(kx * self._inv_res), math.floor(ky * self._inv_res))
         cell = self._cell(key)
-        if cell.is_outlier(ex, ey, self._floor_var, c.gate_min_n):
+        if cell.is_outlier(ex, ey, self._floor_var, c.gate_min_n) or self._off_neighbourhood(cell, ex, ey, kx, ky):
             cell.streak += 1
             if cell.streak < c.restart_after:
                 counters.rejected_outlier += 1
@@ -152,6 +155,14 @@ class FingerprintMap:
         counters.accepted += 1
         self._touch(key)
         return True
+
+    def _off_neighbourhood(self, cell: CellStats, ex: float, ey: float, kx: float, ky: float) -> bool:
+        """A young cell's sample far from what the cells around it say: one blunder must not spread through the
+        kernel to the neighbours."""
+        if cell.n >= self.config.gate_min_n:
+            return False
+        near = self.correction(kx, ky)
+        return near.confidence >= 0.5 and (ex - near.dx) ** 2 + (ey - near.dy) ** 2 > self.config.neighbour_gate ** 2
 
     def _cell(self, key: CellKey) -> CellStats:
         tile = self._tiles.setdefault(self.tile_of(key), {})
