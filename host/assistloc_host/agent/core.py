@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from assistloc_host.agent.config import AgentConfig
-from assistloc_host.agent.estimators import DRIVE_VARIANT, REFERENCE_VARIANT, ROLE_VARIANTS, EstimatorBank
+from assistloc_host.agent.estimators import DRIVE_VARIANT, REFERENCE_VARIANT, ROLE_VARIANTS, EstimatorBank, Track
 from assistloc_host.fingerprint.map import FingerprintMap
 from assistloc_host.link.codec import Message
 from assistloc_host.localization import (
@@ -102,6 +102,7 @@ class RobotAgent:
         self.navigator = self._navigator(cfg)
         self.drive = DiffDrive(0.5 * (cfg.odometry.wheel_radius_left + cfg.odometry.wheel_radius_right),
                                cfg.odometry.wheel_base)
+        self.references = Track()  # lead: the reference position of every fix it fingerprinted
         self.battery_v: float | None = None
         self.last_status: dict | None = None
 
@@ -211,6 +212,7 @@ class RobotAgent:
         if self.role == "lead":
             # The reference is taken before this fix enters the filter, so the error is not measured against itself.
             ref = self.bank.pose(REFERENCE_VARIANT[self.fingerprints.config.reference], t)
+            self.references.add(t, ref.x, ref.y)
             if self.fingerprints.add_sample(t, (fix.x, fix.y), (ref.x, ref.y), ref.cov[:2, :2]):
                 self.counters.fingerprint_samples += 1
             patched = self.fingerprints.patch((fix.x, fix.y), fix.cov, prior_xy=(ref.x, ref.y))

@@ -57,10 +57,13 @@ def run(args: argparse.Namespace) -> int:
         print(table_text(result, metrics))
         zone = zone_error(result, interference_zone_mask(scenario))
         if zone:
-            print(f"\nclient GoT mean error, raw -> patched: whole route {zone['got_raw_mean_err']:.3f} -> "
-                  f"{zone['got_patched_mean_err']:.3f} m; inside the interference zone "
-                  f"{zone['got_raw_zone_mean_err']:.3f} -> {zone['got_patched_zone_mean_err']:.3f} m "
-                  f"({zone['zone_fixes']} fixes)")
+            print("\nclient GoT mean error (m)      whole route   interference zone")
+            for key, label in (("got_raw", "raw"), ("got_patched", "patched, ours"),
+                               ("got_thesis_patched", "patched, thesis weighting")):
+                if f"{key}_mean_err" in zone:
+                    print(f"  {label:28} {zone[f'{key}_mean_err']:11.3f} {zone[f'{key}_zone_mean_err']:13.3f}")
+            print(f"  ({zone['zone_fixes']} fixes in the zone; the thesis map left "
+                  f"{100 * zone.get('thesis_holes', 0):.0f} % of the client's fixes in holes)")
         print(f"\nsim {result.sim_s:.1f} s in {result.wall_s:.1f} s wall ({result.sim_s / result.wall_s:.1f}x real time)")
         for note in result.notes:
             print(f"note: {note}")

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from assistloc_host.fingerprint.thesis import ThesisBaselineFingerprint
 from assistloc_host.report.metrics import TrackMetrics, interpolate_truth, track_metrics
 from assistloc_host.report.thesis_tables import TABLE_8_1, TABLE_8_2, VARIANTS, format_table
 
@@ -40,16 +41,37 @@ def interference_zone_mask(scenario):
     return inside
 
 
+def thesis_baseline(result) -> ThesisBaselineFingerprint | None:
+    """The thesis' fingerprint map fed with the same lead samples (GoT fix, reference) as ours."""
+    lead = next((r for r in result.robots.values() if r.cfg.role == "lead"), None)
+    if lead is None:
+        return None
+    fixes = lead.agent.bank.tracks["got_raw"].array()
+    refs = lead.agent.references.array()
+    thesis = ThesisBaselineFingerprint()
+    for (t, gx, gy, _), (_, rx, ry, _) in zip(fixes, refs):
+        thesis.add_sample(t, (gx, gy), (rx, ry))
+    return thesis
+
+
 def zone_error(result, zone_of) -> dict[str, float]:
-    """Mean client GoT error (raw and patched) inside the faulty beacon's zone and over its whole route."""
+    """Mean client GoT error inside the faulty beacon's zone and over its whole route: raw, patched from our map,
+    and patched the thesis' way; plus the fixes that found no correction ("holes")."""
     figures: dict[str, float] = {}
+    thesis = thesis_baseline(result)
     for run in result.robots.values():
         if run.cfg.role != "client":
             continue
         truth = result.truth[run.cfg.id]
         t0 = run.t_start or 0.0
-        for variant in ("got_raw", "got_patched"):
-            arr = run.agent.bank.tracks[variant].array()
+        tracks = {v: run.agent.bank.tracks[v].array() for v in ("got_raw", "got_patched")}
+        if thesis is not None:
+            raw = tracks["got_raw"]
+            found = [thesis.correction(x, y) for x, y in raw[:, 1:3]]
+            figures["thesis_holes"] = sum(c is None for c in found) / max(len(found), 1)
+            tracks["got_thesis_patched"] = np.column_stack(
+                [raw[:, 0], [thesis.patch((x, y)) for x, y in raw[:, 1:3]], raw[:, 3]]) if len(raw) else raw
+        for variant, arr in tracks.items():
             arr = arr[(arr[:, 0] >= t0) & (arr[:, 0] <= run.t_end)]
             if not len(arr):
                 continue
@@ -60,6 +82,31 @@ def zone_error(result, zone_of) -> dict[str, float]:
             figures[f"{variant}_zone_mean_err"] = float(err[inside].mean()) if inside.any() else math.nan
             figures["zone_fixes"] = int(inside.sum())
     return figures
+
+
+def holes_in_covered_area(result, radius: float = 0.3) -> tuple[int, int]:
+    """(client fixes within radius of the lead's path that found no correction, all such fixes)."""
+    lead = next((r for r in result.robots.values() if r.cfg.role == "lead"), None)
+    if lead is None:
+        return 0, 0
+    path = result.truth[lead.cfg.id][:, 1:3]
+    holes = total = 0
+    for run in result.robots.values():
+        if run.cfg.role != "client":
+            continue
+        truth = result.truth[run.cfg.id]
+        arr = run.agent.bank.tracks["got_raw"].array()
+        arr = arr[(arr[:, 0] >= (run.t_start or 0.0)) & (arr[:, 0] <= run.t_end)]
+        for t, x, y, _ in arr:
+            tx, ty = interpolate_truth(truth[:, 0], truth[:, 1:3], np.array([t]))[0]
+            if np.min(np.hypot(path[:, 0] - tx, path[:, 1] - ty)) > radius:
+                continue
+            total += 1
+            prior = run.agent.bank.tracks["odom_mag_patched"].array()
+            px = np.interp(t, prior[:, 0], prior[:, 1])
+            py = np.interp(t, prior[:, 0], prior[:, 2])
+            holes += run.agent.fingerprints.correction(px, py).confidence <= 0.0
+    return holes, total
 
 
 def report_dict(result, metrics: dict[str, dict[str, TrackMetrics]], extra: dict | None = None) -> dict:
