@@ -10,19 +10,24 @@ import sys
 from assistloc_host import commands
 
 
-def _command_modules() -> dict[str, object]:
-    found = {}
-    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda i: i.name):
-        if info.name.startswith("_"):
-            continue
-        found[info.name.replace("_", "-")] = importlib.import_module(f"{commands.__name__}.{info.name}")
-    return found
+def _command_names() -> dict[str, str]:
+    """Command name -> module name, found without importing them."""
+    return {info.name.replace("_", "-"): f"{commands.__name__}.{info.name}"
+            for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda i: i.name)
+            if not info.name.startswith("_")}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser; when argv names a command only that module is imported (some pull in numpy and scipy)."""
     parser = argparse.ArgumentParser(prog="assistloc", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, module in _command_modules().items():
+    names = _command_names()
+    chosen = argv[0] if argv else None
+    for name, module_name in names.items():
+        if chosen in names and name != chosen:
+            sub.add_parser(name)
+            continue
+        module = importlib.import_module(module_name)
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(p)
         p.set_defaults(_run=module.run)
@@ -30,7 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser(argv).parse_args(argv)
     try:
         return int(args._run(args) or 0)
     except KeyboardInterrupt:
