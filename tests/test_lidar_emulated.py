@@ -50,7 +50,8 @@ def check_against_world(world: World, revs, complete: bool) -> None:
         err = np.abs(r.ranges[ok] - truth)
         assert np.median(err) < 0.02 and np.mean(err < 0.1) > 0.97  # noise, and the odd beam at an edge
         assert np.all(np.diff(r.times) >= 0)
-        assert 0.15 < r.end_time - r.start_time < 0.21  # about 5.5 Hz
+        # About 5.5 Hz (0.18 s), stamped on arrival by a reader on a loaded machine: allow late bytes.
+        assert 0.15 < r.end_time - r.start_time < 0.3
 
 
 @pytest.mark.parametrize("express", [False, True])

@@ -206,8 +206,9 @@ def test_truncated_corrupted_and_foreign_files_give_a_clear_error(run, tmp_path,
 
 def test_a_changed_agent_configuration_is_refused_by_name(run):
     scenario = load_scenario("thesis-maze")
-    changed = dataclasses.replace(scenario, got=dataclasses.replace(scenario.got, sigma=scenario.got.sigma * 2))
-    with pytest.raises(ReplayError, match=r"agent configuration differs .*\['range_sigma'\]"):
+    gate = (scenario.got.range_gate[0], scenario.got.range_gate[1] + 1.0)
+    changed = dataclasses.replace(scenario, got=dataclasses.replace(scenario.got, range_gate=gate))
+    with pytest.raises(ReplayError, match=r"agent configuration differs .*\['range_gate'\]"):
         replay(run[0], changed)
 
 
