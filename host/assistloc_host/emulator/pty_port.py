@@ -4,20 +4,19 @@ from __future__ import annotations
 
 import os
 import select as _select
-import tty
 import types
+
+from assistloc_host.emulator.raw_pty import RawPty
 
 OUT_LIMIT = 16384  # bytes kept for a host that is not reading; older output is dropped like a full USB FIFO
 
 
-class PtyPort:
+class PtyPort(RawPty):
     """Master side owned by the emulator; ``device_path`` is the slave a host opens with pyserial."""
 
     def __init__(self) -> None:
-        self.master, self._slave = os.openpty()
-        tty.setraw(self._slave)  # binary: no echo, no newline translation
-        os.set_blocking(self.master, False)
-        self.device_path = os.ttyname(self._slave)
+        super().__init__()
+        self.device_path = self.path
         self.rx = bytearray()
         self._out = bytearray()
         self.tx_bytes = 0
@@ -56,12 +55,6 @@ class PtyPort:
             self.delivered += n
             del self._out[:n]
 
-    def close(self) -> None:
-        for fd in (self.master, self._slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
 
 
 class _Stdin:

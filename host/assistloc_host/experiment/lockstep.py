@@ -146,8 +146,7 @@ class LockstepExperiment:
             lidar = None
             if paths[robot.id]["lidar"]:
                 lidar = RPLidarA1(paths[robot.id]["lidar"], read_timeout=0.0, clock=lambda: self.sim.t)
-                lidar.open()
-                lidar.start_motor()
+                lidar.open()  # a pty carries no DTR: the emulated motor spins from the start
                 lidar.start_scan()
             run = RobotRun(robot, agent, link, lidar, robot.route.waypoints, active=robot.role == "lead")
             port = self.sim.boards[robot.id].port

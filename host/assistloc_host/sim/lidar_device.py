@@ -15,12 +15,12 @@ from __future__ import annotations
 import errno
 import os
 import socket
-import tty
 from collections.abc import Callable
 
 import numpy as np
 from serial import rfc2217
 
+from assistloc_host.emulator.raw_pty import RawPty
 from assistloc_host.sim.lidar_model import LidarRevolution, RPLidarA1Model, wire_angle_deg
 
 SYNC, SYNC2 = 0xA5, 0x5A
@@ -247,15 +247,12 @@ class RPLidarA1Device:
         return bytes(out)
 
 
-class PtyEndpoint:
+class PtyEndpoint(RawPty):
     """Master side of a pseudo-terminal; `path` is the slave a driver opens. Output the driver does not read in
     time is dropped and counted (a UART overruns too)."""
 
     def __init__(self) -> None:
-        self.master, self._slave = os.openpty()
-        tty.setraw(self._slave)
-        os.set_blocking(self.master, False)
-        self.path = os.ttyname(self._slave)
+        super().__init__()
         self.dropped = 0
         self.delivered = 0  # bytes written to the pty (a lockstep reader waits until it has read as many)
 
@@ -281,13 +278,6 @@ class PtyEndpoint:
 
     def dtr(self) -> bool | None:
         return None  # a pty carries no modem lines
-
-    def close(self) -> None:
-        for fd in (self.master, self._slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
 
 
 class _PortLines:
