@@ -356,3 +356,38 @@ def test_hello_step_against_the_emulated_firmware():
             runner.join()
         assert check_protocol(hello).endswith("board 'pico'")
         assert (hello["proto_major"], hello["proto_minor"]) == (schema.PROTO_MAJOR, schema.PROTO_MINOR)
+
+
+@pytest.mark.emulator
+def test_a_running_firmware_hands_its_console_over_for_a_reflash():
+    """The firmware holds the console; the flash's first step asks it to reboot into the REPL, and it does."""
+    from assistloc_host.emulator.board import EmulatedBoard
+    from assistloc_host.emulator.realtime import run_realtime
+    from assistloc_host.emulator.robot_model import SimpleRobot
+    from assistloc_host.flashing.handover import hand_over_console
+
+    stop = threading.Event()
+    with EmulatedBoard(SimpleRobot(), {"board": "pico"}) as board:
+        runner = threading.Thread(target=run_realtime, args=(board, stop.is_set), daemon=True)
+        runner.start()
+        try:
+            assert not board.in_repl
+            assert hand_over_console(board.device_path, timeout=5)
+            deadline = time.monotonic() + 5
+            while not board.in_repl and time.monotonic() < deadline:
+                time.sleep(0.05)
+        finally:
+            stop.set()
+            runner.join()
+        assert board.in_repl and board.firmware is None  # rebooted; main.py left the REPL to mpremote
+
+
+def test_no_firmware_on_the_port_means_nothing_to_hand_over(tmp_path):
+    from assistloc_host.flashing.handover import hand_over_console
+
+    master, slave = os.openpty()
+    try:
+        assert hand_over_console(os.ttyname(slave), timeout=1) is False
+    finally:
+        os.close(master)
+        os.close(slave)

@@ -1,4 +1,4 @@
-"""The flash sequence: board, config, compile, port, raw REPL, file copy, reset, HELLO."""
+"""The flash sequence: board, config, compile, console handover, port, raw REPL, file copy, reset, HELLO."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from pathlib import Path
 
 from assistloc_host.flashing import boards, config, manifest
 from assistloc_host.flashing.errors import FlashError
+from assistloc_host.flashing.handover import hand_over_console, reopen_after_reboot
 from assistloc_host.flashing.hello import check_protocol, wait_for_hello
 from assistloc_host.flashing.session import BoardSession
 
@@ -34,7 +35,17 @@ def flash(opts: FlashOptions, say: Callable[[str], None] = print) -> list[manife
     cfg = config.board_config(opts.device_dir, kind.name, override) if kind else None
     files = [f for f in manifest.firmware_files(opts.device_dir, opts.protocol_dir) if f.remote != config.REMOTE]
 
-    with BoardSession(opts.port, opts.timeout) as board, tempfile.TemporaryDirectory() as tmp:
+    rebooted = False
+    if opts.hello:  # a board with the firmware's data link may be running it: ask it to let go of the console
+        rebooted = hand_over_console(opts.port, opts.timeout)
+        if rebooted:
+            say("console handover: the firmware is rebooting into the REPL")
+
+    def open_session() -> BoardSession:
+        return BoardSession(opts.port, opts.timeout)
+
+    session = reopen_after_reboot(open_session, opts.timeout) if rebooted else open_session()
+    with session as board, tempfile.TemporaryDirectory() as tmp:
         say(f"port: {opts.port} open")
         board.enter_raw_repl()
         say("raw REPL: entered (soft reset)")
