@@ -22,7 +22,7 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class BrokerConfig:
-    url: str = "mqtt://127.0.0.1:1883"  # "embedded" starts a broker inside the lead agent
+    url: str = "mqtt://127.0.0.1:1883"  # "embedded" or "embedded://host:port" starts a broker inside the agent
     username: str | None = None
     password: str | None = None
 

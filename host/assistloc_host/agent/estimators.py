@@ -63,7 +63,12 @@ class EstimatorBank:
         return {v: f.process(sensor, t, z, R) for v, f in self.filters.items() if sensor in f.config.sensors}
 
     def pose(self, variant: str, t: float) -> PoseEstimate:
-        return self.filters[variant].pose_at(t)
+        """The variant's estimate at t; its prior (initial state and covariance) before any measurement."""
+        f = self.filters[variant]
+        if not f.started:
+            c = f.config
+            return PoseEstimate(t, *c.initial_state, np.diag(c.initial_covariance))
+        return f.pose_at(t)
 
     def record(self, t: float) -> None:
         """Append every filter's estimate at t to its track."""

@@ -23,7 +23,7 @@ from assistloc_host.link.serial_link import Link
 log = logging.getLogger(__name__)
 
 PUBLISH_PERIOD = 1.0  # s between fingerprint tile publications and database syncs (lead)
-EMBEDDED = "embedded"
+EMBEDDED = "embedded"  # or embedded://host:port: a broker inside this agent
 
 
 class AgentShell:
@@ -45,10 +45,11 @@ class AgentShell:
         cfg = self.cfg
         db = Path(cfg.fingerprint_db or f"fingerprints-{cfg.robot_id}.sqlite")
         url = cfg.broker.url
-        if url == EMBEDDED:
-            self.broker = EmbeddedBroker("127.0.0.1", 1883).start()
+        if url == EMBEDDED or url.startswith(EMBEDDED + "://"):
+            where = BrokerAddress.from_url("mqtt" + url[len(EMBEDDED):]) if url != EMBEDDED else BrokerAddress()
+            self.broker = EmbeddedBroker(where.host, where.port).start()
             self._closers.append(self.broker.stop)
-            address = BrokerAddress("127.0.0.1", 1883, cfg.broker.username, cfg.broker.password)
+            address = BrokerAddress(where.host, where.port, cfg.broker.username, cfg.broker.password)
         else:
             address = BrokerAddress.from_url(url)
             if cfg.broker.username:

@@ -297,6 +297,11 @@ class FusionEKF:
     def time(self) -> float:
         return self._newest
 
+    @property
+    def started(self) -> bool:
+        """True once a measurement arrived; before that the estimate is the configured prior."""
+        return self._base is not None
+
     # -- internals ------------------------------------------------------------------------------------------
     def _apply(self, j: int) -> None:
         """Predict from the state before record j to its time, update with it, store the posterior."""

@@ -1,0 +1,61 @@
+"""The real-time agent shell against an emulated board: it drives the robot and stops it on the way out."""
+
+import threading
+import time
+
+import pytest
+
+from assistloc_host.agent.config import AgentConfig, BrokerConfig
+from assistloc_host.agent.shell import AgentShell
+from assistloc_host.emulator.board import EmulatedBoard
+from assistloc_host.emulator.realtime import run_realtime
+from assistloc_host.emulator.robot_model import SimpleRobot
+from assistloc_host.link.serial_link import Link
+from assistloc_host.localization import Beacon, BeaconTable, OdometryConfig
+from assistloc_protocol import schema
+from fleet_fixtures import free_port
+
+pytestmark = [pytest.mark.emulator, pytest.mark.broker]
+
+
+def test_shell_runs_the_robot_and_latches_stop_on_exit(tmp_path):
+    robot = SimpleRobot()
+    with EmulatedBoard(robot, {"board": "pico"}) as board:
+        stop = threading.Event()
+        runner = threading.Thread(target=run_realtime, args=(board, stop.is_set), daemon=True)
+        runner.start()
+        try:
+            cfg = AgentConfig(
+                robot_id="r1", role="client", device=board.device_path,
+                beacons=BeaconTable(Beacon(i, x, y, z) for i, x, y, z in robot.beacons),
+                odometry=OdometryConfig(wheel_radius_left=robot.r, wheel_radius_right=robot.r,
+                                        wheel_base=robot.base),
+                broker=BrokerConfig(url=f"embedded://127.0.0.1:{free_port()}"),
+                fingerprint_db=str(tmp_path / "replica.sqlite"))
+            shell = AgentShell(cfg)
+            try:
+                spun = []
+                watcher = threading.Thread(target=lambda: [spun.append(abs(robot.omega[0])) or time.sleep(0.05)
+                                                           for _ in range(60)], daemon=True)
+                watcher.start()
+                shell.run(duration=3.0)
+                watcher.join()
+                agent = shell.agent
+                assert agent.counters.odom > 100 and agent.counters.mag > 50
+                # The start-up magnetometer calibration spins the robot on the spot.
+                assert max(spun) > 1.0
+            finally:
+                shell.close()
+            # After the run the wheels stand still and STOP is latched on the board.
+            time.sleep(0.3)
+            assert max(abs(w) for w in robot.omega) < 0.05
+            with Link.open(board.device_path) as link:
+                deadline = time.monotonic() + 3.0
+                status = None
+                while status is None and time.monotonic() < deadline:
+                    status = next((m for m in link.poll() if m.name == "STATUS"), None)
+                    time.sleep(0.05)
+                assert status is not None and status["flags"] & schema.ST_STOP_LATCHED
+        finally:
+            stop.set()
+            runner.join()
