@@ -30,9 +30,9 @@ from assistloc_host.nav.navigator import Navigator, NavigatorConfig  # noqa: E40
 from assistloc_host.nav.occupancy import OccupancyMap  # noqa: E402
 from assistloc_host.nav.planner import GlobalPlanner  # noqa: E402
 from assistloc_host.nav.pure_pursuit import PurePursuit  # noqa: E402
-from assistloc_host.sim.world import World  # noqa: E402
+from assistloc_host.sim.world import MAZE_CSV, World  # noqa: E402
 
-MAZE = Path("/work/shared/reference/maze_bug3_obstacles.csv")
+MAZE = MAZE_CSV  # the copy shipped with the simulator
 CLIENT = [(-1.0, -1.0), (0, 0), (0, 3), (2, 3), (4, 4), (6, 3), (6, -2), (4.5, -3)]
 LONG = [((-2.5, -4.5), (6.5, 4.5)), ((0.0, 0.0), (6.2, -3.5))]
 

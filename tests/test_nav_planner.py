@@ -1,7 +1,6 @@
 """Global planning on the thesis maze: map files, costmap inflation, A*, shortcutting, replanning."""
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,9 +10,9 @@ from assistloc_host.nav.costmap import Costmap, cells_on_segment
 from assistloc_host.nav.navigator import Navigator
 from assistloc_host.nav.occupancy import FREE, OCCUPIED, UNKNOWN, MapFormatError, OccupancyMap
 from assistloc_host.nav.planner import GlobalPlanner, NoPathError
-from assistloc_host.sim.world import Box, World
+from assistloc_host.sim.world import MAZE_CSV, Box, World
 
-MAZE = Path("/work/shared/reference/maze_bug3_obstacles.csv")
+MAZE = MAZE_CSV  # the copy shipped with the simulator
 RADIUS = 0.15
 RES = 0.05
 QUERIES = [((-1, -1), (0, 0)), ((0, 0), (0, 3)), ((0, 3), (2, 3)), ((2, 3), (4, 4)), ((4, 4), (6, 3)),

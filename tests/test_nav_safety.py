@@ -1,7 +1,6 @@
 """Safety stop: geometry of the swept corridor, and the Navigator stopping before a box in the thesis maze."""
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,9 +10,9 @@ from assistloc_host.nav.navigator import Navigator, NavigatorConfig
 from assistloc_host.nav.occupancy import OccupancyMap
 from assistloc_host.nav.pure_pursuit import PurePursuit, PurePursuitLimits
 from assistloc_host.nav.safety import SafetyMonitor
-from assistloc_host.sim.world import Box, World
+from assistloc_host.sim.world import MAZE_CSV, Box, World
 
-MAZE = Path("/work/shared/reference/maze_bug3_obstacles.csv")
+MAZE = MAZE_CSV  # the copy shipped with the simulator
 RADIUS = 0.15
 DT = 0.02
 BEAMS = np.linspace(-math.pi, math.pi, 360, endpoint=False)
