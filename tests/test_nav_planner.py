@@ -139,7 +139,7 @@ def test_map_server_thresholds_and_orientation(tmp_path):
 @pytest.mark.parametrize("yaml_text,match", [
     ("image: m.pgm\nresolution: 0.5\n", "missing keys"),
     ("image: m.pgm\nresolution: 0.5\norigin: [0, 0, 0.3]\n", "rotated"),
-    ("image: nothere.pgm\nresolution: 0.5\norigin: [0, 0, 0]\n", "cannot read PGM"),
+    ("image: nothere.pgm\nresolution: 0.5\norigin: [0, 0, 0]\n", "cannot read map image"),
     ("image: [unclosed\n", "cannot read map YAML"),
 ])
 def test_bad_map_files_give_clear_errors(tmp_path, yaml_text, match):

@@ -196,11 +196,11 @@ def test_map_file_errors_are_clear(tmp_path: Path) -> None:
     with pytest.raises(MapFormatError, match="missing.pgm: cannot read map image"):
         load_map(tmp_path / "a.yaml")
     (tmp_path / "b.yaml").write_text("image: b.pgm\norigin: [0, 0, 0]\n")
-    with pytest.raises(MapFormatError, match="missing 'resolution'"):
+    with pytest.raises(MapFormatError, match=r"missing keys \['resolution'\]"):
         load_map(tmp_path / "b.yaml")
-    (tmp_path / "c.pgm").write_bytes(b"P2\n2 2\n255\n0 0 0 0\n")
+    (tmp_path / "c.pgm").write_bytes(b"P6\n2 2\n255\n" + bytes(12))
     (tmp_path / "c.yaml").write_text("image: c.pgm\nresolution: 0.05\norigin: [0, 0, 0]\n")
-    with pytest.raises(MapFormatError, match="not a binary PGM"):
+    with pytest.raises(MapFormatError, match="not a PGM image"):
         load_map(tmp_path / "c.yaml")
 
 

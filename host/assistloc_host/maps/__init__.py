@@ -1,0 +1,1 @@
+"""Map files shared by SLAM (which writes them) and navigation (which plans on them)."""

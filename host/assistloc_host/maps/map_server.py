@@ -1,0 +1,131 @@
+"""The ROS map_server format: a PGM image (P5 or P2) plus a YAML file (image, resolution, origin, negate,
+thresholds). One reader and one writer for the whole project.
+
+Arrays here have row 0 at the bottom (smallest y), as the map frame; the image's top row is the largest y.
+Written trinary like map_saver: occupied 0 (black), free 254, unknown 205.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+OCCUPIED_THRESH = 0.65
+FREE_THRESH = 0.196
+OCCUPIED_PIXEL, FREE_PIXEL, UNKNOWN_PIXEL = 0, 254, 205
+
+
+class MapFormatError(ValueError):
+    """A map YAML or PGM file that cannot be understood; the message names the file."""
+
+
+@dataclass(frozen=True)
+class MapFile:
+    """What a map file says: occupancy probability per cell (row 0 = bottom), resolution, origin, thresholds."""
+
+    probability: np.ndarray
+    resolution: float
+    origin: tuple[float, float]
+    occupied_thresh: float = OCCUPIED_THRESH
+    free_thresh: float = FREE_THRESH
+
+    def occupied(self) -> np.ndarray:
+        return self.probability > self.occupied_thresh
+
+    def free(self) -> np.ndarray:
+        return self.probability < self.free_thresh
+
+
+def write_map(yaml_path: str | Path, occupied: np.ndarray, free: np.ndarray, resolution: float,
+              origin: tuple[float, float]) -> Path:
+    """Write <yaml>.pgm and the YAML naming it from boolean occupied/free rasters (neither = unknown)."""
+    yaml_path = Path(yaml_path)
+    image = yaml_path.with_suffix(".pgm")
+    pixels = np.full(np.shape(occupied), UNKNOWN_PIXEL, np.uint8)
+    pixels[np.asarray(free, bool)] = FREE_PIXEL
+    pixels[np.asarray(occupied, bool)] = OCCUPIED_PIXEL
+    rows, cols = pixels.shape
+    image.write_bytes(b"P5\n%d %d\n255\n" % (cols, rows) + pixels[::-1].tobytes())
+    meta = {"image": image.name, "mode": "trinary", "resolution": float(resolution),
+            "origin": [float(origin[0]), float(origin[1]), 0.0], "negate": 0,
+            "occupied_thresh": OCCUPIED_THRESH, "free_thresh": FREE_THRESH}
+    yaml_path.write_text(yaml.safe_dump(meta, sort_keys=False))
+    return yaml_path
+
+
+def read_map(yaml_path: str | Path) -> MapFile:
+    """Read a map_server YAML and the PGM it names (trinary or scale mode; origin yaw must be 0)."""
+    yaml_path = Path(yaml_path)
+    try:
+        meta = yaml.safe_load(yaml_path.read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise MapFormatError(f"{yaml_path}: cannot read map YAML: {exc}") from exc
+    if not isinstance(meta, dict):
+        raise MapFormatError(f"{yaml_path}: expected a mapping of map_server keys")
+    missing = [k for k in ("image", "resolution", "origin") if k not in meta]
+    if missing:
+        raise MapFormatError(f"{yaml_path}: missing keys {missing}")
+    origin = meta["origin"]
+    try:
+        resolution = float(meta["resolution"])
+        origin = [float(v) for v in origin]
+        negate = int(meta.get("negate", 0))
+        occ_t = float(meta.get("occupied_thresh", OCCUPIED_THRESH))
+        free_t = float(meta.get("free_thresh", FREE_THRESH))
+    except (TypeError, ValueError) as exc:
+        raise MapFormatError(f"{yaml_path}: bad number ({exc})") from exc
+    if len(origin) != 3 or not resolution > 0:
+        raise MapFormatError(f"{yaml_path}: origin must be [x, y, yaw] and resolution > 0")
+    if abs(origin[2]) > 1e-9:
+        raise MapFormatError(f"{yaml_path}: rotated maps (origin yaw {origin[2]}) are not supported")
+    mode = meta.get("mode", "trinary")
+    if mode not in ("trinary", "scale"):
+        raise MapFormatError(f"{yaml_path}: mode {mode!r} is not supported (trinary or scale)")
+    image = Path(str(meta["image"]))
+    pixels, maxval = read_pgm(image if image.is_absolute() else yaml_path.parent / image)
+    p = (maxval - pixels.astype(float)) / maxval
+    if negate:
+        p = 1.0 - p
+    return MapFile(p[::-1], resolution, (origin[0], origin[1]), occ_t, free_t)
+
+
+def read_pgm(path: str | Path) -> tuple[np.ndarray, int]:
+    """Pixels (top row first) and maxval of a binary (P5) or ASCII (P2) PGM image."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise MapFormatError(f"{path}: cannot read map image ({exc.strerror})") from exc
+    tokens: list[bytes] = []
+    pos = 0
+    while len(tokens) < 4:  # magic, width, height, maxval; '#' comments allowed between them
+        while pos < len(raw) and raw[pos:pos + 1].isspace():
+            pos += 1
+        if raw[pos:pos + 1] == b"#":
+            pos = raw.find(b"\n", pos) + 1 or len(raw)
+            continue
+        end = pos
+        while end < len(raw) and not raw[end:end + 1].isspace():
+            end += 1
+        if end == pos:
+            raise MapFormatError(f"{path}: truncated PGM header")
+        tokens.append(raw[pos:end])
+        pos = end
+    magic = tokens[0]
+    try:
+        cols, rows, maxval = (int(v) for v in tokens[1:4])
+    except ValueError as exc:
+        raise MapFormatError(f"{path}: bad PGM header {tokens!r}") from exc
+    if magic not in (b"P5", b"P2") or not 0 < maxval < 65536 or cols <= 0 or rows <= 0:
+        raise MapFormatError(f"{path}: not a PGM image (header {tokens!r})")
+    if magic == b"P2":
+        values = np.array(raw[pos:].split(), dtype=np.int64)
+    else:
+        dtype = np.uint8 if maxval < 256 else np.dtype(">u2")
+        values = np.frombuffer(raw, dtype=dtype, offset=pos + 1)
+    if values.size < rows * cols:
+        raise MapFormatError(f"{path}: PGM has {values.size} pixels, header says {rows}x{cols}")
+    return values[:rows * cols].reshape(rows, cols).astype(np.int64), maxval
