@@ -40,7 +40,7 @@ def test_timing_rate_and_clockwise_sweep() -> None:
     rev = m.revolution(1.0, still())
     assert rev.times[0] == pytest.approx(1.0)
     assert np.all(np.diff(rev.times) > 0)
-    assert 1 / 5.5 * 0.9 < rev.end_time - rev.start_time < 1 / 5.5 * 1.1
+    assert 0.9 / 5.5 < rev.end_time - rev.start_time < 1.1 / 5.5
     # The head turns clockwise: the CCW laser angle decreases with time (mod 2 pi) on all but the wrap point.
     d = np.diff(np.unwrap(rev.angles))
     assert np.all(d < 0) and np.abs(d).mean() == pytest.approx(2 * math.pi / 360, rel=0.05)

@@ -40,7 +40,7 @@ def test_spin_turns_until_enough_rotation_then_stops_and_fits():
         if round(t / dt) % 3 == 0:
             proc.add_mag(t, *raw(yaw))
     assert proc.state == FINISHED
-    assert 1.25 * 2 * math.pi <= yaw <= 1.3 * 2 * math.pi  # stopped right after the requested turns
+    assert 2 * math.pi * 1.25 <= yaw <= 2 * math.pi * 1.3  # stopped right after the requested turns
     assert proc.command(t + 1.0) == (0.0, 0.0)
     cal = proc.result()
     err = [wrap_angle(cal.heading(raw(y)) - y) for y in np.linspace(-3, 3, 50)]
