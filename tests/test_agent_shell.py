@@ -8,10 +8,12 @@ import pytest
 from assistloc_host.agent.config import AgentConfig, BrokerConfig
 from assistloc_host.agent.shell import AgentShell
 from assistloc_host.emulator.board import EmulatedBoard
+from assistloc_host.experiment.recording import control_topic, device_topic
 from assistloc_host.emulator.realtime import run_realtime
 from assistloc_host.emulator.robot_model import SimpleRobot
 from assistloc_host.link.serial_link import Link
 from assistloc_host.localization import Beacon, BeaconTable, OdometryConfig
+from assistloc_host.record import iter_messages
 from assistloc_protocol import schema
 from fleet_fixtures import free_port
 
@@ -31,7 +33,7 @@ def test_shell_runs_the_robot_and_latches_stop_on_exit(tmp_path):
                 odometry=OdometryConfig(wheel_radius_left=robot.r, wheel_radius_right=robot.r,
                                         wheel_base=robot.base),
                 broker=BrokerConfig(url=f"embedded://127.0.0.1:{free_port()}"),
-                fingerprint_db=str(tmp_path / "replica.sqlite"))
+                fingerprint_db=str(tmp_path / "replica.sqlite"), record=str(tmp_path / "run.mcap"))
             shell = AgentShell(cfg)
             try:
                 spun = []
@@ -46,6 +48,9 @@ def test_shell_runs_the_robot_and_latches_stop_on_exit(tmp_path):
                 assert max(spun) > 1.0
             finally:
                 shell.close()
+            # The run was recorded: raw device frames and wheel commands, readable as MCAP.
+            topics = {m.topic for m in iter_messages(tmp_path / "run.mcap")}
+            assert {device_topic("r1"), control_topic("r1")} <= topics, topics
             # After the run the wheels stand still and STOP is latched on the board.
             time.sleep(0.3)
             assert max(abs(w) for w in robot.omega) < 0.05

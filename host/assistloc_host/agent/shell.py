@@ -23,6 +23,7 @@ from assistloc_host.link.serial_link import Link
 log = logging.getLogger(__name__)
 
 PUBLISH_PERIOD = 1.0  # s between fingerprint tile publications and database syncs (lead)
+RECORD_PERIOD = 0.1  # s between recorded estimates
 EMBEDDED = "embedded"  # or embedded://host:port: a broker inside this agent
 
 
@@ -70,6 +71,14 @@ class AgentShell:
         self.vda = Vda5050Client(Vda5050Agent("assistloc", cfg.robot_id, cfg.fleet, Vda5050Schemas()), address)
         self._closers.append(self.vda.close)
         self.goals = GoalTracker()
+        self.recorder = None
+        if cfg.record:
+            from assistloc_host.experiment.recording import ExperimentRecorder
+
+            # A robot's recording opens in Foxglove; `assistloc replay` rebuilds agents from simulator scenarios.
+            self.recorder = ExperimentRecorder(cfg.record, f"agent:{cfg.robot_id}")
+            self._closers.append(self.recorder.close)
+        self._next_record = 0.0
         self.link = Link.open(cfg.device)
         self._closers.append(self.link.close)
         self.link.request("STOP", latch=0)  # a STOP latched by the last run's exit would keep the wheels still
@@ -92,16 +101,27 @@ class AgentShell:
         return msg.t_host
 
     def step(self, now: float) -> None:
-        agent = self.agent
+        agent, rec, rid = self.agent, self.recorder, self.cfg.robot_id
         for msg in self.link.poll():
-            agent.on_message(msg, self._time(msg))
+            t = self._time(msg)
+            agent.on_message(msg, t)
+            if rec is not None:
+                rec.device(rid, t, msg)
         if self.lidar is not None:
             for rev in self.lidar.poll():
                 agent.on_scan(rev, rev.end_time)
+                if rec is not None:
+                    rec.scan(rid, rev.end_time, rev)
         if agent.ready:
             self.goals.apply(agent, self.vda.step(robot_status(agent, now)))
         cmd = agent.control(now)
         self.link.send("CMD_WHEELS", left=cmd.left, right=cmd.right, timeout_ms=cmd.timeout_s)
+        if rec is not None:
+            rec.control(rid, now, cmd)
+            if agent.ready and now >= self._next_record:
+                self._next_record = now + RECORD_PERIOD
+                agent.record(now)
+                rec.estimates(rid, now, agent)
 
     def run(self, stop: threading.Event | None = None, duration: float | None = None) -> None:
         """The control loop at control_rate_hz until stop is set, duration passes or Ctrl-C."""
