@@ -211,16 +211,15 @@ class RobotAgent:
         self.bank.tracks["got_raw"].add(t, fix.x, fix.y)
         if self.role == "lead":
             # The reference is taken before this fix enters the filter, so the error is not measured against itself.
-            ref = self.bank.pose(REFERENCE_VARIANT[self.fingerprints.config.reference], t)
-            self.references.add(t, ref.x, ref.y)
-            if self.fingerprints.add_sample(t, (fix.x, fix.y), (ref.x, ref.y), ref.cov[:2, :2]):
+            at = self.bank.pose(REFERENCE_VARIANT[self.fingerprints.config.reference], t)
+            self.references.add(t, at.x, at.y)
+            if self.fingerprints.add_sample(t, (fix.x, fix.y), (at.x, at.y), at.cov[:2, :2]):
                 self.counters.fingerprint_samples += 1
-            patched = self.fingerprints.patch((fix.x, fix.y), fix.cov, prior_xy=(ref.x, ref.y))
-            self.bank.process("got", t, (fix.x, fix.y), fix.cov)
         else:
-            prior = self.bank.pose("odom_mag_patched", t)
-            patched = self.fingerprints.patch((fix.x, fix.y), fix.cov, prior_xy=(prior.x, prior.y))
-            self.bank.process("got", t, (fix.x, fix.y), fix.cov)
+            at = self.bank.pose("odom_mag_patched", t)
+        patched = self.fingerprints.patch((fix.x, fix.y), fix.cov, prior_xy=(at.x, at.y))
+        self.bank.process("got", t, (fix.x, fix.y), fix.cov)
+        if self.role == "client":
             self.bank.process("got_patched", t, (patched.x, patched.y), patched.cov)
         self.bank.tracks["got_patched"].add(t, patched.x, patched.y)
 

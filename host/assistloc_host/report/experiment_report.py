@@ -15,16 +15,24 @@ from assistloc_host.report.thesis_tables import TABLE_8_1, TABLE_8_2, VARIANTS, 
 THESIS_TABLES = {"thesis-maze": ("Table 8.1 (simulation)", TABLE_8_1), "aau-lab": ("Table 8.2 (lab, 1st run)", TABLE_8_2)}
 
 
+def _on_route(run, rows: np.ndarray) -> np.ndarray:
+    """Track rows (t, ...) from the robot's route start to its last waypoint."""
+    t0 = run.t_start if run.t_start is not None else 0.0
+    return rows[(rows[:, 0] >= t0) & (rows[:, 0] <= run.t_end)]
+
+
+def _lead(result):
+    return next((r for r in result.robots.values() if r.cfg.role == "lead"), None)
+
+
 def robot_metrics(result) -> dict[str, dict[str, TrackMetrics]]:
     """robot id -> variant -> metrics over the robot's own route (from its start to its last waypoint)."""
     out: dict[str, dict[str, TrackMetrics]] = {}
     for rid, run in result.robots.items():
         truth = result.truth[rid]
-        t0 = run.t_start if run.t_start is not None else 0.0
         per: dict[str, TrackMetrics] = {}
         for variant, track in run.agent.bank.tracks.items():
-            arr = track.array()
-            arr = arr[(arr[:, 0] >= t0) & (arr[:, 0] <= run.t_end)]
+            arr = _on_route(run, track.array())
             if len(arr) == 0:
                 continue
             per[variant] = track_metrics(arr[:, 0], arr[:, 1:3], truth[:, 0], truth[:, 1:3])
@@ -43,7 +51,7 @@ def interference_zone_mask(scenario):
 
 def thesis_baseline(result) -> ThesisBaselineFingerprint | None:
     """The thesis' fingerprint map fed with the same lead samples (GoT fix, reference) as ours."""
-    lead = next((r for r in result.robots.values() if r.cfg.role == "lead"), None)
+    lead = _lead(result)
     if lead is None:
         return None
     fixes = lead.agent.bank.tracks["got_raw"].array()
@@ -63,7 +71,6 @@ def zone_error(result, zone_of) -> dict[str, float]:
         if run.cfg.role != "client":
             continue
         truth = result.truth[run.cfg.id]
-        t0 = run.t_start or 0.0
         tracks = {v: run.agent.bank.tracks[v].array() for v in ("got_raw", "got_patched")}
         if thesis is not None:
             raw = tracks["got_raw"]
@@ -72,7 +79,7 @@ def zone_error(result, zone_of) -> dict[str, float]:
             tracks["got_thesis_patched"] = np.column_stack(
                 [raw[:, 0], [thesis.patch((x, y)) for x, y in raw[:, 1:3]], raw[:, 3]]) if len(raw) else raw
         for variant, arr in tracks.items():
-            arr = arr[(arr[:, 0] >= t0) & (arr[:, 0] <= run.t_end)]
+            arr = _on_route(run, arr)
             if not len(arr):
                 continue
             true_xy = interpolate_truth(truth[:, 0], truth[:, 1:3], arr[:, 0])
@@ -86,7 +93,7 @@ def zone_error(result, zone_of) -> dict[str, float]:
 
 def holes_in_covered_area(result, radius: float = 0.3) -> tuple[int, int]:
     """(client fixes within radius of the lead's path that found no correction, all such fixes)."""
-    lead = next((r for r in result.robots.values() if r.cfg.role == "lead"), None)
+    lead = _lead(result)
     if lead is None:
         return 0, 0
     path = result.truth[lead.cfg.id][:, 1:3]
@@ -95,17 +102,14 @@ def holes_in_covered_area(result, radius: float = 0.3) -> tuple[int, int]:
         if run.cfg.role != "client":
             continue
         truth = result.truth[run.cfg.id]
-        arr = run.agent.bank.tracks["got_raw"].array()
-        arr = arr[(arr[:, 0] >= (run.t_start or 0.0)) & (arr[:, 0] <= run.t_end)]
-        for t, x, y, _ in arr:
-            tx, ty = interpolate_truth(truth[:, 0], truth[:, 1:3], np.array([t]))[0]
-            if np.min(np.hypot(path[:, 0] - tx, path[:, 1] - ty)) > radius:
-                continue
-            total += 1
-            prior = run.agent.bank.tracks["odom_mag_patched"].array()
-            px = np.interp(t, prior[:, 0], prior[:, 1])
-            py = np.interp(t, prior[:, 0], prior[:, 2])
-            holes += run.agent.fingerprints.correction(px, py).confidence <= 0.0
+        t = _on_route(run, run.agent.bank.tracks["got_raw"].array())[:, 0]
+        true_xy = interpolate_truth(truth[:, 0], truth[:, 1:3], t)
+        near = np.array([np.min(np.hypot(*(path - p).T)) <= radius for p in true_xy], dtype=bool)
+        prior = run.agent.bank.tracks["odom_mag_patched"].array()
+        px = np.interp(t[near], prior[:, 0], prior[:, 1])
+        py = np.interp(t[near], prior[:, 0], prior[:, 2])
+        total += int(near.sum())
+        holes += sum(run.agent.fingerprints.correction(x, y).confidence <= 0.0 for x, y in zip(px, py))
     return holes, total
 
 
