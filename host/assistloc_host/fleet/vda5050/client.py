@@ -22,17 +22,22 @@ class Vda5050Client:
         self.client.on_connect = self._connected
         self.client.on_disconnect = lambda *a: self.connected.clear()
         self.client.on_message = self._message
+        self.client.on_subscribe = self._subscribed
+        self._sub_mid: int | None = None
         self.client.connect_async(address.host, address.port, keepalive=10)
         self.client.loop_start()
 
     def _connected(self, client, userdata, flags, reason_code, properties) -> None:
         if reason_code.is_failure:
             return
-        for topic in self.agent.subscriptions:
-            client.subscribe(topic, qos=1)
+        self._sub_mid = client.subscribe([(topic, 1) for topic in self.agent.subscriptions])[1]
         with self._lock:
             self._send(self.agent.connection("ONLINE", self.clock()))
-        self.connected.set()
+
+    def _subscribed(self, client, userdata, mid, reason_codes, properties) -> None:
+        # Ready only once the broker confirmed the order subscriptions: an order sent before would be lost.
+        if mid == self._sub_mid and not any(rc.is_failure for rc in reason_codes):
+            self.connected.set()
 
     def _message(self, client, userdata, message) -> None:
         with self._lock:
