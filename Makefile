@@ -28,7 +28,7 @@ test: setup
 
 bench: setup
 	mkdir -p bench/out
-	for b in bench/*.py; do $(BIN)/python $$b --json bench/out/$$(basename $$b .py).json || exit 1; done
+	for b in bench/[!_]*.py; do $(BIN)/python $$b --json bench/out/$$(basename $$b .py).json || exit 1; done
 
 clean:
 	rm -rf $(VENV) $(NODE_DIR)/node_modules out bench/out

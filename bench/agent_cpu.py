@@ -31,6 +31,8 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+from _json_out import write_json  # bench/, the script's own folder
+
 ROOT = Path(__file__).resolve().parent.parent
 for sub in ("host", "protocol"):
     sys.path.insert(0, str(ROOT / sub))
@@ -170,8 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     out = measure(args.seed, args.max_sim_s)
     print(json.dumps(out, indent=2))
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(out, indent=2) + "\n")
+        write_json(args.json, out)
     return 0
 
 

@@ -10,11 +10,12 @@ GoT error raw vs patched over its route and inside the interference zone.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
 from pathlib import Path
+
+from _json_out import write_json  # bench/, the script's own folder
 
 ROOT = Path(__file__).resolve().parent.parent
 for sub in ("host", "protocol"):
@@ -47,7 +48,7 @@ def main() -> int:
     for key, value in figures.items():
         print(f"{key:45} {value}")
     if args.json:
-        Path(args.json).write_text(json.dumps(figures, indent=2))
+        write_json(args.json, figures)
     return 0
 
 

@@ -11,6 +11,8 @@ import json
 import sys
 from pathlib import Path
 
+from _json_out import write_json  # bench/, the script's own folder
+
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -68,8 +70,7 @@ def main() -> int:
             summary[f"{name}.{k}"] = {"min": min(v), "max": max(v), "mean": round(float(np.mean(v)), 4)}
     print(json.dumps(summary, indent=1))
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"seeds": rows, "summary": summary}, indent=1) + "\n")
+        write_json(args.json, {"seeds": rows, "summary": summary})
     return 0
 
 

@@ -15,12 +15,13 @@ frames_per_s is the telemetry the host received, per message type: both runtimes
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
 from collections import Counter
 from pathlib import Path
+
+from _json_out import write_json  # bench/, the script's own folder
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path[:0] = [str(ROOT / "host"), str(ROOT / "protocol"), str(ROOT / "tests")]
@@ -82,8 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     for key in ("alloc_per_iter", "loop_us_max", "loop_us_mean"):
         out[key] = out["micropython"][key]
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(out, indent=2) + "\n")
+        write_json(args.json, out)
     return 0
 
 

@@ -7,7 +7,6 @@ Goals (issue 7): lookup_us <= 10, tile_latency_ms_p99 <= 200.
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import socket
 import subprocess
@@ -16,6 +15,8 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+
+from _json_out import write_json  # bench/, the script's own folder
 
 import numpy as np
 
@@ -195,7 +196,7 @@ def main() -> int:
     for k, v in results.items():
         print(f"{k:32s} {v:.4g}" if isinstance(v, float) else f"{k:32s} {v}")
     if args.json:
-        args.json.write_text(json.dumps(results, indent=2) + "\n")
+        write_json(args.json, results)
     return 0
 
 

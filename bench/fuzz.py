@@ -26,6 +26,8 @@ import time
 import types
 from pathlib import Path
 
+from _json_out import write_json  # bench/, the script's own folder
+
 ROOT = Path(__file__).resolve().parent.parent
 sys.path[:0] = [str(ROOT / "host"), str(ROOT / "protocol")]
 
@@ -304,8 +306,7 @@ def main() -> int:
     report = {"engine": engine, "seconds_per_target": args.seconds, "python": platform.python_version(),
               "machine": platform.machine(), "note": "wall time on a shared machine (other jobs running)",
               "targets": results}
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(report, indent=2))
+    write_json(args.json, report)
     print(f"wrote {args.json}")
     failed = [name for name, r in results.items() if r["failures"]]
     if failed:

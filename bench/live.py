@@ -14,13 +14,14 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import re
 import resource
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from _json_out import write_json  # bench/, the script's own folder
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests"))
@@ -104,7 +105,7 @@ def main() -> int:
           f"viewer overflows {live['viewer_overflows']}")
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps(figures, indent=2))
+        write_json(a.json, figures)
     return 0
 
 

@@ -13,6 +13,8 @@ import math
 import sys
 import time
 
+from _json_out import write_json  # bench/, the script's own folder
+
 import numpy as np
 
 from assistloc_host.localization import (
@@ -199,8 +201,7 @@ def main(argv=None) -> int:
     }
     print(json.dumps(out, indent=2))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=2)
+        write_json(args.json, out)
     return 0
 
 

@@ -19,6 +19,8 @@ import sys
 import time
 from pathlib import Path
 
+from _json_out import write_json  # bench/, the script's own folder
+
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -101,8 +103,7 @@ def main(argv: list[str] | None = None) -> int:
            "run_go_to_point": drive(world, GoToPoint.client())}
     print(json.dumps(out, indent=2))
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(out, indent=2) + "\n")
+        write_json(args.json, out)
     return 0
 
 

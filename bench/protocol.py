@@ -6,12 +6,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import random
 import sys
 import time
 from pathlib import Path
+
+from _json_out import write_json  # bench/, the script's own folder
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path[:0] = [str(ROOT / "host"), str(ROOT / "protocol")]
@@ -117,8 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     for k, v in result.items():
         print(f"{k:24s} {v}")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        write_json(args.json, result)
     return 0
 
 

@@ -9,11 +9,12 @@ usage: PYTHONPATH=host:protocol .venv/bin/python bench/range_tiles.py [--json OU
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from _json_out import write_json  # bench/, the script's own folder
 
 import numpy as np
 
@@ -71,7 +72,7 @@ def main() -> None:
     for k, v in res.items():
         print(f"{k:34s} {v:.4g}" if isinstance(v, float) else f"{k:34s} {v}")
     if args.json:
-        args.json.write_text(json.dumps(res, indent=2) + "\n")
+        write_json(args.json, res)
 
 
 if __name__ == "__main__":

@@ -17,6 +17,8 @@ import sys
 import time
 from pathlib import Path
 
+from _json_out import write_json  # bench/, the script's own folder
+
 import numpy as np
 import serial
 
@@ -93,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
            "load_average_1min": round(os.getloadavg()[0], 2), "cpus": os.cpu_count()}
     print(json.dumps(out, indent=2))
     if args.json:
-        args.json.write_text(json.dumps(out, indent=2) + "\n")
+        write_json(args.json, out)
     return 0
 
 

@@ -9,11 +9,12 @@ model at 5.5 Hz; every scan goes through Slam.process, which updates the map and
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import platform
 import time
 from pathlib import Path
+
+from _json_out import write_json  # bench/, the script's own folder
 
 import numpy as np
 
@@ -76,7 +77,7 @@ def main() -> int:
     for k, v in out.items():
         print(f"{k:26s} {v:.4g}" if isinstance(v, float) else f"{k:26s} {v}")
     if args.json:
-        args.json.write_text(json.dumps(out, indent=2) + "\n")
+        write_json(args.json, out)
     return 0
 
 

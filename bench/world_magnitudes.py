@@ -18,6 +18,8 @@ import math
 import sys
 from pathlib import Path
 
+from _json_out import write_json  # bench/, the script's own folder
+
 import numpy as np
 from scipy.io import loadmat
 
@@ -115,8 +117,7 @@ def main() -> int:
         "square_wheelbase_factor_range": [min(squares), max(squares)], "odometry_sets": len(odo)}
     print(json.dumps(summary, indent=1))
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"magnetic": mag, "odometry": odo, "summary": summary}, indent=2))
+        write_json(args.json, {"magnetic": mag, "odometry": odo, "summary": summary})
     return 0
 
 

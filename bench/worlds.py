@@ -32,6 +32,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from _json_out import write_json  # bench/, the script's own folder
+
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -200,8 +202,7 @@ def main() -> int:
             mean = {k: float(np.nanmean([f.get(k, math.nan) for f in per_seed.values()])) for k in keys}
             report["scenarios"][name] = {"seeds": dict(sorted(per_seed.items())), "mean": mean}
             if args.json:  # after every seed, so a long run keeps what it has measured
-                Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-                Path(args.json).write_text(json.dumps(report, indent=2))
+                write_json(args.json, report)
         print(f"{name} mean over seeds {sorted(per_seed)}: "
               + ", ".join(f"{k} {v:.3f}" for k, v in report["scenarios"][name]["mean"].items()), flush=True)
     print(side_by_side(report))
