@@ -17,6 +17,7 @@ from assistloc_host.agent.config import AgentConfig
 from assistloc_host.agent.estimators import (DRIVE_VARIANT, PATCH_PRIOR_VARIANT, REFERENCE_VARIANT, EstimatorBank,
                                              RangeEstimator, Track, role_variants)
 from assistloc_host.fingerprint.map import FingerprintMap
+from assistloc_host.localization.magnetic_map import MagneticMap
 from assistloc_host.ranging.error_map import RangeErrorMap
 from assistloc_host.ranging.range_filter import RangeFilterConfig
 from assistloc_host.link.codec import Message
@@ -79,10 +80,12 @@ class RobotAgent:
     (lead), patching (client), and navigation along goal nodes."""
 
     def __init__(self, cfg: AgentConfig, fingerprints: FingerprintMap | None = None,
-                 range_map: RangeErrorMap | None = None) -> None:
+                 range_map: RangeErrorMap | None = None, magnetic_map: MagneticMap | None = None) -> None:
         self.cfg = cfg
-        # lead: the per-beacon range-error map it records; client: its replica of the lead's (empty: prior only)
+        # lead: the per-beacon range-error map and the magnetic map it records; client: its replicas of the lead's
+        # (empty: prior only; an unfitted magnetic map gives no heading)
         self.range_map = range_map if range_map is not None else RangeErrorMap()
+        self.magnetic_map = magnetic_map if magnetic_map is not None else MagneticMap()
         self.role = cfg.role
         self.counters = AgentCounters()
         self.odometry = WheelOdometry(cfg.odometry)
@@ -105,6 +108,7 @@ class RobotAgent:
         self._odo_acc = np.zeros(3)  # dt, v dt, w dt
         self._odo_cov = np.zeros((2, 2))
         self._mag_acc = [0, 0.0, 0.0, 0.0, 0.0]  # n, sum sin, sum cos, first t, sum t
+        self._field_acc = [0, 0.0, 0.0, 0.0, 0.0]  # n, sum b_x, sum b_y, first t, sum t (body-frame field)
         self._dr_pose: np.ndarray | None = None  # dead-reckoned pose in the map frame (odom anchored at start)
         self._scan_points: np.ndarray | None = None  # latest revolution in base_link, for the safety stop
         self.navigator = self._navigator(cfg)
@@ -124,7 +128,7 @@ class RobotAgent:
 
         def make(assisted: bool) -> RangeEstimator:
             return RangeEstimator(cfg.beacons, cfg.receiver_z, cfg.receiver_xy, ranging, heading_var,
-                                  self.range_map if assisted else None)
+                                  self.range_map if assisted else None, self.magnetic_map if assisted else None)
         return EstimatorBank(role_variants(cfg.role, cfg.estimators, cfg.fingerprint.reference), fusion, make)
 
     def init_position(self, x: float, y: float, yaw: float) -> None:
@@ -235,6 +239,35 @@ class RobotAgent:
         yaw = self.mag.heading((x, y, z))
         if yaw is not None:
             self._fuse_heading(t, yaw)
+        body = self.mag.body_field((x, y, z))
+        if body is not None:
+            self._fuse_field(t, body)
+
+    def _fuse_field(self, t: float, body: tuple[float, float]) -> None:
+        """Mean body-frame field of one FUSION_PERIOD, stamped at the mean time: to the estimators that hold the
+        magnetic map and, on the lead, into that map against its reference heading."""
+        acc = self._field_acc
+        if acc[0] == 0:
+            acc[3] = t
+        acc[0] += 1
+        acc[1] += body[0]
+        acc[2] += body[1]
+        acc[4] += t
+        if t - acc[3] < FUSION_PERIOD:
+            return
+        n = acc[0]
+        tm, bx, by = acc[4] / n, acc[1] / n, acc[2] / n
+        acc[:] = (0, 0.0, 0.0, 0.0, 0.0)
+        # the calibration's scatter, not divided by n: the motors' field and the soft-iron residual do not average
+        var = self.mag.field_sigma() ** 2
+        self.bank.range_field(tm, bx, by, var)
+        if self.role != "lead":
+            return
+        reference = self.fingerprints.config.reference
+        if reference == "fused_slam" and tm - self._last_scan_t > REFERENCE_SCAN_AGE_S:
+            return  # same rule as the range-error map: no fresh scan, no reference
+        at = self.bank.pose(tm, REFERENCE_VARIANT[reference])
+        self.magnetic_map.add_field(tm, at.x, at.y, at.yaw, bx, by, var, at.cov[2, 2])
 
     def on_got(self, t: float, pings: list[tuple[int, int, int]]) -> None:
         """One GoT packet: (tx id, rssi, time of flight µs) per beacon heard."""

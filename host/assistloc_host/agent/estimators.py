@@ -9,6 +9,7 @@ from dataclasses import replace
 import numpy as np
 
 from assistloc_host.localization import BeaconTable, FusionConfig, FusionEKF, PoseEstimate
+from assistloc_host.localization.magnetic_map import MagneticMap
 from assistloc_host.ranging.error_map import RangeErrorMap
 from assistloc_host.ranging.range_filter import RangeFilterConfig, RangeLocalizer
 
@@ -21,7 +22,8 @@ FUSION_SENSORS = {
 }
 # Variants that are a sensor's own output rather than a filter.
 DIRECT_VARIANTS = ("slam", "got_raw", "got_patched")
-# Tightly coupled variants (a RangeLocalizer fed each GoT range): True if it takes the lead's range-error map.
+# Tightly coupled variants (a RangeLocalizer fed each GoT range): True if it takes the lead's maps (range errors,
+# and the magnetic map for its heading).
 RANGE_VARIANTS = {"odom_mag_ranges": False, "odom_mag_ranges_assisted": True}
 
 ROLE_VARIANTS = {
@@ -78,16 +80,22 @@ class RangeEstimator:
     """The tightly coupled filter of the issue: `RangeLocalizer` fed odometry, the calibrated magnetometer's
     heading and every GoT range as it arrives. With a range-error map, a range is corrected by e_b at the
     predicted receiver position and the map's variance is added to R (far from the lead's data that variance is
-    the map's prior, so an unmapped place costs the range its weight, not the estimate its accuracy)."""
+    the map's prior, so an unmapped place costs the range its weight, not the estimate its accuracy). With a
+    magnetic map (once fitted), its heading is the map's: angle of the mapped field at the position minus the
+    angle of the measured body-frame field, with the map's and the sensor's variance; the compass heading then
+    goes unused."""
 
     def __init__(self, beacons: BeaconTable, receiver_z: float, receiver_xy: tuple[float, float],
-                 config: RangeFilterConfig, heading_var: float, error_map: RangeErrorMap | None = None) -> None:
+                 config: RangeFilterConfig, heading_var: float, error_map: RangeErrorMap | None = None,
+                 magnetic_map: MagneticMap | None = None) -> None:
         self.beacons = beacons
         self.receiver_z = receiver_z
         self.receiver_xy = receiver_xy
         self.heading_var = heading_var
         self.error_map = error_map
+        self.magnetic_map = magnetic_map
         self.filter = RangeLocalizer(config)
+        self.headings: list[tuple[float, float, float]] = []  # (t, yaw, variance) of every heading given
         self.history: list[tuple[float, ...]] = []  # (t, x, y, yaw, Pxx, Pxy, Pyy) at every record
         self.ranges: list[tuple[float, int, float, float, float]] = []  # (t, beacon, range, correction, its var)
         self.twist = (0.0, 0.0)  # the last odometry twist (v, w): velocity is an input here, not a state
@@ -105,8 +113,27 @@ class RangeEstimator:
         self.twist = (float(v), float(w))
         self.filter.odometry(t_end, (v, 0.0, w), (cov[0, 0], cov[0, 0] + 1e-6, cov[1, 1]))
 
+    def _mapped(self) -> bool:
+        return self.magnetic_map is not None and self.magnetic_map.ready
+
     def heading(self, t: float, yaw: float) -> None:
+        """The compass heading (calibrated magnetometer), unless the magnetic map gives the heading."""
+        if self._mapped():
+            return
+        self.headings.append((t, yaw, self.heading_var))
         self.filter.heading(t, yaw, self.heading_var)
+
+    def field(self, t: float, bx: float, by: float, field_var: float) -> None:
+        """The calibrated body-frame field (gauss, per-component variance): a heading against the magnetic map at
+        the filter's position."""
+        now = self.filter.pose() if self._mapped() else None
+        if now is None:
+            return
+        (x, y, _), _ = now
+        h = self.magnetic_map.heading(x, y, bx, by, field_var)
+        if h is not None:
+            self.headings.append((t, h[0], h[1]))
+            self.filter.heading(t, h[0], h[1])
 
     def range(self, t: float, beacon_id: int, r: float, var: float) -> None:
         b = self.beacons.get(beacon_id)
@@ -169,6 +196,11 @@ class EstimatorBank:
     def range_heading(self, t: float, yaw: float) -> None:
         for est in self.ranging.values():
             est.heading(t, yaw)
+
+    def range_field(self, t: float, bx: float, by: float, field_var: float) -> None:
+        """The calibrated body-frame field to the tightly coupled estimators that hold a magnetic map."""
+        for est in self.ranging.values():
+            est.field(t, bx, by, field_var)
 
     def range(self, t: float, beacon_id: int, r: float, var: float) -> None:
         """One GoT range (m) of one beacon, heard at t, to every tightly coupled estimator."""

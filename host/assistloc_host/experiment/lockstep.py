@@ -30,6 +30,7 @@ from assistloc_host.fleet.sharing import FingerprintReplica, ReplicaSubscriber, 
 from assistloc_host.lidar.driver import RPLidarA1
 from assistloc_host.link.serial_link import Link
 from assistloc_host.localization import Beacon, BeaconTable, OdometryConfig
+from assistloc_host.localization.magnetic_map import MagneticMap
 from assistloc_host.nav.navigator import BLOCKED, DONE, FAILED
 from assistloc_host.ranging.error_map import RangeErrorMap
 from assistloc_host.ranging.error_map_store import ErrorMapStore
@@ -120,6 +121,7 @@ class LockstepExperiment:
         self.replicas: dict[str, FingerprintReplica] = {}
         self.store: FingerprintStore | None = None
         self.range_stores: dict[str, ErrorMapStore] = {}  # robot id -> its range-error map's SQLite file
+        self.magnetic_stores: dict[str, ErrorMapStore] = {}  # robot id -> its magnetic map's SQLite file
         self._phase = "lead" if any(r.role == "lead" for r in scenario.robots) else "client"
         self._broker_port = broker_port
         try:
@@ -132,7 +134,7 @@ class LockstepExperiment:
     def _build(self) -> None:
         # A run starts from no map: fingerprint databases left in the folder by an earlier run would be
         # taken for this run's (a replica refuses tiles older than what it holds).
-        for pattern in ("fingerprints-*.sqlite*", "range-errors-*.sqlite*"):
+        for pattern in ("fingerprints-*.sqlite*", "range-errors-*.sqlite*", "magnetic-*.sqlite*"):
             for old in self.out_dir.glob(pattern):
                 old.unlink()
         paths = self.sim.paths()
@@ -145,7 +147,10 @@ class LockstepExperiment:
                 self.replicas[robot.id] = replica
                 fingerprints = replica
             self.range_stores[robot.id] = ErrorMapStore(self.out_dir / f"range-errors-{robot.id}.sqlite")
-            agent = RobotAgent(cfg, fingerprints, RangeErrorMap(self.range_stores[robot.id].config))
+            self.magnetic_stores[robot.id] = ErrorMapStore(self.out_dir / f"magnetic-{robot.id}.sqlite",
+                                                           kind=MagneticMap)
+            agent = RobotAgent(cfg, fingerprints, RangeErrorMap(self.range_stores[robot.id].config),
+                               MagneticMap(self.magnetic_stores[robot.id].config))
             if robot.role == "lead":
                 lead_map = agent.fingerprints
                 self.store = FingerprintStore(cfg.fingerprint_db, cfg.fingerprint)
@@ -242,22 +247,31 @@ class LockstepExperiment:
                     self.sim.lidars[run.cfg.id].device.set_motor(False, t)
 
     def _share_range_map(self, lead: RobotRun) -> None:
-        """The lead's range-error map into its SQLite store and out as retained tiles on the fleet's broker, into
-        every client's replica (its agent's map and its SQLite store), as the fingerprint tiles go; waits (wall
-        clock) until every replica holds every tile."""
-        from assistloc_host.fleet.range_sharing import RangeErrorReplica, RangeTiles
+        """The lead's range-error map and its magnetic map, each into its SQLite store and out as retained tiles
+        on the fleet's broker, into every client's replica (its agent's map and its SQLite store), as the
+        fingerprint tiles go; waits (wall clock) until every replica holds every tile."""
+        from assistloc_host.fleet.range_sharing import MagneticReplica, MagneticTiles, RangeErrorReplica, RangeTiles
 
-        emap = lead.agent.range_map
-        self.range_stores[lead.cfg.id].sync(emap)
-        if self.recorder is not None:
-            self.recorder.range_cells(lead.cfg.id, self.sim.t, emap)
-        replicas = {rid: RangeErrorReplica(self.range_stores[rid], run.agent.range_map)
+        self._share_cell_map(lead, "range", "range-error map", self.range_stores, RangeTiles, RangeErrorReplica,
+                             lambda agent: agent.range_map, "range_cells")
+        self._share_cell_map(lead, "magnetic", "magnetic map", self.magnetic_stores, MagneticTiles,
+                             MagneticReplica, lambda agent: agent.magnetic_map, "magnetic_cells")
+
+    def _share_cell_map(self, lead: RobotRun, tag: str, label: str, stores: dict[str, ErrorMapStore], channel,
+                        replica_class, of_agent: Callable, record_hook: str) -> None:
+        """One cell-GP map of the lead's: stored, recorded (record_hook), published as `channel`, replicated."""
+        emap = of_agent(lead.agent)
+        stores[lead.cfg.id].sync(emap)
+        record = getattr(self.recorder, record_hook, None)  # a watching sink may take no map
+        if record is not None:
+            record(lead.cfg.id, self.sim.t, emap)
+        replicas = {rid: replica_class(stores[rid], of_agent(run.agent))
                     for rid, run in self.runs.items() if run.cfg.role == "client"}
         if not replicas or self.broker is None:
             return
         address, fleet = BrokerAddress(self.broker.host, self.broker.port), self.scenario.name
-        publisher = TilePublisher(emap, fleet, address, client_id=f"{lead.cfg.id}-range", channel=RangeTiles)
-        shells = [publisher] + [ReplicaSubscriber(rep, fleet, address, client_id=f"{rid}-range")
+        publisher = TilePublisher(emap, fleet, address, client_id=f"{lead.cfg.id}-{tag}", channel=channel)
+        shells = [publisher] + [ReplicaSubscriber(rep, fleet, address, client_id=f"{rid}-{tag}")
                                 for rid, rep in replicas.items()]
         tiles = {k: emap.tile_version(k) for k in emap.tiles()}
         deadline = time.monotonic() + REPLICATION_TIMEOUT_S
@@ -267,7 +281,7 @@ class LockstepExperiment:
             publisher.publish_changed()
             while not all(rep.tile_version(k) >= v for rep in replicas.values() for k, v in tiles.items()):
                 if time.monotonic() >= deadline:
-                    self.notes.append("range-error map replication timed out: the client drove with a partial map")
+                    self.notes.append(f"{label} replication timed out: the client drove with a partial map")
                     self._say(self.notes[-1])
                     break
                 time.sleep(0.01)
@@ -277,7 +291,7 @@ class LockstepExperiment:
         for rep in replicas.values():
             rep.flush()  # on this thread, the one that reads the clients' maps
         cells = sum(len(c) for c in emap.cells.values())
-        self._say(f"range-error map shared: {len(emap.cells)} beacons, {len(tiles)} tiles, {cells} cells")
+        self._say(f"{label} shared: {len(emap.cells)} channels, {len(tiles)} tiles, {cells} cells")
 
     def _share_fingerprints(self) -> None:
         """Persist the lead's maps, publish the fix map's tiles and wait (wall clock) until every replica holds
@@ -351,7 +365,7 @@ class LockstepExperiment:
             rep.close()
         if self.store is not None:
             self.store.close()
-        for store in self.range_stores.values():
+        for store in (*self.range_stores.values(), *self.magnetic_stores.values()):
             store.close()
         if self.broker is not None:
             self.broker.stop()

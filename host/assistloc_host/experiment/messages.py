@@ -73,10 +73,11 @@ def tiles(lead: str, t: float, fmap: FingerprintMap) -> list[Out]:
     return out
 
 
-def range_cells(lead: str, t: float, emap) -> Out:
-    """Every cell of the lead's per-beacon range-error map as shared (replay installs them in the clients' maps)."""
+def range_cells(lead: str, t: float, emap, topic: str = T.RANGE_CELLS_TOPIC) -> Out:
+    """Every cell of one of the lead's cell-GP maps as shared (replay installs them in the clients' maps): the
+    range-error map (RANGE_CELLS_TOPIC, a channel per beacon) or the magnetic map (MAGNETIC_CELLS_TOPIC)."""
     cells = [(b, k, c) for b, cs in sorted(emap.cells.items()) for k, c in sorted(cs.items())]
-    return (T.RANGE_CELLS_TOPIC, t, S.range_error_cells(t, lead, cells), "assistloc.RangeErrorCells")
+    return (topic, t, S.range_error_cells(t, lead, cells), "assistloc.RangeErrorCells")
 
 
 def estimates(robot: str, t: float, agent: RobotAgent) -> list[Out]:

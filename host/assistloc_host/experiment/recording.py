@@ -26,7 +26,8 @@ from assistloc_host.experiment import messages as M
 from assistloc_host.fingerprint import FingerprintMap
 from assistloc_host.link.codec import Message, ProtocolError
 from assistloc_host.record import Recorder
-from assistloc_host.record.catalog import (CELLS_TOPIC, RANGE_CELLS_TOPIC, TILES_TOPIC,  # noqa: F401
+from assistloc_host.record.catalog import (CELLS_TOPIC, MAGNETIC_CELLS_TOPIC, RANGE_CELLS_TOPIC,  # noqa: F401
+                                          TILES_TOPIC,
                                           control_topic, device_topic, estimate_topic, goals_topic,
                                           revolution_topic, scan_topic, truth_topic)
 
@@ -109,6 +110,10 @@ class ExperimentRecorder:
     def range_cells(self, lead_id: str, t: float, emap) -> None:
         """Every cell of the lead's range-error map as shared (replay installs them in the clients' maps)."""
         self._replayable(*M.range_cells(lead_id, t, emap))
+
+    def magnetic_cells(self, lead_id: str, t: float, mmap) -> None:
+        """Every cell of the lead's magnetic map as shared (replay installs them in the clients' maps)."""
+        self._replayable(*M.range_cells(lead_id, t, mmap, MAGNETIC_CELLS_TOPIC))
 
     def estimates(self, robot_id: str, t: float, agent: RobotAgent) -> None:
         """Every filter variant's pose and (x, y, yaw) covariance at t, as the agent just recorded them."""

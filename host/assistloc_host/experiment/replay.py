@@ -137,7 +137,7 @@ def replay(path: str | Path, scenario: Scenario | None = None, check_config: boo
         except (ScenarioError, FileNotFoundError) as exc:
             raise ReplayError(f"{path}: recorded scenario {run['scenario']!r} cannot be loaded: {exc}") from None
     routes = _routes(path, schemas)
-    recorded = {robot for robot, kind, _ in routes.values() if kind not in ("tiles", "range_cells")}
+    recorded = {robot for robot, kind, _ in routes.values() if kind not in ("tiles", "range_cells", "magnetic_cells")}
     by_id = {r.id: r for r in scenario.robots}
     unknown = sorted(recorded - set(by_id))
     if unknown:
@@ -219,8 +219,8 @@ def _routes(path: Path, schemas: dict[str, str]) -> dict[str, tuple[str, str, st
         if topic == R.TILES_TOPIC:
             out[topic] = ("", "tiles", "")
             continue
-        if topic == R.RANGE_CELLS_TOPIC:
-            out[topic] = ("", "range_cells", "")
+        if topic in (R.RANGE_CELLS_TOPIC, R.MAGNETIC_CELLS_TOPIC):
+            out[topic] = ("", "range_cells" if topic == R.RANGE_CELLS_TOPIC else "magnetic_cells", "")
             continue
         parts = topic.strip("/").split("/")
         if len(parts) < 2:
@@ -302,12 +302,13 @@ def _feed(path: Path, routes: dict[str, tuple[str, str, str]], robots: dict[str,
                 for payload in event:
                     replica.apply(payload)
             continue
-        if kind == "range_cells":
+        if kind in ("range_cells", "magnetic_cells"):
             for r in robots.values():
                 if r.replica is not None:  # a client
-                    for beacon, key, sums in event:
-                        r.agent.range_map.put_cell(beacon, key, sums)
-                    r.agent.range_map.fit_prior()
+                    cell_map = r.agent.range_map if kind == "range_cells" else r.agent.magnetic_map
+                    for channel, key, sums in event:
+                        cell_map.put_cell(channel, key, sums)
+                    cell_map.fit_prior()
             continue
         r = robots[robot_id]
         agent = r.agent
@@ -368,7 +369,7 @@ def _parse(kind: str, d: dict):
         return nodes
     if kind == "tiles":
         return [base64.b64decode(tile["data"], validate=True) for tile in d["tiles"]]
-    if kind == "range_cells":
+    if kind in ("range_cells", "magnetic_cells"):
         return [(str(c["beacon"]), (int(c["ix"]), int(c["iy"])),
                  CellSums(float(c["w"]), float(c["we"]), float(c["we2"]), int(c["n"]), float(c["t"]), int(c["version"])))
                 for c in d["cells"]]

@@ -10,7 +10,7 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 
-HOOKS = ("device", "scan", "control", "goals", "tiles", "range_cells", "estimates", "truth")
+HOOKS = ("device", "scan", "control", "goals", "tiles", "range_cells", "magnetic_cells", "estimates", "truth")
 
 
 class FanOut:

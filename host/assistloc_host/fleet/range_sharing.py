@@ -1,20 +1,24 @@
-"""The range-error map on the fleet's tile mechanism (fleet.sharing): its channel and its client replica."""
+"""The cell-GP maps on the fleet's tile mechanism (fleet.sharing): their channel and their client replica, for the
+range-error map (range-errors/<beacon>/<tx>/<ty>) and the magnetic map (magnetic/<component>/<tx>/<ty>)."""
 from __future__ import annotations
 
 import threading
 from pathlib import Path
 
-from ..ranging.error_map import CellKey, CellSums, RangeErrorMap, RangeErrorMapConfig, RangeTileKey
+from ..localization.magnetic_map import MagneticMap
+from ..ranging.error_map import CellGPMap, CellKey, CellMapConfig, CellSums, RangeErrorMap, RangeTileKey
 from ..ranging.error_map_store import ErrorMapStore
 from ..ranging.error_tiles import RangeTileFormatError, decode_range_tile, encode_range_tile
 from .sharing import ReplicaCounters
-from .topics import range_tile_filter, range_tile_topic
+from .topics import magnetic_tile_filter, magnetic_tile_topic, range_tile_filter, range_tile_topic
 
 
 class RangeTiles:
     """The per-beacon range-error map as it travels: ranging.error_tiles codec, range-errors/<beacon>/<tx>/<ty>."""
 
-    def __init__(self, emap: RangeErrorMap, fleet: str) -> None:
+    topic = staticmethod(range_tile_topic)
+
+    def __init__(self, emap: CellGPMap, fleet: str) -> None:
         self.emap = emap
         self.fleet = fleet
 
@@ -27,7 +31,13 @@ class RangeTiles:
     def message(self, key: RangeTileKey, version: int) -> tuple[str, bytes]:
         beacon, (tx, ty) = key
         payload = encode_range_tile(key, self.emap.tile_cells(key), self.emap.config, version)
-        return range_tile_topic(self.fleet, beacon, tx, ty), payload
+        return self.topic(self.fleet, beacon, tx, ty), payload
+
+
+class MagneticTiles(RangeTiles):
+    """The magnetic map as it travels: the same codec, one channel per field component, magnetic/<c>/<tx>/<ty>."""
+
+    topic = staticmethod(magnetic_tile_topic)
 
 
 class RangeErrorReplica:
@@ -43,8 +53,9 @@ class RangeErrorReplica:
 
     flushes_itself = False
     topic_filter = staticmethod(range_tile_filter)
+    kind: type[CellGPMap] = RangeErrorMap
 
-    def __init__(self, store: ErrorMapStore, emap: RangeErrorMap | None = None) -> None:
+    def __init__(self, store: ErrorMapStore, emap: CellGPMap | None = None) -> None:
         """emap: the map to fill (an agent's); None: the store's content."""
         self.store = store
         self.map = emap if emap is not None else store.load()
@@ -60,9 +71,9 @@ class RangeErrorReplica:
         self._refit = False                  # cells arrived that no fit has seen yet
 
     @classmethod
-    def open(cls, path: str | Path, config: RangeErrorMapConfig | None = None) -> RangeErrorReplica:
+    def open(cls, path: str | Path, config: CellMapConfig | None = None) -> RangeErrorReplica:
         """The replica a client restarts with: whatever its SQLite file holds."""
-        return cls(ErrorMapStore(path, config))
+        return cls(ErrorMapStore(path, config, kind=cls.kind))
 
     def apply(self, payload: bytes) -> RangeTileKey | None:
         """Queue a tile snapshot if it is valid, matches this map and is newer; returns its key if queued."""
@@ -78,8 +89,8 @@ class RangeErrorReplica:
             return None
         wild = [k for k, s in tile.cells.items() if abs(s.mean) > c.max_error]
         if wild:   # the lead drops such errors as blunders: no cell of its can hold one
-            self.counters.refuse(f"range tile {tile.key}: cell {wild[0]} mean error "
-                                 f"{tile.cells[wild[0]].mean:.3g} m beyond max_error {c.max_error} m")
+            self.counters.refuse(f"tile {tile.key}: cell {wild[0]} mean {tile.cells[wild[0]].mean:.3g} beyond "
+                                 f"max_error {c.max_error}")
             return None
         with self._lock:
             if tile.version <= self._versions.get(tile.key, 0):
@@ -120,7 +131,7 @@ class RangeErrorReplica:
             self._refit = False
         elif self._refit and self._fitter is None:
             # received cells are never changed in place, only replaced: a shallow copy is a snapshot
-            snapshot = RangeErrorMap(self.config, self.map.prior_mean)
+            snapshot = type(self.map)(self.config, self.map.prior_mean)
             snapshot.cells = {b: dict(cs) for b, cs in self.map.cells.items()}
             self._fitter = threading.Thread(target=self._fit, args=(snapshot,), name="range-prior-fit", daemon=True)
             self._fitter.start()
@@ -137,3 +148,10 @@ class RangeErrorReplica:
     def close(self) -> None:
         self.flush()
         self.store.close()
+
+
+class MagneticReplica(RangeErrorReplica):
+    """Client side core of the magnetic map: a MagneticMap mirrored from its tiles into an ErrorMapStore."""
+
+    topic_filter = staticmethod(magnetic_tile_filter)
+    kind = MagneticMap

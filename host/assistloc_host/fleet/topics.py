@@ -1,4 +1,4 @@
-"""MQTT topic names of the fleet: fingerprint tiles, range-error tiles and VDA 5050 (see docs/fleet.md)."""
+"""MQTT topic names of the fleet: fingerprint tiles, range-error and magnetic-map tiles and VDA 5050 (see docs/fleet.md)."""
 from __future__ import annotations
 
 VDA_INTERFACE = "uagv"
@@ -30,6 +30,19 @@ def range_tile_topic(fleet: str, beacon: str, tx: int, ty: int) -> str:
 
 def range_tile_filter(fleet: str) -> str:
     return f"{range_error_root(fleet)}/+/+/+"
+
+
+def magnetic_root(fleet: str) -> str:
+    return f"assistloc/{_level(fleet, 'fleet')}/magnetic"
+
+
+def magnetic_tile_topic(fleet: str, component: str, tx: int, ty: int) -> str:
+    """Retained magnetic-map tile snapshot: assistloc/<fleet>/magnetic/<field component>/<tx>/<ty>."""
+    return f"{magnetic_root(fleet)}/{_level(component, 'component')}/{tx}/{ty}"
+
+
+def magnetic_tile_filter(fleet: str) -> str:
+    return f"{magnetic_root(fleet)}/+/+/+"
 
 
 def vda_topic(manufacturer: str, serial: str, subtopic: str, interface: str = VDA_INTERFACE) -> str:

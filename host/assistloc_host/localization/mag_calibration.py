@@ -100,6 +100,22 @@ class MagCalibration:
         my = raw_y / self.lsb_per_gauss - self.center[1]
         return self._w11 * mx + self._w12 * my, self._w21 * mx + self._w22 * my
 
+    def body_field(self, raw: tuple) -> tuple[float, float] | None:
+        """Calibrated horizontal field in base_link (gauss): the corrected field rotated by the mounting yaw, so
+        that heading = north_yaw - declination - atan2(b_y, b_x). None for overflow. No magnitude gate: a map of
+        the field (localization.magnetic_map) knows the disturbed places."""
+        if raw[0] == HMC5883L_OVERFLOW or raw[1] == HMC5883L_OVERFLOW:
+            return None
+        cx, cy = self.corrected(raw[0], raw[1])
+        c, s = math.cos(self.mounting_yaw), math.sin(self.mounting_yaw)
+        return c * cx - s * cy, s * cx + c * cy
+
+    def field_sigma(self, floor: float = 0.002) -> float:
+        """Per-component noise of the calibrated field (gauss): the spin's scatter about its fitted circle
+        (radius_rms x radius), at least `floor`, the HMC5883L's 2 mG noise floor (datasheet)."""
+        q = self.quality
+        return max(floor, q.radius_rms * q.radius_gauss) if q is not None else floor
+
     def heading(self, raw: tuple) -> float | None:
         """Map-frame yaw (rad, wrapped) from one raw sample (x, y[, z]); None for overflow or a disturbed
         field (horizontal magnitude off the calibrated radius by more than magnitude_tolerance)."""

@@ -1,5 +1,9 @@
 """Per-beacon range-error map: e_b(p) = measured range - geometric range, by local Gaussian-process regression.
 
+The machinery is channel-generic (`CellGPMap`: any scalar fields over the floor, one GP per channel, one channel
+per beacon here; the magnetic map, localization.magnetic_map, maps the field's map-frame components with it);
+`RangeErrorMap` adds the range geometry and what a range filter applies.
+
 The lead, whose SLAM-fused pose is the reference, adds one sample per ping. Samples are pooled per grid cell as
 information-weighted sums (sum w, sum w e, sum w e^2, w = 1 / (range variance + u^T Sigma_p u), the lead's pose
 covariance projected on the beacon direction u): a blunder is dropped (|e| above `max_error`) or weighted down
@@ -31,7 +35,7 @@ RangeTileKey = tuple[str, TileKey]  # (beacon, tile)
 
 
 @dataclass(frozen=True)
-class RangeErrorMapConfig:
+class CellMapConfig:
     cell: float = 0.2  # m: cell edge, also the lookup grid
     tile_cells: int = 10  # cells per tile edge (tiles are what gets recomputed, stored and shared)
     length_scale: float = 0.6  # m: GP squared-exponential kernel
@@ -45,6 +49,11 @@ class RangeErrorMapConfig:
     def __post_init__(self) -> None:
         if not (self.cell > 0 and self.tile_cells >= 1 and self.length_scale > 0 and self.prior_sigma > 0):
             raise ValueError("cell, tile_cells, length_scale and prior_sigma must be > 0")
+
+
+@dataclass(frozen=True)
+class RangeErrorMapConfig(CellMapConfig):
+    """The range-error map's settings (m): the defaults of CellMapConfig."""
 
 
 class CellSums:
@@ -68,11 +77,18 @@ class CellSums:
         return (self.w, self.we, self.we2, self.n, self.t, self.version)
 
 
-class RangeErrorMap:
-    """e_b(p) for every beacon b. `add(...)` a ping, `lookup(b, x, y)` -> (mean, variance) in m and m^2."""
+class CellGPMap:
+    """Scalar fields over the floor, one per channel, by local GP regression over pooled cells. `add_error(channel,
+    t, x, y, value, variance)` a sample, `lookup(channel, x, y)` -> (mean, variance)."""
 
-    def __init__(self, config: RangeErrorMapConfig = RangeErrorMapConfig(),
+    config_class: type[CellMapConfig] = CellMapConfig
+    trend_slopes = True  # fit_prior's mean may tilt (a plane); False: a fitted constant
+    prior_lengths: tuple[float, ...] = (0.2, 0.4, 0.6, 1.0, 1.5, 2.5)  # fit_prior's grid (m)
+    prior_sigmas: tuple[float, ...] = (0.01, 0.02, 0.04, 0.08, 0.15, 0.3, 0.5)  # fit_prior's grid (channel unit)
+
+    def __init__(self, config: CellMapConfig | None = None,
                  prior_mean: Callable[[str, float, float], float] | None = None):
+        config = config if config is not None else self.config_class()
         self.config = config
         self.prior_mean = prior_mean  # physical model (e.g. a detour around a mapped wall); None: zero
         self.cells: dict[str, dict[CellKey, CellSums]] = {}
@@ -84,29 +100,21 @@ class RangeErrorMap:
         self._tiles: dict[RangeTileKey, set[CellKey]] = {}
         self._tile_versions: dict[RangeTileKey, int] = {}
         self.rejected = 0
+        self.last_rejected = ""  # why the last sample was refused
         self._prior_var = config.prior_sigma ** 2
         # beacon -> (trend (c, a, b): mean c + a x + b y, prior variance, length scale) from fit_prior(); others use
         # the configuration around a zero mean
         self.hyper: dict[str, tuple[tuple[float, float, float], float, float]] = {}
 
     # --- building -----------------------------------------------------------------------------------
-    def add(self, beacon: str, t: float, x: float, y: float, bx: float, by: float, measured: float,
-            range_var: float, pose_cov: np.ndarray | None = None, dz: float = 0.0) -> bool:
-        """One ping heard at the lead's pose (x, y) with covariance `pose_cov` (2x2); dz is the beacon's height
-        above the receiver. Returns False for a blunder."""
-        dx, dy = x - bx, y - by
-        geometric = math.sqrt(dx * dx + dy * dy + dz * dz)
-        var = range_var
-        if pose_cov is not None and geometric > 1e-9:
-            ux, uy = dx / geometric, dy / geometric
-            var += ux * ux * pose_cov[0][0] + 2.0 * ux * uy * pose_cov[0][1] + uy * uy * pose_cov[1][1]
-        return self.add_error(beacon, t, x, y, measured - geometric, var)
-
     def add_error(self, beacon: str, t: float, x: float, y: float, e: float, var: float) -> bool:
+        """One sample e (variance var) of a channel at (x, y); False (counted, `last_rejected` says why) for a
+        non-finite value, position or variance, or |e| beyond max_error."""
         cfg = self.config
-        if not (math.isfinite(e) and math.isfinite(var) and var > 0.0) or abs(e) > cfg.max_error:
-            self.rejected += 1
-            return False
+        if not (math.isfinite(e) and math.isfinite(var) and var > 0.0 and math.isfinite(x) and math.isfinite(y)):
+            return self._reject(f"{beacon}: non-finite sample (value {e}, variance {var}, at {x}, {y})")
+        if abs(e) > cfg.max_error:
+            return self._reject(f"{beacon}: |{e:.3g}| beyond max_error {cfg.max_error}")
         key = (math.floor(x / cfg.cell), math.floor(y / cfg.cell))
         cells = self.cells.setdefault(beacon, {})
         c = cells.get(key)
@@ -125,6 +133,11 @@ class RangeErrorMap:
         c.version = self.version
         self._touch(beacon, key)
         return True
+
+    def _reject(self, why: str) -> bool:
+        self.rejected += 1
+        self.last_rejected = why
+        return False
 
     def put_cell(self, beacon: str, key: CellKey, sums: CellSums) -> None:
         """Set a cell as stored or received (SQLite, a tile)."""
@@ -179,20 +192,6 @@ class RangeErrorMap:
                 self._dirty.add((beacon, (tx, ty)))
 
     # --- lookup -------------------------------------------------------------------------------------
-    def residual_length(self, beacon: str) -> float:
-        """Distance (m) over which the map's error decorrelates, for a filter carrying it as an Ornstein-Uhlenbeck
-        state along its path: exp(-s / L) equals the kernel's correlation exp(-1/2) at one length scale for L = 2."""
-        return 2.0 * self._prior(beacon)[2]
-
-    def correction(self, beacon: str, x: float, y: float) -> tuple[float, float, float]:
-        """What a range filter applies to beacon's range at (x, y): (mean, variance, decorrelation length). A beacon
-        the map holds no sample of, with no physical model, gets none (0, 0, inf): the map's prior would only claim
-        an error spread the filter's own bias state already carries, and weaken every range it is added to."""
-        if self.prior_mean is None and not self.cells.get(beacon):   # every stored cell has weight > 0
-            return 0.0, 0.0, math.inf
-        mean, var = self.lookup(beacon, x, y)
-        return mean, var, self.residual_length(beacon)
-
     def lookup(self, beacon: str, x: float, y: float) -> tuple[float, float]:
         """Mean and variance of e_b at (x, y); the prior (physical model or 0, prior_sigma^2) away from data."""
         cfg = self.config
@@ -251,8 +250,7 @@ class RangeErrorMap:
         return var * np.exp(-0.5 * d2 / ell ** 2)
 
     # --- hyperparameters ----------------------------------------------------------------------------
-    def fit_prior(self, lengths=(0.2, 0.4, 0.6, 1.0, 1.5, 2.5),
-                  sigmas=(0.01, 0.02, 0.04, 0.08, 0.15, 0.3, 0.5), max_cells: int = 300) -> dict:
+    def fit_prior(self, lengths=None, sigmas=None, max_cells: int = 300) -> dict:
         """Per beacon, a linear mean trend c + a x + b y by weighted least squares over its cells (the speed of
         sound the receivers assume makes every range a fixed share too short or long: an error that grows with the
         distance from the beacon, close to a plane over a floor), then the prior sigma and length scale of the GP
@@ -263,10 +261,12 @@ class RangeErrorMap:
         self.use_prior(hyper)
         return {b: (trend, math.sqrt(var), ell) for b, (trend, var, ell) in hyper.items()}
 
-    def fitted_prior(self, lengths=(0.2, 0.4, 0.6, 1.0, 1.5, 2.5),
-                     sigmas=(0.01, 0.02, 0.04, 0.08, 0.15, 0.3, 0.5), max_cells: int = 300) -> dict:
+    def fitted_prior(self, lengths=None, sigmas=None, max_cells: int = 300) -> dict:
         """What `fit_prior` fits, beacon -> (trend, prior variance, length scale), without using it: reads the
-        cells only, so it may run on another thread over a copy of them."""
+        cells only, so it may run on another thread over a copy of them. Grids: the class's prior_lengths and
+        prior_sigmas unless given."""
+        lengths = self.prior_lengths if lengths is None else lengths
+        sigmas = self.prior_sigmas if sigmas is None else sigmas
         out = {}
         for beacon, cells in self.cells.items():
             w = sum(c.w for c in cells.values())
@@ -309,7 +309,8 @@ class RangeErrorMap:
 
     def _trend(self, beacon: str, cells: dict[CellKey, CellSums]) -> tuple[float, float, float]:
         """Weighted least squares plane through a beacon's cells (weights: the cells' information); the slopes
-        are 0 when the cells do not span the floor in two directions (a single straight pass)."""
+        are 0 when the cells do not span the floor in two directions (a single straight pass) or the map's
+        `trend_slopes` is off."""
         keys = list(cells)
         xy = np.array([[(k[0] + 0.5) * self.config.cell, (k[1] + 0.5) * self.config.cell] for k in keys])
         e = np.array([cells[k].mean for k in keys]) - self._physical(beacon, xy)
@@ -318,8 +319,40 @@ class RangeErrorMap:
         d = xy - centre
         spread = np.linalg.eigvalsh((w[:, None, None] * d[:, :, None] * d[:, None, :]).sum(axis=0) / w.sum())
         mean = float((w * e).sum() / w.sum())
-        if spread[0] < 0.5 ** 2:  # under 0.5 m of spread across the path: no plane is determined
+        if not self.trend_slopes or spread[0] < 0.5 ** 2:  # under 0.5 m of spread across the path: no plane is determined
             return mean, 0.0, 0.0
         a = np.column_stack([np.ones(len(keys)), d])
         coef = np.linalg.solve(a.T @ (w[:, None] * a), a.T @ (w * e))
         return (float(coef[0] - coef[1] * centre[0] - coef[2] * centre[1]), float(coef[1]), float(coef[2]))
+
+
+class RangeErrorMap(CellGPMap):
+    """e_b(p) for every beacon b. `add(...)` a ping, `lookup(b, x, y)` -> (mean, variance) in m and m^2."""
+
+    config_class = RangeErrorMapConfig
+
+    def add(self, beacon: str, t: float, x: float, y: float, bx: float, by: float, measured: float,
+            range_var: float, pose_cov: np.ndarray | None = None, dz: float = 0.0) -> bool:
+        """One ping heard at the lead's pose (x, y) with covariance `pose_cov` (2x2); dz is the beacon's height
+        above the receiver. Returns False for a blunder."""
+        dx, dy = x - bx, y - by
+        geometric = math.sqrt(dx * dx + dy * dy + dz * dz)
+        var = range_var
+        if pose_cov is not None and geometric > 1e-9:
+            ux, uy = dx / geometric, dy / geometric
+            var += ux * ux * pose_cov[0][0] + 2.0 * ux * uy * pose_cov[0][1] + uy * uy * pose_cov[1][1]
+        return self.add_error(beacon, t, x, y, measured - geometric, var)
+
+    def residual_length(self, beacon: str) -> float:
+        """Distance (m) over which the map's error decorrelates, for a filter carrying it as an Ornstein-Uhlenbeck
+        state along its path: exp(-s / L) equals the kernel's correlation exp(-1/2) at one length scale for L = 2."""
+        return 2.0 * self._prior(beacon)[2]
+
+    def correction(self, beacon: str, x: float, y: float) -> tuple[float, float, float]:
+        """What a range filter applies to beacon's range at (x, y): (mean, variance, decorrelation length). A beacon
+        the map holds no sample of, with no physical model, gets none (0, 0, inf): the map's prior would only claim
+        an error spread the filter's own bias state already carries, and weaken every range it is added to."""
+        if self.prior_mean is None and not self.cells.get(beacon):   # every stored cell has weight > 0
+            return 0.0, 0.0, math.inf
+        mean, var = self.lookup(beacon, x, y)
+        return mean, var, self.residual_length(beacon)

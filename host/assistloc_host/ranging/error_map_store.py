@@ -1,6 +1,7 @@
-"""SQLite (WAL) persistence of a range-error map, as `fingerprint.store` does it for the fix map: one row per
-(beacon, cell) with its pooled sums, each stamped with the map version of its last change; committed at least
-once a commit period, so a killed writer loses at most one period."""
+"""SQLite (WAL) persistence of a cell-GP map (the range-error map, the magnetic map), as `fingerprint.store` does it
+for the fix map: one row per (channel, cell) with its pooled sums, each stamped with the map version of its last
+change; committed at least once a commit period, so a killed writer loses at most one period. The file names the
+map's kind; another kind's file is refused."""
 
 from __future__ import annotations
 
@@ -9,20 +10,23 @@ import threading
 from dataclasses import asdict, fields
 from pathlib import Path
 
-from assistloc_host.ranging.error_map import CellKey, CellSums, RangeErrorMap, RangeErrorMapConfig
+from assistloc_host.ranging.error_map import CellGPMap, CellKey, CellMapConfig, CellSums, RangeErrorMap
 
 SCHEMA_VERSION = 1
-_CONFIG_KEYS = tuple(f.name for f in fields(RangeErrorMapConfig))
+_CONFIG_KEYS = tuple(f.name for f in fields(CellMapConfig))
 _COLUMNS = "w, we, we2, n, t, version"
 
 
 class ErrorMapStoreError(RuntimeError):
-    """The database does not hold a range-error map compatible with the requested configuration."""
+    """The database does not hold a map of the requested kind compatible with the requested configuration."""
 
 
 class ErrorMapStore:
-    def __init__(self, path: str | Path, config: RangeErrorMapConfig | None = None, commit_period: float = 0.5):
+    def __init__(self, path: str | Path, config: CellMapConfig | None = None, commit_period: float = 0.5,
+                 kind: type[CellGPMap] = RangeErrorMap):
+        """kind: the map class the file holds (its config_class is the configuration's)."""
         self.path = Path(path)
+        self.kind = kind
         self.commit_period = commit_period
         self._lock = threading.Lock()
         try:
@@ -39,22 +43,25 @@ class ErrorMapStore:
         self.config = self._check_config(config)
         self._last_commit = float("-inf")
 
-    def _check_config(self, config: RangeErrorMapConfig | None) -> RangeErrorMapConfig:
+    def _check_config(self, config: CellMapConfig | None) -> CellMapConfig:
         meta = dict(self._db.execute("SELECT key, value FROM meta"))
+        kind = self.kind.__name__
         if not meta:
-            config = config or RangeErrorMapConfig()
-            rows = [("schema", str(SCHEMA_VERSION)), ("version", "0")]
+            config = config or self.kind.config_class()
+            rows = [("schema", str(SCHEMA_VERSION)), ("version", "0"), ("kind", kind)]
             rows += [(k, repr(v)) for k, v in asdict(config).items()]
             self._db.executemany("INSERT INTO meta VALUES (?, ?)", rows)
             return config
         if meta.get("schema") != str(SCHEMA_VERSION):
             raise ErrorMapStoreError(f"{self.path}: range-error map schema {meta.get('schema')!r}, "
                                      f"expected {SCHEMA_VERSION}")
+        if meta.get("kind", RangeErrorMap.__name__) != kind:  # files from before the kind row: range maps
+            raise ErrorMapStoreError(f"{self.path} holds a {meta.get('kind')}, not a {kind}")
         stored = {k: meta.get(k) for k in _CONFIG_KEYS}
         if config is None:
-            types = {f.name: f.type for f in fields(RangeErrorMapConfig)}
+            types = {f.name: f.type for f in fields(CellMapConfig)}
             conv = {"float": float, "int": int}
-            return RangeErrorMapConfig(**{k: conv[types[k]](v) for k, v in stored.items() if v is not None})
+            return self.kind.config_class(**{k: conv[types[k]](v) for k, v in stored.items() if v is not None})
         wanted = {k: repr(v) for k, v in asdict(config).items()}
         if wanted != stored:
             raise ErrorMapStoreError(f"{self.path} holds a map with {stored}, not {wanted}")
@@ -64,15 +71,15 @@ class ErrorMapStore:
     def version(self) -> int:
         return int(self._db.execute("SELECT value FROM meta WHERE key = 'version'").fetchone()[0])
 
-    def load(self) -> RangeErrorMap:
-        emap = RangeErrorMap(self.config)
+    def load(self) -> CellGPMap:
+        emap = self.kind(self.config)
         for b, ix, iy, *rest in self._db.execute(f"SELECT beacon, ix, iy, {_COLUMNS} FROM range_cells"):
             emap.put_cell(b, (ix, iy), CellSums(*rest))
         emap.take_changed()
         emap.version = max(emap.version, self.version)
         return emap
 
-    def sync(self, emap: RangeErrorMap) -> int:
+    def sync(self, emap: CellGPMap) -> int:
         """Write the map's changed cells and its version in one transaction; returns the committed version."""
         changed = emap.take_changed()
         with self._lock:
@@ -88,7 +95,7 @@ class ErrorMapStore:
                 raise
         return emap.version
 
-    def maybe_sync(self, emap: RangeErrorMap, now: float) -> int | None:
+    def maybe_sync(self, emap: CellGPMap, now: float) -> int | None:
         if now - self._last_commit < self.commit_period:
             return None
         self._last_commit = now

@@ -1,6 +1,7 @@
 """Compact binary tile snapshots of the range-error map (little-endian, CRC-32 trailer); see docs/fleet.md.
 
-A tile is one beacon's `tile_cells` x `tile_cells` cells at (tx, ty), each cell its pooled sums exactly as the
+The codec of every cell-GP map (ranging.error_map.CellGPMap: range errors per beacon, the magnetic map's field
+components): a tile is one channel's (beacon's) `tile_cells` x `tile_cells` cells at (tx, ty), each cell its pooled sums exactly as the
 lead holds them (float64), so a replica's map equals the lead's cell for cell.
 """
 from __future__ import annotations
@@ -12,7 +13,7 @@ from dataclasses import dataclass
 
 from assistloc_host.errors import UserInputError
 
-from .error_map import CellKey, CellSums, RangeErrorMapConfig, RangeTileKey
+from .error_map import CellKey, CellMapConfig, CellSums, RangeTileKey
 
 MAGIC = b"ALR1"
 _HEADER = struct.Struct("<4sHHiiQHB")  # magic, cell mm, cells per edge, tx, ty, version, count, beacon length
@@ -37,7 +38,7 @@ class RangeTile:
     cells: dict[CellKey, CellSums]
 
 
-def encode_range_tile(key: RangeTileKey, cells: dict[CellKey, CellSums], config: RangeErrorMapConfig,
+def encode_range_tile(key: RangeTileKey, cells: dict[CellKey, CellSums], config: CellMapConfig,
                       version: int) -> bytes:
     """Serialise one beacon's tile (46 bytes a cell, 27 bytes of header plus the beacon name, 4 of CRC)."""
     beacon, (tx, ty) = key

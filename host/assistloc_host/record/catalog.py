@@ -36,6 +36,8 @@ TOPICS: dict[str, Topic] = {t.pattern: t for t in (
     Topic("/fleet/fingerprint/cells", "assistloc.FingerprintUpdate", True, "each shared cell's mean GoT error"),
     Topic("/fleet/range_errors/cells", "assistloc.RangeErrorCells", False,
           "the lead's per-beacon range-error map as shared (replay input)"),
+    Topic("/fleet/magnetic/cells", "assistloc.RangeErrorCells", False,
+          "the lead's magnetic map as shared, a channel per map-frame field component (replay input)"),
     Topic("/scene/world", "foxglove.SceneUpdate", True, "walls, obstacles and GoT beacons"),
     Topic("/scene/robots", "foxglove.SceneUpdate", True, "every robot: ground truth body, driving estimate"),
     Topic("/tf", "foxglove.FrameTransforms", True, "map -> odom -> base_link -> laser per robot"),
@@ -96,6 +98,7 @@ def vda_state_topic(robot: str) -> str:
 TILES_TOPIC = "/fleet/fingerprint/tiles"
 CELLS_TOPIC = "/fleet/fingerprint/cells"
 RANGE_CELLS_TOPIC = "/fleet/range_errors/cells"
+MAGNETIC_CELLS_TOPIC = "/fleet/magnetic/cells"
 WORLD_TOPIC = "/scene/world"
 ROBOTS_TOPIC = "/scene/robots"
 TF_TOPIC = "/tf"

@@ -160,8 +160,9 @@ SCHEMAS: dict[str, dict] = {
             "line": {"type": "integer", "minimum": 0}},
         "required": ["timestamp", "level", "message", "name"]},
     "assistloc.RangeErrorCells": {
-        "title": "assistloc.RangeErrorCells", "description": "The lead's per-beacon range-error map as shared: "
-        "every cell's pooled sums (assistloc_host.ranging.error_map.CellSums)",
+        "title": "assistloc.RangeErrorCells", "description": "One of the lead's cell-GP maps as shared (the range "
+        "errors, a channel per beacon; the magnetic map, a channel per field component): every cell's pooled sums "
+        "(assistloc_host.ranging.error_map.CellSums)",
         "type": "object", "properties": {
             "timestamp": _TIME, "source": {"type": "string"},
             "cells": {"type": "array", "items": {"type": "object", "properties": {
