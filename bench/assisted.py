@@ -34,6 +34,7 @@ from test_range_error_map import field, lead_survey  # noqa: E402
 from assistloc_host.experiment.lockstep import LockstepExperiment  # noqa: E402
 from assistloc_host.ranging.error_map import RangeErrorMap  # noqa: E402
 from assistloc_host.report.assisted import assisted_figures  # noqa: E402
+from assistloc_host.report.magnetic import magnetic_figures  # noqa: E402
 from assistloc_host.sim.scenario import load_scenario  # noqa: E402
 
 from assistloc_host.ranging.librsf_log import read_range_log, read_truth  # noqa: E402
@@ -171,7 +172,7 @@ def fleet(scenarios: list[str], seeds: list[int]) -> dict:
                 runs[str(seed)] = {"clients": {}, "notes": ["no client in this scenario"]}
                 continue
             runs[str(seed)] = {"clients": assisted_figures(result, scenario), "notes": result.notes,
-                               "wall_s": round(time.perf_counter() - t0, 1)}
+                               "magnetic": magnetic_figures(result), "wall_s": round(time.perf_counter() - t0, 1)}
         flat = [c for r in runs.values() for c in r["clients"].values()]
         if not flat:
             out[name] = {"runs": runs, "summary": "no client: nothing to assist"}
@@ -182,9 +183,13 @@ def fleet(scenarios: list[str], seeds: list[int]) -> dict:
             "zone_range_err_reduction_min": min((c["zone_range_err_reduction"] for c in flat
                                                  if math.isfinite(c["zone_range_err_reduction"])), default=math.nan),
             "nees_mean_range": [min(c["nees_mean"] for c in flat), max(c["nees_mean"] for c in flat)],
-            "worse_than_best_input_fraction_max": max(c["worse_than_best_input_fraction"] for c in flat)}}
+            "worse_than_best_input_fraction_max": max(c["worse_than_best_input_fraction"] for c in flat),
+            "heading_p95_ratio_max": max((m["heading_p95_ratio"] for r in runs.values()
+                                          for m in r.get("magnetic", {}).values()
+                                          if math.isfinite(m.get("heading_p95_ratio", math.nan))), default=math.nan)}}
     out["targets"] = {"client_assisted_rmse": "<= 0.05 m", "ratio": "<= 0.5", "zone_range_err_reduction": ">= 0.7",
-                      "nees_mean": "inside nees_band", "worse_than_best_input_fraction": "<= 0.05"}
+                      "nees_mean": "inside nees_band", "worse_than_best_input_fraction": "<= 0.05",
+                      "heading_p95_ratio": "<= 0.5 (heading_err_deg_p95 with / without the magnetic map)"}
     out["note"] = "wall_s on a 2-core machine shared with other jobs: inflated"
     return out
 
@@ -208,7 +213,7 @@ def main() -> int:
         out.update(error_map_figures())
     if args.scenarios:
         out["fleet"] = fleet(args.scenarios, args.seeds or ([1] if args.quick else [1, 2, 3, 4, 5]))
-    out["not_measured"] = "warehouse-long unless asked for with --scenarios; heading_err_deg_p95 (no magnetic map)"
+    out["not_measured"] = "warehouse-long unless asked for with --scenarios"
     print(json.dumps(out, indent=2))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

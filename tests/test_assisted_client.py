@@ -24,7 +24,7 @@ from assistloc_host.sim.scenario import load_scenario
 def _uses_lead_maps(agent: RobotAgent, variant: str) -> bool:
     est = agent.bank.ranging.get(variant)
     if est is not None:
-        return est.error_map is not None
+        return est.error_map is not None or est.magnetic_map is not None
     if variant in FUSION_SENSORS:
         return "got_patched" in FUSION_SENSORS[variant]
     return variant == "got_patched"

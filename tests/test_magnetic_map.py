@@ -5,8 +5,13 @@ import math
 import numpy as np
 import pytest
 
+from assistloc_host.agent.config import AgentConfig
+from assistloc_host.agent.core import RobotAgent
+from assistloc_host.fingerprint import FingerprintConfig
 from assistloc_host.fleet.range_sharing import MagneticReplica, MagneticTiles, RangeErrorReplica
 from assistloc_host.fleet.sharing import TileOutbox
+from assistloc_host.localization import Beacon, BeaconTable
+from assistloc_host.localization.mag_calibration import MagCalibration
 from assistloc_host.localization.magnetic_map import MagneticMap, MagneticMapError
 from assistloc_host.ranging.error_map import RangeErrorMap
 from assistloc_host.ranging.error_map_store import ErrorMapStore, ErrorMapStoreError
@@ -151,3 +156,33 @@ def test_bad_input_is_counted_and_refused_with_a_clear_error(surveyed, tmp_path)
     with pytest.raises(ErrorMapStoreError, match="MagneticMap, not a RangeErrorMap"):
         RangeErrorReplica.open(tmp_path / "magnetic.sqlite")
     assert isinstance(RangeErrorReplica.open(tmp_path / "range.sqlite").map, RangeErrorMap)
+
+
+@pytest.mark.parametrize("reference, recorded", [("fused_slam", False), ("fused", True)])
+def test_lead_maps_the_field_only_against_a_live_reference(reference, recorded):
+    """As for the range-error map: a SLAM reference without a recent scan is no heading reference."""
+    beacons = BeaconTable([Beacon(1, 0.0, 0.0, 2.5), Beacon(2, 4.0, 0.0, 2.5)])
+    agent = RobotAgent(AgentConfig(robot_id="lead", role="lead", beacons=beacons, initial_pose=(1.0, 1.0, 0.0),
+                                   magnetometer=MagCalibration().to_dict(),
+                                   fingerprint=FingerprintConfig(reference=reference)))
+    for k in range(4):
+        agent.on_magnetometer(1.0 + 0.02 * k, 0, 185, -500, 0)  # 0.17 G along the body's +y
+    assert bool(agent.magnetic_map.cells) == recorded
+    if recorded:  # facing +x (yaw 0), a field along body +y is along map +y
+        fy = agent.magnetic_map.cells["y"]
+        assert next(iter(fy.values())).mean == pytest.approx(185 / 1090.0)
+
+
+def test_the_assisted_client_takes_its_heading_from_the_map_and_its_twin_from_the_compass(surveyed):
+    beacons = BeaconTable([Beacon(1, 0.0, 0.0, 2.5), Beacon(2, 6.0, 0.0, 2.5)])
+    agent = RobotAgent(AgentConfig(robot_id="c", role="client", beacons=beacons, initial_pose=(1.5, 0.5, 0.3)),
+                       magnetic_map=surveyed)
+    bank = agent.bank
+    bank.range_odometry(0.0, 0.04, 0.0, 0.0, np.diag([1e-4, 1e-4]))
+    b = rot(-0.3) @ true_field(1.5, 0.5)
+    bank.range_heading(0.04, 0.9)  # a compass the building's field turned by 0.6 rad
+    bank.range_field(0.04, *b, NOISE ** 2)
+    twin, assisted = bank.ranging["odom_mag_ranges"], bank.ranging["odom_mag_ranges_assisted"]
+    assert [h[1] for h in twin.headings] == [0.9]
+    (_, yaw, var), = assisted.headings
+    assert abs(yaw - 0.3) < 3 * math.sqrt(var) < 0.1  # the map's heading, within its stated sigma

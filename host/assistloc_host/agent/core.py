@@ -92,6 +92,9 @@ class RobotAgent:
         self.window = RangeWindow(temperature_c=cfg.temperature_c)
         self.solver = Multilaterator(cfg.beacons, receiver_z=cfg.receiver_z, range_sigma=cfg.range_sigma,
                                      min_range=cfg.range_gate[0], max_range=cfg.range_gate[1])
+        # (x, y, north yaw) where the calibration took its heading reference (the start pose) and the direction of
+        # north it assumed there; None for a stored calibration (its spot is unknown)
+        self.mag_reference: tuple[float, float, float] | None = None
         self.bank = self._bank(cfg.initial_pose)
         self.drive_variant = DRIVE_VARIANT[cfg.role]
         self.fingerprints = fingerprints if fingerprints is not None else FingerprintMap(cfg.fingerprint)
@@ -127,8 +130,10 @@ class RobotAgent:
         ranging = RangeFilterConfig(stated_sigma=cfg.range_sigma)
 
         def make(assisted: bool) -> RangeEstimator:
-            return RangeEstimator(cfg.beacons, cfg.receiver_z, cfg.receiver_xy, ranging, heading_var,
-                                  self.range_map if assisted else None, self.magnetic_map if assisted else None)
+            est = RangeEstimator(cfg.beacons, cfg.receiver_z, cfg.receiver_xy, ranging, heading_var,
+                                 self.range_map if assisted else None, self.magnetic_map if assisted else None)
+            est.heading_reference = self.mag_reference
+            return est
         return EstimatorBank(role_variants(cfg.role, cfg.estimators, cfg.fingerprint.reference), fusion, make)
 
     def init_position(self, x: float, y: float, yaw: float) -> None:
@@ -378,6 +383,10 @@ class RobotAgent:
         if headings:
             mean = math.atan2(sum(math.sin(h) for h in headings), sum(math.cos(h) for h in headings))
             cal.mounting_yaw += mean - self.cfg.initial_pose[2]
+            x0, y0 = self.cfg.initial_pose[0], self.cfg.initial_pose[1]
+            self.mag_reference = (x0, y0, cal.north_yaw - cal.declination)
+            for est in self.bank.ranging.values():
+                est.heading_reference = self.mag_reference
         self.mag = cal
         q = cal.quality
         log.info("%s: magnetometer calibrated: %d samples, radius %.3f G, rms %.4f", self.cfg.robot_id,

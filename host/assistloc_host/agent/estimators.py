@@ -83,7 +83,9 @@ class RangeEstimator:
     the map's prior, so an unmapped place costs the range its weight, not the estimate its accuracy). With a
     magnetic map (once fitted), its heading is the map's: angle of the mapped field at the position minus the
     angle of the measured body-frame field, with the map's and the sensor's variance; the compass heading then
-    goes unused."""
+    goes unused. `heading_reference` (x, y, reference yaw of north): where the magnetometer's calibration took
+    its heading reference (the start pose) and the field direction it assumed there; the mapped field there
+    replaces that assumption (the offset the calibration spot's anomaly left, and the lead's)."""
 
     def __init__(self, beacons: BeaconTable, receiver_z: float, receiver_xy: tuple[float, float],
                  config: RangeFilterConfig, heading_var: float, error_map: RangeErrorMap | None = None,
@@ -96,6 +98,8 @@ class RangeEstimator:
         self.magnetic_map = magnetic_map
         self.filter = RangeLocalizer(config)
         self.headings: list[tuple[float, float, float]] = []  # (t, yaw, variance) of every heading given
+        self.heading_reference: tuple[float, float, float] | None = None
+        self._offset: tuple[int, float] | None = None  # (map version, offset) of the reference
         self.history: list[tuple[float, ...]] = []  # (t, x, y, yaw, Pxx, Pxy, Pyy) at every record
         self.ranges: list[tuple[float, int, float, float, float]] = []  # (t, beacon, range, correction, its var)
         self.twist = (0.0, 0.0)  # the last odometry twist (v, w): velocity is an input here, not a state
@@ -132,8 +136,20 @@ class RangeEstimator:
         (x, y, _), _ = now
         h = self.magnetic_map.heading(x, y, bx, by, field_var)
         if h is not None:
-            self.headings.append((t, h[0], h[1]))
-            self.filter.heading(t, h[0], h[1])
+            yaw = math.remainder(h[0] - self._reference_offset(), math.tau)
+            self.headings.append((t, yaw, h[1]))
+            self.filter.heading(t, yaw, h[1])
+
+    def _reference_offset(self) -> float:
+        """angle(F(reference spot)) - the north the calibration assumed there: what the calibration's mounting
+        yaw holds beyond the mounting (0 without a reference; the heading-bias state then takes it)."""
+        m = self.magnetic_map
+        if self.heading_reference is None:
+            return 0.0
+        if self._offset is None or self._offset[0] != m.version:
+            x0, y0, north = self.heading_reference
+            self._offset = (m.version, m.angle(x0, y0)[0] - north)
+        return self._offset[1]
 
     def range(self, t: float, beacon_id: int, r: float, var: float) -> None:
         b = self.beacons.get(beacon_id)
