@@ -1,5 +1,6 @@
 """The real-time agent shell against an emulated board: it drives the robot and stops it on the way out."""
 
+import math
 import threading
 import time
 
@@ -124,7 +125,9 @@ def test_shell_reports_vda5050_state_and_factsheet_while_calibrating(tmp_path):
 
 
 def test_lead_shell_shares_its_range_error_map_with_a_client_shell(tmp_path):
-    """The lead's stored range-error map goes out as tiles; the client's agent corrects with the replica."""
+    """The lead's stored range-error map and magnetic map go out as tiles; the client's agent corrects with the
+    replicas."""
+    from assistloc_host.localization.magnetic_map import MagneticMap
     from assistloc_host.ranging.error_map import RangeErrorMap
     from assistloc_host.ranging.error_map_store import ErrorMapStore
 
@@ -135,6 +138,13 @@ def test_lead_shell_shares_its_range_error_map_with_a_client_shell(tmp_path):
         survey.add_error("2", i * 0.1, 0.3 + (i % 40) * 0.075, 0.2 + (i // 40) * 0.08, 0.2, 0.03 ** 2)
     store = ErrorMapStore(tmp_path / "lead" / "range-errors-lead.sqlite")
     store.sync(survey)
+    store.close()
+    field = MagneticMap()   # a field turned 10 degrees from map +y, over the same patch
+    for i in range(400):
+        field.add_field(i * 0.1, 0.3 + (i % 40) * 0.075, 0.2 + (i // 40) * 0.08, 0.0,
+                        -0.17 * math.sin(math.radians(10)), 0.17 * math.cos(math.radians(10)), 0.003 ** 2)
+    store = ErrorMapStore(tmp_path / "lead" / "magnetic-lead.sqlite", kind=MagneticMap)
+    store.sync(field)
     store.close()
     port = free_port()
     robots = [SimpleRobot(), SimpleRobot()]
@@ -169,6 +179,16 @@ def test_lead_shell_shares_its_range_error_map_with_a_client_shell(tmp_path):
             got = {k: c.as_tuple() for k, c in client.agent.range_map.cells["2"].items()}
             assert got == {k: c.as_tuple() for k, c in survey.cells["2"].items()}
             assert client.agent.range_map.correction("2", 1.5, 0.5)[0] == pytest.approx(0.2, abs=0.01)
+            while client.magnetic_replica.counters.applied < 4 and time.monotonic() < deadline:
+                lead.share(time.monotonic())
+                time.sleep(0.05)
+            client.share(time.monotonic())
+            while client.magnetic_replica.fitting() and time.monotonic() < deadline:
+                time.sleep(0.05)
+            client.share(time.monotonic())          # the background fit's prior goes in
+            assert client.agent.magnetic_map is client.magnetic_replica.map and client.agent.magnetic_map.ready
+            yaw, _ = client.agent.magnetic_map.heading(1.5, 0.5, 0.0, 0.17, 0.003 ** 2)  # field along body +y
+            assert yaw == pytest.approx(math.radians(10), abs=math.radians(1))
         finally:
             for shell in reversed(shells):
                 shell.close()

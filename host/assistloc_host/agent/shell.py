@@ -13,11 +13,12 @@ from assistloc_host.agent.orders import GoalTracker, apply_init_position, robot_
 from assistloc_host.fingerprint.store import FingerprintStore
 from assistloc_host.fleet.broker import EmbeddedBroker
 from assistloc_host.fleet.mqtt import BrokerAddress
-from assistloc_host.fleet.range_sharing import RangeErrorReplica, RangeTiles
+from assistloc_host.fleet.range_sharing import MagneticReplica, MagneticTiles, RangeErrorReplica, RangeTiles
 from assistloc_host.fleet.sharing import FingerprintReplica, FingerprintTiles, ReplicaSubscriber, TilePublisher
 from assistloc_host.fleet.vda5050.client import Vda5050Client
 from assistloc_host.lidar.driver import RPLidarA1
 from assistloc_host.link.serial_link import Link
+from assistloc_host.localization.magnetic_map import MagneticMap
 from assistloc_host.ranging.error_map_store import ErrorMapStore
 
 log = logging.getLogger(__name__)
@@ -48,6 +49,7 @@ class AgentShell:
         cfg = self.cfg
         db = Path(cfg.fingerprint_db or f"fingerprints-{cfg.robot_id}.sqlite")
         range_db = db.with_name(f"range-errors-{cfg.robot_id}.sqlite")  # next to it: one folder holds the maps
+        magnetic_db = db.with_name(f"magnetic-{cfg.robot_id}.sqlite")
         url = cfg.broker.url
         if url == EMBEDDED or url.startswith(EMBEDDED + "://"):
             where = BrokerAddress.from_url("mqtt" + url[len(EMBEDDED):]) if url != EMBEDDED else BrokerAddress()
@@ -58,15 +60,20 @@ class AgentShell:
             address = BrokerAddress.from_url(url)
             if cfg.broker.username:
                 address = BrokerAddress(address.host, address.port, cfg.broker.username, cfg.broker.password)
-        # lead: (store, map, publisher) of each map it shares; client: the range replica its loop installs
+        # lead: (store, map, publisher) of each map it shares; client: the range and magnetic replicas its loop
+        # installs
         self._outgoing: list[tuple] = []
         self.range_replica: RangeErrorReplica | None = None
+        self.magnetic_replica: MagneticReplica | None = None
         if cfg.role == "lead":
             store, range_store = FingerprintStore(db, cfg.fingerprint), ErrorMapStore(range_db)
-            self._closers += [store.close, range_store.close]
-            self.agent = RobotAgent(cfg, store.load(), range_store.load())
+            magnetic_store = ErrorMapStore(magnetic_db, kind=MagneticMap)
+            self._closers += [store.close, range_store.close, magnetic_store.close]
+            self.agent = RobotAgent(cfg, store.load(), range_store.load(), magnetic_store.load())
             for st, source, suffix, channel in ((store, self.agent.fingerprints, "", FingerprintTiles),
-                                                (range_store, self.agent.range_map, "-range", RangeTiles)):
+                                                (range_store, self.agent.range_map, "-range", RangeTiles),
+                                                (magnetic_store, self.agent.magnetic_map, "-magnetic",
+                                                 MagneticTiles)):
                 publisher = TilePublisher(source, cfg.fleet, address, cfg.robot_id + suffix, channel)
                 self._closers.append(publisher.close)
                 self._outgoing.append((st, source, publisher))
@@ -76,9 +83,10 @@ class AgentShell:
             # The agent reads its range map without a lock: tiles are queued by the subscriber's thread and
             # installed by this loop's (`share`).
             self.range_replica = RangeErrorReplica.open(range_db)
-            self._closers.append(self.range_replica.close)
-            self.agent = RobotAgent(cfg, replica, self.range_replica.map)
-            for rep, suffix in ((replica, ""), (self.range_replica, "-range")):
+            self.magnetic_replica = MagneticReplica.open(magnetic_db)
+            self._closers += [self.range_replica.close, self.magnetic_replica.close]
+            self.agent = RobotAgent(cfg, replica, self.range_replica.map, self.magnetic_replica.map)
+            for rep, suffix in ((replica, ""), (self.range_replica, "-range"), (self.magnetic_replica, "-magnetic")):
                 sub = ReplicaSubscriber(rep, cfg.fleet, address, client_id=cfg.robot_id + suffix)
                 self._closers.append(sub.close)
         core = vda_agent(cfg)
@@ -167,12 +175,14 @@ class AgentShell:
             self.stop_motors()
 
     def share(self, now: float) -> None:
-        """Lead: commit its maps and publish their changed tiles. Client: install the range tiles received."""
+        """Lead: commit its maps and publish their changed tiles. Client: install the range and magnetic tiles
+        received."""
         for store, source, publisher in self._outgoing:
             store.maybe_sync(source, now)
             publisher.publish_changed()
-        if self.range_replica is not None:
-            self.range_replica.flush(background=True)  # the prior's fit would hold the control loop for seconds
+        for replica in (self.range_replica, self.magnetic_replica):
+            if replica is not None:
+                replica.flush(background=True)  # the prior's fit would hold the control loop for seconds
 
     def stop_motors(self) -> None:
         """Zero the wheels and latch STOP; the board's command watchdog is the backstop if this is lost."""
