@@ -98,6 +98,8 @@ class RangeEstimator:
         self.magnetic_map = magnetic_map
         self.filter = RangeLocalizer(config)
         self.headings: list[tuple[float, float, float]] = []  # (t, yaw, variance) of every heading given
+        # (t, yaw, variance, b_x, b_y) of every heading the magnetic map gave, with the field it came from
+        self.mapped: list[tuple[float, float, float, float, float]] = []
         self.heading_reference: tuple[float, float, float] | None = None
         self._offset: tuple[int, float] | None = None  # (map version, offset) of the reference
         self.history: list[tuple[float, ...]] = []  # (t, x, y, yaw, Pxx, Pxy, Pyy) at every record
@@ -138,6 +140,7 @@ class RangeEstimator:
         if h is not None:
             yaw = math.remainder(h[0] - self._reference_offset(), math.tau)
             self.headings.append((t, yaw, h[1]))
+            self.mapped.append((t, yaw, h[1], bx, by))
             self.filter.heading(t, yaw, h[1])
 
     def _reference_offset(self) -> float:

@@ -1,6 +1,8 @@
 """Figures of the magnetic map (issue 12 item 2) on a simulated run: a client's heading error with the lead's map
 (the assisted range filter's heading, angle of the mapped field minus angle of the measured one) and without it
-(the calibrated compass its unassisted twin takes), where the map covers, on the same run."""
+(the calibrated compass, north - angle of the same measured field), where the map covers, on the same run. Also
+the compass as the unassisted twin takes it: its magnitude gate drops the most disturbed samples, so that stream
+is a subset (`..._gated`)."""
 
 from __future__ import annotations
 
@@ -40,8 +42,8 @@ def heading_figures(run, truth: np.ndarray, cover_std_deg: float = COVER_STD_DEG
     yaw_true = np.unwrap(truth[:, 3])
     max_std = math.radians(cover_std_deg)
 
-    def on_route(rows) -> np.ndarray:
-        a = np.asarray(rows, float).reshape(-1, 3)
+    def on_route(rows, columns: int = 3) -> np.ndarray:
+        a = np.asarray(rows, float).reshape(-1, columns)
         return a[(a[:, 0] >= t0) & (a[:, 0] <= t1)]
 
     def covered(t: np.ndarray) -> np.ndarray:
@@ -51,15 +53,21 @@ def heading_figures(run, truth: np.ndarray, cover_std_deg: float = COVER_STD_DEG
     def heading_err(rows: np.ndarray) -> np.ndarray:
         return _wrap(rows[:, 1] - np.interp(rows[:, 0], truth[:, 0], yaw_true))
 
-    mapped = on_route(bank.ranging[ASSISTED].headings)
-    raw = on_route(bank.ranging[TWIN].headings)
-    mapped, raw = mapped[covered(mapped[:, 0])], raw[covered(raw[:, 0])]
-    e_map, e_raw = heading_err(mapped), heading_err(raw)
+    everything = on_route(bank.ranging[ASSISTED].mapped, 5)
+    mapped = everything[covered(everything[:, 0])]
+    north = run.agent.mag.north_yaw - run.agent.mag.declination
+    compass = np.column_stack([mapped[:, 0], north - np.arctan2(mapped[:, 4], mapped[:, 3])])
+    gated = on_route(bank.ranging[TWIN].headings)
+    gated = gated[covered(gated[:, 0])]
+    e_map, e_raw, e_gated = heading_err(mapped), heading_err(compass), heading_err(gated)
     z = e_map - math.atan2(np.mean(np.sin(e_map)), np.mean(np.cos(e_map))) if len(e_map) else e_map
     out = {"heading_err_deg_p95": {"without_map": _p95_deg(e_raw, True), "with_map": _p95_deg(e_map, True)},
-           "heading_err_deg_p95_raw": {"without_map": _p95_deg(e_raw, False), "with_map": _p95_deg(e_map, False)},
-           "heading_samples_covered": {"without_map": len(e_raw), "with_map": len(e_map)},
-           "covered_fraction": round(len(mapped) / max(len(on_route(bank.ranging[ASSISTED].headings)), 1), 3),
+           "heading_err_deg_p95_offset_kept": {"without_map": _p95_deg(e_raw, False),
+                                               "with_map": _p95_deg(e_map, False)},
+           "heading_err_deg_p95_gated": {"compass_as_the_twin_takes_it": _p95_deg(e_gated, True),
+                                         "samples": len(e_gated)},
+           "heading_samples_covered": len(e_map),
+           "covered_fraction": round(len(mapped) / max(len(everything), 1), 3),
            "cover_std_deg": cover_std_deg,
            "heading_z_rms": round(float(np.sqrt(np.mean(_wrap(z) ** 2 / mapped[:, 2]))), 3) if len(z) else math.nan}
     w, m = out["heading_err_deg_p95"]["without_map"], out["heading_err_deg_p95"]["with_map"]
