@@ -1,14 +1,14 @@
 """The fleet's access rules, one source for the Mosquitto ACL file and the embedded broker's checks.
 
-Robots log in with their VDA 5050 serial number as user name. Every user may read the fingerprint and range-error
-tiles and write only its own VDA topics (`%u` = user name); only the lead user may write tiles; the master control
+Robots log in with their VDA 5050 serial number as user name. Every user may read the fingerprint, range-error
+and magnetic-map tiles and write only its own VDA topics (`%u` = user name); only the lead user may write tiles; the master control
 user reads all VDA traffic and writes order and instantActions.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .topics import VDA_INTERFACE, VDA_MAJOR, fingerprint_root, range_error_root
+from .topics import VDA_INTERFACE, VDA_MAJOR, fingerprint_root, magnetic_root, range_error_root
 
 READ, WRITE = "read", "write"
 
@@ -28,7 +28,7 @@ class Rule:
 def fleet_rules(fleet: str, lead_user: str = "lead", master_user: str = "master",
                 interface: str = VDA_INTERFACE) -> list[Rule]:
     vda = f"{interface}/{VDA_MAJOR}"
-    maps = (fingerprint_root(fleet), range_error_root(fleet))
+    maps = (fingerprint_root(fleet), range_error_root(fleet), magnetic_root(fleet))
     rules = [Rule(None, READ, f"{root}/#") for root in maps]
     rules += [Rule(None, WRITE, f"{vda}/+/%u/{sub}") for sub in ("state", "visualization", "connection",
                                                                   "factsheet")]

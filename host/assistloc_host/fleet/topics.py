@@ -1,4 +1,4 @@
-"""MQTT topic names of the fleet: fingerprint tiles, range-error and magnetic-map tiles and VDA 5050 (see docs/fleet.md)."""
+"""MQTT topic names of the fleet: fingerprint, range-error and magnetic-map tiles, VDA 5050 (see docs/fleet.md)."""
 from __future__ import annotations
 
 VDA_INTERFACE = "uagv"

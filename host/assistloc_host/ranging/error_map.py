@@ -319,7 +319,7 @@ class CellGPMap:
         d = xy - centre
         spread = np.linalg.eigvalsh((w[:, None, None] * d[:, :, None] * d[:, None, :]).sum(axis=0) / w.sum())
         mean = float((w * e).sum() / w.sum())
-        if not self.trend_slopes or spread[0] < 0.5 ** 2:  # under 0.5 m of spread across the path: no plane is determined
+        if not self.trend_slopes or spread[0] < 0.5 ** 2:  # under 0.5 m of spread across the path: no plane
             return mean, 0.0, 0.0
         a = np.column_stack([np.ones(len(keys)), d])
         coef = np.linalg.solve(a.T @ (w[:, None] * a), a.T @ (w * e))

@@ -1,8 +1,8 @@
 """Compact binary tile snapshots of the range-error map (little-endian, CRC-32 trailer); see docs/fleet.md.
 
 The codec of every cell-GP map (ranging.error_map.CellGPMap: range errors per beacon, the magnetic map's field
-components): a tile is one channel's (beacon's) `tile_cells` x `tile_cells` cells at (tx, ty), each cell its pooled sums exactly as the
-lead holds them (float64), so a replica's map equals the lead's cell for cell.
+components): a tile is one channel's (beacon's) `tile_cells` x `tile_cells` cells at (tx, ty), each cell its
+pooled sums exactly as the lead holds them (float64), so a replica's map equals the lead's cell for cell.
 """
 from __future__ import annotations
 
