@@ -29,6 +29,11 @@ def _p95_deg(e: np.ndarray, centred: bool) -> float:
     return round(float(np.degrees(np.percentile(np.abs(e), 95))), 2)
 
 
+def _mean_deg(e: np.ndarray) -> float:
+    """Circular mean (deg): the constant offset a heading-bias state has to learn."""
+    return round(math.degrees(math.atan2(np.mean(np.sin(e)), np.mean(np.cos(e)))), 2) if len(e) else math.nan
+
+
 def heading_figures(run, truth: np.ndarray, cover_std_deg: float = COVER_STD_DEG) -> dict:
     """heading_err_deg_p95 without and with the map over the route's covered places (true position), each
     magnetometer's constant offset removed (and, as `..._raw`, not removed); the filters' own yaw error too."""
@@ -66,6 +71,7 @@ def heading_figures(run, truth: np.ndarray, cover_std_deg: float = COVER_STD_DEG
                                                "with_map": _p95_deg(e_map, False)},
            "heading_err_deg_p95_gated": {"compass_as_the_twin_takes_it": _p95_deg(e_gated, True),
                                          "samples": len(e_gated)},
+           "heading_offset_deg": {"without_map": _mean_deg(e_raw), "with_map": _mean_deg(e_map)},
            "heading_samples_covered": len(e_map),
            "covered_fraction": round(len(mapped) / max(len(everything), 1), 3),
            "cover_std_deg": cover_std_deg,
