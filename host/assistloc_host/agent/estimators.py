@@ -136,12 +136,15 @@ class RangeEstimator:
         if now is None:
             return
         (x, y, _), _ = now
-        h = self.magnetic_map.heading(x, y, bx, by, field_var)
+        m = self.magnetic_map
+        h = m.heading_parts(x, y, bx, by, field_var)
         if h is not None:
-            yaw = math.remainder(h[0] - self._reference_offset(), math.tau)
-            self.headings.append((t, yaw, h[1]))
-            self.mapped.append((t, yaw, h[1], bx, by))
-            self.filter.heading(t, yaw, h[1])
+            yaw, map_var, sensor_var = math.remainder(h[0] - self._reference_offset(), math.tau), h[1], h[2]
+            self.headings.append((t, yaw, map_var + sensor_var))
+            self.mapped.append((t, yaw, map_var + sensor_var, bx, by))
+            # the map's error is the place's: a state along the path, as for the range map's residual
+            self.filter.heading(t, yaw, sensor_var, correction_var=map_var,
+                                correction_length=m.residual_length_heading())
 
     def _reference_offset(self) -> float:
         """angle(F(reference spot)) - the north the calibration assumed there: what the calibration's mounting

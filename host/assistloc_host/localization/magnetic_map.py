@@ -96,13 +96,24 @@ class MagneticMap(CellGPMap):
         """Yaw (rad, wrapped) and variance of a magnetometer at (x, y) measuring the calibrated body-frame field
         (bx, by) with per-component variance field_var: angle(F(p)) - angle(b). None before `fit_prior`; raises
         MagneticMapError for a non-finite or zero field."""
+        parts = self.heading_parts(x, y, bx, by, field_var)
+        return None if parts is None else (parts[0], parts[1] + parts[2])
+
+    def heading_parts(self, x: float, y: float, bx: float, by: float,
+                      field_var: float) -> tuple[float, float, float] | None:
+        """`heading` with its variance in two: (yaw, the map's part, the sensor's part). The map's part is an
+        error of the place (it repeats while the robot stays), the sensor's is white."""
         if not (math.isfinite(bx) and math.isfinite(by) and bx * bx + by * by > 0.0):
             raise MagneticMapError(f"body-frame field ({bx}, {by}) is not a finite non-zero vector")
         a = self.angle(x, y)
         if a is None:
             return None
         yaw = a[0] - math.atan2(by, bx)
-        return math.atan2(math.sin(yaw), math.cos(yaw)), a[1] + field_var / (bx * bx + by * by)
+        return math.atan2(math.sin(yaw), math.cos(yaw)), a[1], field_var / (bx * bx + by * by)
+
+    def residual_length_heading(self) -> float:
+        """Path length over which the map's heading error decorrelates: the longer of its components'."""
+        return max(self.residual_length(c) for c in COMPONENTS)
 
     def covers(self, x: float, y: float, max_std: float) -> bool:
         """Whether the map's own heading uncertainty at (x, y) is below max_std (rad)."""

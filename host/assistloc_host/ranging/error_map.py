@@ -192,6 +192,11 @@ class CellGPMap:
                 self._dirty.add((beacon, (tx, ty)))
 
     # --- lookup -------------------------------------------------------------------------------------
+    def residual_length(self, beacon: str) -> float:
+        """Distance (m) over which a channel's map error decorrelates, for a filter carrying it as an
+        Ornstein-Uhlenbeck state along its path: exp(-s / L) equals the kernel's correlation exp(-1/2) at one length scale for L = 2."""
+        return 2.0 * self._prior(beacon)[2]
+
     def lookup(self, beacon: str, x: float, y: float) -> tuple[float, float]:
         """Mean and variance of e_b at (x, y); the prior (physical model or 0, prior_sigma^2) away from data."""
         cfg = self.config
@@ -342,11 +347,6 @@ class RangeErrorMap(CellGPMap):
             ux, uy = dx / geometric, dy / geometric
             var += ux * ux * pose_cov[0][0] + 2.0 * ux * uy * pose_cov[0][1] + uy * uy * pose_cov[1][1]
         return self.add_error(beacon, t, x, y, measured - geometric, var)
-
-    def residual_length(self, beacon: str) -> float:
-        """Distance (m) over which the map's error decorrelates, for a filter carrying it as an Ornstein-Uhlenbeck
-        state along its path: exp(-s / L) equals the kernel's correlation exp(-1/2) at one length scale for L = 2."""
-        return 2.0 * self._prior(beacon)[2]
 
     def correction(self, beacon: str, x: float, y: float) -> tuple[float, float, float]:
         """What a range filter applies to beacon's range at (x, y): (mean, variance, decorrelation length). A beacon

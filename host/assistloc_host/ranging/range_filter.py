@@ -117,9 +117,12 @@ class RangeLocalizer:
         self.ranges_used += 1
         self._prune()
 
-    def heading(self, t: float, yaw: float, var: float, gate: float = 5.0) -> bool:
+    def heading(self, t: float, yaw: float, var: float, gate: float = 5.0, correction_var: float = 0.0,
+                correction_length: float = math.inf) -> bool:
         """A heading measurement (a calibrated magnetometer), a plain Kalman update on the yaw; refused (False)
-        beyond `gate` sigmas, as a disturbed field is no heading. Ignored before the first fix."""
+        beyond `gate` sigmas, as a disturbed field is no heading. Ignored before the first fix. A heading from a
+        map (the magnetic map) carries the map's error as a state of its own (correction_var, decorrelating over
+        correction_length of path, as a range map's residual), not as white noise in var."""
         if not self.bank:
             return False
         used = False
@@ -130,9 +133,16 @@ class RangeLocalizer:
             j = h.slot.get(HEADING_BIAS)
             if j is None:
                 j = self._add_bias(h, HEADING_BIAS, cfg.heading_bias_sigma, cfg.heading_bias_rate)
-            nu = math.atan2(math.sin(yaw - h.x[2] - h.x[j]), math.cos(yaw - h.x[2] - h.x[j]))
-            ph = h.P[:, 2] + h.P[:, j]  # P H^T, H = (0, 0, 1, .., 1 at j)
-            s = ph[2] + ph[j] + var
+            m = (self._map_residual(h, HEADING_BIAS, correction_var, correction_length) if correction_var > 0.0
+                 else None)
+            d = yaw - h.x[2] - h.x[j]
+            if m is not None:
+                d -= h.x[m]
+            nu = math.atan2(math.sin(d), math.cos(d))
+            ph = h.P[:, 2] + h.P[:, j]  # P H^T, H = (0, 0, 1, .., 1 at j, 1 at m)
+            if m is not None:
+                ph = ph + h.P[:, m]
+            s = ph[2] + ph[j] + (ph[m] if m is not None else 0.0) + var
             if nu * nu > gate * gate * s:
                 continue
             k = ph / s
