@@ -186,3 +186,23 @@ def test_the_assisted_client_takes_its_heading_from_the_map_and_its_twin_from_th
     assert [h[1] for h in twin.headings] == [0.9]
     (_, yaw, var), = assisted.headings
     assert abs(yaw - 0.3) < 3 * math.sqrt(var) < 0.1  # the map's heading, within its stated sigma
+
+
+def test_a_robot_standing_still_gains_no_more_than_one_map_error_worth_of_heading():
+    """The map's heading error is the place's: repeated 500 times at one spot it is one measurement's worth of
+    information (the OU map-residual state), where fused as white noise it would claim 500."""
+    from assistloc_host.ranging.range_filter import HEADING_BIAS, RangeFilterConfig, RangeLocalizer
+
+    map_var, yaw_var0 = math.radians(3.0) ** 2, math.radians(20.0) ** 2
+    known = {}
+    for name, kw in (("state", {"correction_var": map_var, "correction_length": 2.0}), ("white", {})):
+        f = RangeLocalizer(RangeFilterConfig())
+        f.start_at(0.0, (1.0, 1.0, 0.0), np.diag([0.01, 0.01, yaw_var0]))
+        for k in range(1, 501):
+            f.odometry(0.04 * k, (0.0, 0.0, 0.0), (1e-6, 1e-6, 1e-6))  # standing still
+            f.heading(0.04 * k, 0.0, 1e-8 if name == "state" else map_var, **kw)
+        h = f.bank[0]
+        j = h.slot[HEADING_BIAS]  # the compass-like sum yaw + heading bias: what the measurements tell
+        known[name] = h.P[2, 2] + 2 * h.P[2, j] + h.P[j, j]
+    assert known["state"] >= 0.9 * map_var
+    assert known["white"] < 0.1 * map_var
