@@ -44,7 +44,6 @@ class MagneticMap(CellGPMap):
 
     config_class = MagneticMapConfig
     trend_slopes = False  # the mean is the earth field: a constant
-    scatter_within_cell = True  # a steel shelf's dipole changes the field by 0.04 G across a 0.2 m cell at 0.5 m
     prior_sigmas = (0.003, 0.006, 0.012, 0.025, 0.05, 0.1, 0.2)
 
     def add_field(self, t: float, x: float, y: float, yaw: float, bx: float, by: float, field_var: float,

@@ -85,9 +85,6 @@ class CellGPMap:
     trend_slopes = True  # fit_prior's mean may tilt (a plane); False: a fitted constant
     prior_lengths: tuple[float, ...] = (0.2, 0.4, 0.6, 1.0, 1.5, 2.5)  # fit_prior's grid (m)
     prior_sigmas: tuple[float, ...] = (0.01, 0.02, 0.04, 0.08, 0.15, 0.3, 0.5)  # fit_prior's grid (channel unit)
-    # True: a cell's own sample scatter, when above within_cell_sigma^2, is its within-cell variance (a field that
-    # changes faster than the cell, as next to steel, shows in the samples the lead took across the cell)
-    scatter_within_cell = False
 
     def __init__(self, config: CellMapConfig | None = None,
                  prior_mean: Callable[[str, float, float], float] | None = None):
@@ -250,10 +247,7 @@ class CellGPMap:
     def _cell_var(self, c: CellSums) -> float:
         """Variance of a cell's pooled error: from the stated weights or, if larger, from the samples' own
         scatter (a blunder that got in before the robust weight applied, or a field that varies in the cell)."""
-        within = self.config.within_cell_sigma ** 2
-        if self.scatter_within_cell:
-            within = max(within, c.scatter)
-        return max(1.0 / c.w, c.scatter / c.n) + within
+        return max(1.0 / c.w, c.scatter / c.n) + self.config.within_cell_sigma ** 2
 
     @staticmethod
     def _kernel(a: np.ndarray, b: np.ndarray, var: float, ell: float) -> np.ndarray:
