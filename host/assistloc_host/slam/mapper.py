@@ -11,7 +11,7 @@ from assistloc_host.slam.geometry import compose, relative, transform_points
 from assistloc_host.slam.grid import OccupancyGrid
 from assistloc_host.slam.matcher import (MatcherConfig, ScanMatcher, correlative_search, gauss_newton,
                                          mahalanobis2, scan_information, score_overlap)
-from assistloc_host.slam.pose_graph import PoseGraph
+from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
 from assistloc_host.slam.scan import OdometryBuffer, Scan, scan_points, scan_time
 
 
@@ -231,12 +231,11 @@ class Slam:
 
     def _chain_information(self, prev: int) -> np.ndarray:
         """Information of the edge from keyframe `prev` to the new one: the new keyframe's match covariance against
-        the map around `prev`, in prev's frame, plus a floor. It keeps the matcher's anisotropy: along a bare
-        corridor the position is loose and a loop correction goes there, instead of bending the corridors."""
+        the map, in the new keyframe's frame (where the graph measures the edge's error), plus a floor.
+        It keeps the matcher's anisotropy: along a bare corridor the position is loose and a loop correction goes
+        there, instead of bending the corridors."""
         cfg = self.config
-        c, s = math.cos(self.graph.nodes[prev][2]), math.sin(self.graph.nodes[prev][2])
-        rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
-        cov = rot @ self.covariance @ rot.T
+        cov = edge_covariance(self.covariance, self.pose[2])
         cov += np.diag([cfg.edge_sigma_xy ** 2, cfg.edge_sigma_xy ** 2, cfg.edge_sigma_yaw ** 2])
         return np.linalg.inv(cov)
 
@@ -314,11 +313,11 @@ class Slam:
 
     def _chain_covariance(self, a: int, b: int) -> np.ndarray:
         """Covariance (map frame) of keyframe b's pose given keyframe a's, propagated along the chain edges
-        a..b (first order; closures ignored, so it is on the loose side): a yaw error on edge k swings the rest of
-        the path about keyframe k + 1."""
+        a..b (first order; closures ignored, so it is on the loose side): edge k's error is in keyframe k + 1's
+        frame, and its yaw swings the rest of the path about keyframe k + 1."""
         nodes = np.array(self.graph.nodes[a:b + 1])
         cov = np.array(self._chain_cov[a:b])
-        th = nodes[:-1, 2]
+        th = nodes[1:, 2]
         c, s = np.cos(th), np.sin(th)
         lever = nodes[-1, :2] - nodes[1:, :2]
         jac = np.zeros((b - a, 3, 3))
@@ -371,7 +370,9 @@ class Slam:
             return False
         floor = np.diag([cfg.edge_sigma_xy ** 2, cfg.edge_sigma_xy ** 2, cfg.edge_sigma_yaw ** 2])
         for sub, rel, cov, _ in found:
-            self.add_loop_edge(sub * cfg.submap_keyframes, cur, rel, np.linalg.inv(cov + floor))
+            # The match's covariance is in the submap's frame; the edge's error in the scan's own.
+            info = np.linalg.inv(edge_covariance(cov, rel[2]) + floor)
+            self.add_loop_edge(sub * cfg.submap_keyframes, cur, rel, info)
         self.loop_closures += 1
         self._last_loop_kf = cur
         # The solve and the map rebuild are spread over the next scans (bounded work each, keyed on scans, so runs

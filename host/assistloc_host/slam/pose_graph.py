@@ -14,6 +14,15 @@ from scipy.sparse.linalg import spsolve
 from assistloc_host.slam.geometry import compose, relative, wrap
 
 
+def edge_covariance(cov: np.ndarray, yaw: float) -> np.ndarray:
+    """A pose's covariance with additive errors in its parent frame, as the error of an edge ending at it:
+    e = t2v(Z⁻¹ X_i⁻¹ X_j) perturbs on the right, in the frame of the pose itself, so the translation block turns
+    by -yaw (Z ⊕ e = Z + (R(yaw) e_xy, e_yaw))."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    return rot @ cov @ rot.T
+
+
 class PoseGraph:
     """Nodes are poses (x, y, yaw); an edge (i, j, z, Ω) says node j seen from node i is z with information Ω.
 
