@@ -16,7 +16,7 @@ from assistloc_host.slam.grid import MAX_CELLS, LikelihoodField, MapTooLargeErro
 from assistloc_host.slam.map_io import MapFormatError, load_map, save_map
 from assistloc_host.slam.matcher import MatcherConfig, ScanMatcher, gauss_newton, score_overlap
 from assistloc_host.slam.mapper import Slam, SlamConfig
-from assistloc_host.slam.pose_graph import PoseGraph
+from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
 from assistloc_host.slam.scan import OdometryBuffer, Scan, scan_points
 
 # A 6 x 4 m room with an L-shaped block and a post, so every direction is constrained. It is placed off the cell
@@ -192,6 +192,48 @@ def test_pose_graph_closes_a_loop() -> None:
     np.testing.assert_allclose(g.nodes[0], truth[0], atol=1e-6)  # the first node is the anchor
     with pytest.raises(ValueError, match="distinct existing nodes"):
         g.add_edge(0, 99, np.zeros(3), info)
+
+
+def test_edge_covariance_is_in_the_frame_of_the_edge_error() -> None:
+    """Two measurements of node 1 from node 0, facing +y: one sure of the parent-frame x and loose along y (a
+    corridor along y), one isotropic and 0.3 m off in y. Expressed in the edge's error frame, each measurement
+    wins where it is sure: x from the first, y from the second (information-weighted means). Left in the parent
+    frame, the first edge's sure axis would land on y and pin it near 0."""
+    z1, z2 = np.array([1.0, 0.0, math.pi / 2]), np.array([1.3, 0.3, math.pi / 2])
+    loose_y = np.diag([0.01 ** 2, 1.0 ** 2, 0.01 ** 2])
+    iso = np.diag([0.1 ** 2, 0.1 ** 2, 0.01 ** 2])
+    g = PoseGraph()
+    g.add_node(np.zeros(3))
+    g.add_node(z1)
+    g.add_edge(0, 1, z1, np.linalg.inv(edge_covariance(loose_y, z1[2])))
+    g.add_edge(0, 1, z2, np.linalg.inv(edge_covariance(iso, z2[2])))
+    g.optimize()
+    x_expected = (1.0 / 0.01 ** 2 + 1.3 / 0.1 ** 2) / (1 / 0.01 ** 2 + 1 / 0.1 ** 2)
+    y_expected = (0.0 / 1.0 ** 2 + 0.3 / 0.1 ** 2) / (1 / 1.0 ** 2 + 1 / 0.1 ** 2)
+    assert g.nodes[1][0] == pytest.approx(x_expected, abs=0.003)
+    assert g.nodes[1][1] == pytest.approx(y_expected, abs=0.003)
+
+
+def test_chain_edges_carry_the_match_covariance_in_the_new_keyframes_frame() -> None:
+    """Turning on the spot and driving in the room: every chain edge's covariance is the new keyframe's match
+    covariance (map frame) turned into that keyframe's own frame, where the graph measures the edge's error, plus
+    the floor."""
+    cfg = SlamConfig(loop_closure=False)
+    slam = Slam(cfg)
+    a = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+    floor = np.diag([cfg.edge_sigma_xy ** 2, cfg.edge_sigma_xy ** 2, cfg.edge_sigma_yaw ** 2])
+    covs = []
+    for k in range(8):
+        pose = np.array([-1.0 + 0.12 * k, 0.3 - 0.05 * k, 0.4 * k])
+        r = ROOM.raycast(pose[0], pose[1], pose[2] + a, 12.0)
+        res = slam.process(0.5 * k, Scan(a, np.where(np.isfinite(r), r, 0.0)), pose)
+        assert res.map_updated
+        covs.append(edge_covariance(res.covariance, res.pose[2]) + floor)
+    chain = [e for e in slam.graph.edges if e[1] == e[0] + 1]
+    assert len(chain) == 7
+    for (i, j, _, info), cov in zip(chain, covs[1:]):
+        np.testing.assert_allclose(np.linalg.inv(info), cov, rtol=1e-6, atol=1e-12)
+    assert any(abs(c[0, 1]) > 1e-9 for c in covs[1:]) or any(abs(c[0, 0] - c[1, 1]) > 1e-9 for c in covs[1:])
 
 
 def test_solve_spread_over_scans_matches_the_full_solve() -> None:
