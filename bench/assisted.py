@@ -6,8 +6,11 @@ In the simulator (`--scenarios`, `--seeds`): per scenario, seed and client, the 
 (`odom_mag_ranges_assisted`) against its best unassisted estimator on the same run, the interference-zone range
 error removed by the lead's map, NEES and the worse-than-best-input share (host/assistloc_host/report/assisted.py).
 
-Run: PYTHONPATH=host:protocol:tests .venv/bin/python bench/assisted.py [--json OUT] [--quick]
-         [--scenarios thesis-maze aau-lab] [--seeds 1 2 3 4 5] [--no-real]
+Scenarios without a client robot (aau-lab, empty) are listed as not run, with the reason. warehouse-long: per
+client, the p95 error of the first and last 10 minutes of its 30-minute shift (`long_run`).
+
+Run: PYTHONPATH=host:protocol:tests nice -n 10 .venv/bin/python bench/assisted.py [--json OUT [--merge]] [--quick]
+         [--scenarios thesis-maze warehouse-long] [--seeds 1 2 3 4 5] [--jobs 2] [--no-real]
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import math
 import os
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 # one core, as the issue's cost targets say (and threaded BLAS only contends on this shared machine)
@@ -33,8 +37,8 @@ from test_range_error_map import field, lead_survey  # noqa: E402
 
 from assistloc_host.experiment.lockstep import LockstepExperiment  # noqa: E402
 from assistloc_host.ranging.error_map import RangeErrorMap  # noqa: E402
-from assistloc_host.report.assisted import assisted_figures  # noqa: E402
-from assistloc_host.sim.scenario import load_scenario  # noqa: E402
+from assistloc_host.report.assisted import assisted_figures, long_run_figures  # noqa: E402
+from assistloc_host.sim.scenario import BUILTIN_DIR, load_scenario  # noqa: E402
 
 from assistloc_host.ranging.librsf_log import read_range_log, read_truth  # noqa: E402
 from assistloc_host.ranging.locate import ate, dead_reckoning_best_heading, locate, run_filter  # noqa: E402
@@ -154,65 +158,141 @@ def error_map_figures(lookups: int = 200_000) -> dict:
             "map_rebuild_s": round(t_build, 3), "lookup_us": round(t_lookup / lookups * 1e6, 2)}
 
 
-def fleet(scenarios: list[str], seeds: list[int]) -> dict:
-    """Lockstep runs (lead maps, clients assisted): the issue's keys per scenario, seed and client."""
-    out: dict = {}
+BUILTINS = sorted(p.stem for p in BUILTIN_DIR.glob("*.toml"))
+KEYS = ("client_assisted_rmse", "client_best_unassisted_rmse", "ratio", "zone_range_err_reduction", "nees_mean",
+        "worse_than_best_input_fraction")
+TARGETS = {"client_assisted_rmse": "<= 0.05 m", "ratio": "<= 0.5", "zone_range_err_reduction": ">= 0.7",
+           "nees_mean": "inside nees_band", "worse_than_best_input_fraction": "<= 0.05",
+           "last10min_p95_m": "<= 0.08 m after >= 30 min of driving while odom_mag grows (long_run.target_met)"}
+
+
+def fleet_run(name: str, seed: int) -> dict:
+    """One lockstep run (lead maps, clients assisted): the issue's keys per client, and the long-run figures."""
+    scenario = load_scenario(name)
+    t0 = time.perf_counter()
+    # the sim-time limit as `assistloc sim` sets it: warehouse-long lasts 2,400 s
+    with LockstepExperiment(scenario, seed=seed, max_sim_s=max(900.0, scenario.run.duration)) as ex:
+        result = ex.run()
+    clients = assisted_figures(result, scenario)
+    for rid, figures in clients.items():
+        figures["long_run"] = long_run_figures(result, result.robots[rid])
+    return {"clients": clients, "notes": result.notes, "sim_s": round(result.sim_s, 1),
+            "wall_s": round(time.perf_counter() - t0, 1)}
+
+
+def _met(key: str, c: dict) -> bool:
+    v = c[key]
+    if key == "nees_mean":
+        return c["nees_band"][0] <= v <= c["nees_band"][1]
+    return {"client_assisted_rmse": v <= 0.05, "ratio": v <= 0.5, "zone_range_err_reduction": v >= 0.7,
+            "worse_than_best_input_fraction": v <= 0.05}.get(key, True)
+
+
+def fleet_summary(runs: dict) -> dict | str:
+    """Worst and median over the seeds and clients of a scenario, and how many of them meet each target."""
+    flat = [c for r in runs.values() for c in r["clients"].values()]
+    if not flat:
+        return "no client in any run: nothing to assist"
+    worst = {"client_assisted_rmse": max, "client_best_unassisted_rmse": max, "ratio": max,
+             "zone_range_err_reduction": min, "nees_mean": max, "worse_than_best_input_fraction": max}
+    out: dict = {"seeds": sorted(int(s) for s in runs), "clients_runs": len(flat)}
+    for key in KEYS:
+        vals = [c[key] for c in flat if isinstance(c[key], (int, float)) and math.isfinite(c[key])]
+        out[key] = {"worst": worst[key](vals) if vals else math.nan,
+                    "median": round(float(np.median(vals)), 4) if vals else math.nan}
+        if key in TARGETS:
+            met = sum(_met(key, c) for c in flat if isinstance(c[key], (int, float)) and math.isfinite(c[key]))
+            out[key]["target"], out[key]["met"] = TARGETS[key], f"{met} of {len(flat)}"
+    long = [c["long_run"] for c in flat if c.get("long_run", {}).get("long_enough")]
+    if long:
+        out["last10min_p95_m"] = {"worst": max(x["last10min_p95_m"] for x in long), "target": TARGETS["last10min_p95_m"],
+                                  "met": f"{sum(x['target_met'] for x in long)} of {len(long)}"}
+    return out
+
+
+def fleet(scenarios: list[str], seeds: list[int], jobs: int = 1, previous: dict | None = None,
+          save=None) -> dict:
+    """Scenario x seed runs in `jobs` worker processes, merged into `previous` (an earlier JSON's "fleet") run by
+    run; `save(fleet)` after each run, so a long batch leaves its finished runs behind."""
+    out: dict = {k: v for k, v in (previous or {}).items() if isinstance(v, dict)}
+    todo = []
     for name in scenarios:
         scenario = load_scenario(name)
-        if not any(r.role == "client" for r in scenario.robots):
-            out[name] = {"summary": "no client robot in this scenario: nothing to assist"}
+        roles = sorted({r.role for r in scenario.robots})
+        if "client" not in roles:
+            out[name] = {"runs": {}, "summary": f"not run: no client robot in this scenario (robots: "
+                         f"{', '.join(r.id + ' ' + r.role for r in scenario.robots)}), nothing to assist"}
             continue
-        runs = {}
-        for seed in seeds:
-            t0 = time.perf_counter()
-            with LockstepExperiment(scenario, seed=seed) as ex:
-                result = ex.run()
-            if not any(r.cfg.role == "client" for r in result.robots.values()):
-                runs[str(seed)] = {"clients": {}, "notes": ["no client in this scenario"]}
-                continue
-            runs[str(seed)] = {"clients": assisted_figures(result, scenario), "notes": result.notes,
-                               "wall_s": round(time.perf_counter() - t0, 1)}
-        flat = [c for r in runs.values() for c in r["clients"].values()]
-        if not flat:
-            out[name] = {"runs": runs, "summary": "no client: nothing to assist"}
-            continue
-        out[name] = {"runs": runs, "summary": {
-            "client_assisted_rmse_max": max(c["client_assisted_rmse"] for c in flat),
-            "ratio_max": max(c["ratio"] for c in flat),
-            "zone_range_err_reduction_min": min((c["zone_range_err_reduction"] for c in flat
-                                                 if math.isfinite(c["zone_range_err_reduction"])), default=math.nan),
-            "nees_mean_range": [min(c["nees_mean"] for c in flat), max(c["nees_mean"] for c in flat)],
-            "worse_than_best_input_fraction_max": max(c["worse_than_best_input_fraction"] for c in flat)}}
-    out["targets"] = {"client_assisted_rmse": "<= 0.05 m", "ratio": "<= 0.5", "zone_range_err_reduction": ">= 0.7",
-                      "nees_mean": "inside nees_band", "worse_than_best_input_fraction": "<= 0.05"}
-    out["note"] = "wall_s on a 2-core machine shared with other jobs: inflated"
-    return out
+        out.setdefault(name, {}).setdefault("runs", {})
+        todo += [(name, seed) for seed in seeds]
+
+    def finish(name: str, seed: int, figures: dict) -> None:
+        out[name]["runs"][str(seed)] = figures
+        out[name]["summary"] = fleet_summary(out[name]["runs"])
+        print(f"[assisted] {name} seed {seed}: {figures.get('wall_s', '?')} s wall", file=sys.stderr, flush=True)
+        if save is not None:
+            save(_fleet_meta(out))
+
+    if jobs <= 1:
+        for name, seed in todo:
+            finish(name, seed, fleet_run(name, seed))
+    else:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            futures = {pool.submit(fleet_run, name, seed): (name, seed) for name, seed in todo}
+            for fut in as_completed(futures):
+                name, seed = futures[fut]
+                try:
+                    figures = fut.result()
+                except Exception as exc:  # one failed run must not lose the others' figures
+                    figures = {"clients": {}, "error": f"{type(exc).__name__}: {exc}"}
+                finish(name, seed, figures)
+    return _fleet_meta(out)
+
+
+def _fleet_meta(out: dict) -> dict:
+    return {**out, "targets": TARGETS, "note": "wall_s on a 2-core machine shared with other jobs: inflated"}
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--json", metavar="OUT", help="write the figures to this JSON file")
+    parser.add_argument("--merge", action="store_true",
+                        help="keep what --json OUT already holds; this invocation's figures and runs replace theirs")
     parser.add_argument("--quick", action="store_true", help="fewer seeds and shorter generated logs")
-    parser.add_argument("--scenarios", nargs="*", default=["thesis-maze", "aau-lab"],
-                        help="built-in scenarios to run in the simulator (none: skip)")
+    parser.add_argument("--scenarios", nargs="*", default=BUILTINS,
+                        help="built-in scenarios to run in the simulator (default every built-in; none: skip)")
     parser.add_argument("--seeds", nargs="+", type=int, default=None, help="simulator seeds (default 1-5, quick 1)")
+    parser.add_argument("--jobs", type=int, default=1, help="scenario x seed runs in this many worker processes")
     parser.add_argument("--no-real", action="store_true", help="skip the real, generated-log and map figures")
     args = parser.parse_args()
+    if args.jobs < 1:
+        parser.error(f"--jobs must be >= 1, got {args.jobs}")
+    unknown = [n for n in args.scenarios if n not in BUILTINS]
+    if unknown:
+        parser.error(f"not a built-in scenario: {', '.join(unknown)} (built-ins: {', '.join(BUILTINS)})")
     out = {}
+    if args.merge and args.json and Path(args.json).is_file():
+        out = json.loads(Path(args.json).read_text())
+
+    def save(figures: dict) -> None:
+        if args.json:
+            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.json).write_text(json.dumps(figures, indent=2))
+
     if not args.no_real:
-        out = real_set()
+        out.update(real_set())
         seeds = [1, 2] if args.quick else [1, 2, 3, 4, 5]
         out["synthetic"] = synthetic(seeds, 300 if args.quick else 600, 45.0 if args.quick else 90.0)
         out["map_assisted"] = map_assisted([11, 12, 13], 60.0)
         out.update(update_rate())
         out.update(error_map_figures())
+        save(out)
     if args.scenarios:
-        out["fleet"] = fleet(args.scenarios, args.seeds or ([1] if args.quick else [1, 2, 3, 4, 5]))
-    out["not_measured"] = "warehouse-long unless asked for with --scenarios; heading_err_deg_p95 (no magnetic map)"
+        out["fleet"] = fleet(args.scenarios, args.seeds or ([1] if args.quick else [1, 2, 3, 4, 5]), args.jobs,
+                             out.get("fleet"), lambda f: save({**out, "fleet": f}))
+    out["not_measured"] = "heading_err_deg_p95 (no magnetic map); fleet runs not listed under fleet.<scenario>.runs"
     print(json.dumps(out, indent=2))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(out, indent=2))
+    save(out)
     return 0
 
 

@@ -117,3 +117,59 @@ def assisted_figures(result, scenario) -> dict:
     """client id -> figures, for every client of the run that ran the assisted estimator."""
     return {rid: client_figures(result, scenario, run) for rid, run in result.robots.items()
             if run.cfg.role == "client" and ASSISTED in run.agent.bank.ranging}
+
+
+# --- warehouse-long: the assisted client's error stays bounded while odometry + magnetometer grows ---------------
+LONG_RUN_S = 1800.0  # s: the issue's 30 minutes of driving
+LONG_WINDOW_S = 600.0  # s: its "last 10 minutes"
+LONG_P95_TARGET = 0.08  # m
+
+
+def _p95(err: np.ndarray) -> float:
+    return round(float(np.percentile(err, 95)), 4) if len(err) else math.nan
+
+
+def _window(t: np.ndarray, err: np.ndarray, t0: float, t1: float) -> np.ndarray:
+    return err[(t >= t0) & (t <= t1)]
+
+
+def bounded_error_figures(tracks: dict[str, tuple[np.ndarray, np.ndarray]], t_start: float, t_end: float,
+                          assisted: str = ASSISTED, unassisted: tuple[str, ...] = UNASSISTED,
+                          dead_reckoning: str = "odom_mag") -> dict:
+    """p95 position error over the first and the last LONG_WINDOW_S of a route, per estimator (`tracks`: variant ->
+    (t, error)), and the dead-reckoning error's least-squares slope: whether the assisted error stays bounded
+    (last-window p95 <= LONG_P95_TARGET after >= LONG_RUN_S of driving) while dead reckoning grows (its last-window
+    p95 above its first-window p95 and a positive slope)."""
+    route_s = t_end - t_start
+    first, last = (t_start, t_start + LONG_WINDOW_S), (t_end - LONG_WINDOW_S, t_end)
+    out: dict = {"route_s": round(route_s, 1), "long_enough": bool(route_s >= LONG_RUN_S)}
+    p95 = {v: (_p95(_window(*tracks[v], *first)), _p95(_window(*tracks[v], *last)))
+           for v in (assisted, *unassisted) if v in tracks}
+    if assisted not in p95:
+        return {**out, "note": f"no {assisted} track"}
+    out["first10min_p95_m"], out["last10min_p95_m"] = p95[assisted]
+    rest = [v for v in unassisted if v in p95 and math.isfinite(p95[v][1])]
+    if rest:
+        best = min(rest, key=lambda v: p95[v][1])
+        out["best_unassisted_last10min"] = best
+        out["best_unassisted_last10min_p95_m"] = p95[best][1]
+        out["best_unassisted_first10min_p95_m"] = p95[best][0]
+    out["unassisted_p95_m"] = {v: {"first10min": p95[v][0], "last10min": p95[v][1]} for v in rest}
+    if dead_reckoning in p95:
+        t, err = tracks[dead_reckoning]
+        on = (t >= t_start) & (t <= t_end)
+        out["odom_mag_first10min_p95_m"], out["odom_mag_last10min_p95_m"] = p95[dead_reckoning]
+        slope = float(np.polyfit(t[on] - t_start, err[on], 1)[0]) * 60.0 if on.sum() > 1 else math.nan
+        out["odom_mag_error_slope_m_per_min"] = round(slope, 5)
+        out["odom_mag_grows"] = bool(p95[dead_reckoning][1] > p95[dead_reckoning][0] and slope > 0.0)
+    out["bounded"] = bool(out["long_enough"] and out["last10min_p95_m"] <= LONG_P95_TARGET)
+    out["target_met"] = bool(out["bounded"] and out.get("odom_mag_grows", False))
+    return out
+
+
+def long_run_figures(result, run) -> dict:
+    """`bounded_error_figures` for one client run of a simulated experiment."""
+    truth = result.truth[run.cfg.id]
+    tracks = {v: _errors(run, truth, v) for v in (ASSISTED, *UNASSISTED) if v in run.agent.bank.tracks}
+    t0 = run.t_start if run.t_start is not None else 0.0
+    return bounded_error_figures(tracks, t0, run.t_end)
