@@ -197,12 +197,16 @@ def fleet_summary(runs: dict) -> dict | str:
              "zone_range_err_reduction": min, "nees_mean": max, "worse_than_best_input_fraction": max}
     out: dict = {"seeds": sorted(int(s) for s in runs), "clients_runs": len(flat)}
     for key in KEYS:
-        vals = [c[key] for c in flat if isinstance(c[key], (int, float)) and math.isfinite(c[key])]
-        out[key] = {"worst": worst[key](vals) if vals else math.nan,
-                    "median": round(float(np.median(vals)), 4) if vals else math.nan}
+        have = [c for c in flat if isinstance(c[key], (int, float)) and math.isfinite(c[key])]
+        if not have:  # e.g. no interference zone on any client's route: the target does not apply
+            out[key] = {"worst": None, "median": None, "met": f"not measurable in any of {len(flat)}"}
+            continue
+        vals = [c[key] for c in have]
+        out[key] = {"worst": worst[key](vals), "median": round(float(np.median(vals)), 4)}
         if key in TARGETS:
-            met = sum(_met(key, c) for c in flat if isinstance(c[key], (int, float)) and math.isfinite(c[key]))
-            out[key]["target"], out[key]["met"] = TARGETS[key], f"{met} of {len(flat)}"
+            out[key]["target"] = TARGETS[key]
+            out[key]["met"] = f"{sum(_met(key, c) for c in have)} of {len(have)}" + (
+                f" ({len(flat) - len(have)} not measurable)" if len(have) < len(flat) else "")
     long = [c["long_run"] for c in flat if c.get("long_run", {}).get("long_enough")]
     if long:
         out["last10min_p95_m"] = {"worst": max(x["last10min_p95_m"] for x in long), "target": TARGETS["last10min_p95_m"],
