@@ -194,7 +194,7 @@ def fleet_summary(runs: dict) -> dict | str:
     if not flat:
         return "no client in any run: nothing to assist"
     worst = {"client_assisted_rmse": max, "client_best_unassisted_rmse": max, "ratio": max,
-             "zone_range_err_reduction": min, "nees_mean": max, "worse_than_best_input_fraction": max}
+             "zone_range_err_reduction": min, "nees_mean": min, "worse_than_best_input_fraction": max}
     out: dict = {"seeds": sorted(int(s) for s in runs), "clients_runs": len(flat)}
     for key in KEYS:
         have = [c for c in flat if isinstance(c[key], (int, float)) and math.isfinite(c[key])]
@@ -203,6 +203,8 @@ def fleet_summary(runs: dict) -> dict | str:
             continue
         vals = [c[key] for c in have]
         out[key] = {"worst": worst[key](vals), "median": round(float(np.median(vals)), 4)}
+        if key == "nees_mean":  # off either side of the band is inconsistent: no one worst
+            out[key] = {"range": [min(vals), max(vals)], "median": out[key]["median"]}
         if key in TARGETS:
             out[key]["target"] = TARGETS[key]
             out[key]["met"] = f"{sum(_met(key, c) for c in have)} of {len(have)}" + (
@@ -225,7 +227,7 @@ def fleet(scenarios: list[str], seeds: list[int], jobs: int = 1, previous: dict 
         roles = sorted({r.role for r in scenario.robots})
         if "client" not in roles:
             out[name] = {"runs": {}, "summary": f"not run: no client robot in this scenario (robots: "
-                         f"{', '.join(r.id + ' ' + r.role for r in scenario.robots)}), nothing to assist"}
+                         f"{', '.join(f'{r.id} ({r.role})' for r in scenario.robots)}), nothing to assist"}
             continue
         out.setdefault(name, {}).setdefault("runs", {})
         todo += [(name, seed) for seed in seeds]

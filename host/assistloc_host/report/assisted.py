@@ -143,6 +143,9 @@ def bounded_error_figures(tracks: dict[str, tuple[np.ndarray, np.ndarray]], t_st
     route_s = t_end - t_start
     first, last = (t_start, t_start + LONG_WINDOW_S), (t_end - LONG_WINDOW_S, t_end)
     out: dict = {"route_s": round(route_s, 1), "long_enough": bool(route_s >= LONG_RUN_S)}
+    if not out["long_enough"]:
+        return {**out, "bounded": False, "target_met": False,
+                "note": f"route shorter than {LONG_RUN_S / 60:.0f} min: not the long-run target"}
     p95 = {v: (_p95(_window(*tracks[v], *first)), _p95(_window(*tracks[v], *last)))
            for v in (assisted, *unassisted) if v in tracks}
     if assisted not in p95:
