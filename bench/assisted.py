@@ -9,7 +9,7 @@ error removed by the lead's map, NEES and the worse-than-best-input share (host/
 Scenarios without a client robot (aau-lab, empty) are listed as not run, with the reason. warehouse-long: per
 client, the p95 error of the first and last 10 minutes of its 30-minute shift (`long_run`).
 
-Run: PYTHONPATH=host:protocol:tests nice -n 10 .venv/bin/python bench/assisted.py [--json OUT [--merge]] [--quick]
+Run: PYTHONPATH=host:protocol:tests nice -n 10 .venv/bin/python bench/assisted.py [--json OUT [--merge]] [--merge-from JSON ...] [--quick]
          [--scenarios thesis-maze warehouse-long] [--seeds 1 2 3 4 5] [--jobs 2] [--no-real]
 """
 
@@ -264,6 +264,8 @@ def main() -> int:
     parser.add_argument("--json", metavar="OUT", help="write the figures to this JSON file")
     parser.add_argument("--merge", action="store_true",
                         help="keep what --json OUT already holds; this invocation's figures and runs replace theirs")
+    parser.add_argument("--merge-from", nargs="+", default=[], metavar="JSON",
+                        help="fold the fleet runs of these earlier outputs in, run by run (e.g. batches run apart)")
     parser.add_argument("--quick", action="store_true", help="fewer seeds and shorter generated logs")
     parser.add_argument("--scenarios", nargs="*", default=BUILTINS,
                         help="built-in scenarios to run in the simulator (default every built-in; none: skip)")
@@ -279,6 +281,12 @@ def main() -> int:
     out = {}
     if args.merge and args.json and Path(args.json).is_file():
         out = json.loads(Path(args.json).read_text())
+    for other in args.merge_from:
+        for name, scen in json.loads(Path(other).read_text()).get("fleet", {}).items():
+            if isinstance(scen, dict) and scen.get("runs"):
+                runs = out.setdefault("fleet", {}).setdefault(name, {}).setdefault("runs", {})
+                runs.update(scen["runs"])
+                out["fleet"][name]["summary"] = fleet_summary(runs)
 
     def save(figures: dict) -> None:
         if args.json:
@@ -296,6 +304,8 @@ def main() -> int:
     if args.scenarios:
         out["fleet"] = fleet(args.scenarios, args.seeds or ([1] if args.quick else [1, 2, 3, 4, 5]), args.jobs,
                              out.get("fleet"), lambda f: save({**out, "fleet": f}))
+    elif "fleet" in out:
+        out["fleet"] = _fleet_meta(out["fleet"])
     out["not_measured"] = "heading_err_deg_p95 (no magnetic map); fleet runs not listed under fleet.<scenario>.runs"
     print(json.dumps(out, indent=2))
     save(out)
