@@ -50,3 +50,17 @@ def test_a_short_route_or_a_dead_reckoning_that_does_not_grow_is_not_the_target(
     assert f["bounded"] and not f["odom_mag_grows"] and not f["target_met"]
     short = bounded_error_figures(_tracks(lambda s: 0.03 + 0.0 * s, lambda s: 0.001 * s), T0, T0 + 900.0)
     assert not short["long_enough"] and not short["bounded"] and short["route_s"] == pytest.approx(900.0)
+
+
+def test_a_robot_that_stops_driving_does_not_meet_the_target():
+    """Bounded error and growing dead reckoning, but the robot stood still for the last 15 minutes (truth)."""
+    tracks = _tracks(lambda s: 0.03 + 0.0 * s, lambda s: 0.001 * s)
+    t = np.arange(T0, T0 + DURATION, 0.1)
+    x = 0.3 * np.minimum(t - T0, 1000.0)  # 0.3 m/s, then standing from 1000 s on
+    truth = np.column_stack([t, x, np.zeros_like(t)])
+    f = bounded_error_figures(tracks, T0, T0 + DURATION, truth)
+    assert f["first10min_driven_m"] == pytest.approx(180.0, abs=0.5) and f["last10min_driven_m"] == 0.0
+    assert f["bounded"] and f["odom_mag_grows"] and not f["still_driving"] and not f["target_met"]
+    moving = np.column_stack([t, 0.3 * (t - T0), np.zeros_like(t)])
+    g = bounded_error_figures(tracks, T0, T0 + DURATION, moving)
+    assert g["still_driving"] and g["target_met"]

@@ -123,6 +123,7 @@ def assisted_figures(result, scenario) -> dict:
 LONG_RUN_S = 1800.0  # s: the issue's 30 minutes of driving
 LONG_WINDOW_S = 600.0  # s: its "last 10 minutes"
 LONG_P95_TARGET = 0.08  # m
+STILL_DRIVING = 0.5  # a robot that drove less than this share of its first window's distance in the last one stopped
 
 
 def _p95(err: np.ndarray) -> float:
@@ -134,12 +135,14 @@ def _window(t: np.ndarray, err: np.ndarray, t0: float, t1: float) -> np.ndarray:
 
 
 def bounded_error_figures(tracks: dict[str, tuple[np.ndarray, np.ndarray]], t_start: float, t_end: float,
-                          assisted: str = ASSISTED, unassisted: tuple[str, ...] = UNASSISTED,
-                          dead_reckoning: str = "odom_mag") -> dict:
+                          truth: np.ndarray | None = None, assisted: str = ASSISTED,
+                          unassisted: tuple[str, ...] = UNASSISTED, dead_reckoning: str = "odom_mag") -> dict:
     """p95 position error over the first and the last LONG_WINDOW_S of a route, per estimator (`tracks`: variant ->
     (t, error)), and the dead-reckoning error's least-squares slope: whether the assisted error stays bounded
     (last-window p95 <= LONG_P95_TARGET after >= LONG_RUN_S of driving) while dead reckoning grows (its last-window
-    p95 above its first-window p95 and a positive slope)."""
+    p95 above its first-window p95 and a positive slope). With `truth` (rows t, x, y, ...): the distance driven in
+    each window, and whether the robot still drove in the last one (an error that stays bounded while the robot
+    stands still is not the target)."""
     route_s = t_end - t_start
     first, last = (t_start, t_start + LONG_WINDOW_S), (t_end - LONG_WINDOW_S, t_end)
     out: dict = {"route_s": round(route_s, 1), "long_enough": bool(route_s >= LONG_RUN_S)}
@@ -165,8 +168,14 @@ def bounded_error_figures(tracks: dict[str, tuple[np.ndarray, np.ndarray]], t_st
         slope = float(np.polyfit(t[on] - t_start, err[on], 1)[0]) * 60.0 if on.sum() > 1 else math.nan
         out["odom_mag_error_slope_m_per_min"] = round(slope, 5)
         out["odom_mag_grows"] = bool(p95[dead_reckoning][1] > p95[dead_reckoning][0] and slope > 0.0)
+    if truth is not None:
+        def driven(t0: float, t1: float) -> float:
+            p = truth[(truth[:, 0] >= t0) & (truth[:, 0] <= t1), 1:3]
+            return round(float(np.sum(np.hypot(*np.diff(p, axis=0).T))), 2) if len(p) > 1 else 0.0
+        out["first10min_driven_m"], out["last10min_driven_m"] = driven(*first), driven(*last)
+        out["still_driving"] = bool(out["last10min_driven_m"] >= STILL_DRIVING * out["first10min_driven_m"] > 0.0)
     out["bounded"] = bool(out["long_enough"] and out["last10min_p95_m"] <= LONG_P95_TARGET)
-    out["target_met"] = bool(out["bounded"] and out.get("odom_mag_grows", False))
+    out["target_met"] = bool(out["bounded"] and out.get("odom_mag_grows", False) and out.get("still_driving", True))
     return out
 
 
@@ -175,4 +184,4 @@ def long_run_figures(result, run) -> dict:
     truth = result.truth[run.cfg.id]
     tracks = {v: _errors(run, truth, v) for v in (ASSISTED, *UNASSISTED) if v in run.agent.bank.tracks}
     t0 = run.t_start if run.t_start is not None else 0.0
-    return bounded_error_figures(tracks, t0, run.t_end)
+    return bounded_error_figures(tracks, t0, run.t_end, np.asarray(truth, float))
