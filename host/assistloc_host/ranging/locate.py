@@ -39,13 +39,12 @@ def stated_sigma(log: RangeLog) -> float:
 
 
 def map_correction(log: RangeLog, emap: RangeErrorMap) -> Correction:
-    """The smoother's view of a range-error map: mean, variance and residual length for each of the log's ranges
-    (what the online filter gets from `RangeErrorMap.correction`)."""
+    """The smoother's view of a range-error map: mean and variance for each of the log's ranges."""
     names = [log.beacon_ids[i] for i in log.beacon_index]
 
-    def correct(pos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        mv = np.array([emap.correction(b, x, y) for b, (x, y) in zip(names, pos.tolist())])
-        return mv[:, 0], mv[:, 1], mv[:, 2]
+    def correct(pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        mv = np.array([emap.lookup(b, x, y) for b, (x, y) in zip(names, pos.tolist())])
+        return mv[:, 0], mv[:, 1]
 
     return correct
 

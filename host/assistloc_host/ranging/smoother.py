@@ -7,13 +7,6 @@ parameters are re-estimated (EM) between Gauss-Newton steps, so NLOS and blunder
 residuals of this log look like, not by a threshold chosen beforehand. A constant bias per beacon takes the
 error that persists over the whole log (antenna delay, a detour seen from most of the floor); what remains,
 heavy-tailed, skewed or in several modes, is the mixture's.
-
-With a range-error map (`correction`), each range is corrected by the map's mean at the estimate, and what the map
-still gets wrong is a state per range, one Ornstein-Uhlenbeck chain per beacon along the path (the online filter's
-map residual, range_filter): m_1 ~ N(0, v_1), m_i = a_i m_(i-1) + w_i, a_i = exp(-s_i / L) min(1, sqrt(v_i /
-v_(i-1))), var w_i = v_i - a_i^2 v_(i-1), s_i the distance moved since that beacon's previous range, L the map's
-residual length. A receiver that stands still hears the same map error again; adding the map's variance to every
-range's R instead counts it anew each time and makes the smoother overconfident in the map.
 """
 
 from __future__ import annotations
@@ -29,9 +22,6 @@ from assistloc_host.ranging.librsf_log import RangeLog
 from assistloc_host.ranging.mixture import SelfTuningMixture
 
 NO_ODOMETRY_SIGMA = 1.0  # m/s, rad/s: a pose interval no odometry covers is held only loosely
-# Floor of an OU step's variance, as a share of the map's: a receiver standing still makes the step 0 (the same map
-# error again); the floor keeps the normal equations regular and lets the state move 0.1 % of its sigma per range.
-MAP_STEP_FLOOR = 1e-6
 
 
 @dataclass(frozen=True)
@@ -40,7 +30,6 @@ class SmootherConfig:
     per_beacon_bias: bool = True
     robust: bool = True  # False: plain Gaussian ranges with the stated covariance (the baseline)
     max_iterations: int = 60
-    map_residual_state: bool = True  # False: the map's variance added to each range's (white, the older model)
     tolerance: float = 1e-5  # m: largest state change that ends the iterations
 
 
@@ -100,8 +89,8 @@ def wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2.0 * np.pi) - np.pi
 
 
-# positions of the log's ranges (m, 2) -> the range-error map's mean, variance and residual length for each range
-Correction = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]
+# positions of the log's ranges (m, 2) -> the range-error map's mean and variance for each range
+Correction = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
 class _Problem:
@@ -112,9 +101,6 @@ class _Problem:
         self.correction = correction
         self.corr_mean = np.zeros(len(log.range_t))
         self.corr_var = np.zeros(len(log.range_t))
-        self.corr_length = np.full(len(log.range_t), np.inf)
-        self.map_state = np.zeros(0, int)  # indices of the ranges with a map-residual state (set at the first lookup)
-        self.map_col = np.full(len(log.range_t), -1)  # range -> its state's column, -1 for none
         self.n = len(t)
         self.nb = len(log.beacon_ids)
         self.node = np.searchsorted(t, log.range_t)
@@ -132,69 +118,23 @@ class _Problem:
         self.bias_rows = m + 3 * e + np.arange(self.nb)
         self.rows = m + 3 * e + self.nb
         self.cols = 3 * self.n + self.nb
-        self.chain_a = np.zeros(0)  # OU factor per map state: m_i - a_i m_prev[i] ~ N(0, chain_var[i])
-        self.chain_prev = np.zeros(0, int)
-        self.chain_var = np.zeros(0)
-        self.chains_built = False
-
-    @property
-    def n_map(self) -> int:
-        return len(self.map_state)
 
     def refresh_correction(self, pose: np.ndarray) -> None:
-        """Look the map up at the current estimate (held fixed during one Gauss-Newton step), and the OU chains'
-        coefficients from the distances between the estimated positions."""
-        if self.correction is None:
-            return
-        pos = pose[self.node, :2]
-        self.corr_mean, self.corr_var, self.corr_length = self.correction(pos)
-        if not self.config.map_residual_state:
-            return
-        if not self.chains_built:
-            self.chains_built = True
-            self.map_state = np.flatnonzero(self.corr_var > 0.0)
-            self.map_col[self.map_state] = self.cols + np.arange(self.n_map)
-            self.cols += self.n_map
-            self.rows += self.n_map
-            self.chain_prev = np.full(self.n_map, -1)
-            bi = self.log.beacon_index[self.map_state]
-            for j in np.unique(bi):
-                k = np.flatnonzero(bi == j)  # this beacon's states in time order (the log's ranges are)
-                self.chain_prev[k[1:]] = k[:-1]
-        idx = self.map_state
-        v = np.maximum(self.corr_var[idx], 1e-12)
-        has = self.chain_prev >= 0
-        prev = self.chain_prev[has]
-        s = np.hypot(*(pos[idx[has]] - pos[idx[prev]]).T)
-        rho = np.exp(-s / self.corr_length[idx[has]])
-        a = rho * np.minimum(1.0, np.sqrt(v[has] / v[prev]))
-        self.chain_a = np.zeros(self.n_map)
-        self.chain_a[has] = a
-        self.chain_var = v.copy()
-        self.chain_var[has] = np.maximum(v[has] - a * a * v[prev], MAP_STEP_FLOOR * v[has])
+        """Look the map up at the current estimate (held fixed during one Gauss-Newton step)."""
+        if self.correction is not None:
+            self.corr_mean, self.corr_var = self.correction(pose[self.node, :2])
 
-    def range_var_extra(self) -> np.ndarray:
-        """What the map adds to each range's variance: its variance where no state carries it."""
-        return np.where(self.map_col >= 0, 0.0, self.corr_var)
-
-    def map_chain_residual(self, mres: np.ndarray) -> np.ndarray:
-        prev = np.where(self.chain_prev >= 0, mres[np.maximum(self.chain_prev, 0)], 0.0)
-        return mres - self.chain_a * prev
-
-    def range_residual(self, pose: np.ndarray, bias: np.ndarray, mres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def range_residual(self, pose: np.ndarray, bias: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         d = pose[self.node, :2] - self.log.beacon_xy
         dist = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)
         e = (self.log.range_r - dist - self.corr_mean
              - (bias[self.log.beacon_index] if self.config.per_beacon_bias else 0.0))
-        if self.n_map:
-            e[self.map_state] -= mres
         return e, d / dist[:, None]
 
-    def step(self, pose: np.ndarray, bias: np.ndarray, mres: np.ndarray, range_w: np.ndarray,
-             range_off: np.ndarray) -> np.ndarray:
+    def step(self, pose: np.ndarray, bias: np.ndarray, range_w: np.ndarray, range_off: np.ndarray) -> np.ndarray:
         """Gauss-Newton increment for the weighted problem (ranges: weight, target offset)."""
         log, n = self.log, self.n
-        e, u = self.range_residual(pose, bias, mres)
+        e, u = self.range_residual(pose, bias)
         ri, ci, vi = [], [], []
         # range rows: residual e - off, d e / d p = -u, d e / d beta_j = -1
         m = len(e)
@@ -205,13 +145,6 @@ class _Problem:
             ri.append(self.range_rows)
             ci.append(3 * n + log.beacon_index)
             vi.append(-np.ones(m))
-        if self.n_map:
-            cols = 3 * n + self.nb + np.arange(self.n_map)
-            chain_rows = m + 3 * (n - 1) + self.nb + np.arange(self.n_map)
-            has = self.chain_prev >= 0
-            ri += [self.range_rows[self.map_state], chain_rows, chain_rows[has]]
-            ci += [cols, cols, cols[self.chain_prev[has]]]
-            vi += [-np.ones(self.n_map), np.ones(self.n_map), -self.chain_a[has]]
         # odometry rows: residual z - rel(p1, p2)
         p1, p2 = pose[:-1], pose[1:]
         c, s = np.cos(p1[:, 2]), np.sin(p1[:, 2])
@@ -238,10 +171,9 @@ class _Problem:
         ci.append(3 * n + np.arange(self.nb))
         vi.append(np.ones(self.nb))
         res = np.concatenate([e - range_off, res_o.ravel(), bias if self.config.per_beacon_bias
-                              else np.zeros(self.nb), self.map_chain_residual(mres)])
+                              else np.zeros(self.nb)])
         bias_w = 1.0 / self.bias_sigma ** 2 if self.config.per_beacon_bias else 1e6
-        w = np.concatenate([range_w, 1.0 / self.odom_sigma.ravel() ** 2, np.full(self.nb, bias_w),
-                            1.0 / self.chain_var])
+        w = np.concatenate([range_w, 1.0 / self.odom_sigma.ravel() ** 2, np.full(self.nb, bias_w)])
         jac = sp.csr_matrix((np.concatenate(vi), (np.concatenate(ri), np.concatenate(ci))),
                             shape=(self.rows, self.cols))
         jw = jac.T.multiply(w).tocsr()
@@ -254,8 +186,7 @@ class _Problem:
 def smooth(log: RangeLog, initial: np.ndarray, config: SmootherConfig = SmootherConfig(),
            initial_bias: np.ndarray | None = None, correction: Correction | None = None) -> SmoothedTrajectory:
     """Refine `initial` ((n, 3) poses at `node_times(log)`, e.g. from the forward filter) to the batch optimum.
-    `correction`: a range-error map looked up at the estimate, its residual a state per range (module docstring)
-    or, with `config.map_residual_state` off, its variance added to each range's."""
+    `correction`: a range-error map looked up at the estimate, its variance added to each range's."""
     t = node_times(log)
     prob = _Problem(log, t, config, correction)
     pose = np.array(initial, float).copy()
@@ -264,53 +195,46 @@ def smooth(log: RangeLog, initial: np.ndarray, config: SmootherConfig = Smoother
     bias = np.zeros(prob.nb) if initial_bias is None or not config.per_beacon_bias else np.array(initial_bias, float)
     mixture = SelfTuningMixture(prob.stated_sigma) if config.robust else None
     prob.refresh_correction(pose)
-    mres = np.zeros(prob.n_map)
     if mixture is not None:
-        mixture.fit(prob.range_residual(pose, bias, mres)[0], iterations=5)
+        mixture.fit(prob.range_residual(pose, bias)[0], iterations=5)
     it = 0
-    nb = 3 * prob.n + prob.nb
     for it in range(1, config.max_iterations + 1):
         prob.refresh_correction(pose)
-        e, _ = prob.range_residual(pose, bias, mres)
-        extra = prob.range_var_extra()
+        e, _ = prob.range_residual(pose, bias)
         if mixture is None:
-            w, off = 1.0 / (log.range_var + extra), np.zeros_like(e)
+            w, off = 1.0 / (log.range_var + prob.corr_var), np.zeros_like(e)
         else:
-            w, off = mixture.weights(e, extra)
-        dx = prob.step(pose, bias, mres, w, off)
+            w, off = mixture.weights(e, prob.corr_var)
+        dx = prob.step(pose, bias, w, off)
         # halve the step while it makes the robust cost worse (the mixture makes the problem non-convex)
         scale = 1.0
-        base = _cost(prob, mixture, pose, bias, mres)
+        base = _cost(prob, mixture, pose, bias)
         while scale > 1e-3:
             cand_pose = pose + scale * dx[:3 * prob.n].reshape(prob.n, 3)
-            cand_bias = bias + scale * dx[3 * prob.n:nb]
-            cand_mres = mres + scale * dx[nb:]
-            if _cost(prob, mixture, cand_pose, cand_bias, cand_mres) <= base + 1e-9:
+            cand_bias = bias + scale * dx[3 * prob.n:]
+            if _cost(prob, mixture, cand_pose, cand_bias) <= base + 1e-9:
                 break
             scale *= 0.5
-        pose, bias, mres = cand_pose, cand_bias, cand_mres
+        pose, bias = cand_pose, cand_bias
         if mixture is not None:
-            mixture.fit(prob.range_residual(pose, bias, mres)[0])
+            mixture.fit(prob.range_residual(pose, bias)[0])
         if np.max(np.abs(scale * dx)) < config.tolerance:
             break
-    e, _ = prob.range_residual(pose, bias, mres)
-    extra = prob.range_var_extra()
-    w = mixture.weights(e, extra)[0] if mixture is not None else 1.0 / (log.range_var + extra)
-    cost = _cost(prob, mixture, pose, bias, mres)
+    e, _ = prob.range_residual(pose, bias)
+    w = mixture.weights(e, prob.corr_var)[0] if mixture is not None else 1.0 / (log.range_var + prob.corr_var)
+    cost = _cost(prob, mixture, pose, bias)
     pose[:, 2] = wrap(pose[:, 2])
     return SmoothedTrajectory(t=t, pose=pose, bias=bias if config.per_beacon_bias else np.zeros(prob.nb),
                               mixture=mixture, iterations=it, range_weights=w, cost=cost)
 
 
-def _cost(prob: _Problem, mixture: SelfTuningMixture | None, pose: np.ndarray, bias: np.ndarray,
-          mres: np.ndarray) -> float:
+def _cost(prob: _Problem, mixture: SelfTuningMixture | None, pose: np.ndarray, bias: np.ndarray) -> float:
     """Negative log posterior (up to a constant) with the mixture held fixed."""
-    e, _ = prob.range_residual(pose, bias, mres)
-    extra = prob.range_var_extra()
+    e, _ = prob.range_residual(pose, bias)
     if mixture is None:
-        cost = 0.5 * float(np.sum(e ** 2 / (prob.log.range_var + extra)))
+        cost = 0.5 * float(np.sum(e ** 2 / (prob.log.range_var + prob.corr_var)))
     else:
-        cost = -float(np.sum(mixture.log_likelihood(e, extra)))
+        cost = -float(np.sum(mixture.log_likelihood(e, prob.corr_var)))
     p1, p2 = pose[:-1], pose[1:]
     c, s = np.cos(p1[:, 2]), np.sin(p1[:, 2])
     dx, dy = p2[:, 0] - p1[:, 0], p2[:, 1] - p1[:, 1]
@@ -320,6 +244,4 @@ def _cost(prob: _Problem, mixture: SelfTuningMixture | None, pose: np.ndarray, b
     cost += 0.5 * float(np.sum((r / prob.odom_sigma) ** 2))
     if prob.config.per_beacon_bias:
         cost += 0.5 * float(np.sum(bias ** 2)) / prob.bias_sigma ** 2
-    if prob.n_map:
-        cost += 0.5 * float(np.sum(prob.map_chain_residual(mres) ** 2 / prob.chain_var))
     return cost
