@@ -9,8 +9,9 @@ error removed by the lead's map, NEES and the worse-than-best-input share (host/
 Scenarios without a client robot (aau-lab, empty) are listed as not run, with the reason. warehouse-long: per
 client, the p95 error of the first and last 10 minutes of its 30-minute shift (`long_run`).
 
-Run: PYTHONPATH=host:protocol:tests nice -n 10 .venv/bin/python bench/assisted.py [--json OUT [--merge]] [--merge-from JSON ...] [--quick]
-         [--scenarios thesis-maze warehouse-long] [--seeds 1 2 3 4 5] [--jobs 2] [--no-real]
+Run: PYTHONPATH=host:protocol:tests nice -n 10 .venv/bin/python bench/assisted.py [--json OUT [--merge]]
+         [--merge-from JSON ...] [--quick] [--scenarios thesis-maze warehouse-long] [--seeds 1 2 3 4 5] [--jobs 2]
+         [--no-real]
 """
 
 from __future__ import annotations
@@ -194,7 +195,7 @@ def fleet_summary(runs: dict) -> dict | str:
     if not flat:
         return "no client in any run: nothing to assist"
     worst = {"client_assisted_rmse": max, "client_best_unassisted_rmse": max, "ratio": max,
-             "zone_range_err_reduction": min, "nees_mean": min, "worse_than_best_input_fraction": max}
+             "zone_range_err_reduction": min, "worse_than_best_input_fraction": max}
     out: dict = {"seeds": sorted(int(s) for s in runs), "clients_runs": len(flat)}
     for key in KEYS:
         have = [c for c in flat if isinstance(c[key], (int, float)) and math.isfinite(c[key])]
@@ -202,9 +203,9 @@ def fleet_summary(runs: dict) -> dict | str:
             out[key] = {"worst": None, "median": None, "met": f"not measurable in any of {len(flat)}"}
             continue
         vals = [c[key] for c in have]
-        out[key] = {"worst": worst[key](vals), "median": round(float(np.median(vals)), 4)}
-        if key == "nees_mean":  # off either side of the band is inconsistent: no one worst
-            out[key] = {"range": [min(vals), max(vals)], "median": out[key]["median"]}
+        # NEES off either side of its band is inconsistent: a range, no one worst
+        spread = {"range": [min(vals), max(vals)]} if key == "nees_mean" else {"worst": worst[key](vals)}
+        out[key] = {**spread, "median": round(float(np.median(vals)), 4)}
         if key in TARGETS:
             out[key]["target"] = TARGETS[key]
             out[key]["met"] = f"{sum(_met(key, c) for c in have)} of {len(have)}" + (
@@ -212,7 +213,8 @@ def fleet_summary(runs: dict) -> dict | str:
     long = [c["long_run"] for c in flat if c.get("long_run", {}).get("long_enough")]
     if long:
         out["last10min_p95_m"] = {"worst": max(x["last10min_p95_m"] for x in long), "target": TARGETS["last10min_p95_m"],
-                                  "met": f"{sum(x['target_met'] for x in long)} of {len(long)}"}
+                                  "met": f"{sum(x['target_met'] for x in long)} of {len(long)}",
+                                  "still_driving": f"{sum(x.get('still_driving', False) for x in long)} of {len(long)}"}
     return out
 
 
@@ -224,8 +226,7 @@ def fleet(scenarios: list[str], seeds: list[int], jobs: int = 1, previous: dict 
     todo = []
     for name in scenarios:
         scenario = load_scenario(name)
-        roles = sorted({r.role for r in scenario.robots})
-        if "client" not in roles:
+        if not any(r.role == "client" for r in scenario.robots):
             out[name] = {"runs": {}, "summary": f"not run: no client robot in this scenario (robots: "
                          f"{', '.join(f'{r.id} ({r.role})' for r in scenario.robots)}), nothing to assist"}
             continue
@@ -267,12 +268,15 @@ def main() -> int:
     parser.add_argument("--merge-from", nargs="+", default=[], metavar="JSON",
                         help="fold the fleet runs of these earlier outputs in, run by run (e.g. batches run apart)")
     parser.add_argument("--quick", action="store_true", help="fewer seeds and shorter generated logs")
-    parser.add_argument("--scenarios", nargs="*", default=BUILTINS,
-                        help="built-in scenarios to run in the simulator (default every built-in; none: skip)")
+    parser.add_argument("--scenarios", nargs="*", default=None,
+                        help="built-in scenarios to run in the simulator (default every built-in, with --quick those"
+                             " of at most 900 s; none: skip)")
     parser.add_argument("--seeds", nargs="+", type=int, default=None, help="simulator seeds (default 1-5, quick 1)")
     parser.add_argument("--jobs", type=int, default=1, help="scenario x seed runs in this many worker processes")
     parser.add_argument("--no-real", action="store_true", help="skip the real, generated-log and map figures")
     args = parser.parse_args()
+    if args.scenarios is None:
+        args.scenarios = [n for n in BUILTINS if not args.quick or load_scenario(n).run.duration <= 900.0]
     if args.jobs < 1:
         parser.error(f"--jobs must be >= 1, got {args.jobs}")
     unknown = [n for n in args.scenarios if n not in BUILTINS]
