@@ -36,6 +36,8 @@ class SlamConfig:
     # percent of both (the degraded bench odometry: 2 % scale, 1-2 % noise; the thesis robot's encoders similar).
     odom_trans_frac: float = 0.05
     odom_rot_frac: float = 0.05
+    odom_sigma_xy: float = 0.01
+    odom_sigma_yaw: float = 0.01
     loop_closure: bool = True
     submap_keyframes: int = 10  # consecutive keyframes per loop-closure submap
     loop_every: int = 3  # try place recognition every n keyframes
@@ -159,10 +161,10 @@ class Slam:
 
     def odometry_covariance(self, inc: np.ndarray) -> np.ndarray:
         """Covariance of an odometry increment (dx, dy, dyaw) in the robot frame."""
-        m, cfg = self.config.matcher, self.config
+        cfg = self.config
         d = math.hypot(inc[0], inc[1])
-        sxy = m.prior_sigma_xy + cfg.odom_trans_frac * d
-        syaw = m.prior_sigma_yaw + cfg.odom_rot_frac * abs(inc[2])
+        sxy = cfg.odom_sigma_xy + cfg.odom_trans_frac * d
+        syaw = cfg.odom_sigma_yaw + cfg.odom_rot_frac * abs(inc[2])
         return np.diag([sxy ** 2, sxy ** 2, syaw ** 2])
 
     def add_loop_edge(self, i: int, j: int, z, information) -> int:
