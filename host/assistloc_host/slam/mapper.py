@@ -31,9 +31,13 @@ class SlamConfig:
     update_yaw: float = 0.15  # (rad)
     max_match_points: int = 500  # denser scans are strided down for matching (the map still gets all)
     matcher: MatcherConfig = field(default_factory=MatcherConfig)
-    # Odometry increment covariance (motion model of Thrun et al., Probabilistic Robotics 5.4): the matcher's prior
-    # sigmas as a floor plus a share of the distance driven and of the angle turned; wheel odometry errs by a few
-    # percent of both (the degraded bench odometry: 2 % scale, 1-2 % noise; the thesis robot's encoders similar).
+    # Odometry increment covariance (motion model of Thrun et al., Probabilistic Robotics 5.4): a per-step floor plus
+    # a share of the distance driven and of the angle turned; wheel odometry errs by a few percent of both (the
+    # degraded bench odometry: 2 % scale, 1-2 % noise; the thesis robot's encoders similar). The floor is what a step
+    # errs by beyond that share: the bench odometry's 2 mm and 0.005 rad of noise plus 0.3 deg of heading bias per
+    # step (0.010 rad); encoder quantisation (1,920 counts per wheel turn) is far below. It is both the matcher's prior
+    # and the gate's: a floor several times the odometry's real error (the matcher prior's 5 cm / 0.05 rad, used
+    # until 2026-12) let a scan slide 0.2 m to a wrongly fitting place and the chain edge keep the slide.
     odom_trans_frac: float = 0.05
     odom_rot_frac: float = 0.05
     odom_sigma_xy: float = 0.01
