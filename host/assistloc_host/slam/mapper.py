@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from assistloc_host.slam.geometry import compose, relative, transform_points
+from assistloc_host.slam.geometry import compose, relative, transform_points, wrap
 from assistloc_host.slam.grid import OccupancyGrid
 from assistloc_host.slam.matcher import (MatcherConfig, ScanMatcher, correlative_search, gauss_newton,
                                          mahalanobis2, scan_information, score_overlap)
@@ -42,6 +42,10 @@ class SlamConfig:
     odom_rot_frac: float = 0.05
     odom_sigma_xy: float = 0.01
     odom_sigma_yaw: float = 0.01
+    # Odometry heading bias per moving step (a wheel base or wheel size error: the same each step at a steady speed),
+    # estimated online as the running mean of the matches' yaw innovations over about this many moving steps and
+    # taken out of the prediction: with the tight prior above a bias left in would pull every match towards it.
+    odom_bias_steps: int = 50
     loop_closure: bool = True
     submap_keyframes: int = 10  # consecutive keyframes per loop-closure submap
     loop_every: int = 3  # try place recognition every n keyframes
@@ -119,6 +123,7 @@ class Slam:
         self.rebuilds = 0
         self._resolve = False  # closures were added while a solve ran: solve again once it is applied
         self._loop_work = False  # this scan matched submaps for place recognition
+        self.odom_yaw_bias = 0.0  # estimated heading bias of the odometry per moving step (rad)
 
     # ---------------------------------------------------------------- input
     def add_odometry(self, t: float, pose) -> None:
@@ -137,7 +142,8 @@ class Slam:
             return self._result(t, 1.0, False, True, False)
         self._loop_work = False
         inc = relative(self._last_odom, odom_pose)
-        guess = compose(self.pose, inc)
+        moving = math.hypot(inc[0], inc[1]) > 0.01
+        guess = compose(self.pose, inc - np.array([0.0, 0.0, self.odom_yaw_bias * moving]))
         self._last_odom = odom_pose
         if len(pts) < 10:  # nothing to match: dead-reckon
             self.pose = guess
@@ -147,6 +153,8 @@ class Slam:
         res = self.matcher.match(self._grid.likelihood_fields(cfg.levels), self._match_points(pts), guess,
                                  prior_cov=self.odometry_covariance(inc))
         self.pose, self.covariance = res.pose, res.covariance
+        if moving and not res.rejected:  # the innovation is the bias left in the prediction, plus noise
+            self.odom_yaw_bias -= wrap(res.pose[2] - guess[2]) / cfg.odom_bias_steps
         self.fallbacks += int(res.fallback)
         self.rejections += int(res.rejected)
         kf_pose = self.graph.nodes[-1]
