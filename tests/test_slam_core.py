@@ -383,6 +383,34 @@ def test_odometry_covariance_fits_the_odometrys_real_error() -> None:
     assert math.sqrt(slam.odometry_covariance(step)[0, 0]) < 0.2 / 3
 
 
+def test_odometry_heading_bias_is_learnt_and_kept_out_of_the_estimate() -> None:
+    """Odometry turning 0.3 deg too far on every moving step (as the bench's degraded odometry does), driven back and
+    forth in the room: the bias estimate converges on it (a wrong sign would make it run away) and the estimate's
+    heading stays on the truth."""
+    bias = math.radians(0.3)
+    a = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+
+    def drive(cfg: SlamConfig) -> tuple[Slam, float]:
+        slam = Slam(cfg)
+        prev = 0.0
+        odom = np.array([-1.2, -0.5, 0.0])
+        worst = 0.0
+        for k in range(160):
+            x = -1.2 + 0.8 * (1 - math.cos(k * 0.08))  # back and forth, 0 to 6 cm a step
+            truth = np.array([x, -0.5, 0.0])
+            if k:
+                odom = compose(odom, np.array([x - prev, 0.0, bias]))
+            prev = x
+            r = ROOM.raycast(truth[0], truth[1], a, 12.0)
+            res = slam.process(0.2 * k, Scan(a, np.where(np.isfinite(r), r, 0.0)), odom)
+            worst = max(worst, abs(res.pose[2]))
+        return slam, worst
+
+    slam, worst = drive(SlamConfig(loop_closure=False))
+    assert slam.odom_yaw_bias == pytest.approx(bias, abs=0.3 * bias)
+    assert math.degrees(worst) < 0.15
+
+
 def test_match_far_from_the_prediction_is_gated() -> None:
     """A prediction 0.4 m off with an odometry covariance of 5 cm: the scan alone would pull the pose there only
     against the gate; the result is rejected and the prediction kept, while a loose prior lets it through."""
