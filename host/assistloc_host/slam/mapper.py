@@ -36,8 +36,8 @@ class SlamConfig:
     # degraded bench odometry: 2 % scale, 1-2 % noise; the thesis robot's encoders similar). The floor is what a step
     # errs by beyond that share: the bench odometry's 2 mm and 0.005 rad of noise plus 0.3 deg of heading bias per
     # step (0.010 rad); encoder quantisation (1,920 counts per wheel turn) is far below. It is both the matcher's prior
-    # and the gate's: a floor several times the odometry's real error (the matcher prior's 5 cm / 0.05 rad, used
-    # until 2026-12) let a scan slide 0.2 m to a wrongly fitting place and the chain edge keep the slide.
+    # and the gate's: a floor several times the odometry's real error (the matcher prior's 5 cm / 0.05 rad it had
+    # before) let a scan slide 0.2 m to a wrongly fitting place and the chain edge keep the slide.
     odom_trans_frac: float = 0.05
     odom_rot_frac: float = 0.05
     odom_sigma_xy: float = 0.01
@@ -142,7 +142,7 @@ class Slam:
             return self._result(t, 1.0, False, True, False)
         self._loop_work = False
         inc = relative(self._last_odom, odom_pose)
-        moving = math.hypot(inc[0], inc[1]) > 0.01
+        moving = math.hypot(inc[0], inc[1]) > cfg.odom_sigma_xy  # standing still, the odometry does not drift
         guess = compose(self.pose, inc - np.array([0.0, 0.0, self.odom_yaw_bias * moving]))
         self._last_odom = odom_pose
         if len(pts) < 10:  # nothing to match: dead-reckon
