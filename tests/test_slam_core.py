@@ -14,7 +14,7 @@ from assistloc_host.slam.evaluation import trajectory_errors
 from assistloc_host.slam.geometry import compose, relative
 from assistloc_host.slam.grid import MAX_CELLS, LikelihoodField, MapTooLargeError, OccupancyGrid
 from assistloc_host.slam.map_io import MapFormatError, load_map, save_map
-from assistloc_host.slam.matcher import MatcherConfig, ScanMatcher, gauss_newton, score_overlap
+from assistloc_host.slam.matcher import MatcherConfig, ScanMatcher, gauss_newton, mahalanobis2, score_overlap
 from assistloc_host.slam.mapper import Slam, SlamConfig
 from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
 from assistloc_host.slam.scan import OdometryBuffer, Scan, scan_points
@@ -359,6 +359,56 @@ def test_score_counts_known_space_only_and_overlap_is_separate() -> None:
     sc2, ov2 = score_overlap(fields[0], np.vstack([pts, far]), truth)
     assert sc > 0.6 and ov > 0.9
     assert sc2 == pytest.approx(sc) and ov2 == pytest.approx(ov / 2)
+
+
+def test_odometry_covariance_fits_the_odometrys_real_error() -> None:
+    """The gate and the matcher's prior use the odometry increment's covariance. Against increments drifted as the
+    bench degrades them (carmen_bench.py: x 1.02 and 1 % + 2 mm noise on the translation, x 1.02, +0.3 deg bias and
+    0.005 rad + 2 % noise on the turn), every real error passes the gate, and the covariance is not so wide that a
+    0.2 m slide looks like odometry error: the mean chi-square stays above 0.3 (3 would be exact; the 5 cm / 0.05 rad
+    floor this replaced gave 0.08), and a 0.2 m error on a 0.67 m step (intel's) is beyond 3 sigma."""
+    slam = Slam()
+    rng = np.random.default_rng(0)
+    chi2 = []
+    for _ in range(3000):
+        d, dth, heading = rng.uniform(0.05, 1.2), rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3)
+        true = np.array([d * math.cos(heading), d * math.sin(heading), dth])
+        noise = rng.normal(0.0, [0.01 * d + 0.002, 0.01 * d + 0.002, 0.005 + 0.02 * abs(dth)])
+        odom = np.array([1.02 * true[0], 1.02 * true[1], 1.02 * dth + math.radians(0.3)]) + noise
+        chi2.append(mahalanobis2(odom - true, slam.odometry_covariance(odom)))
+    chi2 = np.array(chi2)
+    assert np.all(chi2 <= MatcherConfig().gate_chi2)
+    assert chi2.mean() > 0.3
+    step = np.array([0.67, 0.0, 0.0])
+    assert math.sqrt(slam.odometry_covariance(step)[0, 0]) < 0.2 / 3
+
+
+def test_odometry_heading_bias_is_learnt_and_kept_out_of_the_estimate() -> None:
+    """Odometry turning 0.3 deg too far on every moving step (as the bench's degraded odometry does), driven back and
+    forth in the room: the bias estimate converges on it (a wrong sign would make it run away) and the estimate's
+    heading stays on the truth."""
+    bias = math.radians(0.3)
+    a = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+
+    def drive(cfg: SlamConfig) -> tuple[Slam, float]:
+        slam = Slam(cfg)
+        prev = 0.0
+        odom = np.array([-1.2, -0.5, 0.0])
+        worst = 0.0
+        for k in range(160):
+            x = -1.2 + 0.8 * (1 - math.cos(k * 0.08))  # back and forth, 0 to 6 cm a step
+            truth = np.array([x, -0.5, 0.0])
+            if k:
+                odom = compose(odom, np.array([x - prev, 0.0, bias]))
+            prev = x
+            r = ROOM.raycast(truth[0], truth[1], a, 12.0)
+            res = slam.process(0.2 * k, Scan(a, np.where(np.isfinite(r), r, 0.0)), odom)
+            worst = max(worst, abs(res.pose[2]))
+        return slam, worst
+
+    slam, worst = drive(SlamConfig(loop_closure=False))
+    assert slam.odom_yaw_bias == pytest.approx(bias, abs=0.3 * bias)
+    assert math.degrees(worst) < 0.15
 
 
 def test_match_far_from_the_prediction_is_gated() -> None:

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from assistloc_host.slam.geometry import compose, relative, transform_points
+from assistloc_host.slam.geometry import compose, relative, transform_points, wrap
 from assistloc_host.slam.grid import OccupancyGrid
 from assistloc_host.slam.matcher import (MatcherConfig, ScanMatcher, correlative_search, gauss_newton,
                                          mahalanobis2, scan_information, score_overlap)
@@ -31,11 +31,21 @@ class SlamConfig:
     update_yaw: float = 0.15  # (rad)
     max_match_points: int = 500  # denser scans are strided down for matching (the map still gets all)
     matcher: MatcherConfig = field(default_factory=MatcherConfig)
-    # Odometry increment covariance (motion model of Thrun et al., Probabilistic Robotics 5.4): the matcher's prior
-    # sigmas as a floor plus a share of the distance driven and of the angle turned; wheel odometry errs by a few
-    # percent of both (the degraded bench odometry: 2 % scale, 1-2 % noise; the thesis robot's encoders similar).
+    # Odometry increment covariance (motion model of Thrun et al., Probabilistic Robotics 5.4): a per-step floor plus
+    # a share of the distance driven and of the angle turned; wheel odometry errs by a few percent of both (the
+    # degraded bench odometry: 2 % scale, 1-2 % noise; the thesis robot's encoders similar). The floor is what a step
+    # errs by beyond that share: the bench odometry's 2 mm and 0.005 rad of noise plus 0.3 deg of heading bias per
+    # step (0.010 rad); encoder quantisation (1,920 counts per wheel turn) is far below. It is both the matcher's prior
+    # and the gate's: a floor several times the odometry's real error (the matcher prior's 5 cm / 0.05 rad it had
+    # before) let a scan slide 0.2 m to a wrongly fitting place and the chain edge keep the slide.
     odom_trans_frac: float = 0.05
     odom_rot_frac: float = 0.05
+    odom_sigma_xy: float = 0.01
+    odom_sigma_yaw: float = 0.01
+    # Odometry heading bias per moving step (a wheel base or wheel size error: the same each step at a steady speed),
+    # estimated online as the running mean of the matches' yaw innovations over about this many moving steps and
+    # taken out of the prediction: with the tight prior above a bias left in would pull every match towards it.
+    odom_bias_steps: int = 50
     loop_closure: bool = True
     submap_keyframes: int = 10  # consecutive keyframes per loop-closure submap
     loop_every: int = 3  # try place recognition every n keyframes
@@ -113,6 +123,7 @@ class Slam:
         self.rebuilds = 0
         self._resolve = False  # closures were added while a solve ran: solve again once it is applied
         self._loop_work = False  # this scan matched submaps for place recognition
+        self.odom_yaw_bias = 0.0  # estimated heading bias of the odometry per moving step (rad)
 
     # ---------------------------------------------------------------- input
     def add_odometry(self, t: float, pose) -> None:
@@ -131,7 +142,8 @@ class Slam:
             return self._result(t, 1.0, False, True, False)
         self._loop_work = False
         inc = relative(self._last_odom, odom_pose)
-        guess = compose(self.pose, inc)
+        moving = math.hypot(inc[0], inc[1]) > cfg.odom_sigma_xy  # standing still, the odometry does not drift
+        guess = compose(self.pose, inc - np.array([0.0, 0.0, self.odom_yaw_bias * moving]))
         self._last_odom = odom_pose
         if len(pts) < 10:  # nothing to match: dead-reckon
             self.pose = guess
@@ -141,6 +153,8 @@ class Slam:
         res = self.matcher.match(self._grid.likelihood_fields(cfg.levels), self._match_points(pts), guess,
                                  prior_cov=self.odometry_covariance(inc))
         self.pose, self.covariance = res.pose, res.covariance
+        if moving and not res.rejected:  # the innovation is the bias left in the prediction, plus noise
+            self.odom_yaw_bias -= wrap(res.pose[2] - guess[2]) / cfg.odom_bias_steps
         self.fallbacks += int(res.fallback)
         self.rejections += int(res.rejected)
         kf_pose = self.graph.nodes[-1]
@@ -159,10 +173,10 @@ class Slam:
 
     def odometry_covariance(self, inc: np.ndarray) -> np.ndarray:
         """Covariance of an odometry increment (dx, dy, dyaw) in the robot frame."""
-        m, cfg = self.config.matcher, self.config
+        cfg = self.config
         d = math.hypot(inc[0], inc[1])
-        sxy = m.prior_sigma_xy + cfg.odom_trans_frac * d
-        syaw = m.prior_sigma_yaw + cfg.odom_rot_frac * abs(inc[2])
+        sxy = cfg.odom_sigma_xy + cfg.odom_trans_frac * d
+        syaw = cfg.odom_sigma_yaw + cfg.odom_rot_frac * abs(inc[2])
         return np.diag([sxy ** 2, sxy ** 2, syaw ** 2])
 
     def add_loop_edge(self, i: int, j: int, z, information) -> int:
