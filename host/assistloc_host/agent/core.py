@@ -46,6 +46,9 @@ CAL_TURN_RATE = 0.5  # rad/s
 # Odometry (100 Hz) and magnetometer (75 Hz) reach the filters averaged over this period: the thesis ran its
 # EKF at 50 Hz, and fewer, less noisy updates cost the estimator bank a third of the time.
 FUSION_PERIOD = 0.04
+# s: the navigator's stall check uses the encoders' twist only while it is this fresh (20 odometry periods);
+# silent encoders leave it to the distance-to-waypoint check
+ODOM_FRESH_S = 0.2
 
 # s: the lead records range errors only while its SLAM reference has a scan this recent (a few RPLidar A1
 # revolutions at 5.5 Hz); parked with its lidar stopped, its pose drifted to 0.13 m RMS (thesis-maze seed 1,
@@ -114,6 +117,7 @@ class RobotAgent:
         self._field_acc = [0, 0.0, 0.0, 0.0, 0.0]  # n, sum b_x, sum b_y, first t, sum t (body-frame field)
         self._dr_pose: np.ndarray | None = None  # dead-reckoned pose in the map frame (odom anchored at start)
         self._scan_points: np.ndarray | None = None  # latest revolution in base_link, for the safety stop
+        self._wheel_twist: tuple[float, float, float] | None = None  # (t, v, w) of the last odometry step
         self.navigator = self._navigator(cfg)
         self.drive = DiffDrive(0.5 * (cfg.odometry.wheel_radius_left + cfg.odometry.wheel_radius_right),
                                cfg.odometry.wheel_base)
@@ -198,6 +202,7 @@ class RobotAgent:
         if step is None:
             return
         self.counters.odom += 1
+        self._wheel_twist = (step.t, step.v, step.w)
         self._dr_pose = compose(self._origin, (step.x, step.y, step.yaw))
         self.window.add_pose(t, *self._dr_pose)
         self._fuse_odometry(step)
@@ -420,7 +425,10 @@ class RobotAgent:
             left, right = self._calibration_command(t)
         else:
             p = self.pose(t)
-            left, right = self.drive.wheel_speeds(*self.navigator.update(t, (p.x, p.y, p.yaw), self._scan_points))
+            twist = self._wheel_twist
+            odom = twist[1:] if twist is not None and t - twist[0] <= ODOM_FRESH_S else None
+            left, right = self.drive.wheel_speeds(*self.navigator.update(t, (p.x, p.y, p.yaw), self._scan_points,
+                                                                         odom))
         return WheelCommand(left, right, self.cfg.cmd_timeout_s)
 
     def record(self, t: float) -> None:

@@ -13,6 +13,7 @@ from assistloc_host.fleet.vda5050.actions import ActionRegistry
 from assistloc_host.fleet.vda5050.agent import MAX_ERRORS, NavGoal, RobotStatus, Vda5050Agent
 from assistloc_host.fleet.vda5050.factsheet import RobotDescription, factsheet
 from assistloc_host.fleet.vda5050.schemas import Vda5050Schemas
+from assistloc_host.nav.navigator import FAILED, NO_PROGRESS, Navigator
 from assistloc_host.nav.pure_pursuit import PurePursuitLimits
 
 MANUFACTURER = "assistloc"
@@ -37,12 +38,23 @@ def robot_status(agent: RobotAgent, t: float) -> RobotStatus:
                              localization_score=max(0.0, 1.0 - sigma / cfg.score_sigma),
                              deviation_range=DEVIATION_SIGMAS * major, information=info,
                              field_violation=agent.safety_stopped,
-                             fingerprint_samples=agent.counters.fingerprint_samples)
+                             fingerprint_samples=agent.counters.fingerprint_samples,
+                             navigation_error=navigation_error(agent.navigator))
     if agent.battery_v is not None:
         lo, hi = cfg.battery_empty_v, cfg.battery_full_v
         status.battery_voltage = agent.battery_v     # V (the codec applies the frame's scale)
         status.battery_charge = 100.0 * min(1.0, max(0.0, (agent.battery_v - lo) / (hi - lo)))
     return status
+
+
+def navigation_error(nav: Navigator) -> tuple[str, str, str] | None:
+    """The navigator's trouble as a VDA 5050 error: stuck and recovering is a WARNING, a route it gave up is
+    FATAL (the robot stands until the master cancels or replaces the order)."""
+    prog = nav.progress
+    if prog.error is None or prog.state not in (NO_PROGRESS, FAILED):
+        return None
+    kind = "noProgress" if prog.state == NO_PROGRESS or prog.error.startswith("made no progress") else "noPath"
+    return kind, "WARNING" if prog.state == NO_PROGRESS else "FATAL", prog.error
 
 
 def _information(agent: RobotAgent) -> tuple[tuple[str, str], ...]:

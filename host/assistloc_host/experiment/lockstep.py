@@ -235,8 +235,10 @@ class LockstepExperiment:
                 state = DONE  # worked its loops for the scenario's work_time
             if state != DONE:
                 why = "out of time" if late else (nav.progress.error or state)
-                self.notes.append(f"{run.cfg.id} did not finish its route: {why} "
-                                  f"at node {nav.progress.node_index} of {len(run.route)}")
+                # the navigator's watchdog words it "made no progress for N s at (x, y) (...)"
+                who = f"robot {run.cfg.id}" if why.startswith("made no progress") else \
+                    f"{run.cfg.id} did not finish its route:"
+                self.notes.append(f"{who} {why} at node {nav.progress.node_index} of {len(run.route)}")
             self._say(f"t={t:6.1f} s  {run.cfg.id}: route {'done' if state == DONE else 'failed'}"
                       + (f" ({nav.progress.error})" if nav.progress.error else ""))
             if run.cfg.role == "lead":

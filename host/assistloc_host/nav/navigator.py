@@ -12,6 +12,7 @@ import numpy as np
 from .costmap import Costmap
 from .occupancy import OccupancyMap
 from .planner import GlobalPlanner, NoPathError
+from .progress import ProgressConfig, ProgressWatchdog
 from .pure_pursuit import PurePursuit
 from .safety import SafetyMonitor
 from .waypoints import Point, Pose, as_points
@@ -19,6 +20,7 @@ from .waypoints import Point, Pose, as_points
 IDLE = "idle"
 DRIVING = "driving"
 BLOCKED = "blocked"
+NO_PROGRESS = "no_progress"  # stuck (no progress or stalled wheels): backing off, then replanning once
 DONE = "done"
 FAILED = "failed"
 
@@ -52,11 +54,12 @@ class NavigatorConfig:
     mark_range: float = 1.5
     map_match_distance: float = 0.1  # a hit this close to a mapped obstacle is that obstacle
     replan_period: float = 1.0
+    progress: ProgressConfig = field(default_factory=ProgressConfig)
 
 
 @dataclass
 class NavProgress:
-    """state: idle | driving | blocked | done | failed; node_index: the node being driven to (len(goals) when
+    """state: idle | driving | blocked | no_progress | done | failed; node_index: the node being driven to (len(goals) when
     done); reached: node indices passed, in order; error: why blocked or failed, else None."""
 
     state: str = IDLE
@@ -67,7 +70,9 @@ class NavProgress:
 
 class Navigator:
     """Plans through the goal nodes on the costmap (straight lines without a map), follows with the controller,
-    replans when the map or the lidar shows the path blocked, and overrides the command with the safety stop."""
+    replans when the map or the lidar shows the path blocked, and overrides the command with the safety stop.
+    A progress watchdog catches a robot that is told to move and does not: it backs off and replans once per
+    node, and fails the route if it is stuck again before reaching that node."""
 
     def __init__(self, config: NavigatorConfig | None = None, controller: Controller | None = None,
                  occupancy: OccupancyMap | None = None) -> None:
@@ -86,6 +91,9 @@ class Navigator:
         self._next_replan = -math.inf
         self._pose: Pose | None = None
         self.safety_stopped = False  # the last update's command was overridden by the safety stop
+        self.watchdog = ProgressWatchdog(self.config.progress)
+        self._recovered_at: int | None = None  # node index whose one recovery has been used
+        self._backoff_until = -math.inf
         self.set_map(occupancy)
 
     # ------------------------------------------------------------------ inputs
@@ -105,6 +113,7 @@ class Navigator:
         self._reached_before = []
         self._replan = True
         self._next_replan = -math.inf
+        self._forget_stuck()
 
     def hold(self) -> None:
         """No route to drive (a robot placed for its sensors only): stand still, reported as done at once."""
@@ -117,15 +126,20 @@ class Navigator:
         self.progress = NavProgress()
         self._replan = False
         self.controller.halt()
+        self._forget_stuck()
 
     # ------------------------------------------------------------------ step
-    def update(self, t: float, pose: Pose, scan: np.ndarray | None = None) -> tuple[float, float]:
-        """Speed command (v m/s, w rad/s) at time t; scan: lidar points (N, 2) in base_link, if the robot has one."""
+    def update(self, t: float, pose: Pose, scan: np.ndarray | None = None,
+               odom: tuple[float, float] | None = None) -> tuple[float, float]:
+        """Speed command (v m/s, w rad/s) at time t; scan: lidar points (N, 2) in base_link, if the robot has one;
+        odom: the (v, w) the wheel encoders measure now, None if unknown."""
         prog = self.progress
         self._pose = pose
         self.safety_stopped = False
         if prog.state in (IDLE, FAILED):
             return 0.0, 0.0
+        if prog.state == NO_PROGRESS:
+            return self._back_off(t, scan)
         if scan is not None:
             scan = np.asarray(scan, float).reshape(-1, 2)
             if self.config.mark_scan_obstacles and self.costmap is not None and prog.state != DONE:
@@ -133,18 +147,62 @@ class Navigator:
         if self._replan and t >= self._next_replan:
             self._plan(t, pose)
         if not self.path:
+            self.watchdog.reset()
             return 0.0, 0.0
         v, w = self.controller.update(t, pose)  # after the last node the controller brakes to a standstill
         self._sync_progress()
         self.safety_stopped = scan is not None and self.safety.should_stop(v, w, scan)
         if self.safety_stopped:
             self.controller.halt()
+            self.watchdog.reset()  # blocked is its own state, with its own time limit
             if prog.state != DONE:
                 prog.state, prog.error = BLOCKED, "blocked: obstacle inside the safety distance"
             return 0.0, 0.0
         if prog.state == BLOCKED and not self._replan:
             prog.state, prog.error = DRIVING, None
+        if prog.state == DRIVING and not self.controller.done:
+            return self._watch(t, pose, (v, w), odom)
+        self.watchdog.reset()
         return v, w
+
+    # ------------------------------------------------------------------ stuck
+    def _watch(self, t: float, pose: Pose, command: tuple[float, float],
+               odom: tuple[float, float] | None) -> tuple[float, float]:
+        """Feed the watchdog the waypoint being driven to; on a trip start the node's one recovery, or fail."""
+        prog = self.progress
+        target = self.path[min(self.controller.index, len(self.path) - 1)]
+        why = self.watchdog.update(t, pose, target, command, odom)
+        if why is None:
+            return command
+        stuck_s = t - (self.watchdog.since if self.watchdog.since is not None else t)
+        where = f"at ({pose[0]:.2f}, {pose[1]:.2f})"
+        self.controller.halt()
+        self.watchdog.reset()
+        if self._recovered_at != prog.node_index:
+            self._recovered_at = prog.node_index
+            cfg = self.config.progress
+            self._backoff_until = t + cfg.backoff_distance / cfg.backoff_speed
+            prog.state, prog.error = NO_PROGRESS, f"{why} for {stuck_s:.0f} s {where}: backing off to replan"
+            return self._back_off(t, None)
+        prog.state, prog.error = FAILED, f"made no progress for {stuck_s:.0f} s {where} ({why}, after one recovery)"
+        self.path, self._replan = [], False
+        return 0.0, 0.0
+
+    def _back_off(self, t: float, scan: np.ndarray | None) -> tuple[float, float]:
+        """Reverse straight back (the way the robot came) until the back-off time is up, then replan."""
+        v = -self.config.progress.backoff_speed
+        if scan is not None and self.safety.should_stop(v, 0.0, np.asarray(scan, float).reshape(-1, 2)):
+            self._backoff_until = t  # something behind: replan from here
+        if t < self._backoff_until:
+            return v, 0.0
+        self.progress.state = DRIVING  # the error stays until the new plan is made
+        self._replan, self._next_replan = True, -math.inf
+        return 0.0, 0.0
+
+    def _forget_stuck(self) -> None:
+        self.watchdog.reset()
+        self._recovered_at = None
+        self._backoff_until = -math.inf
 
     # ------------------------------------------------------------------ internals
     def _fresh_costmap(self) -> None:
@@ -175,7 +233,8 @@ class Navigator:
         self._reached_before = list(prog.reached)
         self.controller.follow(path, checkpoints)
         self._replan = False
-        if prog.state == BLOCKED:
+        self.watchdog.reset()
+        if prog.state == BLOCKED or prog.error is not None:
             prog.state, prog.error = DRIVING, None
 
     def _route(self, pose: Pose, nodes: list[Point]) -> tuple[list[Point], list[int]]:

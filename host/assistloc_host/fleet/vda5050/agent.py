@@ -59,6 +59,7 @@ class RobotStatus:
     field_violation: bool = False        # the lidar safety stop is holding the robot
     information: tuple[tuple[str, str], ...] = ()   # (infoType, description): calibrating, waiting for tiles
     fingerprint_samples: int = 0         # lead: samples taken so far (fingerprintSurvey counts them)
+    navigation_error: tuple[str, str, str] | None = None  # (errorType, errorLevel, description) while it lasts
 
     @property
     def driving(self) -> bool:
@@ -139,6 +140,7 @@ class Vda5050Agent:
         self._traversed = -1                 # sequenceId of the last node traversed in the current order
         self.paused = False
         self.errors: list[dict] = []
+        self._nav_error: tuple[str, str, str] | None = None  # the last navigation_error reported
         self.actions: list[Action] = []      # the order's node/edge actions, then instant actions
         self._init_request: tuple[InitPose, Action] | None = None
         self._factsheet_due = factsheet is not None
@@ -205,6 +207,11 @@ class Vda5050Agent:
         flags = (status.position_initialized, status.field_violation, status.information)
         changed, self._flags = flags != self._flags, flags
         dt = 0.0 if self._t is None else max(0.0, t - self._t)
+        if status.navigation_error is not None and status.navigation_error != self._nav_error:
+            kind, level, text = status.navigation_error
+            goal = self.goal()
+            self._error(kind, text, (("nodeId", goal.node_id),) if goal is not None else (), level)
+        self._nav_error = status.navigation_error
         self.status, self._t = status, t
         goal = self.goal()
         if goal is not None and _finite(status.x, status.y) and \
@@ -513,9 +520,10 @@ class Vda5050Agent:
         self._error(problem.error_type, problem.description, tuple(refs) + problem.refs)
         return False
 
-    def _error(self, error_type: str, description: str, refs: tuple[tuple[str, str], ...]) -> None:
+    def _error(self, error_type: str, description: str, refs: tuple[tuple[str, str], ...],
+               level: str = "WARNING") -> None:
         self.errors = (self.errors + [{
-            "errorType": error_type, "errorLevel": "WARNING", "errorDescription": description,
+            "errorType": error_type, "errorLevel": level, "errorDescription": description,
             "errorReferences": [{"referenceKey": k, "referenceValue": v} for k, v in refs]}])[-MAX_ERRORS:]
         self._changed = True
 
