@@ -202,3 +202,45 @@ def test_reached_nodes_survive_a_replan(world, maze_map):
     trail = np.array(trail)
     assert World([box]).clearance(trail[:, 0], trail[:, 1]).min() >= RADIUS
     assert math.hypot(x, y - 3.0) <= 0.1
+
+
+def pillar_room(gap=None):
+    """6 m x 4 m room at 0.05 m, a 0.4 m pillar at (3, 2); with gap, walls leave only that wide a passage."""
+    data = np.full((80, 120), FREE, np.int8)
+    data[36:44, 56:64] = OCCUPIED
+    if gap is not None:
+        half = int(round(gap / 2 / 0.05))
+        data[:40 - half, 60] = OCCUPIED
+        data[40 + half:, 60] = OCCUPIED
+        data[36:44, 56:64] = FREE
+    return OccupancyMap(data, 0.05, (0.0, 0.0))
+
+
+def pillar_clearance(path):
+    pts = dense(path)
+    # distance to the pillar square [2.8, 3.2] x [1.8, 2.2]
+    dx = np.maximum(np.abs(pts[:, 0] - 3.0) - 0.2, 0.0)
+    dy = np.maximum(np.abs(pts[:, 1] - 2.0) - 0.2, 0.0)
+    return float(np.hypot(dx, dy).min())
+
+
+def test_uncertain_estimate_plans_further_from_obstacles_within_bounds():
+    def plan(cov, gap=None):
+        nav = Navigator(occupancy=pillar_room(gap))
+        nav.position_cov = None if cov is None else np.diag([cov, cov])
+        nav.set_goals([(5.5, 2.1)])
+        nav.update(0.0, (0.5, 2.1, 0.0))
+        return nav
+
+    certain = plan(None)
+    sure = pillar_clearance(certain.path)
+    margin = plan(0.1 ** 2)  # 2 sigma = 0.2 m more
+    assert margin.uncertainty_margin() == pytest.approx(0.2)
+    assert pillar_clearance(margin.path) >= sure + 0.2 - RES
+    lost = plan(1.0)          # 1 m sigma: bounded at 0.3 m, not a detour round the room
+    assert lost.uncertainty_margin() == pytest.approx(0.3)
+    assert pillar_clearance(lost.path) < sure + 0.3 + 2 * RES
+    # a 0.7 m door: the inflated robot (2 x 0.275 m) fits, with the 0.2 m margin it would not: plain plan kept
+    door = plan(0.1 ** 2, gap=0.7)
+    assert door.progress.state == "driving" and door.path
+    assert margin.costmap.inflation == certain.costmap.inflation  # the navigator's own costmap is untouched

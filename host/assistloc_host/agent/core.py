@@ -425,6 +425,7 @@ class RobotAgent:
             left, right = self._calibration_command(t)
         else:
             p = self.pose(t)
+            self.navigator.position_cov = np.asarray(p.cov, float)[:2, :2]  # plans keep a margin for it
             twist = self._wheel_twist
             odom = twist[1:] if twist is not None and t - twist[0] <= ODOM_FRESH_S else None
             left, right = self.drive.wheel_speeds(*self.navigator.update(t, (p.x, p.y, p.yaw), self._scan_points,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 
@@ -71,6 +72,18 @@ class Costmap:
         ok = self.occupancy.inside(rr, cc)
         self.blocked[rr[ok], cc[ok]] = True
         return int(np.unique(row * self.shape[1] + col).size)
+
+    def grown(self, extra: float) -> "Costmap":
+        """A planning copy whose obstacles (the lidar marks included) are inflated extra metres more; the
+        original is not changed. One Euclidean distance transform of the grid."""
+        if not extra >= 0:
+            raise ValueError(f"extra inflation must be >= 0, got {extra}")
+        out = copy.copy(self)
+        out.inflation = self.inflation + extra
+        distance = distance_transform_edt(~self.obstacle) * self.resolution if self.obstacle.any() else \
+            np.full(self.obstacle.shape, np.inf)
+        out.blocked = (distance < out.inflation - 1e-9) | self.blocked
+        return out
 
     def segment_free(self, a: Sequence[float], b: Sequence[float]) -> bool:
         """True if no cell touched by the straight segment a -> b is blocked."""

@@ -54,6 +54,10 @@ class NavigatorConfig:
     mark_range: float = 1.5
     map_match_distance: float = 0.1  # a hit this close to a mapped obstacle is that obstacle
     replan_period: float = 1.0
+    # Plans keep uncertainty_sigmas x the position sigma along the covariance's major axis (up to
+    # max_uncertainty_margin) further from known obstacles, where the map leaves room; the safety stop is unchanged.
+    uncertainty_sigmas: float = 2.0
+    max_uncertainty_margin: float = 0.3
     progress: ProgressConfig = field(default_factory=ProgressConfig)
 
 
@@ -94,6 +98,7 @@ class Navigator:
         self.watchdog = ProgressWatchdog(self.config.progress)
         self._recovered_at: int | None = None  # node index whose one recovery has been used
         self._backoff_until = -math.inf
+        self.position_cov: np.ndarray | None = None  # 2x2 map-frame covariance of the pose steered by
         self.set_map(occupancy)
 
     # ------------------------------------------------------------------ inputs
@@ -241,7 +246,26 @@ class Navigator:
         """Concatenated plans pose -> node 0 -> node 1 ..., and the path index of every node."""
         if self.costmap is None:
             return list(nodes), list(range(len(nodes)))
-        planner = GlobalPlanner(self.costmap)
+        margin = self.uncertainty_margin()
+        if margin > 0.5 * self.costmap.resolution:
+            try:
+                return self._route_on(self.costmap.grown(margin), pose, nodes)
+            except NoPathError:
+                pass  # too tight with the margin: the plain inflation still guarantees the footprint fits
+        return self._route_on(self.costmap, pose, nodes)
+
+    def uncertainty_margin(self) -> float:
+        """k sqrt(largest eigenvalue of P), bounded: extra clearance (m) for an estimate this uncertain."""
+        cfg = self.config
+        cov = self.position_cov
+        if cov is None or not np.all(np.isfinite(cov)):
+            return 0.0 if cov is None else cfg.max_uncertainty_margin
+        major = math.sqrt(max(float(np.linalg.eigvalsh(np.asarray(cov, float)[:2, :2])[-1]), 0.0))
+        return min(cfg.uncertainty_sigmas * major, cfg.max_uncertainty_margin)
+
+    def _route_on(self, costmap: Costmap, pose: Pose, nodes: list[Point]) -> tuple[list[Point], list[int]]:
+        """_route's plans on one costmap."""
+        planner = GlobalPlanner(costmap)
         path: list[Point] = [(float(pose[0]), float(pose[1]))]
         checkpoints = []
         for node in nodes:
