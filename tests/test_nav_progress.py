@@ -72,6 +72,8 @@ def test_robot_pushing_against_a_wall_backs_off_once_then_fails_with_the_note():
     assert t_fail is not None and t_fail - t_stuck <= CFG.stall_time + 2 * CFG.backoff_distance / 0.1 + 2.0
     err = nav.progress.error
     assert err.startswith("made no progress for ") and "at (0.85, 0.00)" in err and STALLED in err
+    stuck_s = float(err.split()[4])  # since its last progress, before the recovery: about since the contact
+    assert t_fail - t_contact - 1.0 <= stuck_s <= t_fail - t_contact + 1.0
     assert nav.update(t_fail + 1.0, robot.pose, None, robot.odom) == (0.0, 0.0)  # stays stopped
     assert navigation_error(nav) == ("noProgress", "FATAL", err)
 

@@ -63,8 +63,8 @@ class NavigatorConfig:
 
 @dataclass
 class NavProgress:
-    """state: idle | driving | blocked | no_progress | done | failed; node_index: the node being driven to (len(goals) when
-    done); reached: node indices passed, in order; error: why blocked or failed, else None."""
+    """state: idle | driving | blocked | no_progress | done | failed; node_index: the node being driven to
+    (len(goals) when done); reached: node indices passed, in order; error: why blocked, stuck or failed, else None."""
 
     state: str = IDLE
     node_index: int = 0
@@ -97,6 +97,7 @@ class Navigator:
         self.safety_stopped = False  # the last update's command was overridden by the safety stop
         self.watchdog = ProgressWatchdog(self.config.progress)
         self._recovered_at: int | None = None  # node index whose one recovery has been used
+        self._stuck_since = -math.inf  # last progress before that recovery
         self._backoff_until = -math.inf
         self.position_cov: np.ndarray | None = None  # 2x2 map-frame covariance of the pose steered by
         self.set_map(occupancy)
@@ -179,16 +180,17 @@ class Navigator:
         why = self.watchdog.update(t, pose, target, command, odom)
         if why is None:
             return command
-        stuck_s = t - (self.watchdog.since if self.watchdog.since is not None else t)
+        since = self.watchdog.since if self.watchdog.since is not None else t
         where = f"at ({pose[0]:.2f}, {pose[1]:.2f})"
         self.controller.halt()
         self.watchdog.reset()
         if self._recovered_at != prog.node_index:
-            self._recovered_at = prog.node_index
+            self._recovered_at, self._stuck_since = prog.node_index, since
             cfg = self.config.progress
             self._backoff_until = t + cfg.backoff_distance / cfg.backoff_speed
-            prog.state, prog.error = NO_PROGRESS, f"{why} for {stuck_s:.0f} s {where}: backing off to replan"
+            prog.state, prog.error = NO_PROGRESS, f"{why} for {t - since:.0f} s {where}: backing off to replan"
             return self._back_off(t, None)
+        stuck_s = t - self._stuck_since  # since the last progress before the recovery
         prog.state, prog.error = FAILED, f"made no progress for {stuck_s:.0f} s {where} ({why}, after one recovery)"
         self.path, self._replan = [], False
         return 0.0, 0.0
