@@ -9,7 +9,7 @@ import pytest
 from assistloc_host.fleet import ReplicaSubscriber, TilePublisher
 from assistloc_host.fleet.mqtt import make_client
 from assistloc_host.fleet.range_sharing import RangeErrorReplica, RangeTiles
-from assistloc_host.fleet.topics import range_tile_topic
+from assistloc_host.fleet.topics import map_tile_topic
 from assistloc_host.ranging.error_map import CellSums, RangeErrorMap, RangeErrorMapConfig
 from assistloc_host.ranging.error_map_store import ErrorMapStore
 from assistloc_host.ranging.error_tiles import (MAX_PAYLOAD, RangeTileFormatError, decode_range_tile,
@@ -100,7 +100,7 @@ def test_lead_tiles_replicate_cell_for_cell_newer_replace_older_and_corrupt_are_
         nan = encode_range_tile(key, {(15, 0): CellSums(1.0, math.nan, 0.0, 1, 0.0, 10**6)}, lead_map.config,
                                 10**6)
         forger.publish(older[0], nan, qos=1).wait_for_publish(5)
-        forger.publish(range_tile_topic(FLEET, "1", 7, 7), b"\x00garbage", qos=1).wait_for_publish(5)
+        forger.publish(map_tile_topic("range-errors", FLEET, "1", 7, 7), b"\x00garbage", qos=1).wait_for_publish(5)
         assert wait_until(lambda: replica.counters.refused == 2)
         assert "too short" in replica.counters.last_error
         assert replica.flush() == 0 and replica.counters.applied == 5

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .topics import VDA_INTERFACE, VDA_MAJOR, fingerprint_root, magnetic_root, range_error_root
+from .topics import MAP_LAYERS, VDA_INTERFACE, VDA_MAJOR, map_root
 
 READ, WRITE = "read", "write"
 
@@ -28,7 +28,7 @@ class Rule:
 def fleet_rules(fleet: str, lead_user: str = "lead", master_user: str = "master",
                 interface: str = VDA_INTERFACE) -> list[Rule]:
     vda = f"{interface}/{VDA_MAJOR}"
-    maps = (fingerprint_root(fleet), range_error_root(fleet), magnetic_root(fleet))
+    maps = tuple(map_root(fleet, layer) for layer in MAP_LAYERS)
     rules = [Rule(None, READ, f"{root}/#") for root in maps]
     rules += [Rule(None, WRITE, f"{vda}/+/%u/{sub}") for sub in ("state", "visualization", "connection",
                                                                   "factsheet")]

@@ -3,6 +3,7 @@ range-error map (range-errors/<beacon>/<tx>/<ty>) and the magnetic map (magnetic
 from __future__ import annotations
 
 import threading
+from functools import partial
 from pathlib import Path
 
 from ..localization.magnetic_map import MagneticMap
@@ -10,13 +11,13 @@ from ..ranging.error_map import CellGPMap, CellKey, CellMapConfig, CellSums, Ran
 from ..ranging.error_map_store import ErrorMapStore
 from ..ranging.error_tiles import RangeTileFormatError, decode_range_tile, encode_range_tile
 from .sharing import ReplicaCounters
-from .topics import magnetic_tile_filter, magnetic_tile_topic, range_tile_filter, range_tile_topic
+from .topics import map_tile_filter, map_tile_topic
 
 
 class RangeTiles:
     """The per-beacon range-error map as it travels: ranging.error_tiles codec, range-errors/<beacon>/<tx>/<ty>."""
 
-    topic = staticmethod(range_tile_topic)
+    topic = staticmethod(partial(map_tile_topic, "range-errors"))
 
     def __init__(self, emap: CellGPMap, fleet: str) -> None:
         self.emap = emap
@@ -37,7 +38,7 @@ class RangeTiles:
 class MagneticTiles(RangeTiles):
     """The magnetic map as it travels: the same codec, one channel per field component, magnetic/<c>/<tx>/<ty>."""
 
-    topic = staticmethod(magnetic_tile_topic)
+    topic = staticmethod(partial(map_tile_topic, "magnetic"))
 
 
 class RangeErrorReplica:
@@ -52,7 +53,7 @@ class RangeErrorReplica:
     """
 
     flushes_itself = False
-    topic_filter = staticmethod(range_tile_filter)
+    topic_filter = staticmethod(partial(map_tile_filter, "range-errors"))
     kind: type[CellGPMap] = RangeErrorMap
 
     def __init__(self, store: ErrorMapStore, emap: CellGPMap | None = None) -> None:
@@ -153,5 +154,5 @@ class RangeErrorReplica:
 class MagneticReplica(RangeErrorReplica):
     """Client side core of the magnetic map: a MagneticMap mirrored from its tiles into an ErrorMapStore."""
 
-    topic_filter = staticmethod(magnetic_tile_filter)
+    topic_filter = staticmethod(partial(map_tile_filter, "magnetic"))
     kind = MagneticMap

@@ -13,6 +13,7 @@ import threading
 import time
 from collections.abc import Callable, Hashable, Iterable
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -20,7 +21,7 @@ from ..fingerprint import (Correction, FingerprintConfig, FingerprintMap, Finger
                            TileFormatError, decode_tile, encode_tile)
 from ..fingerprint.map import TileKey
 from .mqtt import BrokerAddress, make_client
-from .topics import tile_filter, tile_topic
+from .topics import map_tile_filter, map_tile_topic
 
 
 class TileChannel(Protocol):
@@ -61,7 +62,7 @@ class FingerprintTiles:
 
     def message(self, key: TileKey, version: int) -> tuple[str, bytes]:
         payload = encode_tile(key, self.fmap.tile_cells(key), self.fmap.config, version)
-        return tile_topic(self.fleet, self._res_mm, key[0], key[1]), payload
+        return map_tile_topic("fingerprints", self.fleet, self._res_mm, key[0], key[1]), payload
 
 
 class TileOutbox:
@@ -106,7 +107,7 @@ class FingerprintReplica:
     """
 
     flushes_itself = True          # every access takes the lock
-    topic_filter = staticmethod(tile_filter)
+    topic_filter = staticmethod(partial(map_tile_filter, "fingerprints"))
 
     def __init__(self, path: str | Path, config: FingerprintConfig | None = None) -> None:
         self.store = FingerprintStore(path, config)

@@ -6,43 +6,24 @@ VDA_MAJOR = "v2"
 VDA_VERSION = "2.0.0"
 
 
-def fingerprint_root(fleet: str) -> str:
-    return f"assistloc/{_level(fleet, 'fleet')}/fingerprints"
+MAP_LAYERS = {"fingerprints": "resolution", "range-errors": "beacon", "magnetic": "component"}
+"""The shared maps' topic layers, each with what its channel level names (the fix map's resolution in mm, a GoT
+beacon, a field component)."""
 
 
-def tile_topic(fleet: str, resolution_mm: int, tx: int, ty: int) -> str:
-    """Retained tile snapshot: assistloc/<fleet>/fingerprints/<resolution mm>/<tx>/<ty>."""
-    return f"{fingerprint_root(fleet)}/{resolution_mm}/{tx}/{ty}"
+def map_root(fleet: str, layer: str) -> str:
+    if layer not in MAP_LAYERS:
+        raise ValueError(f"map layer {layer!r} is not one of {', '.join(MAP_LAYERS)}")
+    return f"assistloc/{_level(fleet, 'fleet')}/{layer}"
 
 
-def tile_filter(fleet: str) -> str:
-    return f"{fingerprint_root(fleet)}/+/+/+"
+def map_tile_topic(layer: str, fleet: str, channel: str | int, tx: int, ty: int) -> str:
+    """Retained tile snapshot: assistloc/<fleet>/<layer>/<channel>/<tx>/<ty>."""
+    return f"{map_root(fleet, layer)}/{_level(str(channel), MAP_LAYERS[layer])}/{tx}/{ty}"
 
 
-def range_error_root(fleet: str) -> str:
-    return f"assistloc/{_level(fleet, 'fleet')}/range-errors"
-
-
-def range_tile_topic(fleet: str, beacon: str, tx: int, ty: int) -> str:
-    """Retained range-error tile snapshot: assistloc/<fleet>/range-errors/<beacon>/<tx>/<ty>."""
-    return f"{range_error_root(fleet)}/{_level(beacon, 'beacon')}/{tx}/{ty}"
-
-
-def range_tile_filter(fleet: str) -> str:
-    return f"{range_error_root(fleet)}/+/+/+"
-
-
-def magnetic_root(fleet: str) -> str:
-    return f"assistloc/{_level(fleet, 'fleet')}/magnetic"
-
-
-def magnetic_tile_topic(fleet: str, component: str, tx: int, ty: int) -> str:
-    """Retained magnetic-map tile snapshot: assistloc/<fleet>/magnetic/<field component>/<tx>/<ty>."""
-    return f"{magnetic_root(fleet)}/{_level(component, 'component')}/{tx}/{ty}"
-
-
-def magnetic_tile_filter(fleet: str) -> str:
-    return f"{magnetic_root(fleet)}/+/+/+"
+def map_tile_filter(layer: str, fleet: str) -> str:
+    return f"{map_root(fleet, layer)}/+/+/+"
 
 
 def vda_topic(manufacturer: str, serial: str, subtopic: str, interface: str = VDA_INTERFACE) -> str:
