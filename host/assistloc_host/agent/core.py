@@ -14,8 +14,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from assistloc_host.agent.config import AgentConfig
-from assistloc_host.agent.estimators import (DRIVE_VARIANT, PATCH_PRIOR_VARIANT, REFERENCE_VARIANT, EstimatorBank,
-                                             RangeEstimator, Track, role_variants)
+from assistloc_host.agent.estimators import (CHECK_VARIANT, DRIVE_VARIANT, PATCH_PRIOR_VARIANT, REFERENCE_VARIANT,
+                                             EstimatorBank, RangeEstimator, Track, role_variants)
+from assistloc_host.agent.reference import ReferenceCheck
 from assistloc_host.fingerprint.map import FingerprintMap
 from assistloc_host.localization.magnetic_map import MagneticMap
 from assistloc_host.ranging.error_map import RangeErrorMap
@@ -73,6 +74,8 @@ class AgentCounters:
     scans: int = 0
     fingerprint_samples: int = 0
     board_resets: int = 0
+    # lead: range pings and field samples not mapped because its reference failed its check (ReferenceCheck)
+    reference_refused: int = 0
 
 
 class RobotAgent:
@@ -99,6 +102,8 @@ class RobotAgent:
         self.drive_variant = DRIVE_VARIANT[cfg.role]
         self.fingerprints = fingerprints if fingerprints is not None else FingerprintMap(cfg.fingerprint)
         self.slam = Slam(cfg.slam) if cfg.role == "lead" else None
+        # lead: its SLAM-fused reference against its GoT filter and its odometry, before a sample is mapped
+        self.reference_check = ReferenceCheck() if cfg.role == "lead" else None
         self.mag = MagCalibration.from_dict(cfg.magnetometer) if cfg.magnetometer else None
         self.state = READY if self.mag is not None else STARTING
         self._spin = MagSpinCalibration(cfg.odometry, turn_rate=CAL_TURN_RATE)
@@ -268,11 +273,22 @@ class RobotAgent:
         self.bank.range_field(tm, bx, by, var)
         if self.role != "lead":
             return
-        reference = self.fingerprints.config.reference
-        if reference == "fused_slam" and tm - self._last_scan_t > REFERENCE_SCAN_AGE_S:
-            return  # same rule as the range-error map: no fresh scan, no reference
-        at = self.bank.pose(tm, REFERENCE_VARIANT[reference])
-        self.magnetic_map.add_field(tm, at.x, at.y, at.yaw, bx, by, var, at.cov[2, 2])
+        if not self._reference_trusted(tm):
+            return  # same rule as the range-error map
+        at = self.bank.pose(tm, REFERENCE_VARIANT[self.fingerprints.config.reference])
+        self.magnetic_map.add_field(tm, at.x, at.y, at.yaw, bx, by, var, at.cov[2, 2], at.cov[:2, :2])
+
+    def _reference_trusted(self, t: float) -> bool:
+        """Whether a sample taken at t may be mapped against the lead's reference: with the SLAM-fused reference, a
+        scan at most REFERENCE_SCAN_AGE_S old and the reference check passed (`ReferenceCheck`)."""
+        if self.fingerprints.config.reference != "fused_slam":
+            return True
+        if t - self._last_scan_t > REFERENCE_SCAN_AGE_S:
+            return False
+        if self.reference_check is not None and not self.reference_check.trusted(t):
+            self.counters.reference_refused += 1
+            return False
+        return True
 
     def on_got(self, t: float, pings: list[tuple[int, int, int]]) -> None:
         """One GoT packet: (tx id, rssi, time of flight µs) per beacon heard."""
@@ -325,10 +341,9 @@ class RobotAgent:
         self.bank.range(t, beacon_id, r, var)
         if self.role != "lead" or not self.ready:
             return
-        reference = self.fingerprints.config.reference
-        if reference == "fused_slam" and t - self._last_scan_t > REFERENCE_SCAN_AGE_S:
+        if not self._reference_trusted(t):
             return
-        at = self.bank.pose(t, REFERENCE_VARIANT[reference])
+        at = self.bank.pose(t, REFERENCE_VARIANT[self.fingerprints.config.reference])
         b = self.cfg.beacons[beacon_id]
         ox, oy = self.cfg.receiver_xy
         c, s = math.cos(at.yaw), math.sin(at.yaw)
@@ -345,11 +360,25 @@ class RobotAgent:
         pose = res.pose
         self.bank.tracks["slam"].add(t, pose[0], pose[1], pose[2])
         self.bank.process(t, "slam", tuple(pose), res.covariance)
+        self._check_reference(t)
         ranges = np.asarray(scan.ranges, float)
         angles = np.asarray(scan.angles, float)
         ok = np.isfinite(ranges) & (ranges > 0.0)
         pts = np.column_stack([ranges[ok] * np.cos(angles[ok]), ranges[ok] * np.sin(angles[ok])])
         self._scan_points = transform_points(self.cfg.slam.laser_pose, pts)
+
+    def _check_reference(self, t: float) -> None:
+        """The SLAM-fused reference at this scan against the GoT filter (which never sees the SLAM) and against the
+        wheel odometry's motion."""
+        if self.reference_check is None or self.fingerprints.config.reference != "fused_slam":
+            return
+        independent = self.bank.filters.get(CHECK_VARIANT)
+        if independent is None or not independent.started or not self.ready:
+            return
+        ref = self.bank.pose(t, REFERENCE_VARIANT["fused_slam"])
+        ind = self.bank.pose(t, CHECK_VARIANT)
+        self.reference_check.update(t, (ref.x, ref.y, ref.yaw), ref.cov[:2, :2], (ind.x, ind.y), ind.cov[:2, :2],
+                                    self._dr_pose)
 
     # ------------------------------------------------------------------ calibration
     def _calibration_sample(self, t: float, raw: tuple[int, int, int]) -> None:

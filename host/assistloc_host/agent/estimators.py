@@ -33,6 +33,9 @@ ROLE_VARIANTS = {
 }
 # The lead estimate each fingerprint reference setting (FingerprintConfig.reference) measures GoT against.
 REFERENCE_VARIANT = {"fused_slam": "slam_fused", "fused": "odom_mag_got", "odometry": "odom_mag"}
+# The lead checks its SLAM-fused reference against this filter before it maps a sample (agent/reference.py): it
+# never sees the SLAM, so a scan match that slid or jumped shows as a disagreement beyond both covariances.
+CHECK_VARIANT = "odom_mag_got"
 # The client's fix-domain patch takes its prior (which alternative, which cell) from this filter when it runs.
 PATCH_PRIOR_VARIANT = "odom_mag_patched"
 # What a robot runs with `estimators = "drive"` (a deployed robot): the estimate it steers by, the lead's
@@ -44,7 +47,7 @@ def role_variants(role: str, estimators: str, reference: str) -> tuple[str, ...]
     """The estimator variants a robot of this role runs."""
     if estimators == "compare":
         return ROLE_VARIANTS[role]
-    own = (DRIVE_VARIANT[role],) + ((REFERENCE_VARIANT[reference], "slam") if role == "lead" else ())
+    own = (DRIVE_VARIANT[role],) + ((REFERENCE_VARIANT[reference], "slam", CHECK_VARIANT) if role == "lead" else ())
     return tuple(dict.fromkeys(own + ("got_raw", "got_patched")))
 
 

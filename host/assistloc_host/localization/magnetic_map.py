@@ -47,10 +47,11 @@ class MagneticMap(CellGPMap):
     prior_sigmas = (0.003, 0.006, 0.012, 0.025, 0.05, 0.1, 0.2)
 
     def add_field(self, t: float, x: float, y: float, yaw: float, bx: float, by: float, field_var: float,
-                  yaw_var: float = 0.0) -> bool:
+                  yaw_var: float = 0.0, pose_cov=None) -> bool:
         """One calibrated body-frame horizontal field sample (bx, by) (gauss, variance field_var per component)
-        taken at (x, y) with heading yaw (variance yaw_var): rotated into the map frame, the heading's
-        uncertainty on the perpendicular component. False (counted, `last_rejected`) for bad input."""
+        taken at (x, y) with heading yaw (variance yaw_var) and position covariance pose_cov (2x2): rotated into
+        the map frame, the heading's uncertainty on the perpendicular component, the position's through the
+        anomaly's expected gradient (`field_slope`). False (counted, `last_rejected`) for bad input."""
         if not all(math.isfinite(v) for v in (t, x, y, yaw, bx, by, field_var, yaw_var)) or field_var <= 0.0:
             self._reject(f"field sample not finite or without variance: t {t}, at ({x}, {y}), yaw {yaw}, "
                          f"field ({bx}, {by}), variance {field_var}, yaw variance {yaw_var}")
@@ -60,10 +61,21 @@ class MagneticMap(CellGPMap):
         if max(abs(fx), abs(fy)) > self.config.max_error:  # both components or neither
             self._reject(f"field ({fx:.3g}, {fy:.3g}) G beyond max_error {self.config.max_error} G")
             return False
+        # a position error dp moves each component by grad F_i . dp: E[(grad F_i . dp)^2] = slope^2 tr(P) for an
+        # isotropic field whose gradient components have spread `slope` (the sample is not the field where it says)
+        pos_var = 0.0
+        if pose_cov is not None:
+            pos_var = self.field_slope ** 2 * (float(pose_cov[0][0]) + float(pose_cov[1][1]))
         # d F / d yaw = (-F_y, F_x): a heading error of variance yaw_var moves F perpendicular to itself
-        ok_x = self.add_error("x", t, x, y, fx, field_var + yaw_var * fy * fy)
-        ok_y = self.add_error("y", t, x, y, fy, field_var + yaw_var * fx * fx)
+        ok_x = self.add_error("x", t, x, y, fx, field_var + pos_var + yaw_var * fy * fy)
+        ok_y = self.add_error("y", t, x, y, fy, field_var + pos_var + yaw_var * fx * fx)
         return ok_x and ok_y
+
+    @property
+    def field_slope(self) -> float:
+        """Spread of a field component's gradient (G/m): the anomaly's change across one cell
+        (`within_cell_sigma`, 0.055 G over a 1.9 m correlation length) per cell width."""
+        return self.config.within_cell_sigma / self.config.cell
 
     @property
     def ready(self) -> bool:

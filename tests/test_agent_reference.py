@@ -1,0 +1,133 @@
+"""The lead's reference check before it maps a sample (agent/reference.py, RobotAgent._reference_trusted) and the
+lead's pose uncertainty carried into a mapped sample's variance."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from assistloc_host.agent.reference import ABSOLUTE, RELATIVE, ReferenceCheck, ReferenceCheckConfig
+from assistloc_host.localization.magnetic_map import MagneticMap
+from assistloc_host.sim.lidar_model import RPLidarA1Model
+from assistloc_host.sim.world import Box, World
+from test_agent_core import BEACONS, _ready, mag_raw
+
+REF_SIGMA, IND_SIGMA = 0.03, 0.10  # m: stated sigmas of the reference and of the independent estimate
+
+
+def _drive(check: ReferenceCheck, seconds: float, ref_offset, ind_sigma: float = IND_SIGMA, seed: int = 1):
+    """A robot driving +x at 0.25 m/s, checked at 5.5 Hz: odometry exact, the reference truth + its stated noise +
+    ref_offset(t) (m along x), the independent estimate truth + its stated noise. Returns (t, passed, trusted)."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for k in range(int(seconds * 5.5)):
+        t = k / 5.5
+        x = 0.25 * t
+        ref = (x + ref_offset(t) + rng.normal(0, REF_SIGMA), rng.normal(0, REF_SIGMA), 0.0)
+        ind = (x + rng.normal(0, ind_sigma), rng.normal(0, ind_sigma))
+        ok = check.update(t, ref, np.eye(2) * REF_SIGMA ** 2, ind, np.eye(2) * ind_sigma ** 2, (x, 0.0, 0.0))
+        rows.append((t, ok, check.trusted(t)))
+    return np.array(rows)
+
+
+def test_a_reference_as_good_as_it_says_is_trusted():
+    rows = _drive(ReferenceCheck(), 120.0, lambda t: 0.0)
+    assert rows[:, 1].mean() >= 0.99
+    assert rows[5:, 2].mean() >= 0.98
+
+
+def test_a_reference_that_jumps_by_half_a_metre_is_refused_for_the_whole_disagreement():
+    check = ReferenceCheck()
+    rows = _drive(check, 60.0, lambda t: 0.5 if 20.0 <= t < 40.0 else 0.0)
+    t, trusted = rows[:, 0], rows[:, 2].astype(bool)
+    assert not trusted[(t >= 20.0) & (t < 40.0)].any()
+    assert trusted[(t > 5.0) & (t < 20.0)].mean() > 0.95
+    assert trusted[t > 40.0 + check.config.hold_s + check.config.window_s].mean() > 0.95
+    assert check.failures[ABSOLUTE] > 0 and check.failures[RELATIVE] > 0
+
+
+def test_a_reference_sliding_away_from_the_odometry_is_refused_even_if_the_independent_estimate_is_loose():
+    # a scan match sliding along an aisle at 0.1 m/s; the independent estimate too loose (1 m) to tell
+    check = ReferenceCheck()
+    rows = _drive(check, 60.0, lambda t: 0.1 * (min(t, 30.0) - 20.0) if t >= 20.0 else 0.0, ind_sigma=1.0)
+    t, trusted = rows[:, 0], rows[:, 2].astype(bool)
+    assert trusted[(t > 5.0) & (t < 20.0)].mean() > 0.95
+    # seen within one window (0.2 m of slide beyond the odometry's 0.02 m + 5 %), refused until it stops
+    assert trusted[(t >= 20.0 + check.config.window_s) & (t < 30.0)].mean() < 0.05
+    assert check.failures[RELATIVE] >= 5  # the relative test sees it (the absolute one only by chance)
+
+
+def test_nothing_is_trusted_before_the_first_check_and_the_config_refuses_nonsense():
+    assert not ReferenceCheck().trusted(0.0)
+    with pytest.raises(ValueError):
+        ReferenceCheckConfig(window_s=0.0)
+
+
+def test_a_field_sample_carries_the_position_covariance_projected_on_the_field_gradient():
+    sure, loose = MagneticMap(), MagneticMap()
+    var = 0.002 ** 2
+    p = np.eye(2) * 0.3 ** 2
+    assert sure.add_field(0.0, 1.0, 1.0, 0.0, 0.2, 0.05, var, 0.0)
+    assert loose.add_field(0.0, 1.0, 1.0, 0.0, 0.2, 0.05, var, 0.0, p)
+    for ch in ("x", "y"):
+        w_sure = next(iter(sure.cells[ch].values())).w
+        w_loose = next(iter(loose.cells[ch].values())).w
+        assert w_sure == pytest.approx(1.0 / var)
+        assert w_loose == pytest.approx(1.0 / (var + loose.field_slope ** 2 * 2 * 0.3 ** 2))
+    assert loose.field_slope == pytest.approx(0.03)  # 0.006 G over a 0.2 m cell
+
+
+ROOM = World([Box(0.5, -3.5, 9.0, 0.2, 0.0, "wall"), Box(0.5, 4.5, 9.0, 0.2, 0.0, "wall"),
+              Box(-4.0, 0.5, 0.2, 8.0, 0.0, "wall"), Box(5.0, 0.5, 0.2, 8.0, 0.0, "wall"),
+              Box(1.5, 2.5, 0.6, 0.6, 0.0, "box"), Box(-1.0, -1.5, 0.8, 0.4, 0.0, "box")])
+
+
+def test_a_lead_whose_slam_jumps_maps_no_ping_during_the_disagreement():
+    agent, wheels = _ready(role="lead", pose=(0.0, 0.0, 0.0))
+    lidar = RPLidarA1Model(ROOM, np.random.default_rng(3))
+    real_process = agent.slam.process
+    jump = [math.inf]  # when the SLAM's pose begins to slip
+
+    def process(t, scan, odom):
+        """Matches that slip along x by 0.5 m within 2 s and stay there, each stated as sure as before: small steps
+        that the fusion's gate lets through (one 0.5 m step it refuses), so the fused reference follows."""
+        res = real_process(t, scan, odom)
+        res.pose = res.pose + np.array([min(0.5, 0.25 * max(0.0, t - jump[0])), 0.0, 0.0])
+        return res
+    agent.slam.process = process
+    agent.set_goals([(2.0, 0.0), (2.0, 1.0)])
+    samples = lambda: sum(c.n for cells in agent.range_map.cells.values() for c in cells.values())  # noqa: E731
+    cmd = agent.control(0.0)
+    next_scan, marks = 0.0, {}
+    last = off_steps = mapped_while_off = 0
+    for k in range(1, 2601):
+        t = k / 100
+        counts = wheels.step(cmd.left, cmd.right, 0.01)
+        agent.on_odometry(t, *counts)
+        if k % 4:
+            agent.on_magnetometer(t, *mag_raw(wheels.yaw), 0)
+        if k % 5 == 0:
+            cmd = agent.control(t)
+        if k % 8 == 0:
+            b = BEACONS[1 + (k // 8) % 4]
+            r = math.dist((wheels.x, wheels.y, agent.cfg.receiver_z), (b.x, b.y, b.z))
+            agent.on_got(t, [(b.id, 100, r / 343.0 * 1e6)])
+        if t >= next_scan:
+            pose = (wheels.x, wheels.y, wheels.yaw)
+            rev = lidar.revolution(t, lambda ts: tuple(np.full(len(ts), v) for v in pose))
+            agent.on_scan(rev.end_time, rev)
+            next_scan = rev.end_time
+        if k == 1200:
+            marks["before"] = samples()
+            jump[0] = t
+        ref = agent.bank.pose(t, "slam_fused")
+        if math.hypot(ref.x - wheels.x, ref.y - wheels.y) > 0.1:  # the reference is off: nothing may be mapped
+            off_steps += 1
+            mapped_while_off += samples() - last
+        last = samples()
+    assert marks["before"] > 20  # mapped while its reference agreed with its GoT filter
+    assert off_steps >= 50  # the fused reference followed the slip part of the way (0.1 m or more) for 0.5 s or more
+    assert mapped_while_off == 0
+    assert agent.counters.reference_refused > 50
