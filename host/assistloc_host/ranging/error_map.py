@@ -211,6 +211,15 @@ class CellGPMap:
         i = (ix % n) * n + iy % n
         return g[0][i], g[1][i]
 
+    def covers(self, beacon: str, x: float, y: float) -> bool:
+        """Whether a cell of the channel lies within the prediction's reach of (x, y)'s tile (`support` length
+        scales): where not, `lookup` gives the prior alone."""
+        n = self.config.tile_cells
+        tile = (beacon, (math.floor(x / self.config.cell) // n, math.floor(y / self.config.cell) // n))
+        if tile in self._dirty:
+            self._build(tile)
+        return tile in self._grids
+
     def rebuild(self) -> None:
         """Recompute every tile whose data changed (lookups do it lazily otherwise)."""
         for tile in list(self._dirty):
@@ -350,9 +359,11 @@ class RangeErrorMap(CellGPMap):
 
     def correction(self, beacon: str, x: float, y: float) -> tuple[float, float, float]:
         """What a range filter applies to beacon's range at (x, y): (mean, variance, decorrelation length). A beacon
-        the map holds no sample of, with no physical model, gets none (0, 0, inf): the map's prior would only claim
-        an error spread the filter's own bias state already carries, and weaken every range it is added to."""
-        if self.prior_mean is None and not self.cells.get(beacon):   # every stored cell has weight > 0
+        the map holds no sample of near (x, y) (`covers`), with no physical model, gets none (0, 0, inf): the map's
+        prior would only claim an error spread the filter's own bias state already carries, and weaken every range
+        it is added to; and its fitted trend, carried from where the lead mapped to where it never did, is an
+        extrapolation (a lead that refused the samples of half the floor fits it on the other half)."""
+        if self.prior_mean is None and not self.covers(beacon, x, y):
             return 0.0, 0.0, math.inf
         mean, var = self.lookup(beacon, x, y)
         return mean, var, self.residual_length(beacon)
