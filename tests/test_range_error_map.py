@@ -151,3 +151,18 @@ def test_a_beacon_the_map_never_heard_gets_no_correction_and_no_added_uncertaint
     mean, var, length = emap.correction("A", 1.0, 1.0)
     assert abs(mean - 0.12) < 0.03 and 0.0 < var < 0.3 ** 2 and math.isfinite(length)
     assert emap.correction("B", 1.0, 1.0) == (0.0, 0.0, math.inf)
+
+
+def test_no_correction_where_the_lead_never_mapped_even_with_a_fitted_trend():
+    # a +0.2 m error (a far beacon's ranges over the racking) mapped in one corner only: the fitted constant trend
+    # must not become a +0.2 m correction 10 m away, where nothing was measured
+    emap = RangeErrorMap()
+    rng = np.random.default_rng(4)
+    for i in range(400):
+        x, y = rng.uniform(0.0, 2.0), rng.uniform(0.0, 2.0)
+        emap.add_error("7", float(i), x, y, 0.2 + rng.normal(0.0, 0.02), 0.02 ** 2)
+    emap.fit_prior()
+    near = emap.correction("7", 1.0, 1.0)
+    assert near[0] == pytest.approx(0.2, abs=0.03) and near[1] > 0.0
+    assert emap.lookup("7", 12.0, 12.0)[0] > 0.1  # the GP's prior mean (the fitted trend) out there ...
+    assert emap.correction("7", 12.0, 12.0) == (0.0, 0.0, math.inf)  # ... is not applied
