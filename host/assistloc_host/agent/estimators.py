@@ -27,15 +27,18 @@ DIRECT_VARIANTS = ("slam", "got_raw", "got_patched")
 RANGE_VARIANTS = {"odom_mag_ranges": False, "odom_mag_ranges_assisted": True}
 
 ROLE_VARIANTS = {
-    "lead": ("odom_mag", "odom_mag_got", "slam_fused", "slam", "got_raw", "got_patched"),
+    "lead": ("odom_mag", "odom_mag_got", "odom_mag_ranges", "slam_fused", "slam", "got_raw", "got_patched"),
     "client": ("odom_mag", "odom_mag_got", "odom_mag_patched", "odom_mag_ranges", "odom_mag_ranges_assisted",
                "got_raw", "got_patched"),
 }
 # The lead estimate each fingerprint reference setting (FingerprintConfig.reference) measures GoT against.
 REFERENCE_VARIANT = {"fused_slam": "slam_fused", "fused": "odom_mag_got", "odometry": "odom_mag"}
 # The lead checks its SLAM-fused reference against this filter before it maps a sample (agent/reference.py): it
-# never sees the SLAM, so a scan match that slid or jumped shows as a disagreement beyond both covariances.
-CHECK_VARIANT = "odom_mag_got"
+# never sees the SLAM, so a scan match that slid or jumped shows as a disagreement beyond both covariances. Not
+# the GoT-fix filter: its fixes' errors last tens of seconds and are fused as white noise, so its covariance is
+# too small for the test (thesis-maze seeds 1-2: it refused most of the lead's samples, the assisted clients
+# went 0.04-0.05 -> 0.15-0.34 m).
+CHECK_VARIANT = "odom_mag_ranges"
 # The client's fix-domain patch takes its prior (which alternative, which cell) from this filter when it runs.
 PATCH_PRIOR_VARIANT = "odom_mag_patched"
 # What a robot runs with `estimators = "drive"` (a deployed robot): the estimate it steers by, the lead's
