@@ -91,10 +91,10 @@ def test_a_lead_whose_slam_jumps_maps_no_ping_during_the_disagreement():
     jump = [math.inf]  # when the SLAM's pose begins to slip
 
     def process(t, scan, odom):
-        """Matches that slip along x by 0.5 m within 2 s and stay there, each stated as sure as before: small steps
+        """Matches that slip along x by 0.5 m within 5 s and stay there, each stated as sure as before: small steps
         that the fusion's gate lets through (one 0.5 m step it refuses), so the fused reference follows."""
         res = real_process(t, scan, odom)
-        res.pose = res.pose + np.array([min(0.5, 0.25 * max(0.0, t - jump[0])), 0.0, 0.0])
+        res.pose = res.pose + np.array([min(0.5, 0.1 * max(0.0, t - jump[0])), 0.0, 0.0])
         return res
     agent.slam.process = process
     agent.set_goals([(2.0, 0.0), (2.0, 1.0)])
