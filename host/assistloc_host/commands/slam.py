@@ -63,7 +63,7 @@ def run_log(path: Path, resolution: float = 0.05, max_range: float = 20.0,
             continue
         if slam is None:
             slam = Slam(SlamConfig(resolution=resolution, max_range=max_range,
-                                   map_max_range=min(12.0, max_range), match_max_range=min(12.0, max_range),
+                                   map_max_range=min(6.0, max_range), match_max_range=min(5.0, max_range),
                                    laser_pose=tuple(float(v) for v in rec.laser_pose), loop_closure=loop_closure))
         t0, c0 = time.perf_counter(), time.process_time()
         slam.process(rec.t, Scan(rec.angles, rec.ranges), rec.odom_pose)

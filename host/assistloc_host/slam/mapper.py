@@ -22,13 +22,11 @@ class SlamConfig:
     min_range: float = 0.15
     max_range: float = 12.0
     laser_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)  # laser in base_link
-    # Points are mapped and matched to the sensor's range: in an aisle between two long parallel faces the end walls
-    # (5-12 m off) are the only along-aisle structure, and with a 5 / 6 m limit the estimate slid along the aisle.
-    map_max_range: float = 12.0
-    match_max_range: float = 12.0
-    # The running local map is rebuilt from the keyframes this close to the robot: older ones far off carry whatever
-    # error the graph still has there (11 m was worse on every log than 5 m, docs/slam.md).
-    rebuild_radius: float = 5.0
+    # Far hits are sparse dots on walls seen at grazing incidence; mapping them makes fake along-wall structure.
+    map_max_range: float = 6.0
+    # Matching uses points this far at most: they land inside the area the last map update covered, so the edge of the
+    # mapped area (where a wall seems to end) cannot pull the estimate backwards.
+    match_max_range: float = 5.0
     update_distance: float = 0.2  # map update + keyframe after this much motion (m)
     update_yaw: float = 0.15  # (rad)
     max_match_points: int = 500  # denser scans are strided down for matching (the map still gets all)
@@ -269,7 +267,7 @@ class Slam:
         return self._grid
 
     def rebuild_map(self) -> None:
-        """Re-integrate the keyframes within rebuild_radius of the robot at their
+        """Re-integrate the keyframes within match_max_range of the robot (what the next matches can see) at their
         optimised poses into a fresh grid; `grid` adds the others when the full map is asked for.
 
         Until the robot returns to an old place, the map it matches against is then what it mapped since: a
@@ -280,7 +278,7 @@ class Slam:
         self._grid = self._grid.empty_like()
         nodes = np.array(self.graph.nodes)
         dist = np.hypot(nodes[:, 0] - self.pose[0], nodes[:, 1] - self.pose[1])
-        near = np.flatnonzero(dist <= self.config.rebuild_radius)
+        near = np.flatnonzero(dist <= self.config.match_max_range)
         for k in near:
             self._integrate(self._grid, nodes[k], self.keyframes[k])
         # The rest in time order, so what faded from the map stays faded.
@@ -422,7 +420,7 @@ class Slam:
                 self._apply_solution()
                 return
             here = compose(sol[-1], relative(g.nodes[n0 - 1], self.pose))
-            near = np.flatnonzero(np.hypot(sol[:, 0] - here[0], sol[:, 1] - here[1]) <= cfg.rebuild_radius)
+            near = np.flatnonzero(np.hypot(sol[:, 0] - here[0], sol[:, 1] - here[1]) <= cfg.match_max_range)
             self._update = [self._grid.empty_like(), near.tolist(), set(near.tolist())]
         grid, todo, near = self._update
         for k in todo[:keyframes]:
