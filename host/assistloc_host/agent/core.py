@@ -377,7 +377,7 @@ class RobotAgent:
         wheel odometry's motion."""
         if self.reference_check is None or self.fingerprints.config.reference != "fused_slam":
             return
-        independent = self.bank.filters.get(CHECK_VARIANT) or self.bank.ranging.get(CHECK_VARIANT)
+        independent = self.bank.ranging.get(CHECK_VARIANT)  # a tightly coupled range filter
         if independent is None or not independent.started or not self.ready:
             return
         ref = self.bank.pose(t, REFERENCE_VARIANT["fused_slam"])
