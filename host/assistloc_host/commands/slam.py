@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from assistloc_host.slam.carmen import CarmenFormatError, CarmenOdometry, read_log, with_odometry
+from assistloc_host.slam.carmen import CarmenFormatError, CarmenOdometry, carmen_config, read_log, with_odometry
 from assistloc_host.slam.grid import MapTooLargeError
 from assistloc_host.slam.map_io import save_map
-from assistloc_host.slam.mapper import Slam, SlamConfig
+from assistloc_host.slam.mapper import Slam
 from assistloc_host.slam.scan import Scan
 
 HELP = ("offline SLAM on a CARMEN log (ODOM + FLASER/ROBOTLASER1): writes map.pgm, map.yaml, trajectory.csv, "
@@ -62,9 +62,7 @@ def run_log(path: Path, resolution: float = 0.05, max_range: float = 20.0,
                 slam.add_odometry(rec.t, rec.pose)
             continue
         if slam is None:
-            slam = Slam(SlamConfig(resolution=resolution, max_range=max_range,
-                                   map_max_range=min(6.0, max_range), match_max_range=min(5.0, max_range),
-                                   laser_pose=tuple(float(v) for v in rec.laser_pose), loop_closure=loop_closure))
+            slam = Slam(carmen_config(max_range, resolution, rec.laser_pose, loop_closure))
         t0, c0 = time.perf_counter(), time.process_time()
         slam.process(rec.t, Scan(rec.angles, rec.ranges), rec.odom_pose)
         ms.append((time.perf_counter() - t0) * 1e3)

@@ -19,10 +19,26 @@ from typing import Iterator
 import numpy as np
 
 from assistloc_host.slam.geometry import relative
+from assistloc_host.slam.mapper import SlamConfig
 
 
 # No building a robot maps is 1,000 km across; a coordinate beyond it is a corrupt field, not a place.
 MAX_COORDINATE_M = 1.0e6
+
+
+# The Radish logs' lasers are SICK LMS 200/291 (FLASER lines): range error about constant with range, statistical
+# 5 mm (1 sigma) and systematic +-15 mm in mm mode (datasheet figures; SICK's LMS5xx knowledge-base values, 6-9 mm and
+# +-25-35 mm over 1-20 m, show the same flat profile). The systematic bound is taken as the sigma.
+SICK_LMS_RANGE_SIGMA = 0.015
+
+
+def carmen_config(max_range: float, resolution: float, laser_pose, loop_closure: bool) -> SlamConfig:
+    """SLAM settings for a CARMEN log: the SICK's range noise; hits are mapped as far as the noise model allows
+    (up to max_range); matching keeps the default match_max_range."""
+    return SlamConfig(resolution=resolution, max_range=max_range, map_max_range=max_range,
+                      match_max_range=min(SlamConfig.match_max_range, max_range),
+                      range_sigma_const=SICK_LMS_RANGE_SIGMA, range_sigma_rel=0.0,
+                      laser_pose=tuple(float(v) for v in laser_pose), loop_closure=loop_closure)
 
 
 class CarmenFormatError(ValueError):

@@ -120,7 +120,7 @@ class OccupancyGrid:
         # Free samples stop short of the hit: by one cell, and on surfaces seen at grazing incidence by the length
         # over which the ray runs within 1.5 cells of the surface, or far walls erode under the rays sliding along
         # them and the eroded pattern drags the matcher along corridors.
-        n = np.maximum(((length - _free_margin(endpoints, d, length, res)) / step).astype(np.int64), 0)
+        n = np.maximum(((length - _free_margin(incidence_sin(endpoints, d, length), res)) / step).astype(np.int64), 0)
         ray = np.repeat(np.arange(len(n)), n)
         k = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
         frac = k * step / np.maximum(length[ray], 1e-9)
@@ -219,21 +219,27 @@ def _surface_samples(hits: np.ndarray, res: float, max_gap: float = 0.25) -> np.
     return np.vstack([hits, fill])
 
 
-def _free_margin(endpoints: np.ndarray, d: np.ndarray, length: np.ndarray, res: float) -> np.ndarray:
-    """Per ray, how far before the hit free-space clearing stops: res / sin(incidence), capped to 20 cells.
-
-    The surface direction at each hit is taken from its neighbours in scan order; across a depth jump
-    (neighbours farther apart than 0.3 m) the hit counts as head-on.
-    """
+def incidence_sin(endpoints: np.ndarray, d: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """Per hit, sin of the angle between the beam (d, of the given length) and the surface, whose direction is taken
+    from the hit's neighbours in scan order; NaN across a depth jump (neighbours farther apart than 0.3 m), where
+    the surface is not known."""
     if len(endpoints) < 3:
-        return np.full(len(endpoints), res)
+        return np.full(len(endpoints), np.nan)
     tangent = np.empty_like(endpoints)
     tangent[1:-1] = endpoints[2:] - endpoints[:-2]
     tangent[0] = endpoints[1] - endpoints[0]
     tangent[-1] = endpoints[-1] - endpoints[-2]
     tl = np.hypot(tangent[:, 0], tangent[:, 1])
     sin_inc = np.abs(d[:, 0] * tangent[:, 1] - d[:, 1] * tangent[:, 0]) / np.maximum(tl * length, 1e-12)
-    sin_inc = np.where(tl > 0.3, 1.0, sin_inc)
+    return np.where(tl > 0.3, np.nan, sin_inc)
+
+
+def _free_margin(sin_inc: np.ndarray, res: float) -> np.ndarray:
+    """Per ray, how far before the hit free-space clearing stops: 1.5 res / sin(incidence), capped to 20 cells, one
+    cell where the incidence is not known (a depth jump: the hit counts as head-on)."""
+    if len(sin_inc) < 3:
+        return np.full(len(sin_inc), res)
+    sin_inc = np.where(np.isnan(sin_inc), 1.0, sin_inc)
     return np.minimum(1.5 * res / np.maximum(sin_inc, 1e-3), 20 * res).clip(min=res)
 
 

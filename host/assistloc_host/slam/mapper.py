@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from assistloc_host.slam.geometry import compose, relative, transform_points, wrap
-from assistloc_host.slam.grid import OccupancyGrid
+from assistloc_host.slam.grid import OccupancyGrid, incidence_sin
 from assistloc_host.slam.matcher import (MatcherConfig, ScanMatcher, correlative_search, gauss_newton,
                                          mahalanobis2, scan_information, score_overlap)
 from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
@@ -27,6 +27,17 @@ class SlamConfig:
     # Matching uses points this far at most: they land inside the area the last map update covered, so the edge of the
     # mapped area (where a wall seems to end) cannot pull the estimate backwards.
     match_max_range: float = 5.0
+    # Range noise of the sensor (1 sigma): range_sigma_const + range_sigma_rel * r. Defaults: the RPLidar A1 as the
+    # simulator models it (2 mm + 0.5 %; datasheet: resolution < 1 % of the distance); CARMEN logs (SICK LMS) declare
+    # their own (carmen.carmen_config).
+    range_sigma_const: float = 0.002
+    range_sigma_rel: float = 0.005
+    # A hit is mapped only if its expected error across the surface it hit (the range noise and the keyframe's yaw
+    # uncertainty levered by the range, each projected on the surface normal: Slam.normal_sigma) is at most this many
+    # cells; beyond a cell it would mark a cell next to the wall's own. map_max_range caps it where a sensor's noise
+    # model does not hold (the A1: see docs/slam.md, "Far points from the noise model").
+    map_max_sigma_cells: float = 1.0
+    rebuild_radius: float = 5.0  # a rebuilt matching map takes the keyframes within this distance of the robot (m)
     update_distance: float = 0.2  # map update + keyframe after this much motion (m)
     update_yaw: float = 0.15  # (rad)
     max_match_points: int = 500  # denser scans are strided down for matching (the map still gets all)
@@ -90,6 +101,8 @@ class Keyframe:
     t: float
     points: np.ndarray  # base frame, de-skewed
     sensor: np.ndarray  # laser position in the base frame
+    yaw_sigma: float = 0.0  # the keyframe's yaw uncertainty (1 sigma) from its match (rad)
+    mapped: np.ndarray | None = None  # per point: goes into the map (Slam.mapped_hits)
 
 
 class Slam:
@@ -228,13 +241,40 @@ class Slam:
         near = pts[np.hypot(*(pts - np.asarray(cfg.laser_pose[:2])).T) <= cfg.match_max_range]
         return near[::max(1, int(math.ceil(len(near) / cfg.max_match_points)))]
 
+    def range_sigma(self, r: np.ndarray) -> np.ndarray:
+        """The sensor's range noise (1 sigma, m) at ranges r."""
+        return self.config.range_sigma_const + self.config.range_sigma_rel * r
+
+    def normal_sigma(self, points: np.ndarray, sensor: np.ndarray, yaw_sigma: float) -> np.ndarray:
+        """Expected error (1 sigma) of each hit normal to the surface it hit: the range error moves a hit along the
+        beam, sigma_r(r) sin(alpha) across the surface (alpha = angle between beam and surface), a yaw error moves it
+        across the beam, r sigma_yaw cos(alpha); where the surface is not known (a depth jump), the larger of both."""
+        d = points - sensor
+        r = np.hypot(d[:, 0], d[:, 1])
+        sin_a = incidence_sin(points, d, r)
+        s_r, s_t = self.range_sigma(r), r * yaw_sigma
+        known = ~np.isnan(sin_a)
+        sin_a = np.where(known, sin_a, 1.0)
+        cos_a = np.sqrt(np.clip(1.0 - sin_a ** 2, 0.0, 1.0))
+        return np.where(known, np.hypot(s_r * sin_a, s_t * cos_a), np.maximum(s_r, s_t))
+
+    def mapped_hits(self, kf: Keyframe) -> np.ndarray:
+        """Which of a keyframe's hits go into the map: within map_max_range, and precise to a cell across the
+        surface they hit (map_max_sigma_cells)."""
+        cfg = self.config
+        r = np.hypot(*(kf.points - kf.sensor).T)
+        sig = self.normal_sigma(kf.points.astype(float), kf.sensor, kf.yaw_sigma)
+        return (r <= cfg.map_max_range) & (sig <= cfg.map_max_sigma_cells * cfg.resolution)
+
     def _reference_scan(self, t: float) -> None:
         k = len(self.graph.nodes) - 1
         self._scan_refs.append((t, k, relative(self.graph.nodes[k], self.pose)))
 
     def _insert_keyframe(self, t: float, pts: np.ndarray) -> None:
         sensor = np.array(self.config.laser_pose[:2], float)
-        self.keyframes.append(Keyframe(t, pts.astype(np.float32), sensor))
+        kf = Keyframe(t, pts.astype(np.float32), sensor, math.sqrt(max(float(self.covariance[2, 2]), 0.0)))
+        kf.mapped = self.mapped_hits(kf)
+        self.keyframes.append(kf)
         k = self.graph.add_node(self.pose)
         if k > 0:
             info = self._chain_information(k - 1)
@@ -254,8 +294,7 @@ class Slam:
         return np.linalg.inv(cov)
 
     def _integrate(self, grid: OccupancyGrid, pose, kf: Keyframe) -> None:
-        near = np.hypot(*(kf.points - kf.sensor).T) <= self.config.map_max_range
-        grid.integrate(transform_points(pose, kf.sensor[None, :])[0], transform_points(pose, kf.points[near]))
+        grid.integrate(transform_points(pose, kf.sensor[None, :])[0], transform_points(pose, kf.points[kf.mapped]))
 
     @property
     def grid(self) -> OccupancyGrid:
@@ -278,7 +317,7 @@ class Slam:
         self._grid = self._grid.empty_like()
         nodes = np.array(self.graph.nodes)
         dist = np.hypot(nodes[:, 0] - self.pose[0], nodes[:, 1] - self.pose[1])
-        near = np.flatnonzero(dist <= self.config.match_max_range)
+        near = np.flatnonzero(dist <= self.config.rebuild_radius)
         for k in near:
             self._integrate(self._grid, nodes[k], self.keyframes[k])
         # The rest in time order, so what faded from the map stays faded.
@@ -420,7 +459,7 @@ class Slam:
                 self._apply_solution()
                 return
             here = compose(sol[-1], relative(g.nodes[n0 - 1], self.pose))
-            near = np.flatnonzero(np.hypot(sol[:, 0] - here[0], sol[:, 1] - here[1]) <= cfg.match_max_range)
+            near = np.flatnonzero(np.hypot(sol[:, 0] - here[0], sol[:, 1] - here[1]) <= cfg.rebuild_radius)
             self._update = [self._grid.empty_like(), near.tolist(), set(near.tolist())]
         grid, todo, near = self._update
         for k in todo[:keyframes]:
