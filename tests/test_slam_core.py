@@ -101,6 +101,22 @@ def test_incremental_fields_equal_full_recompute() -> None:
         np.testing.assert_array_equal(f.field, full.field)
 
 
+def test_fields_follow_cleared_cells_and_free_passes_only_extend_the_known_mask() -> None:
+    """The fields are refreshed only where occupancy flipped; passes through free space update the known mask."""
+    g = mapped_room()
+    g.likelihood_fields(3)
+    before = g.occupied().copy()
+    empty = World(boxes=ROOM.boxes[:4])  # the block and the post taken away: their cells are cleared
+    for _ in range(12):
+        g.integrate((0.5, -0.5), ring_scan(empty, (0.5, -0.5, 0.0)) + [0.5, -0.5])
+        inc = g.likelihood_fields(3)
+    assert np.count_nonzero(before & ~g.occupied()) > 20  # the block's faces faded
+    for k, f in enumerate(inc):
+        full = LikelihoodField.from_occupied(g.occupied(), 0.05 * (1 << k), g.origin, 1 << k)
+        np.testing.assert_array_equal(f.field, full.field)
+    np.testing.assert_array_equal(inc[0].known, g.known())
+
+
 def test_fields_of_a_rebuilt_grid_cover_what_it_got_and_equal_a_full_recompute() -> None:
     """A fresh grid over the same cells (a map rebuild) computes its fields only around what was integrated."""
     g = mapped_room()

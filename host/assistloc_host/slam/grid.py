@@ -42,9 +42,12 @@ class OccupancyGrid:
         self.version = 0  # bumped on every change
         self._fields: list[LikelihoodField] | None = None
         self._known: np.ndarray | None = None
-        # Cells changed since the fields were made: a box, "all", or None (nothing; on a grid that has never had
-        # fields, a blank one: its fields start as zeros and only the box it got since is computed).
+        # Cells whose occupancy flipped since the fields were made: a box, "all", or None (nothing; on a grid that has
+        # never had fields, a blank one: its fields start as zeros and only the box it got since is computed). The
+        # fields depend on occupancy only; a free pass through free space changes just the known mask, tracked apart
+        # (`_seen`), so a long ray does not make its whole box's distance transform be redone.
         self._dirty: tuple[int, int, int, int] | str | None = None
+        self._seen: tuple[int, int, int, int] | None = None
 
     def empty_like(self) -> "OccupancyGrid":
         """An unobserved grid over the same cells (a rebuild that need not grow step by step)."""
@@ -133,6 +136,7 @@ class OccupancyGrid:
         c1 = max(fc[:, 0].max(initial=hc[:, 0].max()), hc[:, 0].max()) + 1
         r1 = max(fc[:, 1].max(initial=hc[:, 1].max()), hc[:, 1].max()) + 1
         win = self.logodds[r0:r1, c0:c1]
+        was = win > 0.0
         free = np.zeros(win.shape, bool)
         free[fc[:, 1] - r0, fc[:, 0] - c0] = True
         hit = np.zeros(win.shape, bool)
@@ -141,15 +145,12 @@ class OccupancyGrid:
         win[free] += self.l_free
         win[hit] += self.l_occ
         np.clip(win, -self.clamp, self.clamp, out=win)
-        self._mark_dirty(r0, c0, r1, c1)
-
-    def _mark_dirty(self, r0: int, c0: int, r1: int, c1: int) -> None:
         self.version += 1
-        if self._dirty is None:
-            self._dirty = (r0, c0, r1, c1)
-        elif self._dirty != "all":
-            d = self._dirty
-            self._dirty = (min(d[0], r0), min(d[1], c0), max(d[2], r1), max(d[3], c1))
+        self._seen = _union(self._seen, (r0, c0, r1, c1))
+        rows, cols = np.nonzero(was != (win > 0.0))
+        if len(rows) and self._dirty != "all":
+            self._dirty = _union(self._dirty, (r0 + rows.min(), c0 + cols.min(), r0 + rows.max() + 1,
+                                               c0 + cols.max() + 1))
 
     def likelihood_fields(self, levels: int = 3) -> list["LikelihoodField"]:
         """Matching maps, finest first: level k has cells 2^k times larger (max-pooled occupancy).
@@ -169,13 +170,23 @@ class OccupancyGrid:
             occ = self.occupied()
             self._fields = [LikelihoodField.from_occupied(occ, self.resolution * (1 << k), self.origin, 1 << k,
                                                           known=self._known) for k in range(levels)]
-        elif self._dirty is not None:
-            r0, c0, r1, c1 = self._dirty
-            self._known[r0:r1, c0:c1] = self.logodds[r0:r1, c0:c1] != 0.0
-            for k, fld in enumerate(self._fields):
-                fld.refresh(self.logodds, r0, c0, r1, c1, 1 << k)
-        self._dirty = None
+        else:
+            if self._seen is not None:
+                r0, c0, r1, c1 = self._seen
+                self._known[r0:r1, c0:c1] = self.logodds[r0:r1, c0:c1] != 0.0
+            if self._dirty is not None:
+                r0, c0, r1, c1 = self._dirty
+                for k, fld in enumerate(self._fields):
+                    fld.refresh(self.logodds, r0, c0, r1, c1, 1 << k)
+        self._dirty = self._seen = None
         return self._fields
+
+
+def _union(box: tuple[int, int, int, int] | None, other: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
+    """The smallest box (r0, c0, r1, c1) holding both (box None: other)."""
+    if box is None:
+        return other
+    return (min(box[0], other[0]), min(box[1], other[1]), max(box[2], other[2]), max(box[3], other[3]))
 
 
 _REACH_SIGMAS = 3  # the field is cut to 0 beyond 3 sigma, so a change reaches only that far
