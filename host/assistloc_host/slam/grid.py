@@ -127,18 +127,19 @@ class OccupancyGrid:
         ray = np.repeat(np.arange(len(n)), n)
         k = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
         frac = k * step / np.maximum(length[ray], 1e-9)
-        free_xy = np.column_stack([sx + d[ray, 0] * frac, sy + d[ray, 1] * frac])
-        fc = self.cell_of(free_xy)
+        # Free cells per axis (cell_of's arithmetic without the (N, 2) temporaries: this is the bulk of a scan's work).
+        fx = np.floor((sx + d[ray, 0] * frac - self.origin[0]) / res).astype(np.int64)
+        fy = np.floor((sy + d[ray, 1] * frac - self.origin[1]) / res).astype(np.int64)
         hc = self.cell_of(_surface_samples(endpoints, res))
         # Work in the scan's window only; each cell gets at most one update per scan and a hit wins over a pass.
-        c0 = min(fc[:, 0].min(initial=hc[:, 0].min()), hc[:, 0].min())
-        r0 = min(fc[:, 1].min(initial=hc[:, 1].min()), hc[:, 1].min())
-        c1 = max(fc[:, 0].max(initial=hc[:, 0].max()), hc[:, 0].max()) + 1
-        r1 = max(fc[:, 1].max(initial=hc[:, 1].max()), hc[:, 1].max()) + 1
+        c0 = min(fx.min(initial=hc[:, 0].min()), hc[:, 0].min())
+        r0 = min(fy.min(initial=hc[:, 1].min()), hc[:, 1].min())
+        c1 = max(fx.max(initial=hc[:, 0].max()), hc[:, 0].max()) + 1
+        r1 = max(fy.max(initial=hc[:, 1].max()), hc[:, 1].max()) + 1
         win = self.logodds[r0:r1, c0:c1]
         was = win > 0.0
         free = np.zeros(win.shape, bool)
-        free[fc[:, 1] - r0, fc[:, 0] - c0] = True
+        free[fy - r0, fx - c0] = True
         hit = np.zeros(win.shape, bool)
         hit[hc[:, 1] - r0, hc[:, 0] - c0] = True
         free &= ~hit
