@@ -27,8 +27,9 @@ MAX_COORDINATE_M = 1.0e6
 
 
 # The Radish logs' lasers are SICK LMS 200/291 (FLASER lines): range error about constant with range, statistical
-# 5 mm (1 sigma) and systematic +-15 mm in mm mode (datasheet figures; SICK's LMS5xx knowledge-base values, 6-9 mm and
-# +-25-35 mm over 1-20 m, show the same flat profile). The systematic bound is taken as the sigma.
+# 5 mm (1 sigma) and systematic +-15 mm in mm mode (the LMS 200 datasheet as issue 13 quotes it; SICK's knowledge-base
+# values for the LMS5xx, 6-9 mm and +-25-35 mm over 1-20 m, show the same flat profile). The systematic bound is
+# taken as the sigma: for the map it is an error like any other (docs/slam.md, "Far points from the noise model").
 SICK_LMS_RANGE_SIGMA = 0.015
 
 

@@ -247,8 +247,8 @@ def incidence_sin(endpoints: np.ndarray, d: np.ndarray, length: np.ndarray) -> n
 
 
 def _free_margin(sin_inc: np.ndarray, res: float) -> np.ndarray:
-    """Per ray, how far before the hit free-space clearing stops: 1.5 res / sin(incidence), capped to 20 cells, one
-    cell where the incidence is not known (a depth jump: the hit counts as head-on)."""
+    """Per ray, how far before the hit free-space clearing stops: 1.5 res / sin(incidence), capped to 20 cells and at
+    least one cell; where the incidence is not known (a depth jump) the hit counts as head-on."""
     if len(sin_inc) < 3:
         return np.full(len(sin_inc), res)
     sin_inc = np.where(np.isnan(sin_inc), 1.0, sin_inc)
