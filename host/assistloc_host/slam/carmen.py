@@ -19,10 +19,27 @@ from typing import Iterator
 import numpy as np
 
 from assistloc_host.slam.geometry import relative
+from assistloc_host.slam.mapper import SlamConfig
 
 
 # No building a robot maps is 1,000 km across; a coordinate beyond it is a corrupt field, not a place.
 MAX_COORDINATE_M = 1.0e6
+
+
+# The Radish logs' lasers are SICK LMS 200/291 (FLASER lines): range error about constant with range, statistical
+# 5 mm (1 sigma) and systematic +-15 mm in mm mode (the LMS 200 datasheet as issue 13 quotes it; SICK's knowledge-base
+# values for the LMS5xx, 6-9 mm and +-25-35 mm over 1-20 m, show the same flat profile). The systematic bound is
+# taken as the sigma: for the map it is an error like any other (docs/slam.md, "Far points from the noise model").
+SICK_LMS_RANGE_SIGMA = 0.015
+
+
+def carmen_config(max_range: float, resolution: float, laser_pose, loop_closure: bool) -> SlamConfig:
+    """SLAM settings for a CARMEN log: the SICK's range noise; hits are mapped as far as the noise model allows
+    (up to max_range); matching keeps the default match_max_range."""
+    return SlamConfig(resolution=resolution, max_range=max_range, map_max_range=max_range,
+                      match_max_range=min(SlamConfig.match_max_range, max_range),
+                      range_sigma_const=SICK_LMS_RANGE_SIGMA, range_sigma_rel=0.0,
+                      laser_pose=tuple(float(v) for v in laser_pose), loop_closure=loop_closure)
 
 
 class CarmenFormatError(ValueError):

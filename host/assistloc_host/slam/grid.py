@@ -42,9 +42,12 @@ class OccupancyGrid:
         self.version = 0  # bumped on every change
         self._fields: list[LikelihoodField] | None = None
         self._known: np.ndarray | None = None
-        # Cells changed since the fields were made: a box, "all", or None (nothing; on a grid that has never had
-        # fields, a blank one: its fields start as zeros and only the box it got since is computed).
+        # Cells whose occupancy flipped since the fields were made: a box, "all", or None (nothing; on a grid that has
+        # never had fields, a blank one: its fields start as zeros and only the box it got since is computed). The
+        # fields depend on occupancy only; a free pass through free space changes just the known mask, tracked apart
+        # (`_seen`), so a long ray does not make its whole box's distance transform be redone.
         self._dirty: tuple[int, int, int, int] | str | None = None
+        self._seen: tuple[int, int, int, int] | None = None
 
     def empty_like(self) -> "OccupancyGrid":
         """An unobserved grid over the same cells (a rebuild that need not grow step by step)."""
@@ -120,36 +123,35 @@ class OccupancyGrid:
         # Free samples stop short of the hit: by one cell, and on surfaces seen at grazing incidence by the length
         # over which the ray runs within 1.5 cells of the surface, or far walls erode under the rays sliding along
         # them and the eroded pattern drags the matcher along corridors.
-        n = np.maximum(((length - _free_margin(endpoints, d, length, res)) / step).astype(np.int64), 0)
+        n = np.maximum(((length - _free_margin(incidence_sin(endpoints, d, length), res)) / step).astype(np.int64), 0)
         ray = np.repeat(np.arange(len(n)), n)
         k = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
         frac = k * step / np.maximum(length[ray], 1e-9)
-        free_xy = np.column_stack([sx + d[ray, 0] * frac, sy + d[ray, 1] * frac])
-        fc = self.cell_of(free_xy)
+        # Free cells per axis (cell_of's arithmetic without the (N, 2) temporaries: this is the bulk of a scan's work).
+        fx = np.floor((sx + d[ray, 0] * frac - self.origin[0]) / res).astype(np.int64)
+        fy = np.floor((sy + d[ray, 1] * frac - self.origin[1]) / res).astype(np.int64)
         hc = self.cell_of(_surface_samples(endpoints, res))
         # Work in the scan's window only; each cell gets at most one update per scan and a hit wins over a pass.
-        c0 = min(fc[:, 0].min(initial=hc[:, 0].min()), hc[:, 0].min())
-        r0 = min(fc[:, 1].min(initial=hc[:, 1].min()), hc[:, 1].min())
-        c1 = max(fc[:, 0].max(initial=hc[:, 0].max()), hc[:, 0].max()) + 1
-        r1 = max(fc[:, 1].max(initial=hc[:, 1].max()), hc[:, 1].max()) + 1
+        c0 = min(fx.min(initial=hc[:, 0].min()), hc[:, 0].min())
+        r0 = min(fy.min(initial=hc[:, 1].min()), hc[:, 1].min())
+        c1 = max(fx.max(initial=hc[:, 0].max()), hc[:, 0].max()) + 1
+        r1 = max(fy.max(initial=hc[:, 1].max()), hc[:, 1].max()) + 1
         win = self.logodds[r0:r1, c0:c1]
+        was = win > 0.0
         free = np.zeros(win.shape, bool)
-        free[fc[:, 1] - r0, fc[:, 0] - c0] = True
+        free[fy - r0, fx - c0] = True
         hit = np.zeros(win.shape, bool)
         hit[hc[:, 1] - r0, hc[:, 0] - c0] = True
         free &= ~hit
         win[free] += self.l_free
         win[hit] += self.l_occ
         np.clip(win, -self.clamp, self.clamp, out=win)
-        self._mark_dirty(r0, c0, r1, c1)
-
-    def _mark_dirty(self, r0: int, c0: int, r1: int, c1: int) -> None:
         self.version += 1
-        if self._dirty is None:
-            self._dirty = (r0, c0, r1, c1)
-        elif self._dirty != "all":
-            d = self._dirty
-            self._dirty = (min(d[0], r0), min(d[1], c0), max(d[2], r1), max(d[3], c1))
+        self._seen = _union(self._seen, (r0, c0, r1, c1))
+        rows, cols = np.nonzero(was != (win > 0.0))
+        if len(rows) and self._dirty != "all":
+            self._dirty = _union(self._dirty, (r0 + rows.min(), c0 + cols.min(), r0 + rows.max() + 1,
+                                               c0 + cols.max() + 1))
 
     def likelihood_fields(self, levels: int = 3) -> list["LikelihoodField"]:
         """Matching maps, finest first: level k has cells 2^k times larger (max-pooled occupancy).
@@ -169,13 +171,23 @@ class OccupancyGrid:
             occ = self.occupied()
             self._fields = [LikelihoodField.from_occupied(occ, self.resolution * (1 << k), self.origin, 1 << k,
                                                           known=self._known) for k in range(levels)]
-        elif self._dirty is not None:
-            r0, c0, r1, c1 = self._dirty
-            self._known[r0:r1, c0:c1] = self.logodds[r0:r1, c0:c1] != 0.0
-            for k, fld in enumerate(self._fields):
-                fld.refresh(self.logodds, r0, c0, r1, c1, 1 << k)
-        self._dirty = None
+        else:
+            if self._seen is not None:
+                r0, c0, r1, c1 = self._seen
+                self._known[r0:r1, c0:c1] = self.logodds[r0:r1, c0:c1] != 0.0
+            if self._dirty is not None:
+                r0, c0, r1, c1 = self._dirty
+                for k, fld in enumerate(self._fields):
+                    fld.refresh(self.logodds, r0, c0, r1, c1, 1 << k)
+        self._dirty = self._seen = None
         return self._fields
+
+
+def _union(box: tuple[int, int, int, int] | None, other: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
+    """The smallest box (r0, c0, r1, c1) holding both (box None: other)."""
+    if box is None:
+        return other
+    return (min(box[0], other[0]), min(box[1], other[1]), max(box[2], other[2]), max(box[3], other[3]))
 
 
 _REACH_SIGMAS = 3  # the field is cut to 0 beyond 3 sigma, so a change reaches only that far
@@ -219,21 +231,27 @@ def _surface_samples(hits: np.ndarray, res: float, max_gap: float = 0.25) -> np.
     return np.vstack([hits, fill])
 
 
-def _free_margin(endpoints: np.ndarray, d: np.ndarray, length: np.ndarray, res: float) -> np.ndarray:
-    """Per ray, how far before the hit free-space clearing stops: res / sin(incidence), capped to 20 cells.
-
-    The surface direction at each hit is taken from its neighbours in scan order; across a depth jump
-    (neighbours farther apart than 0.3 m) the hit counts as head-on.
-    """
+def incidence_sin(endpoints: np.ndarray, d: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """Per hit, sin of the angle between the beam (d, of the given length) and the surface, whose direction is taken
+    from the hit's neighbours in scan order; NaN across a depth jump (neighbours farther apart than 0.3 m), where
+    the surface is not known."""
     if len(endpoints) < 3:
-        return np.full(len(endpoints), res)
+        return np.full(len(endpoints), np.nan)
     tangent = np.empty_like(endpoints)
     tangent[1:-1] = endpoints[2:] - endpoints[:-2]
     tangent[0] = endpoints[1] - endpoints[0]
     tangent[-1] = endpoints[-1] - endpoints[-2]
     tl = np.hypot(tangent[:, 0], tangent[:, 1])
     sin_inc = np.abs(d[:, 0] * tangent[:, 1] - d[:, 1] * tangent[:, 0]) / np.maximum(tl * length, 1e-12)
-    sin_inc = np.where(tl > 0.3, 1.0, sin_inc)
+    return np.where(tl > 0.3, np.nan, sin_inc)
+
+
+def _free_margin(sin_inc: np.ndarray, res: float) -> np.ndarray:
+    """Per ray, how far before the hit free-space clearing stops: 1.5 res / sin(incidence), capped to 20 cells and at
+    least one cell; where the incidence is not known (a depth jump) the hit counts as head-on."""
+    if len(sin_inc) < 3:
+        return np.full(len(sin_inc), res)
+    sin_inc = np.where(np.isnan(sin_inc), 1.0, sin_inc)
     return np.minimum(1.5 * res / np.maximum(sin_inc, 1e-3), 20 * res).clip(min=res)
 
 
