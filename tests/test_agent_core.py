@@ -120,6 +120,11 @@ def test_a_goal_is_driven_to_on_the_estimate(estimators):
     assert math.hypot(wheels.x - 1.0, wheels.y) <= agent.cfg.nav.goal_tolerance + 0.05
     cmd = agent.control(t)
     assert (cmd.left, cmd.right) == (0.0, 0.0)  # arrived: it stops
+    est = agent.bank.ranging["odom_mag_ranges"]
+    logs = (est.headings, est.ranges)
+    # the experiment keeps the report's rows; a deployed robot keeps none (it runs for days)
+    assert all(len(rows) > 50 for rows in logs) == (estimators == "compare")
+    assert all(len(rows) == 0 for rows in logs) == (estimators == "drive")
 
 
 def test_a_board_reset_restarts_the_counts_without_moving_the_robot():

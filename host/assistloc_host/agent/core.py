@@ -140,7 +140,8 @@ class RobotAgent:
 
         def make(assisted: bool) -> RangeEstimator:
             est = RangeEstimator(cfg.beacons, cfg.receiver_z, cfg.receiver_xy, ranging, heading_var,
-                                 self.range_map if assisted else None, self.magnetic_map if assisted else None)
+                                 self.range_map if assisted else None, self.magnetic_map if assisted else None,
+                                 diagnostics=cfg.estimators == "compare")
             est.heading_reference = self.mag_reference
             return est
         return EstimatorBank(role_variants(cfg.role, cfg.estimators, cfg.fingerprint.reference), fusion, make)

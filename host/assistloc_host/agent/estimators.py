@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable
 from dataclasses import replace
 
@@ -95,7 +96,9 @@ class RangeEstimator:
 
     def __init__(self, beacons: BeaconTable, receiver_z: float, receiver_xy: tuple[float, float],
                  config: RangeFilterConfig, heading_var: float, error_map: RangeErrorMap | None = None,
-                 magnetic_map: MagneticMap | None = None) -> None:
+                 magnetic_map: MagneticMap | None = None, diagnostics: bool = True) -> None:
+        """`diagnostics`: keep every heading, mapped field, range and recorded pose for the report. A deployed
+        robot (`estimators = "drive"`) runs for days and keeps none: they grow by about 50 rows a second."""
         self.beacons = beacons
         self.receiver_z = receiver_z
         self.receiver_xy = receiver_xy
@@ -103,13 +106,14 @@ class RangeEstimator:
         self.error_map = error_map
         self.magnetic_map = magnetic_map
         self.filter = RangeLocalizer(config)
-        self.headings: list[tuple[float, float, float]] = []  # (t, yaw, variance) of every heading given
+        log = list if diagnostics else (lambda: deque(maxlen=0))  # maxlen 0: appends are dropped
+        self.headings: list[tuple[float, float, float]] = log()  # (t, yaw, variance) of every heading given
         # (t, yaw, variance, b_x, b_y) of every heading the magnetic map gave, with the field it came from
-        self.mapped: list[tuple[float, float, float, float, float]] = []
+        self.mapped: list[tuple[float, float, float, float, float]] = log()
         self.heading_reference: tuple[float, float, float] | None = None
         self._offset: tuple[int, float] | None = None  # (map version, offset) of the reference
-        self.history: list[tuple[float, ...]] = []  # (t, x, y, yaw, Pxx, Pxy, Pyy) at every record
-        self.ranges: list[tuple[float, int, float, float, float]] = []  # (t, beacon, range, correction, its var)
+        self.history: list[tuple[float, ...]] = log()  # (t, x, y, yaw, Pxx, Pxy, Pyy) at every record
+        self.ranges: list[tuple[float, int, float, float, float]] = log()  # (t, beacon, range, correction, its var)
         self.twist = (0.0, 0.0)  # the last odometry twist (v, w): velocity is an input here, not a state
 
     @property
