@@ -108,3 +108,31 @@ def test_lead_route_is_collision_free(maze: World) -> None:
     assert len(legs) > 20
     for (x0, y0), (x1, y1) in legs:
         assert not maze.path_collides(x0, y0, x1, y1, 0.15), ((x0, y0), (x1, y1))
+
+
+def _raycast_all_segments(w: World, px: np.ndarray, py: np.ndarray, th: np.ndarray) -> np.ndarray:
+    """The ray-segment hit over every segment at once (the caster before its nearest-first passes)."""
+    seg = w._seg
+    dx, dy = np.cos(th)[:, None], np.sin(th)[:, None]
+    ax, ay, bx, by = (seg[:, k][None, :] for k in range(4))
+    ex, ey = bx - ax, by - ay
+    wx, wy = ax - px[:, None], ay - py[:, None]
+    denom = dx * ey - dy * ex
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (wx * ey - wy * ex) / denom
+        u = (wx * dy - wy * dx) / denom
+    hit = (np.abs(denom) > 1e-12) & (t >= 0.0) & (u >= 0.0) & (u <= 1.0)
+    return np.where(hit, t, np.inf).min(axis=1)
+
+
+def test_raycast_nearest_first_equals_every_segment(maze: World) -> None:
+    """Passes over the nearest segments first give bit for bit the hit over all of them, from inside the maze
+    (a lidar revolution: origins moving a few cm) and from outside it (rays that miss everything)."""
+    rng = np.random.default_rng(3)
+    walls = World(boxes=maze.boxes)  # the maze without its barrel: segments only
+    for _ in range(60):
+        x0, y0 = rng.uniform(-4.0, 8.0), rng.uniform(-6.0, 6.0)
+        px = x0 + np.linspace(0.0, rng.uniform(0.0, 0.1), 360)
+        py = y0 + np.linspace(0.0, rng.uniform(-0.1, 0.1), 360)
+        th = rng.uniform(-math.pi, math.pi, 360)
+        assert np.array_equal(walls.raycast(px, py, th), _raycast_all_segments(walls, px, py, th))

@@ -18,6 +18,11 @@ BOX_KINDS = frozenset({"wall", "box", "cardboard_box", "cinder", "cinder_block"}
 CIRCLE_KINDS = frozenset({"barrel", "barrel_cylinder", "cylinder", "circle"})
 
 _RAY_CHUNK = 4096  # rays per block, keeps the (rays x segments) work arrays a few MB
+_SEG_BLOCKS = (48, 144)  # segments per pass, nearest first; the rest in one last pass
+# A ray stops looking once its hit is this share of the next segments' distance bound: the computed t of a
+# grazing ray (|denom| down to 1e-12) is off by a relative ~1e-2 at most over a 10 m floor, so no skipped
+# segment's computed hit can be nearer.
+_SEG_BOUND_SHARE = 0.9
 
 
 class WorldFormatError(ValueError):
@@ -76,6 +81,11 @@ class World:
         seg_rows = [np.hstack([b.corners(), e]) for b, e in zip(self.boxes, edges)]
         seg_rows += [np.array([[s.x0, s.y0, s.x1, s.y1]]) for s in self.segments]
         self._seg = np.vstack(seg_rows) if seg_rows else np.zeros((0, 4))
+        # each segment's axis-aligned bounding box (xmin, ymin, xmax, ymax): a lower bound of its distance
+        self._seg_box = np.column_stack([np.minimum(self._seg[:, 0], self._seg[:, 2]),
+                                         np.minimum(self._seg[:, 1], self._seg[:, 3]),
+                                         np.maximum(self._seg[:, 0], self._seg[:, 2]),
+                                         np.maximum(self._seg[:, 1], self._seg[:, 3])])
         self._circ = np.array([[c.cx, c.cy, c.r] for c in self.circles]).reshape(-1, 3)
         # Box frames for point-in-box tests: centre, rotation and half sizes.
         self._box = np.array([[b.cx, b.cy, math.cos(b.yaw), math.sin(b.yaw), b.sx / 2, b.sy / 2]
@@ -136,23 +146,31 @@ class World:
         return out.reshape(shape)
 
     def _raycast_flat(self, px: np.ndarray, py: np.ndarray, th: np.ndarray) -> np.ndarray:
-        dx, dy = np.cos(th)[:, None], np.sin(th)[:, None]
-        px, py = px[:, None], py[:, None]
+        """Nearest hit of each ray: segments in passes, nearest first (by the distance from the rays' origins'
+        bounding box to each segment's), each pass only for the rays whose hit so far is not nearer than every
+        segment left; every t is the same formula on the same numbers as over all segments at once."""
+        dx, dy = np.cos(th), np.sin(th)
         best = np.full(th.size, np.inf)
         if len(self._seg):
-            ax, ay, bx, by = (self._seg[:, k][None, :] for k in range(4))
-            ex, ey = bx - ax, by - ay
-            wx, wy = ax - px, ay - py
-            denom = dx * ey - dy * ex
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t = (wx * ey - wy * ex) / denom
-                u = (wx * dy - wy * dx) / denom
-            hit = (np.abs(denom) > 1e-12) & (t >= 0.0) & (u >= 0.0) & (u <= 1.0)
-            best = np.minimum(best, np.where(hit, t, np.inf).min(axis=1))
+            order, bound = self._segments_nearest_first(px, py)
+            rays = np.arange(th.size)
+            start = 0
+            for stop in (*_SEG_BLOCKS, len(order)):
+                stop = min(stop, len(order))
+                if stop <= start:
+                    continue
+                if start > 0:
+                    rays = rays[best[rays] >= _SEG_BOUND_SHARE * bound[start]]
+                    if not rays.size:
+                        break
+                best[rays] = np.minimum(best[rays], self._segment_hits(px[rays], py[rays], dx[rays], dy[rays],
+                                                                       self._seg[order[start:stop]]))
+                start = stop
         if len(self._circ):
+            ddx, ddy = dx[:, None], dy[:, None]
             cx, cy, r = (self._circ[:, k][None, :] for k in range(3))
-            ox, oy = cx - px, cy - py
-            along = ox * dx + oy * dy
+            ox, oy = cx - px[:, None], cy - py[:, None]
+            along = ox * ddx + oy * ddy
             disc = r * r - (ox * ox + oy * oy - along * along)
             root = np.sqrt(np.maximum(disc, 0.0))
             near, far = along - root, along + root
@@ -160,6 +178,31 @@ class World:
             hit = (disc >= 0.0) & (t >= 0.0)
             best = np.minimum(best, np.where(hit, t, np.inf).min(axis=1))
         return best
+
+    def _segments_nearest_first(self, px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Segment indices by their distance bound from the points' bounding box, and those bounds (sorted)."""
+        b = self._seg_box
+        gx = np.maximum(np.maximum(b[:, 0] - px.max(), px.min() - b[:, 2]), 0.0)
+        gy = np.maximum(np.maximum(b[:, 1] - py.max(), py.min() - b[:, 3]), 0.0)
+        bound = np.hypot(gx, gy)
+        order = np.argsort(bound, kind="stable")
+        return order, bound[order]
+
+    @staticmethod
+    def _segment_hits(px: np.ndarray, py: np.ndarray, dx: np.ndarray, dy: np.ndarray,
+                      seg: np.ndarray) -> np.ndarray:
+        """Nearest ray-segment intersection distance of each ray over the segments (inf if none)."""
+        dx, dy = dx[:, None], dy[:, None]
+        px, py = px[:, None], py[:, None]
+        ax, ay, bx, by = (seg[:, k][None, :] for k in range(4))
+        ex, ey = bx - ax, by - ay
+        wx, wy = ax - px, ay - py
+        denom = dx * ey - dy * ex
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (wx * ey - wy * ex) / denom
+            u = (wx * dy - wy * dx) / denom
+        hit = (np.abs(denom) > 1e-12) & (t >= 0.0) & (u >= 0.0) & (u <= 1.0)
+        return np.where(hit, t, np.inf).min(axis=1)
 
     def contains(self, x, y) -> np.ndarray:
         """True where the point lies inside (or on) an obstacle."""
