@@ -243,7 +243,7 @@ class ProtocolParser:
                 continuous = (self._last_angle is not None and self._rejects == 0
                               and (node.angle_deg - self._last_angle) % 360.0 <= _MAX_NODE_STEP_DEG)
                 chained = None
-                if avail >= 2 * NODE_LEN:
+                if not continuous and avail >= 2 * NODE_LEN:  # the successor decides only a discontinuity
                     nxt = decode_node(bytes(buf[pos + NODE_LEN:pos + 2 * NODE_LEN]))
                     chained = nxt is not None and (nxt.angle_deg - node.angle_deg) % 360.0 <= _MAX_NODE_STEP_DEG
                 if chained is None and not continuous:
