@@ -97,6 +97,30 @@ def _frozen(a: np.ndarray) -> np.ndarray:
     return a
 
 
+class _TileGrid:
+    """One tile's corrections, cell by cell (row-major), as arrays: a cell's Correction is made when it is first
+    asked for (a rebuilt tile is mostly looked up at a few cells before its next rebuild)."""
+
+    __slots__ = ("_live", "_cols", "_none", "_made")
+
+    def __init__(self, live: np.ndarray, mx: np.ndarray, my: np.ndarray, cxx: np.ndarray, cxy: np.ndarray,
+                 cyy: np.ndarray, conf: np.ndarray, none: Correction) -> None:
+        self._live = live.ravel()
+        self._cols = tuple(a.ravel() for a in (mx, my, cxx, cxy, cyy, conf))
+        self._none = none
+        self._made: dict[int, Correction] = {}
+
+    def __getitem__(self, i: int) -> Correction:
+        c = self._made.get(i)
+        if c is None:
+            if not self._live[i]:
+                return self._none
+            mx, my, cxx, cxy, cyy, conf = (a[i] for a in self._cols)
+            c = self._made[i] = Correction(float(mx), float(my), _frozen(np.array([[cxx, cxy], [cxy, cyy]])),
+                                           float(conf))
+        return c
+
+
 class FingerprintMap:
     """The lead's (or a replica's) error map. Feed `add_sample`, ask `correction` / `patch`."""
 
@@ -117,7 +141,7 @@ class FingerprintMap:
         self._prior_var = prior
         self._none = Correction(0.0, 0.0, _frozen(np.diag([prior, prior])), 0.0)
         self._tiles: dict[TileKey, dict[CellKey, CellStats]] = {}
-        self._grids: dict[TileKey, list[Correction]] = {}
+        self._grids: dict[TileKey, _TileGrid] = {}
         self._dirty: set[TileKey] = set()
         self._changed: set[CellKey] = set()
 
@@ -233,7 +257,7 @@ class FingerprintMap:
                           self._kernel, axis=2, mode="constant")[:, m:m + n, m:m + n]
         self._grids[key] = self._grid_from_sums(acc)
 
-    def _grid_from_sums(self, acc: np.ndarray) -> list[Correction]:
+    def _grid_from_sums(self, acc: np.ndarray) -> _TileGrid:
         s0 = acc[0]
         live = s0 > 1e-9
         safe = np.where(live, s0, 1.0)
@@ -243,14 +267,7 @@ class FingerprintMap:
         cxx = acc[3] / safe - mx * mx + blind
         cxy = acc[4] / safe - mx * my
         cyy = acc[5] / safe - my * my + blind
-        grid = []
-        for i, j in np.ndindex(s0.shape):
-            if live[i, j]:
-                cov = _frozen(np.array([[cxx[i, j], cxy[i, j]], [cxy[i, j], cyy[i, j]]]))
-                grid.append(Correction(float(mx[i, j]), float(my[i, j]), cov, float(conf[i, j])))
-            else:
-                grid.append(self._none)
-        return grid
+        return _TileGrid(live, mx, my, cxx, cxy, cyy, conf, self._none)
 
     # ----- cells, tiles, versions --------------------------------------------------------------------------
     def tile_of(self, key: CellKey) -> TileKey:

@@ -20,6 +20,8 @@ import scipy.linalg
 
 STATE = ("x", "y", "yaw", "v", "w")
 YAW = 2
+_I5 = np.eye(5)
+_I5.flags.writeable = False  # copied where a Jacobian starts from it (a copy is cheaper than np.eye)
 
 
 def wrap_angle(a: float) -> float:
@@ -29,7 +31,7 @@ def wrap_angle(a: float) -> float:
 def unicycle_arc(x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact constant-(v, w) motion of the 5x1 state over dt and its Jacobian F = d x' / d x."""
     px, py, yaw, v, w = x[0, 0], x[1, 0], x[2, 0], x[3, 0], x[4, 0]
-    f = np.eye(5)
+    f = _I5.copy()
     s0, c0 = math.sin(yaw), math.cos(yaw)
     if abs(w) > 1e-9:
         yaw1 = yaw + w * dt
@@ -104,7 +106,7 @@ class UnicycleEKF:
         if mahalanobis > gate or not np.isfinite(x_new).all():
             return Innovation(False, mahalanobis)
         x_new[YAW, 0] = wrap_angle(x_new[YAW, 0])
-        I_KH = np.eye(5) - K @ H
+        I_KH = _I5 - K @ H
         P_new = I_KH @ P @ I_KH.T + K @ R @ K.T
         self.x, self.P = x_new, 0.5 * (P_new + P_new.T)
         return Innovation(True, mahalanobis)
