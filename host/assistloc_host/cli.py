@@ -6,6 +6,7 @@ import argparse
 import importlib
 import logging
 import math
+import os
 import pkgutil
 import sys
 import traceback
@@ -49,6 +50,12 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # One BLAS thread unless the user says otherwise, set before a command imports numpy: the host's matrices are
+    # small (cell-GP fits of a few hundred cells, 5x5 filters), where handing work to threads costs more than it
+    # gives, and on a busy machine far more (thesis-maze's range-map prior fit: 0.05 s on one thread, 5.7 s on two
+    # with the other core loaded). It also makes the figures independent of the core count (threaded BLAS sums
+    # in a thread-dependent order: the magnetic map differed at 1e-12 between one thread and two).
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     argv = sys.argv[1:] if argv is None else argv
     args, extra = build_parser(argv).parse_known_args(argv)
     verb = f"assistloc {args.command}"
