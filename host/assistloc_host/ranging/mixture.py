@@ -86,13 +86,14 @@ class SelfTuningMixture:
         self._set(self._n, self._s1, self._s2, None)
 
     def _set(self, n: np.ndarray, s1: np.ndarray, s2: np.ndarray, total: int | None) -> None:
-        total_n = n.sum()
+        total_n = np.add.reduce(n)  # ndarray.sum's reduction, without its wrapper (once per range)
         keep = n / total_n >= MIN_WEIGHT
-        keep[np.argmax(n)] = True
-        n, s1, s2 = n[keep], s1[keep], s2[keep]
+        if not keep.all():  # the largest component always stays
+            keep[np.argmax(n)] = True
+            n, s1, s2 = n[keep], s1[keep], s2[keep]
         self.mu = s1 / n
         self.sigma = np.sqrt(np.maximum(s2 / n - self.mu ** 2, self.floor ** 2))
-        self.pi = n / n.sum()
+        self.pi = n / np.add.reduce(n)
         if total is None:
             self._n, self._s1, self._s2 = n, s1, s2
 

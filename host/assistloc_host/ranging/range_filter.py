@@ -224,20 +224,23 @@ class RangeLocalizer:
             ph += P[:, m]
         s_state = ph[0] * ux + ph[1] * uy + ph[j] + (ph[m] if m is not None else 0.0)
         mix = h.mixture
-        var_k = mix.sigma ** 2 + s_state
+        sigma2 = mix.sigma ** 2
+        var_k = sigma2 + s_state
         logl = np.log(mix.pi) - 0.5 * np.log(var_k) - 0.5 * (nu - mix.mu) ** 2 / var_k
-        top = logl.max()
+        # the ufuncs' reductions and products themselves: ndarray.max/sum and np.outer are wrappers around them,
+        # a few microseconds per range at four components
+        top = np.maximum.reduce(logl)
         g = np.exp(logl - top)
-        total = g.sum()
+        total = np.add.reduce(g)
         h.loglik += float(top + math.log(total)) - 0.5 * math.log(2.0 * math.pi)
         g /= total
-        info = g / mix.sigma ** 2
-        w = info.sum()
-        off = float((info * mix.mu).sum() / w)
+        info = g / sigma2
+        w = np.add.reduce(info)
+        off = float(np.add.reduce(info * mix.mu) / w)
         s = s_state + 1.0 / w
         k = ph / s
         x += k * (nu - off)
-        P -= np.outer(k, ph)
+        P -= k[:, None] * ph[None, :]
         P += P.T
         P *= 0.5
         mix.accumulate(nu, g)
