@@ -17,6 +17,8 @@ from pathlib import Path
 
 from _json_out import write_json  # bench/, the script's own folder
 
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # before numpy loads: what the assistloc command runs with
+
 ROOT = Path(__file__).resolve().parent.parent
 for sub in ("host", "protocol"):
     sys.path.insert(0, str(ROOT / sub))
