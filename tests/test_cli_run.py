@@ -109,3 +109,19 @@ def test_agent_refuses_a_robot_file_with_a_bad_key(tmp_path, capsys):
     assert main(["agent", "--config", str(agent)]) == 2
     err = capsys.readouterr().err
     assert "robot:" in err and "r.toml: [wheels]: radius must be > 0" in err
+
+
+@pytest.mark.parametrize("given, used", [(None, "1"), ("2", "2")])
+def test_the_command_loads_blas_with_one_thread_unless_told(given, used):
+    """Before a verb imports numpy, main() asks for one BLAS thread; a user's OPENBLAS_NUM_THREADS stays."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    if given is not None:
+        env["OPENBLAS_NUM_THREADS"] = given
+    probe = ("import os, sys\nfrom assistloc_host.cli import main\nassert 'numpy' not in sys.modules\n"
+             "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\nprint(os.environ['OPENBLAS_NUM_THREADS'])")
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip().splitlines()[-1] == used
