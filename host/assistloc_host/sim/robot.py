@@ -110,6 +110,8 @@ class SimRobot:
         y = np.interp(times, ht, hy)
         yaw = np.interp(times, ht, hyaw)
         ahead = np.clip(times - ht[-1], 0.0, None)
+        if not np.logical_or.reduce(ahead > 0, axis=None):
+            return x, y, yaw  # all in the past (what the lidar checks its samples against): no extrapolation
         b = self.body
         mid = hyaw[-1] + 0.5 * b.w * ahead
         x = np.where(ahead > 0, hx[-1] + b.v * ahead * np.cos(mid), x)
