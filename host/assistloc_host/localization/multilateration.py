@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 from assistloc_host.localization.beacons import Beacon, BeaconTable
 
@@ -181,7 +181,10 @@ class Multilaterator:
         # Per beacon: x, y and squared height difference to the receiver plane.
         self._geometry = {b.id: (b.x, b.y, (b.z - self.receiver_z) ** 2) for b in beacons.values()}
         # chi-square acceptance threshold indexed by degrees of freedom.
-        self._chi2_limit = [math.inf] + [float(chi2.ppf(1.0 - outlier_alpha, k)) for k in range(1, len(beacons) + 1)]
+        # chi2.ppf(q, k) is 2 gammaincinv(k / 2, q), its own formula: scipy.special, not scipy.stats, whose import
+        # costs a second of every start
+        self._chi2_limit = [math.inf] + [float(2.0 * gammaincinv(k / 2, 1.0 - outlier_alpha))
+                                         for k in range(1, len(beacons) + 1)]
 
     # -- public -------------------------------------------------------------------------------------------
     def solve(self, t: float, ranges: Iterable[Range | tuple], prior=None) -> GotFix | FixRefused:
