@@ -30,7 +30,7 @@ def wrap_angle(a: float) -> float:
 
 def unicycle_arc(x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact constant-(v, w) motion of the 5x1 state over dt and its Jacobian F = d x' / d x."""
-    px, py, yaw, v, w = x[0, 0], x[1, 0], x[2, 0], x[3, 0], x[4, 0]
+    px, py, yaw, v, w = x[:, 0].tolist()  # Python floats: the same IEEE arithmetic as numpy scalars, faster
     f = _I5.copy()
     s0, c0 = math.sin(yaw), math.cos(yaw)
     if abs(w) > 1e-9:
