@@ -18,7 +18,7 @@ BOX_KINDS = frozenset({"wall", "box", "cardboard_box", "cinder", "cinder_block"}
 CIRCLE_KINDS = frozenset({"barrel", "barrel_cylinder", "cylinder", "circle"})
 
 _RAY_CHUNK = 4096  # rays per block, keeps the (rays x segments) work arrays a few MB
-_SEG_BLOCKS = (48, 144)  # segments per pass, nearest first; the rest in one last pass
+_SEG_BLOCKS = (16, 32, 64, 128)  # segments done after each pass, nearest first; the rest in one last pass
 # A ray stops looking once its hit is this share of the next segments' distance bound: the computed t of a
 # grazing ray (|denom| down to 1e-12) is off by a relative ~1e-2 at most over a 10 m floor, so no skipped
 # segment's computed hit can be nearer.
