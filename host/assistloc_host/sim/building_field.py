@@ -125,11 +125,11 @@ class BuildingField:
         a += self._phase_rows
         np.cos(a, out=a)
         b = self._amp * np.add.reduce(a.reshape(3, -1), axis=1)  # ndarray.sum's reduction, without its wrapper
-        live = (self._on <= t) & (t < self._off)
         if self._static:
             pos, mom = self._pos, self._mom
-        elif live.any():
-            pos, mom = self._pos[live], self._mom[live]
         else:
-            return b
+            live = (self._on <= t) & (t < self._off)
+            if not live.any():
+                return b
+            pos, mom = self._pos[live], self._mom[live]
         return b + np.add.reduce(dipole_field(mom, p - pos), axis=0)
