@@ -99,25 +99,24 @@ def _frozen(a: np.ndarray) -> np.ndarray:
 
 class _TileGrid:
     """One tile's corrections, cell by cell (row-major), as arrays: a cell's Correction is made when it is first
-    asked for (a rebuilt tile is mostly looked up at a few cells before its next rebuild)."""
+    asked for (a rebuilt tile is mostly looked up at a few cells before its next rebuild); `made[i]` holds it."""
 
-    __slots__ = ("_live", "_cols", "_none", "_made")
+    __slots__ = ("made", "_live", "_cols", "_none")
 
     def __init__(self, live: np.ndarray, mx: np.ndarray, my: np.ndarray, cxx: np.ndarray, cxy: np.ndarray,
                  cyy: np.ndarray, conf: np.ndarray, none: Correction) -> None:
         self._live = live.ravel()
         self._cols = tuple(a.ravel() for a in (mx, my, cxx, cxy, cyy, conf))
         self._none = none
-        self._made: dict[int, Correction] = {}
+        self.made: list[Correction | None] = [None] * self._live.size
 
-    def __getitem__(self, i: int) -> Correction:
-        c = self._made.get(i)
-        if c is None:
-            if not self._live[i]:
-                return self._none
+    def make(self, i: int) -> Correction:
+        if self._live[i]:
             mx, my, cxx, cxy, cyy, conf = (a[i] for a in self._cols)
-            c = self._made[i] = Correction(float(mx), float(my), _frozen(np.array([[cxx, cxy], [cxy, cyy]])),
-                                           float(conf))
+            c = Correction(float(mx), float(my), _frozen(np.array([[cxx, cxy], [cxy, cyy]])), float(conf))
+        else:
+            c = self._none
+        self.made[i] = c
         return c
 
 
@@ -216,7 +215,9 @@ class FingerprintMap:
         grid = self._grids.get(key)
         if grid is None:
             return self._none
-        return grid[(ix - key[0] * n) * n + (iy - key[1] * n)]
+        i = (ix - key[0] * n) * n + (iy - key[1] * n)
+        c = grid.made[i]
+        return c if c is not None else grid.make(i)
 
     def patch(self, got_xy, got_cov, prior_xy=None) -> PatchedFix:
         """GoT fix plus correction; covariance = fix covariance + correction covariance (independent errors).
