@@ -13,17 +13,15 @@ Two tests, each against the stated covariances, so a reference that is as good a
 A failure of either refuses mapping for `hold_s` after it, so the samples taken while a jump settles are refused
 too, not only those of the instant it shows.
 
-The absolute test's gate is scaled by how inconsistent the pair is: the statistic's median over the last
-`scale_window` checks, over chi-square(2)'s median (2 ln 2), never below 1. A consistent pair keeps the p = 0.999
-gate; an independent estimate whose covariance is k times too small (the lead's range filter in warehouse-long:
-NEES 30, its stated 0.036 m against 0.26 m RMS; the fixed gate refused 76 % of the checks of a 0.055 m SLAM
-reference, and the lead mapped a quarter of its pings) gets a k times wider gate instead of a good reference
-refused. The median is taken over the checks inside the scaled gate only (a truncated median), and the scale is the
-least one that is its own fixed point, s = max(1, median{chi2 <= gate s} / 2 ln 2), reached by iterating from 1
-(the truncated median is non-decreasing in s): a reference that jumps beyond the gate does not widen it, while a
-k times inconsistent pair reaches k at once (below k, the checks inside the gate have a median above its share).
-What the scaled test cannot see: a reference off by less than the wider gate, e.g. a slow slide the relative test
-misses while the independent estimate is k times inconsistent.
+The absolute test's gate is scaled by how inconsistent the pair is where the reference passes: the median of the
+statistic over the last `scale_window` checks that passed both tests, over chi-square(2)'s median (2 ln 2), never
+below 1. A consistent pair keeps the p = 0.999 gate; an independent estimate whose covariance is k times too small
+(the lead's range filter in warehouse-long: NEES 30, its stated 0.036 m against 0.26 m RMS; the gate then refused
+76 % of the checks of a 0.055 m SLAM reference, and the lead mapped a quarter of its pings) gets a k times wider
+gate instead of a reference refused for its error. Only passed checks enter the window, so a reference that jumps
+does not widen the gate it fails (the truncated median still grows to k: below k it exceeds the gate's share).
+What the scaled test cannot see: a reference off by less than that wider gate, e.g. a slow slide the relative
+test misses while the independent estimate is k times inconsistent.
 """
 
 from __future__ import annotations
@@ -49,11 +47,10 @@ class ReferenceCheckConfig:
     odom_frac: float = 0.05
     odom_floor: float = 0.02  # m: odometry quantisation and the time alignment of the two tracks over a window
     hold_s: float = 2.0  # s: refuse mapping this long after a failed test
-    # the absolute gate's scale from the statistic of this many recent checks (about 3 min of the lead's 5.5
-    # scans/s: a reference that stays off for less than half of it cannot move the truncated median far); 0: the
-    # fixed gate
-    scale_window: int = 1000
-    scale_min_checks: int = 20  # checks inside the gate the scale's median needs (1 until then)
+    # the absolute gate's scale from the median statistic of this many recent passed checks (about 18 s of the
+    # lead's 5.5 scans/s: the range filter's inconsistency changes along the route); 0: the fixed gate
+    scale_window: int = 100
+    scale_min_checks: int = 20  # passed checks before the scale applies (1 until then)
 
     def __post_init__(self) -> None:
         if not (self.gate_chi2 > 0 and self.window_s > 0 and self.odom_frac >= 0 and self.odom_floor > 0
@@ -69,7 +66,7 @@ class ReferenceCheck:
         self.config = config or ReferenceCheckConfig()
         self._history: deque[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = deque()  # t, ref, cov, odom
         self._failed_at = -math.inf
-        self._recent: deque[float] = deque(maxlen=self.config.scale_window or None)  # absolute statistics
+        self._passed: deque[float] = deque(maxlen=self.config.scale_window or None)  # absolute statistics
         self._checked = False
         self.checks = 0
         self.failures = {ABSOLUTE: 0, RELATIVE: 0}
@@ -110,26 +107,15 @@ class ReferenceCheck:
                 ok = False
         if not ok:
             self._failed_at = t
-        if cfg.scale_window:
-            self._recent.append(absolute)
+        elif cfg.scale_window:
+            self._passed.append(absolute)
         return ok
 
     def scale(self) -> float:
-        """The absolute gate's factor: the least s >= 1 with s = median{recent chi2 <= gate_chi2 s} / 2 ln 2."""
-        cfg = self.config
-        if not cfg.scale_window or len(self._recent) < cfg.scale_min_checks:
+        """The absolute gate's factor: median passed statistic over chi-square(2)'s median, at least 1."""
+        if not self.config.scale_window or len(self._passed) < self.config.scale_min_checks:
             return 1.0
-        v = np.sort(np.fromiter(self._recent, float))
-        s = 1.0
-        for _ in range(100):  # s_(n+1) = g(s_n) >= s_n: g is non-decreasing, so this climbs to g's least fixed point
-            inside = int(np.searchsorted(v, cfg.gate_chi2 * s, side="right"))
-            if inside < cfg.scale_min_checks:
-                break
-            nxt = max(1.0, float(np.median(v[:inside])) / CHI2_2DOF_MEDIAN)
-            if nxt <= s * (1.0 + 1e-3):
-                break
-            s = nxt
-        return s
+        return max(1.0, float(np.median(self._passed)) / CHI2_2DOF_MEDIAN)
 
     def trusted(self, t: float) -> bool:
         """Whether a sample taken at t may be mapped: checked at least once, and no failed test within hold_s before
