@@ -17,19 +17,16 @@ from test_agent_core import BEACONS, _ready, mag_raw
 REF_SIGMA, IND_SIGMA = 0.03, 0.10  # m: stated sigmas of the reference and of the independent estimate
 
 
-def _drive(check: ReferenceCheck, seconds: float, ref_offset, ind_sigma: float = IND_SIGMA, seed: int = 1,
-           ind_error: float | None = None):
+def _drive(check: ReferenceCheck, seconds: float, ref_offset, ind_sigma: float = IND_SIGMA, seed: int = 1):
     """A robot driving +x at 0.25 m/s, checked at 5.5 Hz: odometry exact, the reference truth + its stated noise +
-    ref_offset(t) (m along x), the independent estimate truth + noise of ind_error (default: its stated
-    ind_sigma). Returns (t, passed, trusted)."""
+    ref_offset(t) (m along x), the independent estimate truth + its stated noise. Returns (t, passed, trusted)."""
     rng = np.random.default_rng(seed)
-    err = ind_sigma if ind_error is None else ind_error
     rows = []
     for k in range(int(seconds * 5.5)):
         t = k / 5.5
         x = 0.25 * t
         ref = (x + ref_offset(t) + rng.normal(0, REF_SIGMA), rng.normal(0, REF_SIGMA), 0.0)
-        ind = (x + rng.normal(0, err), rng.normal(0, err))
+        ind = (x + rng.normal(0, ind_sigma), rng.normal(0, ind_sigma))
         ok = check.update(t, ref, np.eye(2) * REF_SIGMA ** 2, ind, np.eye(2) * ind_sigma ** 2, (x, 0.0, 0.0))
         rows.append((t, ok, check.trusted(t)))
     return np.array(rows)
@@ -62,39 +59,10 @@ def test_a_reference_sliding_away_from_the_odometry_is_refused_even_if_the_indep
     assert check.failures[RELATIVE] >= 5  # the relative test sees it (the absolute one only by chance)
 
 
-def test_an_overconfident_independent_estimate_widens_the_gate_instead_of_refusing_a_good_reference():
-    # the independent estimate errs 4x its stated sigma (variance 16x too small), as the lead's range filter did in
-    # warehouse-long; the reference is as good as it says
-    fixed = _drive(ReferenceCheck(ReferenceCheckConfig(scale_window=0)), 120.0, lambda t: 0.0, ind_error=0.4)
-    check = ReferenceCheck()
-    scaled = _drive(check, 120.0, lambda t: 0.0, ind_error=0.4)
-    assert fixed[5:, 2].mean() < 0.5  # the fixed gate refuses most of a good reference
-    assert scaled[100:, 2].mean() > 0.9
-    assert 8.0 < check.scale() < 30.0  # the inconsistency (16 on the independent part), from the passed checks
-    # a consistent pair keeps the fixed gate
-    consistent = ReferenceCheck()
-    _drive(consistent, 120.0, lambda t: 0.0)
-    assert consistent.scale() < 1.3
-
-
-def test_a_jump_beyond_the_widened_gate_is_still_refused_and_does_not_widen_it():
-    check = ReferenceCheck()
-    # 3 m for 40 s of 120 s: larger than the 0.4 m errors of the overconfident independent estimate can explain
-    rows = _drive(check, 120.0, lambda t: 3.0 if 60.0 <= t < 100.0 else 0.0, ind_error=0.4)
-    t, trusted = rows[:, 0], rows[:, 2].astype(bool)
-    before = check.scale()
-    assert not trusted[(t >= 60.0) & (t < 100.0)].any()
-    assert trusted[(t > 20.0) & (t < 60.0)].mean() > 0.9
-    assert trusted[t > 100.0 + check.config.hold_s + check.config.window_s].mean() > 0.9
-    assert before < 30.0  # the failed checks never entered the scale's window
-
-
 def test_nothing_is_trusted_before_the_first_check_and_the_config_refuses_nonsense():
     assert not ReferenceCheck().trusted(0.0)
     with pytest.raises(ValueError):
         ReferenceCheckConfig(window_s=0.0)
-    with pytest.raises(ValueError):
-        ReferenceCheckConfig(scale_window=-1)
 
 
 def test_a_field_sample_carries_the_position_covariance_projected_on_the_field_gradient():

@@ -12,16 +12,6 @@ Two tests, each against the stated covariances, so a reference that is as good a
 
 A failure of either refuses mapping for `hold_s` after it, so the samples taken while a jump settles are refused
 too, not only those of the instant it shows.
-
-The absolute test's gate is scaled by how inconsistent the pair is where the reference passes: the median of the
-statistic over the last `scale_window` checks that passed both tests, over chi-square(2)'s median (2 ln 2), never
-below 1. A consistent pair keeps the p = 0.999 gate; an independent estimate whose covariance is k times too small
-(the lead's range filter in warehouse-long: NEES 30, its stated 0.036 m against 0.26 m RMS; the gate then refused
-76 % of the checks of a 0.055 m SLAM reference, and the lead mapped a quarter of its pings) gets a k times wider
-gate instead of a reference refused for its error. Only passed checks enter the window, so a reference that jumps
-does not widen the gate it fails (the truncated median still grows to k: below k it exceeds the gate's share).
-What the scaled test cannot see: a reference off by less than that wider gate, e.g. a slow slide the relative
-test misses while the independent estimate is k times inconsistent.
 """
 
 from __future__ import annotations
@@ -35,7 +25,6 @@ import numpy as np
 from assistloc_host.slam.geometry import relative
 
 ABSOLUTE, RELATIVE = "absolute", "relative"
-CHI2_2DOF_MEDIAN = 2.0 * math.log(2.0)  # median of a chi-square with 2 degrees of freedom
 
 
 @dataclass(frozen=True)
@@ -47,16 +36,12 @@ class ReferenceCheckConfig:
     odom_frac: float = 0.05
     odom_floor: float = 0.02  # m: odometry quantisation and the time alignment of the two tracks over a window
     hold_s: float = 2.0  # s: refuse mapping this long after a failed test
-    # the absolute gate's scale from the median statistic of this many recent passed checks (about 18 s of the
-    # lead's 5.5 scans/s: the range filter's inconsistency changes along the route); 0: the fixed gate
-    scale_window: int = 100
-    scale_min_checks: int = 20  # passed checks before the scale applies (1 until then)
 
     def __post_init__(self) -> None:
         if not (self.gate_chi2 > 0 and self.window_s > 0 and self.odom_frac >= 0 and self.odom_floor > 0
-                and self.hold_s >= 0 and self.scale_window >= 0 and self.scale_min_checks >= 1):
-            raise ValueError("reference check: gate_chi2, window_s, odom_floor and scale_min_checks must be > 0, "
-                             "odom_frac, hold_s and scale_window >= 0")
+                and self.hold_s >= 0):
+            raise ValueError("reference check: gate_chi2, window_s and odom_floor must be > 0, odom_frac and hold_s "
+                             ">= 0")
 
 
 class ReferenceCheck:
@@ -66,7 +51,6 @@ class ReferenceCheck:
         self.config = config or ReferenceCheckConfig()
         self._history: deque[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = deque()  # t, ref, cov, odom
         self._failed_at = -math.inf
-        self._passed: deque[float] = deque(maxlen=self.config.scale_window or None)  # absolute statistics
         self._checked = False
         self.checks = 0
         self.failures = {ABSOLUTE: 0, RELATIVE: 0}
@@ -95,27 +79,17 @@ class ReferenceCheck:
             rot = np.array([[c, s0], [-s0, c]])
             s_rel = np.eye(2) * sigma ** 2 + rot @ (p0 + p_ref) @ rot.T
             relative_m2 = _mahalanobis2(moved_ref - moved_odom, s_rel)
-        scale = self.scale()
-        self.last = {"absolute_chi2": absolute, "relative_chi2": relative_m2, "distance_m": float(math.hypot(*d)),
-                     "absolute_scale": scale}
+        self.last = {"absolute_chi2": absolute, "relative_chi2": relative_m2, "distance_m": float(math.hypot(*d))}
         self.checks += 1
         self._checked = True
         ok = True
-        for name, value, gate in ((ABSOLUTE, absolute, cfg.gate_chi2 * scale), (RELATIVE, relative_m2, cfg.gate_chi2)):
-            if value > gate:
+        for name, value in ((ABSOLUTE, absolute), (RELATIVE, relative_m2)):
+            if value > cfg.gate_chi2:
                 self.failures[name] += 1
                 ok = False
         if not ok:
             self._failed_at = t
-        elif cfg.scale_window:
-            self._passed.append(absolute)
         return ok
-
-    def scale(self) -> float:
-        """The absolute gate's factor: median passed statistic over chi-square(2)'s median, at least 1."""
-        if not self.config.scale_window or len(self._passed) < self.config.scale_min_checks:
-            return 1.0
-        return max(1.0, float(np.median(self._passed)) / CHI2_2DOF_MEDIAN)
 
     def trusted(self, t: float) -> bool:
         """Whether a sample taken at t may be mapped: checked at least once, and no failed test within hold_s before
@@ -123,7 +97,7 @@ class ReferenceCheck:
         return self._checked and t >= self._failed_at + self.config.hold_s
 
     def stats(self) -> dict:
-        return {"checks": self.checks, "failures": dict(self.failures), "absolute_scale": round(self.scale(), 2)}
+        return {"checks": self.checks, "failures": dict(self.failures)}
 
 
 def _mahalanobis2(d: np.ndarray, s: np.ndarray) -> float:
