@@ -43,6 +43,14 @@ def client_figures(result, scenario, run) -> dict:
     zone = zone_range_error(scenario, run, truth)
     out["zone_range_err_reduction"], out["zone_ranges"], out["zone_range_err_raw_m"], out["zone_range_err_corrected_m"] = zone[0]
     out["all_range_err_reduction"], out["all_ranges"], out["all_range_err_raw_m"], out["all_range_err_corrected_m"] = zone[1]
+    res = _range_residuals(scenario, run, truth)
+    if res is not None:
+        out["range_budget"] = range_error_budget(res["beacon"], res["raw"], res["correction"], res["correction_var"],
+                                                 run.agent.cfg.range_sigma ** 2)
+    t, err = _errors(run, truth, ASSISTED)
+    if len(t):
+        xy = interpolate_truth(truth[:, 0], truth[:, 1:3], t)
+        out["worst_places"] = worst_places(t, err, xy)
     out["nees_mean"], out["nees_band"] = nees(run, truth)
     out["worse_than_best_input_fraction"] = worse_than_best_input(run, truth)
     out["unassisted_twin"] = {"variant": TWIN, "nees_mean": nees(run, truth, TWIN)[0],
@@ -50,14 +58,13 @@ def client_figures(result, scenario, run) -> dict:
     return out
 
 
-def zone_range_error(scenario, run, truth: np.ndarray) -> tuple[tuple, tuple]:
-    """1 - mean |corrected range error| / mean |raw range error| over the assisted client's ranges heard inside an
-    interference zone (true receiver position), against the true geometric range; the same over every range."""
+def _range_residuals(scenario, run, truth: np.ndarray) -> dict | None:
+    """The assisted client's ranges on its route against the true geometric range from the true receiver position:
+    arrays t, beacon, raw error, the map's correction and its variance, receiver x, y. None without ranges."""
     est = run.agent.bank.ranging[ASSISTED]
     rows = [r for r in est.ranges if run.t_start is not None and run.t_start <= r[0] <= run.t_end]
-    none = (math.nan, 0, math.nan, math.nan)
     if not rows:
-        return none, none
+        return None
     t = np.array([r[0] for r in rows])
     ox, oy, oz = run.cfg.receiver_offset
     x = np.interp(t, truth[:, 0], truth[:, 1])
@@ -67,9 +74,21 @@ def zone_range_error(scenario, run, truth: np.ndarray) -> tuple[tuple, tuple]:
     beacons = {b.id: b for b in scenario.beacons}
     geo = np.array([math.sqrt((px[i] - beacons[r[1]].x) ** 2 + (py[i] - beacons[r[1]].y) ** 2
                               + (beacons[r[1]].z - oz) ** 2) for i, r in enumerate(rows)])
-    raw = np.array([r[2] for r in rows]) - geo
-    corrected = raw - np.array([r[3] for r in rows])
-    inside = interference_zone_mask(scenario)(np.column_stack([px, py]))
+    return {"t": t, "beacon": np.array([r[1] for r in rows]), "raw": np.array([r[2] for r in rows]) - geo,
+            "correction": np.array([r[3] for r in rows]), "correction_var": np.array([r[4] for r in rows]),
+            "x": px, "y": py}
+
+
+def zone_range_error(scenario, run, truth: np.ndarray) -> tuple[tuple, tuple]:
+    """1 - mean |corrected range error| / mean |raw range error| over the assisted client's ranges heard inside an
+    interference zone (true receiver position), against the true geometric range; the same over every range."""
+    none = (math.nan, 0, math.nan, math.nan)
+    res = _range_residuals(scenario, run, truth)
+    if res is None:
+        return none, none
+    raw = res["raw"]
+    corrected = raw - res["correction"]
+    inside = interference_zone_mask(scenario)(np.column_stack([res["x"], res["y"]]))
 
     def reduction(mask: np.ndarray) -> tuple:
         if not mask.any():
@@ -77,6 +96,45 @@ def zone_range_error(scenario, run, truth: np.ndarray) -> tuple[tuple, tuple]:
         a, b = float(np.mean(np.abs(raw[mask]))), float(np.mean(np.abs(corrected[mask])))
         return round(1.0 - b / a, 3), int(mask.sum()), round(a, 4), round(b, 4)
     return reduction(inside), reduction(np.ones(len(raw), bool))
+
+
+def range_error_budget(beacon: np.ndarray, raw: np.ndarray, correction: np.ndarray, correction_var: np.ndarray,
+                       range_var: float) -> dict:
+    """Per beacon, the client's range errors (truth-based) before and after the lead's map, and whether the map's
+    stated variance is the error's: `covered` the share of ranges the map corrected (variance > 0); over those,
+    mean and mean |error| raw and corrected, and the z RMS of the corrected error on the stated variance (map's +
+    the range's; 1 when honest: above 1 the map, or the range noise it assumes, is too sure)."""
+    out = {}
+    corrected = raw - correction
+    for b in sorted(set(beacon.tolist())):
+        k = beacon == b
+        c = k & (correction_var > 0.0)
+        row = {"ranges": int(k.sum()), "covered": round(float(c.sum() / k.sum()), 3),
+               "raw_mean_m": round(float(raw[k].mean()), 4), "corrected_mean_m": round(float(corrected[k].mean()), 4)}
+        if c.any():
+            row.update({"covered_raw_abs_m": round(float(np.abs(raw[c]).mean()), 4),
+                        "covered_corrected_abs_m": round(float(np.abs(corrected[c]).mean()), 4),
+                        "map_sigma_median_m": round(float(np.median(np.sqrt(correction_var[c]))), 4),
+                        "z_rms": round(float(np.sqrt(np.mean(corrected[c] ** 2 / (correction_var[c] + range_var)))), 3)})
+        out[str(b)] = row
+    return out
+
+
+def worst_places(t: np.ndarray, err: np.ndarray, xy: np.ndarray, cell: float = 1.0, top: int = 3) -> dict:
+    """Where the error's top 5 % happens: the `top` cells (cell m, by the true position) holding most of the samples
+    above the p95, with their share of them and mean error, and the p95 itself."""
+    if not len(err):
+        return {}
+    p95 = float(np.percentile(err, 95))
+    bad = err >= p95
+    keys = np.floor(xy[bad] / cell).astype(int)
+    cells: dict[tuple[int, int], list[float]] = {}
+    for k, e in zip(map(tuple, keys), err[bad]):
+        cells.setdefault(k, []).append(float(e))
+    ranked = sorted(cells.items(), key=lambda kv: -len(kv[1]))[:top]
+    return {"p95_m": round(p95, 4), "cells": [
+        {"x_m": [k[0] * cell, (k[0] + 1) * cell], "y_m": [k[1] * cell, (k[1] + 1) * cell],
+         "share": round(len(v) / int(bad.sum()), 3), "mean_err_m": round(float(np.mean(v)), 4)} for k, v in ranked]}
 
 
 def nees(run, truth: np.ndarray, variant: str = ASSISTED) -> tuple[float, tuple[float, float]]:
