@@ -50,5 +50,6 @@ def test_worst_places_name_the_cell_where_the_top_five_percent_happens():
     out = worst_places(np.arange(n, dtype=float), err, xy)
     top = out["cells"][0]
     assert top["x_m"] == [17.0, 18.0] and top["y_m"] == [1.0, 2.0]
+    assert all(type(v) is float for v in top["x_m"] + top["y_m"])  # JSON-ready
     assert 0.4 < top["share"] < 0.6 and top["mean_err_m"] == 0.4
     assert 0.09 < out["p95_m"] < 0.1

@@ -133,7 +133,7 @@ def worst_places(t: np.ndarray, err: np.ndarray, xy: np.ndarray, cell: float = 1
         cells.setdefault(k, []).append(float(e))
     ranked = sorted(cells.items(), key=lambda kv: -len(kv[1]))[:top]
     return {"p95_m": round(p95, 4), "cells": [
-        {"x_m": [k[0] * cell, (k[0] + 1) * cell], "y_m": [k[1] * cell, (k[1] + 1) * cell],
+        {"x_m": [float(k[0] * cell), float((k[0] + 1) * cell)], "y_m": [float(k[1] * cell), float((k[1] + 1) * cell)],
          "share": round(len(v) / int(bad.sum()), 3), "mean_err_m": round(float(np.mean(v)), 4)} for k, v in ranked]}
 
 
