@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from assistloc_host.agent.config import AgentConfig
-from assistloc_host.agent.estimators import (CHECK_BIAS_DRIFT_S, CHECK_VARIANT, DRIVE_VARIANT, PATCH_PRIOR_VARIANT,
-                                             REFERENCE_VARIANT, EstimatorBank, RangeEstimator, Track, role_variants)
+from assistloc_host.agent.estimators import (CHECK_VARIANT, DRIVE_VARIANT, PATCH_PRIOR_VARIANT, REFERENCE_VARIANT,
+                                             EstimatorBank, RangeEstimator, Track, role_variants)
 from assistloc_host.agent.reference import ReferenceCheck
 from assistloc_host.fingerprint.map import FingerprintMap
 from assistloc_host.localization.magnetic_map import MagneticMap
@@ -137,8 +137,6 @@ class RobotAgent:
         cfg = self.cfg
         heading_var = fusion.sensors["magnetometer"].covariance[0]
         ranging = RangeFilterConfig(stated_sigma=cfg.range_sigma)
-        if cfg.role == "lead":  # its range filter is the reference check's independent estimate
-            ranging = replace(ranging, bias_drift_time=CHECK_BIAS_DRIFT_S)
 
         def make(assisted: bool) -> RangeEstimator:
             est = RangeEstimator(cfg.beacons, cfg.receiver_z, cfg.receiver_xy, ranging, heading_var,

@@ -39,13 +39,6 @@ REFERENCE_VARIANT = {"fused_slam": "slam_fused", "fused": "odom_mag_got", "odome
 # too small for the test (thesis-maze seeds 1-2: it refused most of the lead's samples, the assisted clients
 # went 0.04-0.05 -> 0.15-0.34 m).
 CHECK_VARIANT = "odom_mag_ranges"
-# What the check needs of that filter is an honest covariance, not its best accuracy: a range bias that may drift
-# one stated sigma in this many seconds (the client filter's 300 s takes the bias as nearly constant), so an NLOS
-# detour that changes with the place (a range over racking, around a wall end) widens it instead of being fused as
-# if it were constant. warehouse-long seed 1, the lead's filter replayed offline, drift time 300 / 30 / 10 / 3 / 1
-# s: NEES 30.6 / 13.1 / 6.7 / 4.7 / 4.8, RMSE 0.255 / 0.253 / 0.230 / 0.240 / 0.330 m (the fixed gate then refuses
-# 59 / 30 / 12 / 11 / 7 % of the checks of a 0.055 m SLAM reference); the fastest drift whose accuracy holds.
-CHECK_BIAS_DRIFT_S = 3.0
 # The client's fix-domain patch takes its prior (which alternative, which cell) from this filter when it runs.
 PATCH_PRIOR_VARIANT = "odom_mag_patched"
 # What a robot runs with `estimators = "drive"` (a deployed robot): the estimate it steers by, the lead's
