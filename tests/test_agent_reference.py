@@ -27,7 +27,7 @@ def _drive(check: ReferenceCheck, seconds: float, ref_offset, ind_sigma: float =
         x = 0.25 * t
         ref = (x + ref_offset(t) + rng.normal(0, REF_SIGMA), rng.normal(0, REF_SIGMA), 0.0)
         ind = (x + rng.normal(0, ind_sigma), rng.normal(0, ind_sigma))
-        ok = check.update(t, ref, np.eye(2) * REF_SIGMA ** 2, ind, np.eye(2) * ind_sigma ** 2, (x, 0.0, 0.0))
+        ok = check.update(t, ref, np.eye(2) * REF_SIGMA ** 2, [(ind, np.eye(2) * ind_sigma ** 2)], (x, 0.0, 0.0))
         rows.append((t, ok, check.trusted(t)))
     return np.array(rows)
 

@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from assistloc_host.agent.config import AgentConfig
-from assistloc_host.agent.estimators import (CHECK_VARIANT, DRIVE_VARIANT, PATCH_PRIOR_VARIANT, REFERENCE_VARIANT,
-                                             EstimatorBank, RangeEstimator, Track, role_variants)
+from assistloc_host.agent.estimators import (CHECK_VARIANTS, DRIVE_VARIANT, PATCH_PRIOR_VARIANT, RANGE_BIAS_DRIFT_S,
+                                             RANGE_VARIANTS, REFERENCE_VARIANT, EstimatorBank, RangeEstimator, Track, role_variants)
 from assistloc_host.agent.reference import ReferenceCheck
 from assistloc_host.fingerprint.map import FingerprintMap
 from assistloc_host.localization.magnetic_map import MagneticMap
@@ -138,8 +138,12 @@ class RobotAgent:
         heading_var = fusion.sensors["magnetometer"].covariance[0]
         ranging = RangeFilterConfig(stated_sigma=cfg.range_sigma)
 
-        def make(assisted: bool) -> RangeEstimator:
-            est = RangeEstimator(cfg.beacons, cfg.receiver_z, cfg.receiver_xy, ranging, heading_var,
+        def make(variant: str) -> RangeEstimator:
+            assisted = RANGE_VARIANTS[variant]
+            config = ranging
+            if variant in RANGE_BIAS_DRIFT_S:
+                config = replace(ranging, bias_drift_time=RANGE_BIAS_DRIFT_S[variant])
+            est = RangeEstimator(cfg.beacons, cfg.receiver_z, cfg.receiver_xy, config, heading_var,
                                  self.range_map if assisted else None, self.magnetic_map if assisted else None)
             est.heading_reference = self.mag_reference
             return est
@@ -377,13 +381,13 @@ class RobotAgent:
         wheel odometry's motion."""
         if self.reference_check is None or self.fingerprints.config.reference != "fused_slam":
             return
-        independent = self.bank.ranging.get(CHECK_VARIANT)  # a tightly coupled range filter
-        if independent is None or not independent.started or not self.ready:
+        started = [v for v in CHECK_VARIANTS if v in self.bank.ranging and self.bank.ranging[v].started]
+        if not started or not self.ready:
             return
         ref = self.bank.pose(t, REFERENCE_VARIANT["fused_slam"])
-        ind = self.bank.pose(t, CHECK_VARIANT)
-        self.reference_check.update(t, (ref.x, ref.y, ref.yaw), ref.cov[:2, :2], (ind.x, ind.y), ind.cov[:2, :2],
-                                    self._dr_pose)
+        independent = [self.bank.pose(t, v) for v in started]
+        self.reference_check.update(t, (ref.x, ref.y, ref.yaw), ref.cov[:2, :2],
+                                    [((p.x, p.y), p.cov[:2, :2]) for p in independent], self._dr_pose)
 
     # ------------------------------------------------------------------ calibration
     def _calibration_sample(self, t: float, raw: tuple[int, int, int]) -> None:

@@ -24,10 +24,13 @@ FUSION_SENSORS = {
 DIRECT_VARIANTS = ("slam", "got_raw", "got_patched")
 # Tightly coupled variants (a RangeLocalizer fed each GoT range): True if it takes the lead's maps (range errors,
 # and the magnetic map for its heading).
-RANGE_VARIANTS = {"odom_mag_ranges": False, "odom_mag_ranges_assisted": True}
+RANGE_VARIANTS = {"odom_mag_ranges": False, "odom_mag_ranges_assisted": True, "odom_mag_ranges_fast_bias": False}
+# A range variant's own bias drift time (s), where it is not RangeFilterConfig's: see CHECK_VARIANTS.
+RANGE_BIAS_DRIFT_S = {"odom_mag_ranges_fast_bias": 3.0}
 
 ROLE_VARIANTS = {
-    "lead": ("odom_mag", "odom_mag_got", "odom_mag_ranges", "slam_fused", "slam", "got_raw", "got_patched"),
+    "lead": ("odom_mag", "odom_mag_got", "odom_mag_ranges", "odom_mag_ranges_fast_bias", "slam_fused", "slam",
+             "got_raw", "got_patched"),
     "client": ("odom_mag", "odom_mag_got", "odom_mag_patched", "odom_mag_ranges", "odom_mag_ranges_assisted",
                "got_raw", "got_patched"),
 }
@@ -38,7 +41,12 @@ REFERENCE_VARIANT = {"fused_slam": "slam_fused", "fused": "odom_mag_got", "odome
 # the GoT-fix filter: its fixes' errors last tens of seconds and are fused as white noise, so its covariance is
 # too small for the test (thesis-maze seeds 1-2: it refused most of the lead's samples, the assisted clients
 # went 0.04-0.05 -> 0.15-0.34 m).
-CHECK_VARIANT = "odom_mag_ranges"
+# Two of them, and a reference is refused only when it disagrees with both: the range filter (a nearly constant bias
+# per beacon: accurate, but too sure where an NLOS detour changes with the place: warehouse-long, NEES 30, 76 % of
+# the checks of a 0.055 m SLAM reference failed) and the same filter with a bias that may drift one stated sigma in
+# 3 s (honest there, NEES 4.7, but it loses the lead where a free bias trades with the position: thesis-maze seed 1,
+# 0.057 -> 0.40 m RMS). In each world one of them agrees with a good reference.
+CHECK_VARIANTS = ("odom_mag_ranges", "odom_mag_ranges_fast_bias")
 # The client's fix-domain patch takes its prior (which alternative, which cell) from this filter when it runs.
 PATCH_PRIOR_VARIANT = "odom_mag_patched"
 # What a robot runs with `estimators = "drive"` (a deployed robot): the estimate it steers by, the lead's
@@ -50,7 +58,7 @@ def role_variants(role: str, estimators: str, reference: str) -> tuple[str, ...]
     """The estimator variants a robot of this role runs."""
     if estimators == "compare":
         return ROLE_VARIANTS[role]
-    own = (DRIVE_VARIANT[role],) + ((REFERENCE_VARIANT[reference], "slam", CHECK_VARIANT) if role == "lead" else ())
+    own = (DRIVE_VARIANT[role],) + ((REFERENCE_VARIANT[reference], "slam", *CHECK_VARIANTS) if role == "lead" else ())
     return tuple(dict.fromkeys(own + ("got_raw", "got_patched")))
 
 
@@ -193,7 +201,7 @@ class EstimatorBank:
 
     def __init__(self, variants: tuple[str, ...], base: FusionConfig,
                  ranging: Callable[[bool], RangeEstimator] | None = None) -> None:
-        """`ranging(assisted)` makes the tightly coupled estimators of the RANGE_VARIANTS asked for."""
+        """`ranging(variant)` makes the tightly coupled estimators of the RANGE_VARIANTS asked for."""
         unknown = set(variants) - set(FUSION_SENSORS) - set(DIRECT_VARIANTS) - set(RANGE_VARIANTS)
         if unknown:
             raise ValueError(f"unknown estimator variants {sorted(unknown)}")
@@ -207,7 +215,7 @@ class EstimatorBank:
             elif v in RANGE_VARIANTS:
                 if ranging is None:
                     raise ValueError(f"estimator variant {v!r} needs the GoT beacons (no ranging factory given)")
-                self.ranging[v] = ranging(RANGE_VARIANTS[v])
+                self.ranging[v] = ranging(v)
         self.tracks: dict[str, Track] = {v: Track() for v in variants}
 
     def process(self, t: float, sensor: str, z, R=None) -> dict[str, str]:

@@ -1,9 +1,11 @@
 """Whether the lead's reference pose is fit to map with: its SLAM-fused pose checked against what it runs beside it.
 
 Two tests, each against the stated covariances, so a reference that is as good as it says always passes:
-- absolute: the reference position against an independent estimate of the same position (the lead's filter of
-  odometry, magnetometer and GoT fixes, which never sees the SLAM), a chi-square test of d = p_ref - p_ind on
-  S = P_ref + P_ind (2 degrees of freedom);
+- absolute: the reference position against independent estimates of the same position (the lead's range filters,
+  which never see the SLAM), a chi-square test of d = p_ref - p_ind on S = P_ref + P_ind (2 degrees of freedom)
+  against each; it fails only if it fails against every one of them (the smallest statistic is tested): each
+  estimate's covariance is honest in some worlds and too small in others, and one that is too sure, or lost, must
+  not refuse a reference another one agrees with;
 - relative: the reference's motion over the last `window_s` against the wheel odometry's over the same window, in
   the robot frame (d = translation of relative(ref(t - W), ref(t)) minus that of the odometry's), tested against the
   odometry's error over that distance (`odom_frac` of it, the SLAM's own odometry model, plus `odom_floor`) plus the
@@ -56,16 +58,19 @@ class ReferenceCheck:
         self.failures = {ABSOLUTE: 0, RELATIVE: 0}
         self.last: dict[str, float] = {}  # the last test statistics (for logs and tests)
 
-    def update(self, t: float, ref_pose, ref_cov, independent_xy, independent_cov, odom_pose) -> bool:
-        """One reference pose (x, y, yaw) with its 2x2 position covariance, the independent position estimate with
-        its own, and the dead-reckoned pose, all at t. Returns whether both tests pass now."""
+    def update(self, t: float, ref_pose, ref_cov, independent, odom_pose) -> bool:
+        """One reference pose (x, y, yaw) with its 2x2 position covariance, the independent position estimates as
+        ((x, y), 2x2 covariance) pairs (at least one), and the dead-reckoned pose, all at t. Returns whether both
+        tests pass now."""
         cfg = self.config
         ref = np.asarray(ref_pose, float)
         p_ref = np.asarray(ref_cov, float)[:2, :2]
         odom = np.asarray(odom_pose, float)
-        d = ref[:2] - np.asarray(independent_xy, float)
-        s = p_ref + np.asarray(independent_cov, float)[:2, :2]
-        absolute = _mahalanobis2(d, s)
+        if not independent:
+            raise ValueError("reference check: no independent estimate")
+        tests = [(_mahalanobis2(ref[:2] - np.asarray(xy, float), p_ref + np.asarray(cov, float)[:2, :2]),
+                  ref[:2] - np.asarray(xy, float)) for xy, cov in independent]
+        absolute, d = min(tests, key=lambda a: a[0])
         relative_m2 = 0.0
         self._history.append((t, ref, p_ref, odom))
         while len(self._history) > 1 and self._history[1][0] <= t - cfg.window_s:

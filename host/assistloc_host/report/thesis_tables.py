@@ -11,6 +11,7 @@ VARIANTS = {
     "odom_mag_patched": "odometry + patched GoT + magnetometer",
     "odom_mag_ranges": "odometry + GoT ranges + magnetometer",
     "odom_mag_ranges_assisted": "odometry + assisted ranges + magnetometer",
+    "odom_mag_ranges_fast_bias": "odometry + GoT ranges (fast bias) + magnetometer",
     "slam": "SLAM alone",
     "slam_fused": "(odometry + GoT + magnetometer) + SLAM",
     "got_raw": "GoT raw",
