@@ -59,6 +59,27 @@ def test_a_reference_sliding_away_from_the_odometry_is_refused_even_if_the_indep
     assert check.failures[RELATIVE] >= 5  # the relative test sees it (the absolute one only by chance)
 
 
+def test_a_reference_is_refused_only_when_every_independent_estimate_disagrees():
+    # one independent estimate lost and too sure (0.5 m off, stated 0.02 m), one honest (0.1 m, stated 0.1 m)
+    rng = np.random.default_rng(4)
+    good, bad = ReferenceCheck(), ReferenceCheck()
+    for k in range(600):
+        t = k / 5.5
+        x = 0.25 * t
+        lost = ((x + 0.5, 0.0), np.eye(2) * 0.02 ** 2)
+        honest = ((x + rng.normal(0, 0.1), rng.normal(0, 0.1)), np.eye(2) * 0.1 ** 2)
+        ref = (x + rng.normal(0, REF_SIGMA), rng.normal(0, REF_SIGMA), 0.0)
+        good.update(t, ref, np.eye(2) * REF_SIGMA ** 2, [lost, honest], (x, 0.0, 0.0))
+        # a reference 1 m off: neither estimate agrees with it
+        off = (ref[0] + 1.0, ref[1], 0.0)
+        bad.update(t, off, np.eye(2) * REF_SIGMA ** 2, [lost, honest], (x, 0.0, 0.0))
+    assert good.failures[ABSOLUTE] <= 3  # p = 0.999 against the honest one
+    assert good.trusted(600 / 5.5)
+    assert bad.failures[ABSOLUTE] >= 590
+    with pytest.raises(ValueError):
+        good.update(0.0, ref, np.eye(2), [], (0.0, 0.0, 0.0))
+
+
 def test_nothing_is_trusted_before_the_first_check_and_the_config_refuses_nonsense():
     assert not ReferenceCheck().trusted(0.0)
     with pytest.raises(ValueError):
@@ -101,7 +122,7 @@ def test_a_lead_whose_slam_jumps_maps_no_ping_during_the_disagreement():
     samples = lambda: sum(c.n for cells in agent.range_map.cells.values() for c in cells.values())  # noqa: E731
     cmd = agent.control(0.0)
     next_scan, marks = 0.0, {}
-    last = off_steps = mapped_while_off = 0
+    last = off_steps = mapped_while_off = mapped_far = 0
     for k in range(1, 2601):
         t = k / 100
         counts = wheels.step(cmd.left, cmd.right, 0.01)
@@ -123,11 +144,16 @@ def test_a_lead_whose_slam_jumps_maps_no_ping_during_the_disagreement():
             marks["before"] = samples()
             jump[0] = t
         ref = agent.bank.pose(t, "slam_fused")
-        if math.hypot(ref.x - wheels.x, ref.y - wheels.y) > 0.1:  # the reference is off: nothing may be mapped
+        off = math.hypot(ref.x - wheels.x, ref.y - wheels.y)
+        if off > 0.1:
             off_steps += 1
+            # the reference is off: nothing may be mapped beyond 0.15 m, and only the slide's first moments beyond
+            # 0.1 m (the fast-bias check filter, whose covariance is the looser of the two, agrees with a reference
+            # up to 0.13 m off here, 1.6 s into the slide, until the relative test sees it)
             mapped_while_off += samples() - last
+            mapped_far += (samples() - last) if off > 0.15 else 0
         last = samples()
-    assert marks["before"] > 20  # mapped while its reference agreed with its GoT filter
+    assert marks["before"] > 20  # mapped while its reference agreed with its range filters
     assert off_steps >= 50  # the fused reference followed the slip part of the way (0.1 m or more) for 0.5 s or more
-    assert mapped_while_off == 0
+    assert mapped_far == 0 and mapped_while_off <= 5
     assert agent.counters.reference_refused > 50
