@@ -377,8 +377,8 @@ class RobotAgent:
         self._scan_points = transform_points(self.cfg.slam.laser_pose, pts)
 
     def _check_reference(self, t: float) -> None:
-        """The SLAM-fused reference at this scan against the GoT filter (which never sees the SLAM) and against the
-        wheel odometry's motion."""
+        """The SLAM-fused reference at this scan against the lead's range filters (which never see the SLAM) and
+        against the wheel odometry's motion."""
         if self.reference_check is None or self.fingerprints.config.reference != "fused_slam":
             return
         started = [v for v in CHECK_VARIANTS if v in self.bank.ranging and self.bank.ranging[v].started]
