@@ -157,3 +157,50 @@ def test_a_lead_whose_slam_jumps_maps_no_ping_during_the_disagreement():
     assert off_steps >= 50  # the fused reference followed the slip part of the way (0.1 m or more) for 0.5 s or more
     assert mapped_far == 0 and mapped_while_off <= 5
     assert agent.counters.reference_refused > 50
+
+
+def _room_nees(seed: int, drift_s: float) -> tuple[float, float]:
+    """Mean position NEES and RMSE of the range filter (started from its first ranges, the first 20 s left out) on a
+    generated room log whose beacons are each behind a wall (+0.35 m) from part of the floor."""
+    from range_log_synth import room_log
+    from assistloc_host.ranging.range_filter import RangeFilterConfig, RangeLocalizer
+
+    log, truth = room_log("heavy-tailed", seed, duration=90.0)
+    f = RangeLocalizer(RangeFilterConfig(stated_sigma=0.05, bias_drift_time=drift_s))
+    k, rows = 0, []
+    for i in range(log.n_ranges):
+        t = log.range_t[i]
+        while k < len(log.odom_t) and log.odom_t[k] <= t:
+            f.odometry(log.odom_t[k], log.odom[k], log.odom_var[k])
+            k += 1
+        f.range(t, log.beacon_ids[log.beacon_index[i]], log.beacon_xy[i, 0], log.beacon_xy[i, 1], log.range_r[i],
+                log.range_var[i])
+        if f.pose() is not None and t >= 20.0:
+            (x, y, _), cov = f.pose()
+            d = np.array([x, y]) - truth[min(np.searchsorted(truth[:, 0], t), len(truth) - 1), 1:3]
+            rows.append((float(d @ np.linalg.solve(cov[:2, :2], d)), float(d @ d)))
+    a = np.array(rows)
+    return float(a[:, 0].mean()), float(np.sqrt(a[:, 1].mean()))
+
+
+def test_the_fast_bias_check_filter_states_an_honest_covariance_where_nlos_changes_with_the_place():
+    from assistloc_host.agent.estimators import RANGE_BIAS_DRIFT_S
+    from assistloc_host.ranging.range_filter import RangeFilterConfig
+
+    fast = [_room_nees(s, RANGE_BIAS_DRIFT_S["odom_mag_ranges_fast_bias"]) for s in (1, 2, 3)]
+    plain = [_room_nees(s, RangeFilterConfig().bias_drift_time) for s in (1, 2, 3)]
+    # 2 is consistent (2-dof); the nearly constant bias is 4-15x over it here
+    assert np.mean([f[0] for f in fast]) < 4.0 < 8.0 < np.mean([p[0] for p in plain])
+    assert np.mean([f[1] for f in fast]) <= 1.05 * np.mean([p[1] for p in plain])  # and no less accurate
+
+
+def test_only_the_lead_runs_both_check_filters_and_the_clients_keep_theirs():
+    from assistloc_host.agent.estimators import CHECK_VARIANTS, RANGE_BIAS_DRIFT_S
+    from assistloc_host.ranging.range_filter import RangeFilterConfig
+
+    lead, _ = _ready(role="lead", pose=(0.0, 0.0, 0.0))
+    client, _ = _ready(role="client", pose=(0.0, 0.0, 0.0))
+    drift = {v: e.filter.config.bias_drift_time for v, e in lead.bank.ranging.items()}
+    assert drift == {v: RANGE_BIAS_DRIFT_S.get(v, RangeFilterConfig().bias_drift_time) for v in CHECK_VARIANTS}
+    assert all(e.filter.config.bias_drift_time == RangeFilterConfig().bias_drift_time
+               for e in client.bank.ranging.values())
