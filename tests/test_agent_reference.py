@@ -27,7 +27,7 @@ def _drive(check: ReferenceCheck, seconds: float, ref_offset, ind_sigma: float =
         x = 0.25 * t
         ref = (x + ref_offset(t) + rng.normal(0, REF_SIGMA), rng.normal(0, REF_SIGMA), 0.0)
         ind = (x + rng.normal(0, ind_sigma), rng.normal(0, ind_sigma))
-        ok = check.update(t, ref, np.eye(2) * REF_SIGMA ** 2, ind, np.eye(2) * ind_sigma ** 2, (x, 0.0, 0.0))
+        ok = check.update(t, ref, np.eye(2) * REF_SIGMA ** 2, [(ind, np.eye(2) * ind_sigma ** 2)], (x, 0.0, 0.0))
         rows.append((t, ok, check.trusted(t)))
     return np.array(rows)
 
@@ -57,6 +57,27 @@ def test_a_reference_sliding_away_from_the_odometry_is_refused_even_if_the_indep
     # seen within one window (0.2 m of slide beyond the odometry's 0.02 m + 5 %), refused until it stops
     assert trusted[(t >= 20.0 + check.config.window_s) & (t < 30.0)].mean() < 0.05
     assert check.failures[RELATIVE] >= 5  # the relative test sees it (the absolute one only by chance)
+
+
+def test_a_reference_is_refused_only_when_every_independent_estimate_disagrees():
+    # one independent estimate lost and too sure (0.5 m off, stated 0.02 m), one honest (0.1 m, stated 0.1 m)
+    rng = np.random.default_rng(4)
+    good, bad = ReferenceCheck(), ReferenceCheck()
+    for k in range(600):
+        t = k / 5.5
+        x = 0.25 * t
+        lost = ((x + 0.5, 0.0), np.eye(2) * 0.02 ** 2)
+        honest = ((x + rng.normal(0, 0.1), rng.normal(0, 0.1)), np.eye(2) * 0.1 ** 2)
+        ref = (x + rng.normal(0, REF_SIGMA), rng.normal(0, REF_SIGMA), 0.0)
+        good.update(t, ref, np.eye(2) * REF_SIGMA ** 2, [lost, honest], (x, 0.0, 0.0))
+        # a reference 1 m off: neither estimate agrees with it
+        off = (ref[0] + 1.0, ref[1], 0.0)
+        bad.update(t, off, np.eye(2) * REF_SIGMA ** 2, [lost, honest], (x, 0.0, 0.0))
+    assert good.failures[ABSOLUTE] <= 3  # p = 0.999 against the honest one
+    assert good.trusted(600 / 5.5)
+    assert bad.failures[ABSOLUTE] >= 590
+    with pytest.raises(ValueError):
+        good.update(0.0, ref, np.eye(2), [], (0.0, 0.0, 0.0))
 
 
 def test_nothing_is_trusted_before_the_first_check_and_the_config_refuses_nonsense():
@@ -101,7 +122,7 @@ def test_a_lead_whose_slam_jumps_maps_no_ping_during_the_disagreement():
     samples = lambda: sum(c.n for cells in agent.range_map.cells.values() for c in cells.values())  # noqa: E731
     cmd = agent.control(0.0)
     next_scan, marks = 0.0, {}
-    last = off_steps = mapped_while_off = 0
+    last = off_steps = mapped_while_off = mapped_far = 0
     for k in range(1, 2601):
         t = k / 100
         counts = wheels.step(cmd.left, cmd.right, 0.01)
@@ -123,11 +144,63 @@ def test_a_lead_whose_slam_jumps_maps_no_ping_during_the_disagreement():
             marks["before"] = samples()
             jump[0] = t
         ref = agent.bank.pose(t, "slam_fused")
-        if math.hypot(ref.x - wheels.x, ref.y - wheels.y) > 0.1:  # the reference is off: nothing may be mapped
+        off = math.hypot(ref.x - wheels.x, ref.y - wheels.y)
+        if off > 0.1:
             off_steps += 1
+            # the reference is off: nothing may be mapped beyond 0.15 m, and only the slide's first moments beyond
+            # 0.1 m (the fast-bias check filter, whose covariance is the looser of the two, agrees with a reference
+            # up to 0.13 m off here, 1.6 s into the slide, until the relative test sees it)
             mapped_while_off += samples() - last
+            mapped_far += (samples() - last) if off > 0.15 else 0
         last = samples()
-    assert marks["before"] > 20  # mapped while its reference agreed with its GoT filter
+    assert marks["before"] > 20  # mapped while its reference agreed with its range filters
     assert off_steps >= 50  # the fused reference followed the slip part of the way (0.1 m or more) for 0.5 s or more
-    assert mapped_while_off == 0
+    assert mapped_far == 0 and mapped_while_off <= 5
     assert agent.counters.reference_refused > 50
+
+
+def _room_nees(seed: int, drift_s: float) -> tuple[float, float]:
+    """Mean position NEES and RMSE of the range filter (started from its first ranges, the first 20 s left out) on a
+    generated room log whose beacons are each behind a wall (+0.35 m) from part of the floor."""
+    from range_log_synth import room_log
+    from assistloc_host.ranging.range_filter import RangeFilterConfig, RangeLocalizer
+
+    log, truth = room_log("heavy-tailed", seed, duration=90.0)
+    f = RangeLocalizer(RangeFilterConfig(stated_sigma=0.05, bias_drift_time=drift_s))
+    k, rows = 0, []
+    for i in range(log.n_ranges):
+        t = log.range_t[i]
+        while k < len(log.odom_t) and log.odom_t[k] <= t:
+            f.odometry(log.odom_t[k], log.odom[k], log.odom_var[k])
+            k += 1
+        f.range(t, log.beacon_ids[log.beacon_index[i]], log.beacon_xy[i, 0], log.beacon_xy[i, 1], log.range_r[i],
+                log.range_var[i])
+        if f.pose() is not None and t >= 20.0:
+            (x, y, _), cov = f.pose()
+            d = np.array([x, y]) - truth[min(np.searchsorted(truth[:, 0], t), len(truth) - 1), 1:3]
+            rows.append((float(d @ np.linalg.solve(cov[:2, :2], d)), float(d @ d)))
+    a = np.array(rows)
+    return float(a[:, 0].mean()), float(np.sqrt(a[:, 1].mean()))
+
+
+def test_the_fast_bias_check_filter_states_an_honest_covariance_where_nlos_changes_with_the_place():
+    from assistloc_host.agent.estimators import RANGE_BIAS_DRIFT_S
+    from assistloc_host.ranging.range_filter import RangeFilterConfig
+
+    fast = [_room_nees(s, RANGE_BIAS_DRIFT_S["odom_mag_ranges_fast_bias"]) for s in (1, 2, 3)]
+    plain = [_room_nees(s, RangeFilterConfig().bias_drift_time) for s in (1, 2, 3)]
+    # 2 is consistent (2-dof); the nearly constant bias is 4-15x over it here
+    assert np.mean([f[0] for f in fast]) < 4.0 < 8.0 < np.mean([p[0] for p in plain])
+    assert np.mean([f[1] for f in fast]) <= 1.05 * np.mean([p[1] for p in plain])  # and no less accurate
+
+
+def test_only_the_lead_runs_both_check_filters_and_the_clients_keep_theirs():
+    from assistloc_host.agent.estimators import CHECK_VARIANTS, RANGE_BIAS_DRIFT_S
+    from assistloc_host.ranging.range_filter import RangeFilterConfig
+
+    lead, _ = _ready(role="lead", pose=(0.0, 0.0, 0.0))
+    client, _ = _ready(role="client", pose=(0.0, 0.0, 0.0))
+    drift = {v: e.filter.config.bias_drift_time for v, e in lead.bank.ranging.items()}
+    assert drift == {v: RANGE_BIAS_DRIFT_S.get(v, RangeFilterConfig().bias_drift_time) for v in CHECK_VARIANTS}
+    assert all(e.filter.config.bias_drift_time == RangeFilterConfig().bias_drift_time
+               for e in client.bank.ranging.values())
