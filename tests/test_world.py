@@ -112,17 +112,7 @@ def test_lead_route_is_collision_free(maze: World) -> None:
 
 def _raycast_all_segments(w: World, px: np.ndarray, py: np.ndarray, th: np.ndarray) -> np.ndarray:
     """The ray-segment hit over every segment at once (the caster before its nearest-first passes)."""
-    seg = w._seg
-    dx, dy = np.cos(th)[:, None], np.sin(th)[:, None]
-    ax, ay, bx, by = (seg[:, k][None, :] for k in range(4))
-    ex, ey = bx - ax, by - ay
-    wx, wy = ax - px[:, None], ay - py[:, None]
-    denom = dx * ey - dy * ex
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (wx * ey - wy * ex) / denom
-        u = (wx * dy - wy * dx) / denom
-    hit = (np.abs(denom) > 1e-12) & (t >= 0.0) & (u >= 0.0) & (u <= 1.0)
-    return np.where(hit, t, np.inf).min(axis=1)
+    return World._segment_hits(px, py, np.cos(th), np.sin(th), w._seg)
 
 
 def test_raycast_nearest_first_equals_every_segment(maze: World) -> None:
