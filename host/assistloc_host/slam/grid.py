@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.ndimage import distance_transform_edt
 
 _GROW_MARGIN_M = 4.0  # grow by at least this much so growth is rare
 # 10⁸ cells: 400 MB of log-odds plus about as much for the likelihood fields; 500 m x 500 m at 5 cm, larger than any
@@ -202,12 +201,35 @@ def _pool(occ: np.ndarray, factor: int) -> np.ndarray:
     return padded.reshape(r2 // factor, factor, c2 // factor, factor).any(axis=(1, 3))
 
 
+def _disk_offsets(radius: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cell offsets (di, dj) within `radius` cells and exp(-d²/2) at their distance d, farthest first."""
+    di, dj = np.mgrid[-radius:radius + 1, -radius:radius + 1]
+    di, dj = di.ravel(), dj.ravel()
+    n = di ** 2 + dj ** 2
+    order = np.argsort(-n, kind="stable")
+    order = order[n[order] <= radius ** 2]
+    # d as a distance transform gives it (the root of the integer squared distance), so the values are the same
+    return di[order], dj[order], np.exp(-0.5 * np.sqrt(n[order].astype(float)) ** 2)
+
+
+_DISK = _disk_offsets(_REACH_SIGMAS)
+
+
 def _field_of(occ: np.ndarray, cell: float) -> np.ndarray:
-    """exp(-d²/2σ²) with σ = one cell, d = distance to the nearest occupied cell; 0 beyond the reach."""
-    if not occ.any():
-        return np.zeros(occ.shape)
-    dist = distance_transform_edt(~occ)
-    return np.where(dist <= _REACH_SIGMAS, np.exp(-0.5 * dist ** 2), 0.0)
+    """exp(-d²/2σ²) with σ = one cell, d = distance to the nearest occupied cell; 0 beyond the reach.
+
+    Occupied cells are few (walls are lines), so instead of a distance transform of the whole raster each occupied
+    cell stamps the disk of its reach, farthest offsets first: where disks overlap the nearest cell's value is written
+    last, which is the max, i.e. the value at the smallest distance (grayscale dilation by the disk's weights)."""
+    rows, cols = occ.shape
+    r = _REACH_SIGMAS
+    width = cols + 2 * r
+    padded = np.zeros((rows + 2 * r) * width)
+    i, j = np.nonzero(occ)
+    base = (i + r) * width + (j + r)
+    for di, dj, value in zip(*_DISK):
+        padded[base + (di * width + dj)] = value
+    return padded.reshape(rows + 2 * r, width)[r:r + rows, r:r + cols]
 
 
 def _surface_samples(hits: np.ndarray, res: float, max_gap: float = 0.25) -> np.ndarray:
