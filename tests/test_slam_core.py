@@ -101,6 +101,20 @@ def test_incremental_fields_equal_full_recompute() -> None:
         np.testing.assert_array_equal(f.field, full.field)
 
 
+def test_field_equals_the_distance_transform_formula() -> None:
+    """exp(-d²/2) of the distance to the nearest occupied cell, 0 beyond 3 cells, to the bit, on sparse and dense
+    rasters and at their edges (the fields stamp each occupied cell's disk instead of a distance transform)."""
+    from scipy.ndimage import distance_transform_edt
+
+    rng = np.random.default_rng(3)
+    rasters = [mapped_room().occupied()] + [rng.random((97, 131)) < p for p in (0.002, 0.05, 0.4)]
+    rasters[1][0, :4] = rasters[1][-1, -1] = rasters[1][50, 0] = True
+    for occ in rasters + [np.zeros((20, 30), bool)]:
+        d = distance_transform_edt(~occ) if occ.any() else np.full(occ.shape, np.inf)
+        expected = np.where(d <= 3, np.exp(-0.5 * d ** 2), 0.0)
+        np.testing.assert_array_equal(LikelihoodField.from_occupied(occ, 0.05, (0.0, 0.0)).field, expected)
+
+
 def test_fields_follow_cleared_cells_and_free_passes_only_extend_the_known_mask() -> None:
     """The fields are refreshed only where occupancy flipped; passes through free space update the known mask."""
     g = mapped_room()

@@ -86,7 +86,7 @@ class SlamConfig:
     # Keyframes per scan that a scan without a place-recognition attempt integrates into the submaps the next
     # attempt will try (predicted from the current pose), so the attempt finds their fields ready (about 1.5 ms each
     # with 20 m rays; a submap is submap_keyframes of them).
-    loop_prefetch_keyframes_per_scan: int = 5
+    loop_prefetch_keyframes_per_scan: int = 5  # 0: none (each attempt builds its submaps)
 
 
 @dataclass
@@ -189,7 +189,7 @@ class Slam:
             self._reference_scan(t)
         if not self._loop_work:  # a scan that tried place recognition has done its share
             self._advance_update()
-            if cfg.loop_closure:
+            if cfg.loop_closure and cfg.loop_prefetch_keyframes_per_scan > 0:
                 self._prefetch_submaps(cfg.loop_prefetch_keyframes_per_scan)
         return self._result(t, res.score, res.fallback, updated, loop)
 
