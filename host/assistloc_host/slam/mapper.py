@@ -83,9 +83,9 @@ class SlamConfig:
     # a scan.
     solve_node_steps_per_scan: int = 3000
     rebuild_keyframes_per_scan: int = 30  # keyframes integrated into the new matching map (about 1 ms each)
-    # Keyframes per scan that a scan without a place-recognition attempt integrates into the submaps the next
-    # attempt will try (predicted from the current pose), so the attempt finds their fields ready (about 1.5 ms each
-    # with 20 m rays; a submap is submap_keyframes of them).
+    # Keyframes per scan that a scan without a place-recognition attempt or a share of a map rebuild integrates into
+    # the submaps the next attempt will try (predicted from the current pose), so the attempt finds their fields
+    # ready (about 1.5 ms each with 20 m rays; a submap is submap_keyframes of them).
     loop_prefetch_keyframes_per_scan: int = 5  # 0: none (each attempt builds its submaps)
 
 
@@ -133,6 +133,7 @@ class Slam:
         self._graph_version = 0
         self._applied = 0  # solutions applied so far (each moves the nodes, a rebuild or not)
         self._prefetch: list | None = None  # a submap being built ahead: [submap, grid, next keyframe, version, applied]
+        self._prefetch_planned: tuple | None = None  # (keyframes, version, applied) when there was nothing to build
         self._last_loop_kf = -10**9
         self.loop_closures = 0  # closures added to the graph
         self.loop_rejected = 0  # verified matches that failed the chain gate or contradicted another one
@@ -188,8 +189,9 @@ class Slam:
         else:
             self._reference_scan(t)
         if not self._loop_work:  # a scan that tried place recognition has done its share
+            rebuilding = bool(self._update)  # integrates its share of keyframes into the new map: no prefetch
             self._advance_update()
-            if cfg.loop_closure and cfg.loop_prefetch_keyframes_per_scan > 0:
+            if cfg.loop_closure and cfg.loop_prefetch_keyframes_per_scan > 0 and not rebuilding:
                 self._prefetch_submaps(cfg.loop_prefetch_keyframes_per_scan)
         return self._result(t, res.score, res.fallback, updated, loop)
 
@@ -370,10 +372,13 @@ class Slam:
             job = None  # the graph moved under it, or an attempt built the submap meanwhile
         if job is None:
             cur = len(self.graph.nodes) - 1
+            planned = (cur, self._graph_version, self._applied)
+            if planned == self._prefetch_planned:
+                return  # nothing to build, and nothing has changed since (a scan between keyframes)
             nxt = (cur // cfg.loop_every + 1) * cfg.loop_every
             todo = [s for s in self._loop_candidates(nxt) if not self._submap_ready(s)]
             if not todo:
-                self._prefetch = None
+                self._prefetch, self._prefetch_planned = None, planned
                 return
             job = [todo[0], OccupancyGrid(cfg.resolution), todo[0] * cfg.submap_keyframes, self._graph_version,
                    self._applied]
