@@ -7,7 +7,6 @@ matcher's reach and only place recognition against the old submaps pulls it back
 
 from __future__ import annotations
 
-import copy
 import math
 
 import numpy as np
@@ -64,42 +63,10 @@ def runs():
     for lc in (False, True):
         slam = Slam(SlamConfig(loop_closure=lc))
         _count_solve_steps(slam)
-        _record_prefetch(slam)
         run_slam(slam, run)
         pos, yaw = trajectory_errors(slam.trajectory(corrected=False), run)
         out[lc] = (slam, pos, yaw)
-    slam = Slam(SlamConfig(loop_prefetch_keyframes_per_scan=0))  # every attempt builds its submaps itself
-    run_slam(slam, run)
-    out["no prefetch"] = (slam, None, None)
     return world, run, out
-
-
-def _record_prefetch(slam: Slam) -> None:
-    """Record the keyframes each scan integrates ahead into submaps (slam.prefetch_log), and per submap an attempt
-    uses, whether it was prefetched and ready (slam.served)."""
-    slam.prefetch_log, slam.served = [], []
-    prefetch, grid, fields = slam._prefetch_submaps, slam._submap_grid, slam._submap_fields
-    inside = [False]
-
-    def counted_prefetch(keyframes):
-        inside[0] = True
-        slam.prefetch_log.append(0)
-        try:
-            prefetch(keyframes)
-        finally:
-            inside[0] = False
-
-    def counted_grid(s, g, keyframes):
-        if inside[0]:
-            slam.prefetch_log[-1] += len(keyframes)
-        grid(s, g, keyframes)
-
-    def served_fields(s):
-        cached = slam._submap_cache.get(s)
-        slam.served.append(slam._submap_ready(s) and cached[1] is not None)
-        return fields(s)
-
-    slam._prefetch_submaps, slam._submap_grid, slam._submap_fields = counted_prefetch, counted_grid, served_fields
 
 
 def test_loop_closure_reduces_final_error_threefold(runs) -> None:
@@ -134,33 +101,3 @@ def test_graph_solve_is_spread_over_scans(runs) -> None:
     assert sum(c for c, _, _ in log) >= 2 and slam.loop_closures >= 1
     assert all(c == 0 for c, _, loop in log if loop)
     assert all(c <= max(1, budget // (n - 1)) for c, n, _ in log if n > 1)
-
-
-def test_submaps_built_ahead_serve_attempts_in_bounded_work_and_change_nothing(runs) -> None:
-    """Scans without a place-recognition attempt build the submaps the next attempt will try, at most
-    loop_prefetch_keyframes_per_scan keyframes a scan; attempts find them ready, and the run is the same to the bit
-    as one where every attempt builds its own (a prefetched submap is used only if the graph has not moved since)."""
-    _, _, out = runs
-    slam, plain = out[True][0], out["no prefetch"][0]
-    quota = slam.config.loop_prefetch_keyframes_per_scan
-    assert max(slam.prefetch_log) == quota and all(n <= quota for n in slam.prefetch_log)
-    assert sum(slam.served) >= len(slam.served) // 4 and slam.loop_closures >= 1
-    np.testing.assert_array_equal(slam.trajectory(corrected=False), plain.trajectory(corrected=False))
-    np.testing.assert_array_equal(np.array(slam.graph.nodes), np.array(plain.graph.nodes))
-    assert slam.loop_closures == plain.loop_closures and slam.rebuilds == plain.rebuilds
-
-
-def test_a_submap_an_attempt_built_is_kept_not_replaced_by_one_built_ahead(runs) -> None:
-    """An attempt that builds a submap while it is being built ahead keeps its own fields: they stay valid through
-    solutions applied without a rebuild (as before prefetching), a prefetched one would not."""
-    slam = copy.deepcopy(runs[2]["no prefetch"][0])
-    slam._submap_cache, slam._prefetch = {}, None
-    slam._prefetch_submaps(2)
-    assert slam._prefetch is not None  # under way, 2 of submap_keyframes keyframes in
-    sub = slam._prefetch[0]
-    fields = slam._submap_fields(sub)  # the attempt comes first
-    for _ in range(slam.config.submap_keyframes):
-        slam._prefetch_submaps(2)
-    assert slam._submap_cache[sub][2] is fields
-    slam._applied += 1  # a solution applied without a rebuild
-    assert slam._submap_ready(sub) and slam._submap_fields(sub) is fields

@@ -83,10 +83,6 @@ class SlamConfig:
     # a scan.
     solve_node_steps_per_scan: int = 3000
     rebuild_keyframes_per_scan: int = 30  # keyframes integrated into the new matching map (about 1 ms each)
-    # Keyframes per scan that a scan without a place-recognition attempt or a share of a map rebuild integrates into
-    # the submaps the next attempt will try (predicted from the current pose), so the attempt finds their fields
-    # ready (about 1.5 ms each with 20 m rays; a submap is submap_keyframes of them).
-    loop_prefetch_keyframes_per_scan: int = 5  # 0: none (each attempt builds its submaps)
 
 
 @dataclass
@@ -128,12 +124,8 @@ class Slam:
         self._last_odom: np.ndarray | None = None
         self._scan_refs: list[tuple[float, int, np.ndarray]] = []  # (t, keyframe, pose relative to it)
         self._online: list[tuple[float, np.ndarray]] = []
-        # submap -> (graph version, None or the solutions applied when it was prefetched, its fields)
-        self._submap_cache: dict[int, tuple[int, int | None, object]] = {}
+        self._submap_cache: dict[int, tuple[int, object]] = {}
         self._graph_version = 0
-        self._applied = 0  # solutions applied so far (each moves the nodes, a rebuild or not)
-        self._prefetch: list | None = None  # a submap being built ahead: [submap, grid, next keyframe, version, applied]
-        self._prefetch_planned: tuple | None = None  # (keyframes, version, applied) when there was nothing to build
         self._last_loop_kf = -10**9
         self.loop_closures = 0  # closures added to the graph
         self.loop_rejected = 0  # verified matches that failed the chain gate or contradicted another one
@@ -189,10 +181,7 @@ class Slam:
         else:
             self._reference_scan(t)
         if not self._loop_work:  # a scan that tried place recognition has done its share
-            rebuilding = bool(self._update)  # integrates its share of keyframes into the new map: no prefetch
             self._advance_update()
-            if cfg.loop_closure and cfg.loop_prefetch_keyframes_per_scan > 0 and not rebuilding:
-                self._prefetch_submaps(cfg.loop_prefetch_keyframes_per_scan)
         return self._result(t, res.score, res.fallback, updated, loop)
 
     def odometry_covariance(self, inc: np.ndarray) -> np.ndarray:
@@ -335,78 +324,19 @@ class Slam:
         done = set(near.tolist())
         self._pending = [k for k in range(len(nodes)) if k not in done]
 
-    def _submap_grid(self, s: int, grid: OccupancyGrid, keyframes: range) -> None:
-        """Integrate keyframes of submap s into its grid, in the frame of the submap's first keyframe."""
-        anchor = self.graph.nodes[s * self.config.submap_keyframes]
-        for k in keyframes:
-            self._integrate(grid, relative(anchor, self.graph.nodes[k]), self.keyframes[k])
-
-    def _submap_ready(self, s: int) -> bool:
-        """Submap s has fields for the graph as it is: built by an attempt in this graph version (kept through
-        solutions applied without a rebuild, as they always were), or prefetched since the last solution applied
-        (so from the very node poses an attempt now would use: the same fields)."""
-        cached = self._submap_cache.get(s)
-        return bool(cached) and cached[0] == self._graph_version and cached[1] in (None, self._applied)
-
     def _submap_fields(self, s: int):
         """Likelihood fields of submap s, built in the frame of its first keyframe."""
-        if self._submap_ready(s):
-            version, _, fields = self._submap_cache[s]
-            self._submap_cache[s] = (version, None, fields)
-            return fields
+        cached = self._submap_cache.get(s)
+        if cached and cached[0] == self._graph_version:
+            return cached[1]
         k0 = s * self.config.submap_keyframes
+        anchor = self.graph.nodes[k0]
         grid = OccupancyGrid(self.config.resolution)
-        self._submap_grid(s, grid, range(k0, k0 + self.config.submap_keyframes))
+        for k in range(k0, k0 + self.config.submap_keyframes):
+            self._integrate(grid, relative(anchor, self.graph.nodes[k]), self.keyframes[k])
         fields = grid.likelihood_fields(self.config.levels)
-        self._submap_cache[s] = (self._graph_version, None, fields)
+        self._submap_cache[s] = (self._graph_version, fields)
         return fields
-
-    def _prefetch_submaps(self, keyframes: int) -> None:
-        """Build, `keyframes` keyframes a call, the fields of the submaps the next place-recognition attempt will
-        try from the current pose and lacks. Deterministic (keyed on scans and keyframes, not on time), and results
-        do not change: a prefetched submap is used only if no solution was applied since it was built."""
-        cfg = self.config
-        job = self._prefetch
-        if job is not None and ((job[3], job[4]) != (self._graph_version, self._applied)
-                                or self._submap_ready(job[0])):
-            job = None  # the graph moved under it, or an attempt built the submap meanwhile
-        if job is None:
-            cur = len(self.graph.nodes) - 1
-            planned = (cur, self._graph_version, self._applied)
-            if planned == self._prefetch_planned:
-                return  # nothing to build, and nothing has changed since (a scan between keyframes)
-            nxt = (cur // cfg.loop_every + 1) * cfg.loop_every
-            todo = [s for s in self._loop_candidates(nxt) if not self._submap_ready(s)]
-            if not todo:
-                self._prefetch, self._prefetch_planned = None, planned
-                return
-            job = [todo[0], OccupancyGrid(cfg.resolution), todo[0] * cfg.submap_keyframes, self._graph_version,
-                   self._applied]
-        sub, grid, k, version, applied = job
-        end = min((sub + 1) * cfg.submap_keyframes, k + keyframes)
-        self._submap_grid(sub, grid, range(k, end))
-        job[2] = end
-        self._prefetch = job
-        if end == (sub + 1) * cfg.submap_keyframes:
-            self._submap_cache[sub] = (version, applied, grid.likelihood_fields(cfg.levels))
-            self._prefetch = None
-
-    def _loop_candidates(self, cur: int) -> list[int]:
-        """The submaps a place-recognition attempt at keyframe `cur` tries from the current pose: the two whose
-        centres are nearest, within loop_radius, among those ending loop_min_gap keyframes before `cur`."""
-        cfg = self.config
-        n_sub = (cur - cfg.loop_min_gap) // cfg.submap_keyframes
-        if n_sub <= 0:
-            return []
-        n = n_sub * cfg.submap_keyframes
-        centre = np.array(self.graph.nodes[:n])[:, :2].reshape(n_sub, cfg.submap_keyframes, 2).mean(axis=1)
-        dist = np.hypot(centre[:, 0] - self.pose[0], centre[:, 1] - self.pose[1])
-        out = []
-        for sub in np.argsort(dist)[:2]:
-            if dist[sub] > cfg.loop_radius:
-                break
-            out.append(int(sub))
-        return out
 
     def _match_submap(self, sub: int, anchor: np.ndarray, pts: np.ndarray,
                       window: float) -> tuple[np.ndarray, np.ndarray] | None:
@@ -453,31 +383,36 @@ class Slam:
         cur = len(self.graph.nodes) - 1
         if cur % cfg.loop_every or cur - self._last_loop_kf < cfg.loop_every:
             return False
-        candidates = self._loop_candidates(cur)
-        if not candidates:
+        n_sub = (cur - cfg.loop_min_gap) // cfg.submap_keyframes
+        if n_sub <= 0:
             return False
+        anchors = np.array([self.graph.nodes[s * cfg.submap_keyframes] for s in range(n_sub)])
+        n = n_sub * cfg.submap_keyframes
+        centre = np.array(self.graph.nodes[:n])[:, :2].reshape(n_sub, cfg.submap_keyframes, 2).mean(axis=1)
+        dist = np.hypot(centre[:, 0] - self.pose[0], centre[:, 1] - self.pose[1])
         pts = self._match_points(self.keyframes[cur].points.astype(float))
         recent = cur - self._last_loop_kf <= cfg.loop_recent
         # Shortly after a closure the estimate is already corrected: a small window is searched.
         window = cfg.loop_recent_max_correction + 0.2 if recent else cfg.loop_window_xy
         found = []  # (submap, relative pose, covariance, implied current pose) of the verified candidates
-        for sub in candidates:
+        for sub in np.argsort(dist)[:2]:
+            if dist[sub] > cfg.loop_radius:
+                break
             self._loop_work = True
-            anchor = self.graph.nodes[sub * cfg.submap_keyframes]
-            m = self._match_submap(sub, anchor, pts, window)
+            m = self._match_submap(int(sub), anchors[sub], pts, window)
             if m is None:
                 continue
-            implied = compose(anchor, m[0])
+            implied = compose(anchors[sub], m[0])
             # The correction must fit the drift the chain since the submap can have accumulated: a Mahalanobis
             # test of the implied pose against the chain's covariance plus the match's (in the map frame).
-            k0 = sub * cfg.submap_keyframes
-            c, s_ = math.cos(anchor[2]), math.sin(anchor[2])
+            k0 = int(sub) * cfg.submap_keyframes
+            c, s_ = math.cos(anchors[sub][2]), math.sin(anchors[sub][2])
             rot = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
             gate = self._chain_covariance(k0, cur) + rot @ m[1] @ rot.T
             if mahalanobis2(implied - self.pose, gate) > cfg.matcher.gate_chi2:
                 self.loop_rejected += 1
                 continue
-            found.append((sub, m[0], m[1], implied))
+            found.append((int(sub), m[0], m[1], implied))
         if not found:
             return False
         # Two submaps that put the robot in different places cannot both be right, and nothing here says which
@@ -546,7 +481,6 @@ class Slam:
         closures found meanwhile begins."""
         last = self.graph.nodes[-1].copy()
         self.graph.apply_solution()
-        self._applied += 1
         self.pose = compose(self.graph.nodes[-1], relative(last, self.pose))
         self._update = None
         if self._resolve:
