@@ -387,8 +387,8 @@ class Slam:
         if n_sub <= 0:
             return False
         anchors = np.array([self.graph.nodes[s * cfg.submap_keyframes] for s in range(n_sub)])
-        centre = np.array([np.mean([self.graph.nodes[s * cfg.submap_keyframes + k][:2]
-                                    for k in range(cfg.submap_keyframes)], axis=0) for s in range(n_sub)])
+        n = n_sub * cfg.submap_keyframes
+        centre = np.array(self.graph.nodes[:n])[:, :2].reshape(n_sub, cfg.submap_keyframes, 2).mean(axis=1)
         dist = np.hypot(centre[:, 0] - self.pose[0], centre[:, 1] - self.pose[1])
         pts = self._match_points(self.keyframes[cur].points.astype(float))
         recent = cur - self._last_loop_kf <= cfg.loop_recent
