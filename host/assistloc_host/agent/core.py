@@ -15,7 +15,8 @@ import numpy as np
 
 from assistloc_host.agent.config import AgentConfig
 from assistloc_host.agent.estimators import (CHECK_VARIANTS, DRIVE_VARIANT, PATCH_PRIOR_VARIANT, RANGE_BIAS_DRIFT_S,
-                                             RANGE_VARIANTS, REFERENCE_VARIANT, EstimatorBank, RangeEstimator, Track, role_variants)
+                                             RANGE_VARIANTS, REFERENCE_VARIANT, EstimatorBank, RangeEstimator, Track,
+                                             role_variants)
 from assistloc_host.agent.reference import ReferenceCheck
 from assistloc_host.fingerprint.map import FingerprintMap
 from assistloc_host.localization.magnetic_map import MagneticMap
