@@ -40,10 +40,10 @@ def client_figures(result, scenario, run) -> dict:
            "client_best_unassisted_rmse": round(rmse[best_v], 4), "best_unassisted": best_v,
            "ratio": round(rmse[ASSISTED] / rmse[best_v], 3),
            "rmse": {v: round(r, 4) for v, r in rmse.items()}}
-    zone = zone_range_error(scenario, run, truth)
+    res = _range_residuals(scenario, run, truth)
+    zone = zone_range_error(scenario, res)
     out["zone_range_err_reduction"], out["zone_ranges"], out["zone_range_err_raw_m"], out["zone_range_err_corrected_m"] = zone[0]
     out["all_range_err_reduction"], out["all_ranges"], out["all_range_err_raw_m"], out["all_range_err_corrected_m"] = zone[1]
-    res = _range_residuals(scenario, run, truth)
     if res is not None:
         out["range_budget"] = range_error_budget(res["beacon"], res["raw"], res["correction"], res["correction_var"],
                                                  run.agent.cfg.range_sigma ** 2)
@@ -79,11 +79,11 @@ def _range_residuals(scenario, run, truth: np.ndarray) -> dict | None:
             "x": px, "y": py}
 
 
-def zone_range_error(scenario, run, truth: np.ndarray) -> tuple[tuple, tuple]:
+def zone_range_error(scenario, res: dict | None) -> tuple[tuple, tuple]:
     """1 - mean |corrected range error| / mean |raw range error| over the assisted client's ranges heard inside an
-    interference zone (true receiver position), against the true geometric range; the same over every range."""
+    interference zone (true receiver position), against the true geometric range; the same over every range. `res`:
+    the client's range residuals (_range_residuals)."""
     none = (math.nan, 0, math.nan, math.nan)
-    res = _range_residuals(scenario, run, truth)
     if res is None:
         return none, none
     raw = res["raw"]
