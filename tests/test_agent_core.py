@@ -9,6 +9,7 @@ import pytest
 
 from assistloc_host.agent.config import AgentConfig
 from assistloc_host.agent.core import CAL_HOLD_S, CALIBRATING, READY, STARTING, RobotAgent
+from assistloc_host.agent.estimators import DRIVE_TRACK_ROWS, Track
 from assistloc_host.localization import Beacon, BeaconTable, MagCalibration
 from assistloc_host.localization.ekf import wrap_angle
 from assistloc_host.robot import DEFAULT
@@ -125,6 +126,21 @@ def test_a_goal_is_driven_to_on_the_estimate(estimators):
     # the experiment keeps the report's rows; a deployed robot keeps none (it runs for days)
     assert all(len(rows) > 50 for rows in logs) == (estimators == "compare")
     assert all(len(rows) == 0 for rows in logs) == (estimators == "drive")
+    keep = {track._rows.maxlen for track in (*agent.bank.tracks.values(), agent.references)}
+    assert keep == ({DRIVE_TRACK_ROWS} if estimators == "drive" else {None})  # tracks bounded on a deployed robot
+
+
+def test_a_bounded_track_keeps_the_newest_rows_and_a_reader_gets_each_row_once():
+    track = Track(keep=5)
+    seen, start = [], 0
+    for k in range(12):
+        track.add(float(k), k, 0.0)
+        if k in (1, 2, 9, 11):  # a reader that polls now and then, once after falling 7 rows behind
+            rows, start = track.since(start), track.added
+            seen += [r[0] for r in rows]
+    assert seen == [0.0, 1.0, 2.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0, 11.0]  # 3 and 4 were dropped before it read
+    assert len(track) == 5 and track.added == 12 and list(track.array()[:, 0]) == [7.0, 8.0, 9.0, 10.0, 11.0]
+    assert track.since(12) == [] and track.since(0) == track.since(7)
 
 
 def test_a_board_reset_restarts_the_counts_without_moving_the_robot():

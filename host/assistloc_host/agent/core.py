@@ -14,9 +14,9 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from assistloc_host.agent.config import AgentConfig
-from assistloc_host.agent.estimators import (CHECK_VARIANTS, DRIVE_VARIANT, PATCH_PRIOR_VARIANT, RANGE_BIAS_DRIFT_S,
-                                             RANGE_VARIANTS, REFERENCE_VARIANT, EstimatorBank, RangeEstimator, Track,
-                                             role_variants)
+from assistloc_host.agent.estimators import (CHECK_VARIANTS, DRIVE_TRACK_ROWS, DRIVE_VARIANT, PATCH_PRIOR_VARIANT,
+                                             RANGE_BIAS_DRIFT_S, RANGE_VARIANTS, REFERENCE_VARIANT, EstimatorBank,
+                                             RangeEstimator, Track, role_variants)
 from assistloc_host.agent.reference import ReferenceCheck
 from assistloc_host.fingerprint.map import FingerprintMap
 from assistloc_host.localization.magnetic_map import MagneticMap
@@ -127,7 +127,7 @@ class RobotAgent:
         self.navigator = self._navigator(cfg)
         self.drive = DiffDrive(0.5 * (cfg.odometry.wheel_radius_left + cfg.odometry.wheel_radius_right),
                                cfg.odometry.wheel_base)
-        self.references = Track()  # lead: the reference position of every fix it fingerprinted
+        self.references = Track(self._track_rows)  # lead: the reference position of every fix it fingerprinted
         self.battery_v: float | None = None
         self.last_status: dict | None = None
 
@@ -149,7 +149,13 @@ class RobotAgent:
                                  diagnostics=cfg.estimators == "compare")
             est.heading_reference = self.mag_reference
             return est
-        return EstimatorBank(role_variants(cfg.role, cfg.estimators, cfg.fingerprint.reference), fusion, make)
+        return EstimatorBank(role_variants(cfg.role, cfg.estimators, cfg.fingerprint.reference), fusion, make,
+                             track_rows=self._track_rows)
+
+    @property
+    def _track_rows(self) -> int | None:
+        """A deployed robot runs for days: its tracks keep the newest rows; an experiment's keep the run."""
+        return None if self.cfg.estimators == "compare" else DRIVE_TRACK_ROWS
 
     def init_position(self, x: float, y: float, yaw: float) -> None:
         """VDA 5050 initPosition: restart the estimators at this map pose (with the configured initial sigma)

@@ -71,24 +71,35 @@ def role_variants(role: str, estimators: str, reference: str) -> tuple[str, ...]
 DRIVE_VARIANT = {"lead": "slam_fused", "client": "odom_mag_ranges"}
 
 
-class Track:
-    """A time series of (t, x, y, yaw) positions of one estimator."""
+# Rows a deployed robot keeps per track (10 min at the agent's 10 Hz record rate): what the live view draws; an
+# experiment keeps the whole run for its report.
+DRIVE_TRACK_ROWS = 6000
 
-    def __init__(self) -> None:
-        self._rows: list[tuple[float, float, float, float]] = []
+
+class Track:
+    """A time series of (t, x, y, yaw) positions of one estimator. With `keep`, only the newest `keep` rows stay;
+    row numbers count every row ever added, so a reader asking `since(n)` gets the rows it has not seen yet."""
+
+    def __init__(self, keep: int | None = None) -> None:
+        self._rows: deque[tuple[float, float, float, float]] = deque(maxlen=keep)
+        self.added = 0  # rows ever added: the number of the next row
 
     def add(self, t: float, x: float, y: float, yaw: float = float("nan")) -> None:
         self._rows.append((t, x, y, yaw))
+        self.added += 1
 
     def __len__(self) -> int:
+        """The rows kept."""
         return len(self._rows)
 
     def array(self) -> np.ndarray:
         return np.asarray(self._rows, dtype=float).reshape(-1, 4)
 
     def since(self, start: int) -> list[tuple[float, float, float, float]]:
-        """The rows from index start on (a copy: the track keeps growing)."""
-        return self._rows[start:]
+        """The kept rows numbered start and later (a copy: the track keeps growing)."""
+        rows = self._rows
+        n = min(max(self.added - start, 0), len(rows))
+        return [rows[i] for i in range(len(rows) - n, len(rows))]  # indexed from the new end: O(n), not O(kept)
 
 
 class RangeEstimator:
@@ -204,8 +215,9 @@ class EstimatorBank:
     """One FusionEKF per fusion variant, each given only its own inputs; tracks of every variant."""
 
     def __init__(self, variants: tuple[str, ...], base: FusionConfig,
-                 ranging: Callable[[bool], RangeEstimator] | None = None) -> None:
-        """`ranging(variant)` makes the tightly coupled estimators of the RANGE_VARIANTS asked for."""
+                 ranging: Callable[[bool], RangeEstimator] | None = None, track_rows: int | None = None) -> None:
+        """`ranging(variant)` makes the tightly coupled estimators of the RANGE_VARIANTS asked for; `track_rows`:
+        the rows each track keeps (None: all)."""
         unknown = set(variants) - set(FUSION_SENSORS) - set(DIRECT_VARIANTS) - set(RANGE_VARIANTS)
         if unknown:
             raise ValueError(f"unknown estimator variants {sorted(unknown)}")
@@ -220,7 +232,7 @@ class EstimatorBank:
                 if ranging is None:
                     raise ValueError(f"estimator variant {v!r} needs the GoT beacons (no ranging factory given)")
                 self.ranging[v] = ranging(v)
-        self.tracks: dict[str, Track] = {v: Track() for v in variants}
+        self.tracks: dict[str, Track] = {v: Track(track_rows) for v in variants}
 
     def process(self, t: float, sensor: str, z, R=None) -> dict[str, str]:
         """Feed one measurement to every filter that takes it; outcome per variant."""

@@ -90,12 +90,12 @@ def estimates(robot: str, t: float, agent: RobotAgent) -> list[Out]:
     return out
 
 
-def direct_fixes(robot: str, agent: RobotAgent, start: Mapping[str, int] | None = None) -> Iterator[Out]:
-    """The sensor-output variants (GoT fixes, SLAM poses), one message per row from start[variant] on."""
+def direct_fixes(robot: str, agent: RobotAgent) -> Iterator[Out]:
+    """The sensor-output variants (GoT fixes, SLAM poses), one message per row."""
     for variant, track in agent.bank.tracks.items():
         if variant in agent.bank.filters:
             continue
-        for t, x, y, yaw in track.since((start or {}).get(variant, 0)):
+        for t, x, y, yaw in track.since(0):
             yield direct_fix(robot, variant, t, x, y, yaw)
 
 

@@ -167,7 +167,7 @@ class LiveSink:
                 continue
             start = r.fixes_sent.get(variant, 0)
             rows = track.since(start)
-            r.fixes_sent[variant] = start + len(rows)
+            r.fixes_sent[variant] = track.added
             topic = T.estimate_topic(robot_id, variant)
             if rows and self.server.wants(topic):
                 for tt, x, y, yaw in rows:
