@@ -49,7 +49,8 @@ def format_table(title: str, results: dict[str, dict[str, TrackMetrics]], roles:
                  thesis: dict) -> str:
     """results: robot id -> variant -> metrics; roles: robot id -> lead | client. One row per robot and
     variant, ours beside the thesis' figures for that role."""
-    head = f"{'robot':7} {'estimator':40} {'loop err x, y':>16} {'std x, y':>16} {'RMSE':>7}   thesis loop / std"
+    w = max(len(label) for label in VARIANTS.values())
+    head = f"{'robot':7} {'estimator':{w}} {'loop err x, y':>16} {'std x, y':>16} {'RMSE':>7}   thesis loop / std"
     lines = [title, head, "-" * len(head)]
     for rid in results:
         for key, label in VARIANTS.items():
@@ -58,6 +59,6 @@ def format_table(title: str, results: dict[str, dict[str, TrackMetrics]], roles:
                 continue
             ref = thesis.get(key, {}).get(roles[rid])
             ref_s = f"{ref[0]:.2f}, {ref[1]:.2f} / {ref[2]:.2f}, {ref[3]:.2f}" if ref else "n/a"
-            lines.append(f"{rid:7} {label:40} {_pair(m.loop_err_x, m.loop_err_y):>16} "
+            lines.append(f"{rid:7} {label:{w}} {_pair(m.loop_err_x, m.loop_err_y):>16} "
                          f"{_pair(m.std_x, m.std_y):>16} {m.rmse:7.3f}   {ref_s}")
     return "\n".join(lines)
