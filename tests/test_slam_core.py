@@ -11,11 +11,11 @@ import pytest
 from assistloc_host.sim.lidar_model import RPLidarA1Model
 from assistloc_host.sim.world import Box, World
 from assistloc_host.slam.evaluation import trajectory_errors
-from assistloc_host.slam.geometry import compose, relative
+from assistloc_host.slam.geometry import compose, relative, transform_points as transform
 from assistloc_host.slam.grid import MAX_CELLS, LikelihoodField, MapTooLargeError, OccupancyGrid
 from assistloc_host.slam.map_io import MapFormatError, load_map, save_map
 from assistloc_host.slam.matcher import MatcherConfig, ScanMatcher, gauss_newton, mahalanobis2, score_overlap
-from assistloc_host.slam.mapper import Slam, SlamConfig
+from assistloc_host.slam.mapper import Keyframe, Slam, SlamConfig, supporting_keyframe
 from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
 from assistloc_host.slam.scan import OdometryBuffer, Scan, scan_points
 
@@ -264,6 +264,34 @@ def test_chain_edges_carry_the_match_covariance_in_the_new_keyframes_frame() -> 
     for (i, j, _, info), cov in zip(chain, covs[1:]):
         np.testing.assert_allclose(np.linalg.inv(info), cov, rtol=1e-6, atol=1e-12)
     assert any(abs(c[0, 1]) > 1e-9 for c in covs[1:]) or any(abs(c[0, 0] - c[1, 1]) > 1e-9 for c in covs[1:])
+
+
+def test_closure_is_tied_to_the_submap_keyframe_the_scan_was_matched_against() -> None:
+    """A submap of ten keyframes 0.7 m apart, each seeing its own short wall; the current scan sees keyframe 7's wall
+    again. Its closure, found in keyframe 0's frame, is re-expressed on keyframe 7 (the keyframe whose hits it
+    lands on), not on keyframe 0 nor the keyframe nearest in position: the pose it implies is the same, and so is
+    its covariance in the edge error's frame (the scan's own)."""
+    slam = Slam(SlamConfig())
+    nodes = [np.array([0.7 * k, 0.02 * k, 0.05 * k]) for k in range(10)]
+    wall = np.column_stack([np.linspace(-0.2, 0.6, 17), np.full(17, 1.2 + 0.0)])
+    for k, node in enumerate(nodes):
+        pts = wall + [0.0, 0.3 * (k % 3)]  # walls at different distances: no two keyframes' hits coincide
+        kf = Keyframe(float(k), pts.astype(np.float32), np.zeros(2), 0.0, np.ones(len(pts), bool))
+        slam.keyframes.append(kf)
+        slam.graph.add_node(node)
+    # The current scan: keyframe 7's wall seen from 0.45 m further on and turned, i.e. nearest in position to node 8.
+    here = compose(nodes[7], [0.45, -0.05, 0.04])
+    seen = transform(relative(here, nodes[7]), wall + [0.0, 0.3 * (7 % 3)])
+    slam.keyframes.append(Keyframe(10.0, seen.astype(np.float32), np.zeros(2), 0.0, np.ones(len(seen), bool)))
+    slam.graph.add_node(here)
+    slam._submap_fields(0)
+    rel = relative(nodes[0], here)
+    cov = np.array([[4e-4, 1e-4, 2e-5], [1e-4, 9e-4, -1e-5], [2e-5, -1e-5, 1e-5]])
+    k, z, cov_k = slam._tie_to_support(0, rel, cov)
+    assert k == 7
+    np.testing.assert_allclose(compose(nodes[7], z), here, atol=1e-9)
+    np.testing.assert_allclose(edge_covariance(cov_k, z[2]), edge_covariance(cov, rel[2]), atol=1e-12)
+    assert supporting_keyframe(seen, [seen + 1.0, seen, seen - 1.0], 0.1) == 1
 
 
 def test_solve_spread_over_scans_matches_the_full_solve() -> None:

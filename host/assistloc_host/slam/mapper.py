@@ -74,6 +74,8 @@ class SlamConfig:
     loop_recent: int = 50  # keyframes after a closure during which ...
     loop_recent_max_correction: float = 0.3  # ... the search window reaches only this far beyond 0.2 m (m)
     # Floor added to measured edge covariances: a tenth of a map cell, and the yaw it makes over 5 m.
+    loop_tie: str = "first"  # EXPERIMENT
+    rebuild_recent: int = 0  # EXPERIMENT: rebuilt matching map only from the last n keyframes (0: all)
     edge_sigma_xy: float = 0.005
     edge_sigma_yaw: float = 0.001
     rebuild_tolerance: float = 0.02  # rebuild the map when optimisation moves a keyframe by more (m)
@@ -103,6 +105,17 @@ class Keyframe:
     sensor: np.ndarray  # laser position in the base frame
     yaw_sigma: float = 0.0  # the keyframe's yaw uncertainty (1 sigma) from its match (rad)
     mapped: np.ndarray | None = None  # per point: goes into the map (Slam.mapped_hits)
+
+
+def supporting_keyframe(scan_xy: np.ndarray, hits: list[np.ndarray], cell: float) -> int:
+    """Index of the hit set that shares the most cells (of size `cell`) with the scan's points: the keyframe of a
+    submap whose part of the map the scan was matched against."""
+    def keys(xy: np.ndarray) -> np.ndarray:
+        c = np.floor(xy / cell).astype(np.int64)
+        return c[:, 0] * (1 << 32) + c[:, 1]
+
+    scan = keys(scan_xy)
+    return int(np.argmax([np.isin(scan, keys(h)).sum() for h in hits]))
 
 
 class Slam:
@@ -335,7 +348,8 @@ class Slam:
         for k in range(k0, k0 + self.config.submap_keyframes):
             self._integrate(grid, relative(anchor, self.graph.nodes[k]), self.keyframes[k])
         fields = grid.likelihood_fields(self.config.levels)
-        self._submap_cache[s] = (self._graph_version, fields)
+        poses = [relative(anchor, self.graph.nodes[k]) for k in range(k0, k0 + self.config.submap_keyframes)]
+        self._submap_cache[s] = (self._graph_version, fields, poses)
         return fields
 
     def _match_submap(self, sub: int, anchor: np.ndarray, pts: np.ndarray,
@@ -363,6 +377,17 @@ class Slam:
         if not np.all(np.isfinite(cov)) or math.sqrt(max(np.linalg.eigvalsh(cov[:2, :2]))) > cfg.loop_max_sigma:
             return None
         return rel, cov
+
+    def _tie_to_support(self, k0: int, rel: np.ndarray, cov: np.ndarray):
+        """A closure found in the submap that begins at keyframe k0 (scan pose `rel` and its covariance, in k0's
+        frame), re-expressed on the submap keyframe whose mapped hits the scan's points land on most: the scan was
+        matched against that part of the submap, so the edge does not carry the submap's own chain from k0 there."""
+        _, _, poses = self._submap_cache[k0 // self.config.submap_keyframes]
+        scan = transform_points(rel, self._match_points(self.keyframes[-1].points.astype(float)))
+        hits = [transform_points(p, kf.points[kf.mapped].astype(float))
+                for p, kf in zip(poses, self.keyframes[k0:k0 + len(poses)])]
+        n = supporting_keyframe(scan, hits, 2 * self.config.resolution)
+        return k0 + n, relative(poses[n], rel), edge_covariance(cov, poses[n][2])
 
     def _chain_covariance(self, a: int, b: int) -> np.ndarray:
         """Covariance (map frame) of keyframe b's pose given keyframe a's, propagated along the chain edges
@@ -412,9 +437,11 @@ class Slam:
             if mahalanobis2(implied - self.pose, gate) > cfg.matcher.gate_chi2:
                 self.loop_rejected += 1
                 continue
-            found.append((int(sub), m[0], m[1], implied))
+            found.append((k0, m[0], m[1], implied))
         if not found:
             return False
+        if cfg.loop_tie == "support":
+            found = [self._tie_to_support(*f[:3]) + (f[3],) for f in found]
         # Two submaps that put the robot in different places cannot both be right, and nothing here says which
         # one is: both are dropped. Which closure to believe is the back end's call, never "least motion wins".
         if any(math.hypot(a[3][0] - b[3][0], a[3][1] - b[3][1]) > cfg.loop_agreement
@@ -425,7 +452,7 @@ class Slam:
         for sub, rel, cov, _ in found:
             # The match's covariance is in the submap's frame; the edge's error in the scan's own.
             info = np.linalg.inv(edge_covariance(cov, rel[2]) + floor)
-            self.add_loop_edge(sub * cfg.submap_keyframes, cur, rel, info)
+            self.add_loop_edge(sub, cur, rel, info)
         self.loop_closures += 1
         self._last_loop_kf = cur
         # The solve and the map rebuild are spread over the next scans (bounded work each, keyed on scans, so runs
@@ -460,6 +487,8 @@ class Slam:
                 return
             here = compose(sol[-1], relative(g.nodes[n0 - 1], self.pose))
             near = np.flatnonzero(np.hypot(sol[:, 0] - here[0], sol[:, 1] - here[1]) <= cfg.rebuild_radius)
+            if cfg.rebuild_recent:
+                near = near[near >= n0 - cfg.rebuild_recent]
             self._update = [self._grid.empty_like(), near.tolist(), set(near.tolist())]
         grid, todo, near = self._update
         for k in todo[:keyframes]:
