@@ -74,8 +74,6 @@ class SlamConfig:
     loop_recent: int = 50  # keyframes after a closure during which ...
     loop_recent_max_correction: float = 0.3  # ... the search window reaches only this far beyond 0.2 m (m)
     # Floor added to measured edge covariances: a tenth of a map cell, and the yaw it makes over 5 m.
-    loop_tie: str = "first"  # EXPERIMENT
-    rebuild_recent: int = 0  # EXPERIMENT: rebuilt matching map only from the last n keyframes (0: all)
     edge_sigma_xy: float = 0.005
     edge_sigma_yaw: float = 0.001
     rebuild_tolerance: float = 0.02  # rebuild the map when optimisation moves a keyframe by more (m)
@@ -378,7 +376,7 @@ class Slam:
             return None
         return rel, cov
 
-    def _tie_to_support(self, k0: int, rel: np.ndarray, cov: np.ndarray):
+    def _tie_to_support(self, k0: int, rel: np.ndarray, cov: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
         """A closure found in the submap that begins at keyframe k0 (scan pose `rel` and its covariance, in k0's
         frame), re-expressed on the submap keyframe whose mapped hits the scan's points land on most: the scan was
         matched against that part of the submap, so the edge does not carry the submap's own chain from k0 there."""
@@ -419,7 +417,7 @@ class Slam:
         recent = cur - self._last_loop_kf <= cfg.loop_recent
         # Shortly after a closure the estimate is already corrected: a small window is searched.
         window = cfg.loop_recent_max_correction + 0.2 if recent else cfg.loop_window_xy
-        found = []  # (submap, relative pose, covariance, implied current pose) of the verified candidates
+        found = []  # (submap's first keyframe, relative pose, covariance, implied current pose) of the verified ones
         for sub in np.argsort(dist)[:2]:
             if dist[sub] > cfg.loop_radius:
                 break
@@ -440,8 +438,6 @@ class Slam:
             found.append((k0, m[0], m[1], implied))
         if not found:
             return False
-        if cfg.loop_tie == "support":
-            found = [self._tie_to_support(*f[:3]) + (f[3],) for f in found]
         # Two submaps that put the robot in different places cannot both be right, and nothing here says which
         # one is: both are dropped. Which closure to believe is the back end's call, never "least motion wins".
         if any(math.hypot(a[3][0] - b[3][0], a[3][1] - b[3][1]) > cfg.loop_agreement
@@ -449,10 +445,11 @@ class Slam:
             self.loop_rejected += len(found)
             return False
         floor = np.diag([cfg.edge_sigma_xy ** 2, cfg.edge_sigma_xy ** 2, cfg.edge_sigma_yaw ** 2])
-        for sub, rel, cov, _ in found:
-            # The match's covariance is in the submap's frame; the edge's error in the scan's own.
+        for k0, rel0, cov0, _ in found:
+            k, rel, cov = self._tie_to_support(k0, rel0, cov0)
+            # The match's covariance is in the tie keyframe's frame; the edge's error in the scan's own.
             info = np.linalg.inv(edge_covariance(cov, rel[2]) + floor)
-            self.add_loop_edge(sub, cur, rel, info)
+            self.add_loop_edge(k, cur, rel, info)
         self.loop_closures += 1
         self._last_loop_kf = cur
         # The solve and the map rebuild are spread over the next scans (bounded work each, keyed on scans, so runs
@@ -487,8 +484,6 @@ class Slam:
                 return
             here = compose(sol[-1], relative(g.nodes[n0 - 1], self.pose))
             near = np.flatnonzero(np.hypot(sol[:, 0] - here[0], sol[:, 1] - here[1]) <= cfg.rebuild_radius)
-            if cfg.rebuild_recent:
-                near = near[near >= n0 - cfg.rebuild_recent]
             self._update = [self._grid.empty_like(), near.tolist(), set(near.tolist())]
         grid, todo, near = self._update
         for k in todo[:keyframes]:
