@@ -105,6 +105,17 @@ class Keyframe:
     mapped: np.ndarray | None = None  # per point: goes into the map (Slam.mapped_hits)
 
 
+def supporting_keyframe(scan_xy: np.ndarray, hits: list[np.ndarray], cell: float) -> int:
+    """Index of the hit set that shares the most cells (of size `cell`) with the scan's points: the keyframe of a
+    submap whose part of the map the scan was matched against."""
+    def keys(xy: np.ndarray) -> np.ndarray:
+        c = np.floor(xy / cell).astype(np.int64)
+        return c[:, 0] * (1 << 32) + c[:, 1]
+
+    scan = keys(scan_xy)
+    return int(np.argmax([np.isin(scan, keys(h)).sum() for h in hits]))
+
+
 class Slam:
     """Feed `process(t, scan, odom_pose)` once per revolution; optionally `add_odometry(t, pose)` in between for a
     finer de-skew. The map frame coincides with the odometry frame at the first scan (which gets its odometry pose)."""
@@ -335,7 +346,8 @@ class Slam:
         for k in range(k0, k0 + self.config.submap_keyframes):
             self._integrate(grid, relative(anchor, self.graph.nodes[k]), self.keyframes[k])
         fields = grid.likelihood_fields(self.config.levels)
-        self._submap_cache[s] = (self._graph_version, fields)
+        poses = [relative(anchor, self.graph.nodes[k]) for k in range(k0, k0 + self.config.submap_keyframes)]
+        self._submap_cache[s] = (self._graph_version, fields, poses)
         return fields
 
     def _match_submap(self, sub: int, anchor: np.ndarray, pts: np.ndarray,
@@ -363,6 +375,17 @@ class Slam:
         if not np.all(np.isfinite(cov)) or math.sqrt(max(np.linalg.eigvalsh(cov[:2, :2]))) > cfg.loop_max_sigma:
             return None
         return rel, cov
+
+    def _tie_to_support(self, k0: int, rel: np.ndarray, cov: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+        """A closure found in the submap that begins at keyframe k0 (scan pose `rel` and its covariance, in k0's
+        frame), re-expressed on the submap keyframe whose mapped hits the scan's points land on most: the scan was
+        matched against that part of the submap, so the edge does not carry the submap's own chain from k0 there."""
+        _, _, poses = self._submap_cache[k0 // self.config.submap_keyframes]
+        scan = transform_points(rel, self._match_points(self.keyframes[-1].points.astype(float)))
+        hits = [transform_points(p, kf.points[kf.mapped].astype(float))
+                for p, kf in zip(poses, self.keyframes[k0:k0 + len(poses)])]
+        n = supporting_keyframe(scan, hits, 2 * self.config.resolution)
+        return k0 + n, relative(poses[n], rel), edge_covariance(cov, poses[n][2])
 
     def _chain_covariance(self, a: int, b: int) -> np.ndarray:
         """Covariance (map frame) of keyframe b's pose given keyframe a's, propagated along the chain edges
@@ -394,7 +417,7 @@ class Slam:
         recent = cur - self._last_loop_kf <= cfg.loop_recent
         # Shortly after a closure the estimate is already corrected: a small window is searched.
         window = cfg.loop_recent_max_correction + 0.2 if recent else cfg.loop_window_xy
-        found = []  # (submap, relative pose, covariance, implied current pose) of the verified candidates
+        found = []  # (submap's first keyframe, relative pose, covariance, implied current pose) of the verified ones
         for sub in np.argsort(dist)[:2]:
             if dist[sub] > cfg.loop_radius:
                 break
@@ -412,7 +435,7 @@ class Slam:
             if mahalanobis2(implied - self.pose, gate) > cfg.matcher.gate_chi2:
                 self.loop_rejected += 1
                 continue
-            found.append((int(sub), m[0], m[1], implied))
+            found.append((k0, m[0], m[1], implied))
         if not found:
             return False
         # Two submaps that put the robot in different places cannot both be right, and nothing here says which
@@ -422,10 +445,11 @@ class Slam:
             self.loop_rejected += len(found)
             return False
         floor = np.diag([cfg.edge_sigma_xy ** 2, cfg.edge_sigma_xy ** 2, cfg.edge_sigma_yaw ** 2])
-        for sub, rel, cov, _ in found:
-            # The match's covariance is in the submap's frame; the edge's error in the scan's own.
+        for k0, rel0, cov0, _ in found:
+            k, rel, cov = self._tie_to_support(k0, rel0, cov0)
+            # The match's covariance is in the tie keyframe's frame; the edge's error in the scan's own.
             info = np.linalg.inv(edge_covariance(cov, rel[2]) + floor)
-            self.add_loop_edge(sub * cfg.submap_keyframes, cur, rel, info)
+            self.add_loop_edge(k, cur, rel, info)
         self.loop_closures += 1
         self._last_loop_kf = cur
         # The solve and the map rebuild are spread over the next scans (bounded work each, keyed on scans, so runs
