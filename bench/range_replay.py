@@ -1,0 +1,186 @@
+"""Capture a simulated run's client range-estimator inputs once, then replay them offline through the current code.
+
+A full warehouse-long run takes 11-19 min here; the assisted client filter (`odom_mag_ranges_assisted`) steers
+nothing, so its inputs (odometry twists, compass headings, field samples, ranges, record times) do not depend on
+it. `capture` runs the lockstep experiment once and pickles those inputs with the lead's shared cells (range-error
+and magnetic maps, as each client's replica received them), the tracks and the truth. `replay` feeds them through
+a fresh `RangeEstimator` built by the current code: the maps rebuilt from the captured cells (so a change of the
+map's fit or lookup is replayed too) and the filter from the current `RangeFilterConfig`. With the code of the
+capture, `replay --check` reproduces the run's assisted and twin tracks to the last bit.
+
+Run: PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py capture warehouse-long 1 OUT.pkl
+     PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py replay OUT.pkl [--check] [--json J]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import pickle
+import sys
+import time
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+from assistloc_host.agent import estimators as E  # noqa: E402
+from assistloc_host.localization import Beacon, BeaconTable  # noqa: E402
+from assistloc_host.localization.magnetic_map import MagneticMap  # noqa: E402
+from assistloc_host.ranging.error_map import CellGPMap, RangeErrorMap  # noqa: E402
+from assistloc_host.ranging.range_filter import RangeFilterConfig  # noqa: E402
+from assistloc_host.sim.scenario import load_scenario  # noqa: E402
+
+INPUTS = ("range_odometry", "range_heading", "range_field", "range", "record")
+
+
+def _logged(name: str):
+    """EstimatorBank.<name> that also appends its arguments to the bank's `_inputs`."""
+    original = getattr(E.EstimatorBank, name)
+
+    def method(self, *args):
+        self.__dict__.setdefault("_inputs", []).append((name, args))
+        return original(self, *args)
+    return method
+
+
+def _cells(emap: CellGPMap) -> dict:
+    return {ch: {k: c.as_tuple() for k, c in cells.items()} for ch, cells in emap.cells.items()}
+
+
+def capture(scenario_name: str, seed: int, out: str, max_sim_s: float | None) -> None:
+    from assistloc_host.experiment.lockstep import LockstepExperiment
+
+    for name in INPUTS:
+        setattr(E.EstimatorBank, name, _logged(name))
+    scenario = load_scenario(scenario_name)
+    t0 = time.time()
+    kw = {} if max_sim_s is None else {"max_sim_s": max_sim_s}
+    with LockstepExperiment(scenario, seed=seed, progress=lambda s: print(s, flush=True), **kw) as ex:
+        res = ex.run()
+        data = {"scenario": scenario_name, "seed": seed, "notes": res.notes, "sim_s": res.sim_s,
+                "truth": res.truth, "robots": {}}
+        for rid, run in res.robots.items():
+            a, bank = run.agent, run.agent.bank
+            if run.cfg.role != "client" or not bank.ranging:
+                continue
+            est = next(iter(bank.ranging.values()))
+            data["robots"][rid] = {
+                "t_start": run.t_start, "t_end": run.t_end, "receiver_offset": tuple(run.cfg.receiver_offset),
+                "inputs": bank.__dict__.get("_inputs", []),
+                "initial_state": bank.base.initial_state, "initial_cov": bank.base.initial_covariance,
+                "range_sigma": a.cfg.range_sigma, "mag_reference": a.mag_reference, "heading_var": est.heading_var,
+                "range_cells": _cells(a.range_map), "range_config": a.range_map.config,
+                "magnetic_cells": _cells(a.magnetic_map), "magnetic_config": a.magnetic_map.config,
+                "tracks": {v: tr.array() for v, tr in bank.tracks.items()},
+                "histories": {v: np.asarray(e.history) for v, e in bank.ranging.items()}}
+    with open(out, "wb") as fh:
+        pickle.dump(data, fh)
+    print(f"captured {out}: wall {time.time() - t0:.0f} s, sim {res.sim_s:.0f} s, notes {res.notes}")
+
+
+def _rebuild(kind: type[CellGPMap], config, cells: dict) -> CellGPMap:
+    """A replica as the client's: the captured cells installed, each channel's prior fitted."""
+    from assistloc_host.ranging.error_map import CellSums
+
+    m = kind(config)
+    for ch, cs in cells.items():
+        for k, c in cs.items():
+            m.put_cell(ch, k, CellSums(*c))
+    if cells:
+        m.fit_prior()
+    return m
+
+
+def estimator(d: dict, scenario, assisted: bool) -> E.RangeEstimator:
+    beacons = BeaconTable(Beacon(b.id, b.x, b.y, b.z) for b in scenario.beacons)
+    rmap = _rebuild(RangeErrorMap, d["range_config"], d["range_cells"]) if assisted else None
+    mmap = _rebuild(MagneticMap, d["magnetic_config"], d["magnetic_cells"]) if assisted else None
+    est = E.RangeEstimator(beacons, d["receiver_offset"][2], tuple(d["receiver_offset"][:2]),
+                           RangeFilterConfig(stated_sigma=d["range_sigma"]), d["heading_var"], rmap, mmap)
+    est.heading_reference = d["mag_reference"]
+    return est
+
+
+def replay(d: dict, est: E.RangeEstimator) -> np.ndarray:
+    """The captured inputs through `est`, as EstimatorBank feeds them; its history (t, x, y, yaw, Pxx, Pxy, Pyy)."""
+    init, icov = np.asarray(d["initial_state"]), np.asarray(d["initial_cov"])
+    for name, a in d["inputs"]:
+        if name == "range_odometry":
+            if not est.started:
+                est.start(a[0], init[:3], np.diag(icov[:3]))
+            est.odometry(*a[1:])
+        elif name == "range_heading":
+            est.heading(*a)
+        elif name == "range_field":
+            est.field(*a)
+        elif name == "range":
+            est.range(*a)
+        elif name == "record" and est.started:
+            p = est.pose_at(a[0])
+            est.history.append((a[0], p.x, p.y, p.yaw, p.cov[0, 0], p.cov[0, 1], p.cov[1, 1]))
+    return np.asarray(est.history, float).reshape(-1, 7)
+
+
+def figures(d: dict, truth: np.ndarray, hist: np.ndarray) -> dict:
+    """RMSE, p95, last-10-minute p95, mean position NEES over the client's route."""
+    h = hist[(hist[:, 0] >= d["t_start"]) & (hist[:, 0] <= d["t_end"])]
+    x = np.interp(h[:, 0], truth[:, 0], truth[:, 1])
+    y = np.interp(h[:, 0], truth[:, 0], truth[:, 2])
+    dx, dy = h[:, 1] - x, h[:, 2] - y
+    e = np.hypot(dx, dy)
+    det = h[:, 4] * h[:, 6] - h[:, 5] ** 2
+    nees = (h[:, 6] * dx ** 2 - 2 * h[:, 5] * dx * dy + h[:, 4] * dy ** 2) / det
+    last = h[:, 0] >= d["t_end"] - 600.0
+    return {"rmse": round(float(np.sqrt(np.mean(e ** 2))), 4), "p95": round(float(np.percentile(e, 95)), 4),
+            "last10min_p95": round(float(np.percentile(e[last], 95)), 4) if d["t_end"] - d["t_start"] > 1200 else None,
+            "nees_mean": round(float(np.mean(nees)), 2)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("capture")
+    c.add_argument("scenario")
+    c.add_argument("seed", type=int)
+    c.add_argument("out")
+    c.add_argument("--max-sim-s", type=float, default=None)
+    r = sub.add_parser("replay")
+    r.add_argument("capture")
+    r.add_argument("--check", action="store_true", help="compare with the captured tracks (same code: equal)")
+    r.add_argument("--clients", nargs="*", default=None)
+    r.add_argument("--json", default=None)
+    args = ap.parse_args()
+    if args.cmd == "capture":
+        capture(args.scenario, args.seed, args.out, args.max_sim_s)
+        return
+    with open(args.capture, "rb") as fh:
+        data = pickle.load(fh)
+    scenario = load_scenario(data["scenario"])
+    out = {}
+    for rid, d in data["robots"].items():
+        if args.clients and rid not in args.clients:
+            continue
+        truth = np.asarray(data["truth"][rid])
+        out[rid] = {}
+        for variant, assisted in (("odom_mag_ranges_assisted", True), ("odom_mag_ranges", False)):
+            t0 = time.perf_counter()
+            hist = replay(d, estimator(d, scenario, assisted))
+            f = figures(d, truth, hist)
+            f["replay_s"] = round(time.perf_counter() - t0, 1)
+            if args.check:
+                rec = np.asarray(d["histories"][variant], float).reshape(-1, 7)
+                n = min(len(rec), len(hist))
+                f["max_diff_to_run"] = float(np.max(np.abs(rec[:n] - hist[:n]))) if n else math.nan
+                f["rows_run_replay"] = (len(rec), len(hist))
+            out[rid][variant] = f
+            print(rid, variant, f, flush=True)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(out, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
