@@ -94,12 +94,16 @@ def _rebuild(kind: type[CellGPMap], config, cells: dict) -> CellGPMap:
     return m
 
 
-def estimator(d: dict, scenario, assisted: bool) -> E.RangeEstimator:
+def estimator(d: dict, scenario, variant: str, rid: str) -> E.RangeEstimator:
+    """A fresh range variant of client `rid`, configured as its agent configures it (`range_config`)."""
+    assisted = E.RANGE_VARIANTS[variant]
     beacons = BeaconTable(Beacon(b.id, b.x, b.y, b.z) for b in scenario.beacons)
     rmap = _rebuild(RangeErrorMap, d["range_config"], d["range_cells"]) if assisted else None
     mmap = _rebuild(MagneticMap, d["magnetic_config"], d["magnetic_cells"]) if assisted else None
-    est = E.RangeEstimator(beacons, d["receiver_offset"][2], tuple(d["receiver_offset"][:2]),
-                           RangeFilterConfig(stated_sigma=d["range_sigma"]), d["heading_var"], rmap, mmap)
+    config = E.range_config(variant, RangeFilterConfig(stated_sigma=d["range_sigma"]),
+                            scenario.robot(rid).drive.wheel_base)
+    est = E.RangeEstimator(beacons, d["receiver_offset"][2], tuple(d["receiver_offset"][:2]), config,
+                           d["heading_var"], rmap, mmap)
     est.heading_reference = d["mag_reference"]
     return est
 
@@ -165,9 +169,9 @@ def main() -> None:
             continue
         truth = np.asarray(data["truth"][rid])
         out[rid] = {}
-        for variant, assisted in (("odom_mag_ranges_assisted", True), ("odom_mag_ranges", False)):
+        for variant in ("odom_mag_ranges_assisted", "odom_mag_ranges"):
             t0 = time.perf_counter()
-            hist = replay(d, estimator(d, scenario, assisted))
+            hist = replay(d, estimator(d, scenario, variant, rid))
             f = figures(d, truth, hist)
             f["replay_s"] = round(time.perf_counter() - t0, 1)
             if args.check:

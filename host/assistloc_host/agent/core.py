@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from assistloc_host.agent.config import AgentConfig
-from assistloc_host.agent.estimators import (CHECK_VARIANTS, DRIVE_VARIANT, PATCH_PRIOR_VARIANT, RANGE_BIAS_DRIFT_S,
-                                             RANGE_VARIANTS, REFERENCE_VARIANT, EstimatorBank, RangeEstimator, Track,
+from assistloc_host.agent.estimators import (CHECK_VARIANTS, DRIVE_VARIANT, PATCH_PRIOR_VARIANT, RANGE_VARIANTS,
+                                             REFERENCE_VARIANT, EstimatorBank, RangeEstimator, Track, range_config,
                                              role_variants)
 from assistloc_host.agent.reference import ReferenceCheck
 from assistloc_host.fingerprint.map import FingerprintMap
@@ -141,9 +141,7 @@ class RobotAgent:
 
         def make(variant: str) -> RangeEstimator:
             assisted = RANGE_VARIANTS[variant]
-            config = ranging
-            if variant in RANGE_BIAS_DRIFT_S:
-                config = replace(ranging, bias_drift_time=RANGE_BIAS_DRIFT_S[variant])
+            config = range_config(variant, ranging, cfg.odometry.wheel_base)
             est = RangeEstimator(cfg.beacons, cfg.receiver_z, cfg.receiver_xy, config, heading_var,
                                  self.range_map if assisted else None, self.magnetic_map if assisted else None,
                                  diagnostics=cfg.estimators == "compare")

@@ -12,7 +12,7 @@ import numpy as np
 from assistloc_host.localization import BeaconTable, FusionConfig, FusionEKF, PoseEstimate
 from assistloc_host.localization.magnetic_map import MagneticMap
 from assistloc_host.ranging.error_map import RangeErrorMap
-from assistloc_host.ranging.range_filter import RangeFilterConfig, RangeLocalizer
+from assistloc_host.ranging.range_filter import RangeFilterConfig, RangeLocalizer, odometry_error_sigmas
 
 # Fusion variants: which EKF inputs each one takes (names of default_sensors()).
 FUSION_SENSORS = {
@@ -28,6 +28,21 @@ DIRECT_VARIANTS = ("slam", "got_raw", "got_patched")
 RANGE_VARIANTS = {"odom_mag_ranges": False, "odom_mag_ranges_assisted": True, "odom_mag_ranges_fast_bias": False}
 # A range variant's own bias drift time (s), where it is not RangeFilterConfig's: see CHECK_VARIANTS.
 RANGE_BIAS_DRIFT_S = {"odom_mag_ranges_fast_bias": 3.0}
+# Range variants that carry the odometry's systematic errors (wheel radii, wheelbase) as states. The assisted one:
+# with the map's corrections the ranges observe them (captured runs replayed, bench/range_replay.py: thesis-maze
+# seeds 1-2 and warehouse-long seed 1, all six clients better, 0.005-0.012 m). Not the unassisted one: without a
+# map its per-beacon bias states trade with a distance scale, and on the same replays it is mixed (3 of 6 worse,
+# thesis-maze seed 2 client2 0.029 -> 0.040 m); it is what the clients steer by and the lead's reference check.
+RANGE_ODOMETRY_STATES = ("odom_mag_ranges_assisted",)
+
+
+def range_config(variant: str, base: RangeFilterConfig, wheel_base: float) -> RangeFilterConfig:
+    """The RangeFilterConfig of one range variant of a robot with this nominal wheelbase (m)."""
+    if variant in RANGE_BIAS_DRIFT_S:
+        base = replace(base, bias_drift_time=RANGE_BIAS_DRIFT_S[variant])
+    if variant in RANGE_ODOMETRY_STATES:
+        base = replace(base, odometry_error_sigmas=odometry_error_sigmas(wheel_base))
+    return base
 
 ROLE_VARIANTS = {
     "lead": ("odom_mag", "odom_mag_got", "odom_mag_ranges", "odom_mag_ranges_fast_bias", "slam_fused", "slam",

@@ -35,6 +35,23 @@ from assistloc_host.ranging.mixture import SelfTuningMixture
 
 HEADING_BIAS = "heading"  # the slot of the heading-bias state (beacon slots are beacon names)
 MAP_RESIDUAL = "map:"  # prefix of the slot of a beacon's map-residual state
+# slots of the odometry's systematic errors: distance scale, turn scale, curvature (rad per metre driven)
+ODOMETRY_ERRORS = ("odometry:scale", "odometry:turn", "odometry:curvature")
+# Measured spread of a differential drive's systematic wheel errors (docs/scenarios.md, "wheel systematic": the
+# OptiOdom robot, 22 sets under motion capture): each wheel's effective radius within +-1.1 %, the effective
+# wheelbase within +-1.5 %, both uniform over that half range
+WHEEL_RADIUS_SPREAD = 0.011
+WHEEL_BASE_SPREAD = 0.015
+
+
+def odometry_error_sigmas(wheel_base: float, radius_spread: float = WHEEL_RADIUS_SPREAD,
+                          base_spread: float = WHEEL_BASE_SPREAD) -> tuple[float, float, float]:
+    """Prior sigmas of the odometry's systematic errors (RangeFilterConfig.odometry_error_sigmas) from wheel errors
+    uniform in +-radius_spread (each wheel) and +-base_spread. With e_l, e_r the radius errors and e_b the base's,
+    v = v_m (1 + (e_l + e_r) / 2) and w = w_m (1 + (e_l + e_r) / 2 - e_b) + v_m (e_r - e_l) / b to first order:
+    a distance scale, a turn scale and a curvature that turns the robot while it drives straight."""
+    u_r, u_b = radius_spread ** 2 / 3.0, base_spread ** 2 / 3.0  # variance of U(-a, a): a^2 / 3
+    return (math.sqrt(u_r / 2.0), math.sqrt(u_r / 2.0 + u_b), math.sqrt(2.0 * u_r) / wheel_base)
 
 
 @dataclass(frozen=True)
@@ -52,12 +69,17 @@ class RangeFilterConfig:
     # rack or a rebar floor is common indoors; it changes over metres, i.e. seconds at robot speed)
     heading_bias_sigma: float = 0.2  # rad
     heading_bias_rate: float = 0.02 ** 2  # rad^2/s
+    # Prior sigmas of the odometry's systematic errors (distance scale, turn scale, curvature in rad/m), constant
+    # states of the filter (`odometry_error_sigmas(wheel_base)`: wheel radii and base as measured); 0: not
+    # modelled. The odometry's own covariance is white: a wheel 1 % large makes every metre 1 cm long, an error
+    # that grows with the distance, not with its square root.
+    odometry_error_sigmas: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 class _Hypothesis:
     """One EKF of the bank."""
 
-    __slots__ = ("x", "P", "slot", "mixture", "loglik", "t", "q", "map_at")
+    __slots__ = ("x", "P", "slot", "mixture", "loglik", "t", "q", "map_at", "odo")
 
     def __init__(self, pose: np.ndarray, pose_cov: np.ndarray, t: float, mixture: SelfTuningMixture):
         self.x = np.array(pose, float)
@@ -68,6 +90,7 @@ class _Hypothesis:
         self.t = t
         self.q = np.zeros(len(self.x))  # random-walk rate of every state (the bias states'), per second
         self.map_at: dict[str, tuple[float, float, float]] = {}  # map-residual slot -> (x, y, v) of its last update
+        self.odo: tuple[int, int, int] | None = None  # slots of the odometry's systematic errors, if modelled
 
 
 class RangeLocalizer:
@@ -155,7 +178,8 @@ class RangeLocalizer:
     def start_at(self, t: float, pose, cov) -> None:
         """Start from a known pose (x, y, yaw) with its 3x3 covariance, instead of from the first ranges."""
         base = SelfTuningMixture(self.config.stated_sigma, memory=self.config.mixture_memory)
-        self.bank = [_Hypothesis(np.asarray(pose, float), np.asarray(cov, float), t, base)]
+        self.bank = [self._with_odometry_errors(_Hypothesis(np.asarray(pose, float), np.asarray(cov, float), t,
+                                                            base))]
         self._pending = []
 
     # --- outputs ------------------------------------------------------------------------------------
@@ -169,7 +193,8 @@ class RangeLocalizer:
         if not self.bank:
             return {}
         h = max(self.bank, key=lambda b: b.loglik)
-        return {b: float(h.x[i]) for b, i in h.slot.items() if b != HEADING_BIAS and not b.startswith(MAP_RESIDUAL)}
+        return {b: float(h.x[i]) for b, i in h.slot.items()
+                if b != HEADING_BIAS and not b.startswith(MAP_RESIDUAL) and b not in ODOMETRY_ERRORS}
 
     @property
     def hypotheses(self) -> int:
@@ -182,17 +207,31 @@ class RangeLocalizer:
             return
         x = h.x
         c, s = math.cos(x[2]), math.sin(x[2])
-        ax, ay = vel[0] * dt, vel[1] * dt
+        v, w = vel[0], vel[2]
+        if h.odo is not None:  # the odometry's systematic errors: v (1 + scale), w (1 + turn) + v curvature
+            i_s, i_g, i_k = h.odo
+            v, w = vel[0] * (1.0 + x[i_s]), vel[2] * (1.0 + x[i_g]) + vel[0] * x[i_k]
+        ax, ay = v * dt, vel[1] * dt
         x[0] += c * ax - s * ay
         x[1] += s * ax + c * ay
-        x[2] += vel[2] * dt
-        # pose block of F: d(x, y)/d yaw
+        x[2] += w * dt
+        # F: d(x, y)/d yaw, and with the odometry's errors d(x, y)/d scale, d yaw/d (turn, curvature)
         f02, f12 = -s * ax - c * ay, c * ax - s * ay
         P = h.P
-        P[0, :] += f02 * P[2, :]
-        P[1, :] += f12 * P[2, :]
-        P[:, 0] += f02 * P[:, 2]
-        P[:, 1] += f12 * P[:, 2]
+        if h.odo is None:
+            P[0, :] += f02 * P[2, :]
+            P[1, :] += f12 * P[2, :]
+            P[:, 0] += f02 * P[:, 2]
+            P[:, 1] += f12 * P[:, 2]
+        else:
+            d_s = vel[0] * dt
+            f0s, f1s, f2g, f2k = c * d_s, s * d_s, vel[2] * dt, d_s
+            P[0, :] += f02 * P[2, :] + f0s * P[i_s, :]
+            P[1, :] += f12 * P[2, :] + f1s * P[i_s, :]
+            P[2, :] += f2g * P[i_g, :] + f2k * P[i_k, :]
+            P[:, 0] += f02 * P[:, 2] + f0s * P[:, i_s]
+            P[:, 1] += f12 * P[:, 2] + f1s * P[:, i_s]
+            P[:, 2] += f2g * P[:, i_g] + f2k * P[:, i_k]
         qx, qy = var[0] * dt * dt, var[1] * dt * dt
         P[0, 0] += c * c * qx + s * s * qy
         P[1, 1] += s * s * qx + c * c * qy
@@ -203,6 +242,13 @@ class RangeLocalizer:
             idx = np.arange(3, len(x))
             P[idx, idx] += h.q[3:] * dt
         h.t = t
+
+    def _with_odometry_errors(self, h: _Hypothesis) -> _Hypothesis:
+        """The odometry's systematic errors as constant states of a new hypothesis, if configured."""
+        sigmas = self.config.odometry_error_sigmas
+        if any(sg > 0.0 for sg in sigmas):
+            h.odo = tuple(self._add_bias(h, name, sg, 0.0) for name, sg in zip(ODOMETRY_ERRORS, sigmas))
+        return h
 
     def _update(self, h: _Hypothesis, beacon: str, bx: float, by: float, r: float, var: float,
                 correction: float, correction_var: float, dz: float = 0.0,
@@ -322,7 +368,8 @@ class RangeLocalizer:
             pose_cov = np.zeros((3, 3))
             pose_cov[:2, :2] = cov
             pose_cov[2, 2] = (math.pi / cfg.headings) ** 2
-            bank.append(_Hypothesis(np.array([pos[0], pos[1], yaw0]), pose_cov, t0, base.copy()))
+            bank.append(self._with_odometry_errors(_Hypothesis(np.array([pos[0], pos[1], yaw0]), pose_cov, t0,
+                                                               base.copy())))
         if not bank:
             self._pending = [e for e in self._pending if e[1] > t0 - cfg.init_window]
             return
