@@ -32,6 +32,7 @@ from scipy.linalg import cholesky, solve_triangular
 CellKey = tuple[int, int]
 TileKey = tuple[int, int]
 RangeTileKey = tuple[str, TileKey]  # (beacon, tile)
+MIN_NOISE_CELLS = 30  # cells holding repeat samples below which a channel's stated noise is taken as is
 
 
 @dataclass(frozen=True)
@@ -105,6 +106,7 @@ class CellGPMap:
         # beacon -> (trend (c, a, b): mean c + a x + b y, prior variance, length scale) from fit_prior(); others use
         # the configuration around a zero mean
         self.hyper: dict[str, tuple[tuple[float, float, float], float, float]] = {}
+        self._noise_scales: dict[str, float] = {}  # channel -> noise_scale, until the channel's cells change
 
     # --- building -----------------------------------------------------------------------------------
     def add_error(self, beacon: str, t: float, x: float, y: float, e: float, var: float) -> bool:
@@ -182,6 +184,7 @@ class CellGPMap:
 
     def _touch(self, beacon: str, key: CellKey) -> None:
         self._changed.add((beacon, key))
+        self._noise_scales.pop(beacon, None)
         n = self.config.tile_cells
         tile = (beacon, (key[0] // n, key[1] // n))
         self._tiles.setdefault(tile, set()).add(key)
@@ -240,7 +243,8 @@ class CellGPMap:
             return
         data = np.array([[(k[0] + 0.5) * cfg.cell, (k[1] + 0.5) * cfg.cell] for k in keys])
         sums = [cells[k] for k in keys]
-        obs_var = np.array([self._cell_var(c) for c in sums])
+        scale = self.noise_scale(beacon)
+        obs_var = np.array([self._cell_var(c, scale) for c in sums])
         ii, jj = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
         query = np.column_stack([((tx * n + ii.ravel()) + 0.5) * cfg.cell, ((ty * n + jj.ravel()) + 0.5) * cfg.cell])
         e = np.array([c.mean for c in sums]) - self._mean(beacon, data)
@@ -253,10 +257,31 @@ class CellGPMap:
         var = np.maximum(prior_var - np.sum(v * v, axis=0), 1e-12)
         self._grids[tile] = (mean.tolist(), var.tolist())
 
-    def _cell_var(self, c: CellSums) -> float:
-        """Variance of a cell's pooled error: from the stated weights or, if larger, from the samples' own
-        scatter (a blunder that got in before the robust weight applied, or a field that varies in the cell)."""
-        return max(1.0 / c.w, c.scatter / c.n) + self.config.within_cell_sigma ** 2
+    def _cell_var(self, c: CellSums, scale: float = 1.0) -> float:
+        """Variance of a cell's pooled error: from the stated weights times the channel's noise scale or, if
+        larger, from the samples' own scatter (a blunder that got in before the robust weight applied, or a field
+        that varies in the cell)."""
+        return max(scale / c.w, c.scatter / c.n) + self.config.within_cell_sigma ** 2
+
+    def noise_scale(self, channel: str) -> float:
+        """The channel's samples' variance over their stated variance, from the scatter of repeat samples in a
+        cell: each cell's sum w (e - cell mean)^2 is chi-square with n - 1 degrees of freedom times that scale, so
+        the median over cells of its ratio to the chi-square's own median (Wilson-Hilferty) estimates it robustly
+        (a late echo in a cell of two does not set it); never below 1, the stated noise being the datasheet's floor,
+        and 1 with fewer than MIN_NOISE_CELLS such cells. Where the lead passed once a cell holds 1-3 samples, too
+        few for its own scatter, and the stated noise then set the map's variance: warehouse-long seed 1, range
+        noise 0.06 m against a stated 0.05 m and a cell's mean 0.07-0.14 m off its truth against 0.045 m stated."""
+        cached = self._noise_scales.get(channel)
+        if cached is not None:
+            return cached
+        ratios = []
+        for c in self.cells.get(channel, {}).values():
+            if c.n > 1:
+                k = c.n - 1
+                ratios.append(max(c.we2 - c.we * c.we / c.w, 0.0) / k / (1.0 - 2.0 / (9.0 * k)) ** 3)
+        scale = max(float(np.median(ratios)), 1.0) if len(ratios) >= MIN_NOISE_CELLS else 1.0
+        self._noise_scales[channel] = scale
+        return scale
 
     @staticmethod
     def _kernel(a: np.ndarray, b: np.ndarray, var: float, ell: float) -> np.ndarray:
@@ -296,7 +321,8 @@ class CellGPMap:
                 data = np.array([[(k[0] + 0.5) * self.config.cell, (k[1] + 0.5) * self.config.cell] for k in keys])
                 e = np.array([cells[k].mean for k in keys]) - self._physical(beacon, data) - trend[0] \
                     - trend[1] * data[:, 0] - trend[2] * data[:, 1]
-                noise = np.diag([self._cell_var(cells[k]) for k in keys])
+                scale = self.noise_scale(beacon)
+                noise = np.diag([self._cell_var(cells[k], scale) for k in keys])
                 d2 = np.sum((data[:, None, :] - data[None, :, :]) ** 2, axis=-1)
                 top = -math.inf
                 for ell in lengths:
@@ -328,7 +354,8 @@ class CellGPMap:
         keys = list(cells)
         xy = np.array([[(k[0] + 0.5) * self.config.cell, (k[1] + 0.5) * self.config.cell] for k in keys])
         e = np.array([cells[k].mean for k in keys]) - self._physical(beacon, xy)
-        w = np.array([1.0 / self._cell_var(cells[k]) for k in keys])
+        scale = self.noise_scale(beacon)
+        w = np.array([1.0 / self._cell_var(cells[k], scale) for k in keys])
         centre = (w[:, None] * xy).sum(axis=0) / w.sum()
         d = xy - centre
         spread = np.linalg.eigvalsh((w[:, None, None] * d[:, :, None] * d[:, None, :]).sum(axis=0) / w.sum())
