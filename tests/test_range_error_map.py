@@ -166,3 +166,50 @@ def test_no_correction_where_the_lead_never_mapped_even_with_a_fitted_trend():
     assert near[0] == pytest.approx(0.2, abs=0.03) and near[1] > 0.0
     assert emap.lookup("7", 12.0, 12.0)[0] > 0.1  # the GP's prior mean (the fitted trend) out there ...
     assert emap.correction("7", 12.0, 12.0) == (0.0, 0.0, math.inf)  # ... is not applied
+
+
+def _single_pass(noise: float, stated: float, blunders: float = 0.0, seed: int = 4) -> RangeErrorMap:
+    """Four rows 1 m apart over 8 m, each driven once with a ping every 0.1 m (2 pings per 0.2 m cell, as a lead
+    that drives past once): the field above, range noise `noise`, stated as `stated`, a share of late echoes."""
+    rng = np.random.default_rng(seed)
+    emap = RangeErrorMap()
+    k = 0
+    for y in (0.5, 1.5, 2.5, 3.5):
+        for x in np.arange(0.0, 8.0, 0.1):
+            e = field(x, y) + rng.normal(0.0, noise)
+            if rng.random() < blunders:
+                e += rng.uniform(0.3, 1.0)  # a late echo: always long
+            emap.add_error("A", 0.4 * k, x, y, e, stated ** 2)
+            k += 1
+    return emap
+
+
+def _z_rms_at_data(emap: RangeErrorMap) -> float:
+    emap.fit_prior()
+    pts = [(x, y) for x in np.arange(0.3, 7.7, 0.2) if abs(x - 2.0) > 0.3 and abs(x - 4.0) > 0.3
+           for y in (0.5, 1.5, 2.5, 3.5)]
+    z = [(emap.lookup("A", x, y)[0] - field(x, y)) / math.sqrt(emap.lookup("A", x, y)[1]) for x, y in pts]
+    return float(np.sqrt(np.mean(np.square(z))))
+
+
+def test_noise_scale_is_measured_from_repeat_samples_and_keeps_the_map_honest():
+    """Range noise twice the stated: the scatter of the cells' repeat samples says so (scale ~4), robustly (5 %
+    late echoes hardly move it), and the map's variance at its data is the error's again; stated right, the
+    scale is 1 (never below)."""
+    honest = _single_pass(0.05, 0.05)
+    assert honest.noise_scale("A") < 1.6, honest.noise_scale("A")
+    assert honest.noise_scale("B") == 1.0  # no data
+    loud = _single_pass(0.10, 0.05)
+    assert 2.5 < loud.noise_scale("A") < 7.0, loud.noise_scale("A")
+    echoes = _single_pass(0.10, 0.05, blunders=0.05)  # a mean over the cells would take them at ~20
+    assert 2.5 < echoes.noise_scale("A") < 8.0, echoes.noise_scale("A")
+    assert _z_rms_at_data(loud) < 1.5
+    unscaled = _single_pass(0.10, 0.05)
+    unscaled.noise_scale = lambda channel: 1.0  # the stated noise as the map took it before
+    assert _z_rms_at_data(unscaled) > 1.25 * _z_rms_at_data(loud)
+    loud.add_error("A", 99.0, 1.01, 0.5, 5.0, 0.05 ** 2)  # a blunder beyond max_error: refused, nothing changes
+    s = loud.noise_scale("A")
+    for x in np.arange(0.01, 8.0, 0.1):  # a second pass, 0.3 m off the first: the cache follows the cells
+        for y in (0.5, 1.5, 2.5, 3.5):
+            loud.add_error("A", 100.0 + x, x, y, field(x, y) + 0.3, 0.05 ** 2)
+    assert loud.noise_scale("A") > 1.5 * s
