@@ -169,12 +169,12 @@ def main() -> None:
             continue
         truth = np.asarray(data["truth"][rid])
         out[rid] = {}
-        for variant in ("odom_mag_ranges_assisted", "odom_mag_ranges"):
+        for variant in ("odom_mag_ranges_assisted", "odom_mag_ranges", "odom_mag_ranges_wheel_errors"):
             t0 = time.perf_counter()
             hist = replay(d, estimator(d, scenario, variant, rid))
             f = figures(d, truth, hist)
             f["replay_s"] = round(time.perf_counter() - t0, 1)
-            if args.check:
+            if args.check and variant in d["histories"]:  # a variant new since the capture has no run to match
                 rec = np.asarray(d["histories"][variant], float).reshape(-1, 7)
                 n = min(len(rec), len(hist))
                 f["max_diff_to_run"] = float(np.max(np.abs(rec[:n] - hist[:n]))) if n else math.nan

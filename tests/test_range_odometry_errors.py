@@ -7,6 +7,7 @@ import math
 import numpy as np
 
 from assistloc_host.agent.estimators import RANGE_VARIANTS, range_config
+from assistloc_host.report.assisted import UNASSISTED
 from assistloc_host.ranging.range_filter import (ODOMETRY_ERRORS, WHEEL_BASE_SPREAD, WHEEL_RADIUS_SPREAD,
                                                   RangeFilterConfig, RangeLocalizer, odometry_error_sigmas)
 
@@ -123,12 +124,15 @@ def test_odometry_error_states_carry_the_pose_through_a_range_outage():
     assert all(k < 3.0 for _, _, k, _ in with_states), with_states  # the curvature learnt within 3 sigmas
 
 
-def test_only_the_assisted_client_filter_carries_the_odometry_errors():
-    """range_config: the assisted variant gets the wheel priors of its robot's wheelbase; the unassisted ones
-    (what the clients steer by, the lead's reference check) keep the odometry as white noise."""
+def test_the_assisted_filter_and_its_unassisted_baseline_carry_the_odometry_errors():
+    """range_config: the assisted variant, and the unassisted baseline that has the same states (so that the map is
+    what the assisted filter is credited with), get the wheel priors of the robot's wheelbase; the others (what the
+    clients steer by, the lead's reference check) keep the odometry as white noise."""
     base = RangeFilterConfig(stated_sigma=0.05)
-    for variant, assisted in RANGE_VARIANTS.items():
+    with_states = {"odom_mag_ranges_assisted", "odom_mag_ranges_wheel_errors"}
+    for variant in RANGE_VARIANTS:
         cfg = range_config(variant, base, 0.3)
-        want = odometry_error_sigmas(0.3) if assisted else (0.0, 0.0, 0.0)
+        want = odometry_error_sigmas(0.3) if variant in with_states else (0.0, 0.0, 0.0)
         assert cfg.odometry_error_sigmas == want, variant
     assert range_config("odom_mag_ranges_fast_bias", base, 0.3).bias_drift_time == 3.0
+    assert "odom_mag_ranges_wheel_errors" in UNASSISTED and not RANGE_VARIANTS["odom_mag_ranges_wheel_errors"]

@@ -25,7 +25,8 @@ FUSION_SENSORS = {
 DIRECT_VARIANTS = ("slam", "got_raw", "got_patched")
 # Tightly coupled variants (a RangeLocalizer fed each GoT range): True if it takes the lead's maps (range errors,
 # and the magnetic map for its heading).
-RANGE_VARIANTS = {"odom_mag_ranges": False, "odom_mag_ranges_assisted": True, "odom_mag_ranges_fast_bias": False}
+RANGE_VARIANTS = {"odom_mag_ranges": False, "odom_mag_ranges_assisted": True, "odom_mag_ranges_fast_bias": False,
+                  "odom_mag_ranges_wheel_errors": False}
 # A range variant's own bias drift time (s), where it is not RangeFilterConfig's: see CHECK_VARIANTS.
 RANGE_BIAS_DRIFT_S = {"odom_mag_ranges_fast_bias": 3.0}
 # Range variants that carry the odometry's systematic errors (wheel radii, wheelbase) as states. The assisted one:
@@ -33,7 +34,10 @@ RANGE_BIAS_DRIFT_S = {"odom_mag_ranges_fast_bias": 3.0}
 # seeds 1-2 and warehouse-long seed 1, all six clients better, 0.005-0.012 m). Not the unassisted one: without a
 # map its per-beacon bias states trade with a distance scale, and on the same replays it is mixed (3 of 6 worse,
 # thesis-maze seed 2 client2 0.029 -> 0.040 m); it is what the clients steer by and the lead's reference check.
-RANGE_ODOMETRY_STATES = ("odom_mag_ranges_assisted",)
+# So that the map, not the states, is what the assisted filter is credited with, the unassisted filter with the
+# same states runs beside it as one more baseline (`odom_mag_ranges_wheel_errors`, in report/assisted.py's
+# UNASSISTED: the best unassisted estimator is the best of all of them).
+RANGE_ODOMETRY_STATES = ("odom_mag_ranges_assisted", "odom_mag_ranges_wheel_errors")
 
 
 def range_config(variant: str, base: RangeFilterConfig, wheel_base: float) -> RangeFilterConfig:
@@ -47,8 +51,8 @@ def range_config(variant: str, base: RangeFilterConfig, wheel_base: float) -> Ra
 ROLE_VARIANTS = {
     "lead": ("odom_mag", "odom_mag_got", "odom_mag_ranges", "odom_mag_ranges_fast_bias", "slam_fused", "slam",
              "got_raw", "got_patched"),
-    "client": ("odom_mag", "odom_mag_got", "odom_mag_patched", "odom_mag_ranges", "odom_mag_ranges_assisted",
-               "got_raw", "got_patched"),
+    "client": ("odom_mag", "odom_mag_got", "odom_mag_patched", "odom_mag_ranges", "odom_mag_ranges_wheel_errors",
+               "odom_mag_ranges_assisted", "got_raw", "got_patched"),
 }
 # The lead estimate each fingerprint reference setting (FingerprintConfig.reference) measures GoT against.
 REFERENCE_VARIANT = {"fused_slam": "slam_fused", "fused": "odom_mag_got", "odometry": "odom_mag"}

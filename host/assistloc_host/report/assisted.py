@@ -15,7 +15,7 @@ from assistloc_host.report.metrics import interpolate_truth
 ASSISTED = "odom_mag_ranges_assisted"
 TWIN = "odom_mag_ranges"  # the same filter without the lead's map: the baseline of its consistency figures
 # The client's estimators that use no map of the lead's (the report-key rule: no "assisted"/"patched" in them).
-UNASSISTED = ("odom_mag", "odom_mag_got", "odom_mag_ranges")
+UNASSISTED = ("odom_mag", "odom_mag_got", "odom_mag_ranges", "odom_mag_ranges_wheel_errors")
 WORSE_MARGIN = 0.02  # m: the margin over the best input
 
 

@@ -10,6 +10,7 @@ VARIANTS = {
     "odom_mag_got": "odometry + GoT + magnetometer",
     "odom_mag_patched": "odometry + patched GoT + magnetometer",
     "odom_mag_ranges": "odometry + GoT ranges + magnetometer",
+    "odom_mag_ranges_wheel_errors": "odometry + GoT ranges + magnetometer, wheel errors as states",
     "odom_mag_ranges_assisted": "odometry + assisted ranges + magnetometer",
     "odom_mag_ranges_fast_bias": "odometry + GoT ranges (fast bias) + magnetometer",
     "slam": "SLAM alone",
