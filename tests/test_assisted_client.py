@@ -84,7 +84,8 @@ def test_lead_records_range_errors_only_against_a_live_reference(reference, reco
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="known miss (docs/localization.md): seed 1 assisted (range and magnetic maps, "
                    "odometry error states) 0.045 / 0.033 m against "
-                   "0.046 / 0.041 m unassisted tightly coupled (ratio 0.97 / 0.80); with the simulator's exact "
+                   "0.044 / 0.041 m for the best unassisted (tightly coupled, with or without those states; ratio "
+                   "1.02 / 0.80); with the simulator's exact "
                    "error field as its range map the filter reaches only 0.033 / 0.040 m and 70-72 % of the zone "
                    "range error removed, so the ratio and zone targets are out of this filter's reach here")
 def test_assisted_client_beats_its_best_unassisted_estimator_in_thesis_maze(tmp_path):
