@@ -35,6 +35,7 @@ from assistloc_host.localization.mag_spin import SPINNING, MagSpinCalibration
 from assistloc_host.nav.diff_drive import DiffDrive
 from assistloc_host.nav.go_to_point import GoToPoint
 from assistloc_host.nav.navigator import NavigatorConfig, Navigator
+from assistloc_host.nav.occupancy import OccupancyMap
 from assistloc_host.nav.pure_pursuit import PurePursuit, PurePursuitLimits
 from assistloc_host.slam.geometry import compose, inverse, transform_points
 from assistloc_host.slam.mapper import Slam
@@ -449,6 +450,21 @@ class RobotAgent:
             self.navigator.set_goals(nodes)
         else:
             self.navigator.hold()
+
+    def occupancy_map(self) -> OccupancyMap | None:
+        """Lead: its SLAM map so far, thresholded as map_server does (what it shares); None before its first scan."""
+        if self.slam is None or not self.slam.keyframes:
+            return None
+        grid = self.slam.grid
+        return OccupancyMap.from_probability(grid.probability(), grid.resolution,
+                                             (float(grid.origin[0]), float(grid.origin[1])))
+
+    def use_map(self, occupancy: OccupancyMap) -> None:
+        """Client: plan on the lead's shared map (a route under way is replanned). The lead steers by its lidar
+        and its own SLAM, not by a copy of its map."""
+        if self.slam is not None:
+            raise ValueError("the lead builds the map; it does not plan on a shared copy")
+        self.navigator.set_map(occupancy)
 
     def pose(self, t: float):
         """The estimate this robot steers by and reports."""

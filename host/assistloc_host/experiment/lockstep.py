@@ -1,9 +1,10 @@
 """The thesis experiment in the simulator: every robot's agent core on its emulated board, in lockstep.
 
 The lead calibrates its magnetometer, drives its route while mapping (SLAM) and fingerprinting GoT against
-its fused pose, then shares the fingerprint map as MQTT tiles. The client's board is powered all along, but its
-agent is started only once its replica holds every tile (as a client switched on in a mapped building gets the
-retained tiles at once): it calibrates its magnetometer and drives its route, patching each GoT fix.
+its fused pose, then shares its maps over MQTT: the fingerprint, range-error and magnetic tiles and its SLAM
+occupancy map. The client's board is powered all along, but its agent is started only once its replicas hold every
+map (as a client switched on in a mapped building gets the retained messages at once): it calibrates its
+magnetometer and drives its route, planned on the lead's occupancy map, patching each GoT fix.
 Everything goes through the real framing, decoding and estimation code; the only shortcut is the clock: in
 lockstep the emulated boards tick in sim time, so a message's device time is its measurement time. Boards and
 lidars are reached over in-process serial lines (emulator://ROBOT, emulator://ROBOT-lidar: pyserial URLs, see
@@ -134,7 +135,8 @@ class LockstepExperiment:
     def _build(self) -> None:
         # A run starts from no map: fingerprint databases left in the folder by an earlier run would be
         # taken for this run's (a replica refuses tiles older than what it holds).
-        for pattern in ("fingerprints-*.sqlite*", "range-errors-*.sqlite*", "magnetic-*.sqlite*"):
+        for pattern in ("fingerprints-*.sqlite*", "range-errors-*.sqlite*", "magnetic-*.sqlite*",
+                        "occupancy-*.sqlite*"):
             for old in self.out_dir.glob(pattern):
                 old.unlink()
         paths = self.sim.paths()
@@ -271,11 +273,19 @@ class LockstepExperiment:
                     for rid, run in self.runs.items() if run.cfg.role == "client"}
         if not replicas or self.broker is None:
             return
+        tiles = {k: emap.tile_version(k) for k in emap.tiles()}
+        self._replicate(lead, emap, channel, replicas, tag, label, tiles)
+        cells = sum(len(c) for c in emap.cells.values())
+        self._say(f"{label} shared: {len(emap.cells)} channels, {len(tiles)} tiles, {cells} cells")
+
+    def _replicate(self, lead: RobotRun, source, channel, replicas: dict, tag: str, label: str,
+                   tiles: dict) -> None:
+        """Publish `source` as `channel` on the fleet's broker and wait (wall clock) until every replica holds
+        every tile at its version; then flush the replicas on this thread (the one that reads the clients' maps)."""
         address, fleet = BrokerAddress(self.broker.host, self.broker.port), self.scenario.name
-        publisher = TilePublisher(emap, fleet, address, client_id=f"{lead.cfg.id}-{tag}", channel=channel)
+        publisher = TilePublisher(source, fleet, address, client_id=f"{lead.cfg.id}-{tag}", channel=channel)
         shells = [publisher] + [ReplicaSubscriber(rep, fleet, address, client_id=f"{rid}-{tag}")
                                 for rid, rep in replicas.items()]
-        tiles = {k: emap.tile_version(k) for k in emap.tiles()}
         deadline = time.monotonic() + REPLICATION_TIMEOUT_S
         try:
             while not publisher.connected.is_set() and time.monotonic() < deadline:
@@ -291,15 +301,43 @@ class LockstepExperiment:
             for shell in shells:
                 shell.close()
         for rep in replicas.values():
-            rep.flush()  # on this thread, the one that reads the clients' maps
-        cells = sum(len(c) for c in emap.cells.values())
-        self._say(f"{label} shared: {len(emap.cells)} channels, {len(tiles)} tiles, {cells} cells")
+            rep.flush()
+
+    def _share_occupancy(self, lead: RobotRun) -> None:
+        """The lead's SLAM map as the fleet's occupancy message: stored, published retained, received into every
+        client's replica (SQLite) and handed to its navigator, which plans its route on it."""
+        from assistloc_host.fleet.occupancy_sharing import OccupancyChannel, OccupancyReplica, SharedOccupancy
+        from assistloc_host.nav.occupancy_store import OccupancyStore
+
+        omap = lead.agent.occupancy_map()
+        clients = [rid for rid, run in self.runs.items() if run.cfg.role == "client"]
+        if omap is None or not clients or self.broker is None:
+            return
+        store = OccupancyStore(self.out_dir / f"occupancy-{lead.cfg.id}.sqlite")
+        replicas = {rid: OccupancyReplica.open(self.out_dir / f"occupancy-{rid}.sqlite") for rid in clients}
+        try:
+            shared = SharedOccupancy(store)
+            shared.offer(omap)
+            self._replicate(lead, shared, OccupancyChannel, replicas, "occupancy", "occupancy map",
+                            {k: shared.tile_version(k) for k in shared.tiles()})
+            for rid, rep in replicas.items():
+                received = rep.take_new()
+                if received is not None:
+                    self.runs[rid].agent.use_map(received)
+        finally:
+            for rep in replicas.values():
+                rep.close()
+            store.close()
+        rows, cols = omap.shape
+        self._say(f"occupancy map shared: v{shared.version}, {cols}x{rows} cells of {omap.resolution} m, "
+                  f"{len(shared.payload)} bytes")
 
     def _share_fingerprints(self) -> None:
         """Persist the lead's maps, publish the fix map's tiles and wait (wall clock) until every replica holds
         them."""
         lead = next(r for r in self.runs.values() if r.cfg.role == "lead")
         self._share_range_map(lead)
+        self._share_occupancy(lead)
         fmap = lead.agent.fingerprints
         if self.store is not None:
             self.store.sync(fmap)

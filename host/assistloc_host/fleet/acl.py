@@ -1,8 +1,8 @@
 """The fleet's access rules, one source for the Mosquitto ACL file and the embedded broker's checks.
 
 Robots log in with their VDA 5050 serial number as user name. Every user may read the fingerprint, range-error
-and magnetic-map tiles and write only its own VDA topics (`%u` = user name); only the lead user may write tiles; the master control
-user reads all VDA traffic and writes order and instantActions.
+and magnetic-map tiles and the occupancy map and write only its own VDA topics (`%u` = user name); only the lead user
+may write maps; the master control user reads all VDA traffic and writes order and instantActions.
 """
 from __future__ import annotations
 

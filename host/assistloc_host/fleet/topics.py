@@ -1,4 +1,5 @@
-"""MQTT topic names of the fleet: fingerprint, range-error and magnetic-map tiles, VDA 5050 (see docs/fleet.md)."""
+"""MQTT topic names of the fleet: fingerprint, range-error and magnetic-map tiles, the occupancy map, VDA 5050
+(see docs/fleet.md)."""
 from __future__ import annotations
 
 VDA_INTERFACE = "uagv"
@@ -6,9 +7,9 @@ VDA_MAJOR = "v2"
 VDA_VERSION = "2.0.0"
 
 
-MAP_LAYERS = {"fingerprints": "resolution", "range-errors": "beacon", "magnetic": "component"}
+MAP_LAYERS = {"fingerprints": "resolution", "range-errors": "beacon", "magnetic": "component", "occupancy": "frame"}
 """The shared maps' topic layers, each with what its channel level names (the fix map's resolution in mm, a GoT
-beacon, a field component)."""
+beacon, a field component, the occupancy map's frame)."""
 
 
 def map_root(fleet: str, layer: str) -> str:
@@ -24,6 +25,11 @@ def map_tile_topic(layer: str, fleet: str, channel: str | int, tx: int, ty: int)
 
 def map_tile_filter(layer: str, fleet: str) -> str:
     return f"{map_root(fleet, layer)}/+/+/+"
+
+
+def occupancy_topic(fleet: str, frame: str = "map") -> str:
+    """Retained occupancy map of a frame, one message (not tiled): assistloc/<fleet>/occupancy/<frame>."""
+    return f"{map_root(fleet, 'occupancy')}/{_level(frame, MAP_LAYERS['occupancy'])}"
 
 
 def vda_topic(manufacturer: str, serial: str, subtopic: str, interface: str = VDA_INTERFACE) -> str:

@@ -49,16 +49,27 @@ def write_map(yaml_path: str | Path, occupied: np.ndarray, free: np.ndarray, res
     """Write <yaml>.pgm and the YAML naming it from boolean occupied/free rasters (neither = unknown)."""
     yaml_path = Path(yaml_path)
     image = yaml_path.with_suffix(".pgm")
-    pixels = np.full(np.shape(occupied), UNKNOWN_PIXEL, np.uint8)
-    pixels[np.asarray(free, bool)] = FREE_PIXEL
-    pixels[np.asarray(occupied, bool)] = OCCUPIED_PIXEL
-    rows, cols = pixels.shape
-    image.write_bytes(b"P5\n%d %d\n255\n" % (cols, rows) + pixels[::-1].tobytes())
+    image.write_bytes(encode_pgm(occupied, free))
     meta = {"image": image.name, "mode": "trinary", "resolution": float(resolution),
             "origin": [float(origin[0]), float(origin[1]), 0.0], "negate": 0,
             "occupied_thresh": OCCUPIED_THRESH, "free_thresh": FREE_THRESH}
     yaml_path.write_text(yaml.safe_dump(meta, sort_keys=False))
     return yaml_path
+
+
+def encode_pgm(occupied: np.ndarray, free: np.ndarray) -> bytes:
+    """A trinary P5 image (top row = largest y) of boolean occupied/free rasters (row 0 = bottom)."""
+    pixels = np.full(np.shape(occupied), UNKNOWN_PIXEL, np.uint8)
+    pixels[np.asarray(free, bool)] = FREE_PIXEL
+    pixels[np.asarray(occupied, bool)] = OCCUPIED_PIXEL
+    rows, cols = pixels.shape
+    return b"P5\n%d %d\n255\n" % (cols, rows) + pixels[::-1].tobytes()
+
+
+def pixel_probability(pixels: np.ndarray, maxval: int, negate: bool = False) -> np.ndarray:
+    """map_server's occupancy probability per cell, row 0 = bottom, of PGM pixels (top row first)."""
+    p = (maxval - pixels.astype(float)) / maxval
+    return (1.0 - p if negate else p)[::-1]
 
 
 def read_map(yaml_path: str | Path) -> MapFile:
@@ -107,10 +118,7 @@ def read_map(yaml_path: str | Path) -> MapFile:
         raise MapFormatError(f"{yaml_path}: mode {mode!r} is not supported (trinary or scale)")
     image = Path(str(meta["image"]))
     pixels, maxval = read_pgm(image if image.is_absolute() else yaml_path.parent / image)
-    p = (maxval - pixels.astype(float)) / maxval
-    if negate:
-        p = 1.0 - p
-    return MapFile(p[::-1], resolution, (origin[0], origin[1]), occ_t, free_t)
+    return MapFile(pixel_probability(pixels, maxval, bool(negate)), resolution, (origin[0], origin[1]), occ_t, free_t)
 
 
 def read_pgm(path: str | Path) -> tuple[np.ndarray, int]:

@@ -104,10 +104,11 @@ class Navigator:
 
     # ------------------------------------------------------------------ inputs
     def set_map(self, occupancy: OccupancyMap | None) -> None:
-        """New or updated map (None: drive straight between nodes); replans if the path crosses an obstacle."""
+        """New or updated map (None: drive straight between nodes); a route under way is replanned on it (the old
+        plan did not know it: it may pass closer to an obstacle than the inflation, or miss a shorter way)."""
         self._occupancy = occupancy
         self._fresh_costmap()
-        if self.progress.state in (DRIVING, BLOCKED) and self._path_blocked():
+        if self.progress.state in (DRIVING, BLOCKED):
             self._replan = True
             self._next_replan = -math.inf
 
@@ -266,13 +267,16 @@ class Navigator:
         return min(cfg.uncertainty_sigmas * major, cfg.max_uncertainty_margin)
 
     def _route_on(self, costmap: Costmap, pose: Pose, nodes: list[Point]) -> tuple[list[Point], list[int]]:
-        """_route's plans on one costmap."""
+        """_route's plans on one costmap; a leg the route repeats (a looped route) is planned once."""
         planner = GlobalPlanner(costmap)
         path: list[Point] = [(float(pose[0]), float(pose[1]))]
         checkpoints = []
+        legs: dict[tuple[Point, Point], list[Point]] = {}
         for node in nodes:
-            leg = planner.plan(path[-1], node)
-            path.extend(leg[1:])
+            key = (path[-1], node)
+            if key not in legs:
+                legs[key] = planner.plan(*key)
+            path.extend(legs[key][1:])
             checkpoints.append(len(path) - 2)  # index in the path without the leading pose
         return path[1:], checkpoints
 
