@@ -13,17 +13,22 @@ from assistloc_host.agent.orders import GoalTracker, apply_init_position, robot_
 from assistloc_host.fingerprint.store import FingerprintStore
 from assistloc_host.fleet.broker import EmbeddedBroker
 from assistloc_host.fleet.mqtt import BrokerAddress
+from assistloc_host.fleet.occupancy_sharing import OccupancyChannel, OccupancyReplica, SharedOccupancy
 from assistloc_host.fleet.range_sharing import MagneticReplica, MagneticTiles, RangeErrorReplica, RangeTiles
 from assistloc_host.fleet.sharing import FingerprintReplica, FingerprintTiles, ReplicaSubscriber, TilePublisher
 from assistloc_host.fleet.vda5050.client import Vda5050Client
 from assistloc_host.lidar.driver import RPLidarA1
 from assistloc_host.link.serial_link import Link
 from assistloc_host.localization.magnetic_map import MagneticMap
+from assistloc_host.nav.occupancy_store import OccupancyStore
 from assistloc_host.ranging.error_map_store import ErrorMapStore
 
 log = logging.getLogger(__name__)
 
 PUBLISH_PERIOD = 1.0  # s between tile publications and database syncs (lead), replica flushes (client)
+# s between snapshots of the lead's SLAM map offered to the fleet (each completes the map: every keyframe at its
+# optimised pose, and a threshold pass over the grid); a new version goes out only if the map grew
+OCCUPANCY_PERIOD = 10.0
 RECORD_PERIOD = 0.1  # s between recorded estimates
 EMBEDDED = "embedded"  # or embedded://host:port: a broker inside this agent
 
@@ -50,6 +55,7 @@ class AgentShell:
         db = Path(cfg.fingerprint_db or f"fingerprints-{cfg.robot_id}.sqlite")
         range_db = db.with_name(f"range-errors-{cfg.robot_id}.sqlite")  # next to it: one folder holds the maps
         magnetic_db = db.with_name(f"magnetic-{cfg.robot_id}.sqlite")
+        occupancy_db = db.with_name(f"occupancy-{cfg.robot_id}.sqlite")
         url = cfg.broker.url
         if url == EMBEDDED or url.startswith(EMBEDDED + "://"):
             where = BrokerAddress.from_url("mqtt" + url[len(EMBEDDED):]) if url != EMBEDDED else BrokerAddress()
@@ -65,6 +71,9 @@ class AgentShell:
         self._outgoing: list[tuple] = []
         self.range_replica: RangeErrorReplica | None = None
         self.magnetic_replica: MagneticReplica | None = None
+        self.occupancy: SharedOccupancy | None = None      # lead: its map as the fleet has it
+        self.occupancy_replica: OccupancyReplica | None = None  # client: the lead's map it plans on
+        self._next_occupancy = 0.0
         if cfg.role == "lead":
             store, range_store = FingerprintStore(db, cfg.fingerprint), ErrorMapStore(range_db)
             magnetic_store = ErrorMapStore(magnetic_db, kind=MagneticMap)
@@ -77,6 +86,12 @@ class AgentShell:
                 publisher = TilePublisher(source, cfg.fleet, address, cfg.robot_id + suffix, channel)
                 self._closers.append(publisher.close)
                 self._outgoing.append((st, source, publisher))
+            occupancy_store = OccupancyStore(occupancy_db)
+            self._closers.append(occupancy_store.close)
+            self.occupancy = SharedOccupancy(occupancy_store)
+            self._occupancy_publisher = TilePublisher(self.occupancy, cfg.fleet, address, cfg.robot_id + "-occupancy",
+                                                      OccupancyChannel)
+            self._closers.append(self._occupancy_publisher.close)
         else:
             replica = FingerprintReplica(db, cfg.fingerprint)
             self._closers.append(replica.close)
@@ -84,9 +99,11 @@ class AgentShell:
             # installed by this loop's (`share`).
             self.range_replica = RangeErrorReplica.open(range_db)
             self.magnetic_replica = MagneticReplica.open(magnetic_db)
-            self._closers += [self.range_replica.close, self.magnetic_replica.close]
+            self.occupancy_replica = OccupancyReplica.open(occupancy_db)
+            self._closers += [self.range_replica.close, self.magnetic_replica.close, self.occupancy_replica.close]
             self.agent = RobotAgent(cfg, replica, self.range_replica.map, self.magnetic_replica.map)
-            for rep, suffix in ((replica, ""), (self.range_replica, "-range"), (self.magnetic_replica, "-magnetic")):
+            for rep, suffix in ((replica, ""), (self.range_replica, "-range"), (self.magnetic_replica, "-magnetic"),
+                                (self.occupancy_replica, "-occupancy")):
                 sub = ReplicaSubscriber(rep, cfg.fleet, address, client_id=cfg.robot_id + suffix)
                 self._closers.append(sub.close)
         core = vda_agent(cfg)
@@ -175,14 +192,25 @@ class AgentShell:
             self.stop_motors()
 
     def share(self, now: float) -> None:
-        """Lead: commit its maps and publish their changed tiles. Client: install the range and magnetic tiles
-        received."""
+        """Lead: commit its maps and publish their changed tiles, and its occupancy map when it grew. Client:
+        install the range and magnetic tiles received, and plan on a newer occupancy map."""
         for store, source, publisher in self._outgoing:
             store.maybe_sync(source, now)
             publisher.publish_changed()
+        if self.occupancy is not None:
+            if now >= self._next_occupancy:
+                self._next_occupancy = now + OCCUPANCY_PERIOD
+                omap = self.agent.occupancy_map()
+                if omap is not None:
+                    self.occupancy.offer(omap)
+            self._occupancy_publisher.publish_changed()
         for replica in (self.range_replica, self.magnetic_replica):
             if replica is not None:
                 replica.flush(background=True)  # the prior's fit would hold the control loop for seconds
+        if self.occupancy_replica is not None:
+            omap = self.occupancy_replica.take_new()
+            if omap is not None:
+                self.agent.use_map(omap)
 
     def stop_motors(self) -> None:
         """Zero the wheels and latch STOP; the board's command watchdog is the backstop if this is lost."""

@@ -8,21 +8,22 @@ from pathlib import Path
 
 import numpy as np
 
-from ..nav.occupancy import UNKNOWN, OccupancyMap
+from ..nav.occupancy import OCCUPIED, UNKNOWN, OccupancyMap
 from ..nav.occupancy_codec import OccupancyFormatError, decode_occupancy, encode_occupancy, same_grid
 from ..nav.occupancy_store import OccupancyStore
 from .sharing import ReplicaCounters
 from .topics import occupancy_topic
 
 MAP_KEY = "map"  # the one "tile" of the channel: the map frame's grid
-# m²: a change smaller than this is not worth a new version (a pallet is ~1 m²; lidar speckle on a wall is less)
+# m²: newly observed (or forgotten) floor worth a new version; a change of obstacles always is one. The shell offers
+# a snapshot at most every OCCUPANCY_PERIOD, so even a lidar speckling on walls sends a few kB per period.
 MIN_CHANGED_AREA = 1.0
 
 
 class SharedOccupancy:
     """Lead side core: the map as the fleet has it. `offer` a fresh snapshot; it becomes a new version when it
-    covers other cells, or when at least MIN_CHANGED_AREA of cells changed state (unknown, free, occupied) since
-    the last version. With a store, versions continue across restarts of the lead."""
+    covers other cells, when an obstacle cell appeared or went, or when at least MIN_CHANGED_AREA of floor changed
+    between unknown and free since the last version. With a store, versions continue across restarts of the lead."""
 
     def __init__(self, store: OccupancyStore | None = None, min_changed_area: float = MIN_CHANGED_AREA) -> None:
         self.store = store
@@ -33,10 +34,11 @@ class SharedOccupancy:
         self.payload: bytes | None = encode_occupancy(self.map, self.version) if held is not None else None
 
     def offer(self, omap: OccupancyMap) -> bool:
-        """Take this snapshot as the next version if it grew enough; returns whether it did."""
+        """Take this snapshot as the next version if it grew or its obstacles changed; returns whether it did."""
         if self.map is not None and same_grid(self.map, omap):
-            changed = int(np.count_nonzero(self.map.data != omap.data))
-            if changed * omap.resolution ** 2 < self.min_changed_area:
+            obstacles = np.any((self.map.data == OCCUPIED) != (omap.data == OCCUPIED))
+            floor = np.count_nonzero(self.map.data != omap.data) * omap.resolution ** 2
+            if not obstacles and floor < self.min_changed_area:
                 return False
         elif not np.any(omap.data != UNKNOWN):
             return False  # nothing observed yet
