@@ -4,16 +4,20 @@ import math
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from assistloc_host.agent.config import AgentConfig, BrokerConfig
 from assistloc_host.agent.shell import AgentShell
 from assistloc_host.emulator.board import EmulatedBoard
 from assistloc_host.experiment.recording import control_topic, device_topic
+from assistloc_host.fleet.occupancy_sharing import SharedOccupancy
 from assistloc_host.emulator.realtime import run_realtime
 from assistloc_host.emulator.robot_model import SimpleRobot
 from assistloc_host.link.serial_link import Link
 from assistloc_host.localization import Beacon, BeaconTable, OdometryConfig
+from assistloc_host.nav.occupancy import OccupancyMap
+from assistloc_host.nav.occupancy_store import OccupancyStore
 from assistloc_host.record import iter_messages
 from assistloc_protocol import schema
 from fleet_fixtures import free_port
@@ -146,6 +150,12 @@ def test_lead_shell_shares_its_range_error_map_with_a_client_shell(tmp_path):
     store = ErrorMapStore(tmp_path / "lead" / "magnetic-lead.sqlite", kind=MagneticMap)
     store.sync(field)
     store.close()
+    occupied = np.zeros((40, 60), bool)   # a 3 x 2 m room with a box in it
+    occupied[[0, -1], :] = occupied[:, [0, -1]] = occupied[15:25, 25:35] = True
+    room = OccupancyMap.from_occupied(occupied, 0.05, (0.0, 0.0))
+    store = OccupancyStore(tmp_path / "lead" / "occupancy-lead.sqlite")
+    assert SharedOccupancy(store).offer(room)
+    store.close()
     port = free_port()
     robots = [SimpleRobot(), SimpleRobot()]
     with EmulatedBoard(robots[0], {"board": "pico"}) as lead_board, \
@@ -189,6 +199,11 @@ def test_lead_shell_shares_its_range_error_map_with_a_client_shell(tmp_path):
             assert client.agent.magnetic_map is client.magnetic_replica.map and client.agent.magnetic_map.ready
             yaw, _ = client.agent.magnetic_map.heading(1.5, 0.5, 0.0, 0.17, 0.003 ** 2)  # field along body +y
             assert yaw == pytest.approx(math.radians(10), abs=math.radians(1))
+            while client.occupancy_replica.tile_version() < 1 and time.monotonic() < deadline:
+                lead.share(time.monotonic())
+                time.sleep(0.05)
+            client.share(time.monotonic())                     # handed over by the client's own loop
+            assert np.array_equal(client.agent.navigator.costmap.occupancy.data, room.data)
         finally:
             for shell in reversed(shells):
                 shell.close()
@@ -198,3 +213,7 @@ def test_lead_shell_shares_its_range_error_map_with_a_client_shell(tmp_path):
     replica = ErrorMapStore(tmp_path / "r1" / "range-errors-r1.sqlite")  # the client stored what it received
     assert {k: c.as_tuple() for k, c in replica.load().cells["2"].items()} == got
     replica.close()
+    store = OccupancyStore(tmp_path / "r1" / "occupancy-r1.sqlite")   # a restarted client plans on it
+    stored = store.load()
+    store.close()
+    assert stored.version == 1 and np.array_equal(stored.map.data, room.data)
