@@ -89,6 +89,20 @@ def test_client_range_error_map_is_the_leads_replicated_over_mqtt(maze):
     assert len(cells(client)) > 100 and cells(client) == cells(lead)
 
 
+def test_clients_plan_on_the_leads_occupancy_map_shared_over_mqtt(maze):
+    _, result, _ = maze
+    lead = result.robots["lead"].agent.occupancy_map()
+    clients = [r for r in result.robots.values() if r.cfg.role == "client"]
+    assert clients
+    for run in clients:
+        costmap = run.agent.navigator.costmap
+        assert costmap is not None, run.cfg.id            # not the straight legs
+        got = costmap.occupancy
+        assert got.shape == lead.shape and got.origin == lead.origin
+        assert (got.data == 100).sum() > 500                # the maze's walls
+        assert (got.data != lead.data).mean() < 0.01        # the lead's map (it parks and stops its lidar)
+
+
 def test_aau_lab_lead_fused_with_got_after_five_laps(lab):
     _, result, m = lab
     assert result.notes == []
