@@ -15,7 +15,7 @@ from assistloc_host.fleet.mqtt import make_client
 from assistloc_host.fleet.occupancy_sharing import OccupancyChannel, OccupancyReplica, SharedOccupancy
 from assistloc_host.fleet.topics import occupancy_topic
 from assistloc_host.localization import Beacon, BeaconTable
-from assistloc_host.nav.navigator import Navigator
+from assistloc_host.nav.navigator import Navigator, NavigatorConfig
 from assistloc_host.nav.occupancy import FREE, UNKNOWN, OccupancyMap
 from assistloc_host.nav.occupancy_codec import (FORMAT_VERSION, MAGIC, MAX_CELLS, MAX_PAYLOAD, OccupancyFormatError,
                                                 decode_occupancy, encode_occupancy)
@@ -223,3 +223,34 @@ def test_only_clients_plan_on_the_shared_map():
     client = RobotAgent(AgentConfig(robot_id="c", role="client", beacons=beacons))
     client.use_map(hall(BOX))
     assert client.navigator.costmap is not None
+
+
+def test_plans_keep_the_preferred_margin_on_each_leg_where_the_map_leaves_room():
+    """A pillar in open floor, then a 0.8 m door: the first leg keeps the extra 0.3 m from the pillar, the door leg
+    (too narrow for it) falls back to the plain inflation; with no preferred margin the first leg hugs the pillar."""
+    pillar = Circle(1.5, 2.0, 0.2)
+    room = hall(pillar)
+    data = room.data.copy()
+    data[:32, 60] = data[48:, 60] = 100            # a wall at x = 3 m with a door from y = 1.6 to 2.4 m
+    room = OccupancyMap(data, RES, room.origin)
+
+    def plan(preferred):
+        nav = Navigator(NavigatorConfig(preferred_margin=preferred), occupancy=room)
+        nav.set_goals([(2.5, 2.0), (4.5, 2.0)])
+        nav.update(0.0, (0.5, 2.0, 0.0))
+        assert nav.progress.state == "driving" and nav.path[-1] == (4.5, 2.0)
+        first = [(0.5, 2.0)] + nav.path[:nav.path.index((2.5, 2.0)) + 1]
+        pts = np.array(first)
+        return World([], [pillar]).clearance(*dense(pts).T).min()
+
+    plain = 0.15 + 0.1 + 0.5 * RES                  # robot radius + padding + half a cell
+    assert plan(0.0) < plain + 0.3 - RES
+    assert plan(0.3) >= plain + 0.3 - RES
+
+
+def dense(pts, step=RES / 10):
+    out = []
+    for a, b in zip(pts, pts[1:]):
+        n = max(2, int(math.dist(a, b) / step) + 1)
+        out.append(a + np.linspace(0.0, 1.0, n)[:, None] * (b - a))
+    return np.vstack(out)

@@ -184,8 +184,12 @@ class RobotAgent:
         else:
             controller = PurePursuit(PurePursuitLimits(max_speed=n.max_speed, max_turn_rate=n.max_turn_rate,
                                                        goal_tolerance=n.goal_tolerance))
-        return Navigator(NavigatorConfig(robot_radius=n.robot_radius, safety_distance=n.safety_distance,
-                                         mark_scan_obstacles=False), controller)
+        # Plans keep the capped uncertainty margin wherever the map leaves room: in warehouse-long the clients'
+        # stated covariance gave 0.1 m (2 sigma) while their true error reached 0.59 m at p95 (docs/navigation.md).
+        # The lead plans on no map: it is unchanged.
+        cfg_nav = NavigatorConfig(robot_radius=n.robot_radius, safety_distance=n.safety_distance,
+                                  mark_scan_obstacles=False)
+        return Navigator(replace(cfg_nav, preferred_margin=cfg_nav.max_uncertainty_margin), controller)
 
     # ------------------------------------------------------------------ inputs
     def on_message(self, t: float, msg: Message) -> None:

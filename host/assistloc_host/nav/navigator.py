@@ -58,6 +58,10 @@ class NavigatorConfig:
     # max_uncertainty_margin) further from known obstacles, where the map leaves room; the safety stop is unchanged.
     uncertainty_sigmas: float = 2.0
     max_uncertainty_margin: float = 0.3
+    # A leg is first planned with this much extra clearance (if larger than the covariance's margin), for an
+    # estimate whose covariance understates its error; where the map leaves no room, with the covariance's margin,
+    # then with the plain inflation.
+    preferred_margin: float = 0.0
     progress: ProgressConfig = field(default_factory=ProgressConfig)
 
 
@@ -249,13 +253,11 @@ class Navigator:
         """Concatenated plans pose -> node 0 -> node 1 ..., and the path index of every node."""
         if self.costmap is None:
             return list(nodes), list(range(len(nodes)))
-        margin = self.uncertainty_margin()
-        if margin > 0.5 * self.costmap.resolution:
-            try:
-                return self._route_on(self.costmap.grown(margin), pose, nodes)
-            except NoPathError:
-                pass  # too tight with the margin: the plain inflation still guarantees the footprint fits
-        return self._route_on(self.costmap, pose, nodes)
+        margins = {self.uncertainty_margin(), self.config.preferred_margin}
+        # most clearance first; the plain inflation last (it still guarantees the footprint fits)
+        costmaps = [self.costmap.grown(m) for m in sorted(margins, reverse=True)
+                    if m > 0.5 * self.costmap.resolution]
+        return self._route_on(costmaps + [self.costmap], pose, nodes)
 
     def uncertainty_margin(self) -> float:
         """k sqrt(largest eigenvalue of P), bounded: extra clearance (m) for an estimate this uncertain."""
@@ -266,16 +268,17 @@ class Navigator:
         major = math.sqrt(max(float(np.linalg.eigvalsh(np.asarray(cov, float)[:2, :2])[-1]), 0.0))
         return min(cfg.uncertainty_sigmas * major, cfg.max_uncertainty_margin)
 
-    def _route_on(self, costmap: Costmap, pose: Pose, nodes: list[Point]) -> tuple[list[Point], list[int]]:
-        """_route's plans on one costmap; a leg the route repeats (a looped route) is planned once."""
-        planner = GlobalPlanner(costmap)
+    def _route_on(self, costmaps: list[Costmap], pose: Pose, nodes: list[Point]) -> tuple[list[Point], list[int]]:
+        """_route's plans: each leg on the first costmap that has a path for it; a leg the route repeats (a looped
+        route) is planned once."""
+        planners = [GlobalPlanner(c) for c in costmaps]
         path: list[Point] = [(float(pose[0]), float(pose[1]))]
         checkpoints = []
         legs: dict[tuple[Point, Point], list[Point]] = {}
         for node in nodes:
             key = (path[-1], node)
             if key not in legs:
-                legs[key] = planner.plan(*key)
+                legs[key] = _first_plan(planners, *key)
             path.extend(legs[key][1:])
             checkpoints.append(len(path) - 2)  # index in the path without the leading pose
         return path[1:], checkpoints
@@ -321,3 +324,13 @@ class Navigator:
             prog.node_index = prog.reached[-1] + 1
         if self.controller.done and prog.node_index >= len(self.goals) and prog.state != DONE:
             prog.state, prog.error = DONE, None
+
+
+def _first_plan(planners: list[GlobalPlanner], start: Point, goal: Point) -> list[Point]:
+    """The plan of the first planner that finds one; the last one's NoPathError if none does."""
+    for planner in planners[:-1]:
+        try:
+            return planner.plan(start, goal)
+        except NoPathError:
+            pass  # too tight with this margin
+    return planners[-1].plan(start, goal)
