@@ -259,11 +259,54 @@ def test_chain_edges_carry_the_match_covariance_in_the_new_keyframes_frame() -> 
         res = slam.process(0.5 * k, Scan(a, np.where(np.isfinite(r), r, 0.0)), pose)
         assert res.map_updated
         covs.append(edge_covariance(res.covariance, res.pose[2]) + floor)
-    chain = [e for e in slam.graph.edges if e[1] == e[0] + 1]
-    assert len(chain) == 7
+    chain = slam.graph.edges[0::2]  # each keyframe adds its chain edge, then its odometry edge
+    assert [(i, j) for i, j, _, _ in chain] == [(k, k + 1) for k in range(7)]
     for (i, j, _, info), cov in zip(chain, covs[1:]):
         np.testing.assert_allclose(np.linalg.inv(info), cov, rtol=1e-6, atol=1e-12)
     assert any(abs(c[0, 1]) > 1e-9 for c in covs[1:]) or any(abs(c[0, 0] - c[1, 1]) > 1e-9 for c in covs[1:])
+
+
+def test_odometry_edge_joins_each_chain_edge() -> None:
+    """Each keyframe adds, beside its chain edge, an edge with the odometry since the last keyframe (here one
+    increment, the heading bias estimate taken out) and that increment's covariance in the edge error's frame."""
+    cfg = SlamConfig(loop_closure=False)
+    slam = Slam(cfg)
+    a = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+    poses = [np.array([-1.0 + 0.12 * k, 0.3 - 0.05 * k, 0.4 * k]) for k in range(6)]
+    biases = []
+    for k, pose in enumerate(poses):
+        biases.append(slam.odom_yaw_bias)
+        r = ROOM.raycast(pose[0], pose[1], pose[2] + a, 12.0)
+        assert slam.process(0.5 * k, Scan(a, np.where(np.isfinite(r), r, 0.0)), pose).map_updated
+    odo = slam.graph.edges[1::2]
+    assert [(i, j) for i, j, _, _ in odo] == [(k, k + 1) for k in range(5)]
+    for k, (_, _, z, info) in enumerate(odo):
+        inc = relative(poses[k], poses[k + 1])
+        np.testing.assert_allclose(z, inc - [0.0, 0.0, biases[k + 1]], atol=1e-12)
+        np.testing.assert_allclose(np.linalg.inv(info), edge_covariance(slam.odometry_covariance(inc), z[2]),
+                                   rtol=1e-9, atol=1e-15)
+
+
+def test_odometry_accumulated_between_keyframes_has_the_sampled_covariance() -> None:
+    """Composing noisy increments (a turn, then straight on): the first-order propagation matches the covariance
+    of many sampled compositions, the heading error's lever on the later steps included."""
+    rng = np.random.default_rng(4)
+    incs = [np.array([0.1, 0.0, 0.3])] * 3 + [np.array([0.3, 0.02, 0.0])] * 4
+    q = np.diag([0.01 ** 2, 0.005 ** 2, 0.02 ** 2])
+    slam = Slam(SlamConfig())
+    for u in incs:
+        slam._accumulate_odometry(u, q)
+    samples = np.zeros((20000, 3))
+    for u in incs:
+        noisy = u + rng.multivariate_normal(np.zeros(3), q, len(samples))
+        c, s = np.cos(samples[:, 2]), np.sin(samples[:, 2])
+        samples = np.column_stack([samples[:, 0] + c * noisy[:, 0] - s * noisy[:, 1],
+                                   samples[:, 1] + s * noisy[:, 0] + c * noisy[:, 1], samples[:, 2] + noisy[:, 2]])
+    expected = incs[0]
+    for u in incs[1:]:
+        expected = compose(expected, u)
+    np.testing.assert_allclose(slam._odom_acc, expected, atol=1e-12)
+    np.testing.assert_allclose(slam._odom_acc_cov, np.cov(samples.T), rtol=0.08, atol=2e-6)
 
 
 def test_closure_is_tied_to_the_submap_keyframe_the_scan_was_matched_against() -> None:

@@ -78,10 +78,10 @@ class SlamConfig:
     edge_sigma_yaw: float = 0.001
     rebuild_tolerance: float = 0.02  # rebuild the map when optimisation moves a keyframe by more (m)
     # Work per scan while a closure's pose-graph update is under way, so no scan nears 100 ms: a sparse
-    # Gauss-Newton step costs about linearly in the keyframes (7 ms CPU per 1,000 here), a scan takes
-    # max(1, solve_node_steps_per_scan // keyframes) of them; then the new matching map is built, so many keyframes
+    # Gauss-Newton step costs about linearly in the edges (6 ms CPU per 1,000 here), a scan takes
+    # max(1, solve_edge_steps_per_scan // edges) of them; then the new matching map is built, so many keyframes
     # a scan.
-    solve_node_steps_per_scan: int = 3000
+    solve_edge_steps_per_scan: int = 3600
     rebuild_keyframes_per_scan: int = 30  # keyframes integrated into the new matching map (about 1 ms each)
 
 
@@ -148,6 +148,8 @@ class Slam:
         self._resolve = False  # closures were added while a solve ran: solve again once it is applied
         self._loop_work = False  # this scan matched submaps for place recognition
         self.odom_yaw_bias = 0.0  # estimated heading bias of the odometry per moving step (rad)
+        self._odom_acc = np.zeros(3)  # bias-corrected odometry since the last keyframe, in its frame
+        self._odom_acc_cov = np.zeros((3, 3))
 
     # ---------------------------------------------------------------- input
     def add_odometry(self, t: float, pose) -> None:
@@ -167,7 +169,9 @@ class Slam:
         self._loop_work = False
         inc = relative(self._last_odom, odom_pose)
         moving = math.hypot(inc[0], inc[1]) > cfg.odom_sigma_xy  # standing still, the odometry does not drift
-        guess = compose(self.pose, inc - np.array([0.0, 0.0, self.odom_yaw_bias * moving]))
+        u = inc - np.array([0.0, 0.0, self.odom_yaw_bias * moving])
+        guess = compose(self.pose, u)
+        self._accumulate_odometry(u, self.odometry_covariance(inc))
         self._last_odom = odom_pose
         if len(pts) < 10:  # nothing to match: dead-reckon
             self.pose = guess
@@ -202,6 +206,18 @@ class Slam:
         sxy = cfg.odom_sigma_xy + cfg.odom_trans_frac * d
         syaw = cfg.odom_sigma_yaw + cfg.odom_rot_frac * abs(inc[2])
         return np.diag([sxy ** 2, sxy ** 2, syaw ** 2])
+
+    def _accumulate_odometry(self, u: np.ndarray, q: np.ndarray) -> None:
+        """Compose the increment u (covariance q, robot frame) onto the odometry since the last keyframe, first
+        order: the accumulated yaw swings the new increment, the increment rotates into the keyframe's frame."""
+        acc = self._odom_acc
+        c, s = math.cos(acc[2]), math.sin(acc[2])
+        rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        d = rot[:2, :2] @ u[:2]
+        jac = np.eye(3)
+        jac[0, 2], jac[1, 2] = -d[1], d[0]
+        self._odom_acc_cov = jac @ self._odom_acc_cov @ jac.T + rot @ q @ rot.T
+        self._odom_acc = compose(acc, u)
 
     def add_loop_edge(self, i: int, j: int, z, information) -> int:
         """A verified loop closure between keyframes i and j: a robust (DCS) edge of the pose graph."""
@@ -291,6 +307,13 @@ class Slam:
             info = self._chain_information(k - 1)
             self._chain_cov.append(np.linalg.inv(info))
             self.graph.add_edge(k - 1, k, relative(self.graph.nodes[k - 1], self.pose), info)
+            # The odometry since the last keyframe as an edge of its own: a match that slid to a wrongly fitting
+            # place is then contested in the graph by what the wheels measured, and a closure's correction can
+            # go where the two disagree.
+            self.graph.add_edge(k - 1, k, self._odom_acc.copy(),
+                                np.linalg.inv(edge_covariance(self._odom_acc_cov, self._odom_acc[2])))
+        self._odom_acc = np.zeros(3)
+        self._odom_acc_cov = np.zeros((3, 3))
         self._integrate(self._grid, self.pose, self.keyframes[-1])
         self._scan_refs.append((t, k, np.zeros(3)))
 
@@ -470,7 +493,7 @@ class Slam:
         if self._update is None:
             return
         if solve_steps is None:
-            solve_steps = max(1, cfg.solve_node_steps_per_scan // len(g.nodes))
+            solve_steps = max(1, cfg.solve_edge_steps_per_scan // len(g.edges))
         keyframes = cfg.rebuild_keyframes_per_scan if keyframes is None else keyframes
         if g.solving:
             g.solve_steps(solve_steps)
