@@ -34,7 +34,7 @@ def ring_world() -> World:
 
 
 def _count_solve_steps(slam: Slam) -> None:
-    """Record per processed scan: (pose-graph Gauss-Newton steps run, edges, loop closed)."""
+    """Record per processed scan: (pose-graph Gauss-Newton steps run, nodes + edges, loop closed)."""
     slam.step_log = []
     count = [0]
     step, process = slam.graph._step, slam.process
@@ -46,7 +46,7 @@ def _count_solve_steps(slam: Slam) -> None:
     def counted_process(*args, **kwargs):
         count[0] = 0
         res = process(*args, **kwargs)
-        slam.step_log.append((count[0], len(slam.graph.edges), res.loop_closed))
+        slam.step_log.append((count[0], len(slam.graph.nodes) + len(slam.graph.edges), res.loop_closed))
         return res
 
     slam.graph._step, slam.process = counted_step, counted_process
@@ -93,11 +93,11 @@ def test_loop_closure_corrects_the_map_too(runs) -> None:
 
 def test_graph_solve_is_spread_over_scans(runs) -> None:
     """No scan pays for a whole graph solve: a closure's scan only begins it, and every scan runs at most its
-    share of Gauss-Newton steps (solve_edge_steps_per_scan over the edges), however many the solve needs."""
+    share of Gauss-Newton steps (solve_work_per_scan over the nodes plus edges), however many the solve needs."""
     _, _, out = runs
     slam = out[True][0]
-    budget = slam.config.solve_edge_steps_per_scan
+    budget = slam.config.solve_work_per_scan
     log = slam.step_log
     assert sum(c for c, _, _ in log) >= 2 and slam.loop_closures >= 1
     assert all(c == 0 for c, _, loop in log if loop)
-    assert all(c <= max(1, budget // (n - 2)) for c, n, _ in log if n > 2)
+    assert all(c <= max(1, budget // (n - 3)) for c, n, _ in log if n > 3)

@@ -78,10 +78,11 @@ class SlamConfig:
     edge_sigma_yaw: float = 0.001
     rebuild_tolerance: float = 0.02  # rebuild the map when optimisation moves a keyframe by more (m)
     # Work per scan while a closure's pose-graph update is under way, so no scan nears 100 ms: a sparse
-    # Gauss-Newton step costs about linearly in the edges (6 ms CPU per 1,000 here), a scan takes
-    # max(1, solve_edge_steps_per_scan // edges) of them; then the new matching map is built, so many keyframes
-    # a scan.
-    solve_edge_steps_per_scan: int = 3600
+    # Gauss-Newton step costs about 6 us CPU per node plus 8 us per edge here (the sparse solve and the
+    # linearisation), a scan takes max(1, solve_work_per_scan // (nodes + edges)) of them; then the new matching map
+    # is built, so many keyframes a scan. 6,600 is the 3,000 steps per keyframe of the graph without odometry edges
+    # (about 1.2 edges per node) in these units, so a solve takes as much CPU a scan as it did there.
+    solve_work_per_scan: int = 6600
     rebuild_keyframes_per_scan: int = 30  # keyframes integrated into the new matching map (about 1 ms each)
 
 
@@ -493,7 +494,7 @@ class Slam:
         if self._update is None:
             return
         if solve_steps is None:
-            solve_steps = max(1, cfg.solve_edge_steps_per_scan // len(g.edges))
+            solve_steps = max(1, cfg.solve_work_per_scan // (len(g.nodes) + len(g.edges)))
         keyframes = cfg.rebuild_keyframes_per_scan if keyframes is None else keyframes
         if g.solving:
             g.solve_steps(solve_steps)
