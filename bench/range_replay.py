@@ -1,8 +1,9 @@
 """Capture a simulated run's client range-estimator inputs once, then replay them offline through the current code.
 
-A full warehouse-long run takes 11-19 min here; the assisted client filter (`odom_mag_ranges_assisted`) steers
-nothing, so its inputs (odometry twists, compass headings, field samples, ranges, record times) do not depend on
-it. `capture` runs the lockstep experiment once and pickles those inputs with the lead's shared cells (range-error
+A full warehouse-long run takes 11-19 min here. The filters' inputs (odometry twists, compass headings, field
+samples, ranges, record times) do not depend on any filter but the one the client steers by
+(`odom_mag_ranges_assisted`): a replay of a changed variant is exact for every other one, and for that one it
+is the change on the captured route (a full run also moves the route). `capture` runs the lockstep experiment once and pickles those inputs with the lead's shared cells (range-error
 and magnetic maps, as each client's replica received them), the tracks and the truth. `replay` feeds them through
 a fresh `RangeEstimator` built by the current code: the maps rebuilt from the captured cells (so a change of the
 map's fit or lookup is replayed too) and the filter from the current `RangeFilterConfig`. With the code of the

@@ -9,7 +9,7 @@ import pytest
 
 from assistloc_host.agent.config import AgentConfig
 from assistloc_host.agent.core import CAL_HOLD_S, CALIBRATING, READY, STARTING, RobotAgent
-from assistloc_host.agent.estimators import DRIVE_TRACK_ROWS, Track
+from assistloc_host.agent.estimators import DRIVE_TRACK_ROWS, DRIVE_VARIANT, Track
 from assistloc_host.localization import Beacon, BeaconTable, MagCalibration
 from assistloc_host.localization.ekf import wrap_angle
 from assistloc_host.robot import DEFAULT
@@ -111,7 +111,7 @@ def test_got_fixes_and_odometry_keep_the_estimate_on_the_robot():
 def test_a_goal_is_driven_to_on_the_estimate(estimators):
     agent, wheels = _ready(pose=(0.0, 0.0, 0.0), estimators=estimators)
     # a deployed robot runs only what it steers by (plus the sensors' own outputs)
-    assert (set(agent.bank.filters) | set(agent.bank.ranging) == {"odom_mag_ranges"}) == \
+    assert (set(agent.bank.filters) | set(agent.bank.ranging) == {DRIVE_VARIANT["client"]}) == \
         (estimators == "drive")
     agent.set_goals([(1.0, 0.0)])
     t = run(agent, wheels, 0.0, 1.5, got=True)
@@ -121,7 +121,7 @@ def test_a_goal_is_driven_to_on_the_estimate(estimators):
     assert math.hypot(wheels.x - 1.0, wheels.y) <= agent.cfg.nav.goal_tolerance + 0.05
     cmd = agent.control(t)
     assert (cmd.left, cmd.right) == (0.0, 0.0)  # arrived: it stops
-    est = agent.bank.ranging["odom_mag_ranges"]
+    est = agent.bank.ranging[DRIVE_VARIANT["client"]]
     logs = (est.headings, est.ranges)
     # the experiment keeps the report's rows; a deployed robot keeps none (it runs for days)
     assert all(len(rows) > 50 for rows in logs) == (estimators == "compare")

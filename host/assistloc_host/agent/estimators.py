@@ -85,9 +85,12 @@ def role_variants(role: str, estimators: str, reference: str) -> tuple[str, ...]
 # The estimate each role steers by and reports as its position. A client steers by the tightly coupled range
 # filter: the loosely coupled GoT filters lose the route in the honest worlds (their fixes carry errors that last
 # tens of seconds, and the gate then refuses the fixes that would pull them back; both thesis-maze clients stuck
-# at a wall before their first waypoint). Its unassisted twin, not the one with the lead's range-error map: on
-# thesis-maze seeds 1-3 the map makes it 1.1-1.7x worse (bench/assisted.py).
-DRIVE_VARIANT = {"lead": "slam_fused", "client": "odom_mag_ranges"}
+# at a wall before their first waypoint). The one with the lead's maps: steering by its unassisted twin, both
+# warehouse-long seed 1 clients stopped at a shelf on the occupancy-map routes (53 s and 1,164 s into their shift;
+# the twin's error 0.2-0.3 m RMS, NEES 12-13), by this one both drove their 30 minutes; on thesis-maze seeds 1-3
+# the assisted RMSE went 0.0451/0.0406, 0.0448/0.0366, 0.0397/0.0281 -> 0.0504/0.0308, 0.0449/0.0344,
+# 0.0354/0.0277 m (docs/localization.md). Without maps (none shared yet) it is the twin with the wheel-error states.
+DRIVE_VARIANT = {"lead": "slam_fused", "client": "odom_mag_ranges_assisted"}
 
 
 # Rows a deployed robot keeps per track (10 min at the agent's 10 Hz record rate): what the live view draws; an
