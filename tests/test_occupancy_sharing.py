@@ -254,3 +254,15 @@ def dense(pts, step=RES / 10):
         n = max(2, int(math.dist(a, b) / step) + 1)
         out.append(a + np.linspace(0.0, 1.0, n)[:, None] * (b - a))
     return np.vstack(out)
+
+
+def test_a_leg_beyond_the_map_is_driven_straight_and_the_legs_on_it_are_planned():
+    """The lead mapped a 6 x 4 m hall; the client's route leaves it for a node 3 m beyond its east wall: the legs
+    inside go round the pillar, the one leaving the map is the straight leg it had without a map (not a failure)."""
+    nav = Navigator(NavigatorConfig(), occupancy=hall(PILLAR))
+    nav.set_goals([(5.0, 2.0), (9.0, 2.0)])
+    nav.update(0.0, (1.0, 2.0, 0.0))
+    assert nav.progress.state == "driving", nav.progress.error
+    first = [(1.0, 2.0)] + nav.path[:nav.path.index((5.0, 2.0)) + 1]
+    assert World([], [PILLAR]).clearance(*dense(np.array(first)).T).min() >= RADIUS  # round the pillar
+    assert nav.path[-2:] == [(5.0, 2.0), (9.0, 2.0)]  # beyond the map: straight

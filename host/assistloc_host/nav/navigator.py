@@ -259,6 +259,12 @@ class Navigator:
                     if m > 0.5 * self.costmap.resolution]
         return self._route_on(costmaps + [self.costmap], pose, nodes)
 
+    def _on_map(self, *points: Point) -> bool:
+        """Every point inside the map's grid. A client's map covers only what the lead saw: a leg that leaves it is
+        driven straight, as it was before there was a map (the planner counts outside the grid as blocked)."""
+        xs, ys = np.asarray(points, float).T
+        return bool(np.all(self.costmap.occupancy.inside(*self.costmap.world_to_cell(xs, ys))))
+
     def uncertainty_margin(self) -> float:
         """k sqrt(largest eigenvalue of P), bounded: extra clearance (m) for an estimate this uncertain."""
         cfg = self.config
@@ -278,7 +284,7 @@ class Navigator:
         for node in nodes:
             key = (path[-1], node)
             if key not in legs:
-                legs[key] = _first_plan(planners, *key)
+                legs[key] = _first_plan(planners, *key) if self._on_map(*key) else list(key)
             path.extend(legs[key][1:])
             checkpoints.append(len(path) - 2)  # index in the path without the leading pose
         return path[1:], checkpoints
