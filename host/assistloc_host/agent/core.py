@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -191,9 +191,9 @@ class RobotAgent:
         # Plans keep the capped uncertainty margin wherever the map leaves room: in warehouse-long the clients'
         # stated covariance gave 0.1 m (2 sigma) while their true error reached 0.59 m at p95 (docs/navigation.md).
         # The lead plans on no map: it is unchanged.
-        cfg_nav = NavigatorConfig(robot_radius=n.robot_radius, safety_distance=n.safety_distance,
-                                  mark_scan_obstacles=False)
-        return Navigator(replace(cfg_nav, preferred_margin=cfg_nav.max_uncertainty_margin), controller)
+        return Navigator(NavigatorConfig(robot_radius=n.robot_radius, safety_distance=n.safety_distance,
+                                         mark_scan_obstacles=False,
+                                         preferred_margin=NavigatorConfig.max_uncertainty_margin), controller)
 
     # ------------------------------------------------------------------ inputs
     def on_message(self, t: float, msg: Message) -> None:
