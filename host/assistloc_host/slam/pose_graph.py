@@ -7,9 +7,11 @@ closure that disagrees with the rest of the graph is switched off instead of ben
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.linalg import spsolve
+from scipy.sparse import coo_matrix, csc_matrix, diags
+from scipy.sparse.linalg import splu, spsolve
 
 from assistloc_host.slam.geometry import compose, relative, wrap
 
@@ -40,6 +42,9 @@ class PoseGraph:
         self._m = 0  # ... the first _m edges
         self._fixed = np.ones((0, 1, 1))
         self._tol = 1e-4
+        self._ii = self._jj = np.zeros(0, int)  # the edges as arrays (_edge_arrays)
+        self._z, self._om, self._robust_a = np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0, bool)
+        self._pat: _Pattern | None = None  # the normal equations' sparsity for the solve under way
 
     def add_node(self, pose) -> int:
         self.nodes.append(np.asarray(pose, float).copy())
@@ -57,21 +62,31 @@ class PoseGraph:
         """χ² of every edge at the current nodes, unscaled."""
         if not self.edges:
             return np.zeros(0)
-        _, _, err, om, _, _ = self._linearise(np.array(self.nodes))
-        return np.einsum("mi,mij,mj->m", err, om, err)
+        err = self._linearise(np.array(self.nodes))[2]
+        return _chi2(err, self._edge_arrays(len(self.edges))[3])
 
-    def _dcs(self, err: np.ndarray, om: np.ndarray, m: int | None = None) -> np.ndarray:
-        chi = np.einsum("mi,mij,mj->m", err, om, err)
-        s = np.minimum(1.0, 2.0 * self.dcs_phi / (self.dcs_phi + chi))
-        return np.where(np.array(self.robust[:m]), s, 1.0)
+    def _dcs(self, err: np.ndarray, om: np.ndarray) -> np.ndarray:
+        """DCS scale s of each of the first len(err) edges (1 for plain edges)."""
+        s = np.minimum(1.0, 2.0 * self.dcs_phi / (self.dcs_phi + _chi2(err, om)))
+        return np.where(self._edge_arrays(len(err))[4], s, 1.0)
+
+    def _edge_arrays(self, m: int) -> tuple[np.ndarray, ...]:
+        """i, j, z, Ω and the robust flag of the first m edges as arrays, grown from self.edges (append-only) as
+        edges are added, so a step does not rebuild them from the list."""
+        have = len(self._ii)
+        if have < m:
+            new = self.edges[have:]
+            self._ii = np.concatenate([self._ii, [e[0] for e in new]]).astype(int)
+            self._jj = np.concatenate([self._jj, [e[1] for e in new]]).astype(int)
+            self._z = np.concatenate([self._z, [e[2] for e in new]])
+            self._om = np.concatenate([self._om, [e[3] for e in new]])
+            self._robust_a = np.array(self.robust)
+        return self._ii[:m], self._jj[:m], self._z[:m], self._om[:m], self._robust_a[:m]
 
     def _linearise(self, x: np.ndarray, m: int | None = None):
-        """Errors, information and Jacobians of the first m edges (all by default) at nodes x."""
-        edges = self.edges[:m]
-        ii = np.array([e[0] for e in edges])
-        jj = np.array([e[1] for e in edges])
-        z = np.array([e[2] for e in edges])
-        om = np.array([e[3] for e in edges])
+        """Errors of the first m edges (all by default) at nodes x and what their Jacobians need: with
+        R = R_zᵀR_iᵀ = [[c, s], [-s, c]] and d = ∂e_xy/∂θᵢ, J_j = blockdiag(R, 1) and J_i = -J_j + (d, 0)e₃ᵀ."""
+        ii, jj, z, _, _ = self._edge_arrays(len(self.edges) if m is None else m)
         xi, xj = x[ii], x[jj]
         ci, si = np.cos(xi[:, 2]), np.sin(xi[:, 2])
         cz, sz = np.cos(z[:, 2]), np.sin(z[:, 2])
@@ -82,31 +97,18 @@ class PoseGraph:
         ey = -sz * (lx - z[:, 0]) + cz * (ly - z[:, 1])
         et = wrap(xj[:, 2] - xi[:, 2] - z[:, 2])
         err = np.column_stack([ex, ey, et])
-        m = len(edges)
-        # RzᵀRᵢᵀ as (m, 2, 2)
-        rzri = np.empty((m, 2, 2))
-        rzri[:, 0, 0] = cz * ci - sz * si
-        rzri[:, 0, 1] = cz * si + sz * ci
-        rzri[:, 1, 0] = -(sz * ci + cz * si)
-        rzri[:, 1, 1] = -sz * si + cz * ci
+        c, s = cz * ci - sz * si, cz * si + sz * ci
         # d(Rᵢᵀ(tⱼ - tᵢ))/dθᵢ = (-sᵢdx + cᵢdy, -cᵢdx - sᵢdy) = (ly, -lx), rotated by Rzᵀ
-        dth = np.column_stack([cz * ly + sz * (-lx), -sz * ly + cz * (-lx)])
-        a = np.zeros((m, 3, 3))
-        b = np.zeros((m, 3, 3))
-        a[:, :2, :2] = -rzri
-        a[:, :2, 2] = dth
-        a[:, 2, 2] = -1.0
-        b[:, :2, :2] = rzri
-        b[:, 2, 2] = 1.0
-        return ii, jj, err, om, a, b
+        d = np.column_stack([cz * ly + sz * (-lx), -sz * ly + cz * (-lx)])
+        return ii, jj, err, c, s, d
 
     def chi2(self) -> float:
         """Σ s²·eᵀΩe at the current nodes (robust edges scaled as the optimiser sees them)."""
         if not self.edges:
             return 0.0
-        _, _, err, om, _, _ = self._linearise(np.array(self.nodes))
-        s = self._dcs(err, om)
-        return float(np.einsum("m,mi,mij,mj->", s ** 2, err, om, err))
+        err = self._linearise(np.array(self.nodes))[2]
+        om = self._edge_arrays(len(self.edges))[3]
+        return float(np.sum(self._dcs(err, om) ** 2 * _chi2(err, om)))
 
     def optimize(self, iterations: int = 10, tol: float = 1e-4) -> float:
         """Gauss-Newton on the sparse normal equations to the end; returns the final χ²."""
@@ -164,43 +166,88 @@ class PoseGraph:
             return
         old, new = self.nodes[n0 - 1], x[n0 - 1]
         self.nodes = [row.copy() for row in x] + [compose(new, relative(old, p)) for p in self.nodes[n0:]]
-        _, _, err, om, _, _ = self._linearise(x, m)
-        self.scales[:m] = self._dcs(err, om, m)
+        self.scales[:m] = self._dcs(self._linearise(x, m)[2], self._edge_arrays(m)[3])
         self._x, self._m = np.zeros((0, 3)), 0
 
     def _step(self, x: np.ndarray, fixed: np.ndarray, rescale: bool, tol: float, m: int) -> bool:
         """One Gauss-Newton step over the first m edges on x in place; True once converged."""
         n = len(x)
-        ii, jj, err, om, a, b = self._linearise(x, m)
-        om = om * ((self._dcs(err, om, m) ** 2)[:, None, None] if rescale else fixed)
-        blocks = {
-            (0, 0): np.einsum("mki,mkl,mlj->mij", a, om, a),
-            (0, 1): np.einsum("mki,mkl,mlj->mij", a, om, b),
-            (1, 1): np.einsum("mki,mkl,mlj->mij", b, om, b),
-        }
-        blocks[(1, 0)] = np.transpose(blocks[(0, 1)], (0, 2, 1))
-        idx = (ii, jj)
-        rows, cols, vals = [], [], []
-        r3 = np.arange(3)
-        for (p, q), blk in blocks.items():
-            rr = (3 * idx[p])[:, None, None] + r3[None, :, None]
-            cc = (3 * idx[q])[:, None, None] + r3[None, None, :]
-            rows.append(np.broadcast_to(rr, blk.shape).ravel())
-            cols.append(np.broadcast_to(cc, blk.shape).ravel())
-            vals.append(blk.ravel())
-        # Anchor node 0 where it is.
-        rows.append(r3)
-        cols.append(r3)
-        vals.append(np.full(3, 1e9))
-        h = coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                       shape=(3 * n, 3 * n)).tocsc()
-        ga = np.einsum("mki,mkl,ml->mi", a, om, err)
-        gb = np.einsum("mki,mkl,ml->mi", b, om, err)
-        g = np.zeros(3 * n)
-        np.add.at(g, (3 * ii[:, None] + r3).ravel(), ga.ravel())
-        np.add.at(g, (3 * jj[:, None] + r3).ravel(), gb.ravel())
-        # Minimum degree on HᵀH+H suits the symmetric normal equations (SuperLU's default COLAMD is for general A).
-        dx = spsolve(h, -g, permc_spec="MMD_AT_PLUS_A").reshape(n, 3)
+        ii, jj, err, c, s, d = self._linearise(x, m)
+        om = self._edge_arrays(m)[3]
+        w = om * ((self._dcs(err, om) ** 2)[:, None, None] if rescale else fixed)
+        # W·J_j turns W's first two columns by R; W·J_i = -W·J_j + (W d̂)e₃ᵀ.
+        wj = w.copy()
+        wj[:, :, 0] = c[:, None] * w[:, :, 0] - s[:, None] * w[:, :, 1]
+        wj[:, :, 1] = s[:, None] * w[:, :, 0] + c[:, None] * w[:, :, 1]
+        wi = -wj
+        wi[:, :, 2] += w[:, :, 0] * d[:, :1] + w[:, :, 1] * d[:, 1:]
+        h_ii, _ = _jacobians_t(c, s, d, wi)
+        h_ij, h_jj = _jacobians_t(c, s, d, wj)
+        g_i, g_j = _jacobians_t(c, s, d, np.einsum("mij,mj->mi", w, err))
+        pat = self._pattern(n, ii, jj)
+        vals = np.concatenate([h_ii.ravel(), h_ij.ravel(), h_ij.transpose(0, 2, 1).ravel(), h_jj.ravel(),
+                               np.full(3, 1e9)])  # the last: node 0 anchored where it is
+        h = csc_matrix((np.bincount(pat.slot, vals, pat.nnz), pat.indices, pat.indptr), shape=(3 * n, 3 * n))
+        g = np.bincount(pat.grad, np.concatenate([g_i.ravel(), g_j.ravel()]), 3 * n)
+        # The rows and columns are already in a fill-reducing order (see _pattern).
+        dx = spsolve(h, -g, permc_spec="NATURAL")[pat.var].reshape(n, 3)
         x += dx
         x[:, 2] = wrap(x[:, 2])
         return bool(np.abs(dx).max() < tol)
+
+    def _pattern(self, n: int, ii: np.ndarray, jj: np.ndarray) -> _Pattern:
+        """Sparsity of the normal equations of nodes 0..n-1 and edges ii, jj, built once per solve (both are fixed
+        while it runs), with the nodes in minimum-degree order on HᵀH+H (suits the symmetric system; computed on
+        the n×n node graph and applied to each node's 3×3 block, which keeps the fill of ordering H itself)."""
+        key = (n, len(ii))
+        if self._pat is not None and self._pat.key == key:
+            return self._pat
+        adj = coo_matrix((np.ones(2 * len(ii)), (np.r_[ii, jj], np.r_[jj, ii])), shape=(n, n)).tocsc()
+        laplacian = diags(np.asarray(adj.sum(axis=1)).ravel() + 1.0) - adj  # + I: non-singular, the same pattern
+        node_pos = splu(laplacian.tocsc(), permc_spec="MMD_AT_PLUS_A").perm_c  # node k goes to place node_pos[k]
+        r3 = np.arange(3)
+        var = (3 * node_pos[:, None] + r3).ravel()  # place of variable 3k + r
+        vi, vj = var[3 * ii], var[3 * jj]
+        rows, cols = [], []
+        for p, q in ((vi, vi), (vi, vj), (vj, vi), (vj, vj)):
+            rows.append(np.broadcast_to(p[:, None, None] + r3[None, :, None], (len(ii), 3, 3)).ravel())
+            cols.append(np.broadcast_to(q[:, None, None] + r3[None, None, :], (len(ii), 3, 3)).ravel())
+        rows.append(var[r3])
+        cols.append(var[r3])
+        size = 3 * n
+        keys, slot = np.unique(np.concatenate(cols) * size + np.concatenate(rows), return_inverse=True)
+        indptr = np.searchsorted(keys // size, np.arange(size + 1))
+        grad = np.concatenate([(vi[:, None] + r3).ravel(), (vj[:, None] + r3).ravel()])
+        self._pat = _Pattern(key, slot, len(keys), keys % size, indptr, grad, var)
+        return self._pat
+
+
+class _Pattern(NamedTuple):
+    """Where the normal equations' entries go: H[slot-th entry] sums into CSC entry slot (indices, indptr),
+    the gradient entries into grad, and variable 3k + r of the graph sits at place var[3k + r]."""
+
+    key: tuple[int, int]
+    slot: np.ndarray
+    nnz: int
+    indices: np.ndarray
+    indptr: np.ndarray
+    grad: np.ndarray
+    var: np.ndarray
+
+
+def _chi2(err: np.ndarray, om: np.ndarray) -> np.ndarray:
+    """eᵀΩe per edge."""
+    return np.einsum("mi,mi->m", err, np.einsum("mij,mj->mi", om, err))
+
+
+def _jacobians_t(c: np.ndarray, s: np.ndarray, d: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(J_iᵀy, J_jᵀy) per edge for y of shape (m, 3) or (m, 3, k): J_j = blockdiag(R, 1), R = [[c, s], [-s, c]];
+    J_i = -J_j + d̂e₃ᵀ with d̂ = (d, 0)."""
+    shape = (-1,) + (1,) * (y.ndim - 2)
+    c, s, d0, d1 = c.reshape(shape), s.reshape(shape), d[:, 0].reshape(shape), d[:, 1].reshape(shape)
+    jy = y.copy()
+    jy[:, 0] = c * y[:, 0] - s * y[:, 1]
+    jy[:, 1] = s * y[:, 0] + c * y[:, 1]
+    iy = -jy
+    iy[:, 2] += d0 * y[:, 0] + d1 * y[:, 1]
+    return iy, jy
