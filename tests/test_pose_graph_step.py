@@ -1,0 +1,181 @@
+"""PoseGraph's Gauss-Newton step against a dense reference of the same normal equations (plain and DCS-scaled
+edges, the anchor on node 0), edge arrays kept in step with added edges, convergence on a loop."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from assistloc_host.slam.geometry import compose, relative, wrap
+from assistloc_host.slam.pose_graph import PoseGraph
+
+
+def rot(a: float) -> np.ndarray:
+    return np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+
+
+def ref_error_jacobians(xi: np.ndarray, xj: np.ndarray, z: np.ndarray):
+    """e = t2v(Z⁻¹Xᵢ⁻¹Xⱼ) and de/dxᵢ, de/dxⱼ, written out with 2×2 rotations:
+    e_xy = R_zᵀ(Rᵢᵀ(tⱼ - tᵢ) - t_z), e_θ = θⱼ - θᵢ - θ_z."""
+    e = relative(z, relative(xi, xj))
+    rz_t, ri_t = rot(z[2]).T, rot(xi[2]).T
+    dri_t = np.array([[-math.sin(xi[2]), math.cos(xi[2])], [-math.cos(xi[2]), -math.sin(xi[2])]])  # dRᵢᵀ/dθᵢ
+    a, b = np.zeros((3, 3)), np.zeros((3, 3))
+    a[:2, :2] = -rz_t @ ri_t
+    a[:2, 2] = rz_t @ dri_t @ (xj[:2] - xi[:2])
+    a[2, 2] = -1.0
+    b[:2, :2] = rz_t @ ri_t
+    b[2, 2] = 1.0
+    return e, a, b
+
+
+def ref_dcs(edges, robust, x, phi: float = 1.0) -> np.ndarray:
+    """s = min(1, 2Φ/(Φ + χ²)) for robust edges, 1 for plain ones."""
+    s = np.ones(len(edges))
+    for k, ((i, j, z, om), r) in enumerate(zip(edges, robust)):
+        e = ref_error_jacobians(x[i], x[j], z)[0]
+        if r:
+            s[k] = min(1.0, 2 * phi / (phi + e @ om @ e))
+    return s
+
+
+def ref_step(x: np.ndarray, edges, weights: np.ndarray) -> np.ndarray:
+    """One dense Gauss-Newton step: H = Σ JᵀwΩJ + 10⁹·I on node 0, g = Σ JᵀwΩe, x ← x - H⁻¹g (yaw wrapped)."""
+    n = len(x)
+    h, g = np.zeros((3 * n, 3 * n)), np.zeros(3 * n)
+    for (i, j, z, om), w in zip(edges, weights):
+        e, a, b = ref_error_jacobians(x[i], x[j], z)
+        jac = np.zeros((3, 3 * n))
+        jac[:, 3 * i:3 * i + 3], jac[:, 3 * j:3 * j + 3] = a, b
+        h += jac.T @ (w * om) @ jac
+        g += jac.T @ (w * om) @ e
+    h[:3, :3] += 1e9 * np.eye(3)
+    out = x + np.linalg.solve(h, -g).reshape(n, 3)
+    out[:, 2] = wrap(out[:, 2])
+    return out
+
+
+def random_graph(seed: int, n: int = 14) -> tuple[PoseGraph, list[bool]]:
+    """A drifted walk with two edges per step (chain and odometry, as the lead's Slam adds them), full (non-diagonal)
+    information matrices, and robust closures of which some are 1 m wrong (DCS turns them down)."""
+    rng = np.random.default_rng(seed)
+    truth = [np.zeros(3)]
+    for _ in range(n - 1):
+        truth.append(compose(truth[-1], [0.5, rng.normal(0, 0.1), rng.normal(0, 0.4)]))
+
+    def info(sd):
+        a = rng.normal(0, 0.3, (3, 3))
+        cov = np.diag(np.square(sd)) + (a @ a.T) * np.square(sd).min()
+        return np.linalg.inv(cov)
+
+    g = PoseGraph()
+    g.add_node(truth[0])
+    for k in range(1, n):
+        g.add_node(compose(g.nodes[-1], relative(truth[k - 1], truth[k])) + rng.normal(0, [0.05, 0.05, 0.02]))
+        for sd in ([0.02, 0.02, 0.01], [0.05, 0.05, 0.03]):
+            g.add_edge(k - 1, k, relative(truth[k - 1], truth[k]) + rng.normal(0, sd), info(sd))
+    for c in range(8):
+        i, j = sorted(rng.choice(n, 2, replace=False))
+        z = relative(truth[i], truth[j]) + rng.normal(0, [0.03, 0.03, 0.01]) + ([1.0, 0, 0] if c % 3 == 0 else 0)
+        g.add_edge(int(i), int(j), z, info([0.03, 0.03, 0.01]), robust=True)
+    return g, list(g.robust)
+
+
+def test_reference_jacobians_match_finite_differences() -> None:
+    """The reference itself: its analytic Jacobians are the derivatives of its error."""
+    rng = np.random.default_rng(5)
+    xi, xj, z = rng.normal(0, 1, 3), rng.normal(0, 1, 3), rng.normal(0, 1, 3)
+    _, a, b = ref_error_jacobians(xi, xj, z)
+    for jac, which in ((a, 0), (b, 1)):
+        num = np.zeros((3, 3))
+        for k in range(3):
+            dp = np.zeros(3)
+            dp[k] = 1e-6
+            plus = ref_error_jacobians(xi + dp * (which == 0), xj + dp * (which == 1), z)[0]
+            minus = ref_error_jacobians(xi - dp * (which == 0), xj - dp * (which == 1), z)[0]
+            num[:, k] = (plus - minus) / 2e-6
+        np.testing.assert_allclose(jac, num, atol=1e-7)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_steps_match_the_dense_reference(seed: int) -> None:
+    """A step with the scales of the last optimisation (here set to values in (0, 1]), then a step with the DCS
+    scales re-evaluated, each equal to the dense reference to rounding; the edges' χ² and the scaled χ² too."""
+    g, robust = random_graph(seed)
+    rng = np.random.default_rng(seed + 10)
+    g.scales[:] = np.where(robust, rng.uniform(0.2, 1.0, len(robust)), 1.0)
+    edges, x0 = list(g.edges), np.array(g.nodes)
+    fixed_w = g.scales ** 2
+
+    chi = [ref_error_jacobians(x0[i], x0[j], z)[0] @ om @ ref_error_jacobians(x0[i], x0[j], z)[0]
+           for i, j, z, om in edges]
+    np.testing.assert_allclose(g.edge_chi2(), chi, rtol=1e-12)
+    dcs0 = ref_dcs(edges, robust, x0)
+    assert g.chi2() == pytest.approx(float(np.sum(dcs0 ** 2 * np.array(chi))), rel=1e-12)
+
+    g.start_solve(iterations=1, tol=0.0)
+    g.solve_steps(1)
+    x1 = ref_step(x0, edges, fixed_w)
+    scale = np.abs(x1 - x0).max()
+    np.testing.assert_allclose(g.solution, x1, rtol=0, atol=1e-9 * scale)
+
+    dcs1 = ref_dcs(edges, robust, x1)
+    assert dcs1.min() < 0.5  # the wrong closures are really turned down in the rescaled step
+    assert not g.solve_steps(0)  # the rescaled phase is still to come
+    assert g.solve_steps(1)
+    x2 = ref_step(x1, edges, dcs1 ** 2)
+    np.testing.assert_allclose(g.solution, x2, rtol=0, atol=1e-9 * scale)
+    g.apply_solution()
+    np.testing.assert_allclose(g.scales, ref_dcs(edges, robust, x2), rtol=1e-9)
+
+
+def test_edges_added_between_steps_join_the_next_solve() -> None:
+    """The edge arrays and the normal equations' pattern follow edges added after a solve (none stale)."""
+    g, _ = random_graph(3)
+    g.optimize(iterations=2)
+    n = len(g.nodes)
+    z = relative(g.nodes[0], g.nodes[n - 1]) + np.array([0.3, -0.2, 0.1])
+    g.add_edge(0, n - 1, z, np.diag([400.0, 400.0, 900.0]))
+    g.add_node(compose(g.nodes[-1], [0.5, 0.0, 0.0]))
+    g.add_edge(n - 1, n, [0.5, 0.0, 0.0], np.diag([100.0, 100.0, 100.0]))
+    edges, x0 = list(g.edges), np.array(g.nodes)
+    g.start_solve(iterations=1, tol=0.0)
+    g.solve_steps(1)
+    x1 = ref_step(x0, edges, g.scales ** 2)
+    np.testing.assert_allclose(g.solution, x1, rtol=0, atol=1e-9 * np.abs(x1 - x0).max())
+
+
+def test_node_zero_is_anchored_and_a_loop_converges() -> None:
+    """A drifted ring with a closure: node 0 stays where it was, the solve reaches the least-squares optimum (its
+    reference gradient vanishes, it equals dense Gauss-Newton run to the end), and the ring closes."""
+    rng = np.random.default_rng(4)
+    n = 30
+    truth = [np.array([3 * math.cos(a), 3 * math.sin(a), a + math.pi / 2])
+             for a in np.linspace(0, 2 * math.pi, n, endpoint=False)]
+    info = np.diag([1 / 0.02 ** 2, 1 / 0.02 ** 2, 1 / 0.01 ** 2])
+    g = PoseGraph()
+    g.add_node(truth[0] + np.array([0.4, -0.3, 0.2]))  # the anchor is not at the truth: it must stay anyway
+    for k in range(1, n):
+        z = relative(truth[k - 1], truth[k]) + rng.normal(0, [0.02, 0.02, 0.01])
+        g.add_node(compose(g.nodes[-1], z))
+        g.add_edge(k - 1, k, z, info)
+    g.add_edge(0, n - 1, relative(truth[0], truth[-1]), info * 10)
+    x0, edges = np.array(g.nodes), list(g.edges)
+    gap0 = np.hypot(*relative(x0[0], x0[-1])[:2] - relative(truth[0], truth[-1])[:2])
+    g.optimize(iterations=20, tol=1e-10)
+    x = np.array(g.nodes)
+    np.testing.assert_allclose(x[0], x0[0], atol=1e-6)
+    ref = x0
+    for _ in range(20):
+        ref = ref_step(ref, edges, np.ones(len(edges)))
+    np.testing.assert_allclose(x, ref, atol=1e-8)
+    grad = np.zeros(3 * n)
+    for i, j, z, om in edges:
+        e, a, b = ref_error_jacobians(x[i], x[j], z)
+        grad[3 * i:3 * i + 3] += a.T @ om @ e
+        grad[3 * j:3 * j + 3] += b.T @ om @ e
+    assert np.abs(grad[3:]).max() < 1e-6
+    gap = np.hypot(*relative(x[0], x[-1])[:2] - relative(truth[0], truth[-1])[:2])
+    assert gap0 > 0.2 and gap < 0.01
