@@ -179,3 +179,13 @@ def test_node_zero_is_anchored_and_a_loop_converges() -> None:
     assert np.abs(grad[3:]).max() < 1e-6
     gap = np.hypot(*relative(x[0], x[-1])[:2] - relative(truth[0], truth[-1])[:2])
     assert gap0 > 0.2 and gap < 0.01
+
+
+def test_a_node_without_edges_is_a_clear_error() -> None:
+    """A node no edge ties to the rest leaves the normal equations singular: say so, not NaN poses."""
+    g = PoseGraph()
+    for p in ([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]):
+        g.add_node(p)
+    g.add_edge(0, 1, [1.0, 0.1, 0.0], np.eye(3))
+    with pytest.raises(ValueError, match="every node joined to node 0"):
+        g.optimize()

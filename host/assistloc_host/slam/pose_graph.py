@@ -11,7 +11,7 @@ from typing import NamedTuple
 
 import numpy as np
 from scipy.sparse import coo_matrix, csc_matrix, diags
-from scipy.sparse.linalg import splu, spsolve
+from scipy.sparse.linalg import splu
 
 from assistloc_host.slam.geometry import compose, relative, wrap
 
@@ -189,8 +189,13 @@ class PoseGraph:
                                np.full(3, 1e9)])  # the last: node 0 anchored where it is
         h = csc_matrix((np.bincount(pat.slot, vals, pat.nnz), pat.indices, pat.indptr), shape=(3 * n, 3 * n))
         g = np.bincount(pat.grad, np.concatenate([g_i.ravel(), g_j.ravel()]), 3 * n)
-        # The rows and columns are already in a fill-reducing order (see _pattern).
-        dx = spsolve(h, -g, permc_spec="NATURAL")[pat.var].reshape(n, 3)
+        # H is symmetric positive definite (every node tied to node 0, which is anchored) and already in a
+        # fill-reducing order (_pattern): LU without row pivoting is stable on it and keeps that order's fill.
+        try:
+            lu = splu(h, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        except RuntimeError as exc:  # a zero pivot: a node the edges do not tie to node 0
+            raise ValueError(f"pose graph: singular normal equations ({exc}); is every node joined to node 0?") from exc
+        dx = lu.solve(-g)[pat.var].reshape(n, 3)
         x += dx
         x[:, 2] = wrap(x[:, 2])
         return bool(np.abs(dx).max() < tol)
