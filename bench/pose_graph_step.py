@@ -5,7 +5,7 @@
 
 The graph is either synthetic (default): a seeded drifting walk of 906 keyframes on a 10 m x 10 m floor with, per
 keyframe, a chain edge and an odometry edge to the previous one (as the lead's Slam adds them) and robust loop
-closures between revisits, 2,023 edges in all (the size of intel seed 7's final graph); or, with --log, the final
+closures between revisits, 2,021 edges in all (intel seed 7's final graph: 906 / 2,029); or, with --log, the final
 graph of a real run: the Radish log in ../shared/data/carmen/ degraded by ../shared/tools/carmen_bench.py (seed 7)
 and run through run_log, saved once as plain arrays to bench/out/pose_graph_<log>_seed<seed>.npz and reused.
 

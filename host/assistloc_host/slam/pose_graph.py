@@ -194,7 +194,8 @@ class PoseGraph:
         try:
             lu = splu(h, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
         except RuntimeError as exc:  # a zero pivot: a node the edges do not tie to node 0
-            raise ValueError(f"pose graph: singular normal equations ({exc}); is every node joined to node 0?") from exc
+            raise ValueError(f"pose graph: singular normal equations ({exc}); is every node joined to node 0?"
+                             ) from exc
         dx = lu.solve(-g)[pat.var].reshape(n, 3)
         x += dx
         x[:, 2] = wrap(x[:, 2])
