@@ -211,20 +211,25 @@ class PoseGraph:
         adj = coo_matrix((np.ones(2 * len(ii)), (np.r_[ii, jj], np.r_[jj, ii])), shape=(n, n)).tocsc()
         laplacian = diags(np.asarray(adj.sum(axis=1)).ravel() + 1.0) - adj  # + I: non-singular, the same pattern
         node_pos = splu(laplacian.tocsc(), permc_spec="MMD_AT_PLUS_A").perm_c  # node k goes to place node_pos[k]
+        pi, pj = node_pos[ii], node_pos[jj]
+        # H has the node graph's pattern with a 3×3 block per entry: the blocks H_ii, H_ij, H_ji, H_jj of every
+        # edge, then the anchor's, found column by column (rows ascending) as CSC stores them.
+        keys, block = np.unique(np.r_[pi, pj, pi, pj, node_pos[0]] * n + np.r_[pi, pi, pj, pj, node_pos[0]],
+                                return_inverse=True)
+        count = np.bincount(keys // n, minlength=n)  # blocks per block column
+        first = np.cumsum(count) - count  # the column's first block
+        col = keys // n
+        base = 9 * first[col] + 3 * (np.arange(len(keys)) - first[col])  # where entry (0, 0) of a block goes
+        step = 3 * count[col]  # from one column of a block to the next
         r3 = np.arange(3)
+        where = base[:, None, None] + step[:, None, None] * r3[None, None, :] + r3[None, :, None]  # entry (r, c)
+        indices = np.empty(9 * len(keys), int)
+        indices[where] = 3 * (keys % n)[:, None, None] + r3[None, :, None]
+        indptr = np.r_[(9 * first[:, None] + 3 * count[:, None] * r3).ravel(), 9 * len(keys)]
+        slot = np.r_[where[block[:-1]].ravel(), where[block[-1]][r3, r3]]  # the anchor: its diagonal
         var = (3 * node_pos[:, None] + r3).ravel()  # place of variable 3k + r
-        vi, vj = var[3 * ii], var[3 * jj]
-        rows, cols = [], []
-        for p, q in ((vi, vi), (vi, vj), (vj, vi), (vj, vj)):
-            rows.append(np.broadcast_to(p[:, None, None] + r3[None, :, None], (len(ii), 3, 3)).ravel())
-            cols.append(np.broadcast_to(q[:, None, None] + r3[None, None, :], (len(ii), 3, 3)).ravel())
-        rows.append(var[r3])
-        cols.append(var[r3])
-        size = 3 * n
-        keys, slot = np.unique(np.concatenate(cols) * size + np.concatenate(rows), return_inverse=True)
-        indptr = np.searchsorted(keys // size, np.arange(size + 1))
-        grad = np.concatenate([(vi[:, None] + r3).ravel(), (vj[:, None] + r3).ravel()])
-        self._pat = _Pattern(key, slot, len(keys), keys % size, indptr, grad, var)
+        grad = np.r_[(3 * pi[:, None] + r3).ravel(), (3 * pj[:, None] + r3).ravel()]
+        self._pat = _Pattern(key, slot, 9 * len(keys), indices, indptr, grad, var)
         return self._pat
 
 
