@@ -10,7 +10,9 @@ graph of a real run: the Radish log in ../shared/data/carmen/ degraded by ../sha
 and run through run_log, saved once as plain arrays to bench/out/pose_graph_<log>_seed<seed>.npz and reused.
 
 Each repeat starts a solve of a fresh copy of the graph with tol = 0 (never converged, so every step is a full
-step) and times each of --steps solve_steps(1) calls: wall and CPU time (the fairer figure on a shared machine).
+step) and --steps iterations per phase (with the last scales, then with the DCS scales re-evaluated), and times
+each solve_steps(1) call: wall and CPU time (the fairer figure on a shared machine). The first step of a solve
+also builds what the solve reuses (cpu_ms_first_step_median).
 Also printed: the solution after the steps, so two versions of PoseGraph can be compared for identical results.
 """
 
@@ -124,19 +126,21 @@ def main() -> int:
     ap.add_argument("--json", type=Path, default=OUT / "pose_graph_step.json")
     ap.add_argument("--log", help="a real log's final graph (name prefix in ../shared/data/carmen/)")
     ap.add_argument("--seed", type=int, default=7)
-    ap.add_argument("--steps", type=int, default=20, help="timed steps per repeat")
+    ap.add_argument("--steps", type=int, default=20, help="Gauss-Newton iterations per phase of each timed solve")
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     arrays = real_arrays(args.log, args.seed) if args.log else synthetic_arrays(args.seed)
-    wall, cpu = [], []
+    wall, cpu, first = [], [], []
     for _ in range(args.repeats):
         g = build(arrays)
         g.start_solve(iterations=args.steps, tol=0.0)
-        for _ in range(args.steps):
+        start, done = len(cpu), False
+        while not done:
             t0, c0 = time.perf_counter(), time.process_time()
-            g.solve_steps(1)
+            done = g.solve_steps(1)
             wall.append((time.perf_counter() - t0) * 1e3)
             cpu.append((time.process_time() - c0) * 1e3)
+        first.append(cpu[start])
     sol = g.solution
     out = {
         "machine": platform.processor() or platform.machine(),
@@ -147,6 +151,7 @@ def main() -> int:
         "ms_per_step_min": round(float(np.min(wall)), 3),
         "cpu_ms_per_step_median": round(float(np.median(cpu)), 3),
         "cpu_ms_per_step_min": round(float(np.min(cpu)), 3),
+        "cpu_ms_first_step_median": round(float(np.median(first)), 3),
         "solution_sum": float(np.abs(sol).sum()),
         "solution_last": [float(v) for v in sol[-1]],
     }
