@@ -203,8 +203,8 @@ class PoseGraph:
 
     def _pattern(self, n: int, ii: np.ndarray, jj: np.ndarray) -> _Pattern:
         """Sparsity of the normal equations of nodes 0..n-1 and edges ii, jj, built once per solve (both are fixed
-        while it runs), with the nodes in minimum-degree order on HᵀH+H (suits the symmetric system; computed on
-        the n×n node graph and applied to each node's 3×3 block, which keeps the fill of ordering H itself)."""
+        while it runs), with the nodes in SuperLU's minimum-degree order on Aᵀ + A (suits the symmetric system),
+        computed on the n×n node graph and applied to each node's 3×3 block (the fill of ordering H itself)."""
         key = (n, len(ii))
         if self._pat is not None and self._pat.key == key:
             return self._pat
@@ -216,9 +216,9 @@ class PoseGraph:
         # edge, then the anchor's, found column by column (rows ascending) as CSC stores them.
         keys, block = np.unique(np.r_[pi, pj, pi, pj, node_pos[0]] * n + np.r_[pi, pi, pj, pj, node_pos[0]],
                                 return_inverse=True)
-        count = np.bincount(keys // n, minlength=n)  # blocks per block column
-        first = np.cumsum(count) - count  # the column's first block
         col = keys // n
+        count = np.bincount(col, minlength=n)  # blocks per block column
+        first = np.cumsum(count) - count  # the column's first block
         base = 9 * first[col] + 3 * (np.arange(len(keys)) - first[col])  # where entry (0, 0) of a block goes
         step = 3 * count[col]  # from one column of a block to the next
         r3 = np.arange(3)
