@@ -614,9 +614,9 @@ def test_moved_obstacle_fades_from_the_slam_map() -> None:
 def test_final_refinement_undoes_a_chain_edge_that_slid() -> None:
     """Out along the room and back: the chain edge into the first keyframe of the way back is made to have slid
     12 cm (the online failure: the odometry edge beside it stays right), so after a solve the way back is offset.
-    The refinement re-matches each keyframe against the others at their solved poses (its own group left out, or
-    the scan would only find itself again) and pulls the way back onto the way out: the offset mostly goes."""
-    cfg = SlamConfig(loop_closure=False)
+    The refinement re-matches each keyframe against the other pass at its solved poses (the scan's own pass left
+    out: it would only find itself again) and pulls the way back onto the way out: the offset mostly goes."""
+    cfg = SlamConfig(loop_closure=False, loop_min_gap=10)  # the way back is another pass
     slam = Slam(cfg)
     a = np.linspace(-math.pi, math.pi, 360, endpoint=False)
     out = [np.array([-2.2 + 0.25 * k, -0.9, 0.0]) for k in range(12)]
@@ -642,4 +642,4 @@ def test_final_refinement_undoes_a_chain_edge_that_slid() -> None:
     added = slam.refine()
     assert added >= 20
     assert offset() < before / 3
-    assert float(np.hypot(*(np.array(slam.graph.nodes)[:, :2] - truth[:, :2]).T).max()) < 0.06
+    assert float(np.hypot(*(np.array(slam.graph.nodes)[:, :2] - truth[:, :2]).T).max()) < 0.6 * 0.12

@@ -543,9 +543,9 @@ class Slam:
         """Final optimisation after the last scan (Cartographer's): every keyframe's scan is matched again
         (Gauss-Newton from its solved pose, scan only) against a map of the other keyframes near it at their solved
         poses, and the match joins the graph as a robust (DCS) edge from the keyframe whose hits the scan lands on
-        most, as a closure does; then the graph is solved once more. The map leaves out the keyframe's own group of
-        submap_keyframes consecutive keyframes: their views are nearly the scan's own (0.2 m apart), and one map
-        serves the group. A match is kept if it fits the map (min_score, loop_min_overlap); whether it agrees with
+        most, as a closure does; then the graph is solved once more. The keyframes go in groups of submap_keyframes
+        consecutive ones, one map a group, made of the keyframes of other passes near it (at least loop_min_gap
+        keyframes away): a place seen once gets no edge, as the chain has measured it already. A match is kept if it fits the map (min_score, loop_min_overlap); whether it agrees with
         the rest is the robust back end's call (a gate against the online chain edge's covariance, a few mm, turned
         away exactly the slid edges this is for). Returns how many edges were added."""
         self.finish()
@@ -560,7 +560,9 @@ class Slam:
             group = np.arange(g0, min(g0 + cfg.submap_keyframes, n))
             centre = nodes[group, :2].mean(axis=0)
             dist = np.hypot(nodes[:, 0] - centre[0], nodes[:, 1] - centre[1])
-            dist[group] = np.inf
+            # Other passes only: the keyframes of this pass (within loop_min_gap) saw what the chain edges already
+            # measured, so matching against them would count the same scans twice.
+            dist[max(0, g0 - cfg.loop_min_gap):group[-1] + 1 + cfg.loop_min_gap] = np.inf
             others = np.argsort(dist)[:cfg.refine_keyframes]
             others = np.sort(others[dist[others] <= cfg.rebuild_radius])
             if len(others) == 0:
