@@ -609,37 +609,3 @@ def test_moved_obstacle_fades_from_the_slam_map() -> None:
     assert not slam.grid.occupied()[face_cells[:, 1], face_cells[:, 0]].any()  # and faded once it is gone
     pos, _ = trajectory_errors(slam.trajectory(corrected=False), run)
     assert np.sqrt(np.mean(pos ** 2)) < 0.03 and pos.max() < 0.08  # a blip while the map still shows the box
-
-
-def test_final_refinement_undoes_a_chain_edge_that_slid() -> None:
-    """Out along the room and back: the chain edge into the first keyframe of the way back is made to have slid
-    12 cm (the online failure: the odometry edge beside it stays right), so after a solve the way back is offset.
-    The refinement re-matches each keyframe against the other pass at its solved poses (the scan's own pass left
-    out: it would only find itself again) and pulls the way back onto the way out: the offset mostly goes."""
-    cfg = SlamConfig(loop_closure=False, loop_min_gap=10)  # the way back is another pass
-    slam = Slam(cfg)
-    a = np.linspace(-math.pi, math.pi, 360, endpoint=False)
-    out = [np.array([-2.2 + 0.25 * k, -0.9, 0.0]) for k in range(12)]
-    turn = [np.array([0.55, -0.9 + 0.3 * (1 - math.cos(th)), th]) for th in np.linspace(0.3, math.pi, 10)]
-    back = [np.array([0.55 - 0.25 * k, -0.3, math.pi]) for k in range(1, 12)]
-    truth = []
-    for k, pose in enumerate(out + turn + back):
-        r = ROOM.raycast(pose[0], pose[1], pose[2] + a, 12.0)
-        if slam.process(0.5 * k, Scan(a, np.where(np.isfinite(r), r, 0.0)), pose).map_updated:
-            truth.append(pose)
-    truth = np.array(truth)
-    assert len(truth) == len(slam.graph.nodes) > 30
-    chain = [e for e, (i, j, _, _) in enumerate(slam.graph.edges) if (i, j) == (13, 14)][0]
-    i, j, z, info = slam.graph.edges[chain]
-    slam.graph.edges[chain] = (i, j, z + np.array([0.12, 0.0, 0.0]), info)
-    slam.graph.optimize()
-
-    def offset() -> float:
-        return float(np.hypot(*(np.array(slam.graph.nodes)[14:, :2] - truth[14:, :2]).T).mean())
-
-    before = offset()
-    assert before > 0.08  # the slide holds against the odometry edge
-    added = slam.refine()
-    assert added >= 20
-    assert offset() < before / 3
-    assert float(np.hypot(*(np.array(slam.graph.nodes)[:, :2] - truth[:, :2]).T).max()) < 0.6 * 0.12

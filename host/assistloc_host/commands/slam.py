@@ -49,11 +49,10 @@ def _out_dir(out: Path) -> str | None:
     return None
 
 
-def run_log(path: Path, resolution: float = 0.05, max_range: float = 20.0, loop_closure: bool = True,
-            refine: bool = True) -> tuple[Slam | None, list[float], list[float]]:
-    """SLAM over a CARMEN log, then (refine) the final refinement of the whole graph (Slam.refine); returns the Slam
-    (None without laser lines) and the wall and CPU milliseconds each scan took (on a shared machine the CPU time is
-    the fairer figure; the refinement is not in them)."""
+def run_log(path: Path, resolution: float = 0.05, max_range: float = 20.0,
+            loop_closure: bool = True) -> tuple[Slam | None, list[float], list[float]]:
+    """SLAM over a CARMEN log; returns the Slam (None without laser lines) and the wall and CPU milliseconds each
+    scan took (on a shared machine the CPU time is the fairer figure)."""
     slam: Slam | None = None
     ms: list[float] = []
     cpu: list[float] = []
@@ -68,8 +67,6 @@ def run_log(path: Path, resolution: float = 0.05, max_range: float = 20.0, loop_
         slam.process(rec.t, Scan(rec.angles, rec.ranges), rec.odom_pose)
         ms.append((time.perf_counter() - t0) * 1e3)
         cpu.append((time.process_time() - c0) * 1e3)
-    if slam is not None and refine:
-        slam.refine()
     return slam, ms, cpu
 
 

@@ -84,9 +84,6 @@ class SlamConfig:
     # (about 1.2 edges per node) in these units, so a solve takes as much CPU a scan as it did there.
     solve_work_per_scan: int = 6600
     rebuild_keyframes_per_scan: int = 30  # keyframes integrated into the new matching map (about 1 ms each)
-    # Final refinement (Slam.refine): each group of submap_keyframes consecutive keyframes is matched again against the
-    # map of the refine_keyframes other keyframes nearest to it (within rebuild_radius) at their solved poses.
-    refine_keyframes: int = 40
 
 
 @dataclass
@@ -538,58 +535,6 @@ class Slam:
             self._resolve = False
             self.graph.start_solve()
             self._update = []
-
-    def refine(self) -> int:
-        """Final optimisation after the last scan (Cartographer's): every keyframe's scan is matched again
-        (Gauss-Newton from its solved pose, scan only) against a map of the other keyframes near it at their solved
-        poses, and the match joins the graph as a robust (DCS) edge from the keyframe whose hits the scan lands on
-        most, as a closure does; then the graph is solved once more. The keyframes go in groups of submap_keyframes
-        consecutive ones, one map a group, made of the keyframes of other passes near it (at least loop_min_gap
-        keyframes away): a place seen once gets no edge, as the chain has measured it already. A match is kept if it fits the map (min_score, loop_min_overlap); whether it agrees with
-        the rest is the robust back end's call (a gate against the online chain edge's covariance, a few mm, turned
-        away exactly the slid edges this is for). Returns how many edges were added."""
-        self.finish()
-        cfg = self.config
-        nodes = np.array(self.graph.nodes)
-        n = len(nodes)
-        m = cfg.matcher
-        window = np.diag([m.search_xy ** -2, m.search_xy ** -2, m.search_yaw ** -2])
-        floor = np.diag([cfg.edge_sigma_xy ** 2, cfg.edge_sigma_xy ** 2, cfg.edge_sigma_yaw ** 2])
-        added = 0
-        for g0 in range(0, n, cfg.submap_keyframes):
-            group = np.arange(g0, min(g0 + cfg.submap_keyframes, n))
-            centre = nodes[group, :2].mean(axis=0)
-            dist = np.hypot(nodes[:, 0] - centre[0], nodes[:, 1] - centre[1])
-            # Other passes only: the keyframes of this pass (within loop_min_gap) saw what the chain edges already
-            # measured, so matching against them would count the same scans twice.
-            dist[max(0, g0 - cfg.loop_min_gap):group[-1] + 1 + cfg.loop_min_gap] = np.inf
-            others = np.argsort(dist)[:cfg.refine_keyframes]
-            others = np.sort(others[dist[others] <= cfg.rebuild_radius])
-            if len(others) == 0:
-                continue
-            grid = OccupancyGrid(cfg.resolution)
-            hits = []
-            for j in others:
-                self._integrate(grid, nodes[j], self.keyframes[j])
-                kf = self.keyframes[j]
-                hits.append(transform_points(nodes[j], kf.points[kf.mapped].astype(float)))
-            fields = grid.likelihood_fields(cfg.levels)
-            for k in group[group > 0]:
-                pts = self._match_points(self.keyframes[k].points.astype(float))
-                pose, _ = gauss_newton(fields, pts, nodes[k], m)
-                sc, ov = score_overlap(fields[0], pts, pose)
-                if sc < m.min_score or ov < cfg.loop_min_overlap:
-                    continue
-                cov = np.linalg.inv(scan_information(fields[1], pts, pose, m) + window)
-                j = int(others[supporting_keyframe(transform_points(pose, pts), hits, 2 * cfg.resolution)])
-                self.graph.add_edge(j, int(k), relative(nodes[j], pose),
-                                    np.linalg.inv(edge_covariance(cov, pose[2]) + floor), robust=True)
-                added += 1
-        self.graph.optimize()
-        self._graph_version += 1
-        self._grid = self._grid.empty_like()  # `grid` maps every keyframe at its refined pose
-        self._pending = list(range(n))
-        return added
 
     def finish(self) -> None:
         """Complete a pose-graph update still under way (trajectory, grid and consistency call it)."""
