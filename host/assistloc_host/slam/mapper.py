@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from assistloc_host.slam.geometry import compose, inverse, relative, transform_points, wrap
+from assistloc_host.slam.geometry import compose, relative, transform_points, wrap
 from assistloc_host.slam.grid import OccupancyGrid, incidence_sin
 from assistloc_host.slam.matcher import (MatcherConfig, ScanMatcher, correlative_search, gauss_newton,
                                          mahalanobis2, scan_information, score_overlap)
@@ -84,10 +84,6 @@ class SlamConfig:
     # (about 1.2 edges per node) in these units, so a solve takes as much CPU a scan as it did there.
     solve_work_per_scan: int = 6600
     rebuild_keyframes_per_scan: int = 30  # keyframes integrated into the new matching map (about 1 ms each)
-    # Each scan is also matched against a map of the recent keyframes only (between recent_keyframes and twice as
-    # many: two grids started recent_keyframes apart, each restarted at twice), and the result that agrees better
-    # with the odometry prediction is kept.
-    recent_keyframes: int = 30
 
 
 @dataclass
@@ -155,9 +151,6 @@ class Slam:
         self.odom_yaw_bias = 0.0  # estimated heading bias of the odometry per moving step (rad)
         self._odom_acc = np.zeros(3)  # bias-corrected odometry since the last keyframe, in its frame
         self._odom_acc_cov = np.zeros((3, 3))
-        # Recent-keyframe maps: [grid, keyframes in it, G], G taking map-frame poses into the grid's own frame (the
-        # frame its keyframes had when integrated; a solve moves the map frame, not the grid)
-        self._recent: list[list] = [[OccupancyGrid(cfg.resolution), 0, np.zeros(3)]]
 
     # ---------------------------------------------------------------- input
     def add_odometry(self, t: float, pose) -> None:
@@ -186,21 +179,8 @@ class Slam:
             self._reference_scan(t)
             self._advance_update()
             return self._result(t, 0.0, False, False, False)
-        mpts, q = self._match_points(pts), self.odometry_covariance(inc)
-        res = self.matcher.match(self._grid.likelihood_fields(cfg.levels), mpts, guess, prior_cov=q)
-        recent = max(self._recent, key=lambda r: r[1])
-        if recent[1] >= cfg.recent_keyframes:
-            alt = self.matcher.match(recent[0].likelihood_fields(cfg.levels), mpts, compose(recent[2], guess),
-                                     prior_cov=q)
-            alt.pose = compose(inverse(recent[2]), alt.pose)
-            c, s_ = math.cos(recent[2][2]), math.sin(recent[2][2])
-            rot = np.array([[c, s_, 0.0], [-s_, c, 0.0], [0.0, 0.0, 1.0]])
-            alt.covariance = rot @ alt.covariance @ rot.T
-            # The match that agrees better with the odometry prediction wins (Mahalanobis, the prediction's
-            # covariance); a rejected one (the prediction itself) never does.
-            if not alt.rejected and (res.rejected
-                                     or mahalanobis2(alt.pose - guess, q) < mahalanobis2(res.pose - guess, q)):
-                res = alt
+        res = self.matcher.match(self._grid.likelihood_fields(cfg.levels), self._match_points(pts), guess,
+                                 prior_cov=self.odometry_covariance(inc))
         self.pose, self.covariance = res.pose, res.covariance
         if moving and not res.rejected:  # the innovation is the bias left in the prediction, plus noise
             self.odom_yaw_bias -= wrap(res.pose[2] - guess[2]) / cfg.odom_bias_steps
@@ -336,13 +316,6 @@ class Slam:
         self._odom_acc = np.zeros(3)
         self._odom_acc_cov = np.zeros((3, 3))
         self._integrate(self._grid, self.pose, self.keyframes[-1])
-        for r in self._recent:
-            self._integrate(r[0], compose(r[2], self.pose), self.keyframes[-1])
-            r[1] += 1
-        cap = self.config.recent_keyframes
-        self._recent = [r for r in self._recent if r[1] < 2 * cap]
-        if all(r[1] >= cap for r in self._recent):
-            self._recent.append([OccupancyGrid(self.config.resolution), 0, np.zeros(3)])
         self._scan_refs.append((t, k, np.zeros(3)))
 
     def _chain_information(self, prev: int) -> np.ndarray:
@@ -557,8 +530,6 @@ class Slam:
         last = self.graph.nodes[-1].copy()
         self.graph.apply_solution()
         self.pose = compose(self.graph.nodes[-1], relative(last, self.pose))
-        for r in self._recent:  # the recent keyframes move with the last one: the grid frame stays where it was
-            r[2] = compose(r[2], compose(last, inverse(self.graph.nodes[-1])))
         self._update = None
         if self._resolve:
             self._resolve = False
