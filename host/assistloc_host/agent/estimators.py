@@ -12,7 +12,7 @@ import numpy as np
 from assistloc_host.localization import BeaconTable, FusionConfig, FusionEKF, PoseEstimate
 from assistloc_host.localization.magnetic_map import MagneticMap
 from assistloc_host.ranging.error_map import RangeErrorMap
-from assistloc_host.ranging.range_filter import RangeFilterConfig, RangeLocalizer, odometry_error_sigmas
+from assistloc_host.ranging.range_filter import RangeFilterConfig, RangeLocalizer, odometry_error_sigmas, turn_scrub
 
 # Fusion variants: which EKF inputs each one takes (names of default_sensors()).
 FUSION_SENSORS = {
@@ -45,7 +45,8 @@ def range_config(variant: str, base: RangeFilterConfig, wheel_base: float) -> Ra
     if variant in RANGE_BIAS_DRIFT_S:
         base = replace(base, bias_drift_time=RANGE_BIAS_DRIFT_S[variant])
     if variant in RANGE_ODOMETRY_STATES:
-        base = replace(base, odometry_error_sigmas=odometry_error_sigmas(wheel_base))
+        base = replace(base, odometry_error_sigmas=odometry_error_sigmas(wheel_base),
+                       turn_scrub=turn_scrub(wheel_base), wheel_base=wheel_base)
     return base
 
 ROLE_VARIANTS = {

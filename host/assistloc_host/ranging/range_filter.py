@@ -42,6 +42,15 @@ ODOMETRY_ERRORS = ("odometry:scale", "odometry:turn", "odometry:curvature")
 # wheelbase within +-1.5 %, both uniform over that half range
 WHEEL_RADIUS_SPREAD = 0.011
 WHEEL_BASE_SPREAD = 0.015
+# Turning in place scrubs the tyres' contact patches: the effective wheelbase grows by half the contact width times
+# the share of spin |v_r - v_l| / (|v_r| + |v_l|) (docs/scenarios.md, "turning scrub": +1.0..+2.4 %, middle +1.7 %,
+# of the OptiOdom robot's base in its turns in place, i.e. a 7 mm contact width)
+TYRE_CONTACT_WIDTH = 0.007
+
+
+def turn_scrub(wheel_base: float, contact_width: float = TYRE_CONTACT_WIDTH) -> float:
+    """RangeFilterConfig.turn_scrub: a turn in place's wheelbase growth over the base, half the contact width."""
+    return 0.5 * contact_width / wheel_base
 
 
 def odometry_error_sigmas(wheel_base: float, radius_spread: float = WHEEL_RADIUS_SPREAD,
@@ -74,6 +83,12 @@ class RangeFilterConfig:
     # modelled. The odometry's own covariance is white: a wheel 1 % large makes every metre 1 cm long, an error
     # that grows with the distance, not with its square root.
     odometry_error_sigmas: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # With the odometry's systematic errors: the effective wheelbase's growth in a turn in place, as a share of the
+    # base (`turn_scrub(wheel_base)`); the turn rate is w (1 - turn_scrub spin), spin = |w| b / max(2 |v|, |w| b).
+    # Without it a turn in place and a drive straight share one turn scale, which takes their mixture and is sure
+    # of it (replayed: thesis-maze seed 3 `client` 0.027 against a wheel error of 0.0125)
+    turn_scrub: float = 0.0
+    wheel_base: float = 0.0  # m: the nominal base, for the spin share of turn_scrub
 
 
 class _Hypothesis:
@@ -211,6 +226,10 @@ class RangeLocalizer:
         if h.odo is not None:  # the odometry's systematic errors: v (1 + scale), w (1 + turn) + v curvature
             i_s, i_g, i_k = h.odo
             v, w = vel[0] * (1.0 + x[i_s]), vel[2] * (1.0 + x[i_g]) + vel[0] * x[i_k]
+            scrub = self.config.turn_scrub
+            if scrub > 0.0 and vel[2] != 0.0:
+                spin_b = abs(vel[2]) * self.config.wheel_base  # |v_r - v_l|
+                w -= vel[2] * scrub * spin_b / max(2.0 * abs(vel[0]), spin_b)
         ax, ay = v * dt, vel[1] * dt
         x[0] += c * ax - s * ay
         x[1] += s * ax + c * ay
