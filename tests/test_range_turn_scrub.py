@@ -70,3 +70,13 @@ def test_only_the_variants_with_odometry_states_model_the_scrub():
         else:
             assert cfg.turn_scrub == 0.0, variant
     assert math.isclose(turn_scrub(0.3), 0.5 * TYRE_CONTACT_WIDTH / 0.3)
+
+
+def test_scrub_without_a_wheelbase_changes_nothing():
+    """A scrub share given without the base (no spin share can be formed) leaves the nominal turn, no division by
+    zero in a turn in place."""
+    cfg = RangeFilterConfig(odometry_error_sigmas=odometry_error_sigmas(BASE), turn_scrub=turn_scrub(BASE))
+    f = RangeLocalizer(cfg)
+    f.start_at(0.0, (0.0, 0.0, 0.0), np.diag([1e-4, 1e-4, 1e-4]))
+    f.odometry(1.0, (0.0, 0.0, 0.5), (1e-6, 1e-6, 1e-6))
+    assert abs(f.pose()[0][2] - 0.5) < 1e-12

@@ -226,9 +226,8 @@ class RangeLocalizer:
         if h.odo is not None:  # the odometry's systematic errors: v (1 + scale), w (1 + turn) + v curvature
             i_s, i_g, i_k = h.odo
             v, w = vel[0] * (1.0 + x[i_s]), vel[2] * (1.0 + x[i_g]) + vel[0] * x[i_k]
-            scrub = self.config.turn_scrub
-            if scrub > 0.0 and vel[2] != 0.0:
-                spin_b = abs(vel[2]) * self.config.wheel_base  # |v_r - v_l|
+            scrub, spin_b = self.config.turn_scrub, abs(vel[2]) * self.config.wheel_base  # spin_b: |v_r - v_l|
+            if scrub > 0.0 and spin_b > 0.0:  # a turn in place's wider base: w (1 - scrub spin), to first order
                 w -= vel[2] * scrub * spin_b / max(2.0 * abs(vel[0]), spin_b)
         ax, ay = v * dt, vel[1] * dt
         x[0] += c * ax - s * ay
