@@ -44,13 +44,19 @@ WHEEL_RADIUS_SPREAD = 0.011
 WHEEL_BASE_SPREAD = 0.015
 # Turning in place scrubs the tyres' contact patches: the effective wheelbase grows by half the contact width times
 # the share of spin |v_r - v_l| / (|v_r| + |v_l|) (docs/scenarios.md, "turning scrub": +1.0..+2.4 %, middle +1.7 %,
-# of the OptiOdom robot's base in its turns in place, i.e. a 7 mm contact width)
+# of the OptiOdom robot's base in its turns in place, i.e. a 7 mm contact width at our 0.21 m base). The measured
+# range, 2 b (1.0..2.4 %) = 4.2..10.1 mm, is the prior's: uniform, half range 2.9 mm. The filter estimates the
+# robot's own scrub from there (a state), so a robot with other tyres is not held to that one's.
 TYRE_CONTACT_WIDTH = 0.007
+TYRE_CONTACT_SPREAD = 0.0029
+SCRUB = "odometry:scrub"
 
 
-def turn_scrub(wheel_base: float, contact_width: float = TYRE_CONTACT_WIDTH) -> float:
-    """RangeFilterConfig.turn_scrub: a turn in place's wheelbase growth over the base, half the contact width."""
-    return 0.5 * contact_width / wheel_base
+def turn_scrub(wheel_base: float, contact_width: float = TYRE_CONTACT_WIDTH,
+               spread: float = TYRE_CONTACT_SPREAD) -> tuple[float, float]:
+    """RangeFilterConfig.turn_scrub: prior mean and sigma of a turn in place's wheelbase growth over the base (half
+    the contact width over the base; the width uniform in +-spread)."""
+    return 0.5 * contact_width / wheel_base, 0.5 * spread / math.sqrt(3.0) / wheel_base
 
 
 def odometry_error_sigmas(wheel_base: float, radius_spread: float = WHEEL_RADIUS_SPREAD,
@@ -84,17 +90,18 @@ class RangeFilterConfig:
     # that grows with the distance, not with its square root.
     odometry_error_sigmas: tuple[float, float, float] = (0.0, 0.0, 0.0)
     # With the odometry's systematic errors: the effective wheelbase's growth in a turn in place, as a share of the
-    # base (`turn_scrub(wheel_base)`); the turn rate is w (1 - turn_scrub spin), spin = |w| b / max(2 |v|, |w| b).
-    # Without it a turn in place and a drive straight share one turn scale, which takes their mixture and is sure
-    # of it (replayed: thesis-maze seed 3 `client` 0.027 against a wheel error of 0.0125)
-    turn_scrub: float = 0.0
+    # base, prior mean and sigma (`turn_scrub(wheel_base)`), a constant state; the turn rate is w (1 - scrub spin),
+    # spin = |w| b / max(2 |v|, |w| b). Without it a turn in place and a drive straight share one turn scale, which
+    # takes their mixture and is sure of it (replayed: thesis-maze seed 3 `client` 0.027 against a wheel error of
+    # 0.0125); sigma 0: not modelled
+    turn_scrub: tuple[float, float] = (0.0, 0.0)
     wheel_base: float = 0.0  # m: the nominal base, for the spin share of turn_scrub
 
 
 class _Hypothesis:
     """One EKF of the bank."""
 
-    __slots__ = ("x", "P", "slot", "mixture", "loglik", "t", "q", "map_at", "odo")
+    __slots__ = ("x", "P", "slot", "mixture", "loglik", "t", "q", "map_at", "odo", "scrub")
 
     def __init__(self, pose: np.ndarray, pose_cov: np.ndarray, t: float, mixture: SelfTuningMixture):
         self.x = np.array(pose, float)
@@ -106,6 +113,7 @@ class _Hypothesis:
         self.q = np.zeros(len(self.x))  # random-walk rate of every state (the bias states'), per second
         self.map_at: dict[str, tuple[float, float, float]] = {}  # map-residual slot -> (x, y, v) of its last update
         self.odo: tuple[int, int, int] | None = None  # slots of the odometry's systematic errors, if modelled
+        self.scrub: int | None = None  # slot of the turning scrub, if modelled
 
 
 class RangeLocalizer:
@@ -209,7 +217,7 @@ class RangeLocalizer:
             return {}
         h = max(self.bank, key=lambda b: b.loglik)
         return {b: float(h.x[i]) for b, i in h.slot.items()
-                if b != HEADING_BIAS and not b.startswith(MAP_RESIDUAL) and b not in ODOMETRY_ERRORS}
+                if b != HEADING_BIAS and not b.startswith(MAP_RESIDUAL) and b not in ODOMETRY_ERRORS and b != SCRUB}
 
     @property
     def hypotheses(self) -> int:
@@ -226,9 +234,11 @@ class RangeLocalizer:
         if h.odo is not None:  # the odometry's systematic errors: v (1 + scale), w (1 + turn) + v curvature
             i_s, i_g, i_k = h.odo
             v, w = vel[0] * (1.0 + x[i_s]), vel[2] * (1.0 + x[i_g]) + vel[0] * x[i_k]
-            scrub, spin_b = self.config.turn_scrub, abs(vel[2]) * self.config.wheel_base  # spin_b: |v_r - v_l|
-            if scrub > 0.0 and spin_b > 0.0:  # a turn in place's wider base: w (1 - scrub spin), to first order
-                w -= vel[2] * scrub * spin_b / max(2.0 * abs(vel[0]), spin_b)
+            spin_b = abs(vel[2]) * self.config.wheel_base  # |v_r - v_l|
+            # a turn in place's wider base: w (1 - scrub spin), to first order
+            scrubbed = vel[2] * spin_b / max(2.0 * abs(vel[0]), spin_b) if h.scrub is not None and spin_b > 0.0 else 0.0
+            if scrubbed:
+                w -= scrubbed * x[h.scrub]
         ax, ay = v * dt, vel[1] * dt
         x[0] += c * ax - s * ay
         x[1] += s * ax + c * ay
@@ -247,9 +257,13 @@ class RangeLocalizer:
             P[0, :] += f02 * P[2, :] + f0s * P[i_s, :]
             P[1, :] += f12 * P[2, :] + f1s * P[i_s, :]
             P[2, :] += f2g * P[i_g, :] + f2k * P[i_k, :]
+            if scrubbed:
+                P[2, :] -= scrubbed * dt * P[h.scrub, :]
             P[:, 0] += f02 * P[:, 2] + f0s * P[:, i_s]
             P[:, 1] += f12 * P[:, 2] + f1s * P[:, i_s]
             P[:, 2] += f2g * P[:, i_g] + f2k * P[:, i_k]
+            if scrubbed:
+                P[:, 2] -= scrubbed * dt * P[:, h.scrub]
         qx, qy = var[0] * dt * dt, var[1] * dt * dt
         P[0, 0] += c * c * qx + s * s * qy
         P[1, 1] += s * s * qx + c * c * qy
@@ -266,6 +280,10 @@ class RangeLocalizer:
         sigmas = self.config.odometry_error_sigmas
         if any(sg > 0.0 for sg in sigmas):
             h.odo = tuple(self._add_bias(h, name, sg, 0.0) for name, sg in zip(ODOMETRY_ERRORS, sigmas))
+            mean, sigma = self.config.turn_scrub
+            if sigma > 0.0 and self.config.wheel_base > 0.0:
+                h.scrub = self._add_bias(h, SCRUB, sigma, 0.0)
+                h.x[h.scrub] = mean
         return h
 
     def _update(self, h: _Hypothesis, beacon: str, bx: float, by: float, r: float, var: float,
