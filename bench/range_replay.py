@@ -30,6 +30,8 @@ import numpy as np  # noqa: E402
 from assistloc_host.agent import estimators as E  # noqa: E402
 from assistloc_host.localization import Beacon, BeaconTable  # noqa: E402
 from assistloc_host.localization.magnetic_map import MagneticMap  # noqa: E402
+from assistloc_host.nav.occupancy import OccupancyMap  # noqa: E402
+from assistloc_host.ranging.detour_mean import DetourMean  # noqa: E402
 from assistloc_host.ranging.error_map import CellGPMap, RangeErrorMap  # noqa: E402
 from assistloc_host.ranging.range_filter import RangeFilterConfig  # noqa: E402
 from assistloc_host.sim.scenario import load_scenario  # noqa: E402
@@ -49,6 +51,11 @@ def _logged(name: str):
 
 def _cells(emap: CellGPMap) -> dict:
     return {ch: {k: c.as_tuple() for k, c in cells.items()} for ch, cells in emap.cells.items()}
+
+
+def _occupancy(omap) -> tuple | None:
+    """An OccupancyMap as plain data (cells, resolution, origin), or None."""
+    return None if omap is None else (np.array(omap.data), omap.resolution, tuple(omap.origin))
 
 
 def capture(scenario_name: str, seed: int, out: str, max_sim_s: float | None) -> None:
@@ -76,7 +83,10 @@ def capture(scenario_name: str, seed: int, out: str, max_sim_s: float | None) ->
                 "range_cells": _cells(a.range_map), "range_config": a.range_map.config,
                 "magnetic_cells": _cells(a.magnetic_map), "magnetic_config": a.magnetic_map.config,
                 "tracks": {v: tr.array() for v, tr in bank.tracks.items()},
-                "histories": {v: np.asarray(e.history) for v, e in bank.ranging.items()}}
+                "histories": {v: np.asarray(e.history) for v, e in bank.ranging.items()},
+                "occupancy": _occupancy(getattr(a, "shared_occupancy", None))}
+        lead = next((r for r in res.robots.values() if r.cfg.role == "lead"), None)
+        data["lead_occupancy"] = _occupancy(lead.agent.occupancy_map()) if lead is not None else None
     with open(out, "wb") as fh:
         pickle.dump(data, fh)
     print(f"captured {out}: wall {time.time() - t0:.0f} s, sim {res.sim_s:.0f} s, notes {res.notes}")
@@ -95,11 +105,24 @@ def _rebuild(kind: type[CellGPMap], config, cells: dict) -> CellGPMap:
     return m
 
 
-def estimator(d: dict, scenario, variant: str, rid: str) -> E.RangeEstimator:
-    """A fresh range variant of client `rid`, configured as its agent configures it (`range_config`)."""
+def detour_mean(d: dict, scenario) -> DetourMean | None:
+    """The physical mean the client's agent takes from the occupancy map it received (`use_map`); None without."""
+    if d.get("occupancy") is None:
+        return None
+    data, resolution, origin = d["occupancy"]
+    beacons = {str(b.id): (b.x, b.y, b.z) for b in scenario.beacons}
+    return DetourMean(OccupancyMap(data, resolution, origin), beacons, d["receiver_offset"][2],
+                      d["range_config"].cell)
+
+
+def estimator(d: dict, scenario, variant: str, rid: str, occupancy: bool = True) -> E.RangeEstimator:
+    """A fresh range variant of client `rid`, configured as its agent configures it (`range_config`); with the
+    captured occupancy map's detour mean unless `occupancy` is False (the code before it)."""
     assisted = E.RANGE_VARIANTS[variant]
     beacons = BeaconTable(Beacon(b.id, b.x, b.y, b.z) for b in scenario.beacons)
     rmap = _rebuild(RangeErrorMap, d["range_config"], d["range_cells"]) if assisted else None
+    if rmap is not None and occupancy and (detour := detour_mean(d, scenario)) is not None:
+        rmap.use_physical_mean(detour)
     mmap = _rebuild(MagneticMap, d["magnetic_config"], d["magnetic_cells"]) if assisted else None
     config = E.range_config(variant, RangeFilterConfig(stated_sigma=d["range_sigma"]),
                             scenario.robot(rid).drive.wheel_base)
@@ -157,6 +180,8 @@ def main() -> None:
     r.add_argument("--check", action="store_true", help="compare with the captured tracks (same code: equal)")
     r.add_argument("--clients", nargs="*", default=None)
     r.add_argument("--json", default=None)
+    r.add_argument("--no-occupancy", action="store_true",
+                   help="replay without the captured occupancy map's detour mean (the code before it)")
     args = ap.parse_args()
     if args.cmd == "capture":
         capture(args.scenario, args.seed, args.out, args.max_sim_s)
@@ -172,7 +197,7 @@ def main() -> None:
         out[rid] = {}
         for variant in ("odom_mag_ranges_assisted", "odom_mag_ranges", "odom_mag_ranges_wheel_errors"):
             t0 = time.perf_counter()
-            hist = replay(d, estimator(d, scenario, variant, rid))
+            hist = replay(d, estimator(d, scenario, variant, rid, not args.no_occupancy))
             f = figures(d, truth, hist)
             f["replay_s"] = round(time.perf_counter() - t0, 1)
             if args.check and variant in d["histories"]:  # a variant new since the capture has no run to match

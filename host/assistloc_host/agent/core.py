@@ -36,6 +36,7 @@ from assistloc_host.nav.diff_drive import DiffDrive
 from assistloc_host.nav.go_to_point import GoToPoint
 from assistloc_host.nav.navigator import NavigatorConfig, Navigator
 from assistloc_host.nav.occupancy import OccupancyMap
+from assistloc_host.ranging.detour_mean import DetourMean
 from assistloc_host.nav.pure_pursuit import PurePursuit, PurePursuitLimits
 from assistloc_host.slam.geometry import compose, inverse, transform_points
 from assistloc_host.slam.mapper import Slam
@@ -126,6 +127,7 @@ class RobotAgent:
         self._scan_points: np.ndarray | None = None  # latest revolution in base_link, for the safety stop
         self._wheel_twist: tuple[float, float, float] | None = None  # (t, v, w) of the last odometry step
         self.navigator = self._navigator(cfg)
+        self.shared_occupancy: OccupancyMap | None = None  # the lead's map as received (client)
         self.drive = DiffDrive(0.5 * (cfg.odometry.wheel_radius_left + cfg.odometry.wheel_radius_right),
                                cfg.odometry.wheel_base)
         self.references = Track(self._track_rows)  # lead: the reference position of every fix it fingerprinted
@@ -467,12 +469,18 @@ class RobotAgent:
         return OccupancyMap.from_probability(grid.probability(), grid.resolution,
                                              (float(grid.origin[0]), float(grid.origin[1])))
 
-    def use_map(self, occupancy: OccupancyMap) -> None:
-        """Client: plan on the lead's shared map (a route under way is replanned). The lead steers by its lidar
+    def use_map(self, occupancy: OccupancyMap, refit: bool = True) -> None:
+        """Client: plan on the lead's shared map (a route under way is replanned), and take the detour over or
+        around its obstacles as the range-error map's physical mean (ranging.detour_mean), its prior refitted now
+        (`refit`; False: the caller has the replica refit it in the background). The lead steers by its lidar
         and its own SLAM, not by a copy of its map."""
         if self.slam is not None:
             raise ValueError("the lead builds the map; it does not plan on a shared copy")
+        self.shared_occupancy = occupancy
         self.navigator.set_map(occupancy)
+        beacons = {str(k): (b.x, b.y, b.z) for k, b in self.cfg.beacons.items()}
+        detour = DetourMean(occupancy, beacons, self.cfg.receiver_z, self.range_map.config.cell)
+        self.range_map.use_physical_mean(detour, refit=refit)
 
     def pose(self, t: float):
         """The estimate this robot steers by and reports."""

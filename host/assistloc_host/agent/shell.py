@@ -210,7 +210,10 @@ class AgentShell:
         if self.occupancy_replica is not None:
             omap = self.occupancy_replica.take_new()
             if omap is not None:
-                self.agent.use_map(omap)
+                # the range map's prior is refitted to the map's detours on the replica's worker thread
+                self.agent.use_map(omap, refit=self.range_replica is None)
+                if self.range_replica is not None:
+                    self.range_replica.refit()
 
     def stop_motors(self) -> None:
         """Zero the wheels and latch STOP; the board's command watchdog is the backstop if this is lost."""

@@ -139,6 +139,10 @@ class RangeErrorReplica:
             self._refit = False
         return len(pending)
 
+    def refit(self) -> None:
+        """Have the next flush refit the prior (the map's physical mean changed)."""
+        self._refit = True
+
     def _fit(self, snapshot: RangeErrorMap) -> None:
         self._fitted = snapshot.fitted_prior()
 

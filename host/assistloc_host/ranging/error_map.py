@@ -23,8 +23,9 @@ m of lead noise and NLOS seen 0.4 m away, and the client followed the map).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from scipy.linalg import cholesky, solve_triangular
@@ -33,6 +34,16 @@ CellKey = tuple[int, int]
 TileKey = tuple[int, int]
 RangeTileKey = tuple[str, TileKey]  # (beacon, tile)
 MIN_NOISE_CELLS = 30  # cells holding repeat samples below which a channel's stated noise is taken as is
+
+
+class PhysicalMean(Protocol):
+    """A physical model of a channel's error with one hyperparameter (e.g. ranging.detour_mean.DetourMean)."""
+
+    def params(self, channel: str) -> Sequence:
+        """Candidate values of the hyperparameter; the first is the null, a zero mean."""
+
+    def values(self, channel: str, pts: np.ndarray, param) -> np.ndarray:
+        """The model's error at the points (n x 2) with that value."""
 
 
 @dataclass(frozen=True)
@@ -87,8 +98,7 @@ class CellGPMap:
     prior_lengths: tuple[float, ...] = (0.2, 0.4, 0.6, 1.0, 1.5, 2.5)  # fit_prior's grid (m)
     prior_sigmas: tuple[float, ...] = (0.01, 0.02, 0.04, 0.08, 0.15, 0.3, 0.5)  # fit_prior's grid (channel unit)
 
-    def __init__(self, config: CellMapConfig | None = None,
-                 prior_mean: Callable[[str, float, float], float] | None = None):
+    def __init__(self, config: CellMapConfig | None = None, prior_mean: PhysicalMean | None = None):
         config = config if config is not None else self.config_class()
         self.config = config
         self.prior_mean = prior_mean  # physical model (e.g. a detour around a mapped wall); None: zero
@@ -103,10 +113,11 @@ class CellGPMap:
         self.rejected = 0
         self.last_rejected = ""  # why the last sample was refused
         self._prior_var = config.prior_sigma ** 2
-        # beacon -> (trend (c, a, b): mean c + a x + b y, prior variance, length scale) from fit_prior(); others use
-        # the configuration around a zero mean
-        self.hyper: dict[str, tuple[tuple[float, float, float], float, float]] = {}
+        # beacon -> (trend (c, a, b): mean c + a x + b y, prior variance, length scale, the physical mean's parameter
+        # or None) from fit_prior(); others use the configuration around a zero mean
+        self.hyper: dict[str, tuple[tuple[float, float, float], float, float, object]] = {}
         self._noise_scales: dict[str, float] = {}  # channel -> noise_scale, until the channel's cells change
+        self._uncovered: dict[tuple[str, int, int], tuple[float, float]] = {}  # _prior_lookup's cache
 
     # --- building -----------------------------------------------------------------------------------
     def add_error(self, beacon: str, t: float, x: float, y: float, e: float, var: float) -> bool:
@@ -168,15 +179,24 @@ class CellGPMap:
         ell = max([self.config.length_scale] + [h[2] for h in self.hyper.values()])
         return math.ceil(self.config.support * ell / self.config.cell)
 
-    def _prior(self, beacon: str) -> tuple[tuple[float, float, float], float, float]:
-        """(mean trend, prior variance, length scale) of a beacon's GP."""
-        return self.hyper.get(beacon, ((0.0, 0.0, 0.0), self._prior_var, self.config.length_scale))
+    def _prior(self, beacon: str) -> tuple[tuple[float, float, float], float, float, object]:
+        """(mean trend, prior variance, length scale, physical mean's parameter) of a beacon's GP."""
+        return self.hyper.get(beacon, ((0.0, 0.0, 0.0), self._prior_var, self.config.length_scale, None))
 
     def _physical(self, beacon: str, pts: np.ndarray) -> np.ndarray:
-        """The physical model's error at the points (0 without one)."""
-        if self.prior_mean is None:
+        """The physical model's error at the points with its fitted parameter (0 without a model or a fit)."""
+        param = self._prior(beacon)[3]
+        if self.prior_mean is None or param is None:
             return np.zeros(len(pts))
-        return np.array([self.prior_mean(beacon, *p) for p in pts])
+        return self.prior_mean.values(beacon, pts, param)
+
+    def use_physical_mean(self, prior_mean: PhysicalMean | None, refit: bool = True) -> None:
+        """A new physical model (a new occupancy map; None: none); `refit`: every channel's prior is refitted now
+        when the map holds cells (else the parameters of the old model's fit stay until the next fit)."""
+        self.prior_mean = prior_mean
+        self._uncovered.clear()
+        if refit and self.cells:
+            self.fit_prior()
 
     def _mean(self, beacon: str, pts: np.ndarray) -> np.ndarray:
         c, a, b = self._prior(beacon)[0]
@@ -210,9 +230,20 @@ class CellGPMap:
             self._build(tile)
         g = self._grids.get(tile)
         if g is None:
-            return float(self._mean(beacon, np.array([[x, y]]))[0]), self._prior(beacon)[1]
+            if self.prior_mean is None:
+                return float(self._mean(beacon, np.array([[x, y]]))[0]), self._prior(beacon)[1]
+            return self._prior_lookup(beacon, ix, iy)
         i = (ix % n) * n + iy % n
         return g[0][i], g[1][i]
+
+    def _prior_lookup(self, beacon: str, ix: int, iy: int) -> tuple[float, float]:
+        """The prior at a cell no data reaches, cached per cell (the physical mean costs a path search)."""
+        key = (beacon, ix, iy)
+        hit = self._uncovered.get(key)
+        if hit is None:
+            centre = np.array([[(ix + 0.5) * self.config.cell, (iy + 0.5) * self.config.cell]])
+            hit = self._uncovered[key] = (float(self._mean(beacon, centre)[0]), self._prior(beacon)[1])
+        return hit
 
     def covers(self, beacon: str, x: float, y: float) -> bool:
         """Whether a cell of the channel lies within the prediction's reach of (x, y)'s tile (`support` length
@@ -234,7 +265,7 @@ class CellGPMap:
         cfg = self.config
         n = cfg.tile_cells
         cells = self.cells.get(beacon, {})
-        _, prior_var, ell = self._prior(beacon)
+        _, prior_var, ell, _ = self._prior(beacon)
         reach = math.ceil(cfg.support * ell / cfg.cell)
         keys = [k for k in cells if tx * n - reach <= k[0] < (tx + 1) * n + reach
                 and ty * n - reach <= k[1] < (ty + 1) * n + reach]
@@ -298,12 +329,15 @@ class CellGPMap:
         5 cells the trend is the pooled mean and sigma and length scale are the configured ones."""
         hyper = self.fitted_prior(lengths, sigmas, max_cells)
         self.use_prior(hyper)
-        return {b: (trend, math.sqrt(var), ell) for b, (trend, var, ell) in hyper.items()}
+        return {b: (trend, math.sqrt(var), ell) for b, (trend, var, ell, _) in hyper.items()}
 
     def fitted_prior(self, lengths=None, sigmas=None, max_cells: int = 300) -> dict:
-        """What `fit_prior` fits, beacon -> (trend, prior variance, length scale), without using it: reads the
-        cells only, so it may run on another thread over a copy of them. Grids: the class's prior_lengths and
-        prior_sigmas unless given."""
+        """What `fit_prior` fits, beacon -> (trend, prior variance, length scale, physical parameter), without using
+        it: reads the cells only, so it may run on another thread over a copy of them. Grids: the class's
+        prior_lengths and prior_sigmas unless given. With a physical mean, its parameter is one more hyperparameter
+        on the same marginal likelihood (the trend refitted to what each value leaves), charged the BIC's
+        1/2 log n against its null (a zero mean): a model the cells do not support falls back to the map without
+        it."""
         lengths = self.prior_lengths if lengths is None else lengths
         sigmas = self.prior_sigmas if sigmas is None else sigmas
         out = {}
@@ -312,34 +346,53 @@ class CellGPMap:
             if w <= 0.0:
                 continue
             trend = (sum(c.we for c in cells.values()) / w, 0.0, 0.0)
-            best = (self._prior_var, self.config.length_scale)
+            best = (self._prior_var, self.config.length_scale, None)
             if len(cells) >= 5:
-                trend = self._trend(beacon, cells)
-                keys = sorted(cells)
-                if len(keys) > max_cells:  # O(n^3): a regular subsample of the cells ranks a few candidates
-                    keys = keys[:: math.ceil(len(keys) / max_cells)]
-                data = np.array([[(k[0] + 0.5) * self.config.cell, (k[1] + 0.5) * self.config.cell] for k in keys])
-                e = np.array([cells[k].mean for k in keys]) - self._physical(beacon, data) - trend[0] \
-                    - trend[1] * data[:, 0] - trend[2] * data[:, 1]
-                scale = self.noise_scale(beacon)
-                noise = np.diag([self._cell_var(cells[k], scale) for k in keys])
-                d2 = np.sum((data[:, None, :] - data[None, :, :]) ** 2, axis=-1)
-                top = -math.inf
-                for ell in lengths:
-                    corr = np.exp(-0.5 * d2 / ell ** 2)
-                    for sigma in sigmas:
-                        chol = cholesky(sigma * sigma * corr + noise, lower=True)
-                        a = solve_triangular(chol, e, lower=True)
-                        ll = -0.5 * float(a @ a) - float(np.sum(np.log(np.diag(chol))))
-                        if ll > top:
-                            top, best = ll, (sigma * sigma, ell)
-            out[beacon] = (trend, best[0], best[1])
+                trend, best = self._fit_channel(beacon, cells, lengths, sigmas, max_cells)
+            out[beacon] = (trend, best[0], best[1], best[2])
         return out
+
+    def _fit_channel(self, beacon: str, cells: dict[CellKey, CellSums], lengths, sigmas, max_cells: int):
+        """(trend, (prior variance, length scale, physical parameter)) of one channel by type-II ML over the grids."""
+        all_keys = list(cells)
+        all_xy = np.array([[(k[0] + 0.5) * self.config.cell, (k[1] + 0.5) * self.config.cell] for k in all_keys])
+        keys = sorted(cells)
+        if len(keys) > max_cells:  # O(n^3): a regular subsample of the cells ranks a few candidates
+            keys = keys[:: math.ceil(len(keys) / max_cells)]
+        data = np.array([[(k[0] + 0.5) * self.config.cell, (k[1] + 0.5) * self.config.cell] for k in keys])
+        measured = np.array([cells[k].mean for k in keys])
+        params = [None] if self.prior_mean is None else list(self.prior_mean.params(beacon))
+        residuals, trends = [], []
+        for param in params:
+            phys = None if param is None else self.prior_mean.values(beacon, all_xy, param)
+            trend = self._trend(beacon, cells, phys)
+            trends.append(trend)
+            at = None if param is None else self.prior_mean.values(beacon, data, param)
+            residuals.append(measured - (0.0 if at is None else at) - trend[0] - trend[1] * data[:, 0]
+                             - trend[2] * data[:, 1])
+        scale = self.noise_scale(beacon)
+        noise = np.diag([self._cell_var(cells[k], scale) for k in keys])
+        d2 = np.sum((data[:, None, :] - data[None, :, :]) ** 2, axis=-1)
+        occam = [0.0] + [0.5 * math.log(len(keys))] * (len(params) - 1)  # one more free parameter
+        top, best, which = -math.inf, (self._prior_var, self.config.length_scale), 0
+        for ell in lengths:
+            corr = np.exp(-0.5 * d2 / ell ** 2)
+            for sigma in sigmas:
+                chol = cholesky(sigma * sigma * corr + noise, lower=True)
+                logdet = float(np.sum(np.log(np.diag(chol))))
+                for i, e in enumerate(residuals):
+                    a = solve_triangular(chol, e, lower=True)
+                    score = -0.5 * float(a @ a) - logdet - occam[i]
+                    if score > top:
+                        top, best, which = score, (sigma * sigma, ell), i
+        param = params[which]
+        return trends[which], (best[0], best[1], None if param is None or which == 0 else param)
 
     def use_prior(self, hyper: dict) -> None:
         """Make these (trend, prior variance, length scale) the beacons' GP priors (from `fitted_prior`)."""
         self.hyper.update(hyper)
         self._grids.clear()
+        self._uncovered.clear()
         # every tile near data is recomputed with the new prior: those a prediction from a tile with cells reaches
         span = -(-self._reach() // self.config.tile_cells)
         for b, (tx, ty) in self._tiles:
@@ -347,13 +400,15 @@ class CellGPMap:
                 for j in range(ty - span, ty + span + 1):
                     self._dirty.add((b, (i, j)))
 
-    def _trend(self, beacon: str, cells: dict[CellKey, CellSums]) -> tuple[float, float, float]:
-        """Weighted least squares plane through a beacon's cells (weights: the cells' information); the slopes
+    def _trend(self, beacon: str, cells: dict[CellKey, CellSums], phys: np.ndarray | None = None
+               ) -> tuple[float, float, float]:
+        """Weighted least squares plane through a beacon's cells less the physical mean `phys` at them, in the
+        cells' order (weights: the cells' information); the slopes
         are 0 when the cells do not span the floor in two directions (a single straight pass) or the map's
         `trend_slopes` is off."""
         keys = list(cells)
         xy = np.array([[(k[0] + 0.5) * self.config.cell, (k[1] + 0.5) * self.config.cell] for k in keys])
-        e = np.array([cells[k].mean for k in keys]) - self._physical(beacon, xy)
+        e = np.array([cells[k].mean for k in keys]) - (0.0 if phys is None else phys)
         scale = self.noise_scale(beacon)
         w = np.array([1.0 / self._cell_var(cells[k], scale) for k in keys])
         centre = (w[:, None] * xy).sum(axis=0) / w.sum()
@@ -386,11 +441,20 @@ class RangeErrorMap(CellGPMap):
 
     def correction(self, beacon: str, x: float, y: float) -> tuple[float, float, float]:
         """What a range filter applies to beacon's range at (x, y): (mean, variance, decorrelation length). A beacon
-        the map holds no sample of near (x, y) (`covers`), with no physical model, gets none (0, 0, inf): the map's
-        prior would only claim an error spread the filter's own bias state already carries, and weaken every range
-        it is added to; and its fitted trend, carried from where the lead mapped to where it never did, is an
-        extrapolation (a lead that refused the samples of half the floor fits it on the other half)."""
-        if self.prior_mean is None and not self.covers(beacon, x, y):
+        the map holds no sample of near (x, y) (`covers`) gets none (0, 0, inf) unless its physical mean predicts a
+        detour there: the map's prior would only claim an error spread the filter's own bias state already carries,
+        and weaken every range it is added to; and its fitted trend, carried from where the lead mapped to where it
+        never did, is an extrapolation (a lead that refused the samples of half the floor fits it on the other
+        half). Where the physical mean predicts a detour, the prior (that mean, the trend, the prior variance)."""
+        if not self.covers(beacon, x, y) and not self._detour_at(beacon, x, y):
             return 0.0, 0.0, math.inf
         mean, var = self.lookup(beacon, x, y)
         return mean, var, self.residual_length(beacon)
+
+    def _detour_at(self, beacon: str, x: float, y: float) -> bool:
+        """Whether the physical mean is non-zero at (x, y)'s cell (False without one)."""
+        if self.prior_mean is None or self._prior(beacon)[3] is None:
+            return False
+        cell = self.config.cell
+        centre = np.array([[(math.floor(x / cell) + 0.5) * cell, (math.floor(y / cell) + 0.5) * cell]])
+        return bool(self._physical(beacon, centre)[0] != 0.0)

@@ -1,0 +1,142 @@
+"""The range-error GP's physical mean from the occupancy map: path geometry over / around an obstacle on hand-made
+grids, the obstacle height fitted from the lead's cells (or not, falling back to the zero mean), the same correction
+on the lead and on a client that received the map over the wire."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from assistloc_host.nav.occupancy import OccupancyMap
+from assistloc_host.nav.occupancy_codec import decode_occupancy, encode_occupancy
+from assistloc_host.ranging.detour_mean import DetourMean
+from assistloc_host.ranging.error_map import CellSums, RangeErrorMap
+
+RES = 0.05
+BEACON = (8.1, 2.1, 3.0)  # x, y, height above the floor
+RECEIVER_Z = 0.2
+
+
+def grid(*boxes: tuple[float, float, float, float]) -> OccupancyMap:
+    """A 10 x 4 m free floor with occupied boxes (x0, y0, x1, y1), cell edges on multiples of RES."""
+    occ = np.zeros((80, 200), bool)
+    for x0, y0, x1, y1 in boxes:
+        occ[round(y0 / RES):round(y1 / RES), round(x0 / RES):round(x1 / RES)] = True
+    return OccupancyMap.from_occupied(occ, RES, (0.0, 0.0))
+
+
+WALL = (5.0, 0.0, 5.05, 4.0)  # a wall across the floor, lidar-thin: around its ends is far
+PILLAR = (4.8, 1.8, 5.2, 2.2)
+
+
+def straight(px: float, py: float) -> float:
+    return math.hypot(math.hypot(BEACON[0] - px, BEACON[1] - py), BEACON[2] - RECEIVER_Z)
+
+
+def test_over_a_wall_is_the_taut_string_over_its_top_edge_and_nothing_below_the_ray():
+    m = DetourMean(grid(WALL), {"1": BEACON}, RECEIVER_Z)
+    # receiver (2.1, 2.1) (its cell's centre), beacon 6 m away; the wall's face at s = 2.9..2.95 m
+    ray_at_wall = RECEIVER_Z + (BEACON[2] - RECEIVER_Z) * 2.9 / 6.0
+    assert m.excess("1", 2.05, 2.05, ray_at_wall - 0.05) == 0.0  # the ray passes above it
+    for h in (2.0, 2.5):
+        # the string bends over the near top edge (the first sample inside the wall, s = 2.9 m) and, the beacon
+        # being higher than the wall, clears the far one on its way up
+        over = math.hypot(2.9, h - RECEIVER_Z) + math.hypot(6.0 - 2.9, BEACON[2] - h)
+        assert m.excess("1", 2.05, 2.05, h) == pytest.approx(over - straight(2.1, 2.1), abs=1e-9)
+    assert m.excess("1", 2.05, 2.05, 2.5) > m.excess("1", 2.05, 2.05, 2.0) > 0.03  # higher: longer
+
+
+def test_around_a_pillar_taller_than_the_beacon_is_the_floor_path_round_its_corner():
+    m = DetourMean(grid(PILLAR), {"1": BEACON}, RECEIVER_Z)
+    # (2.1, 2.1) -> (8.1, 2.1) passes 0.1 m below the pillar's top corners: round them, lifted to 3-D
+    floor_path = math.hypot(2.7, 0.1) + 0.4 + math.hypot(2.9, 0.1)
+    around = math.hypot(floor_path, BEACON[2] - RECEIVER_Z) - straight(2.1, 2.1)
+    assert m.excess("1", 2.05, 2.05, 4.0) == pytest.approx(around, abs=1e-9)
+    # a receiver whose ray misses the pillar, and one on the free floor beside it: no detour
+    assert m.excess("1", 2.05, 0.45, 4.0) == 0.0
+    assert m.geometry("1", 2.05, 3.65) is None
+
+
+def test_no_obstacle_unknown_cells_and_a_beacon_of_unknown_position_give_no_detour():
+    free = DetourMean(grid(), {"1": BEACON}, RECEIVER_Z)
+    assert all(free.excess("1", x, y, 5.0) == 0.0 for x in np.linspace(0.1, 9.9, 7) for y in (0.3, 2.1, 3.7))
+    unknown = grid(WALL)
+    data = unknown.data.copy()
+    data[data == 100] = -1
+    assert DetourMean(OccupancyMap(data, RES, (0.0, 0.0)), {"1": BEACON}, RECEIVER_Z).geometry("1", 2.05, 2.05) \
+        is None
+    m = DetourMean(grid(WALL), {"1": BEACON}, RECEIVER_Z)
+    assert m.params("2") == (0.0,) and not m.values("2", np.array([[2.1, 2.1]]), 2.0).any()
+
+
+def detour_field(m: DetourMean, x: float, y: float) -> float:
+    """The true error of this hand-made world: a 2.5 m wall's detour plus a 0.02 m common offset."""
+    return m.excess("1", x, y, 2.5) + 0.02
+
+
+def survey(emap: RangeErrorMap, truth, seed: int = 3, xs=np.arange(0.3, 4.0, 0.2)) -> None:
+    """The lead's pings on rows west of the wall, 0.03 m range noise."""
+    rng = np.random.default_rng(seed)
+    t = 0.0
+    for y in np.arange(0.3, 3.8, 0.4):
+        for x in xs:
+            for _ in range(3):
+                emap.add_error("1", t, x, y, truth(x, y) + rng.normal(0.0, 0.03), 0.03 ** 2)
+                t += 0.1
+
+
+def test_the_height_is_fitted_from_the_lead_cells_and_predicts_the_detour_where_it_never_drove():
+    occ = grid((5.0, 2.0, 5.05, 4.0))  # the south half open: line of sight there, the detour grows northward
+    m = DetourMean(occ, {"1": BEACON}, RECEIVER_Z)
+    emap = RangeErrorMap(prior_mean=m)
+    survey(emap, lambda x, y: detour_field(m, x, y), xs=np.arange(0.3, 2.4, 0.2))
+    emap.fit_prior()
+    # in use; 2.5 or 3 m (where the path round the wall's south end is the shorter, the height does not show)
+    assert emap.hyper["1"][3] in (2.5, 3.0)
+    plain = RangeErrorMap()
+    survey(plain, lambda x, y: detour_field(m, x, y), xs=np.arange(0.3, 2.4, 0.2))
+    plain.fit_prior()
+    # 1.5-2.4 m east of the last mapped column, north: the detour grows toward the wall (0.1-0.57 m); the map
+    # without the mean carries its fitted trend instead
+    far = [(x, y) for x in (3.9, 4.3, 4.7) for y in (2.7, 3.1, 3.5)]
+    truth = np.array([detour_field(m, x, y) for x, y in far])
+    with_mean = np.array([emap.correction("1", x, y)[0] for x, y in far])
+    without = np.array([plain.lookup("1", x, y)[0] for x, y in far])
+    assert np.sqrt(np.mean((with_mean - truth) ** 2)) < 0.02
+    assert np.sqrt(np.mean((without - truth) ** 2)) > 2 * np.sqrt(np.mean((with_mean - truth) ** 2))
+
+
+def test_without_support_in_the_cells_the_fit_falls_back_to_the_zero_mean_and_the_map_of_today():
+    m = DetourMean(grid(WALL), {"1": BEACON}, RECEIVER_Z)
+    emap, plain = RangeErrorMap(prior_mean=m), RangeErrorMap()
+    flat = lambda x, y: 0.02  # noqa: E731 - the wall is lower than the ray: no detour in the data
+    survey(emap, flat)
+    survey(plain, flat)
+    emap.fit_prior()
+    plain.fit_prior()
+    assert emap.hyper["1"][3] is None
+    pts = [(x, y) for x in np.linspace(0.1, 9.9, 15) for y in (0.3, 2.1, 3.7)]
+    assert [emap.correction("1", x, y) for x, y in pts] == [plain.correction("1", x, y) for x, y in pts]
+
+
+def test_lead_and_client_compute_the_same_correction_from_the_map_received_over_the_wire():
+    occ = grid(WALL, PILLAR)
+    beacons = {"1": BEACON, "2": (1.0, 3.5, 2.8)}
+    lead = RangeErrorMap(prior_mean=DetourMean(occ, beacons, RECEIVER_Z))
+    truth = DetourMean(occ, beacons, RECEIVER_Z)
+    survey(lead, lambda x, y: truth.excess("1", x, y, 2.5))
+    lead.fit_prior()
+    client = RangeErrorMap()
+    for b, cells in lead.cells.items():  # the cells as the replica installs them
+        for k, c in cells.items():
+            client.put_cell(b, k, CellSums(*c.as_tuple()))
+    client.fit_prior()
+    received = decode_occupancy(encode_occupancy(occ, 1)).map
+    client.use_physical_mean(DetourMean(received, beacons, RECEIVER_Z))
+    assert client.hyper["1"][3] == lead.hyper["1"][3] == 2.5
+    pts = [(x, y) for x in np.linspace(0.1, 9.9, 25) for y in np.linspace(0.1, 3.9, 9)]
+    got = np.array([client.correction("1", x, y) for x, y in pts])
+    assert np.array_equal(got, np.array([lead.correction("1", x, y) for x, y in pts]))
+    assert np.count_nonzero(got[:, 0] > 0.05) > 10  # the wall's detours are in it
