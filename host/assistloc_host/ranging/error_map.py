@@ -232,17 +232,19 @@ class CellGPMap:
         if g is None:
             if self.prior_mean is None:
                 return float(self._mean(beacon, np.array([[x, y]]))[0]), self._prior(beacon)[1]
-            return self._prior_lookup(beacon, ix, iy)
+            return self._prior_lookup(beacon, ix, iy)[:2]
         i = (ix % n) * n + iy % n
         return g[0][i], g[1][i]
 
-    def _prior_lookup(self, beacon: str, ix: int, iy: int) -> tuple[float, float]:
-        """The prior at a cell no data reaches, cached per cell (the physical mean costs a path search)."""
+    def _prior_lookup(self, beacon: str, ix: int, iy: int) -> tuple[float, float, bool]:
+        """The prior at a cell no data reaches (mean, variance, whether the physical mean predicts a detour there),
+        cached per cell (the physical mean costs a path search)."""
         key = (beacon, ix, iy)
         hit = self._uncovered.get(key)
         if hit is None:
             centre = np.array([[(ix + 0.5) * self.config.cell, (iy + 0.5) * self.config.cell]])
-            hit = self._uncovered[key] = (float(self._mean(beacon, centre)[0]), self._prior(beacon)[1])
+            hit = self._uncovered[key] = (float(self._mean(beacon, centre)[0]), self._prior(beacon)[1],
+                                          bool(self._physical(beacon, centre)[0] != 0.0))
         return hit
 
     def covers(self, beacon: str, x: float, y: float) -> bool:
@@ -446,15 +448,11 @@ class RangeErrorMap(CellGPMap):
         and weaken every range it is added to; and its fitted trend, carried from where the lead mapped to where it
         never did, is an extrapolation (a lead that refused the samples of half the floor fits it on the other
         half). Where the physical mean predicts a detour, the prior (that mean, the trend, the prior variance)."""
-        if not self.covers(beacon, x, y) and not self._detour_at(beacon, x, y):
-            return 0.0, 0.0, math.inf
-        mean, var = self.lookup(beacon, x, y)
-        return mean, var, self.residual_length(beacon)
-
-    def _detour_at(self, beacon: str, x: float, y: float) -> bool:
-        """Whether the physical mean is non-zero at (x, y)'s cell (False without one)."""
+        if self.covers(beacon, x, y):
+            mean, var = self.lookup(beacon, x, y)
+            return mean, var, self.residual_length(beacon)
         if self.prior_mean is None or self._prior(beacon)[3] is None:
-            return False
-        cell = self.config.cell
-        centre = np.array([[(math.floor(x / cell) + 0.5) * cell, (math.floor(y / cell) + 0.5) * cell]])
-        return bool(self._physical(beacon, centre)[0] != 0.0)
+            return 0.0, 0.0, math.inf
+        mean, var, detour = self._prior_lookup(beacon, math.floor(x / self.config.cell),
+                                               math.floor(y / self.config.cell))
+        return (mean, var, self.residual_length(beacon)) if detour else (0.0, 0.0, math.inf)
