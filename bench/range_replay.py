@@ -31,7 +31,7 @@ from assistloc_host.agent import estimators as E  # noqa: E402
 from assistloc_host.localization import Beacon, BeaconTable  # noqa: E402
 from assistloc_host.localization.magnetic_map import MagneticMap  # noqa: E402
 from assistloc_host.nav.occupancy import OccupancyMap  # noqa: E402
-from assistloc_host.ranging.detour_mean import DetourMean  # noqa: E402
+from assistloc_host.ranging.detour_mean import BLUR_CELLS, DetourMean  # noqa: E402
 from assistloc_host.ranging.error_map import CellGPMap, RangeErrorMap  # noqa: E402
 from assistloc_host.ranging.range_filter import RangeFilterConfig  # noqa: E402
 from assistloc_host.sim.scenario import load_scenario  # noqa: E402
@@ -58,11 +58,13 @@ def _occupancy(omap) -> tuple | None:
     return None if omap is None else (np.array(omap.data), omap.resolution, tuple(omap.origin))
 
 
-def capture(scenario_name: str, seed: int, out: str, max_sim_s: float | None) -> None:
+def capture(scenario_name: str, seed: int, out: str, max_sim_s: float | None, occupancy: bool = True) -> None:
     from assistloc_host.experiment.lockstep import LockstepExperiment
 
     for name in INPUTS:
         setattr(E.EstimatorBank, name, _logged(name))
+    if not occupancy:  # the clients' range maps take no physical mean from the map they plan on: the code before it
+        RangeErrorMap.use_physical_mean = lambda self, mean, refit=True: None
     scenario = load_scenario(scenario_name)
     t0 = time.time()
     kw = {} if max_sim_s is None else {"max_sim_s": max_sim_s}
@@ -105,23 +107,24 @@ def _rebuild(kind: type[CellGPMap], config, cells: dict) -> CellGPMap:
     return m
 
 
-def detour_mean(d: dict, scenario) -> DetourMean | None:
+def detour_mean(d: dict, scenario, blur: int = BLUR_CELLS) -> DetourMean | None:
     """The physical mean the client's agent takes from the occupancy map it received (`use_map`); None without."""
     if d.get("occupancy") is None:
         return None
     data, resolution, origin = d["occupancy"]
     beacons = {str(b.id): (b.x, b.y, b.z) for b in scenario.beacons}
     return DetourMean(OccupancyMap(data, resolution, origin), beacons, d["receiver_offset"][2],
-                      d["range_config"].cell)
+                      d["range_config"].cell, blur=blur)
 
 
-def estimator(d: dict, scenario, variant: str, rid: str, occupancy: bool = True) -> E.RangeEstimator:
+def estimator(d: dict, scenario, variant: str, rid: str, occupancy: bool = True,
+              blur: int = BLUR_CELLS) -> E.RangeEstimator:
     """A fresh range variant of client `rid`, configured as its agent configures it (`range_config`); with the
     captured occupancy map's detour mean unless `occupancy` is False (the code before it)."""
     assisted = E.RANGE_VARIANTS[variant]
     beacons = BeaconTable(Beacon(b.id, b.x, b.y, b.z) for b in scenario.beacons)
     rmap = _rebuild(RangeErrorMap, d["range_config"], d["range_cells"]) if assisted else None
-    if rmap is not None and occupancy and (detour := detour_mean(d, scenario)) is not None:
+    if rmap is not None and occupancy and (detour := detour_mean(d, scenario, blur)) is not None:
         rmap.use_physical_mean(detour)
     mmap = _rebuild(MagneticMap, d["magnetic_config"], d["magnetic_cells"]) if assisted else None
     config = E.range_config(variant, RangeFilterConfig(stated_sigma=d["range_sigma"]),
@@ -152,6 +155,22 @@ def replay(d: dict, est: E.RangeEstimator) -> np.ndarray:
     return np.asarray(est.history, float).reshape(-1, 7)
 
 
+def correction_cost(est: E.RangeEstimator, hist: np.ndarray) -> dict:
+    """µs per `correction` of the assisted map over the replayed positions and every beacon: the first pass (the
+    physical mean's path geometry computed as it is met) and a second one (cached)."""
+    emap = est.error_map
+    beacons = sorted(emap.cells)
+    pts = hist[:, 1:3].tolist()
+    out = {}
+    for name in ("correction_first_us", "correction_us"):
+        t0 = time.perf_counter()
+        for x, y in pts:
+            for b in beacons:
+                emap.correction(b, x, y)
+        out[name] = round((time.perf_counter() - t0) / max(len(pts) * len(beacons), 1) * 1e6, 2)
+    return out
+
+
 def figures(d: dict, truth: np.ndarray, hist: np.ndarray) -> dict:
     """RMSE, p95, last-10-minute p95, mean position NEES over the client's route."""
     h = hist[(hist[:, 0] >= d["t_start"]) & (hist[:, 0] <= d["t_end"])]
@@ -174,17 +193,21 @@ def main() -> None:
     c.add_argument("scenario")
     c.add_argument("seed", type=int)
     c.add_argument("out")
-    c.add_argument("--max-sim-s", type=float, default=None)
+    c.add_argument("--max-sim-s", type=float, default=None,
+                   help="sim-time limit (the experiment's default is 900 s; warehouse-long needs its 2,400 s)")
+    c.add_argument("--no-occupancy", action="store_true",
+                   help="run without the occupancy map's detour mean (the route of the code before it)")
     r = sub.add_parser("replay")
     r.add_argument("capture")
     r.add_argument("--check", action="store_true", help="compare with the captured tracks (same code: equal)")
     r.add_argument("--clients", nargs="*", default=None)
     r.add_argument("--json", default=None)
+    r.add_argument("--detour-blur", type=int, default=BLUR_CELLS, help="the detour mean's averaging, cells each side")
     r.add_argument("--no-occupancy", action="store_true",
                    help="replay without the captured occupancy map's detour mean (the code before it)")
     args = ap.parse_args()
     if args.cmd == "capture":
-        capture(args.scenario, args.seed, args.out, args.max_sim_s)
+        capture(args.scenario, args.seed, args.out, args.max_sim_s, not args.no_occupancy)
         return
     with open(args.capture, "rb") as fh:
         data = pickle.load(fh)
@@ -197,8 +220,13 @@ def main() -> None:
         out[rid] = {}
         for variant in ("odom_mag_ranges_assisted", "odom_mag_ranges", "odom_mag_ranges_wheel_errors"):
             t0 = time.perf_counter()
-            hist = replay(d, estimator(d, scenario, variant, rid, not args.no_occupancy))
+            est = estimator(d, scenario, variant, rid, not args.no_occupancy, args.detour_blur)
+            hist = replay(d, est)
             f = figures(d, truth, hist)
+            if est.error_map is not None:
+                est.error_map.clear_caches()  # the first pass as a client meets it
+                f.update(correction_cost(est, hist))
+                f["detour_heights"] = {b: h[3] for b, h in est.error_map.hyper.items()}
             f["replay_s"] = round(time.perf_counter() - t0, 1)
             if args.check and variant in d["histories"]:  # a variant new since the capture has no run to match
                 rec = np.asarray(d["histories"][variant], float).reshape(-1, 7)

@@ -140,3 +140,21 @@ def test_lead_and_client_compute_the_same_correction_from_the_map_received_over_
     got = np.array([client.correction("1", x, y) for x, y in pts])
     assert np.array_equal(got, np.array([lead.correction("1", x, y) for x, y in pts]))
     assert np.count_nonzero(got[:, 0] > 0.05) > 10  # the wall's detours are in it
+
+
+def test_the_mean_is_averaged_over_a_cell_each_side_and_its_spread_is_its_variance_at_a_shadow_edge():
+    m = DetourMean(grid((5.0, 2.0, 5.05, 4.0)), {"1": BEACON}, RECEIVER_Z)
+    c = m.cell
+    # along y at x = 4.1: line of sight far south, detour far north, the shadow's edge between
+    ys = np.arange(0.5, 3.9, c) + 0.5 * c
+    pts = np.column_stack([np.full(len(ys), 4.1), ys])
+    sharp = np.array([m.excess("1", x, y, 2.5) for x, y in pts])
+    mean, var = m.values("1", pts, 2.5), m.variances("1", pts, 2.5)
+    for i in range(1, len(ys) - 1):
+        block = [m.excess("1", (math.floor(4.1 / c) + dx + 0.5) * c, (math.floor(ys[i] / c) + dy + 0.5) * c, 2.5)
+                 for dx in (-1, 0, 1) for dy in (-1, 0, 1)]
+        assert mean[i] == pytest.approx(np.mean(block), abs=1e-12) and var[i] == pytest.approx(np.var(block))
+    edge = int(np.argmax(sharp > 0))
+    assert sharp[edge - 2] == 0.0 and var[edge - 2] == 0.0  # all nine cells in line of sight
+    assert var[edge] > 0.0 and 0.0 < mean[edge - 1] < sharp[edge + 1]
+    assert not m.values("1", pts, None).any() and not m.variances("1", pts, 0.0).any()  # the null: nothing

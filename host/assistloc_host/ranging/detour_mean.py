@@ -37,6 +37,10 @@ from ..nav.occupancy import OCCUPIED, OccupancyMap
 # receiver above the floor: the zero mean). Up to a room's height; the beacons of the built-ins hang at 4.8-6 m.
 HEIGHTS = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0)
 
+# lookup cells each side over which the mean is averaged: a 3 x 3 block of 0.2 m cells is a position spread of
+# 0.6 / sqrt(12) = 0.17 m, the client's position error in warehouse-long (0.1-0.2 m RMS); a sharp shadow edge taken
+# at a position that far off is a wrong correction with a small variance
+BLUR_CELLS = 1
 _Geometry = tuple[float, float, float, float, float, float]  # (D, z_r, z_b, s_1, s_2, around excess 3-D)
 
 
@@ -45,7 +49,7 @@ class DetourMean:
     H)` at points (n x 2), `params(beacon)` the candidate heights (the first the null)."""
 
     def __init__(self, occupancy: OccupancyMap, beacons: Mapping[str, Sequence[float]], receiver_z: float,
-                 cell: float = 0.2, heights: Sequence[float] = HEIGHTS) -> None:
+                 cell: float = 0.2, heights: Sequence[float] = HEIGHTS, blur: int = BLUR_CELLS) -> None:
         if not (cell > 0 and math.isfinite(receiver_z)):
             raise ValueError(f"cell must be > 0 and receiver_z finite, got {cell}, {receiver_z}")
         self.occupancy = occupancy
@@ -53,6 +57,8 @@ class DetourMean:
         self.receiver_z = float(receiver_z)
         self.cell = float(cell)
         self.heights = tuple(float(h) for h in heights)
+        self.blur = int(blur)
+        self._blurred: dict[tuple[str, int, int, float], tuple[float, float]] = {}
         occupied = occupancy.data == OCCUPIED
         self._occupied = occupied
         # 8-connected obstacles; each one's convex hull (of its cells' corners) for the path around it
@@ -67,15 +73,40 @@ class DetourMean:
             self._corners.append(_hull_points(pts))
         self._geometry: dict[tuple[str, int, int], _Geometry | None] = {}
 
+    def clear_caches(self) -> None:
+        """Forget every cached geometry and mean."""
+        self._geometry.clear()
+        self._blurred.clear()
+
     def params(self, beacon: str) -> tuple[float, ...]:
         """Candidate obstacle heights for this beacon; the null (0 m) only for a beacon of unknown position."""
         return self.heights if beacon in self.beacons else self.heights[:1]
 
     def values(self, beacon: str, pts: np.ndarray, height: float | None) -> np.ndarray:
-        """The mean at points (n x 2) for obstacles `height` m high (None or 0: zero)."""
+        """The mean at points (n x 2) for obstacles `height` m high (None or 0: zero): the excess averaged over the
+        `blur` cells around each point's cell, the receiver's position uncertainty."""
+        return self._moments(beacon, pts, height)[:, 0]
+
+    def variances(self, beacon: str, pts: np.ndarray, height: float | None) -> np.ndarray:
+        """The spread of the excess over those cells: what the mean's error is where the position is uncertain
+        by a cell or so across a shadow's edge."""
+        return self._moments(beacon, pts, height)[:, 1]
+
+    def _moments(self, beacon: str, pts: np.ndarray, height: float | None) -> np.ndarray:
         if not height or beacon not in self.beacons:
-            return np.zeros(len(pts))
-        return np.array([self.excess(beacon, float(x), float(y), height) for x, y in pts])
+            return np.zeros((len(pts), 2))
+        out = np.empty((len(pts), 2))
+        k, c = self.blur, self.cell
+        for i, (x, y) in enumerate(pts):
+            ix, iy = math.floor(x / c), math.floor(y / c)
+            key = (beacon, ix, iy, height)
+            hit = self._blurred.get(key)
+            if hit is None:
+                v = np.array([self.excess(beacon, (ix + dx + 0.5) * c, (iy + dy + 0.5) * c, height)
+                              for dx in range(-k, k + 1) for dy in range(-k, k + 1)])
+                hit = self._blurred[key] = (float(v.mean()), float(v.var()))
+            out[i] = hit
+        return out
 
     def excess(self, beacon: str, x: float, y: float, height: float) -> float:
         """Shortest path over or around obstacles `height` m high minus the straight path, at (x, y)'s cell."""

@@ -190,6 +190,13 @@ class CellGPMap:
             return np.zeros(len(pts))
         return self.prior_mean.values(beacon, pts, param)
 
+    def _physical_var(self, beacon: str, pts: np.ndarray) -> np.ndarray:
+        """The physical model's own variance at the points (0 without a model, a fit or a `variances`)."""
+        param = self._prior(beacon)[3]
+        if self.prior_mean is None or param is None or not hasattr(self.prior_mean, "variances"):
+            return np.zeros(len(pts))
+        return self.prior_mean.variances(beacon, pts, param)
+
     def use_physical_mean(self, prior_mean: PhysicalMean | None, refit: bool = True) -> None:
         """A new physical model (a new occupancy map; None: none); `refit`: every channel's prior is refitted now
         when the map holds cells (else the parameters of the old model's fit stay until the next fit)."""
@@ -243,9 +250,16 @@ class CellGPMap:
         hit = self._uncovered.get(key)
         if hit is None:
             centre = np.array([[(ix + 0.5) * self.config.cell, (iy + 0.5) * self.config.cell]])
-            hit = self._uncovered[key] = (float(self._mean(beacon, centre)[0]), self._prior(beacon)[1],
+            hit = self._uncovered[key] = (float(self._mean(beacon, centre)[0]),
+                                          self._prior(beacon)[1] + float(self._physical_var(beacon, centre)[0]),
                                           bool(self._physical(beacon, centre)[0] != 0.0))
         return hit
+
+    def clear_caches(self) -> None:
+        """Forget the cached prior of cells no data reaches and the physical model's (for timing a cold lookup)."""
+        self._uncovered.clear()
+        if hasattr(self.prior_mean, "clear_caches"):
+            self.prior_mean.clear_caches()
 
     def covers(self, beacon: str, x: float, y: float) -> bool:
         """Whether a cell of the channel lies within the prediction's reach of (x, y)'s tile (`support` length
@@ -287,7 +301,7 @@ class CellGPMap:
         v = solve_triangular(chol, k_qd.T, lower=True)
         alpha_half = solve_triangular(chol, e, lower=True)
         mean = self._mean(beacon, query) + v.T @ alpha_half
-        var = np.maximum(prior_var - np.sum(v * v, axis=0), 1e-12)
+        var = np.maximum(prior_var - np.sum(v * v, axis=0), 1e-12) + self._physical_var(beacon, query)
         self._grids[tile] = (mean.tolist(), var.tolist())
 
     def _cell_var(self, c: CellSums, scale: float = 1.0) -> float:
