@@ -68,7 +68,7 @@ def test_no_obstacle_unknown_cells_and_a_beacon_of_unknown_position_give_no_deto
     assert DetourMean(OccupancyMap(data, RES, (0.0, 0.0)), {"1": BEACON}, RECEIVER_Z).geometry("1", 2.05, 2.05) \
         is None
     m = DetourMean(grid(WALL), {"1": BEACON}, RECEIVER_Z)
-    assert m.params("2") == (0.0,) and not m.values("2", np.array([[2.1, 2.1]]), 2.0).any()
+    assert not m.values("2", np.array([[2.1, 2.1]]), 2.0).any()
 
 
 def detour_field(m: DetourMean, x: float, y: float) -> float:

@@ -3,9 +3,9 @@
 Ultrasound that cannot go straight from a ceiling beacon to the receiver arrives first along the shortest path that
 bends over the top edge of the obstacle in the way or around its side (diffraction at an edge), so the range the
 receiver measures is that path's length, not the straight one. A 2-D lidar map shows where the obstacles stand but
-not how high they are: the height H (m above the floor) is a hyperparameter of the mean, one per beacon (the
-obstacles between a beacon and the floor it covers), chosen with the GP's other hyperparameters
-(`CellGPMap.fitted_prior`, type-II maximum likelihood with a BIC charge against H = 0, the zero mean).
+not how high they are: the height H (m above the floor) is a hyperparameter of the mean, one for the map (every
+beacon sees the same obstacles), chosen with the GP's other hyperparameters (`CellGPMap.fitted_prior`, type-II
+maximum likelihood summed over the beacons, with a BIC charge against H = 0, the zero mean).
 
 Geometry, for a receiver at p (height z_r) and a beacon b (height z_b), D the horizontal distance, s the horizontal
 distance from p along the segment p->b projected on the floor:
@@ -79,8 +79,8 @@ class DetourMean:
         self._blurred.clear()
 
     def params(self, beacon: str) -> tuple[float, ...]:
-        """Candidate obstacle heights for this beacon; the null (0 m) only for a beacon of unknown position."""
-        return self.heights if beacon in self.beacons else self.heights[:1]
+        """Candidate obstacle heights (one for the map: the same for every beacon), the null (0 m) first."""
+        return self.heights
 
     def values(self, beacon: str, pts: np.ndarray, height: float | None) -> np.ndarray:
         """The mean at points (n x 2) for obstacles `height` m high (None or 0: zero): the excess averaged over the

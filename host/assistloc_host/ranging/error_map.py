@@ -350,26 +350,40 @@ class CellGPMap:
     def fitted_prior(self, lengths=None, sigmas=None, max_cells: int = 300) -> dict:
         """What `fit_prior` fits, beacon -> (trend, prior variance, length scale, physical parameter), without using
         it: reads the cells only, so it may run on another thread over a copy of them. Grids: the class's
-        prior_lengths and prior_sigmas unless given. With a physical mean, its parameter is one more hyperparameter
-        on the same marginal likelihood (the trend refitted to what each value leaves), charged the BIC's
-        1/2 log n against its null (a zero mean): a model the cells do not support falls back to the map without
-        it."""
+        prior_lengths and prior_sigmas unless given. With a physical mean, its parameter is one more hyperparameter,
+        one for the whole map (the obstacles are the same for every channel): the value that maximises the sum over
+        channels of each one's log marginal likelihood (its trend refitted to what the value leaves, its sigma and
+        length scale at their best), charged the BIC's 1/2 log n (n the cells fitted) against the null, a zero mean.
+        A model the cells do not support falls back to the map without it, and one channel's zone that happens to
+        look like a detour does not make the others take it."""
         lengths = self.prior_lengths if lengths is None else lengths
         sigmas = self.prior_sigmas if sigmas is None else sigmas
-        out = {}
+        params = [None] if self.prior_mean is None else list(self.prior_mean.params(""))
+        fits, out = {}, {}
         for beacon, cells in self.cells.items():
             w = sum(c.w for c in cells.values())
             if w <= 0.0:
                 continue
-            trend = (sum(c.we for c in cells.values()) / w, 0.0, 0.0)
-            best = (self._prior_var, self.config.length_scale, None)
             if len(cells) >= 5:
-                trend, best = self._fit_channel(beacon, cells, lengths, sigmas, max_cells)
-            out[beacon] = (trend, best[0], best[1], best[2])
+                fits[beacon] = self._fit_channel(beacon, cells, lengths, sigmas, max_cells, params)
+            else:
+                out[beacon] = ((sum(c.we for c in cells.values()) / w, 0.0, 0.0), self._prior_var,
+                               self.config.length_scale, None)
+        if fits:
+            n = sum(f[0] for f in fits.values())
+            occam = [0.0] + [0.5 * math.log(n)] * (len(params) - 1)  # one more free parameter
+            totals = [sum(f[1][i][0] for f in fits.values()) - occam[i] for i in range(len(params))]
+            which = max(range(len(params)), key=lambda i: (totals[i], -i))  # ties: the simpler (earlier) value
+            param = None if which == 0 else params[which]
+            for beacon, (_, table) in fits.items():
+                _, trend, var, ell = table[which]
+                out[beacon] = (trend, var, ell, param)
         return out
 
-    def _fit_channel(self, beacon: str, cells: dict[CellKey, CellSums], lengths, sigmas, max_cells: int):
-        """(trend, (prior variance, length scale, physical parameter)) of one channel by type-II ML over the grids."""
+    def _fit_channel(self, beacon: str, cells: dict[CellKey, CellSums], lengths, sigmas, max_cells: int,
+                     params: list) -> tuple[int, list[tuple[float, tuple[float, float, float], float, float]]]:
+        """(cells fitted, per physical parameter (best log marginal likelihood, trend, prior variance, length
+        scale)) of one channel by type-II ML over the grids."""
         all_keys = list(cells)
         all_xy = np.array([[(k[0] + 0.5) * self.config.cell, (k[1] + 0.5) * self.config.cell] for k in all_keys])
         keys = sorted(cells)
@@ -377,7 +391,6 @@ class CellGPMap:
             keys = keys[:: math.ceil(len(keys) / max_cells)]
         data = np.array([[(k[0] + 0.5) * self.config.cell, (k[1] + 0.5) * self.config.cell] for k in keys])
         measured = np.array([cells[k].mean for k in keys])
-        params = [None] if self.prior_mean is None else list(self.prior_mean.params(beacon))
         residuals, trends = [], []
         for param in params:
             phys = None if param is None else self.prior_mean.values(beacon, all_xy, param)
@@ -389,8 +402,7 @@ class CellGPMap:
         scale = self.noise_scale(beacon)
         noise = np.diag([self._cell_var(cells[k], scale) for k in keys])
         d2 = np.sum((data[:, None, :] - data[None, :, :]) ** 2, axis=-1)
-        occam = [0.0] + [0.5 * math.log(len(keys))] * (len(params) - 1)  # one more free parameter
-        top, best, which = -math.inf, (self._prior_var, self.config.length_scale), 0
+        best = [(-math.inf, self._prior_var, self.config.length_scale)] * len(params)
         for ell in lengths:
             corr = np.exp(-0.5 * d2 / ell ** 2)
             for sigma in sigmas:
@@ -398,11 +410,10 @@ class CellGPMap:
                 logdet = float(np.sum(np.log(np.diag(chol))))
                 for i, e in enumerate(residuals):
                     a = solve_triangular(chol, e, lower=True)
-                    score = -0.5 * float(a @ a) - logdet - occam[i]
-                    if score > top:
-                        top, best, which = score, (sigma * sigma, ell), i
-        param = params[which]
-        return trends[which], (best[0], best[1], None if param is None or which == 0 else param)
+                    ll = -0.5 * float(a @ a) - logdet
+                    if ll > best[i][0]:
+                        best[i] = (ll, sigma * sigma, ell)
+        return len(keys), [(b[0], t, b[1], b[2]) for b, t in zip(best, trends)]
 
     def use_prior(self, hyper: dict) -> None:
         """Make these (trend, prior variance, length scale) the beacons' GP priors (from `fitted_prior`)."""
