@@ -9,8 +9,15 @@ a fresh `RangeEstimator` built by the current code: the maps rebuilt from the ca
 map's fit or lookup is replayed too) and the filter from the current `RangeFilterConfig`. With the code of the
 capture, `replay --check` reproduces the run's assisted and twin tracks to the last bit.
 
-Run: PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py capture warehouse-long 1 OUT.pkl
+The capture also keeps the occupancy map each client received (and the lead's own at the end); replay gives the
+assisted map the detour mean from it (ranging.detour_mean, as `RobotAgent.use_map` does), `--no-occupancy` replays
+the code before it, and the assisted variant's figures add the cost of its `correction` lookups over the route
+(first pass and cached).
+
+Run: PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py capture warehouse-long 1 OUT.pkl \
+         --max-sim-s 2400 [--no-occupancy]
      PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py replay OUT.pkl [--check] [--json J]
+         [--no-occupancy] [--detour-blur N]
 """
 
 from __future__ import annotations
