@@ -430,7 +430,10 @@ class CellGPMap:
     def _trend(self, beacon: str, cells: dict[CellKey, CellSums], phys: np.ndarray | None = None
                ) -> tuple[float, float, float]:
         """Weighted least squares plane through a beacon's cells less the physical mean `phys` at them, in the
-        cells' order (weights: the cells' information); the slopes
+        cells' order (weights: the cells' information); a constant under a physical mean that predicts a detour
+        at some cell: there the slopes take up the model's mismatch and carry it to where the lead never drove
+        (warehouse-long seed 1, beacon 105 over three shelf rows: a slope of 0.045 m/m, -0.30 m where the client
+        drove and the lead did not); the slopes
         are 0 when the cells do not span the floor in two directions (a single straight pass) or the map's
         `trend_slopes` is off."""
         keys = list(cells)
@@ -442,6 +445,8 @@ class CellGPMap:
         d = xy - centre
         spread = np.linalg.eigvalsh((w[:, None, None] * d[:, :, None] * d[:, None, :]).sum(axis=0) / w.sum())
         mean = float((w * e).sum() / w.sum())
+        if phys is not None and np.any(phys != 0.0):
+            return mean, 0.0, 0.0
         if not self.trend_slopes or spread[0] < 0.5 ** 2:  # under 0.5 m of spread across the path: no plane
             return mean, 0.0, 0.0
         a = np.column_stack([np.ones(len(keys)), d])
