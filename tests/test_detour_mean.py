@@ -119,6 +119,13 @@ def test_without_support_in_the_cells_the_fit_falls_back_to_the_zero_mean_and_th
     assert emap.hyper["1"][3] is None
     pts = [(x, y) for x in np.linspace(0.1, 9.9, 15) for y in (0.3, 2.1, 3.7)]
     assert [emap.correction("1", x, y) for x, y in pts] == [plain.correction("1", x, y) for x, y in pts]
+    # a 1 m height would add at most 4 mm on 18 of the cells: noise can favour it by chance (without the BIC charge
+    # seed 7 of these does), the charge keeps the zero mean
+    for seed in range(8):
+        again = RangeErrorMap(prior_mean=m)
+        survey(again, flat, seed=seed)
+        again.fit_prior()
+        assert again.hyper["1"][3] is None
 
 
 def test_lead_and_client_compute_the_same_correction_from_the_map_received_over_the_wire():
