@@ -27,7 +27,6 @@ import json
 import math
 import os
 import pickle
-import sys
 import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")

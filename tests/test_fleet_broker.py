@@ -266,9 +266,9 @@ def test_vda5050_traffic_validates_and_invalid_order_is_rejected(broker):
     assert len(kinds["visualization"]) >= 15
     states = kinds["state"]
     assert len(states) >= 3
-    rejected = [s for s in states if any(e["errorType"] == "validationError" for e in s["errors"])]
-    assert rejected and rejected[0]["orderId"] == ""
-    assert "sequenceId" in rejected[0]["errors"][0]["errorDescription"]
+    refused = [s for s in states if any(e["errorType"] == "validationError" for e in s["errors"])]
+    assert refused and refused[0]["orderId"] == ""
+    assert "sequenceId" in refused[0]["errors"][0]["errorDescription"]
     assert any(s["orderId"] == "o1" and s["batteryState"]["batteryCharge"] == 87.0 and s["nodeStates"]
                for s in states)
 

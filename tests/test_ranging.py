@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from assistloc_host.cli import main
-from assistloc_host.ranging.librsf_log import RangeLogError, read_range_log, read_truth, write_range_log, write_truth
+from assistloc_host.ranging.librsf_log import read_range_log, read_truth, write_range_log, write_truth
 from assistloc_host.ranging.locate import ate, dead_reckoning_best_heading, locate, run_filter
 from assistloc_host.ranging.mixture import SelfTuningMixture
 from assistloc_host.ranging.range_filter import RangeFilterConfig, RangeLocalizer

@@ -382,7 +382,6 @@ def test_solve_spread_over_scans_matches_the_full_solve() -> None:
 def test_robust_back_end_switches_off_a_wrong_closure() -> None:
     """A ring with three true closures and one aliased (1.5 m off): DCS keeps the true ones at full weight, the
     wrong one ends switched off, and the ring comes out as good as without it."""
-    rng = np.random.default_rng(1)
     n = 60
     truth = [np.array([5 * math.cos(a), 5 * math.sin(a), a + math.pi / 2])
              for a in np.linspace(0, 2 * math.pi, n, endpoint=False)]
