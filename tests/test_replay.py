@@ -1,8 +1,10 @@
 """Recording a lockstep run of thesis-maze to MCAP and replaying it offline (issue 8, acceptance 4)."""
 
 import argparse
+import base64
 import dataclasses
 import json
+import sqlite3
 
 import jsonschema
 import pytest
@@ -84,6 +86,8 @@ def test_replay_reproduces_every_client_estimate_within_1_mm(run, replayed):
         assert d.max_yaw <= 1e-6, variant
     assert replayed.reproduced()
     assert replayed.tiles_applied >= 1  # the client drove on the lead's shared map
+    for rid, r in replayed.robots.items():  # each client planned on the lead's occupancy map, the lead on none
+        assert (r.maps, r.maps_refused) == ((1, 0) if r.role == "client" else (0, 0)), rid
     assert replayed.robots["lead"].scans > 50  # SLAM re-ran on the recorded revolutions
     assert replayed.worst("lead") <= 0.001
     for r in replayed.robots.values():
@@ -142,16 +146,65 @@ def test_every_topic_matches_its_json_schema(run):
     assert json.loads(run_meta["roles"]) == {"lead": "lead", "client": "client", "client2": "client"}
 
 
-def rewrite(src, dst, change):
-    """Copy a recording message by message, letting change(topic, data) alter the data."""
+def rewrite(src, dst, change, drop=()):
+    """Copy a recording message by message, letting change(topic, data) alter the data; leave out the topics in
+    drop."""
     schemas = topics(src)
     with Recorder(dst) as rec:
         for name, values in metadata(src).items():
             rec.add_metadata(name, values)
         for m in iter_messages(src, file_order=True):
+            if m.topic in drop:
+                continue
             data = m.data
             change(m.topic, data)
             rec.write(m.topic, m.t, data, schemas[m.topic])
+
+
+def test_each_client_s_occupancy_map_is_recorded_as_it_travelled(run):
+    path = run[0]
+    with sqlite3.connect(path.parent / "work" / "occupancy-lead.sqlite") as db:  # white box: what the lead shared
+        version, payload = db.execute("SELECT version, payload FROM occupancy").fetchone()
+    for rid in ("client", "client2"):
+        got = list(iter_messages(path, [R.received_occupancy_topic(rid)], file_order=True))
+        assert len(got) == 1, rid
+        assert got[0].data["version"] == version
+        assert base64.b64decode(got[0].data["data"]) == payload  # the codec's bytes
+    assert not list(iter_messages(path, [R.received_occupancy_topic("lead")]))
+    events = [m for m in iter_messages(path, file_order=True) if "seq" in m.data]
+    k = next(k for k, m in enumerate(events) if m.topic == R.received_occupancy_topic("client"))
+    # handed over after the lead's range-error map was installed (use_map refits its prior) and before the tiles
+    assert any(m.topic == R.RANGE_CELLS_TOPIC for m in events[:k])
+    assert any(m.topic == R.TILES_TOPIC for m in events[k:])
+
+
+def test_a_replay_without_the_occupancy_map_does_not_reproduce_the_assisted_client(run, replayed, tmp_path):
+    without = tmp_path / "no-map.mcap"
+    rewrite(run[0], without, lambda t, d: None, drop={R.received_occupancy_topic(r) for r in ("client", "client2")})
+    blind = replay(without)
+    assert blind.robots["client"].maps == 0
+    assert blind.robots["client"].estimates["odom_mag_patched"].max_position > 0.001
+    assert not blind.reproduced()
+    assert replayed.reproduced()  # the same recording with the map
+
+
+def test_a_corrupt_occupancy_message_is_counted_and_noted(run, tmp_path):
+    topic = R.received_occupancy_topic("client")
+
+    def damage(t, data):
+        if t == topic:
+            raw = bytearray(base64.b64decode(data["data"]))
+            raw[len(raw) // 2] ^= 0x55
+            data["data"] = S.occupancy_message(0.0, 1, bytes(raw))["data"]
+
+    bad = tmp_path / "map.mcap"
+    rewrite(run[0], bad, damage)
+    result = replay(bad)
+    client = result.robots["client"]
+    assert (client.maps, client.maps_refused) == (0, 1)
+    assert (result.robots["client2"].maps, result.robots["client2"].maps_refused) == (1, 0)
+    assert any(topic in n and "occupancy map message refused" in n and "checksum mismatch" in n
+               for n in result.notes)
 
 
 def test_a_client_estimate_off_by_2_mm_is_caught(run, tmp_path, capsys):

@@ -63,5 +63,6 @@ def table_text(result) -> str:
     lines.append("")
     for rid, r in result.robots.items():
         lines.append(f"{rid}: {r.frames} device frames ({r.frames_dropped} dropped), {r.scans} lidar revolutions, "
-                     f"{r.commands} wheel commands (max difference {r.max_command_diff:.2e} rad/s)")
+                     f"{r.commands} wheel commands (max difference {r.max_command_diff:.2e} rad/s)"
+                     + (f", {r.maps} occupancy maps ({r.maps_refused} refused)" if r.maps or r.maps_refused else ""))
     return "\n".join(lines)

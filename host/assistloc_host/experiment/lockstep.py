@@ -320,9 +320,12 @@ class LockstepExperiment:
             shared.offer(omap)
             self._replicate(lead, shared, OccupancyChannel, replicas, "occupancy", "occupancy map",
                             {k: shared.tile_version(k) for k in shared.tiles()})
+            record = getattr(self.recorder, "occupancy", None)  # a watching sink may take no map
             for rid, rep in replicas.items():
                 received = rep.take_new()
                 if received is not None:
+                    if record is not None:
+                        record(rid, self.sim.t, rep.version, rep.payload)
                     self.runs[rid].agent.use_map(received)
         finally:
             for rep in replicas.values():

@@ -29,7 +29,7 @@ from assistloc_host.record import Recorder
 from assistloc_host.record.catalog import (CELLS_TOPIC, MAGNETIC_CELLS_TOPIC, RANGE_CELLS_TOPIC,  # noqa: F401
                                           TILES_TOPIC,
                                           control_topic, device_topic, estimate_topic, goals_topic,
-                                          revolution_topic, scan_topic, truth_topic)
+                                          received_occupancy_topic, revolution_topic, scan_topic, truth_topic)
 
 log = logging.getLogger(__name__)
 
@@ -114,6 +114,10 @@ class ExperimentRecorder:
     def magnetic_cells(self, lead_id: str, t: float, mmap) -> None:
         """Every cell of the lead's magnetic map as shared (replay installs them in the clients' maps)."""
         self._replayable(*M.range_cells(lead_id, t, mmap, MAGNETIC_CELLS_TOPIC))
+
+    def occupancy(self, robot_id: str, t: float, version: int, payload: bytes) -> None:
+        """The occupancy map message a client's agent was handed, its bytes as received (replay hands it over)."""
+        self._replayable(*M.occupancy(robot_id, t, version, payload))
 
     def estimates(self, robot_id: str, t: float, agent: RobotAgent) -> None:
         """Every filter variant's pose and (x, y, yaw) covariance at t, as the agent just recorded them."""

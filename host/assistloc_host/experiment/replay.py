@@ -26,6 +26,7 @@ from assistloc_host.experiment import recording as R
 from assistloc_host.experiment.lockstep import agent_config
 from assistloc_host.fleet.sharing import FingerprintReplica
 from assistloc_host.link.codec import StreamDecoder
+from assistloc_host.nav.occupancy_codec import OccupancyFormatError, decode_occupancy
 from assistloc_host.ranging.error_map import CellSums
 from assistloc_host.record import RecordedMessage, RecordingError, iter_messages, metadata, topics
 from assistloc_host.sim.scenario import Scenario, ScenarioError, load_scenario
@@ -65,6 +66,8 @@ class RobotReplay:
     frames_dropped: int = 0  # recorded frames that did not decode (counted by reason in decoder)
     decoder: dict[str, int] = field(default_factory=dict)
     scans: int = 0
+    maps: int = 0  # recorded occupancy map messages handed to the agent
+    maps_refused: int = 0  # recorded occupancy map messages that did not decode (or went to the lead): not handed over
 
 
 @dataclass
@@ -227,7 +230,8 @@ def _routes(path: Path, schemas: dict[str, str]) -> dict[str, tuple[str, str, st
             continue
         robot, rest = parts[0], "/".join(parts[1:])
         kinds = {R.device_topic(robot): "device", R.revolution_topic(robot): "scan",
-                 R.control_topic(robot): "control", R.goals_topic(robot): "goals"}
+                 R.control_topic(robot): "control", R.goals_topic(robot): "goals",
+                 R.received_occupancy_topic(robot): "occupancy"}
         if topic in kinds:
             out[topic] = (robot, kinds[topic], "")
         elif rest.startswith("estimate/"):
@@ -331,6 +335,8 @@ def _feed(path: Path, routes: dict[str, tuple[str, str, str]], robots: dict[str,
                                             abs(cmd.right - event[1]))
         elif kind == "goals":
             agent.set_goals(event)
+        elif kind == "occupancy":
+            _use_map(path, m.topic, seq, r, *event, result)
         else:
             _compare_estimate(r, seq, t, variant, event)
     for replica in clients:
@@ -338,6 +344,25 @@ def _feed(path: Path, routes: dict[str, tuple[str, str, str]], robots: dict[str,
         refused = replica.counters.refused
         if refused:
             result.notes.append(f"{refused} recorded tiles were refused by a replica: {replica.counters.last_error}")
+
+
+def _use_map(path: Path, topic: str, seq: int, r: _Robot, version: int, payload: bytes,
+             result: ReplayResult) -> None:
+    """Hand a recorded occupancy map message to a client's agent as the run did; one that does not decode, whose
+    version is not the recorded one, or that went to the lead is counted and noted, and not handed over."""
+    try:
+        msg = decode_occupancy(payload)
+        why = (f"it holds map version {msg.version}, recorded as {version}" if msg.version != version else
+               "it went to the lead, which plans on no shared map" if r.replica is None else None)
+    except OccupancyFormatError as exc:
+        why = str(exc)
+    if why is not None:
+        r.result.maps_refused += 1
+        result.notes.append(f"{path}: {topic} event {seq}: occupancy map message refused ({why}); the robot "
+                            "replays without it")
+        return
+    r.agent.use_map(msg.map)
+    r.result.maps += 1
 
 
 def _is_filter(robots: dict[str, _Robot], topic: str, routes) -> bool:
@@ -367,6 +392,8 @@ def _parse(kind: str, d: dict):
         if not all(len(n) >= 2 and all(map(math.isfinite, n)) for n in nodes):
             raise ValueError(f"goal nodes must be finite (x, y, ...), got {nodes}")
         return nodes
+    if kind == "occupancy":
+        return int(d["version"]), base64.b64decode(d["data"], validate=True)
     if kind == "tiles":
         return [base64.b64decode(tile["data"], validate=True) for tile in d["tiles"]]
     if kind in ("range_cells", "magnetic_cells"):

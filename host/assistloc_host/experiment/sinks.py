@@ -1,8 +1,8 @@
 """What the experiment runner and the agent shell report to: one sink interface, several sinks.
 
 A sink takes the hooks `LockstepExperiment` and `AgentShell` call on their `recorder` (device, scan, control,
-goals, tiles, estimates, truth); `FanOut` passes each call to every sink, so a run can be recorded and watched
-live at once. `RealtimePacer` is a simulator consumer that holds lockstep to the wall clock, for watching.
+goals, tiles, range_cells, magnetic_cells, occupancy, estimates, truth); `FanOut` passes each call to every sink,
+so a run can be recorded and watched live at once. `RealtimePacer` is a simulator consumer that holds lockstep to the wall clock, for watching.
 """
 
 from __future__ import annotations
@@ -10,7 +10,8 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 
-HOOKS = ("device", "scan", "control", "goals", "tiles", "range_cells", "magnetic_cells", "estimates", "truth")
+HOOKS = ("device", "scan", "control", "goals", "tiles", "range_cells", "magnetic_cells", "occupancy", "estimates",
+         "truth")
 
 
 class FanOut:

@@ -86,6 +86,8 @@ class OccupancyReplica:
         held = store.load()
         self.map: OccupancyMap | None = held.map if held is not None else None
         self.version = held.version if held is not None else 0
+        # the held map's message as received, for a recorder (a map loaded from the store: re-encoded, as SharedOccupancy does)
+        self.payload: bytes | None = encode_occupancy(self.map, self.version) if held is not None else None
         self.counters = ReplicaCounters()
         self._lock = threading.Lock()
         self._unsaved: tuple[int, bytes] | None = None
@@ -110,7 +112,7 @@ class OccupancyReplica:
             if msg.version <= self.version:
                 self.counters.stale += 1
                 return None
-            self.map, self.version = msg.map, msg.version
+            self.map, self.version, self.payload = msg.map, msg.version, bytes(payload)
             self._unsaved = (msg.version, bytes(payload))
             self._new = True
             self.counters.applied += 1

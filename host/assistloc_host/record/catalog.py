@@ -26,6 +26,8 @@ TOPICS: dict[str, Topic] = {t.pattern: t for t in (
     Topic("/{robot}/lidar/scan", "foxglove.LaserScan", True, "each revolution in 360 beams, frame {robot}/laser"),
     Topic("/{robot}/cmd_wheels", "assistloc.WheelCommand", True, "wheel speed targets of every control tick"),
     Topic("/{robot}/goals", "foxglove.PosesInFrame", True, "a route as it starts"),
+    Topic("/{robot}/occupancy/received", "assistloc.OccupancyMessage", False,
+          "the lead's occupancy map message as this client received it and handed it to its agent (replay input)"),
     Topic("/{robot}/estimate/{variant}", "foxglove.PoseInFrame", True, "each estimator's pose"),
     Topic("/{robot}/track/{variant}", "foxglove.PosesInFrame", True, "each estimator's track so far"),
     Topic("/{robot}/truth", "foxglove.PoseInFrame", True, "ground truth (simulation)"),
@@ -69,6 +71,10 @@ def control_topic(robot: str) -> str:
 
 def goals_topic(robot: str) -> str:
     return f"/{robot}/goals"
+
+
+def received_occupancy_topic(robot: str) -> str:
+    return f"/{robot}/occupancy/received"
 
 
 def estimate_topic(robot: str, variant: str) -> str:

@@ -172,6 +172,13 @@ SCHEMAS: dict[str, dict] = {
                 "version": {"type": "integer", "minimum": 0}},
                 "required": ["beacon", "ix", "iy", "w", "we", "we2", "n", "t", "version"]}}, **_REPLAY},
         "required": ["timestamp", "source", "cells"]},
+    "assistloc.OccupancyMessage": {
+        "title": "assistloc.OccupancyMessage", "description": "The lead's occupancy map message as a client received "
+        "it (assistloc_host.nav.occupancy_codec bytes, base64) with its map version",
+        "type": "object", "properties": {
+            "timestamp": _TIME, "version": {"type": "integer", "minimum": 1},
+            "data": {"type": "string", "contentEncoding": "base64"}, **_REPLAY},
+        "required": ["timestamp", "version", "data"]},
     "assistloc.Json": {"title": "assistloc.Json", "description": "Any JSON object", "type": "object"},
 }
 
@@ -269,6 +276,11 @@ def range_error_cells(t: float, source: str, cells) -> dict:
     return {"timestamp": stamp(t), "source": source, "cells": [
         {"beacon": b, "ix": int(k[0]), "iy": int(k[1]), "w": float(c.w), "we": float(c.we), "we2": float(c.we2),
          "n": int(c.n), "t": float(c.t), "version": int(c.version)} for b, k, c in cells]}
+
+
+def occupancy_message(t: float, version: int, payload: bytes) -> dict:
+    """assistloc.OccupancyMessage from the codec's bytes and their map version."""
+    return {"timestamp": stamp(t), "version": int(version), "data": base64.b64encode(bytes(payload)).decode("ascii")}
 
 
 def fingerprint_update(t: float, x: float, y: float, err_x: float, err_y: float) -> dict:
