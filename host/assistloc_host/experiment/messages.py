@@ -82,7 +82,8 @@ def range_cells(lead: str, t: float, emap, topic: str = T.RANGE_CELLS_TOPIC) -> 
 
 def occupancy(robot: str, t: float, version: int, payload: bytes) -> Out:
     """The occupancy map message a client received, as it travelled (replay hands it to the client's agent)."""
-    return (T.received_occupancy_topic(robot), t, S.occupancy_message(t, version, payload), "assistloc.OccupancyMessage")
+    return (T.received_occupancy_topic(robot), t, S.occupancy_message(t, version, payload),
+            "assistloc.OccupancyMessage")
 
 
 def estimates(robot: str, t: float, agent: RobotAgent) -> list[Out]:

@@ -67,7 +67,7 @@ class RobotReplay:
     decoder: dict[str, int] = field(default_factory=dict)
     scans: int = 0
     maps: int = 0  # recorded occupancy map messages handed to the agent
-    maps_refused: int = 0  # recorded occupancy map messages that did not decode (or went to the lead): not handed over
+    maps_refused: int = 0  # recorded occupancy map messages refused (did not decode, went to the lead): not used
 
 
 @dataclass

@@ -2,7 +2,8 @@
 
 A sink takes the hooks `LockstepExperiment` and `AgentShell` call on their `recorder` (device, scan, control,
 goals, tiles, range_cells, magnetic_cells, occupancy, estimates, truth); `FanOut` passes each call to every sink,
-so a run can be recorded and watched live at once. `RealtimePacer` is a simulator consumer that holds lockstep to the wall clock, for watching.
+so a run can be recorded and watched live at once. `RealtimePacer` is a simulator consumer that holds lockstep to
+the wall clock, for watching.
 """
 
 from __future__ import annotations

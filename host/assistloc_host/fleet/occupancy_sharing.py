@@ -86,7 +86,7 @@ class OccupancyReplica:
         held = store.load()
         self.map: OccupancyMap | None = held.map if held is not None else None
         self.version = held.version if held is not None else 0
-        # the held map's message as received, for a recorder (a map loaded from the store: re-encoded, as SharedOccupancy does)
+        # the held map's message as received, for a recorder (one loaded from the store re-encoded, as SharedOccupancy)
         self.payload: bytes | None = encode_occupancy(self.map, self.version) if held is not None else None
         self.counters = ReplicaCounters()
         self._lock = threading.Lock()
