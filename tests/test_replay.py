@@ -130,6 +130,7 @@ def test_every_topic_matches_its_json_schema(run):
     assert names[R.device_topic("lead")] == "assistloc.RawFrame"
     assert names[R.estimate_topic("client", "odom_mag_patched")] == "foxglove.PoseInFrame"
     assert names[R.TILES_TOPIC] == "assistloc.FingerprintTiles"
+    assert names[R.received_occupancy_topic("client")] == "assistloc.OccupancyMessage"
     assert names[R.truth_topic("client")] == "foxglove.PoseInFrame"
     assert names[R.scan_topic("lead")] == "foxglove.LaserScan"
     checked = {}
@@ -179,32 +180,27 @@ def test_each_client_s_occupancy_map_is_recorded_as_it_travelled(run):
 
 
 def test_a_replay_without_the_occupancy_map_does_not_reproduce_the_assisted_client(run, replayed, tmp_path):
-    without = tmp_path / "no-map.mcap"
-    rewrite(run[0], without, lambda t, d: None, drop={R.received_occupancy_topic(r) for r in ("client", "client2")})
-    blind = replay(without)
-    assert blind.robots["client"].maps == 0
-    assert blind.robots["client"].estimates["odom_mag_patched"].max_position > 0.001
-    assert not blind.reproduced()
-    assert replayed.reproduced()  # the same recording with the map
-
-
-def test_a_corrupt_occupancy_message_is_counted_and_noted(run, tmp_path):
+    """client's message damaged (counted, noted, not handed over), client2's left out: neither replays exactly."""
     topic = R.received_occupancy_topic("client")
 
     def damage(t, data):
         if t == topic:
             raw = bytearray(base64.b64decode(data["data"]))
             raw[len(raw) // 2] ^= 0x55
-            data["data"] = S.occupancy_message(0.0, 1, bytes(raw))["data"]
+            data["data"] = base64.b64encode(bytes(raw)).decode("ascii")
 
-    bad = tmp_path / "map.mcap"
-    rewrite(run[0], bad, damage)
-    result = replay(bad)
-    client = result.robots["client"]
+    bad = tmp_path / "no-map.mcap"
+    rewrite(run[0], bad, damage, drop={R.received_occupancy_topic("client2")})
+    blind = replay(bad)
+    client, client2 = blind.robots["client"], blind.robots["client2"]
     assert (client.maps, client.maps_refused) == (0, 1)
-    assert (result.robots["client2"].maps, result.robots["client2"].maps_refused) == (1, 0)
-    assert any(topic in n and "occupancy map message refused" in n and "checksum mismatch" in n
-               for n in result.notes)
+    assert (client2.maps, client2.maps_refused) == (0, 0)
+    assert [n for n in blind.notes if "occupancy map message refused" in n and topic in n
+            and "checksum mismatch" in n]
+    for r in (client, client2):
+        assert r.estimates["odom_mag_patched"].max_position > 0.001
+    assert not blind.reproduced()
+    assert replayed.reproduced()  # the same recording with the maps
 
 
 def test_a_client_estimate_off_by_2_mm_is_caught(run, tmp_path, capsys):
