@@ -7,6 +7,7 @@ import json
 import sqlite3
 
 import jsonschema
+import numpy as np
 import pytest
 
 from assistloc_host.commands import replay as replay_cmd
@@ -15,6 +16,8 @@ from assistloc_host.experiment.lockstep import LockstepExperiment
 from assistloc_host.experiment.recording import ExperimentRecorder
 from assistloc_host.experiment.replay import ReplayError, replay
 from assistloc_host.link.codec import StreamDecoder
+from assistloc_host.nav.occupancy import OccupancyMap
+from assistloc_host.nav.occupancy_codec import decode_occupancy, encode_occupancy
 from assistloc_host.record import Recorder, iter_messages, metadata, topics
 from assistloc_host.record import schemas as S
 from assistloc_host.sim.scenario import load_scenario
@@ -179,28 +182,33 @@ def test_each_client_s_occupancy_map_is_recorded_as_it_travelled(run):
     assert any(m.topic == R.TILES_TOPIC for m in events[k:])
 
 
-def test_a_replay_without_the_occupancy_map_does_not_reproduce_the_assisted_client(run, replayed, tmp_path):
-    """client's message damaged (counted, noted, not handed over), client2's left out: neither replays exactly."""
-    topic = R.received_occupancy_topic("client")
+def test_the_recorded_occupancy_map_is_what_the_replayed_client_plans_on(run, tmp_path):
+    """client's message damaged: counted, noted, not handed over; client2's replaced by a valid map of the same
+    version with every cell occupied: handed over, and client2 no longer drives as recorded."""
+    topic, topic2 = R.received_occupancy_topic("client"), R.received_occupancy_topic("client2")
 
     def damage(t, data):
+        raw = base64.b64decode(data.get("data", ""))
         if t == topic:
-            raw = bytearray(base64.b64decode(data["data"]))
+            raw = bytearray(raw)
             raw[len(raw) // 2] ^= 0x55
-            data["data"] = base64.b64encode(bytes(raw)).decode("ascii")
+        elif t == topic2:
+            omap = decode_occupancy(raw).map
+            raw = encode_occupancy(OccupancyMap.from_occupied(np.ones(omap.shape, bool), omap.resolution,
+                                                              omap.origin), data["version"])
+        else:
+            return
+        data["data"] = base64.b64encode(bytes(raw)).decode("ascii")
 
-    bad = tmp_path / "no-map.mcap"
-    rewrite(run[0], bad, damage, drop={R.received_occupancy_topic("client2")})
-    blind = replay(bad)
-    client, client2 = blind.robots["client"], blind.robots["client2"]
+    bad = tmp_path / "maps.mcap"
+    rewrite(run[0], bad, damage)
+    result = replay(bad)
+    client, client2 = result.robots["client"], result.robots["client2"]
     assert (client.maps, client.maps_refused) == (0, 1)
-    assert (client2.maps, client2.maps_refused) == (0, 0)
-    assert [n for n in blind.notes if "occupancy map message refused" in n and topic in n
-            and "checksum mismatch" in n]
-    for r in (client, client2):
-        assert r.estimates["odom_mag_patched"].max_position > 0.001
-    assert not blind.reproduced()
-    assert replayed.reproduced()  # the same recording with the maps
+    assert [n for n in result.notes if "occupancy map message refused" in n and topic in n and "checksum mismatch" in n]
+    assert (client2.maps, client2.maps_refused) == (1, 0)
+    assert client2.max_command_diff > 0.1  # rad/s: it planned on the walled-in map it was handed
+    assert result.robots["lead"].max_command_diff == 0.0
 
 
 def test_a_client_estimate_off_by_2_mm_is_caught(run, tmp_path, capsys):

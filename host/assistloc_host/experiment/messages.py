@@ -80,7 +80,7 @@ def range_cells(lead: str, t: float, emap, topic: str = T.RANGE_CELLS_TOPIC) -> 
     return (topic, t, S.range_error_cells(t, lead, cells), "assistloc.RangeErrorCells")
 
 
-def occupancy(robot: str, t: float, version: int, payload: bytes) -> Out:
+def received_occupancy(robot: str, t: float, version: int, payload: bytes) -> Out:
     """The occupancy map message a client received, as it travelled (replay hands it to the client's agent)."""
     return (T.received_occupancy_topic(robot), t, S.occupancy_message(t, version, payload),
             "assistloc.OccupancyMessage")

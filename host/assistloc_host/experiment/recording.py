@@ -117,7 +117,7 @@ class ExperimentRecorder:
 
     def occupancy(self, robot_id: str, t: float, version: int, payload: bytes) -> None:
         """The occupancy map message a client's agent was handed, its bytes as received (replay hands it over)."""
-        self._replayable(*M.occupancy(robot_id, t, version, payload))
+        self._replayable(*M.received_occupancy(robot_id, t, version, payload))
 
     def estimates(self, robot_id: str, t: float, agent: RobotAgent) -> None:
         """Every filter variant's pose and (x, y, yaw) covariance at t, as the agent just recorded them."""
