@@ -67,7 +67,7 @@ class RobotReplay:
     decoder: dict[str, int] = field(default_factory=dict)
     scans: int = 0
     maps: int = 0  # recorded occupancy map messages handed to the agent
-    maps_refused: int = 0  # recorded occupancy map messages refused (did not decode, went to the lead): not used
+    maps_refused: int = 0  # recorded occupancy map messages refused (damaged, wrong version, the lead's): not used
 
 
 @dataclass
