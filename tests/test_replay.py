@@ -1,10 +1,13 @@
 """Recording a lockstep run of thesis-maze to MCAP and replaying it offline (issue 8, acceptance 4)."""
 
 import argparse
+import base64
 import dataclasses
 import json
+import sqlite3
 
 import jsonschema
+import numpy as np
 import pytest
 
 from assistloc_host.commands import replay as replay_cmd
@@ -13,6 +16,8 @@ from assistloc_host.experiment.lockstep import LockstepExperiment
 from assistloc_host.experiment.recording import ExperimentRecorder
 from assistloc_host.experiment.replay import ReplayError, replay
 from assistloc_host.link.codec import StreamDecoder
+from assistloc_host.nav.occupancy import OccupancyMap
+from assistloc_host.nav.occupancy_codec import decode_occupancy, encode_occupancy
 from assistloc_host.record import Recorder, iter_messages, metadata, topics
 from assistloc_host.record import schemas as S
 from assistloc_host.sim.scenario import load_scenario
@@ -84,6 +89,8 @@ def test_replay_reproduces_every_client_estimate_within_1_mm(run, replayed):
         assert d.max_yaw <= 1e-6, variant
     assert replayed.reproduced()
     assert replayed.tiles_applied >= 1  # the client drove on the lead's shared map
+    for rid, r in replayed.robots.items():  # each client planned on the lead's occupancy map, the lead on none
+        assert (r.maps, r.maps_refused) == ((1, 0) if r.role == "client" else (0, 0)), rid
     assert replayed.robots["lead"].scans > 50  # SLAM re-ran on the recorded revolutions
     assert replayed.worst("lead") <= 0.001
     for r in replayed.robots.values():
@@ -126,6 +133,7 @@ def test_every_topic_matches_its_json_schema(run):
     assert names[R.device_topic("lead")] == "assistloc.RawFrame"
     assert names[R.estimate_topic("client", "odom_mag_patched")] == "foxglove.PoseInFrame"
     assert names[R.TILES_TOPIC] == "assistloc.FingerprintTiles"
+    assert names[R.received_occupancy_topic("client")] == "assistloc.OccupancyMessage"
     assert names[R.truth_topic("client")] == "foxglove.PoseInFrame"
     assert names[R.scan_topic("lead")] == "foxglove.LaserScan"
     checked = {}
@@ -142,16 +150,65 @@ def test_every_topic_matches_its_json_schema(run):
     assert json.loads(run_meta["roles"]) == {"lead": "lead", "client": "client", "client2": "client"}
 
 
-def rewrite(src, dst, change):
-    """Copy a recording message by message, letting change(topic, data) alter the data."""
+def rewrite(src, dst, change, drop=()):
+    """Copy a recording message by message, letting change(topic, data) alter the data; leave out the topics in
+    drop."""
     schemas = topics(src)
     with Recorder(dst) as rec:
         for name, values in metadata(src).items():
             rec.add_metadata(name, values)
         for m in iter_messages(src, file_order=True):
+            if m.topic in drop:
+                continue
             data = m.data
             change(m.topic, data)
             rec.write(m.topic, m.t, data, schemas[m.topic])
+
+
+def test_each_client_s_occupancy_map_is_recorded_as_it_travelled(run):
+    path = run[0]
+    with sqlite3.connect(path.parent / "work" / "occupancy-lead.sqlite") as db:  # white box: what the lead shared
+        version, payload = db.execute("SELECT version, payload FROM occupancy").fetchone()
+    for rid in ("client", "client2"):
+        got = list(iter_messages(path, [R.received_occupancy_topic(rid)], file_order=True))
+        assert len(got) == 1, rid
+        assert got[0].data["version"] == version
+        assert base64.b64decode(got[0].data["data"]) == payload  # the codec's bytes
+    assert not list(iter_messages(path, [R.received_occupancy_topic("lead")]))
+    events = [m for m in iter_messages(path, file_order=True) if "seq" in m.data]
+    k = next(k for k, m in enumerate(events) if m.topic == R.received_occupancy_topic("client"))
+    # handed over after the lead's range-error map was installed (use_map refits its prior) and before the tiles
+    assert any(m.topic == R.RANGE_CELLS_TOPIC for m in events[:k])
+    assert any(m.topic == R.TILES_TOPIC for m in events[k:])
+
+
+def test_the_recorded_occupancy_map_is_what_the_replayed_client_plans_on(run, tmp_path):
+    """client's message damaged: counted, noted, not handed over; client2's replaced by a valid map of the same
+    version with every cell occupied: handed over, and client2 no longer drives as recorded."""
+    topic, topic2 = R.received_occupancy_topic("client"), R.received_occupancy_topic("client2")
+
+    def damage(t, data):
+        raw = base64.b64decode(data.get("data", ""))
+        if t == topic:
+            raw = bytearray(raw)
+            raw[len(raw) // 2] ^= 0x55
+        elif t == topic2:
+            omap = decode_occupancy(raw).map
+            raw = encode_occupancy(OccupancyMap.from_occupied(np.ones(omap.shape, bool), omap.resolution,
+                                                              omap.origin), data["version"])
+        else:
+            return
+        data["data"] = base64.b64encode(bytes(raw)).decode("ascii")
+
+    bad = tmp_path / "maps.mcap"
+    rewrite(run[0], bad, damage)
+    result = replay(bad)
+    client, client2 = result.robots["client"], result.robots["client2"]
+    assert (client.maps, client.maps_refused) == (0, 1)
+    assert [n for n in result.notes if "occupancy map message refused" in n and topic in n and "checksum mismatch" in n]
+    assert (client2.maps, client2.maps_refused) == (1, 0)
+    assert client2.max_command_diff > 0.1  # rad/s: it planned on the walled-in map it was handed
+    assert result.robots["lead"].max_command_diff == 0.0
 
 
 def test_a_client_estimate_off_by_2_mm_is_caught(run, tmp_path, capsys):
