@@ -150,16 +150,13 @@ def test_every_topic_matches_its_json_schema(run):
     assert json.loads(run_meta["roles"]) == {"lead": "lead", "client": "client", "client2": "client"}
 
 
-def rewrite(src, dst, change, drop=()):
-    """Copy a recording message by message, letting change(topic, data) alter the data; leave out the topics in
-    drop."""
+def rewrite(src, dst, change):
+    """Copy a recording message by message, letting change(topic, data) alter the data."""
     schemas = topics(src)
     with Recorder(dst) as rec:
         for name, values in metadata(src).items():
             rec.add_metadata(name, values)
         for m in iter_messages(src, file_order=True):
-            if m.topic in drop:
-                continue
             data = m.data
             change(m.topic, data)
             rec.write(m.topic, m.t, data, schemas[m.topic])
