@@ -193,12 +193,17 @@ _REACH_SIGMAS = 3  # the field is cut to 0 beyond 3 sigma, so a change reaches o
 
 
 def _pool(occ: np.ndarray, factor: int) -> np.ndarray:
-    """Max-pool a boolean raster by an integer factor (ragged edges padded free)."""
+    """Max-pool a boolean raster by an integer factor (ragged edges padded free): the OR of its factor² strided
+    sub-rasters (numpy's any over the two block axes of a reshape is ten times slower)."""
     rows, cols = occ.shape
     r2, c2 = -(-rows // factor) * factor, -(-cols // factor) * factor
     padded = np.zeros((r2, c2), bool)
     padded[:rows, :cols] = occ
-    return padded.reshape(r2 // factor, factor, c2 // factor, factor).any(axis=(1, 3))
+    out = np.zeros((r2 // factor, c2 // factor), bool)
+    for a in range(factor):
+        for b in range(factor):
+            out |= padded[a::factor, b::factor]
+    return out
 
 
 def _disk_offsets(radius: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

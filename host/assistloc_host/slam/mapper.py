@@ -136,7 +136,8 @@ class Slam:
         self._last_odom: np.ndarray | None = None
         self._scan_refs: list[tuple[float, int, np.ndarray]] = []  # (t, keyframe, pose relative to it)
         self._online: list[tuple[float, np.ndarray]] = []
-        self._submap_cache: dict[int, tuple[int, object]] = {}
+        # submap -> (graph version, fields, keyframe poses in its frame, the nodes it was built on if prefetched)
+        self._submap_cache: dict[int, tuple[int, object, list, np.ndarray | None]] = {}
         self._graph_version = 0
         self._last_loop_kf = -10**9
         self.loop_closures = 0  # closures added to the graph
@@ -197,6 +198,9 @@ class Slam:
         else:
             self._reference_scan(t)
         if not self._loop_work:  # a scan that tried place recognition has done its share
+            # Not while a map rebuild takes its share, nor once a solve has ended (its result moves the nodes).
+            if cfg.loop_closure and (self._update is None or self.graph.solving):
+                self._prefetch_submap()
             self._advance_update()
         return self._result(t, res.score, res.fallback, updated, loop)
 
@@ -359,20 +363,59 @@ class Slam:
         done = set(near.tolist())
         self._pending = [k for k in range(len(nodes)) if k not in done]
 
-    def _submap_fields(self, s: int):
-        """Likelihood fields of submap s, built in the frame of its first keyframe."""
-        cached = self._submap_cache.get(s)
-        if cached and cached[0] == self._graph_version:
-            return cached[1]
+    def _submap_nodes(self, s: int) -> np.ndarray:
         k0 = s * self.config.submap_keyframes
-        anchor = self.graph.nodes[k0]
+        return np.array(self.graph.nodes[k0:k0 + self.config.submap_keyframes])
+
+    def _submap_cached(self, s: int) -> bool:
+        """Submap s's fields are cached for the graph as it is: built on demand since the last map rebuild (kept
+        until the next one, as the closures were found with them), or prefetched on the nodes the graph has now."""
+        cached = self._submap_cache.get(s)
+        if not cached:
+            return False
+        if cached[3] is None:
+            return cached[0] == self._graph_version
+        return np.array_equal(cached[3], self._submap_nodes(s))
+
+    def _submap_fields(self, s: int, prefetch: bool = False):
+        """Likelihood fields of submap s, built in the frame of its first keyframe."""
+        if self._submap_cached(s):
+            _, fields, poses, _ = self._submap_cache[s]
+            self._submap_cache[s] = (self._graph_version, fields, poses, None)  # now as if built here
+            return fields
+        nodes = self._submap_nodes(s)
+        anchor = nodes[0]
         grid = OccupancyGrid(self.config.resolution)
-        for k in range(k0, k0 + self.config.submap_keyframes):
-            self._integrate(grid, relative(anchor, self.graph.nodes[k]), self.keyframes[k])
+        poses = [relative(anchor, p) for p in nodes]
+        for k, pose in enumerate(poses, s * self.config.submap_keyframes):
+            self._integrate(grid, pose, self.keyframes[k])
         fields = grid.likelihood_fields(self.config.levels)
-        poses = [relative(anchor, self.graph.nodes[k]) for k in range(k0, k0 + self.config.submap_keyframes)]
-        self._submap_cache[s] = (self._graph_version, fields, poses)
+        self._submap_cache[s] = (self._graph_version, fields, poses, nodes if prefetch else None)
         return fields
+
+    def _loop_candidates(self, cur: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Submaps place recognition tries from keyframe cur, nearest first (at most two, centres within
+        loop_radius of the robot), their anchors and distances."""
+        cfg = self.config
+        n_sub = (cur - cfg.loop_min_gap) // cfg.submap_keyframes
+        if n_sub <= 0:
+            return np.zeros(0, int), np.zeros((0, 3)), np.zeros(0)
+        nodes = np.array(self.graph.nodes[:n_sub * cfg.submap_keyframes])
+        anchors = nodes[::cfg.submap_keyframes]
+        centre = nodes[:, :2].reshape(n_sub, cfg.submap_keyframes, 2).mean(axis=1)
+        dist = np.hypot(centre[:, 0] - self.pose[0], centre[:, 1] - self.pose[1])
+        near = np.argsort(dist)[:2]
+        near = near[dist[near] <= cfg.loop_radius]
+        return near, anchors[near], dist[near]
+
+    def _prefetch_submap(self) -> None:
+        """Build the fields of one submap the next place recognition will likely try (a nearest candidate not
+        cached), on a scan with no closure work: a closure attempt then finds them cached instead of building two
+        submaps in the scan. Exact: a prefetched submap is used only if its nodes have not moved since."""
+        for s in self._loop_candidates(len(self.graph.nodes) - 1)[0]:
+            if not self._submap_cached(int(s)):
+                self._submap_fields(int(s), prefetch=True)
+                return
 
     def _match_submap(self, sub: int, anchor: np.ndarray, pts: np.ndarray,
                       window: float) -> tuple[np.ndarray, np.ndarray] | None:
@@ -404,7 +447,7 @@ class Slam:
         """A closure found in the submap that begins at keyframe k0 (scan pose `rel` and its covariance, in k0's
         frame), re-expressed on the submap keyframe whose mapped hits the scan's points land on most: the scan was
         matched against that part of the submap, so the edge does not carry the submap's own chain from k0 there."""
-        _, _, poses = self._submap_cache[k0 // self.config.submap_keyframes]
+        poses = self._submap_cache[k0 // self.config.submap_keyframes][2]
         scan = transform_points(rel, self._match_points(self.keyframes[-1].points.astype(float)))
         hits = [transform_points(p, kf.points[kf.mapped].astype(float))
                 for p, kf in zip(poses, self.keyframes[k0:k0 + len(poses)])]
@@ -430,30 +473,24 @@ class Slam:
         cur = len(self.graph.nodes) - 1
         if cur % cfg.loop_every or cur - self._last_loop_kf < cfg.loop_every:
             return False
-        n_sub = (cur - cfg.loop_min_gap) // cfg.submap_keyframes
-        if n_sub <= 0:
+        subs, anchors, _ = self._loop_candidates(cur)
+        if not len(subs):
             return False
-        anchors = np.array([self.graph.nodes[s * cfg.submap_keyframes] for s in range(n_sub)])
-        n = n_sub * cfg.submap_keyframes
-        centre = np.array(self.graph.nodes[:n])[:, :2].reshape(n_sub, cfg.submap_keyframes, 2).mean(axis=1)
-        dist = np.hypot(centre[:, 0] - self.pose[0], centre[:, 1] - self.pose[1])
         pts = self._match_points(self.keyframes[cur].points.astype(float))
         recent = cur - self._last_loop_kf <= cfg.loop_recent
         # Shortly after a closure the estimate is already corrected: a small window is searched.
         window = cfg.loop_recent_max_correction + 0.2 if recent else cfg.loop_window_xy
         found = []  # (submap's first keyframe, relative pose, covariance, implied current pose) of the verified ones
-        for sub in np.argsort(dist)[:2]:
-            if dist[sub] > cfg.loop_radius:
-                break
+        for sub, anchor in zip(subs, anchors):
             self._loop_work = True
-            m = self._match_submap(int(sub), anchors[sub], pts, window)
+            m = self._match_submap(int(sub), anchor, pts, window)
             if m is None:
                 continue
-            implied = compose(anchors[sub], m[0])
+            implied = compose(anchor, m[0])
             # The correction must fit the drift the chain since the submap can have accumulated: a Mahalanobis
             # test of the implied pose against the chain's covariance plus the match's (in the map frame).
             k0 = int(sub) * cfg.submap_keyframes
-            c, s_ = math.cos(anchors[sub][2]), math.sin(anchors[sub][2])
+            c, s_ = math.cos(anchor[2]), math.sin(anchor[2])
             rot = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
             gate = self._chain_covariance(k0, cur) + rot @ m[1] @ rot.T
             if mahalanobis2(implied - self.pose, gate) > cfg.matcher.gate_chi2:
