@@ -198,8 +198,7 @@ class Slam:
         else:
             self._reference_scan(t)
         if not self._loop_work:  # a scan that tried place recognition has done its share
-            # Not while a map rebuild takes its share, nor once a solve has ended (its result moves the nodes).
-            if cfg.loop_closure and (self._update is None or self.graph.solving):
+            if cfg.loop_closure:
                 self._prefetch_submap()
             self._advance_update()
         return self._result(t, res.score, res.fallback, updated, loop)
@@ -363,58 +362,69 @@ class Slam:
         done = set(near.tolist())
         self._pending = [k for k in range(len(nodes)) if k not in done]
 
-    def _submap_nodes(self, s: int) -> np.ndarray:
-        k0 = s * self.config.submap_keyframes
-        return np.array(self.graph.nodes[k0:k0 + self.config.submap_keyframes])
-
-    def _submap_cached(self, s: int) -> bool:
-        """Submap s's fields are cached for the graph as it is: built on demand since the last map rebuild (kept
-        until the next one, as the closures were found with them), or prefetched on the nodes the graph has now."""
+    def _submap_cached(self, s: int, nodes: np.ndarray) -> bool:
+        """Submap s's fields are cached for the graph whose nodes are `nodes`: built on demand since the last map
+        rebuild (kept until the next one, as the closures were found with them), or prefetched on these nodes."""
         cached = self._submap_cache.get(s)
         if not cached:
             return False
         if cached[3] is None:
             return cached[0] == self._graph_version
-        return np.array_equal(cached[3], self._submap_nodes(s))
+        k0 = s * self.config.submap_keyframes
+        return np.array_equal(cached[3], nodes[k0:k0 + self.config.submap_keyframes])
 
-    def _submap_fields(self, s: int, prefetch: bool = False):
-        """Likelihood fields of submap s, built in the frame of its first keyframe."""
-        if self._submap_cached(s):
-            _, fields, poses, _ = self._submap_cache[s]
-            self._submap_cache[s] = (self._graph_version, fields, poses, None)  # now as if built here
-            return fields
-        nodes = self._submap_nodes(s)
-        anchor = nodes[0]
+    def _submap_fields(self, s: int, nodes: np.ndarray | None = None):
+        """Likelihood fields of submap s, built in the frame of its first keyframe; with `nodes`, a prefetch on
+        those node poses (the graph's as they are or as a solve that has ended will make them)."""
+        prefetch = nodes is not None
+        nodes = np.array(self.graph.nodes) if nodes is None else nodes
+        if self._submap_cached(s, nodes):
+            if not prefetch:  # now as if built here
+                self._submap_cache[s] = (self._graph_version, *self._submap_cache[s][1:3], None)
+            return self._submap_cache[s][1]
+        k0 = s * self.config.submap_keyframes
+        own = nodes[k0:k0 + self.config.submap_keyframes]
         grid = OccupancyGrid(self.config.resolution)
-        poses = [relative(anchor, p) for p in nodes]
-        for k, pose in enumerate(poses, s * self.config.submap_keyframes):
+        poses = [relative(own[0], p) for p in own]
+        for k, pose in enumerate(poses, k0):
             self._integrate(grid, pose, self.keyframes[k])
         fields = grid.likelihood_fields(self.config.levels)
-        self._submap_cache[s] = (self._graph_version, fields, poses, nodes if prefetch else None)
+        self._submap_cache[s] = (self._graph_version, fields, poses, own.copy() if prefetch else None)
         return fields
 
-    def _loop_candidates(self, cur: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Submaps place recognition tries from keyframe cur, nearest first (at most two, centres within
-        loop_radius of the robot), their anchors and distances."""
+    def _loop_candidates(self, cur: int, nodes: np.ndarray, pose: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """Submaps place recognition tries from keyframe cur at `pose` (given the node poses), nearest first: at
+        most two, centres within loop_radius; and their anchors."""
         cfg = self.config
-        n_sub = (cur - cfg.loop_min_gap) // cfg.submap_keyframes
+        n_sub = min(cur - cfg.loop_min_gap, len(nodes)) // cfg.submap_keyframes
         if n_sub <= 0:
-            return np.zeros(0, int), np.zeros((0, 3)), np.zeros(0)
-        nodes = np.array(self.graph.nodes[:n_sub * cfg.submap_keyframes])
-        anchors = nodes[::cfg.submap_keyframes]
+            return np.zeros(0, int), np.zeros((0, 3))
+        nodes = nodes[:n_sub * cfg.submap_keyframes]
         centre = nodes[:, :2].reshape(n_sub, cfg.submap_keyframes, 2).mean(axis=1)
-        dist = np.hypot(centre[:, 0] - self.pose[0], centre[:, 1] - self.pose[1])
+        dist = np.hypot(centre[:, 0] - pose[0], centre[:, 1] - pose[1])
         near = np.argsort(dist)[:2]
         near = near[dist[near] <= cfg.loop_radius]
-        return near, anchors[near], dist[near]
+        return near, nodes[::cfg.submap_keyframes][near]
+
+    def _solved_pose(self) -> np.ndarray:
+        """The robot's pose as the ended solve (its last node) will put it."""
+        sol, nodes = self.graph.solution, self.graph.nodes
+        return compose(sol[-1], relative(nodes[len(sol) - 1], self.pose))
 
     def _prefetch_submap(self) -> None:
         """Build the fields of one submap the next place recognition will likely try (a nearest candidate not
-        cached), on a scan with no closure work: a closure attempt then finds them cached instead of building two
-        submaps in the scan. Exact: a prefetched submap is used only if its nodes have not moved since."""
-        for s in self._loop_candidates(len(self.graph.nodes) - 1)[0]:
-            if not self._submap_cached(int(s)):
-                self._submap_fields(int(s), prefetch=True)
+        cached), on a scan with no closure work, so an attempt finds them cached instead of building two in one
+        scan. Once a solve has ended, on the nodes it solved (they become the graph's when it is applied).
+        Exact: a prefetched submap is used only if the graph's nodes are the ones it was built on."""
+        cur = len(self.graph.nodes) - 1
+        if self._update is not None and not self.graph.solving:
+            nodes, pose = self.graph.solution, self._solved_pose()
+        else:
+            nodes, pose = np.array(self.graph.nodes), self.pose
+        for s in self._loop_candidates(cur, nodes, pose)[0]:
+            if not self._submap_cached(int(s), nodes):
+                self._submap_fields(int(s), nodes)
                 return
 
     def _match_submap(self, sub: int, anchor: np.ndarray, pts: np.ndarray,
@@ -473,7 +483,7 @@ class Slam:
         cur = len(self.graph.nodes) - 1
         if cur % cfg.loop_every or cur - self._last_loop_kf < cfg.loop_every:
             return False
-        subs, anchors, _ = self._loop_candidates(cur)
+        subs, anchors = self._loop_candidates(cur, np.array(self.graph.nodes), self.pose)
         if not len(subs):
             return False
         pts = self._match_points(self.keyframes[cur].points.astype(float))
@@ -543,7 +553,7 @@ class Slam:
             if shift <= cfg.rebuild_tolerance:
                 self._apply_solution()
                 return
-            here = compose(sol[-1], relative(g.nodes[n0 - 1], self.pose))
+            here = self._solved_pose()
             near = np.flatnonzero(np.hypot(sol[:, 0] - here[0], sol[:, 1] - here[1]) <= cfg.rebuild_radius)
             self._update = [self._grid.empty_like(), near.tolist(), set(near.tolist())]
         grid, todo, near = self._update
