@@ -12,7 +12,7 @@ from assistloc_host.sim.lidar_model import RPLidarA1Model
 from assistloc_host.sim.world import Box, World
 from assistloc_host.slam.evaluation import trajectory_errors
 from assistloc_host.slam.geometry import compose, relative, transform_points as transform
-from assistloc_host.slam.grid import MAX_CELLS, LikelihoodField, MapTooLargeError, OccupancyGrid
+from assistloc_host.slam.grid import MAX_CELLS, LikelihoodField, MapTooLargeError, OccupancyGrid, _pool
 from assistloc_host.slam.map_io import MapFormatError, load_map, save_map
 from assistloc_host.slam.matcher import MatcherConfig, ScanMatcher, gauss_newton, mahalanobis2, score_overlap
 from assistloc_host.slam.mapper import Keyframe, Slam, SlamConfig, supporting_keyframe
@@ -99,6 +99,18 @@ def test_incremental_fields_equal_full_recompute() -> None:
     for k, f in enumerate(inc):
         full = LikelihoodField.from_occupied(g.occupied(), 0.05 * (1 << k), g.origin, 1 << k)
         np.testing.assert_array_equal(f.field, full.field)
+
+
+@pytest.mark.parametrize("factor", [2, 3, 4])
+def test_pooled_cell_is_occupied_iff_any_of_its_block_is(factor) -> None:
+    """Max-pooling, against the definition cell by cell, on a raster whose sides are not multiples of the factor
+    (the ragged last row and column of blocks are partial, padded free)."""
+    occ = np.random.default_rng(factor).random((23, 17)) < 0.05
+    pooled = _pool(occ, factor)
+    assert pooled.shape == (-(-23 // factor), -(-17 // factor)) and pooled.dtype == bool
+    for i in range(pooled.shape[0]):
+        for j in range(pooled.shape[1]):
+            assert pooled[i, j] == occ[i * factor:(i + 1) * factor, j * factor:(j + 1) * factor].any()
 
 
 def test_field_equals_the_distance_transform_formula() -> None:

@@ -63,6 +63,7 @@ def runs():
     for lc in (False, True):
         slam = Slam(SlamConfig(loop_closure=lc))
         _count_solve_steps(slam)
+        _count_prefetched_uses(slam)
         run_slam(slam, run)
         pos, yaw = trajectory_errors(slam.trajectory(corrected=False), run)
         out[lc] = (slam, pos, yaw)
@@ -101,3 +102,57 @@ def test_graph_solve_is_spread_over_scans(runs) -> None:
     assert sum(c for c, _, _ in log) >= 2 and slam.loop_closures >= 1
     assert all(c == 0 for c, _, loop in log if loop)
     assert all(c <= max(1, budget // (n - 3)) for c, n, _ in log if n > 3)
+
+
+def _count_prefetched_uses(slam: Slam) -> None:
+    """Record in slam.prefetched_used how many closure attempts found a submap's fields prefetched."""
+    slam.prefetched_used = 0
+    fields = slam._submap_fields
+
+    def counted(s, nodes=None):
+        cached = slam._submap_cache.get(s)
+        if nodes is None and cached and cached[3] is not None and slam._submap_cached(s, np.array(slam.graph.nodes)):
+            slam.prefetched_used += 1
+        return fields(s, nodes)
+
+    slam._submap_fields = counted
+
+
+def test_prefetched_submaps_leave_the_run_unchanged(runs) -> None:
+    """Submaps prefetched on scans without closure work are used by the attempts, and the run is the same to the
+    last bit as one that builds every submap when an attempt needs it."""
+    _, run, out = runs
+    plain = Slam(SlamConfig(loop_closure=True))
+    plain._prefetch_submap = lambda: None
+    run_slam(plain, run)
+    slam = out[True][0]
+    assert slam.prefetched_used >= 1
+    assert slam.loop_closures == plain.loop_closures >= 1
+    np.testing.assert_array_equal(slam.trajectory(corrected=True), plain.trajectory(corrected=True))
+    np.testing.assert_array_equal(slam.trajectory(corrected=False), plain.trajectory(corrected=False))
+
+
+def test_prefetched_submap_is_rebuilt_when_its_nodes_moved(runs) -> None:
+    """A submap prefetched on node poses the graph no longer has is built again, not used."""
+    _, _, out = runs
+    slam = out[True][0]
+    s, k0 = 1, slam.config.submap_keyframes
+    nodes = np.array(slam.graph.nodes)
+    slam._submap_cache.clear()  # one built on demand stays until the next map rebuild, as before prefetching
+    slam._submap_fields(s, nodes)  # prefetch on the nodes as they are
+    assert slam._submap_cached(s, nodes)
+    saved = [p.copy() for p in slam.graph.nodes]
+    try:
+        slam.graph.nodes[k0 + 5] = slam.graph.nodes[k0 + 5] + np.array([0.3, 0.0, 0.05])
+        moved = np.array(slam.graph.nodes)
+        assert not slam._submap_cached(s, moved)
+        got = slam._submap_fields(s)[0].field.copy()
+        slam._submap_cache.clear()
+        fresh = slam._submap_fields(s)[0].field
+        np.testing.assert_array_equal(got, fresh)
+        slam._submap_cache.clear()
+        slam.graph.nodes = saved
+        assert not np.array_equal(got, slam._submap_fields(s)[0].field)  # the move changed the submap
+    finally:
+        slam.graph.nodes = saved
+        slam._submap_cache.clear()
