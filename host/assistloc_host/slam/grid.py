@@ -126,9 +126,8 @@ class OccupancyGrid:
         ray = np.repeat(np.arange(len(n)), n)
         k = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
         frac = k * step / np.maximum(length[ray], 1e-9)
-        # Free cells per axis (cell_of's arithmetic without the (N, 2) temporaries: this is the bulk of a scan's work).
-        fx = np.floor((sx + d[ray, 0] * frac - self.origin[0]) / res).astype(np.int64)
-        fy = np.floor((sy + d[ray, 1] * frac - self.origin[1]) / res).astype(np.int64)
+        # Free cells per axis: cell_of's arithmetic on one buffer per axis (this is the bulk of a scan's work).
+        fx, fy = (_free_cells(d[:, a], ray, frac, (sx, sy)[a], self.origin[a], res) for a in (0, 1))
         hc = self.cell_of(_surface_samples(endpoints, res))
         # Work in the scan's window only; each cell gets at most one update per scan and a hit wins over a pass.
         c0 = min(fx.min(initial=hc[:, 0].min()), hc[:, 0].min())
@@ -138,7 +137,7 @@ class OccupancyGrid:
         win = self.logodds[r0:r1, c0:c1]
         was = win > 0.0
         free = np.zeros(win.shape, bool)
-        free[fy - r0, fx - c0] = True
+        free.ravel()[(fy - r0) * win.shape[1] + (fx - c0)] = True
         hit = np.zeros(win.shape, bool)
         hit[hc[:, 1] - r0, hc[:, 0] - c0] = True
         free &= ~hit
@@ -147,8 +146,10 @@ class OccupancyGrid:
         np.clip(win, -self.clamp, self.clamp, out=win)
         self.version += 1
         self._seen = _union(self._seen, (r0, c0, r1, c1))
+        if self._dirty == "all":  # the fields are recomputed in full anyway
+            return
         rows, cols = np.nonzero(was != (win > 0.0))
-        if len(rows) and self._dirty != "all":
+        if len(rows):
             self._dirty = _union(self._dirty, (r0 + rows.min(), c0 + cols.min(), r0 + rows.max() + 1,
                                                c0 + cols.max() + 1))
 
@@ -180,6 +181,18 @@ class OccupancyGrid:
                     fld.refresh(self.logodds, r0, c0, r1, c1, 1 << k)
         self._dirty = self._seen = None
         return self._fields
+
+
+def _free_cells(d: np.ndarray, ray: np.ndarray, frac: np.ndarray, sensor: float, origin: float,
+                res: float) -> np.ndarray:
+    """floor((sensor + d[ray] * frac - origin) / res) along one axis, in place in one buffer."""
+    v = d[ray]
+    v *= frac
+    v += sensor
+    v -= origin
+    v /= res
+    np.floor(v, out=v)
+    return v.astype(np.int64)
 
 
 def _union(box: tuple[int, int, int, int] | None, other: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
