@@ -52,6 +52,20 @@ def _count_solve_steps(slam: Slam) -> None:
     slam.graph._step, slam.process = counted_step, counted_process
 
 
+def _count_prefetched_uses(slam: Slam) -> None:
+    """Record in slam.prefetched_used how many closure attempts found a submap's fields prefetched."""
+    slam.prefetched_used = 0
+    fields = slam._submap_fields
+
+    def counted(s, nodes=None):
+        cached = slam._submap_cache.get(s)
+        if nodes is None and cached and cached[3] is not None and slam._submap_cached(s, slam.graph.nodes):
+            slam.prefetched_used += 1
+        return fields(s, nodes)
+
+    slam._submap_fields = counted
+
+
 @pytest.fixture(scope="module")
 def runs():
     world = ring_world()
@@ -102,20 +116,6 @@ def test_graph_solve_is_spread_over_scans(runs) -> None:
     assert sum(c for c, _, _ in log) >= 2 and slam.loop_closures >= 1
     assert all(c == 0 for c, _, loop in log if loop)
     assert all(c <= max(1, budget // (n - 3)) for c, n, _ in log if n > 3)
-
-
-def _count_prefetched_uses(slam: Slam) -> None:
-    """Record in slam.prefetched_used how many closure attempts found a submap's fields prefetched."""
-    slam.prefetched_used = 0
-    fields = slam._submap_fields
-
-    def counted(s, nodes=None):
-        cached = slam._submap_cache.get(s)
-        if nodes is None and cached and cached[3] is not None and slam._submap_cached(s, np.array(slam.graph.nodes)):
-            slam.prefetched_used += 1
-        return fields(s, nodes)
-
-    slam._submap_fields = counted
 
 
 def test_prefetched_submaps_leave_the_run_unchanged(runs) -> None:

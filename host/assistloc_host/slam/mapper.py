@@ -362,7 +362,7 @@ class Slam:
         done = set(near.tolist())
         self._pending = [k for k in range(len(nodes)) if k not in done]
 
-    def _submap_cached(self, s: int, nodes: np.ndarray) -> bool:
+    def _submap_cached(self, s: int, nodes) -> bool:
         """Submap s's fields are cached for the graph whose nodes are `nodes`: built on demand since the last map
         rebuild (kept until the next one, as the closures were found with them), or prefetched on these nodes."""
         cached = self._submap_cache.get(s)
@@ -371,25 +371,25 @@ class Slam:
         if cached[3] is None:
             return cached[0] == self._graph_version
         k0 = s * self.config.submap_keyframes
-        return np.array_equal(cached[3], nodes[k0:k0 + self.config.submap_keyframes])
+        return np.array_equal(cached[3], np.array(nodes[k0:k0 + self.config.submap_keyframes]))
 
-    def _submap_fields(self, s: int, nodes: np.ndarray | None = None):
-        """Likelihood fields of submap s, built in the frame of its first keyframe; with `nodes`, a prefetch on
-        those node poses (the graph's as they are or as a solve that has ended will make them)."""
+    def _submap_fields(self, s: int, nodes=None):
+        """Likelihood fields of submap s, built in the frame of its first keyframe; with `nodes` (the graph's node
+        poses), a prefetch."""
         prefetch = nodes is not None
-        nodes = np.array(self.graph.nodes) if nodes is None else nodes
+        nodes = self.graph.nodes if nodes is None else nodes
         if self._submap_cached(s, nodes):
             if not prefetch:  # now as if built here
                 self._submap_cache[s] = (self._graph_version, *self._submap_cache[s][1:3], None)
             return self._submap_cache[s][1]
         k0 = s * self.config.submap_keyframes
-        own = nodes[k0:k0 + self.config.submap_keyframes]
+        own = np.array(nodes[k0:k0 + self.config.submap_keyframes])
         grid = OccupancyGrid(self.config.resolution)
         poses = [relative(own[0], p) for p in own]
         for k, pose in enumerate(poses, k0):
             self._integrate(grid, pose, self.keyframes[k])
         fields = grid.likelihood_fields(self.config.levels)
-        self._submap_cache[s] = (self._graph_version, fields, poses, own.copy() if prefetch else None)
+        self._submap_cache[s] = (self._graph_version, fields, poses, own if prefetch else None)
         return fields
 
     def _loop_candidates(self, cur: int, nodes: np.ndarray, pose: np.ndarray
@@ -407,22 +407,15 @@ class Slam:
         near = near[dist[near] <= cfg.loop_radius]
         return near, nodes[::cfg.submap_keyframes][near]
 
-    def _solved_pose(self) -> np.ndarray:
-        """The robot's pose as the ended solve (its last node) will put it."""
-        sol, nodes = self.graph.solution, self.graph.nodes
-        return compose(sol[-1], relative(nodes[len(sol) - 1], self.pose))
-
     def _prefetch_submap(self) -> None:
         """Build the fields of one submap the next place recognition will likely try (a nearest candidate not
         cached), on a scan with no closure work, so an attempt finds them cached instead of building two in one
-        scan. Once a solve has ended, on the nodes it solved (they become the graph's when it is applied).
-        Exact: a prefetched submap is used only if the graph's nodes are the ones it was built on."""
-        cur = len(self.graph.nodes) - 1
-        if self._update is not None and not self.graph.solving:
-            nodes, pose = self.graph.solution, self._solved_pose()
-        else:
-            nodes, pose = np.array(self.graph.nodes), self.pose
-        for s in self._loop_candidates(cur, nodes, pose)[0]:
+        scan. Not while a map rebuild takes its share of the scan, nor once a solve has ended (its result moves
+        the nodes). Exact: a prefetched submap is used only if the graph's nodes are the ones it was built on."""
+        if not (self._update is None or self.graph.solving):
+            return
+        nodes = np.array(self.graph.nodes)
+        for s in self._loop_candidates(len(nodes) - 1, nodes, self.pose)[0]:
             if not self._submap_cached(int(s), nodes):
                 self._submap_fields(int(s), nodes)
                 return
@@ -553,7 +546,7 @@ class Slam:
             if shift <= cfg.rebuild_tolerance:
                 self._apply_solution()
                 return
-            here = self._solved_pose()
+            here = compose(sol[-1], relative(g.nodes[n0 - 1], self.pose))
             near = np.flatnonzero(np.hypot(sol[:, 0] - here[0], sol[:, 1] - here[1]) <= cfg.rebuild_radius)
             self._update = [self._grid.empty_like(), near.tolist(), set(near.tolist())]
         grid, todo, near = self._update
