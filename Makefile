@@ -28,7 +28,9 @@ test: setup
 
 bench: setup
 	mkdir -p bench/out
-	for b in bench/[!_]*.py; do $(BIN)/python $$b --json bench/out/$$(basename $$b .py).json || exit 1; done
+	# range_replay.py is a capture/replay tool with subcommands (docs/localization.md), not a benchmark
+	for b in bench/[!_]*.py; do [ $$b = bench/range_replay.py ] && continue; \
+		$(BIN)/python $$b --json bench/out/$$(basename $$b .py).json || exit 1; done
 
 clean:
 	rm -rf $(VENV) $(NODE_DIR)/node_modules out bench/out
