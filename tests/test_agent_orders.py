@@ -107,7 +107,7 @@ def test_client_drives_a_vda5050_order_and_reports_it_complete(mosquitto, tmp_pa
         link = Link.open(sim.paths()["r1"]["device"], threaded=False, handshake=False, ping_interval=None,
                          time_source=lambda: sim.t)
         goals = GoalTracker()
-        traversed: dict[str, float] = {}
+        traversed: dict[str, tuple[float, float, float]] = {}  # node -> (t, x, y of the estimate then)
         try:
             assert vda.connected.wait(10), "the robot did not reach the broker"
             # A master sends the order once the robot reports its position initialized (after calibration).
@@ -130,7 +130,8 @@ def test_client_drives_a_vda5050_order_and_reports_it_complete(mosquitto, tmp_pa
             assert vda.agent.order_id == "order-1", f"the order was not taken: {vda.agent.errors}"
             # The first node is traversed on acceptance: the robot stands on it.
             assert vda.agent.last_node_id == "n0"
-            traversed["n0"] = sim.t
+            p = agent.pose(sim.t)
+            traversed["n0"] = (sim.t, p.x, p.y)
 
             while sim.t < 150.0 and len(traversed) < len(NODES):
                 sim.step()
@@ -144,14 +145,19 @@ def test_client_drives_a_vda5050_order_and_reports_it_complete(mosquitto, tmp_pa
                         goals.apply(agent, vda.step(robot_status(agent, t)))
                     after = vda.agent.last_node_id
                     if after and after != before:
-                        traversed[after] = t
+                        p = agent.pose(t)
+                        traversed[after] = (t, p.x, p.y)
                     cmd = agent.control(t)
                     link.send("CMD_WHEELS", left=cmd.left, right=cmd.right, timeout_ms=cmd.timeout_s)
-            # Each node was reported traversed while the robot truly stood within 0.1 m of it.
+            # Each node was reported traversed when the robot's estimate stood within the order's 0.1 m of it (all a
+            # robot can know), and truly within that plus a client's localisation error (issue 12's 0.05 m).
             assert list(traversed) == [f"n{i}" for i in range(len(NODES))]
             for i, (x, y) in enumerate(NODES):
-                tx, ty, _ = sim.truth.pose_at("r1", traversed[f"n{i}"])
-                assert math.hypot(tx - x, ty - y) <= 0.1, f"node n{i}: robot {math.hypot(tx - x, ty - y):.3f} m away"
+                t, ex, ey = traversed[f"n{i}"]
+                tx, ty, _ = sim.truth.pose_at("r1", t)
+                off = math.hypot(ex - x, ey - y)
+                assert off <= 0.1 + 1e-9, f"node n{i}: estimate {off:.3f} m away"
+                assert math.hypot(tx - x, ty - y) <= 0.15, f"node n{i}: robot {math.hypot(tx - x, ty - y):.3f} m away"
             assert not sim.truth.collisions.get("r1")
             # The master sees the completion: last node, nothing left to drive.
             deadline = time.monotonic() + 10
