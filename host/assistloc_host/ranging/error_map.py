@@ -45,6 +45,12 @@ class PhysicalMean(Protocol):
     def values(self, channel: str, pts: np.ndarray, param) -> np.ndarray:
         """The model's error at the points (n x 2) with that value."""
 
+    def variances(self, channel: str, pts: np.ndarray, param) -> np.ndarray:
+        """The model's own variance at the points with that value (0 where it is sure)."""
+
+    def clear_caches(self) -> None:
+        """Forget what the model cached (for timing a cold lookup)."""
+
 
 @dataclass(frozen=True)
 class CellMapConfig:
@@ -191,9 +197,9 @@ class CellGPMap:
         return self.prior_mean.values(beacon, pts, param)
 
     def _physical_var(self, beacon: str, pts: np.ndarray) -> np.ndarray:
-        """The physical model's own variance at the points (0 without a model, a fit or a `variances`)."""
+        """The physical model's own variance at the points (0 without a model or a fit)."""
         param = self._prior(beacon)[3]
-        if self.prior_mean is None or param is None or not hasattr(self.prior_mean, "variances"):
+        if self.prior_mean is None or param is None:
             return np.zeros(len(pts))
         return self.prior_mean.variances(beacon, pts, param)
 
@@ -258,7 +264,7 @@ class CellGPMap:
     def clear_caches(self) -> None:
         """Forget the cached prior of cells no data reaches and the physical model's (for timing a cold lookup)."""
         self._uncovered.clear()
-        if hasattr(self.prior_mean, "clear_caches"):
+        if self.prior_mean is not None:
             self.prior_mean.clear_caches()
 
     def covers(self, beacon: str, x: float, y: float) -> bool:
