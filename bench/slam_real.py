@@ -85,8 +85,12 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--only", action="append", help="log name prefix to run (default: every log)")
     ap.add_argument("--judge", action="store_true", help="also compare with pairwise ICP (minutes per log)")
+    ap.add_argument("--data", type=Path, default=DATA,
+                    help="folder of corrected CARMEN logs (*.log.gz) to run (default: ../shared/data/carmen)")
     args = ap.parse_args()
-    logs = sorted(DATA.glob("*.log.gz"))
+    logs = sorted(args.data.glob("*.log.gz"))
+    if not logs:
+        ap.error(f"no *.log.gz in {args.data}")
     if args.only:
         logs = [g for g in logs if any(g.name.startswith(o) for o in args.only)]
     results = []
