@@ -115,6 +115,8 @@ class OccupancyGrid:
         sx, sy = float(sensor_xy[0]), float(sensor_xy[1])
         lo, hi = endpoints.min(axis=0), endpoints.max(axis=0)
         self.ensure_contains(min(lo[0], sx) - 0.5, min(lo[1], sy) - 0.5, max(hi[0], sx) + 0.5, max(hi[1], sy) + 0.5)
+        if not self.logodds.flags.c_contiguous:  # updated through a flat view below
+            self.logodds = np.ascontiguousarray(self.logodds)
         res = self.resolution
         d = endpoints - np.array([sx, sy])
         length = np.hypot(d[:, 0], d[:, 1])
@@ -123,33 +125,43 @@ class OccupancyGrid:
         # over which the ray runs within 1.5 cells of the surface, or far walls erode under the rays sliding along
         # them and the eroded pattern drags the matcher along corridors.
         n = np.maximum(((length - _free_margin(incidence_sin(endpoints, d, length), res)) / step).astype(np.int64), 0)
-        ray = np.repeat(np.arange(len(n)), n)
-        k = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
-        frac = k * step / np.maximum(length[ray], 1e-9)
+        # Sample k of a ray at k * step / length of the way; per sample arrays by repeating per ray values (cheaper
+        # than gathering by ray index), k exact in float.
+        frac = np.arange(n.sum(), dtype=float)
+        frac -= np.repeat((np.cumsum(n) - n).astype(float), n)
+        frac *= step
+        frac /= np.repeat(np.maximum(length, 1e-9), n)
         # Free cells per axis: cell_of's arithmetic on one buffer per axis (this is the bulk of a scan's work).
-        fx, fy = (_free_cells(d[:, a], ray, frac, (sx, sy)[a], self.origin[a], res) for a in (0, 1))
+        fx, fy = (_free_cells(d[:, a], n, frac, (sx, sy)[a], self.origin[a], res) for a in (0, 1))
         hc = self.cell_of(_surface_samples(endpoints, res))
         # Work in the scan's window only; each cell gets at most one update per scan and a hit wins over a pass.
         c0 = min(fx.min(initial=hc[:, 0].min()), hc[:, 0].min())
         r0 = min(fy.min(initial=hc[:, 1].min()), hc[:, 1].min())
         c1 = max(fx.max(initial=hc[:, 0].max()), hc[:, 0].max()) + 1
         r1 = max(fy.max(initial=hc[:, 1].max()), hc[:, 1].max()) + 1
-        win = self.logodds[r0:r1, c0:c1]
-        was = win > 0.0
-        free = np.zeros(win.shape, bool)
-        free.ravel()[(fy - r0) * win.shape[1] + (fx - c0)] = True
-        hit = np.zeros(win.shape, bool)
-        hit[hc[:, 1] - r0, hc[:, 0] - c0] = True
-        free &= ~hit
-        win[free] += self.l_free
-        win[hit] += self.l_occ
-        np.clip(win, -self.clamp, self.clamp, out=win)
+        width, full_width = c1 - c0, self.logodds.shape[1]
+        # Window masks keep one update per cell; the touched cells are then addressed by flat index into the grid.
+        hit_cells = (hc[:, 1] - r0) * width + (hc[:, 0] - c0)
+        hit = np.zeros((r1 - r0) * width, bool)
+        hit[hit_cells] = True
+        free = np.zeros((r1 - r0) * width, bool)
+        fy -= r0
+        fy *= width
+        fy += fx
+        fy -= c0
+        free[fy] = True
+        free[hit_cells] = False
+        # Only the touched cells change (the others are within the clamp already), so the window is not swept.
+        flipped = [_add_clamped(self.logodds.reshape(-1), np.flatnonzero(mask), width, full_width,
+                                r0 * full_width + c0, value, self.clamp)
+                   for mask, value in ((free, self.l_free), (hit, self.l_occ))]
         self.version += 1
         self._seen = _union(self._seen, (r0, c0, r1, c1))
         if self._dirty == "all":  # the fields are recomputed in full anyway
             return
-        rows, cols = np.nonzero(was != (win > 0.0))
-        if len(rows):
+        cells = np.concatenate(flipped)
+        if len(cells):
+            rows, cols = np.divmod(cells, width)
             self._dirty = _union(self._dirty, (r0 + rows.min(), c0 + cols.min(), r0 + rows.max() + 1,
                                                c0 + cols.max() + 1))
 
@@ -183,16 +195,32 @@ class OccupancyGrid:
         return self._fields
 
 
-def _free_cells(d: np.ndarray, ray: np.ndarray, frac: np.ndarray, sensor: float, origin: float,
+def _free_cells(d: np.ndarray, n: np.ndarray, frac: np.ndarray, sensor: float, origin: float,
                 res: float) -> np.ndarray:
-    """floor((sensor + d[ray] * frac - origin) / res) along one axis, in place in one buffer."""
-    v = d[ray]
+    """floor((sensor + d[ray] * frac - origin) / res) along one axis, d repeated n times per ray, in place in one
+    buffer; the samples lie inside the grid (ensure_contains), so truncation is the floor."""
+    v = np.repeat(d, n)
     v *= frac
     v += sensor
     v -= origin
     v /= res
-    np.floor(v, out=v)
     return v.astype(np.int64)
+
+
+def _add_clamped(logodds: np.ndarray, cells: np.ndarray, width: int, full_width: int, base: int, value: float,
+                 clamp: float) -> np.ndarray:
+    """Add value to the log-odds (the grid, flat) of the given cells, flat indices into a window `width` cells wide
+    whose first cell is at `base` in a grid `full_width` wide, clamped to ±clamp; returns the cells (window indices)
+    whose occupancy (log-odds > 0) flipped."""
+    at = cells // width
+    at *= full_width - width
+    at += cells
+    at += base
+    old = logodds[at]
+    new = old + value
+    np.clip(new, -clamp, clamp, out=new)
+    logodds[at] = new
+    return cells[(old > 0.0) != (new > 0.0)]
 
 
 def _union(box: tuple[int, int, int, int] | None, other: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
