@@ -333,7 +333,7 @@ class LikelihoodField:
 
     def __init__(self, field: np.ndarray, cell: float, origin, known: np.ndarray | None = None,
                  factor: int = 1) -> None:
-        self.field = field
+        self.field = np.ascontiguousarray(field)  # sample() reads it by flat index
         self.cell = cell
         self.origin = np.asarray(origin, float)
         self.known = known
@@ -368,8 +368,13 @@ class LikelihoodField:
         i = np.floor((xy[:, 1] - self.origin[1]) / self.known_cell).astype(np.int64)
         rows, cols = self.known.shape
         ok = (j >= 0) & (i >= 0) & (j < cols) & (i < rows)
+        i *= cols
+        i += j  # flat index
+        known = self.known.ravel()
+        if ok.all():
+            return known[i]
         out = np.zeros(len(xy), bool)
-        out[ok] = self.known[i[ok], j[ok]]
+        out[ok] = known[i[ok]]
         return out
 
     def sample(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -381,11 +386,18 @@ class LikelihoodField:
         fu, fv = u - j, v - i
         rows, cols = self.field.shape
         ok = (j >= 0) & (i >= 0) & (j < cols - 1) & (i < rows - 1)
-        j = np.where(ok, j, 0)
-        i = np.where(ok, i, 0)
-        f = self.field
-        m00, m01, m10, m11 = f[i, j], f[i, j + 1], f[i + 1, j], f[i + 1, j + 1]
-        val = (1 - fv) * ((1 - fu) * m00 + fu * m01) + fv * ((1 - fu) * m10 + fu * m11)
-        gx = ((1 - fv) * (m01 - m00) + fv * (m11 - m10)) / self.cell
-        gy = ((1 - fu) * (m10 - m00) + fu * (m11 - m01)) / self.cell
+        inside = bool(ok.all())
+        at = i * cols + j  # flat index of the lower-left neighbour (the field is C-contiguous)
+        if not inside:
+            at[~ok] = 0
+        f = self.field.ravel()
+        m00, m01 = f[at], f[at + 1]
+        at += cols
+        m10, m11 = f[at], f[at + 1]
+        gu, gv = 1 - fu, 1 - fv
+        val = gv * (gu * m00 + fu * m01) + fv * (gu * m10 + fu * m11)
+        gx = (gv * (m01 - m00) + fv * (m11 - m10)) / self.cell
+        gy = (gu * (m10 - m00) + fu * (m11 - m01)) / self.cell
+        if inside:
+            return val, gx, gy
         return np.where(ok, val, 0.0), np.where(ok, gx, 0.0), np.where(ok, gy, 0.0)

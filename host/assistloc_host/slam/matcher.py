@@ -41,6 +41,9 @@ class MatcherConfig:
     gate_chi2: float = 16.27
 
 
+_REGULARISE = 1e-9 * np.eye(3)  # keeps a degenerate H (a scan on one wall) solvable
+
+
 def prior_information(cfg: MatcherConfig) -> np.ndarray:
     return np.diag([cfg.prior_sigma_xy ** -2, cfg.prior_sigma_xy ** -2, cfg.prior_sigma_yaw ** -2])
 
@@ -65,8 +68,10 @@ def gauss_newton(fields: list[LikelihoodField], pts: np.ndarray, guess: np.ndarr
             m, gx, gy = field.sample(wxy)
             dth = gx * (-s * pts[:, 0] - c * pts[:, 1]) + gy * (c * pts[:, 0] - s * pts[:, 1])
             seen = field.observed(wxy)
-            jac = np.column_stack([gx, gy, dth])[seen]
-            r = (1.0 - m)[seen]
+            jac = np.column_stack([gx, gy, dth])
+            r = 1.0 - m
+            if not seen.all():
+                jac, r = jac[seen], r[seen]
             h = w_scan * (jac.T @ jac)
             g = w_scan * (jac.T @ r)
             if prior is not None:
@@ -75,7 +80,7 @@ def gauss_newton(fields: list[LikelihoodField], pts: np.ndarray, guess: np.ndarr
                 h = h + p_info
                 g = g + p_info @ d
             try:
-                step = np.linalg.solve(h + 1e-9 * np.eye(3), g)
+                step = np.linalg.solve(h + _REGULARISE, g)
             except np.linalg.LinAlgError:
                 break
             xi = xi + step
@@ -118,7 +123,7 @@ def mahalanobis2(delta: np.ndarray, cov: np.ndarray) -> float:
 
 def _inverse(info: np.ndarray) -> np.ndarray:
     try:
-        return np.linalg.inv(info + 1e-9 * np.eye(3))
+        return np.linalg.inv(info + _REGULARISE)
     except np.linalg.LinAlgError:
         return np.diag([1e3, 1e3, 1e3])
 
