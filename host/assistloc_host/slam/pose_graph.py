@@ -187,7 +187,8 @@ class PoseGraph:
         pat = self._pattern(n, ii, jj)
         vals = np.concatenate([h_ii.ravel(), h_ij.ravel(), h_ij.transpose(0, 2, 1).ravel(), h_jj.ravel(),
                                np.full(3, 1e9)])  # the last: node 0 anchored where it is
-        h = csc_matrix((np.bincount(pat.slot, vals, pat.nnz), pat.indices, pat.indptr), shape=(3 * n, 3 * n))
+        h = pat.matrix  # the pattern's matrix with this step's values (no index checks or copies per step)
+        h.data = np.bincount(pat.slot, vals, pat.nnz)
         g = np.bincount(pat.grad, np.concatenate([g_i.ravel(), g_j.ravel()]), 3 * n)
         # H is symmetric positive definite (every node tied to node 0, which is anchored) and already in a
         # fill-reducing order (_pattern): LU without row pivoting is stable on it and keeps that order's fill.
@@ -229,19 +230,21 @@ class PoseGraph:
         slot = np.r_[where[block[:-1]].ravel(), where[block[-1]][r3, r3]]  # the anchor: its diagonal
         var = (3 * node_pos[:, None] + r3).ravel()  # place of variable 3k + r
         grad = np.r_[(3 * pi[:, None] + r3).ravel(), (3 * pj[:, None] + r3).ravel()]
-        self._pat = _Pattern(key, slot, 9 * len(keys), indices, indptr, grad, var)
+        # SuperLU takes C int indices: given as such, splu neither converts nor re-checks them each step.
+        matrix = csc_matrix((np.zeros(9 * len(keys)), indices.astype(np.intc), indptr.astype(np.intc)),
+                            shape=(3 * n, 3 * n))
+        self._pat = _Pattern(key, slot, 9 * len(keys), matrix, grad, var)
         return self._pat
 
 
 class _Pattern(NamedTuple):
-    """Where the normal equations' entries go: H[slot-th entry] sums into CSC entry slot (indices, indptr),
-    the gradient entries into grad, and variable 3k + r of the graph sits at place var[3k + r]."""
+    """Where the normal equations' entries go: H[slot-th entry] sums into CSC entry slot of matrix (its data
+    replaced each step), the gradient entries into grad, and variable 3k + r of the graph sits at place var[3k + r]."""
 
     key: tuple[int, int]
     slot: np.ndarray
     nnz: int
-    indices: np.ndarray
-    indptr: np.ndarray
+    matrix: csc_matrix
     grad: np.ndarray
     var: np.ndarray
 
