@@ -135,10 +135,9 @@ class OccupancyGrid:
         fx, fy = (_free_cells(d[:, a], n, frac, (sx, sy)[a], self.origin[a], res) for a in (0, 1))
         hc = self.cell_of(_surface_samples(endpoints, res))
         # Work in the scan's window only; each cell gets at most one update per scan and a hit wins over a pass.
-        c0 = min(fx.min(initial=hc[:, 0].min()), hc[:, 0].min())
-        r0 = min(fy.min(initial=hc[:, 1].min()), hc[:, 1].min())
-        c1 = max(fx.max(initial=hc[:, 0].max()), hc[:, 0].max()) + 1
-        r1 = max(fy.max(initial=hc[:, 1].max()), hc[:, 1].max()) + 1
+        (hc0, hr0), (hc1, hr1) = hc.min(axis=0), hc.max(axis=0)
+        c0, r0 = fx.min(initial=hc0), fy.min(initial=hr0)
+        c1, r1 = fx.max(initial=hc1) + 1, fy.max(initial=hr1) + 1
         width, full_width = c1 - c0, self.logodds.shape[1]
         # Window masks keep one update per cell; the touched cells are then addressed by flat index into the grid.
         hit_cells = (hc[:, 1] - r0) * width + (hc[:, 0] - c0)
@@ -218,7 +217,7 @@ def _add_clamped(logodds: np.ndarray, cells: np.ndarray, width: int, full_width:
     at += base
     old = logodds[at]
     new = old + value
-    np.clip(new, -clamp, clamp, out=new)
+    np.minimum(np.maximum(new, -clamp, out=new), clamp, out=new)  # np.clip, without its overhead
     logodds[at] = new
     return cells[(old > 0.0) != (new > 0.0)]
 
@@ -292,10 +291,10 @@ def _surface_samples(hits: np.ndarray, res: float, max_gap: float = 0.25) -> np.
     n = np.ceil(gap[use] / (res * 0.5)).astype(np.int64)
     if n.size == 0:
         return hits
-    k = np.repeat(np.arange(n.size), n)
     frac = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) / np.repeat(n, n)
-    start = hits[:-1][use]
-    fill = start[k] + seg[use][k] * frac[:, None]
+    fill = np.repeat(seg[use], n, axis=0)
+    fill *= frac[:, None]
+    fill += np.repeat(hits[:-1][use], n, axis=0)  # start + seg * frac
     return np.vstack([hits, fill])
 
 

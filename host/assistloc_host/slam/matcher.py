@@ -147,6 +147,8 @@ def correlative_search(field: LikelihoodField, pts: np.ndarray, center: np.ndarr
     offs = np.arange(-k, k + 1)
     thetas = center[2] + dth * np.arange(-n_th, n_th + 1)
     volume = np.zeros((len(thetas), 2 * k + 1, 2 * k + 1))
+    flat, width = f.ravel(), f.shape[1]
+    window = offs[:, None] * width + offs[None, :]  # the window's cells as flat offsets in f
     for n, th in enumerate(thetas):
         c, s = math.cos(th), math.sin(th)
         wx = center[0] + c * pts[:, 0] - s * pts[:, 1]
@@ -156,7 +158,7 @@ def correlative_search(field: LikelihoodField, pts: np.ndarray, center: np.ndarr
         inside = (j - k >= 0) & (i - k >= 0) & (j + k < f.shape[1]) & (i + k < f.shape[0])
         j, i = j[inside], i[inside]
         if len(j):
-            volume[n] = f[i[:, None, None] + offs[None, :, None], j[:, None, None] + offs[None, None, :]].sum(axis=0)
+            volume[n] = flat[(i * width + j)[:, None, None] + window[None]].sum(axis=0)
     volume /= len(pts)
     b = np.unravel_index(int(np.argmax(volume)), volume.shape)
     best = float(volume[b])
