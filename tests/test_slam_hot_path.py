@@ -1,0 +1,166 @@
+"""The SLAM hot path (grid update, field sampling, correlative search) against references written from their
+definitions, point by point: the vectorised versions must give the same numbers to the bit, or a SLAM run's
+trajectory changes."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+
+from assistloc_host.sim.world import Box, World
+from assistloc_host.slam.geometry import transform_points
+from assistloc_host.slam.grid import LikelihoodField, OccupancyGrid, _free_margin, incidence_sin
+from assistloc_host.slam.matcher import correlative_search
+
+# A room with a block and a post, off the cell lattice.
+ROOM = World(boxes=[Box(0.013 + b.cx, 0.021 + b.cy, b.sx, b.sy, b.yaw) for b in (
+    Box(0, 2.05, 6.1, 0.1), Box(0, -2.05, 6.1, 0.1), Box(3.05, 0, 0.1, 4.1), Box(-3.05, 0, 0.1, 4.1),
+    Box(1.5, 1.0, 1.0, 0.4), Box(-1.8, -1.2, 0.3, 0.3, 0.4))])
+
+
+def scan_hits(pose, n: int = 360, seed: int = 0) -> np.ndarray:
+    """Map-frame hits of a noisy scan from pose, in scan order."""
+    a = np.linspace(-math.pi, math.pi, n, endpoint=False)
+    r = ROOM.raycast(pose[0], pose[1], pose[2] + a, 12.0) + 0.01 * np.random.default_rng(seed).standard_normal(n)
+    ok = np.isfinite(r)
+    return transform_points(pose, np.column_stack([r[ok] * np.cos(a[ok]), r[ok] * np.sin(a[ok])]))
+
+
+def ref_integrate(g: OccupancyGrid, sensor, hits: np.ndarray):
+    """The inverse sensor model from its definition, one sample at a time: ray i is sampled at k·0.7·res
+    (k < n_i = ⌊(L_i - margin_i) / step⌋) and those cells are free, the hits and the points filling gaps under 0.25 m
+    between consecutive hits (at k / ⌈gap / (res/2)⌉ of the way) occupied; each cell gets one update per scan, a hit
+    winning over a pass; log-odds clamped. Returns the box of the cells whose occupancy flipped and the window."""
+    sx, sy = float(sensor[0]), float(sensor[1])
+    lo, hi = hits.min(axis=0), hits.max(axis=0)
+    g.ensure_contains(min(lo[0], sx) - 0.5, min(lo[1], sy) - 0.5, max(hi[0], sx) + 0.5, max(hi[1], sy) + 0.5)
+    res, step = g.resolution, g.resolution * 0.7
+    ox, oy = float(g.origin[0]), float(g.origin[1])
+    d = hits - np.array([sx, sy])
+    length = np.hypot(d[:, 0], d[:, 1])
+    margin = _free_margin(incidence_sin(hits, d, length), res)
+    free = set()
+    for i in range(len(hits)):
+        n = max(int((float(length[i]) - float(margin[i])) / step), 0)
+        for k in range(n):
+            f = k * step / max(float(length[i]), 1e-9)
+            free.add((math.floor((float(d[i, 1]) * f + sy - oy) / res), math.floor((float(d[i, 0]) * f + sx - ox) / res)))
+    occupied = list(hits)
+    gap = np.hypot(*(hits[1:] - hits[:-1]).T)
+    for i in range(len(hits) - 1):
+        if res * 0.5 < gap[i] < 0.25:
+            n = math.ceil(float(gap[i]) / (res * 0.5))
+            occupied += [(hits[i + 1] - hits[i]) * (k / n) + hits[i] for k in range(n)]
+    hit = {(math.floor((float(p[1]) - oy) / res), math.floor((float(p[0]) - ox) / res)) for p in occupied}
+    flipped = []
+    for cell in free | hit:
+        before = g.logodds[cell] > 0
+        g.logodds[cell] = np.clip(g.logodds[cell] + np.float32(g.l_occ if cell in hit else g.l_free), -g.clamp, g.clamp)
+        if (g.logodds[cell] > 0) != before:
+            flipped.append(cell)
+    rows, cols = zip(*(free | hit))
+    window = (min(rows), min(cols), max(rows) + 1, max(cols) + 1)
+    if not flipped:
+        return None, window
+    fr, fc = zip(*flipped)
+    return (min(fr), min(fc), max(fr) + 1, max(fc) + 1), window
+
+
+def test_integrate_equals_the_sample_by_sample_definition() -> None:
+    """Several scans into one grid (it grows, cells flip both ways, the clamp is reached): the same log-odds to the
+    bit, the same box of flipped cells (what the fields are recomputed around) and the same observed window."""
+    g = OccupancyGrid(0.05, size_m=2.0)
+    g.likelihood_fields()  # fields exist, so the flipped cells are tracked
+    ref = copy.deepcopy(g)
+    grew_at = []
+    poses = [(0.0, 0.0, 0.0), (-1.0, 0.5, 0.3), (0.4, -1.1, 2.0)] * 3 + [(2.2, 1.5, -1.0)]
+    for k, pose in enumerate(poses):
+        hits = scan_hits(pose, seed=k)
+        g._dirty = g._seen = ref._dirty = ref._seen = None
+        shape = g.shape
+        g.integrate(pose[:2], hits)
+        flipped, window = ref_integrate(ref, pose[:2], hits)
+        assert g.shape == ref.shape and np.array_equal(g.origin, ref.origin)
+        assert np.array_equal(g.logodds, ref.logodds), f"scan {k}: log-odds differ"
+        grew = g.shape != shape  # then the fields are recomputed in full
+        assert g._dirty == ("all" if grew else flipped) and g._seen == window, f"scan {k}"
+        grew_at += [k] * grew
+    assert grew_at[0] == 0 and len(grew_at) < len(poses)  # grown at the first scan, flips tracked at others
+    assert (g.logodds == g.clamp).any() and (g.logodds == -g.clamp).any()
+    assert g.logodds.flags.c_contiguous
+
+
+def ref_sample(fld: LikelihoodField, x: float, y: float) -> tuple[float, float, float]:
+    """Bilinear value and gradient at (x, y) from the four cell centres around it; 0 off the field."""
+    u = (x - fld.origin[0]) / fld.cell - 0.5
+    v = (y - fld.origin[1]) / fld.cell - 0.5
+    j, i = math.floor(u), math.floor(v)
+    rows, cols = fld.field.shape
+    if not (0 <= j < cols - 1 and 0 <= i < rows - 1):
+        return 0.0, 0.0, 0.0
+    fu, fv = u - j, v - i
+    m00, m01, m10, m11 = (float(fld.field[a, b]) for a, b in ((i, j), (i, j + 1), (i + 1, j), (i + 1, j + 1)))
+    val = (1 - fv) * ((1 - fu) * m00 + fu * m01) + fv * ((1 - fu) * m10 + fu * m11)
+    gx = ((1 - fv) * (m01 - m00) + fv * (m11 - m10)) / fld.cell
+    gy = ((1 - fu) * (m10 - m00) + fu * (m11 - m01)) / fld.cell
+    return val, gx, gy
+
+
+@pytest.mark.parametrize("factor", [1, 2])
+def test_sample_and_observed_equal_their_definition(factor: int) -> None:
+    """On a field given as a strided view (it is read by flat index) and points inside, on the last cells and off
+    the map on every side: value, gradient and the known mask as the per-point definition has them, to the bit."""
+    rng = np.random.default_rng(factor)
+    field = rng.uniform(0, 1, (30, 50))[:, 5:45:1].T  # not C-contiguous
+    known = rng.uniform(0, 1, (40 * factor, 30 * factor)) < 0.7
+    fld = LikelihoodField(field, 0.1 * factor, (-1.3, 0.7), known, factor)
+    span = np.array([field.shape[1], field.shape[0]]) * fld.cell
+    for pts in (rng.uniform(0.2, span - 0.2, (200, 2)) + fld.origin,  # all inside: the unmasked path
+                rng.uniform(-0.3, span + 0.3, (300, 2)) + fld.origin):  # some off the map
+        val, gx, gy = fld.sample(pts)
+        ref = np.array([ref_sample(fld, x, y) for x, y in pts])
+        assert np.array_equal(np.column_stack([val, gx, gy]), ref)
+        cells = np.floor((pts - fld.origin) / fld.known_cell).astype(int)
+        inside = (cells >= 0).all(axis=1) & (cells[:, 0] < known.shape[1]) & (cells[:, 1] < known.shape[0])
+        want = [bool(ok and known[c[1], c[0]]) for c, ok in zip(cells, inside)]
+        assert fld.observed(pts).tolist() == want
+    assert not inside.all() and inside.any()
+
+
+def test_correlative_search_equals_scoring_every_pose() -> None:
+    """The best pose of the window and its score are those of scoring each lattice pose directly (mean field value
+    of the points' cells, 0 off the field), and the runner-up the best farther than the exclusion radius."""
+    g = OccupancyGrid(0.05, size_m=8.0)
+    for k, pose in enumerate([(0.0, 0.0, 0.0), (-1.0, 0.5, 0.3)]):
+        g.integrate(pose[:2], scan_hits(pose, seed=k))
+    fld = g.likelihood_fields()[1]
+    true = np.array([0.3, -0.2, 0.1])
+    pts = transform_points(np.array([-true[0], -true[1], 0.0]), scan_hits(true, 120, seed=5))
+    pts = transform_points(np.array([0.0, 0.0, -true[2]]), pts)  # in the robot frame at `true`
+    guess = true + np.array([0.12, -0.08, 0.03])
+    pose, best, runner_up = correlative_search(fld, pts, guess, 0.3, 0.06, exclusion=0.15)
+    cell = fld.cell
+    dth = math.atan2(cell, max(float(np.hypot(pts[:, 0], pts[:, 1]).max()), cell))
+    k = int(math.ceil(0.3 / cell))
+    scores = {}
+    for a in range(-int(math.ceil(0.06 / dth)), int(math.ceil(0.06 / dth)) + 1):
+        th = guess[2] + dth * a
+        c, s = math.cos(th), math.sin(th)
+        wx = guess[0] + c * pts[:, 0] - s * pts[:, 1]
+        wy = guess[1] + s * pts[:, 0] + c * pts[:, 1]
+        j0 = np.floor((wx - fld.origin[0]) / cell).astype(int)
+        i0 = np.floor((wy - fld.origin[1]) / cell).astype(int)
+        for di in range(-k, k + 1):
+            for dj in range(-k, k + 1):
+                i, j = i0 + di, j0 + dj
+                ok = (i >= 0) & (j >= 0) & (i < fld.field.shape[0]) & (j < fld.field.shape[1])
+                scores[(a, di, dj)] = fld.field[i[ok], j[ok]].sum() / len(pts)
+    (a, di, dj), top = max(scores.items(), key=lambda kv: kv[1])
+    assert best == pytest.approx(top, abs=1e-12)
+    assert pose == pytest.approx([guess[0] + dj * cell, guess[1] + di * cell, guess[2] + dth * a], abs=1e-12)
+    far = max(v for (_, i, j), v in scores.items() if math.hypot(i - di, j - dj) * cell > 0.15)
+    assert runner_up == pytest.approx(far, abs=1e-12)
+    assert math.hypot(pose[0] - true[0], pose[1] - true[1]) < 0.1  # and it found the place
