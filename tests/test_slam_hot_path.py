@@ -12,7 +12,7 @@ import pytest
 
 from assistloc_host.sim.world import Box, World
 from assistloc_host.slam.geometry import transform_points
-from assistloc_host.slam.grid import LikelihoodField, OccupancyGrid, _free_margin, incidence_sin
+from assistloc_host.slam.grid import LikelihoodField, OccupancyGrid, incidence_sin
 from assistloc_host.slam.matcher import correlative_search
 
 # A room with a block and a post, off the cell lattice.
@@ -33,7 +33,8 @@ def ref_integrate(g: OccupancyGrid, sensor, hits: np.ndarray):
     """The inverse sensor model from its definition, one sample at a time: ray i is sampled at k·0.7·res
     (k < n_i = ⌊(L_i - margin_i) / step⌋) and those cells are free, the hits and the points filling gaps under 0.25 m
     between consecutive hits (at k / ⌈gap / (res/2)⌉ of the way) occupied; each cell gets one update per scan, a hit
-    winning over a pass; log-odds clamped. Returns the box of the cells whose occupancy flipped and the window."""
+    winning over a pass; log-odds clamped. margin_i = 1.5·res / sin(incidence) within [res, 20·res] (res in a scan of
+    under three hits). Returns the box of the cells whose occupancy flipped and the window."""
     sx, sy = float(sensor[0]), float(sensor[1])
     lo, hi = hits.min(axis=0), hits.max(axis=0)
     g.ensure_contains(min(lo[0], sx) - 0.5, min(lo[1], sy) - 0.5, max(hi[0], sx) + 0.5, max(hi[1], sy) + 0.5)
@@ -41,7 +42,8 @@ def ref_integrate(g: OccupancyGrid, sensor, hits: np.ndarray):
     ox, oy = float(g.origin[0]), float(g.origin[1])
     d = hits - np.array([sx, sy])
     length = np.hypot(d[:, 0], d[:, 1])
-    margin = _free_margin(incidence_sin(hits, d, length), res)
+    sin_inc = np.nan_to_num(incidence_sin(hits, d, length), nan=1.0)  # unknown surface: head-on
+    margin = np.minimum(1.5 * res / np.maximum(sin_inc, 1e-3), 20 * res).clip(min=res) if len(hits) >= 3 else [res] * 2
     free = set()
     for i in range(len(hits)):
         n = max(int((float(length[i]) - float(margin[i])) / step), 0)
@@ -164,3 +166,34 @@ def test_correlative_search_equals_scoring_every_pose() -> None:
     far = max(v for (_, i, j), v in scores.items() if math.hypot(i - di, j - dj) * cell > 0.15)
     assert runner_up == pytest.approx(far, abs=1e-12)
     assert math.hypot(pose[0] - true[0], pose[1] - true[1]) < 0.1  # and it found the place
+
+
+def test_integrate_many_equals_one_scan_after_the_other() -> None:
+    """Scans sampled together give the grid integrate() gives one by one: with growth in the middle of the batch
+    (what follows is checked against the grown grid), scans of one, two and no hits, and float32 hits between
+    float64 ones (never sampled together, their arithmetic differs)."""
+    rng = np.random.default_rng(3)
+    poses = [(0.0, 0.0, 0.0), (-1.0, 0.5, 0.3), (0.4, -1.1, 2.0), (2.2, 1.5, -1.0), (0.1, 0.2, 0.5)]
+    scans = [(pose[:2], scan_hits(pose, seed=k)) for k, pose in enumerate(poses)]
+    scans[1] = (scans[1][0], scans[1][1][:1])
+    scans[2] = (scans[2][0], scans[2][1][:2])
+    scans.insert(3, ((0.0, 0.0), np.zeros((0, 2))))
+    scans.insert(4, ((9.0, 9.0), np.array([[9.5, 9.2], [9.6, 9.3], [9.7, 9.3]])))  # outside: the grid grows
+    scans.insert(5, (scans[0][0], scans[0][1].astype(np.float32)))
+    scans.append(((0.3, 0.1), scans[0][1] + rng.normal(0, 0.01, scans[0][1].shape)))
+    one, many = OccupancyGrid(0.05, size_m=8.0), OccupancyGrid(0.05, size_m=8.0)
+    for g in (one, many):
+        g.likelihood_fields()
+    for sensor, hits in scans:
+        one.integrate(sensor, hits)
+    many.integrate_many(scans)
+    assert many.shape == one.shape and one.shape != (160, 160) and np.array_equal(many.origin, one.origin)
+    assert np.array_equal(many.logodds, one.logodds) and many.version == one.version
+    assert many._dirty == one._dirty and many._seen == one._seen
+    tail = OccupancyGrid(0.05, size_m=30.0)  # no growth: all in one batch
+    tail.likelihood_fields()
+    ref = copy.deepcopy(tail)
+    tail.integrate_many(scans[6:] + scans[:1])
+    for sensor, hits in scans[6:] + scans[:1]:
+        ref.integrate(sensor, hits)
+    assert np.array_equal(tail.logodds, ref.logodds) and tail._dirty == ref._dirty and tail._seen == ref._seen

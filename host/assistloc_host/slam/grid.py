@@ -7,6 +7,7 @@ import math
 import numpy as np
 
 _GROW_MARGIN_M = 4.0  # grow by at least this much so growth is rare
+_BATCH_SCANS = 32  # integrate_many samples at most this many scans' rays together (bounded temporaries)
 # 10⁸ cells: 400 MB of log-odds plus about as much for the likelihood fields; 500 m x 500 m at 5 cm, larger than any
 # building in the public SLAM logs. A pose from a corrupt or diverged input must not make the grid allocate TiB.
 MAX_CELLS = 100_000_000
@@ -81,13 +82,19 @@ class OccupancyGrid:
         """Integer (col, row) of points (N, 2)."""
         return np.floor((xy - self.origin) / self.resolution).astype(np.int64)
 
+    def contains(self, xmin: float, ymin: float, xmax: float, ymax: float) -> bool:
+        """The box lies inside the grid's arrays."""
+        rows, cols = self.logodds.shape
+        x1, y1 = self.origin[0] + cols * self.resolution, self.origin[1] + rows * self.resolution
+        return bool(xmin >= self.origin[0] and ymin >= self.origin[1] and xmax < x1 and ymax < y1)
+
     def ensure_contains(self, xmin: float, ymin: float, xmax: float, ymax: float) -> None:
         """Grow the arrays (keeping content) so the box fits with a margin."""
+        if self.contains(xmin, ymin, xmax, ymax):
+            return
         res = self.resolution
         rows, cols = self.logodds.shape
         x1, y1 = self.origin[0] + cols * res, self.origin[1] + rows * res
-        if xmin >= self.origin[0] and ymin >= self.origin[1] and xmax < x1 and ymax < y1:
-            return
         pad = int(math.ceil(_GROW_MARGIN_M / res))
         left = pad if xmin < self.origin[0] else 0
         left += max(0, int(math.ceil((self.origin[0] - xmin) / res)))
@@ -110,30 +117,65 @@ class OccupancyGrid:
 
         endpoints (N, 2) are the hits in the map frame, in scan order.
         """
-        if len(endpoints) == 0:
-            return
-        sx, sy = float(sensor_xy[0]), float(sensor_xy[1])
-        lo, hi = endpoints.min(axis=0), endpoints.max(axis=0)
-        self.ensure_contains(min(lo[0], sx) - 0.5, min(lo[1], sy) - 0.5, max(hi[0], sx) + 0.5, max(hi[1], sy) + 0.5)
+        self.integrate_many([(sensor_xy, endpoints)])
+
+    def integrate_many(self, scans) -> None:
+        """Add scans (sensor_xy, endpoints) in order, as integrate() one after the other does; the rays of consecutive
+        scans that need no growth of the grid are sampled together (fewer, larger array operations: a map rebuild
+        integrates tens of keyframes), each scan's cells are then updated in turn."""
+        todo = []
+        for sensor_xy, endpoints in scans:
+            if len(endpoints) == 0:
+                continue
+            sx, sy = float(sensor_xy[0]), float(sensor_xy[1])
+            lo, hi = endpoints.min(axis=0), endpoints.max(axis=0)
+            todo.append(((sx, sy), endpoints,
+                         (min(lo[0], sx) - 0.5, min(lo[1], sy) - 0.5, max(hi[0], sx) + 0.5, max(hi[1], sy) + 0.5)))
+        i = 0
+        while i < len(todo):
+            self.ensure_contains(*todo[i][2])
+            j = i + 1
+            while (j < len(todo) and j - i < _BATCH_SCANS and todo[j][1].dtype == todo[i][1].dtype
+                   and self.contains(*todo[j][2])):
+                j += 1
+            self._integrate_fitting(todo[i:j])
+            i = j
+
+    def _integrate_fitting(self, todo: list) -> None:
+        """integrate() of scans ((sx, sy), endpoints, box) the grid already holds."""
         if not self.logodds.flags.c_contiguous:  # updated through a flat view below
             self.logodds = np.ascontiguousarray(self.logodds)
         res = self.resolution
-        d = endpoints - np.array([sx, sy])
+        counts = np.array([len(t[1]) for t in todo])
+        hits = todo[0][1] if len(todo) == 1 else np.concatenate([t[1] for t in todo])
+        sensors = np.array([t[0] for t in todo])
+        d = hits - np.repeat(sensors, counts, axis=0)
         length = np.hypot(d[:, 0], d[:, 1])
         step = res * 0.7
         # Free samples stop short of the hit: by one cell, and on surfaces seen at grazing incidence by the length
         # over which the ray runs within 1.5 cells of the surface, or far walls erode under the rays sliding along
         # them and the eroded pattern drags the matcher along corridors.
-        n = np.maximum(((length - _free_margin(incidence_sin(endpoints, d, length), res)) / step).astype(np.int64), 0)
+        margin = _free_margin(_incidence(hits, d, length, counts), res, counts)
+        n = np.maximum(((length - margin) / step).astype(np.int64), 0)
         # Sample k of a ray at k * step / length of the way; per sample arrays by repeating per ray values (cheaper
         # than gathering by ray index), k exact in float.
         frac = np.arange(n.sum(), dtype=float)
         frac -= np.repeat((np.cumsum(n) - n).astype(float), n)
         frac *= step
         frac /= np.repeat(np.maximum(length, 1e-9), n)
+        samples = np.add.reduceat(n, np.cumsum(counts) - counts)  # per scan
         # Free cells per axis: cell_of's arithmetic on one buffer per axis (this is the bulk of a scan's work).
-        fx, fy = (_free_cells(d[:, a], n, frac, (sx, sy)[a], self.origin[a], res) for a in (0, 1))
-        hc = self.cell_of(_surface_samples(endpoints, res))
+        fx, fy = (_free_cells(d[:, a], n, frac, np.repeat(sensors[:, a], samples), self.origin[a], res)
+                  for a in (0, 1))
+        fill, fills = _surface_fill(hits, counts, res)
+        hit_cells, fill_cells = self.cell_of(hits), self.cell_of(fill)
+        ends = [np.cumsum(samples), np.cumsum(counts), np.cumsum(fills)]
+        for k in range(len(todo)):
+            (s0, s1), (h0, h1), (f0, f1) = ((e[k] - c[k], e[k]) for e, c in zip(ends, (samples, counts, fills)))
+            self._update_cells(fx[s0:s1], fy[s0:s1], np.concatenate([hit_cells[h0:h1], fill_cells[f0:f1]]))
+
+    def _update_cells(self, fx: np.ndarray, fy: np.ndarray, hc: np.ndarray) -> None:
+        """One scan's update: free cells (fx, fy; overwritten), hit cells hc (N, 2) as (col, row)."""
         # Work in the scan's window only; each cell gets at most one update per scan and a hit wins over a pass.
         (hc0, hr0), (hc1, hr1) = hc.min(axis=0), hc.max(axis=0)
         c0, r0 = fx.min(initial=hc0), fy.min(initial=hr0)
@@ -194,10 +236,10 @@ class OccupancyGrid:
         return self._fields
 
 
-def _free_cells(d: np.ndarray, n: np.ndarray, frac: np.ndarray, sensor: float, origin: float,
+def _free_cells(d: np.ndarray, n: np.ndarray, frac: np.ndarray, sensor: np.ndarray, origin: float,
                 res: float) -> np.ndarray:
-    """floor((sensor + d[ray] * frac - origin) / res) along one axis, d repeated n times per ray, in place in one
-    buffer; the samples lie inside the grid (ensure_contains), so truncation is the floor."""
+    """floor((sensor + d[ray] * frac - origin) / res) along one axis, d repeated n times per ray, sensor given per
+    sample, in place in one buffer; the samples lie inside the grid (ensure_contains), so truncation is the floor."""
     v = np.repeat(d, n)
     v *= frac
     v += sensor
@@ -277,49 +319,61 @@ def _field_of(occ: np.ndarray, cell: float) -> np.ndarray:
     return padded.reshape(rows + 2 * r, width)[r:r + rows, r:r + cols]
 
 
-def _surface_samples(hits: np.ndarray, res: float, max_gap: float = 0.25) -> np.ndarray:
-    """Hit points plus samples on the segment to the next hit when the two are closer than max_gap.
+def _surface_fill(hits: np.ndarray, counts: np.ndarray, res: float, max_gap: float = 0.25
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Samples on the segment from each hit to the next of its scan (scans of `counts` hits laid end to end) where
+    the two are closer than max_gap, and how many fall in each scan.
 
     Consecutive returns that close together lie on one surface; filling the gap keeps a wall seen at a shallow angle
     continuous in the map instead of a row of dots the matcher would lock onto.
     """
-    if len(hits) < 2:
-        return hits
     seg = hits[1:] - hits[:-1]
     gap = np.hypot(seg[:, 0], seg[:, 1])
     use = (gap < max_gap) & (gap > res * 0.5)
+    use[np.cumsum(counts)[:-1] - 1] = False  # nothing joins one scan's last hit to the next scan's first
     n = np.ceil(gap[use] / (res * 0.5)).astype(np.int64)
-    if n.size == 0:
-        return hits
     frac = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) / np.repeat(n, n)
     fill = np.repeat(seg[use], n, axis=0)
     fill *= frac[:, None]
     fill += np.repeat(hits[:-1][use], n, axis=0)  # start + seg * frac
-    return np.vstack([hits, fill])
+    scan = np.repeat(np.arange(len(counts)), counts)[:-1][use]
+    return fill, np.bincount(scan, n, len(counts)).astype(np.int64)
 
 
 def incidence_sin(endpoints: np.ndarray, d: np.ndarray, length: np.ndarray) -> np.ndarray:
     """Per hit, sin of the angle between the beam (d, of the given length) and the surface, whose direction is taken
     from the hit's neighbours in scan order; NaN across a depth jump (neighbours farther apart than 0.3 m), where
     the surface is not known."""
-    if len(endpoints) < 3:
-        return np.full(len(endpoints), np.nan)
-    tangent = np.empty_like(endpoints)
+    return _incidence(endpoints, d, length, np.array([len(endpoints)]))
+
+
+def _incidence(endpoints: np.ndarray, d: np.ndarray, length: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """incidence_sin of scans of `counts` hits laid end to end (all NaN in a scan of fewer than three)."""
+    tangent = np.zeros_like(endpoints)  # zeros in scans too short to have a tangent
     tangent[1:-1] = endpoints[2:] - endpoints[:-2]
-    tangent[0] = endpoints[1] - endpoints[0]
-    tangent[-1] = endpoints[-1] - endpoints[-2]
+    last = np.cumsum(counts) - 1
+    first = last - counts + 1
+    ok = counts >= 3
+    first, last = first[ok], last[ok]
+    tangent[first] = endpoints[first + 1] - endpoints[first]
+    tangent[last] = endpoints[last] - endpoints[last - 1]
     tl = np.hypot(tangent[:, 0], tangent[:, 1])
     sin_inc = np.abs(d[:, 0] * tangent[:, 1] - d[:, 1] * tangent[:, 0]) / np.maximum(tl * length, 1e-12)
-    return np.where(tl > 0.3, np.nan, sin_inc)
+    sin_inc = np.where(tl > 0.3, np.nan, sin_inc)
+    if not ok.all():
+        sin_inc[np.repeat(~ok, counts)] = np.nan
+    return sin_inc
 
 
-def _free_margin(sin_inc: np.ndarray, res: float) -> np.ndarray:
+def _free_margin(sin_inc: np.ndarray, res: float, counts: np.ndarray) -> np.ndarray:
     """Per ray, how far before the hit free-space clearing stops: 1.5 res / sin(incidence), capped to 20 cells and at
-    least one cell; where the incidence is not known (a depth jump) the hit counts as head-on."""
-    if len(sin_inc) < 3:
-        return np.full(len(sin_inc), res)
+    least one cell; where the incidence is not known (a depth jump) the hit counts as head-on; in a scan of fewer
+    than three hits (`counts` per scan), one cell."""
     sin_inc = np.where(np.isnan(sin_inc), 1.0, sin_inc)
-    return np.minimum(1.5 * res / np.maximum(sin_inc, 1e-3), 20 * res).clip(min=res)
+    margin = np.minimum(1.5 * res / np.maximum(sin_inc, 1e-3), 20 * res).clip(min=res)
+    if (counts < 3).any():
+        margin[np.repeat(counts < 3, counts)] = res
+    return margin
 
 
 class LikelihoodField:

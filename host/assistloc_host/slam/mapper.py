@@ -332,14 +332,19 @@ class Slam:
         return np.linalg.inv(cov)
 
     def _integrate(self, grid: OccupancyGrid, pose, kf: Keyframe) -> None:
-        grid.integrate(transform_points(pose, kf.sensor[None, :])[0], transform_points(pose, kf.points[kf.mapped]))
+        self._integrate_many(grid, [pose], [kf])
+
+    def _integrate_many(self, grid: OccupancyGrid, poses, kfs: list[Keyframe]) -> None:
+        """Keyframes kfs at poses into grid, in order (OccupancyGrid.integrate_many: the same as one by one)."""
+        grid.integrate_many([(transform_points(p, kf.sensor[None, :])[0], transform_points(p, kf.points[kf.mapped]))
+                             for p, kf in zip(poses, kfs)])
 
     @property
     def grid(self) -> OccupancyGrid:
         """The map with every keyframe at its optimised pose (a solve or rebuild still under way is completed first)."""
         self.finish()
-        for k in self._pending:
-            self._integrate(self._grid, self.graph.nodes[k], self.keyframes[k])
+        self._integrate_many(self._grid, [self.graph.nodes[k] for k in self._pending],
+                             [self.keyframes[k] for k in self._pending])
         self._pending = []
         return self._grid
 
@@ -356,8 +361,7 @@ class Slam:
         nodes = np.array(self.graph.nodes)
         dist = np.hypot(nodes[:, 0] - self.pose[0], nodes[:, 1] - self.pose[1])
         near = np.flatnonzero(dist <= self.config.rebuild_radius)
-        for k in near:
-            self._integrate(self._grid, nodes[k], self.keyframes[k])
+        self._integrate_many(self._grid, nodes[near], [self.keyframes[k] for k in near])
         # The rest in time order, so what faded from the map stays faded.
         done = set(near.tolist())
         self._pending = [k for k in range(len(nodes)) if k not in done]
@@ -386,8 +390,7 @@ class Slam:
         own = np.array(nodes[k0:k0 + self.config.submap_keyframes])
         grid = OccupancyGrid(self.config.resolution)
         poses = [relative(own[0], p) for p in own]
-        for k, pose in enumerate(poses, k0):
-            self._integrate(grid, pose, self.keyframes[k])
+        self._integrate_many(grid, poses, self.keyframes[k0:k0 + len(poses)])
         fields = grid.likelihood_fields(self.config.levels)
         self._submap_cache[s] = (self._graph_version, fields, poses, own if prefetch else None)
         return fields
@@ -550,15 +553,14 @@ class Slam:
             near = np.flatnonzero(np.hypot(sol[:, 0] - here[0], sol[:, 1] - here[1]) <= cfg.rebuild_radius)
             self._update = [self._grid.empty_like(), near.tolist(), set(near.tolist())]
         grid, todo, near = self._update
-        for k in todo[:keyframes]:
-            self._integrate(grid, sol[k], self.keyframes[k])
+        self._integrate_many(grid, sol[todo[:keyframes]], [self.keyframes[k] for k in todo[:keyframes]])
         del todo[:keyframes]
         if todo:
             return
         self._apply_solution()
-        for k in range(n0, len(g.nodes)):  # mapped while the update ran (a few keyframes), now moved with it
-            self._integrate(grid, g.nodes[k], self.keyframes[k])
-            near.add(k)
+        # mapped while the update ran (a few keyframes), now moved with it
+        self._integrate_many(grid, g.nodes[n0:], self.keyframes[n0:])
+        near.update(range(n0, len(g.nodes)))
         self._grid = grid
         self._pending = [k for k in range(len(g.nodes)) if k not in near]
         self._graph_version += 1
