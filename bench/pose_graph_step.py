@@ -98,7 +98,7 @@ def real_arrays(log: str, seed: int) -> dict:
         deg, ref = Path(tmp) / "deg.log", Path(tmp) / "ref.csv"
         subprocess.run([sys.executable, str(TOOL), "degrade", str(matches[0]), str(deg), str(ref),
                         "--seed", str(seed)], check=True)
-        slam, _, _ = run_log(deg)
+        slam = run_log(deg)[0]
     slam.finish()
     g = slam.graph
     arrays = {"nodes": np.array(g.nodes), "ii": np.array([e[0] for e in g.edges]),

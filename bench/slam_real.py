@@ -5,7 +5,9 @@
 
 Per log: `../shared/tools/carmen_bench.py degrade` (seed 7) writes the degraded log and the reference poses, the log
 goes through the same path as `assistloc slam --carmen` (run_log), and `carmen_bench.py score` scores the corrected
-trajectory. Also scored: the degraded odometry itself (the floor any SLAM must beat). Milliseconds per scan are wall
+trajectory (by timestamp; a log whose stamps cannot order its scans, `carmen.check_stamps`, by scan order: the t
+of the reference, the trajectory and the odometry rewritten to the scan index first, "scored_by": "scan_index").
+Also scored: the degraded odometry itself (the floor any SLAM must beat). Milliseconds per scan are wall
 time of Slam.process on this machine (inflated when other work shares the CPU) and, as cpu_ms_*, the process's CPU
 time for it (the fairer figure on a shared machine). With --judge, the reference's and the SLAM's relative poses are
 also compared with pairwise ICP of the raw scans (bench/slam_judge.py: how much of the error is the reference's).
@@ -24,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from assistloc_host.commands.slam import run_log
+from assistloc_host.slam.carmen import check_stamps
 from slam_judge import judge
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -43,27 +46,44 @@ def write_csv(path: Path, rows) -> None:
             f.write(f"{t:.6f},{x:.6f},{y:.6f},{yaw:.6f}\n")
 
 
+def by_scan_index(rows: np.ndarray) -> np.ndarray:
+    """The (t, x, y, yaw) rows with t replaced by the row's index: scan order in place of unusable stamps."""
+    out = np.array(rows, float)
+    out[:, 0] = np.arange(len(out))
+    return out
+
+
 def bench_log(gz: Path, work: Path, seed: int, with_judge: bool = False) -> dict:
     name = gz.name.removesuffix(".log.gz").removesuffix("-corrected")
     log, ref = work / f"{name}.log", work / f"{name}.ref.csv"
     subprocess.run([sys.executable, str(TOOL), "degrade", str(gz), str(log), str(ref), "--seed", str(seed)],
                    check=True)
-    slam, ms, cpu = run_log(log)
-    traj = work / f"{name}.traj.csv"
-    write_csv(traj, slam.trajectory(corrected=True))
-    odo = work / f"{name}.odom.csv"
-    write_csv(odo, [(t, x, y, yaw) for t, x, y, yaw in np.array(
-        [[float(v) for v in ln.split()[1:4]] + [float(ln.split()[7])] for ln in log.read_text().splitlines()
-         if ln.startswith("ODOM")])[:, [3, 0, 1, 2]]])
+    slam, ms, cpu, _ = run_log(log)
+    ref_rows = np.loadtxt(ref, delimiter=",", skiprows=1, ndmin=2)
+    traj_rows = slam.trajectory(corrected=True)
+    odo_rows = np.array([[float(v) for v in ln.split()[1:4]] + [float(ln.split()[7])]
+                         for ln in log.read_text().splitlines() if ln.startswith("ODOM")])[:, [3, 0, 1, 2]]
+    by_index = not check_stamps(ref_rows[:, 0]).usable
+    if by_index:  # degrade writes one ODOM line per scan; the SLAM one trajectory row per scan
+        if not len(ref_rows) == len(traj_rows) == len(odo_rows):
+            raise SystemExit(f"{name}: cannot score by scan order: {len(ref_rows)} reference poses, "
+                             f"{len(traj_rows)} trajectory rows, {len(odo_rows)} odometry poses")
+        ref = work / f"{name}.ref-index.csv"
+        write_csv(ref, by_scan_index(ref_rows))
+        traj_rows, odo_rows = by_scan_index(traj_rows), by_scan_index(odo_rows)
+    traj, odo = work / f"{name}.traj.csv", work / f"{name}.odom.csv"
+    write_csv(traj, traj_rows)
+    write_csv(odo, odo_rows)
     s, o = score(ref, traj), score(ref, odo)
     consistent, detail = slam.consistency()
     ms_a, cpu_a = np.array(ms), np.array(cpu)
-    extra = judge(log, np.loadtxt(ref, delimiter=",", skiprows=1, ndmin=2), slam.trajectory()) if with_judge else {}
+    extra = judge(log, ref_rows, slam.trajectory()) if with_judge else {}
     return {
         "log": name,
         "scans": len(ms),
         "ate_m": s["ate_m"], "rel_trans_m": s["rel_trans_m"], "rel_rot_deg": s["rel_rot_deg"],
         "odometry_ate_m": o["ate_m"],
+        "scored_by": "scan_index" if by_index else "timestamp",
         "ms_per_scan_median": round(float(np.median(ms_a)), 2),
         "ms_per_scan_p95": round(float(np.percentile(ms_a, 95)), 2),
         "ms_per_scan_max": round(float(ms_a.max()), 1),

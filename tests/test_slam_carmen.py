@@ -5,6 +5,7 @@ from __future__ import annotations
 import gzip
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -16,7 +17,8 @@ from evo.tools import file_interface
 
 from assistloc_host.cli import main
 from assistloc_host.sim.world import MAZE_CSV, MAZE_LEAD_SQUARE, World
-from assistloc_host.slam.carmen import CarmenFormatError, CarmenOdometry, CarmenScan, parse_line, with_odometry
+from assistloc_host.slam.carmen import (CarmenFormatError, CarmenOdometry, CarmenScan, check_stamps, parse_line,
+                                        with_odometry)
 from assistloc_host.slam.evaluation import DriveConfig, drive
 from assistloc_host.slam.map_io import load_map
 
@@ -56,9 +58,11 @@ def test_bad_lines_name_the_line(line: str, message: str) -> None:
         parse_line(line, 7)
 
 
-def write_log(path: Path, world: World) -> tuple[np.ndarray, np.ndarray]:
+def write_log(path: Path, world: World, stamp=lambda t: t, robotlaser: bool = True,
+              corrected: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Drive the lifted lead square once; ODOM at 20 Hz (drifting), a scan at 5 Hz: ROBOTLASER1 (360 beams) for
-    the first half, FLASER (180 beams, front) after. Returns scan times and true poses at them."""
+    the first half (unless not robotlaser), FLASER (180 beams, front) after. Lines are stamped stamp(t); corrected,
+    the laser lines carry the true poses (a Radish "corrected" log). Returns scan times and true poses at them."""
     t, truth, odom = drive(MAZE_LEAD_SQUARE, cfg=DriveConfig(left_scale_error=0.02, right_scale_error=-0.01))
     rng = np.random.default_rng(4)
     times, poses = [], []
@@ -66,24 +70,27 @@ def write_log(path: Path, world: World) -> tuple[np.ndarray, np.ndarray]:
     half = t[-1] / 2
     for k in np.arange(0, len(t), 5):  # dense steps are 10 ms
         ox, oy, oth = odom[k]
-        lines.append(f"ODOM {ox:.5f} {oy:.5f} {oth:.6f} 0.25 0.0 0.0 {t[k]:.3f} sim {t[k]:.3f}")
+        ts = stamp(t[k])
+        lines.append(f"ODOM {ox:.5f} {oy:.5f} {oth:.6f} 0.25 0.0 0.0 {ts:.3f} sim {ts:.3f}")
         if k % 20:
             continue
         x, y, th = truth[k]
-        if t[k] < half:
+        if corrected:
+            ox, oy, oth = x, y, th
+        if robotlaser and t[k] < half:
             a = np.linspace(-math.pi, math.pi, 360, endpoint=False)
             r = world.raycast(x, y, th + a, 12.0) + rng.normal(0, 0.005, a.size)
             r = np.where(np.isfinite(r), r, 12.0)
             lines.append("ROBOTLASER1 0 %.6f %.6f %.6f 12.0 0.01 0 360 %s 0 %.5f %.5f %.6f %.5f %.5f %.6f "
                          "0.25 0.0 0.0 0.0 0.0 %.3f sim %.3f" % (
                              -math.pi, 2 * math.pi, 2 * math.pi / 360, " ".join(f"{v:.4f}" for v in r),
-                             ox, oy, oth, ox, oy, oth, t[k], t[k]))
+                             ox, oy, oth, ox, oy, oth, ts, ts))
         else:
             a = np.linspace(-math.pi / 2, math.pi / 2, 180)
             r = world.raycast(x, y, th + a, 12.0) + rng.normal(0, 0.005, a.size)
             r = np.where(np.isfinite(r), r, 81.91)
             lines.append("FLASER 180 %s %.5f %.5f %.6f %.5f %.5f %.6f %.3f sim %.3f" % (
-                " ".join(f"{v:.4f}" for v in r), ox, oy, oth, ox, oy, oth, t[k], t[k]))
+                " ".join(f"{v:.4f}" for v in r), ox, oy, oth, ox, oy, oth, ts, ts))
         times.append(t[k])
         poses.append(truth[k])
     path.write_text("# written by test_slam_carmen\nPARAM robotlaser_max_range 12.0 sim 0\n" + "\n".join(lines) + "\n")
@@ -212,6 +219,7 @@ def test_tum_trajectory_is_read_by_evo(tmp_path: Path) -> None:
 
 INTEL = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "carmen" / "intel-corrected.log.gz"
 BENCH = INTEL.parents[2] / "tools" / "carmen_bench.py"
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.skipif(not (INTEL.exists() and BENCH.exists()), reason="needs ../shared/data/carmen (Radish logs)")
@@ -250,3 +258,64 @@ def test_real_log_slice_beats_its_odometry(tmp_path: Path, capsys) -> None:
     # by bench/slam_real.py.
     assert ours["ate_m"] < dead["ate_m"] / 10
     assert ours["rel_trans_m"] < dead["rel_trans_m"] and ours["rel_rot_deg"] < dead["rel_rot_deg"] / 2
+
+
+def test_stamp_check_counts_what_cannot_order_scans() -> None:
+    assert check_stamps([0.0, 0.0, 0.0]).bad == 2  # orebro, freiburg-campus: all zero
+    assert check_stamps([-0.4, -0.9, 4294967.3, 4294967.3, 4294967.3]).bad == 3  # going back, then one wrapped value
+    c = check_stamps([1.0, 2.0, 1.5, 3.0] + [4.0 + i for i in range(20)])  # intel: a few stamps go back
+    assert c.bad == 1 and c.usable
+    assert not check_stamps([5.0, 5.0, 5.0, 6.0]).usable  # csail: two distinct values for the whole log
+
+
+@pytest.mark.parametrize("bad", ["zero", "wrapped"])
+def test_log_without_usable_stamps_runs_by_scan_order(tmp_path: Path, capsys, bad: str) -> None:
+    """A log whose stamps are all 0 (or going back from 0, then one wrapped value) gives the same poses as with its real
+    times (the SLAM orders by file position, not time), says so with the count on stderr and in slam.log, and writes
+    the trajectory with the scan index as t (stated in a comment line) so evo and the scorer can pair it."""
+    world = World.from_csv(MAZE_CSV)
+    good, bad_log = tmp_path / "good.log", tmp_path / "bad.log"
+    times, _ = write_log(good, world)
+    stamp = (lambda t: 0.0) if bad == "zero" else (lambda t: -t if t < 1.0 else 4294967.295)
+    write_log(bad_log, world, stamp=stamp)
+    assert main(["slam", "--carmen", str(good), "--out", str(tmp_path / "g")]) == 0
+    assert "timestamps" not in capsys.readouterr().err
+    assert main(["slam", "--carmen", str(bad_log), "--out", str(tmp_path / "b")]) == 0
+    n = len(times)
+    expect = {"zero": n - 1, "wrapped": n - 2}[bad]
+    err = capsys.readouterr().err
+    assert f"{expect} of {n} laser timestamps repeat or go back" in err
+    assert f"{expect} of {n} laser timestamps" in (tmp_path / "b" / "slam.log").read_text()
+    g = np.loadtxt(tmp_path / "g" / "trajectory.csv", delimiter=",", skiprows=1)
+    text = (tmp_path / "b" / "trajectory.csv").read_text()
+    assert text.startswith("# t is the scan index")
+    b = np.loadtxt(tmp_path / "b" / "trajectory.csv", delimiter=",", comments="#", skiprows=2)
+    np.testing.assert_array_equal(b[:, 0], np.arange(n))
+    np.testing.assert_array_equal(b[:, 1:], g[:, 1:])  # time is used nowhere on this path
+    tum = file_interface.read_tum_trajectory_file(str(tmp_path / "b" / "trajectory.tum"))
+    np.testing.assert_array_equal(tum.timestamps, np.arange(n))
+
+
+@pytest.mark.skipif(not BENCH.exists(), reason="needs ../shared/tools/carmen_bench.py")
+def test_bench_scores_a_log_without_stamps_by_scan_order(tmp_path: Path) -> None:
+    """bench/slam_real.py on a corrected FLASER log with its stamps zeroed: scored by scan index, with the figures
+    of the same log with real stamps (by timestamp, all poses would pair with one and the ATE be the odometry's)."""
+    world = World.from_csv(MAZE_CSV)
+    for name, stamp in (("timed", lambda t: t + 1.0), ("zeroed", lambda t: 0.0)):
+        d = tmp_path / name
+        d.mkdir()
+        log = d / f"{name}-corrected.log"
+        write_log(log, world, stamp=stamp, robotlaser=False, corrected=True)
+        with gzip.open(d / f"{name}-corrected.log.gz", "wt") as f:
+            f.write(log.read_text())
+        log.unlink()
+        res = subprocess.run([sys.executable, str(ROOT / "bench" / "slam_real.py"), "--data", str(d), "--json",
+                              str(d / "out.json")], capture_output=True, text=True, timeout=600, cwd=ROOT,
+                             env={**os.environ, "PYTHONPATH": os.pathsep.join(str(ROOT / p) for p in
+                                                                              ("host", "protocol", "tests"))})
+        assert res.returncode == 0, res.stderr
+    timed, zeroed = (json.loads((tmp_path / n / "out.json").read_text())["logs"][0] for n in ("timed", "zeroed"))
+    assert timed["scored_by"] == "timestamp" and zeroed["scored_by"] == "scan_index"
+    for key in ("ate_m", "rel_trans_m", "rel_rot_deg", "odometry_ate_m"):
+        assert zeroed[key] == timed[key], key
+    assert zeroed["ate_m"] < zeroed["odometry_ate_m"] / 3

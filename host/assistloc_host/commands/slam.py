@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from assistloc_host.slam.carmen import CarmenFormatError, CarmenOdometry, carmen_config, read_log, with_odometry
+from assistloc_host.slam.carmen import CarmenFormatError, CarmenLog, CarmenOdometry, carmen_config, load_log
 from assistloc_host.slam.grid import MapTooLargeError
 from assistloc_host.slam.map_io import save_map
 from assistloc_host.slam.mapper import Slam
@@ -31,9 +31,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-loop-closure", action="store_true", help="scan-to-map matching only")
 
 
-def write_tum(path: Path, traj: np.ndarray) -> None:
-    """TUM trajectory: `t x y z qx qy qz qw` per pose, z = 0 and the yaw as a rotation about z."""
+def write_tum(path: Path, traj: np.ndarray, comment: str | None = None) -> None:
+    """TUM trajectory: `t x y z qx qy qz qw` per pose, z = 0 and the yaw as a rotation about z ('#' comment first)."""
     with path.open("w") as f:
+        if comment:
+            f.write(f"# {comment}\n")
         for t, x, y, yaw in traj:
             f.write(f"{t:.6f} {x:.4f} {y:.4f} 0 0 0 {math.sin(yaw / 2):.6f} {math.cos(yaw / 2):.6f}\n")
 
@@ -50,15 +52,16 @@ def _out_dir(out: Path) -> str | None:
 
 
 def run_log(path: Path, resolution: float = 0.05, max_range: float = 20.0,
-            loop_closure: bool = True) -> tuple[Slam | None, list[float], list[float]]:
-    """SLAM over a CARMEN log; returns the Slam (None without laser lines) and the wall and CPU milliseconds each
-    scan took (on a shared machine the CPU time is the fairer figure)."""
+            loop_closure: bool = True) -> tuple[Slam | None, list[float], list[float], CarmenLog]:
+    """SLAM over a CARMEN log; returns the Slam (None without laser lines), the wall and CPU milliseconds each
+    scan took (on a shared machine the CPU time is the fairer figure) and the log as read (its stamp check)."""
     slam: Slam | None = None
     ms: list[float] = []
     cpu: list[float] = []
-    for rec in with_odometry(read_log(path, max_range)):
+    log = load_log(path, max_range)
+    for rec in log.records:
         if isinstance(rec, CarmenOdometry):
-            if slam is not None:
+            if slam is not None and not log.by_index:  # a retimed log's ODOM stamps order nothing
                 slam.add_odometry(rec.t, rec.pose)
             continue
         if slam is None:
@@ -67,7 +70,7 @@ def run_log(path: Path, resolution: float = 0.05, max_range: float = 20.0,
         slam.process(rec.t, Scan(rec.angles, rec.ranges), rec.odom_pose)
         ms.append((time.perf_counter() - t0) * 1e3)
         cpu.append((time.process_time() - c0) * 1e3)
-    return slam, ms, cpu
+    return slam, ms, cpu, log
 
 
 def run(args: argparse.Namespace) -> int:
@@ -78,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"assistloc slam: --out {args.out} exists and is not a folder", file=sys.stderr)
         return 2
     try:
-        slam, ms, _ = run_log(args.carmen, args.resolution, args.max_range, not args.no_loop_closure)
+        slam, ms, _, log = run_log(args.carmen, args.resolution, args.max_range, not args.no_loop_closure)
     except (CarmenFormatError, MapTooLargeError) as exc:
         print(f"assistloc slam: {exc}", file=sys.stderr)
         return 2
@@ -92,15 +95,22 @@ def run(args: argparse.Namespace) -> int:
         return 2
     save_map(slam.grid, args.out / "map.yaml")
     traj = slam.trajectory(corrected=True)
+    retimed = "t is the scan index: the log's timestamps are unusable" if log.by_index else None
     with (args.out / "trajectory.csv").open("w") as f:
+        if retimed:
+            f.write(f"# {retimed}\n")
         f.write("t,x,y,yaw\n")
         for t, x, y, yaw in traj:
             f.write(f"{t:.6f},{x:.4f},{y:.4f},{yaw:.5f}\n")
-    write_tum(args.out / "trajectory.tum", traj)
+    write_tum(args.out / "trajectory.tum", traj, retimed)
     consistent, detail = slam.consistency()
     summary = (f"{scans} scans, {len(slam.keyframes)} keyframes, {slam.loop_closures_accepted} loop closures, "
                f"{slam.rejections} matches rejected against odometry -> {args.out}")
     lines = [f"log: {args.carmen}", summary, detail]
+    stamps = log.stamp_warning()
+    if stamps:
+        lines.append(f"WARNING: {stamps}")
+        print(f"assistloc slam: {lines[-1]}", file=sys.stderr)
     if not consistent:
         lines.append("WARNING: the pose graph is inconsistent (its loop closures disagree); the map may be wrong "
                      "(bent or rotated) and should not be used as a reference")

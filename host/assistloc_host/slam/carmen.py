@@ -4,6 +4,10 @@ FLASER beams span 180 degrees from -90 to +90 (first and last beam on the ends);
 angle and resolution. Both carry the laser pose and the robot's odometry pose; the laser's mounting is the first
 seen from the second. Readings at or beyond the maximum range are no returns. Times are the ipc_timestamp.
 
+Some public logs carry no usable stamps (all 0, one value for the whole run, or a wrapped 32-bit counter):
+`check_stamps` counts the laser stamps that cannot order the scans, and `load_log` then orders by file position
+instead: each scan is retimed to its index (t = 0, 1, 2, ... s) and takes the ODOM pose of the line before it.
+
 A log with ODOM lines gives the odometry from them (`with_odometry`): the pose fields of the laser lines of a
 "corrected" log are the corrected poses, not odometry. Non-finite numbers and coordinates farther than
 MAX_COORDINATE_M from the origin are errors naming the line.
@@ -40,6 +44,11 @@ def carmen_config(max_range: float, resolution: float, laser_pose, loop_closure:
                       match_max_range=min(SlamConfig.match_max_range, max_range),
                       range_sigma_const=SICK_LMS_RANGE_SIGMA, range_sigma_rel=0.0,
                       laser_pose=tuple(float(v) for v in laser_pose), loop_closure=loop_closure)
+
+
+# The shared scorer scores a trajectory covering 90 % of the reference poses; past a tenth of bad stamps a log's
+# times cannot pair its scans.
+MAX_BAD_STAMP_SHARE = 0.1
 
 
 class CarmenFormatError(ValueError):
@@ -150,13 +159,76 @@ def read_log(path: str | Path, max_range: float = 50.0) -> Iterator[CarmenOdomet
                 yield rec
 
 
-def with_odometry(records: Iterator[CarmenOdometry | CarmenScan]) -> Iterator[CarmenOdometry | CarmenScan]:
+@dataclass
+class StampCheck:
+    """How many of a log's stamps cannot order its records (see check_stamps)."""
+
+    count: int
+    bad: int
+
+    @property
+    def usable(self) -> bool:
+        return self.bad <= MAX_BAD_STAMP_SHARE * self.count
+
+
+def check_stamps(times) -> StampCheck:
+    """Count the stamps that cannot order their records: those not after the last good one (a value repeated, e.g.
+    0 throughout, a clock that went back or a counter that wrapped)."""
+    bad, last = 0, None
+    for t in times:
+        if last is not None and t <= last:
+            bad += 1
+        else:
+            last = t
+    return StampCheck(len(times), bad)
+
+
+@dataclass
+class CarmenLog:
+    """A log's records, each scan with its odometry pose; `stamps` is the check of the laser lines' stamps, and
+    `by_index` says the scans were retimed to their index because those (or the ODOM lines') are unusable."""
+
+    records: list[CarmenOdometry | CarmenScan]
+    stamps: StampCheck
+    by_index: bool
+
+    def stamp_warning(self) -> str | None:
+        """What is wrong with the stamps, None if nothing."""
+        s = self.stamps
+        if not s.bad and not self.by_index:
+            return None
+        what = f"{s.bad} of {s.count} laser timestamps repeat or go back (constant, out of order or wrapped)"
+        if self.by_index:
+            return (f"{what} (or the ODOM lines' are): the scans are ordered by file position, each with the "
+                    f"ODOM pose before it, and the trajectory's t is the scan index (0, 1, 2, ... s)")
+        return f"{what}; the log's timestamps are kept"
+
+
+def load_log(path: str | Path, max_range: float = 50.0) -> CarmenLog:
+    """The log read whole (read_log, with_odometry); retimed to scan index when its stamps are unusable."""
+    records = list(read_log(path, max_range))
+    scans = [r for r in records if isinstance(r, CarmenScan)]
+    stamps = check_stamps([s.t for s in scans])
+    by_index = not (stamps.usable and check_stamps([r.t for r in records if isinstance(r, CarmenOdometry)]).usable)
+    records = list(with_odometry(iter(records), by_time=not by_index))
+    if by_index:
+        for i, scan in enumerate(scans):
+            scan.t = float(i)
+    return CarmenLog(records, stamps, by_index)
+
+
+def with_odometry(records: Iterator[CarmenOdometry | CarmenScan],
+                  by_time: bool = True) -> Iterator[CarmenOdometry | CarmenScan]:
     """The records in order, except that once the log has shown ODOM lines each scan's odometry pose is the ODOM
-    pose interpolated at the scan's time (scans wait for the next ODOM line; at the end of the log the last one)."""
+    pose interpolated at the scan's time (scans wait for the next ODOM line; at the end of the log the last one),
+    or, not by_time, the pose of the last ODOM line before it."""
     prev: CarmenOdometry | None = None
     waiting: list[CarmenScan] = []
     for rec in records:
-        if isinstance(rec, CarmenOdometry):
+        if not by_time and isinstance(rec, CarmenScan) and prev is not None:
+            rec.odom_pose = prev.pose.copy()
+            yield rec
+        elif isinstance(rec, CarmenOdometry):
             for scan in waiting:
                 scan.odom_pose = _interpolate(prev, rec, scan.t)
                 yield scan
