@@ -61,16 +61,17 @@ class SlamConfig:
     submap_keyframes: int = 10  # consecutive keyframes per loop-closure submap
     loop_every: int = 3  # try place recognition every n keyframes
     loop_min_gap: int = 40  # a submap must end this many keyframes before the current one
-    loop_radius: float = 4.0  # submaps with a keyframe within this distance of the estimate are candidates (m)
+    loop_radius: float = 4.0  # submaps anchored within this distance of the estimate are candidates (m)
     loop_window_xy: float = 1.5  # correlative search half-width around the estimate (m)
     loop_window_yaw: float = 0.2  # (rad)
     loop_min_score: float = 0.6
     loop_min_overlap: float = 0.5  # at least half the scan must land in the submap's known space
     loop_min_margin: float = 0.03  # best minus runner-up correlative score (mean per point) below this rejects
     loop_max_sigma: float = 0.03  # reject a match whose translation is less certain than this (m)
+    loop_agreement: float = 0.2  # candidates of one attempt must put the robot within this of each other (m)
     # A closure the robust back end weights below this DCS scale counts as rejected (disagrees with the graph).
     loop_reject_scale: float = 0.5
-    loop_recent: int = 50  # keyframes after a closure during which, for submaps this close along the chain to it, ...
+    loop_recent: int = 50  # keyframes after a closure during which ...
     loop_recent_max_correction: float = 0.3  # ... the search window reaches only this far beyond 0.2 m (m)
     # Floor added to measured edge covariances: a tenth of a map cell, and the yaw it makes over 5 m.
     edge_sigma_xy: float = 0.005
@@ -139,7 +140,6 @@ class Slam:
         self._submap_cache: dict[int, tuple[int, object, list, np.ndarray | None]] = {}
         self._graph_version = 0
         self._last_loop_kf = -10**9
-        self._last_loop_ties: list[int] = []  # the keyframes the last closure was tied to
         self.loop_closures = 0  # closures added to the graph
         self.loop_rejected = 0  # verified matches that failed the chain gate or contradicted another one
         self._loop_edges: list[int] = []
@@ -395,15 +395,14 @@ class Slam:
     def _loop_candidates(self, cur: int, nodes: np.ndarray, pose: np.ndarray
                          ) -> tuple[np.ndarray, np.ndarray]:
         """Submaps place recognition tries from keyframe cur at `pose` (given the node poses), nearest first: at
-        most two with a keyframe within loop_radius; and their anchors. (By the nearest keyframe, not the centre:
-        with keyframes a metre or two apart a submap spans 10-20 m, and its centre can lie far from all of it.)"""
+        most two, centres within loop_radius; and their anchors."""
         cfg = self.config
         n_sub = min(cur - cfg.loop_min_gap, len(nodes)) // cfg.submap_keyframes
         if n_sub <= 0:
             return np.zeros(0, int), np.zeros((0, 3))
         nodes = nodes[:n_sub * cfg.submap_keyframes]
-        xy = nodes[:, :2].reshape(n_sub, cfg.submap_keyframes, 2)
-        dist = np.hypot(xy[..., 0] - pose[0], xy[..., 1] - pose[1]).min(axis=1)
+        centre = nodes[:, :2].reshape(n_sub, cfg.submap_keyframes, 2).mean(axis=1)
+        dist = np.hypot(centre[:, 0] - pose[0], centre[:, 1] - pose[1])
         near = np.argsort(dist)[:2]
         near = near[dist[near] <= cfg.loop_radius]
         return near, nodes[::cfg.submap_keyframes][near]
@@ -482,45 +481,36 @@ class Slam:
             return False
         pts = self._match_points(self.keyframes[cur].points.astype(float))
         recent = cur - self._last_loop_kf <= cfg.loop_recent
-        found = []  # (submap's first keyframe, relative pose, covariance, implied pose, chain and match covariance)
+        # Shortly after a closure the estimate is already corrected: a small window is searched.
+        window = cfg.loop_recent_max_correction + 0.2 if recent else cfg.loop_window_xy
+        found = []  # (submap's first keyframe, relative pose, covariance, implied current pose) of the verified ones
         for sub, anchor in zip(subs, anchors):
             self._loop_work = True
-            # Shortly after a closure the estimate is corrected relative to the keyframes it closed on and what
-            # lies a few keyframes along the chain from them: a small window is searched there. Another pass (a
-            # second loop in the same attempt's reach) is as far off as its own chain says: the full window.
-            k0 = int(sub) * cfg.submap_keyframes
-            near_tie = any(abs(k0 - k) <= cfg.loop_recent for k in self._last_loop_ties)
-            window = cfg.loop_recent_max_correction + 0.2 if recent and near_tie else cfg.loop_window_xy
             m = self._match_submap(int(sub), anchor, pts, window)
             if m is None:
                 continue
             implied = compose(anchor, m[0])
             # The correction must fit the drift the chain since the submap can have accumulated: a Mahalanobis
             # test of the implied pose against the chain's covariance plus the match's (in the map frame).
+            k0 = int(sub) * cfg.submap_keyframes
             c, s_ = math.cos(anchor[2]), math.sin(anchor[2])
             rot = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
-            chain, match = self._chain_covariance(k0, cur), rot @ m[1] @ rot.T
-            if mahalanobis2(implied - self.pose, chain + match) > cfg.matcher.gate_chi2:
+            gate = self._chain_covariance(k0, cur) + rot @ m[1] @ rot.T
+            if mahalanobis2(implied - self.pose, gate) > cfg.matcher.gate_chi2:
                 self.loop_rejected += 1
                 continue
-            found.append((k0, m[0], m[1], implied, chain, match))
+            found.append((k0, m[0], m[1], implied))
         if not found:
             return False
-        # Two submaps that put the robot in places the graph cannot reconcile cannot both be right, and nothing
-        # here says which one is: both are dropped. Which closure to believe is the back end's call, never "least
-        # motion wins". Each implies the pose through its own anchor, so they may differ by what the chain between
-        # the two anchors can have drifted (the chain covariance of the earlier one to here minus the later one's:
-        # the edges between them, levered to the current pose) plus both matches' errors: a loop that closes on two
-        # passes of different age is not a contradiction.
-        if any(mahalanobis2(a[3] - b[3], a[4] - b[4] + a[5] + b[5]) > cfg.matcher.gate_chi2
-               for a in found for b in found if a[0] < b[0]):
+        # Two submaps that put the robot in different places cannot both be right, and nothing here says which
+        # one is: both are dropped. Which closure to believe is the back end's call, never "least motion wins".
+        if any(math.hypot(a[3][0] - b[3][0], a[3][1] - b[3][1]) > cfg.loop_agreement
+               for a in found for b in found):
             self.loop_rejected += len(found)
             return False
         floor = np.diag([cfg.edge_sigma_xy ** 2, cfg.edge_sigma_xy ** 2, cfg.edge_sigma_yaw ** 2])
-        self._last_loop_ties = []
-        for k0, rel0, cov0, *_ in found:
+        for k0, rel0, cov0, _ in found:
             k, rel, cov = self._tie_to_support(k0, rel0, cov0)
-            self._last_loop_ties.append(k)
             # The match's covariance is in the tie keyframe's frame; the edge's error in the scan's own.
             info = np.linalg.inv(edge_covariance(cov, rel[2]) + floor)
             self.add_loop_edge(k, cur, rel, info)
