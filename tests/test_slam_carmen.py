@@ -284,8 +284,9 @@ def test_log_without_usable_stamps_runs_by_scan_order(tmp_path: Path, capsys, ba
     n = len(times)
     expect = {"zero": n - 1, "wrapped": n - 2}[bad]
     err = capsys.readouterr().err
-    assert f"{expect} of {n} laser timestamps repeat or go back" in err
-    assert f"{expect} of {n} laser timestamps" in (tmp_path / "b" / "slam.log").read_text()
+    assert f"WARNING: {expect} of {n} laser timestamps repeat or go back" in err
+    log_text = (tmp_path / "b" / "slam.log").read_text()
+    assert f"{expect} of {n} laser timestamps" in log_text and "the trajectory's t is the scan index" in log_text
     g = np.loadtxt(tmp_path / "g" / "trajectory.csv", delimiter=",", skiprows=1)
     text = (tmp_path / "b" / "trajectory.csv").read_text()
     assert text.startswith("# t is the scan index")

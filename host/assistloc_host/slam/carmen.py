@@ -185,36 +185,40 @@ def check_stamps(times) -> StampCheck:
 
 @dataclass
 class CarmenLog:
-    """A log's records, each scan with its odometry pose; `stamps` is the check of the laser lines' stamps, and
-    `by_index` says the scans were retimed to their index because those (or the ODOM lines') are unusable."""
+    """A log's records, each scan with its odometry pose, and the check of the laser lines' stamps. (The ODOM
+    lines' are not checked: the corrected Radish logs repeat one ODOM stamp per scan, and where ODOM stamps do not
+    increase, `with_odometry` already gives a scan the pose of the ODOM line before it, i.e. file order.)"""
 
     records: list[CarmenOdometry | CarmenScan]
     stamps: StampCheck
-    by_index: bool
+
+    @property
+    def by_index(self) -> bool:
+        """The scans were retimed to their index: their stamps cannot order them."""
+        return not self.stamps.usable
 
     def stamp_warning(self) -> str | None:
         """What is wrong with the stamps, None if nothing."""
         s = self.stamps
-        if not s.bad and not self.by_index:
+        if not s.bad:
             return None
         what = f"{s.bad} of {s.count} laser timestamps repeat or go back (constant, out of order or wrapped)"
         if self.by_index:
-            return (f"{what} (or the ODOM lines' are): the scans are ordered by file position, each with the "
-                    f"ODOM pose before it, and the trajectory's t is the scan index (0, 1, 2, ... s)")
+            return (f"{what}: the scans are ordered by file position, each with the ODOM pose before it, and the "
+                    f"trajectory's t is the scan index (0, 1, 2, ... s)")
         return f"{what}; the log's timestamps are kept"
 
 
 def load_log(path: str | Path, max_range: float = 50.0) -> CarmenLog:
-    """The log read whole (read_log, with_odometry); retimed to scan index when its stamps are unusable."""
+    """The log read whole (read_log, with_odometry); retimed to scan index when its laser stamps are unusable."""
     records = list(read_log(path, max_range))
     scans = [r for r in records if isinstance(r, CarmenScan)]
-    stamps = check_stamps([s.t for s in scans])
-    by_index = not (stamps.usable and check_stamps([r.t for r in records if isinstance(r, CarmenOdometry)]).usable)
-    records = list(with_odometry(iter(records), by_time=not by_index))
-    if by_index:
+    log = CarmenLog(records, check_stamps([s.t for s in scans]))
+    log.records = list(with_odometry(iter(records), by_time=not log.by_index))
+    if log.by_index:
         for i, scan in enumerate(scans):
             scan.t = float(i)
-    return CarmenLog(records, stamps, by_index)
+    return log
 
 
 def with_odometry(records: Iterator[CarmenOdometry | CarmenScan],
