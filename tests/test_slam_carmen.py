@@ -166,6 +166,12 @@ def test_odom_lines_are_the_odometry() -> None:
     np.testing.assert_allclose(out[6].odom_pose, [3, 3, 0])
     tail = list(with_odometry(iter(recs[:5])))
     np.testing.assert_allclose(tail[4].odom_pose, [1, 2, 0.2])  # after the last ODOM line: that pose
+    # Stamps that order nothing (this scan's 9.0 lies after both ODOM lines around it): by file order, the pose of
+    # the line before it, not the one after as by time.
+    lines = ["ODOM 0 0 0 0 0 0 1.0 h 1.0", "FLASER 3 1 1 1 9 9 0 9 9 0 9.0 h 9.0", "ODOM 1 2 0.2 0 0 0 2.0 h 2.0"]
+    for by_time, pose in ((True, [1, 2, 0.2]), (False, [0, 0, 0])):
+        out = list(with_odometry(iter([parse_line(x, n) for n, x in enumerate(lines, 1)]), by_time=by_time))
+        np.testing.assert_allclose(out[1].odom_pose, pose)
 
 
 def test_out_existing_file_is_a_clear_error_and_existing_folder_works(tmp_path: Path, capsys) -> None:
