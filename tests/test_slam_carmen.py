@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import gzip
 import json
 import math
@@ -15,10 +16,14 @@ import pytest
 from evo.tools import file_interface
 
 from assistloc_host.cli import main
-from assistloc_host.sim.world import MAZE_CSV, MAZE_LEAD_SQUARE, World
-from assistloc_host.slam.carmen import CarmenFormatError, CarmenOdometry, CarmenScan, parse_line, with_odometry
+from assistloc_host.sim.world import MAZE_CSV, MAZE_LEAD_SQUARE, Box, Circle, World
+from assistloc_host.slam.carmen import (CarmenFormatError, CarmenOdometry, CarmenScan, carmen_config, parse_line,
+                                        with_odometry)
 from assistloc_host.slam.evaluation import DriveConfig, drive
+from assistloc_host.slam.geometry import compose, relative
 from assistloc_host.slam.map_io import load_map
+from assistloc_host.slam.mapper import Slam
+from assistloc_host.slam.scan import Scan
 
 def test_parse_odom_flaser_robotlaser1() -> None:
     odom = parse_line("ODOM 1.5 -2.0 0.3 0.2 0.0 0.0 1234.5 host 1234.6", 1)
@@ -250,3 +255,48 @@ def test_real_log_slice_beats_its_odometry(tmp_path: Path, capsys) -> None:
     # by bench/slam_real.py.
     assert ours["ate_m"] < dead["ate_m"] / 10
     assert ours["rel_trans_m"] < dead["rel_trans_m"] and ours["rel_rot_deg"] < dead["rel_rot_deg"] / 2
+
+
+def _drive_hall(cfg) -> tuple[float, int]:
+    """A 30 x 20 m hall with pillars, every structure more than 5 m from the robot's path (a 6 x 4 m rectangle in
+    the middle, driven once in 0.5 m steps); a SICK-like FLASER (180 beams, front half, 1 cm noise); odometry that
+    turns 0.3 deg too far and drives 2 % too far each step (as carmen_bench.py degrades a log). Returns the worst
+    position error of the online estimate and how many scans found no point to match."""
+    pillars = [Circle(x, y, 0.3) for x, y in ((-9.0, 6.5), (9.5, 6.0), (-8.5, -6.0), (10.0, -7.0), (0.5, 8.0))]
+    hall = World(boxes=[Box(0, 10, 30.2, 0.2), Box(0, -10, 30.2, 0.2), Box(15, 0, 0.2, 20.2), Box(-15, 0, 0.2, 20.2),
+                        Box(-12.0, 7.5, 2.0, 1.0, 0.3)], circles=pillars)
+    corners = [(-3.0, -2.0), (3.0, -2.0), (3.0, 2.0), (-3.0, 2.0)]
+    truth = []
+    for (x0, y0), (x1, y1) in zip(corners, corners[1:] + corners[:1]):
+        n = int(round(math.hypot(x1 - x0, y1 - y0) / 0.5))
+        th = math.atan2(y1 - y0, x1 - x0)
+        truth += [(x0 + (x1 - x0) * i / n, y0 + (y1 - y0) * i / n, th) for i in range(n)]
+    truth = np.array(truth)
+    a = np.linspace(-math.pi / 2, math.pi / 2, 180)
+    rng = np.random.default_rng(2)
+    slam = Slam(cfg)
+    odom = truth[0].copy()
+    worst, empty = 0.0, 0
+    for k, pose in enumerate(truth):
+        if k:
+            inc = relative(truth[k - 1], pose)
+            odom = compose(odom, np.array([1.02 * inc[0], 1.02 * inc[1], inc[2] + math.radians(0.3)]))
+        r = hall.raycast(pose[0], pose[1], pose[2] + a, 20.0) + rng.normal(0.0, 0.01, a.size)
+        r = np.where(np.isfinite(r), r, 0.0)
+        empty += int(not len(slam._match_points(np.column_stack([r * np.cos(a), r * np.sin(a)])[r > 0])))
+        res = slam.process(2.0 * k, Scan(a, r), odom)
+        worst = max(worst, math.hypot(*(res.pose[:2] - pose[:2])))
+    return worst, empty
+
+
+def test_open_hall_is_matched_with_its_far_walls() -> None:
+    """In an open hall (the Radish convention-centre logs acapulco and edmonton: walls 5-15 m off, a third of the
+    returns within 5 m) the SICK's far returns are the only evidence. carmen_config matches as far as it maps, so the
+    estimate holds; with the A1's 5 m matching cap no scan had a point to match and the pose followed the drifting
+    odometry."""
+    cfg = carmen_config(20.0, 0.05, (0.0, 0.0, 0.0), loop_closure=False)
+    worst, empty = _drive_hall(cfg)
+    assert empty == 0
+    assert worst < 0.15
+    capped_worst, capped_empty = _drive_hall(dataclasses.replace(cfg, match_max_range=5.0))
+    assert capped_empty == 40 and capped_worst > 3 * worst
