@@ -291,12 +291,12 @@ def _drive_hall(cfg) -> tuple[float, int]:
 
 def test_open_hall_is_matched_with_its_far_walls() -> None:
     """In an open hall (the Radish convention-centre logs acapulco and edmonton: walls 5-15 m off, a third of the
-    returns within 5 m) the SICK's far returns are the only evidence. carmen_config matches as far as it maps, so the
-    estimate holds; with the A1's 5 m matching cap no scan had a point to match and the pose followed the drifting
-    odometry."""
+    returns within 5 m) the far returns are the only evidence. A scan with fewer than match_min_points points within
+    match_max_range is matched with its nearest ones, so the estimate holds; with the 5 m cap alone no scan had a
+    point to match and the pose followed the drifting odometry."""
     cfg = carmen_config(20.0, 0.05, (0.0, 0.0, 0.0), loop_closure=False)
     worst, empty = _drive_hall(cfg)
     assert empty == 0
     assert worst < 0.15
-    capped_worst, capped_empty = _drive_hall(dataclasses.replace(cfg, match_max_range=5.0))
+    capped_worst, capped_empty = _drive_hall(dataclasses.replace(cfg, match_min_points=0))
     assert capped_empty == 40 and capped_worst > 3 * worst

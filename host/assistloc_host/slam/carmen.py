@@ -35,12 +35,9 @@ SICK_LMS_RANGE_SIGMA = 0.015
 
 def carmen_config(max_range: float, resolution: float, laser_pose, loop_closure: bool) -> SlamConfig:
     """SLAM settings for a CARMEN log: the SICK's range noise; hits are mapped as far as the noise model allows
-    (up to max_range), and matched as far as they are mapped.
-
-    The default match_max_range (5 m) keeps the A1's matches inside its 6 m map; the SICK's map reaches max_range, so
-    a 5 m cap would only throw evidence away: in an open hall (a convention centre's, walls 5-15 m off) it left a
-    third of the returns, too few to match well or to verify a loop closure (docs/slam.md, "More Radish logs")."""
-    return SlamConfig(resolution=resolution, max_range=max_range, map_max_range=max_range, match_max_range=max_range,
+    (up to max_range); matching keeps the default match_max_range."""
+    return SlamConfig(resolution=resolution, max_range=max_range, map_max_range=max_range,
+                      match_max_range=min(SlamConfig.match_max_range, max_range),
                       range_sigma_const=SICK_LMS_RANGE_SIGMA, range_sigma_rel=0.0,
                       laser_pose=tuple(float(v) for v in laser_pose), loop_closure=loop_closure)
 

@@ -27,6 +27,10 @@ class SlamConfig:
     # Matching uses points this far at most: they land inside the area the last map update covered, so the edge of the
     # mapped area (where a wall seems to end) cannot pull the estimate backwards.
     match_max_range: float = 5.0
+    # ... unless fewer points lie there: then the nearest this many are matched, farther ones included. In an open hall
+    # (walls 5-15 m off) the 5 m cap left a third of a SICK scan, a few dozen points: too few to hold the heading or to
+    # verify a loop closure (docs/slam.md, "More Radish logs"). A scan with this many points near is matched as before.
+    match_min_points: int = 150
     # Range noise of the sensor (1 sigma): range_sigma_const + range_sigma_rel * r. Defaults: the RPLidar A1 as the
     # simulator models it (2 mm + 0.5 %; datasheet: resolution < 1 % of the distance); CARMEN logs (SICK LMS) declare
     # their own (carmen.carmen_config).
@@ -269,7 +273,10 @@ class Slam:
 
     def _match_points(self, pts: np.ndarray) -> np.ndarray:
         cfg = self.config
-        near = pts[np.hypot(*(pts - np.asarray(cfg.laser_pose[:2])).T) <= cfg.match_max_range]
+        r = np.hypot(*(pts - np.asarray(cfg.laser_pose[:2])).T)
+        near = pts[r <= cfg.match_max_range]
+        if len(near) < cfg.match_min_points:
+            near = pts[np.sort(np.argsort(r, kind="stable")[:cfg.match_min_points])]
         return near[::max(1, int(math.ceil(len(near) / cfg.max_match_points)))]
 
     def range_sigma(self, r: np.ndarray) -> np.ndarray:
