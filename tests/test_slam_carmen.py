@@ -257,22 +257,28 @@ def test_real_log_slice_beats_its_odometry(tmp_path: Path, capsys) -> None:
     assert ours["rel_trans_m"] < dead["rel_trans_m"] and ours["rel_rot_deg"] < dead["rel_rot_deg"] / 2
 
 
-def _drive_hall(cfg) -> tuple[float, int]:
-    """A 30 x 20 m hall with pillars, every structure more than 5 m from the robot's path (a 6 x 4 m rectangle in
-    the middle, driven once in 0.5 m steps); a SICK-like FLASER (180 beams, front half, 1 cm noise); odometry that
-    turns 0.3 deg too far and drives 2 % too far each step (as carmen_bench.py degrades a log). Returns the worst
-    position error of the online estimate and how many scans found no point to match."""
-    pillars = [Circle(x, y, 0.3) for x, y in ((-9.0, 6.5), (9.5, 6.0), (-8.5, -6.0), (10.0, -7.0), (0.5, 8.0))]
-    hall = World(boxes=[Box(0, 10, 30.2, 0.2), Box(0, -10, 30.2, 0.2), Box(15, 0, 0.2, 20.2), Box(-15, 0, 0.2, 20.2),
-                        Box(-12.0, 7.5, 2.0, 1.0, 0.3)], circles=pillars)
-    corners = [(-3.0, -2.0), (3.0, -2.0), (3.0, 2.0), (-3.0, 2.0)]
-    truth = []
-    for (x0, y0), (x1, y1) in zip(corners, corners[1:] + corners[:1]):
-        n = int(round(math.hypot(x1 - x0, y1 - y0) / 0.5))
+
+# A 30 x 20 m hall (a convention centre's: walls 5-15 m from where the robot drives) with pillars and two blocks.
+HALL = World(boxes=[Box(0, 10, 30.2, 0.2), Box(0, -10, 30.2, 0.2), Box(15, 0, 0.2, 20.2), Box(-15, 0, 0.2, 20.2),
+                    Box(-12.0, 7.5, 2.0, 1.0, 0.3), Box(12.5, -4.0, 1.0, 3.0, 0.2)],
+             circles=[Circle(x, y, 0.3) for x, y in ((-9.0, 6.5), (9.5, 6.0), (-8.5, -6.0), (10.0, -7.0), (0.5, 8.0),
+                                                     (-2.0, -8.0))])
+
+
+def _path(corners, step: float = 0.5) -> np.ndarray:
+    """Poses every `step` along the polyline through `corners`, heading along each leg."""
+    poses = []
+    for (x0, y0), (x1, y1) in zip(corners, corners[1:]):
+        n = int(round(math.hypot(x1 - x0, y1 - y0) / step))
         th = math.atan2(y1 - y0, x1 - x0)
-        truth += [(x0 + (x1 - x0) * i / n, y0 + (y1 - y0) * i / n, th) for i in range(n)]
-    truth = np.array(truth)
-    a = np.linspace(-math.pi / 2, math.pi / 2, 180)
+        poses += [(x0 + (x1 - x0) * i / n, y0 + (y1 - y0) * i / n, th) for i in range(n)]
+    return np.array(poses)
+
+
+def _drive_hall(cfg, truth: np.ndarray, angles: np.ndarray) -> tuple[Slam, float, int]:
+    """Drive `truth` through HALL with a SICK-like laser (beams at `angles`, 1 cm noise) and odometry that turns
+    0.3 deg too far and drives 2 % too far each step (as carmen_bench.py degrades a log). Returns the Slam, the worst
+    position error of the online estimate and how many scans found no point to match."""
     rng = np.random.default_rng(2)
     slam = Slam(cfg)
     odom = truth[0].copy()
@@ -281,22 +287,42 @@ def _drive_hall(cfg) -> tuple[float, int]:
         if k:
             inc = relative(truth[k - 1], pose)
             odom = compose(odom, np.array([1.02 * inc[0], 1.02 * inc[1], inc[2] + math.radians(0.3)]))
-        r = hall.raycast(pose[0], pose[1], pose[2] + a, 20.0) + rng.normal(0.0, 0.01, a.size)
+        r = HALL.raycast(pose[0], pose[1], pose[2] + angles, 20.0) + rng.normal(0.0, 0.01, angles.size)
         r = np.where(np.isfinite(r), r, 0.0)
-        empty += int(not len(slam._match_points(np.column_stack([r * np.cos(a), r * np.sin(a)])[r > 0])))
-        res = slam.process(2.0 * k, Scan(a, r), odom)
+        pts = np.column_stack([r * np.cos(angles), r * np.sin(angles)])[r > 0]
+        empty += int(not len(slam._match_points(pts)))
+        res = slam.process(2.0 * k, Scan(angles, r), odom)
         worst = max(worst, math.hypot(*(res.pose[:2] - pose[:2])))
-    return worst, empty
+    return slam, worst, empty
 
 
 def test_open_hall_is_matched_with_its_far_walls() -> None:
     """In an open hall (the Radish convention-centre logs acapulco and edmonton: walls 5-15 m off, a third of the
     returns within 5 m) the far returns are the only evidence. A scan with fewer than match_min_points points within
     match_max_range is matched with its nearest ones, so the estimate holds; with the 5 m cap alone no scan had a
-    point to match and the pose followed the drifting odometry."""
+    point to match and the pose followed the drifting odometry. (A 6 x 4 m rectangle in the middle of the hall,
+    every structure more than 5 m off; a FLASER's 180 beams over the front half.)"""
     cfg = carmen_config(20.0, 0.05, (0.0, 0.0, 0.0), loop_closure=False)
-    worst, empty = _drive_hall(cfg)
+    rectangle = _path([(-3.0, -2.0), (3.0, -2.0), (3.0, 2.0), (-3.0, 2.0), (-3.0, -2.0)])
+    front = np.linspace(-math.pi / 2, math.pi / 2, 180)
+    _, worst, empty = _drive_hall(cfg, rectangle, front)
     assert empty == 0
     assert worst < 0.15
-    capped_worst, capped_empty = _drive_hall(dataclasses.replace(cfg, match_min_points=0))
-    assert capped_empty == 40 and capped_worst > 3 * worst
+    _, capped_worst, capped_empty = _drive_hall(dataclasses.replace(cfg, match_min_points=0), rectangle, front)
+    assert capped_empty == len(rectangle) and capped_worst > 3 * worst
+
+
+def test_open_hall_closes_a_loop_seen_from_across_the_hall(monkeypatch) -> None:
+    """Across a hall a scan sees the place it passed 6 m away: the loop candidates are the submaps within the scan's
+    reach (the median range of its match points, here 7-9 m) when that is farther than loop_radius (4 m). Driven out
+    along one side and back along the other, 6 m apart, the robot closes loops; with loop_radius alone it never
+    tried one (as edmonton: 10 revisits within 4 m in 340 scans, 20 within 8 m)."""
+    cfg = carmen_config(20.0, 0.05, (0.0, 0.0, 0.0), loop_closure=True)
+    u_turn = _path([(-8.0, -3.0), (8.0, -3.0), (8.0, 3.0), (-8.0, 3.0)])
+    out, back = u_turn[u_turn[:, 1] < -2.9], u_turn[u_turn[:, 1] > 2.9]
+    assert np.hypot(*(out[:, None, :2] - back[None, :, :2]).transpose(2, 0, 1)).min() > cfg.loop_radius + 1.5
+    ring = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+    slam, worst, _ = _drive_hall(cfg, u_turn, ring)
+    assert slam.loop_closures_accepted > 0 and worst < 0.15
+    monkeypatch.setattr(Slam, "_loop_radius", lambda self, pts: self.config.loop_radius)
+    assert _drive_hall(cfg, u_turn, ring)[0].loop_closures == 0

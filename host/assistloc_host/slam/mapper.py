@@ -65,7 +65,9 @@ class SlamConfig:
     submap_keyframes: int = 10  # consecutive keyframes per loop-closure submap
     loop_every: int = 3  # try place recognition every n keyframes
     loop_min_gap: int = 40  # a submap must end this many keyframes before the current one
-    loop_radius: float = 4.0  # submaps anchored within this distance of the estimate are candidates (m)
+    # Submaps whose centre is within this distance of the estimate are candidates (m), or within the scan's reach (the
+    # median range of its match points) where that is farther: in an open hall a scan sees a place from 6-10 m off.
+    loop_radius: float = 4.0
     loop_window_xy: float = 1.5  # correlative search half-width around the estimate (m)
     loop_window_yaw: float = 0.2  # (rad)
     loop_min_score: float = 0.6
@@ -399,10 +401,15 @@ class Slam:
         self._submap_cache[s] = (self._graph_version, fields, poses, own if prefetch else None)
         return fields
 
-    def _loop_candidates(self, cur: int, nodes: np.ndarray, pose: np.ndarray
+    def _loop_radius(self, pts: np.ndarray) -> float:
+        """How far from the estimate a submap's centre may be for the scan (match points `pts`) to see into it."""
+        reach = float(np.median(np.hypot(*(pts - np.asarray(self.config.laser_pose[:2])).T))) if len(pts) else 0.0
+        return max(self.config.loop_radius, reach)
+
+    def _loop_candidates(self, cur: int, nodes: np.ndarray, pose: np.ndarray, radius: float
                          ) -> tuple[np.ndarray, np.ndarray]:
         """Submaps place recognition tries from keyframe cur at `pose` (given the node poses), nearest first: at
-        most two, centres within loop_radius; and their anchors."""
+        most two, centres within `radius`; and their anchors."""
         cfg = self.config
         n_sub = min(cur - cfg.loop_min_gap, len(nodes)) // cfg.submap_keyframes
         if n_sub <= 0:
@@ -411,7 +418,7 @@ class Slam:
         centre = nodes[:, :2].reshape(n_sub, cfg.submap_keyframes, 2).mean(axis=1)
         dist = np.hypot(centre[:, 0] - pose[0], centre[:, 1] - pose[1])
         near = np.argsort(dist)[:2]
-        near = near[dist[near] <= cfg.loop_radius]
+        near = near[dist[near] <= radius]
         return near, nodes[::cfg.submap_keyframes][near]
 
     def _prefetch_submap(self) -> None:
@@ -422,7 +429,8 @@ class Slam:
         if not (self._update is None or self.graph.solving):
             return
         nodes = np.array(self.graph.nodes)
-        for s in self._loop_candidates(len(nodes) - 1, nodes, self.pose)[0]:
+        radius = self._loop_radius(self._match_points(self.keyframes[-1].points.astype(float)))
+        for s in self._loop_candidates(len(nodes) - 1, nodes, self.pose, radius)[0]:
             if not self._submap_cached(int(s), nodes):
                 self._submap_fields(int(s), nodes)
                 return
@@ -483,10 +491,10 @@ class Slam:
         cur = len(self.graph.nodes) - 1
         if cur % cfg.loop_every or cur - self._last_loop_kf < cfg.loop_every:
             return False
-        subs, anchors = self._loop_candidates(cur, np.array(self.graph.nodes), self.pose)
+        pts = self._match_points(self.keyframes[cur].points.astype(float))
+        subs, anchors = self._loop_candidates(cur, np.array(self.graph.nodes), self.pose, self._loop_radius(pts))
         if not len(subs):
             return False
-        pts = self._match_points(self.keyframes[cur].points.astype(float))
         recent = cur - self._last_loop_kf <= cfg.loop_recent
         # Shortly after a closure the estimate is already corrected: a small window is searched.
         window = cfg.loop_recent_max_correction + 0.2 if recent else cfg.loop_window_xy
