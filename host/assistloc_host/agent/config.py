@@ -106,8 +106,8 @@ RANGES: dict[str, dict[str, Range]] = {
                     "neighbour_gate": _P, "restart_after": (1.0, None, False), "n_cap": (1.0, None, False),
                     "n_half": _P, "w0": _P, "prior_std": _P},
     "slam": {"resolution": _P, "levels": (1.0, 8.0, False), "min_range": _NN, "max_range": _P,
-             "map_max_range": _P, "match_max_range": _P, "match_min_points": _NN, "update_distance": _NN, "update_yaw": _NN,
-             "max_match_points": (1.0, None, False), "submap_keyframes": (1.0, None, False),
+             "map_max_range": _P, "match_max_range": _P, "match_min_points": _NN, "update_distance": _NN,
+             "update_yaw": _NN, "max_match_points": (1.0, None, False), "submap_keyframes": (1.0, None, False),
              "loop_every": (1.0, None, False), "loop_min_gap": _NN, "loop_radius": _NN},
 }
 LENGTHS = {"": {"initial_pose": 3, "initial_sigma": 3, "range_gate": 2}}
