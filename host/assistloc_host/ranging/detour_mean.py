@@ -46,10 +46,15 @@ _Geometry = tuple[float, float, float, float, float, float]  # (D, z_r, z_b, s_1
 
 class DetourMean:
     """e_b(p) = shortest path over or around the mapped obstacles of height H - straight path. `values(beacon, pts,
-    H)` at points (n x 2), `params(beacon)` the candidate heights (the first the null)."""
+    H)` at points (n x 2), `params(beacon)` the candidate heights (the first the null).
+
+    `previous`: the mean of the occupancy map's last version; each path geometry it holds is taken over (its path
+    around, the one costly part) where the new version changed no cell the segment samples and no cell of an
+    obstacle the segment crosses (the lead offers its map every 10 s while it maps; most of it stays the same)."""
 
     def __init__(self, occupancy: OccupancyMap, beacons: Mapping[str, Sequence[float]], receiver_z: float,
-                 cell: float = 0.2, heights: Sequence[float] = HEIGHTS, blur: int = BLUR_CELLS) -> None:
+                 cell: float = 0.2, heights: Sequence[float] = HEIGHTS, blur: int = BLUR_CELLS,
+                 previous: DetourMean | None = None) -> None:
         if not (cell > 0 and math.isfinite(receiver_z)):
             raise ValueError(f"cell must be > 0 and receiver_z finite, got {cell}, {receiver_z}")
         self.occupancy = occupancy
@@ -58,7 +63,8 @@ class DetourMean:
         self.cell = float(cell)
         self.heights = tuple(float(h) for h in heights)
         self.blur = int(blur)
-        self._blurred: dict[tuple[str, int, int, float], tuple[float, float]] = {}
+        # beacon -> cell -> (mean, variance) of the averaged excess for every height of `heights` (rows)
+        self._blurred: dict[str, dict[tuple[int, int], np.ndarray]] = {}
         occupied = occupancy.data == OCCUPIED
         self._occupied = occupied
         # 8-connected obstacles; each one's convex hull (of its cells' corners) for the path around it
@@ -72,11 +78,13 @@ class DetourMean:
                                   for i in (0, 1) for j in (0, 1)])
             self._corners.append(_hull_points(pts))
         self._geometry: dict[tuple[str, int, int], _Geometry | None] = {}
+        self._inherited = self._changes_since(previous) if previous is not None else None
 
     def clear_caches(self) -> None:
-        """Forget every cached geometry and mean."""
+        """Forget every cached geometry and mean (and what was taken over from the previous map)."""
         self._geometry.clear()
         self._blurred.clear()
+        self._inherited = None
 
     def params(self, beacon: str) -> tuple[float, ...]:
         """Candidate obstacle heights (one for the map: the same for every beacon), the null (0 m) first."""
@@ -93,60 +101,115 @@ class DetourMean:
         return self._moments(beacon, pts, height)[:, 1]
 
     def _moments(self, beacon: str, pts: np.ndarray, height: float | None) -> np.ndarray:
+        pts = np.asarray(pts, float).reshape(-1, 2)
         if not height or beacon not in self.beacons:
             return np.zeros((len(pts), 2))
-        out = np.empty((len(pts), 2))
-        k, c = self.blur, self.cell
-        for i, (x, y) in enumerate(pts):
-            ix, iy = math.floor(x / c), math.floor(y / c)
-            key = (beacon, ix, iy, height)
-            hit = self._blurred.get(key)
-            if hit is None:
-                v = np.array([self.excess(beacon, (ix + dx + 0.5) * c, (iy + dy + 0.5) * c, height)
-                              for dx in range(-k, k + 1) for dy in range(-k, k + 1)])
-                hit = self._blurred[key] = (float(v.mean()), float(v.var()))
-            out[i] = hit
-        return out
+        keys = list(zip(np.floor(pts[:, 0] / self.cell).astype(int).tolist(),
+                        np.floor(pts[:, 1] / self.cell).astype(int).tolist()))
+        height = float(height)
+        if height not in self.heights:  # not one the fit chooses from: computed, not cached
+            return self._block_moments(beacon, keys, (height,))[:, 0, :]
+        j = self.heights.index(height)
+        cache = self._blurred.setdefault(beacon, {})
+        missing = list(dict.fromkeys(k for k in keys if k not in cache))
+        if missing:  # every height at once: the geometry is the same for all of them
+            cache.update(zip(missing, self._block_moments(beacon, missing, self.heights)))
+        return np.array([cache[k][j] for k in keys], float).reshape(len(keys), 2)
+
+    def _block_moments(self, beacon: str, keys: list[tuple[int, int]], heights: Sequence[float]) -> np.ndarray:
+        """(mean, variance) of the excess over the (2 blur + 1)^2 cells around each cell, per height: (n, H, 2)."""
+        k = self.blur
+        block = [(dx, dy) for dx in range(-k, k + 1) for dy in range(-k, k + 1)]
+        g, valid = self._geometries(beacon, [(ix + dx, iy + dy) for ix, iy in keys for dx, dy in block])
+        v = _excess(g, valid, np.asarray(heights, float)).reshape(len(keys), len(block), len(heights))
+        return np.stack([v.mean(axis=1), v.var(axis=1)], axis=-1)
 
     def excess(self, beacon: str, x: float, y: float, height: float) -> float:
         """Shortest path over or around obstacles `height` m high minus the straight path, at (x, y)'s cell."""
-        g = self.geometry(beacon, x, y)
-        if g is None:
-            return 0.0
-        d, zr, zb, s1, s2, around = g
-        if not (height > zr + (zb - zr) * s1 / d or height > zr + (zb - zr) * s2 / d):
-            return 0.0
-        return min(_over_the_top(d, zr, zb, s1, s2, height), around)
+        key = (math.floor(x / self.cell), math.floor(y / self.cell))
+        return float(_excess(*self._geometries(beacon, [key]), np.array([float(height)]))[0, 0])
 
     def geometry(self, beacon: str, x: float, y: float) -> _Geometry | None:
         """The height-free part of the path at the centre of (x, y)'s cell, cached; None where nothing is in the
         way."""
-        ix, iy = math.floor(x / self.cell), math.floor(y / self.cell)
-        key = (beacon, ix, iy)
-        if key not in self._geometry:
-            self._geometry[key] = self._compute(beacon, (ix + 0.5) * self.cell, (iy + 0.5) * self.cell)
-        return self._geometry[key]
+        key = (math.floor(x / self.cell), math.floor(y / self.cell))
+        self._geometries(beacon, [key])
+        return self._geometry[(beacon, *key)]
 
-    def _compute(self, beacon: str, px: float, py: float) -> _Geometry | None:
+    def _geometries(self, beacon: str, cells: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
+        """The cells' geometries as rows (D, z_r, z_b, s_1, s_2, around) and whether each has one (the others' rows
+        are placeholders), the missing ones computed together."""
+        missing = list(dict.fromkeys(c for c in cells if (beacon, *c) not in self._geometry))
+        if missing:
+            self._compute(beacon, missing)
+        geo = [self._geometry[(beacon, *c)] for c in cells]
+        valid = np.array([g is not None for g in geo], bool)
+        return np.array([_NO_PATH if g is None else g for g in geo], float).reshape(len(cells), 6), valid
+
+    def _compute(self, beacon: str, cells: list[tuple[int, int]]) -> None:
+        """The geometries of these cells' centres: the floor segments of all of them sampled at once."""
         bx, by, bz = self.beacons[beacon]
-        d = math.hypot(bx - px, by - py)
         om = self.occupancy
         step = 0.5 * om.resolution
-        if d < 2.0 * step:
-            return None
-        # samples along the floor segment, from half a lookup cell off the receiver (the cell's centre is not where
+        c = self.cell
+        centres = [((ix + 0.5) * c, (iy + 0.5) * c) for ix, iy in cells]
+        ds = [math.hypot(bx - px, by - py) for px, py in centres]
+        # samples along each floor segment, from half a lookup cell off the receiver (the cell's centre is not where
         # the robot stands to the cm, and a robot is never inside an obstacle) to the beacon's foot
-        s = np.arange(0.5 * self.cell, d, step)
+        runs = [np.arange(0.5 * c, d, step) if d >= 2.0 * step else np.empty(0) for d in ds]
+        lengths = np.array([len(r) for r in runs])
+        seg = np.repeat(np.arange(len(cells)), lengths)
+        s = np.concatenate(runs)
+        px, py, d = (np.array(v, float)[seg] for v in ([p[0] for p in centres], [p[1] for p in centres], ds))
         rows, cols = om.world_to_cell(px + (bx - px) * s / d, py + (by - py) * s / d)
         inside = om.inside(rows, cols)
         hit = np.zeros(len(s), bool)
         hit[inside] = self._occupied[rows[inside], cols[inside]]
-        if not hit.any():
-            return None
-        s_hit = s[hit]
+        bounds = np.concatenate([[0], np.cumsum(lengths)])
         zr = self.receiver_z
-        return (d, zr, bz, float(s_hit[0]), float(s_hit[-1]),
-                self._around(px, py, bx, by, set(self._labels[rows[hit], cols[hit]].tolist()), d, bz - zr))
+        for i, (ix, iy) in enumerate(cells):
+            lo, hi = bounds[i], bounds[i + 1]
+            at = lo + np.flatnonzero(hit[lo:hi])
+            if not len(at):
+                self._geometry[(beacon, ix, iy)] = None
+                continue
+            r, q = rows[at], cols[at]
+            (cx, cy), dist = centres[i], ds[i]
+            around = self._taken_over(beacon, ix, iy, rows[lo:hi], cols[lo:hi], inside[lo:hi], r, q)
+            if around is None:
+                around = self._around(cx, cy, bx, by, set(self._labels[r, q].tolist()), dist, bz - zr)
+            self._geometry[(beacon, ix, iy)] = (dist, zr, bz, float(s[at[0]]), float(s[at[-1]]), around)
+
+    def _changes_since(self, previous: DetourMean):
+        """What `_taken_over` needs of the previous map: its geometries, its obstacles, the cells that changed and
+        the obstacles (old and new) holding one; None if the two cannot be compared (another frame or grid)."""
+        om, old = self.occupancy, previous.occupancy
+        if (previous.beacons != self.beacons or previous.receiver_z != self.receiver_z or previous.cell != self.cell
+                or old.resolution != om.resolution or tuple(old.origin) != tuple(om.origin)
+                or old.shape[0] > om.shape[0] or old.shape[1] > om.shape[1]):
+            return None
+        was = np.zeros(om.shape, bool)  # the SLAM grid only grows: the old cells in the new frame, the rest free
+        was[:old.shape[0], :old.shape[1]] = previous._occupied
+        changed = was != self._occupied
+        old_labels = np.zeros(om.shape, previous._labels.dtype)
+        old_labels[:old.shape[0], :old.shape[1]] = previous._labels
+        return (previous._geometry, old_labels, changed, set(old_labels[changed & was].tolist()),
+                set(self._labels[changed & self._occupied].tolist()))
+
+    def _taken_over(self, beacon: str, ix: int, iy: int, rows: np.ndarray, cols: np.ndarray, inside: np.ndarray,
+                    hit_rows: np.ndarray, hit_cols: np.ndarray) -> float | None:
+        """The previous map's path around for this cell's segment if it still holds (the same cells sampled, the
+        obstacles crossed the same in both maps); None: compute it."""
+        if self._inherited is None:
+            return None
+        geometries, old_labels, changed, old_tainted, new_tainted = self._inherited
+        g = geometries.get((beacon, ix, iy))
+        if g is None or changed[rows[inside], cols[inside]].any():
+            return None
+        if not old_tainted.isdisjoint(old_labels[hit_rows, hit_cols].tolist()) \
+                or not new_tainted.isdisjoint(self._labels[hit_rows, hit_cols].tolist()):
+            return None
+        return g[5]
 
     def _around(self, px: float, py: float, bx: float, by: float, labels: set[int], d: float, dz: float) -> float:
         """3-D excess of the shortest floor path around the hull of these obstacles; inf if p or b is inside it."""
@@ -167,6 +230,18 @@ class DetourMean:
         return math.hypot(floor_path, dz) - math.hypot(d, dz)
 
 
+_NO_PATH = (1.0, 0.0, 1.0, 0.5, 0.5, math.inf)  # a placeholder row where nothing is in the way (masked out)
+
+
+def _excess(g: np.ndarray, valid: np.ndarray, heights: np.ndarray) -> np.ndarray:
+    """The excess (n, H) of n geometries (rows D, z_r, z_b, s_1, s_2, around) for each obstacle height: where H
+    exceeds the straight ray at s_1 or s_2, min(over the top, around), else 0."""
+    d, zr, zb, s1, s2, around = (g[:, i:i + 1] for i in range(6))
+    h = heights[None, :]
+    blocked = valid[:, None] & ((h > zr + (zb - zr) * s1 / d) | (h > zr + (zb - zr) * s2 / d))
+    return np.where(blocked, np.minimum(_over_the_top(d, zr, zb, s1, s2, h), around), 0.0)
+
+
 def _hull_points(pts: np.ndarray) -> np.ndarray:
     """The convex hull's vertices of a point set (all of them for a degenerate one)."""
     try:
@@ -175,14 +250,19 @@ def _hull_points(pts: np.ndarray) -> np.ndarray:
         return pts
 
 
-def _over_the_top(d: float, zr: float, zb: float, s1: float, s2: float, h: float) -> float:
-    """Excess of the taut string from (0, zr) to (d, zb) over the edges (s1, h), (s2, h): upper hull length - chord."""
-    pts = [(0.0, zr), (s1, h), (s2, h), (d, zb)]
-    hull: list[tuple[float, float]] = []
-    for q in pts:  # Andrew's monotone chain, upper half (the points are sorted by s)
-        while len(hull) >= 2 and ((hull[-1][0] - hull[-2][0]) * (q[1] - hull[-2][1])
-                                  - (hull[-1][1] - hull[-2][1]) * (q[0] - hull[-2][0])) >= 0.0:
-            hull.pop()
-        hull.append(q)
-    length = sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in zip(hull, hull[1:]))
-    return length - math.hypot(d, zb - zr)
+def _over_the_top(d, zr, zb, s1, s2, h):
+    """Excess of the taut string from (0, zr) to (d, zb) over the edges (s1, h), (s2, h) (arrays, broadcast): the
+    upper hull's length - the chord. Andrew's monotone chain on the four points sorted by s, unrolled: (s1, h)
+    stays when (s2, h) comes if it turns right, and so on."""
+    up = h - zr
+    keep1 = s1 * up - up * s2 < 0.0  # (s1, h) above the line from the receiver to (s2, h)
+    keep2 = (s2 - s1) * (zb - h) - (h - h) * (d - s1) < 0.0  # then (s2, h) above the one from (s1, h) to the beacon
+    keep1_alone = s1 * (zb - zr) - up * d < 0.0  # (s1, h) above the chord
+    keep2_alone = s2 * (zb - zr) - up * d < 0.0  # (s2, h) above the chord
+    chord = np.hypot(d, zb - zr)
+    both = np.hypot(s1, up) + np.hypot(s2 - s1, h - h) + np.hypot(d - s2, zb - h)
+    first = np.hypot(s1, up) + np.hypot(d - s1, zb - h)
+    second = np.hypot(s2, up) + np.hypot(d - s2, zb - h)
+    length = np.where(keep1, np.where(keep2, both, np.where(keep1_alone, first, chord)),
+                      np.where(keep2_alone, second, chord))
+    return length - chord

@@ -409,13 +409,15 @@ class CellGPMap:
         noise = np.diag([self._cell_var(cells[k], scale) for k in keys])
         d2 = np.sum((data[:, None, :] - data[None, :, :]) ** 2, axis=-1)
         best = [(-math.inf, self._prior_var, self.config.length_scale)] * len(params)
+        columns = np.column_stack(residuals)  # one triangular solve for every parameter's residuals
         for ell in lengths:
             corr = np.exp(-0.5 * d2 / ell ** 2)
             for sigma in sigmas:
                 chol = cholesky(sigma * sigma * corr + noise, lower=True)
                 logdet = float(np.sum(np.log(np.diag(chol))))
-                for i, e in enumerate(residuals):
-                    a = solve_triangular(chol, e, lower=True)
+                solved = solve_triangular(chol, columns, lower=True)
+                for i in range(len(params)):
+                    a = solved[:, i]
                     ll = -0.5 * float(a @ a) - logdet
                     if ll > best[i][0]:
                         best[i] = (ll, sigma * sigma, ell)
