@@ -76,14 +76,14 @@ def detour_field(m: DetourMean, x: float, y: float) -> float:
     return m.excess("1", x, y, 2.5) + 0.02
 
 
-def survey(emap: RangeErrorMap, truth, seed: int = 3, xs=np.arange(0.3, 4.0, 0.2)) -> None:
+def survey(emap: RangeErrorMap, truth, seed: int = 3, xs=np.arange(0.3, 4.0, 0.2), channel: str = "1") -> None:
     """The lead's pings on rows west of the wall, 0.03 m range noise."""
     rng = np.random.default_rng(seed)
     t = 0.0
     for y in np.arange(0.3, 3.8, 0.4):
         for x in xs:
             for _ in range(3):
-                emap.add_error("1", t, x, y, truth(x, y) + rng.normal(0.0, 0.03), 0.03 ** 2)
+                emap.add_error(channel, t, x, y, truth(x, y) + rng.normal(0.0, 0.03), 0.03 ** 2)
                 t += 0.1
 
 
@@ -165,3 +165,172 @@ def test_the_mean_is_averaged_over_a_cell_each_side_and_its_spread_is_its_varian
     assert sharp[edge - 2] == 0.0 and var[edge - 2] == 0.0  # all nine cells in line of sight
     assert var[edge] > 0.0 and 0.0 < mean[edge - 1] < sharp[edge + 1]
     assert not m.values("1", pts, None).any() and not m.variances("1", pts, 0.0).any()  # the null: nothing
+
+
+# --- the vectorised computation against a straightforward one ------------------------------------------------------
+SHELF = (4.0, 1.0, 6.0, 1.5)  # a shelf row, 2 m long, 0.5 m deep
+BEACONS = {"1": BEACON, "2": (1.0, 3.5, 2.8), "3": (5.0, 0.3, 4.0)}
+
+
+def reference_geometry(occ: OccupancyMap, b, cell: float, ix: int, iy: int):
+    """The path geometry of the module docstring, one cell at a time: samples every half lidar cell from half a
+    lookup cell off the receiver, the first and last occupied ones, the path around the convex hull (Qhull) of every
+    corner of the 8-connected obstacles crossed, p and b."""
+    from scipy import ndimage
+    from scipy.spatial import ConvexHull, QhullError
+
+    px, py = (ix + 0.5) * cell, (iy + 0.5) * cell
+    d = math.hypot(b[0] - px, b[1] - py)
+    s = np.arange(0.5 * cell, d, 0.5 * occ.resolution) if d >= occ.resolution else np.empty(0)
+    rows, cols = occ.world_to_cell(px + (b[0] - px) * s / d, py + (b[1] - py) * s / d)
+    inside = occ.inside(rows, cols)
+    hit = np.zeros(len(s), bool)
+    hit[inside] = occ.data[rows[inside], cols[inside]] == 100
+    if not hit.any():
+        return None
+    labels, _ = ndimage.label(occ.data == 100, structure=np.ones((3, 3), bool))
+    crossed = np.isin(labels, labels[rows[hit], cols[hit]])
+    r, c = np.nonzero(crossed)
+    corners = [(occ.origin[0] + (c + i) * occ.resolution, occ.origin[1] + (r + j) * occ.resolution)
+               for i in (0, 1) for j in (0, 1)]
+    pts = np.concatenate([[[px, py], [b[0], b[1]]]] + [np.column_stack(q) for q in corners])
+    dz = b[2] - RECEIVER_Z
+    try:
+        ring = list(ConvexHull(pts).vertices)
+    except QhullError:
+        ring = []
+    if 0 in ring and 1 in ring:
+        loop = pts[ring + ring[:1]]
+        edges = np.hypot(*np.diff(loop, axis=0).T)
+        i, j = sorted((ring.index(0), ring.index(1)))
+        one_way = edges[i:j].sum()
+        around = math.hypot(min(one_way, edges.sum() - one_way), dz) - math.hypot(d, dz)
+    else:
+        around = math.inf
+    return d, s[hit][0], s[hit][-1], around
+
+
+def reference_excess(g, b, h: float) -> float:
+    """min(over the top, around) where H is above the straight ray at the first or last obstacle, else 0; over the
+    top: the taut string, the shortest of the polylines from the receiver through some of the edges to the beacon
+    that pass above both edges."""
+    if g is None:
+        return 0.0
+    d, s1, s2, around = g
+    zr, zb = RECEIVER_Z, b[2]
+    ray = lambda s: zr + (zb - zr) * s / d  # noqa: E731
+    if not (h > ray(s1) or h > ray(s2)):
+        return 0.0
+    strings = []
+    for through in ([], [(s1, h)], [(s2, h)], [(s1, h), (s2, h)]):
+        line = [(0.0, zr)] + through + [(d, zb)]
+        above = all(np.interp(s, [p[0] for p in line], [p[1] for p in line]) >= h - 1e-12 for s in (s1, s2))
+        if above:
+            strings.append(sum(math.hypot(q[0] - p[0], q[1] - p[1]) for p, q in zip(line, line[1:])))
+    return min(min(strings) - math.hypot(d, zb - zr), around)
+
+
+def test_the_vectorised_mean_equals_a_cell_by_cell_computation_for_every_height_and_beacon():
+    occ = grid(SHELF, WALL, PILLAR)
+    m = DetourMean(occ, BEACONS, RECEIVER_Z)
+    cell = m.cell
+    cells = [(ix, iy) for ix in range(50) for iy in range(20)]
+    pts = np.array([[(ix + 0.5) * cell, (iy + 0.5) * cell] for ix, iy in cells])
+    detours = 0
+    for name, b in BEACONS.items():
+        geo = {}
+        for ix in range(-1, 51):
+            for iy in range(-1, 21):
+                geo[(ix, iy)] = reference_geometry(occ, b, cell, ix, iy)
+        for h in (0.5, 1.0, 2.5, 4.0, 1.7):  # 1.7 m is not one of the fit's heights: computed, not cached
+            block = np.array([[reference_excess(geo[(ix + dx, iy + dy)], b, h) for dx in (-1, 0, 1)
+                               for dy in (-1, 0, 1)] for ix, iy in cells])
+            assert np.abs(m.values(name, pts, h) - block.mean(axis=1)).max() < 1e-12
+            assert np.abs(m.variances(name, pts, h) - block.var(axis=1)).max() < 1e-12
+            sharp = np.array([m.excess(name, x, y, h) for x, y in pts])
+            want = np.array([reference_excess(geo[c], b, h) for c in cells])
+            assert np.abs(sharp - want).max() < 1e-12
+            detours += np.count_nonzero(want > 0.01)
+    assert detours > 1000  # the shelf, the wall and the pillar are in the way of many cells
+
+
+class ReferenceMean:
+    """The physical mean of the cell-by-cell computation, as CellGPMap takes one."""
+
+    def __init__(self, occ: OccupancyMap) -> None:
+        self.occ, self.geo = occ, {}
+
+    def params(self, channel):
+        return DetourMean(self.occ, {}, RECEIVER_Z).params(channel)
+
+    def _blocks(self, channel, pts, h):
+        b = BEACONS[channel]
+        out = []
+        for x, y in pts:
+            ix, iy = math.floor(x / 0.2), math.floor(y / 0.2)
+            v = []
+            for key in [(ix + dx, iy + dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)]:
+                if (channel, key) not in self.geo:
+                    self.geo[(channel, key)] = reference_geometry(self.occ, b, 0.2, *key)
+                v.append(reference_excess(self.geo[(channel, key)], b, h))
+            out.append(v)
+        return np.array(out).reshape(len(pts), 9)
+
+    def values(self, channel, pts, h):
+        return self._blocks(channel, pts, h).mean(axis=1) if h else np.zeros(len(pts))
+
+    def variances(self, channel, pts, h):
+        return self._blocks(channel, pts, h).var(axis=1) if h else np.zeros(len(pts))
+
+    def clear_caches(self):
+        self.geo.clear()
+
+
+def test_the_fitted_prior_and_every_correction_equal_those_of_the_cell_by_cell_mean():
+    occ = grid(SHELF, WALL)
+    truth = DetourMean(occ, BEACONS, RECEIVER_Z)
+    fast, slow = RangeErrorMap(prior_mean=DetourMean(occ, BEACONS, RECEIVER_Z)), RangeErrorMap()
+    for emap in (fast, slow):
+        for name in BEACONS:
+            survey(emap, lambda x, y: truth.excess(name, x, y, 2.5) + 0.01, seed=int(name), channel=name)
+    fast.fit_prior()
+    slow.use_physical_mean(ReferenceMean(occ))
+    assert {b: h[3] for b, h in fast.hyper.items()} == {b: 2.5 for b in BEACONS}
+    for b in BEACONS:
+        (tf, vf, lf, _), (ts, vs, ls, _) = fast.hyper[b], slow.hyper[b]
+        assert (vf, lf) == (vs, ls) and np.abs(np.subtract(tf, ts)).max() < 1e-12
+    pts = [(x, y) for x in np.linspace(0.1, 9.9, 25) for y in np.linspace(0.1, 3.9, 9)]
+    got = np.array([fast.correction(b, x, y) for b in BEACONS for x, y in pts])
+    want = np.array([slow.correction(b, x, y) for b in BEACONS for x, y in pts])
+    finite = np.isfinite(want)
+    assert np.array_equal(np.isfinite(got), finite) and np.abs(got[finite] - want[finite]).max() < 1e-12
+    assert np.count_nonzero(got[:, 0] > 0.05) > 50
+
+
+def test_a_new_map_version_takes_over_the_paths_it_left_unchanged_and_recomputes_the_others(monkeypatch):
+    old = grid(SHELF, PILLAR)
+    # the pillar grows northward, away from where most segments cross it: their samples are the same, yet the path
+    # round its hull is longer; and a pallet appears near the east wall; the shelf stays as it was
+    new = grid(SHELF, (4.8, 1.8, 5.2, 2.9), (9.0, 3.0, 9.2, 3.2))
+    pts = np.array([[(ix + 0.5) * 0.2, (iy + 0.5) * 0.2] for ix in range(50) for iy in range(20)])
+    first = DetourMean(old, BEACONS, RECEIVER_Z)
+    for b in BEACONS:
+        first.values(b, pts, 5.0)
+    calls = []
+    around = DetourMean._around
+    monkeypatch.setattr(DetourMean, "_around", lambda self, *a: calls.append(a) or around(self, *a))
+    same = DetourMean(old, BEACONS, RECEIVER_Z, previous=first)
+    for b in BEACONS:
+        assert np.array_equal(same.values(b, pts, 5.0), first.values(b, pts, 5.0))
+    assert not calls  # nothing changed: no path around recomputed
+    taken = DetourMean(new, BEACONS, RECEIVER_Z, previous=same)
+    calls.clear()
+    got = [(taken.values(b, pts, h), taken.variances(b, pts, h)) for b in BEACONS for h in (1.0, 2.5, 5.0)]
+    recomputed = len(calls)
+    fresh = DetourMean(new, BEACONS, RECEIVER_Z)
+    calls.clear()
+    want = [(fresh.values(b, pts, h), fresh.variances(b, pts, h)) for b in BEACONS for h in (1.0, 2.5, 5.0)]
+    assert np.abs(np.array(got) - np.array(want)).max() < 1e-12
+    assert 0 < recomputed < 0.5 * len(calls)  # most taken over, those the change reaches recomputed
+    changed = [b for b in BEACONS if np.abs(fresh.values(b, pts, 5.0) - first.values(b, pts, 5.0)).max() > 0.01]
+    assert changed  # and the change did move the mean

@@ -479,7 +479,9 @@ class RobotAgent:
         self.shared_occupancy = occupancy
         self.navigator.set_map(occupancy)
         beacons = {str(k): (b.x, b.y, b.z) for k, b in self.cfg.beacons.items()}
-        detour = DetourMean(occupancy, beacons, self.cfg.receiver_z, self.range_map.config.cell)
+        previous = self.range_map.prior_mean  # its paths are taken over where this version left them unchanged
+        detour = DetourMean(occupancy, beacons, self.cfg.receiver_z, self.range_map.config.cell,
+                            previous=previous if isinstance(previous, DetourMean) else None)
         self.range_map.use_physical_mean(detour, refit=refit)
 
     def pose(self, t: float):

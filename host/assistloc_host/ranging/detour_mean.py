@@ -63,8 +63,8 @@ class DetourMean:
         self.cell = float(cell)
         self.heights = tuple(float(h) for h in heights)
         self.blur = int(blur)
-        # beacon -> cell -> (mean, variance) of the averaged excess for every height of `heights` (rows)
-        self._blurred: dict[str, dict[tuple[int, int], np.ndarray]] = {}
+        # beacon -> cell -> [mean, variance] of the averaged excess for every height of `heights`
+        self._blurred: dict[str, dict[tuple[int, int], list[list[float]]]] = {}
         occupied = occupancy.data == OCCUPIED
         self._occupied = occupied
         # 8-connected obstacles; each one's convex hull (of its cells' corners) for the path around it
@@ -104,16 +104,16 @@ class DetourMean:
         pts = np.asarray(pts, float).reshape(-1, 2)
         if not height or beacon not in self.beacons:
             return np.zeros((len(pts), 2))
-        keys = list(zip(np.floor(pts[:, 0] / self.cell).astype(int).tolist(),
-                        np.floor(pts[:, 1] / self.cell).astype(int).tolist()))
+        c = self.cell
+        keys = [(math.floor(x / c), math.floor(y / c)) for x, y in pts.tolist()]
         height = float(height)
         if height not in self.heights:  # not one the fit chooses from: computed, not cached
             return self._block_moments(beacon, keys, (height,))[:, 0, :]
         j = self.heights.index(height)
         cache = self._blurred.setdefault(beacon, {})
-        missing = list(dict.fromkeys(k for k in keys if k not in cache))
+        missing = [k for k in dict.fromkeys(keys) if k not in cache]
         if missing:  # every height at once: the geometry is the same for all of them
-            cache.update(zip(missing, self._block_moments(beacon, missing, self.heights)))
+            cache.update(zip(missing, self._block_moments(beacon, missing, self.heights).tolist()))
         return np.array([cache[k][j] for k in keys], float).reshape(len(keys), 2)
 
     def _block_moments(self, beacon: str, keys: list[tuple[int, int]], heights: Sequence[float]) -> np.ndarray:
