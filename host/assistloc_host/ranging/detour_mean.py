@@ -19,7 +19,10 @@ distance from p along the segment p->b projected on the floor:
   along the unrolled side of a vertical obstacle); none when p or b lies inside that hull;
 - the mean is min(over, around) - |p b| when blocked, else 0.
 Cells off the occupancy grid and unknown cells block nothing. Per (beacon, lookup cell) the geometry is computed once
-at the cell's centre (the GP's own grid), so the mean is piecewise constant like the map's lookups.
+at the cell's centre (the GP's own grid), so the mean is piecewise constant like the map's lookups. The geometry does
+not depend on H: the excess for every candidate height is computed from it at once, over arrays of cells and
+heights, and a map version's mean takes over the previous version's paths around (a convex hull each, the costly
+part) where no cell they depend on changed.
 """
 
 from __future__ import annotations
@@ -121,8 +124,12 @@ class DetourMean:
         k = self.blur
         block = [(dx, dy) for dx in range(-k, k + 1) for dy in range(-k, k + 1)]
         g, valid = self._geometries(beacon, [(ix + dx, iy + dy) for ix, iy in keys for dx, dy in block])
+        if not valid.any():  # the open floor: nothing in the way of any
+            return np.zeros((len(keys), len(heights), 2))
         v = _excess(g, valid, np.asarray(heights, float)).reshape(len(keys), len(block), len(heights))
-        return np.stack([v.mean(axis=1), v.var(axis=1)], axis=-1)
+        mean = v.sum(axis=1) / len(block)
+        spread = v - mean[:, None, :]
+        return np.stack([mean, (spread * spread).sum(axis=1) / len(block)], axis=-1)
 
     def excess(self, beacon: str, x: float, y: float, height: float) -> float:
         """Shortest path over or around obstacles `height` m high minus the straight path, at (x, y)'s cell."""
