@@ -187,7 +187,7 @@ class DetourMean:
                 around = self._around(cx, cy, bx, by, set(self._labels[r, q].tolist()), dist, bz - zr)
             self._geometry[(beacon, ix, iy)] = (dist, zr, bz, float(s[at[0]]), float(s[at[-1]]), around)
 
-    def _changes_since(self, previous: DetourMean):
+    def _changes_since(self, previous: DetourMean) -> tuple | None:
         """What `_taken_over` needs of the previous map: its geometries, its obstacles, the cells that changed and
         the obstacles (old and new) holding one; None if the two cannot be compared (another frame or grid)."""
         om, old = self.occupancy, previous.occupancy
@@ -207,9 +207,10 @@ class DetourMean:
                     hit_rows: np.ndarray, hit_cols: np.ndarray) -> float | None:
         """The previous map's path around for this cell's segment if it still holds (the same cells sampled, the
         obstacles crossed the same in both maps); None: compute it."""
-        if self._inherited is None:
+        inherited = self._inherited  # read once: clear_caches may drop it on another thread
+        if inherited is None:
             return None
-        geometries, old_labels, changed, old_tainted, new_tainted = self._inherited
+        geometries, old_labels, changed, old_tainted, new_tainted = inherited
         g = geometries.get((beacon, ix, iy))
         if g is None or changed[rows[inside], cols[inside]].any():
             return None
