@@ -261,16 +261,18 @@ def _hull_points(pts: np.ndarray) -> np.ndarray:
 def _over_the_top(d, zr, zb, s1, s2, h):
     """Excess of the taut string from (0, zr) to (d, zb) over the edges (s1, h), (s2, h) (arrays, broadcast): the
     upper hull's length - the chord. Andrew's monotone chain on the four points sorted by s, unrolled: (s1, h)
-    stays when (s2, h) comes if it turns right, and so on."""
-    up = h - zr
+    stays when (s2, h) comes if it is above the line to it, and so on (the edges being level, the cross products
+    and the flat edge's length reduce to the products and the difference below, exactly)."""
+    up, down, rise = h - zr, zb - h, zb - zr
+    run = s2 - s1
     keep1 = s1 * up - up * s2 < 0.0  # (s1, h) above the line from the receiver to (s2, h)
-    keep2 = (s2 - s1) * (zb - h) - (h - h) * (d - s1) < 0.0  # then (s2, h) above the one from (s1, h) to the beacon
-    keep1_alone = s1 * (zb - zr) - up * d < 0.0  # (s1, h) above the chord
-    keep2_alone = s2 * (zb - zr) - up * d < 0.0  # (s2, h) above the chord
-    chord = np.hypot(d, zb - zr)
-    both = np.hypot(s1, up) + np.hypot(s2 - s1, h - h) + np.hypot(d - s2, zb - h)
-    first = np.hypot(s1, up) + np.hypot(d - s1, zb - h)
-    second = np.hypot(s2, up) + np.hypot(d - s2, zb - h)
-    length = np.where(keep1, np.where(keep2, both, np.where(keep1_alone, first, chord)),
-                      np.where(keep2_alone, second, chord))
+    keep2 = run * down < 0.0  # then (s2, h) above the line from (s1, h) to the beacon: the beacon below h
+    updown = up * d
+    keep1_alone = s1 * rise - updown < 0.0  # (s1, h) above the chord
+    keep2_alone = s2 * rise - updown < 0.0  # (s2, h) above the chord
+    chord = np.hypot(d, rise)
+    climb, descent = np.hypot(s1, up), np.hypot(d - s2, down)
+    length = np.where(keep1, np.where(keep2, climb + run + descent,
+                                      np.where(keep1_alone, climb + np.hypot(d - s1, down), chord)),
+                      np.where(keep2_alone, np.hypot(s2, up) + descent, chord))
     return length - chord
