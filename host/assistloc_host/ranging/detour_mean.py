@@ -66,8 +66,8 @@ class DetourMean:
         self.cell = float(cell)
         self.heights = tuple(float(h) for h in heights)
         self.blur = int(blur)
-        # beacon -> cell -> [mean, variance] of the averaged excess for every height of `heights`
-        self._blurred: dict[str, dict[tuple[int, int], list[list[float]]]] = {}
+        # beacon -> cell -> (mean, variance) of the averaged excess for every height of `heights`
+        self._blurred: dict[str, dict[tuple[int, int], tuple[tuple[float, float], ...]]] = {}
         occupied = occupancy.data == OCCUPIED
         self._occupied = occupied
         # 8-connected obstacles; each one's convex hull (of its cells' corners) for the path around it
@@ -116,7 +116,9 @@ class DetourMean:
         cache = self._blurred.setdefault(beacon, {})
         missing = [k for k in dict.fromkeys(keys) if k not in cache]
         if missing:  # every height at once: the geometry is the same for all of them
-            cache.update(zip(missing, self._block_moments(beacon, missing, self.heights).tolist()))
+            rows = self._block_moments(beacon, missing, self.heights).tolist()
+            # tuples of floats: the garbage collector stops tracking them (lists it would walk on every full pass)
+            cache.update((k, tuple(map(tuple, r))) for k, r in zip(missing, rows))
         return np.array([cache[k][j] for k in keys], float).reshape(len(keys), 2)
 
     def _block_moments(self, beacon: str, keys: list[tuple[int, int]], heights: Sequence[float]) -> np.ndarray:
