@@ -8,16 +8,16 @@ driven once, each beacon's error the detour over 2.5 m obstacles plus 0.06 m noi
 0.12 m (0.25 m/s, six beacons at 80 ms) within the 12 m range gate. Figures:
 - fit_plain_cpu_s: `fit_prior` without a physical mean (what a client refits when tiles arrive);
 - fit_detour_cpu_s: `use_physical_mean(DetourMean(...))` (what `RobotAgent.use_map` does with a map version);
-- refit_same_cpu_s / refit_changed_cpu_s: the next version of the map, unchanged / with one new 0.4 m obstacle
-  (the lead offers its map every 10 s while it maps), with the previous mean handed on where the code takes it;
-  each the least over --repeat runs;
-- first_lookup_ms: `values` of one (beacon, cell) with cold caches (random floor cells, every beacon);
-  cached_lookup_us: the same again; correction_first_us / correction_cached_us: `correction` at 20,000 random
+- refit_same_cpu_s / refit_changed_cpu_s: the next version of the map, unchanged / with one new 0.4 m obstacle at
+  --box (default warehouse-long's upper-middle aisle; the lead offers its map every 10 s while it maps), the
+  previous mean handed on where the code takes it; each the least over --repeat runs;
+- first_lookup_ms: `values` and `variances` of one (beacon, cell) with cold caches (random floor cells, every
+  beacon); cached_lookup_us: the same again; correction_first_us / correction_cached_us: `correction` at 20,000 random
   floor points after the fit (tiles built), first pass and again.
 CPU time of this process (BLAS pinned to one thread). Prints the figures; --json OUT writes them.
 
 usage: PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/detour_fit.py [--capture FILE [--robot ID]]
-       [--repeat N] [--json OUT] [--dump NPZ]
+       [--box X Y] [--repeat N] [--json OUT] [--dump NPZ]
 """
 from __future__ import annotations
 
@@ -114,7 +114,10 @@ def with_box(occ: OccupancyMap, x: float, y: float, size: float = 0.4) -> Occupa
     data = np.array(occ.data)
     r0, c0 = occ.world_to_cell(np.array([x - size / 2]), np.array([y - size / 2]))
     n = round(size / occ.resolution)
-    data[int(r0[0]):int(r0[0]) + n, int(c0[0]):int(c0[0]) + n] = 100
+    r, c = int(r0[0]), int(c0[0])
+    if not (0 <= r and r + n <= occ.shape[0] and 0 <= c and c + n <= occ.shape[1]):
+        raise SystemExit(f"the changed map's box at ({x}, {y}) lies off this occupancy map")
+    data[r:r + n, c:c + n] = 100
     return OccupancyMap(data, occ.resolution, tuple(occ.origin))
 
 
@@ -123,6 +126,8 @@ def main() -> None:
     ap.add_argument("--capture", help="a bench/range_replay.py capture (default: the synthetic warehouse-long case)")
     ap.add_argument("--robot", default="client", help="the captured client whose cells and map are used")
     ap.add_argument("--points", type=int, default=20000, help="random floor points of the correction pass")
+    ap.add_argument("--box", type=float, nargs=2, default=(12.0, 7.5), metavar=("X", "Y"),
+                    help="where the changed map's new 0.4 m box stands (default: warehouse-long's upper-middle aisle)")
     ap.add_argument("--repeat", type=int, default=3, help="fits timed; the least CPU time is reported")
     ap.add_argument("--json", help="write the figures here")
     ap.add_argument("--dump", help="write the fitted prior, every correction and first lookup here (.npz), to compare "
@@ -130,7 +135,7 @@ def main() -> None:
     args = ap.parse_args()
     occ, beacons, zr, cells = (captured_case(args.capture, args.robot) if args.capture else synthetic_case())
 
-    moved = with_box(occ, 12.0, 7.5)
+    moved = with_box(occ, *args.box)
     runs = []
     for _ in range(args.repeat):  # each figure the least CPU time over the repeats (the machine is shared)
         rmap = RangeErrorMap()
