@@ -7,6 +7,7 @@ import math
 import numpy as np
 
 _GROW_MARGIN_M = 4.0  # grow by at least this much so growth is rare
+_BATCH_SCANS = 32  # integrate_many samples at most this many scans' rays together (bounded temporaries)
 # 10⁸ cells: 400 MB of log-odds plus about as much for the likelihood fields; 500 m x 500 m at 5 cm, larger than any
 # building in the public SLAM logs. A pose from a corrupt or diverged input must not make the grid allocate TiB.
 MAX_CELLS = 100_000_000
@@ -81,13 +82,19 @@ class OccupancyGrid:
         """Integer (col, row) of points (N, 2)."""
         return np.floor((xy - self.origin) / self.resolution).astype(np.int64)
 
+    def contains(self, xmin: float, ymin: float, xmax: float, ymax: float) -> bool:
+        """The box lies inside the grid's arrays."""
+        rows, cols = self.logodds.shape
+        x1, y1 = self.origin[0] + cols * self.resolution, self.origin[1] + rows * self.resolution
+        return bool(xmin >= self.origin[0] and ymin >= self.origin[1] and xmax < x1 and ymax < y1)
+
     def ensure_contains(self, xmin: float, ymin: float, xmax: float, ymax: float) -> None:
         """Grow the arrays (keeping content) so the box fits with a margin."""
+        if self.contains(xmin, ymin, xmax, ymax):
+            return
         res = self.resolution
         rows, cols = self.logodds.shape
         x1, y1 = self.origin[0] + cols * res, self.origin[1] + rows * res
-        if xmin >= self.origin[0] and ymin >= self.origin[1] and xmax < x1 and ymax < y1:
-            return
         pad = int(math.ceil(_GROW_MARGIN_M / res))
         left = pad if xmin < self.origin[0] else 0
         left += max(0, int(math.ceil((self.origin[0] - xmin) / res)))
@@ -110,46 +117,92 @@ class OccupancyGrid:
 
         endpoints (N, 2) are the hits in the map frame, in scan order.
         """
-        if len(endpoints) == 0:
-            return
-        sx, sy = float(sensor_xy[0]), float(sensor_xy[1])
-        lo, hi = endpoints.min(axis=0), endpoints.max(axis=0)
-        self.ensure_contains(min(lo[0], sx) - 0.5, min(lo[1], sy) - 0.5, max(hi[0], sx) + 0.5, max(hi[1], sy) + 0.5)
+        self.integrate_many([(sensor_xy, endpoints)])
+
+    def integrate_many(self, scans) -> None:
+        """Add scans (sensor_xy, endpoints) in order, as integrate() one after the other does; the rays of consecutive
+        scans that need no growth of the grid are sampled together (fewer, larger array operations: a map rebuild
+        integrates tens of keyframes), each scan's cells are then updated in turn."""
+        todo = []
+        for sensor_xy, endpoints in scans:
+            if len(endpoints) == 0:
+                continue
+            sx, sy = float(sensor_xy[0]), float(sensor_xy[1])
+            lo, hi = endpoints.min(axis=0), endpoints.max(axis=0)
+            todo.append(((sx, sy), endpoints,
+                         (min(lo[0], sx) - 0.5, min(lo[1], sy) - 0.5, max(hi[0], sx) + 0.5, max(hi[1], sy) + 0.5)))
+        i = 0
+        while i < len(todo):
+            self.ensure_contains(*todo[i][2])
+            j = i + 1
+            while (j < len(todo) and j - i < _BATCH_SCANS and todo[j][1].dtype == todo[i][1].dtype
+                   and self.contains(*todo[j][2])):
+                j += 1
+            self._integrate_fitting(todo[i:j])
+            i = j
+
+    def _integrate_fitting(self, todo: list) -> None:
+        """integrate() of scans ((sx, sy), endpoints, box) the grid already holds."""
+        if not self.logodds.flags.c_contiguous:  # updated through a flat view below
+            self.logodds = np.ascontiguousarray(self.logodds)
         res = self.resolution
-        d = endpoints - np.array([sx, sy])
+        counts = np.array([len(t[1]) for t in todo])
+        hits = todo[0][1] if len(todo) == 1 else np.concatenate([t[1] for t in todo])
+        sensors = np.array([t[0] for t in todo])
+        d = hits - np.repeat(sensors, counts, axis=0)
         length = np.hypot(d[:, 0], d[:, 1])
         step = res * 0.7
         # Free samples stop short of the hit: by one cell, and on surfaces seen at grazing incidence by the length
         # over which the ray runs within 1.5 cells of the surface, or far walls erode under the rays sliding along
         # them and the eroded pattern drags the matcher along corridors.
-        n = np.maximum(((length - _free_margin(incidence_sin(endpoints, d, length), res)) / step).astype(np.int64), 0)
-        ray = np.repeat(np.arange(len(n)), n)
-        k = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
-        frac = k * step / np.maximum(length[ray], 1e-9)
+        margin = _free_margin(_incidence(hits, d, length, counts), res, counts)
+        n = np.maximum(((length - margin) / step).astype(np.int64), 0)
+        # Sample k of a ray at k * step / length of the way; per sample arrays by repeating per ray values (cheaper
+        # than gathering by ray index), k exact in float.
+        frac = np.arange(n.sum(), dtype=float)
+        frac -= np.repeat((np.cumsum(n) - n).astype(float), n)
+        frac *= step
+        frac /= np.repeat(np.maximum(length, 1e-9), n)
+        samples = np.add.reduceat(n, np.cumsum(counts) - counts)  # per scan
         # Free cells per axis: cell_of's arithmetic on one buffer per axis (this is the bulk of a scan's work).
-        fx, fy = (_free_cells(d[:, a], ray, frac, (sx, sy)[a], self.origin[a], res) for a in (0, 1))
-        hc = self.cell_of(_surface_samples(endpoints, res))
+        fx, fy = (_free_cells(d[:, a], n, frac, np.repeat(sensors[:, a], samples), self.origin[a], res)
+                  for a in (0, 1))
+        fill, fills = _surface_fill(hits, counts, res)
+        hit_cells, fill_cells = self.cell_of(hits), self.cell_of(fill)
+        ends = [np.cumsum(samples), np.cumsum(counts), np.cumsum(fills)]
+        for k in range(len(todo)):
+            (s0, s1), (h0, h1), (f0, f1) = ((e[k] - c[k], e[k]) for e, c in zip(ends, (samples, counts, fills)))
+            self._update_cells(fx[s0:s1], fy[s0:s1], np.concatenate([hit_cells[h0:h1], fill_cells[f0:f1]]))
+
+    def _update_cells(self, fx: np.ndarray, fy: np.ndarray, hc: np.ndarray) -> None:
+        """One scan's update: free cells (fx, fy; overwritten), hit cells hc (N, 2) as (col, row)."""
         # Work in the scan's window only; each cell gets at most one update per scan and a hit wins over a pass.
-        c0 = min(fx.min(initial=hc[:, 0].min()), hc[:, 0].min())
-        r0 = min(fy.min(initial=hc[:, 1].min()), hc[:, 1].min())
-        c1 = max(fx.max(initial=hc[:, 0].max()), hc[:, 0].max()) + 1
-        r1 = max(fy.max(initial=hc[:, 1].max()), hc[:, 1].max()) + 1
-        win = self.logodds[r0:r1, c0:c1]
-        was = win > 0.0
-        free = np.zeros(win.shape, bool)
-        free.ravel()[(fy - r0) * win.shape[1] + (fx - c0)] = True
-        hit = np.zeros(win.shape, bool)
-        hit[hc[:, 1] - r0, hc[:, 0] - c0] = True
-        free &= ~hit
-        win[free] += self.l_free
-        win[hit] += self.l_occ
-        np.clip(win, -self.clamp, self.clamp, out=win)
+        (hc0, hr0), (hc1, hr1) = hc.min(axis=0), hc.max(axis=0)
+        c0, r0 = fx.min(initial=hc0), fy.min(initial=hr0)
+        c1, r1 = fx.max(initial=hc1) + 1, fy.max(initial=hr1) + 1
+        width, full_width = c1 - c0, self.logodds.shape[1]
+        # Window masks keep one update per cell; the touched cells are then addressed by flat index into the grid.
+        hit_cells = (hc[:, 1] - r0) * width + (hc[:, 0] - c0)
+        hit = np.zeros((r1 - r0) * width, bool)
+        hit[hit_cells] = True
+        free = np.zeros((r1 - r0) * width, bool)
+        fy -= r0
+        fy *= width
+        fy += fx
+        fy -= c0
+        free[fy] = True
+        free[hit_cells] = False
+        # Only the touched cells change (the others are within the clamp already), so the window is not swept.
+        flipped = [_add_clamped(self.logodds.reshape(-1), np.flatnonzero(mask), width, full_width,
+                                r0 * full_width + c0, value, self.clamp)
+                   for mask, value in ((free, self.l_free), (hit, self.l_occ))]
         self.version += 1
         self._seen = _union(self._seen, (r0, c0, r1, c1))
         if self._dirty == "all":  # the fields are recomputed in full anyway
             return
-        rows, cols = np.nonzero(was != (win > 0.0))
-        if len(rows):
+        cells = np.concatenate(flipped)
+        if len(cells):
+            rows, cols = np.divmod(cells, width)
             self._dirty = _union(self._dirty, (r0 + rows.min(), c0 + cols.min(), r0 + rows.max() + 1,
                                                c0 + cols.max() + 1))
 
@@ -183,16 +236,32 @@ class OccupancyGrid:
         return self._fields
 
 
-def _free_cells(d: np.ndarray, ray: np.ndarray, frac: np.ndarray, sensor: float, origin: float,
+def _free_cells(d: np.ndarray, n: np.ndarray, frac: np.ndarray, sensor: np.ndarray, origin: float,
                 res: float) -> np.ndarray:
-    """floor((sensor + d[ray] * frac - origin) / res) along one axis, in place in one buffer."""
-    v = d[ray]
+    """floor((sensor + d[ray] * frac - origin) / res) along one axis, d repeated n times per ray, sensor given per
+    sample, in place in one buffer; the samples lie inside the grid (ensure_contains), so truncation is the floor."""
+    v = np.repeat(d, n)
     v *= frac
     v += sensor
     v -= origin
     v /= res
-    np.floor(v, out=v)
     return v.astype(np.int64)
+
+
+def _add_clamped(logodds: np.ndarray, cells: np.ndarray, width: int, full_width: int, base: int, value: float,
+                 clamp: float) -> np.ndarray:
+    """Add value to the log-odds (the grid, flat) of the given cells, flat indices into a window `width` cells wide
+    whose first cell is at `base` in a grid `full_width` wide, clamped to ±clamp; returns the cells (window indices)
+    whose occupancy (log-odds > 0) flipped."""
+    at = cells // width
+    at *= full_width - width
+    at += cells
+    at += base
+    old = logodds[at]
+    new = old + value
+    np.minimum(np.maximum(new, -clamp, out=new), clamp, out=new)  # np.clip, without its overhead
+    logodds[at] = new
+    return cells[(old > 0.0) != (new > 0.0)]
 
 
 def _union(box: tuple[int, int, int, int] | None, other: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
@@ -250,49 +319,61 @@ def _field_of(occ: np.ndarray, cell: float) -> np.ndarray:
     return padded.reshape(rows + 2 * r, width)[r:r + rows, r:r + cols]
 
 
-def _surface_samples(hits: np.ndarray, res: float, max_gap: float = 0.25) -> np.ndarray:
-    """Hit points plus samples on the segment to the next hit when the two are closer than max_gap.
+def _surface_fill(hits: np.ndarray, counts: np.ndarray, res: float, max_gap: float = 0.25
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Samples on the segment from each hit to the next of its scan (scans of `counts` hits laid end to end) where
+    the two are closer than max_gap, and how many fall in each scan.
 
     Consecutive returns that close together lie on one surface; filling the gap keeps a wall seen at a shallow angle
     continuous in the map instead of a row of dots the matcher would lock onto.
     """
-    if len(hits) < 2:
-        return hits
     seg = hits[1:] - hits[:-1]
     gap = np.hypot(seg[:, 0], seg[:, 1])
     use = (gap < max_gap) & (gap > res * 0.5)
+    use[np.cumsum(counts)[:-1] - 1] = False  # nothing joins one scan's last hit to the next scan's first
     n = np.ceil(gap[use] / (res * 0.5)).astype(np.int64)
-    if n.size == 0:
-        return hits
-    k = np.repeat(np.arange(n.size), n)
     frac = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) / np.repeat(n, n)
-    start = hits[:-1][use]
-    fill = start[k] + seg[use][k] * frac[:, None]
-    return np.vstack([hits, fill])
+    fill = np.repeat(seg[use], n, axis=0)
+    fill *= frac[:, None]
+    fill += np.repeat(hits[:-1][use], n, axis=0)  # start + seg * frac
+    scan = np.repeat(np.arange(len(counts)), counts)[:-1][use]
+    return fill, np.bincount(scan, n, len(counts)).astype(np.int64)
 
 
 def incidence_sin(endpoints: np.ndarray, d: np.ndarray, length: np.ndarray) -> np.ndarray:
     """Per hit, sin of the angle between the beam (d, of the given length) and the surface, whose direction is taken
     from the hit's neighbours in scan order; NaN across a depth jump (neighbours farther apart than 0.3 m), where
     the surface is not known."""
-    if len(endpoints) < 3:
-        return np.full(len(endpoints), np.nan)
-    tangent = np.empty_like(endpoints)
+    return _incidence(endpoints, d, length, np.array([len(endpoints)]))
+
+
+def _incidence(endpoints: np.ndarray, d: np.ndarray, length: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """incidence_sin of scans of `counts` hits laid end to end (all NaN in a scan of fewer than three)."""
+    tangent = np.zeros_like(endpoints)  # zeros in scans too short to have a tangent
     tangent[1:-1] = endpoints[2:] - endpoints[:-2]
-    tangent[0] = endpoints[1] - endpoints[0]
-    tangent[-1] = endpoints[-1] - endpoints[-2]
+    last = np.cumsum(counts) - 1
+    first = last - counts + 1
+    ok = counts >= 3
+    first, last = first[ok], last[ok]
+    tangent[first] = endpoints[first + 1] - endpoints[first]
+    tangent[last] = endpoints[last] - endpoints[last - 1]
     tl = np.hypot(tangent[:, 0], tangent[:, 1])
     sin_inc = np.abs(d[:, 0] * tangent[:, 1] - d[:, 1] * tangent[:, 0]) / np.maximum(tl * length, 1e-12)
-    return np.where(tl > 0.3, np.nan, sin_inc)
+    sin_inc = np.where(tl > 0.3, np.nan, sin_inc)
+    if not ok.all():
+        sin_inc[np.repeat(~ok, counts)] = np.nan
+    return sin_inc
 
 
-def _free_margin(sin_inc: np.ndarray, res: float) -> np.ndarray:
+def _free_margin(sin_inc: np.ndarray, res: float, counts: np.ndarray) -> np.ndarray:
     """Per ray, how far before the hit free-space clearing stops: 1.5 res / sin(incidence), capped to 20 cells and at
-    least one cell; where the incidence is not known (a depth jump) the hit counts as head-on."""
-    if len(sin_inc) < 3:
-        return np.full(len(sin_inc), res)
+    least one cell; where the incidence is not known (a depth jump) the hit counts as head-on; in a scan of fewer
+    than three hits (`counts` per scan), one cell."""
     sin_inc = np.where(np.isnan(sin_inc), 1.0, sin_inc)
-    return np.minimum(1.5 * res / np.maximum(sin_inc, 1e-3), 20 * res).clip(min=res)
+    margin = np.minimum(1.5 * res / np.maximum(sin_inc, 1e-3), 20 * res).clip(min=res)
+    if (counts < 3).any():
+        margin[np.repeat(counts < 3, counts)] = res
+    return margin
 
 
 class LikelihoodField:
@@ -305,7 +386,7 @@ class LikelihoodField:
 
     def __init__(self, field: np.ndarray, cell: float, origin, known: np.ndarray | None = None,
                  factor: int = 1) -> None:
-        self.field = field
+        self.field = np.ascontiguousarray(field)  # sample() reads it by flat index
         self.cell = cell
         self.origin = np.asarray(origin, float)
         self.known = known
@@ -340,8 +421,13 @@ class LikelihoodField:
         i = np.floor((xy[:, 1] - self.origin[1]) / self.known_cell).astype(np.int64)
         rows, cols = self.known.shape
         ok = (j >= 0) & (i >= 0) & (j < cols) & (i < rows)
+        i *= cols
+        i += j  # flat index
+        known = self.known.ravel()
+        if ok.all():
+            return known[i]
         out = np.zeros(len(xy), bool)
-        out[ok] = self.known[i[ok], j[ok]]
+        out[ok] = known[i[ok]]
         return out
 
     def sample(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -353,11 +439,18 @@ class LikelihoodField:
         fu, fv = u - j, v - i
         rows, cols = self.field.shape
         ok = (j >= 0) & (i >= 0) & (j < cols - 1) & (i < rows - 1)
-        j = np.where(ok, j, 0)
-        i = np.where(ok, i, 0)
-        f = self.field
-        m00, m01, m10, m11 = f[i, j], f[i, j + 1], f[i + 1, j], f[i + 1, j + 1]
-        val = (1 - fv) * ((1 - fu) * m00 + fu * m01) + fv * ((1 - fu) * m10 + fu * m11)
-        gx = ((1 - fv) * (m01 - m00) + fv * (m11 - m10)) / self.cell
-        gy = ((1 - fu) * (m10 - m00) + fu * (m11 - m01)) / self.cell
+        inside = bool(ok.all())
+        at = i * cols + j  # flat index of the lower-left neighbour (the field is C-contiguous)
+        if not inside:
+            at[~ok] = 0
+        f = self.field.ravel()
+        m00, m01 = f[at], f[at + 1]
+        at += cols
+        m10, m11 = f[at], f[at + 1]
+        gu, gv = 1 - fu, 1 - fv
+        val = gv * (gu * m00 + fu * m01) + fv * (gu * m10 + fu * m11)
+        gx = (gv * (m01 - m00) + fv * (m11 - m10)) / self.cell
+        gy = (gu * (m10 - m00) + fu * (m11 - m01)) / self.cell
+        if inside:
+            return val, gx, gy
         return np.where(ok, val, 0.0), np.where(ok, gx, 0.0), np.where(ok, gy, 0.0)
