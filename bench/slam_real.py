@@ -95,6 +95,7 @@ def bench_log(gz: Path, work: Path, seed: int, with_judge: bool = False) -> dict
         "matches_rejected": slam.rejections,
         "map_rebuilds": slam.rebuilds,
         "consistent": consistent,
+        "consistency_detail": slam.consistency_statistics(),
         **extra,
     }
 

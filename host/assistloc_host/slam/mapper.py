@@ -249,14 +249,71 @@ class Slam:
 
     def consistency(self) -> tuple[bool, str]:
         """(consistent, message): the graph is inconsistent when its verified closures disagree: more than one in
-        four of them was switched off by the back end, failed the chain gate, or contradicted another one."""
-        added = len(self._loop_edges)
-        off = added - self.loop_closures_accepted
-        disagreements = self.loop_rejected + off
-        total = added + self.loop_rejected
-        msg = (f"{self.loop_closures_accepted} loop closures kept, {off} switched off by the robust back end, "
-               f"{self.loop_rejected} rejected by the chain gate or as contradicting each other")
+        four of them was switched off by the back end, failed the chain gate, or contradicted another one.
+        The message also gives the statistics of consistency_statistics()."""
+        st = self.consistency_statistics()
+        disagreements = st["closures_off"] + st["closures_rejected"]
+        total = st["closures_added"] + st["closures_rejected"]
+        msg = (f"{st['closures_kept']} loop closures kept, {st['closures_off']} switched off by the robust back end, "
+               f"{st['closures_rejected']} rejected by the chain gate or as contradicting each other; "
+               f"closure chi2 above its 99.9 % quantile: {st['closure_chi2_over']} of {st['closures_added']}; "
+               f"chain chi2 per dof {st['chain_chi2_per_dof']}; hits in free space "
+               f"{st['free_hits']} (keyframes above {st['free_hits_kf_limit']}: {st['free_hit_keyframes']})")
         return total == 0 or disagreements * 4 <= total, msg
+
+    def consistency_statistics(self) -> dict:
+        """Statistics of the optimised graph and map that a wrong map violates (docs/slam.md, "More Radish logs"):
+        the closure counts; each closure's chi-square e^T Omega e at the final nodes (unscaled) against chi2(3) at
+        p = 0.001, the quantile it exceeds once in 1,000 if its covariance is right; the chain (match and odometry)
+        edges' chi-square per degree of freedom (1 when the stated covariances hold); and the map explaining its
+        own scans: the share of mapped hits, keyframes at their optimised poses, that lie more than one cell (the
+        hits' mapped precision, map_max_sigma_cells) from any occupied cell of the final map, i.e. in space
+        other passes saw through, overall and the share of keyframes where more than free_hits_kf_limit do."""
+        self.finish()
+        cfg = self.config
+        added = len(self._loop_edges)
+        kept = self.loop_closures_accepted
+        chi2 = self.graph.edge_chi2()
+        loop = np.zeros(len(chi2), bool)
+        loop[self._loop_edges] = True
+        q = 16.266  # chi2(3) 99.9 % quantile
+        grid = self.grid
+        occ = np.pad(grid.occupied(), 1)
+        near_occ = np.zeros_like(occ)
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                near_occ |= np.roll(np.roll(occ, dr, 0), dc, 1)
+        near_occ = near_occ[1:-1, 1:-1]
+        free = grid.logodds < 0.0
+        limit = 0.1
+        n_kf = len(self.keyframes)
+        stride = max(1, n_kf // 400)  # a few hundred keyframes bound the cost (about a ms each)
+        shares, n_hits, n_free = [], 0, 0
+        for k in range(0, n_kf, stride):
+            kf = self.keyframes[k]
+            hits = transform_points(self.graph.nodes[k], kf.points[kf.mapped].astype(float))
+            if not len(hits):
+                continue
+            c = grid.cell_of(hits)
+            inside = (c[:, 0] >= 0) & (c[:, 1] >= 0) & (c[:, 0] < grid.shape[1]) & (c[:, 1] < grid.shape[0])
+            c = c[inside]
+            bad = int(np.sum(free[c[:, 1], c[:, 0]] & ~near_occ[c[:, 1], c[:, 0]]))
+            shares.append(bad / len(hits))
+            n_hits += len(hits)
+            n_free += bad
+        chain = ~loop
+        return {
+            "closures_added": added, "closures_kept": kept, "closures_off": added - kept,
+            "closures_rejected": self.loop_rejected,
+            "closure_chi2_over": int(np.sum(chi2[loop] > q)),
+            "closure_chi2_median": round(float(np.median(chi2[loop])), 2) if added else 0.0,
+            "chain_chi2_per_dof": round(float(chi2[chain].sum() / (3 * max(1, chain.sum()))), 3),
+            "chain_chi2_over": round(float(np.mean(chi2[chain] > q)), 4) if chain.any() else 0.0,
+            "free_hits": round(n_free / max(1, n_hits), 4),
+            "free_hits_kf_limit": limit,
+            "free_hit_keyframes": round(float(np.mean(np.array(shares) > limit)), 4) if shares else 0.0,
+            "free_hits_kf_p90": round(float(np.percentile(shares, 90)), 4) if shares else 0.0,
+        }
 
     # ---------------------------------------------------------------- output
     def trajectory(self, corrected: bool = True) -> np.ndarray:
