@@ -7,6 +7,7 @@ matcher's reach and only place recognition against the old submaps pulls it back
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -15,6 +16,7 @@ import pytest
 from assistloc_host.sim.lidar_model import RPLidarA1Model
 from assistloc_host.sim.world import Box, World
 from assistloc_host.slam.evaluation import DriveConfig, map_iou, run_slam, simulate, trajectory_errors
+from assistloc_host.slam.geometry import compose, relative
 from assistloc_host.slam.mapper import Slam, SlamConfig
 
 X, Y, W = 15.0, 10.0, 2.0  # outer half sizes, corridor width
@@ -156,3 +158,35 @@ def test_prefetched_submap_is_rebuilt_when_its_nodes_moved(runs) -> None:
     finally:
         slam.graph.nodes = saved
         slam._submap_cache.clear()
+
+
+def _rotated_half(slam: Slam, yaw: float) -> Slam:
+    """A copy of the run whose second half of keyframes is turned by `yaw` about the middle keyframe (a map that lost
+    its heading there), its map rebuilt at the turned poses; the back end's bookkeeping (DCS scales) left as it was."""
+    bad = copy.deepcopy(slam)
+    nodes = bad.graph.nodes
+    h = len(nodes) // 2
+    pivot = compose(nodes[h], np.array([0.0, 0.0, yaw]))
+    bad.graph.nodes = nodes[:h] + [compose(pivot, relative(nodes[h], p)) for p in nodes[h:]]
+    bad.rebuild_map()
+    return bad
+
+
+def test_map_that_lost_its_heading_is_inconsistent(runs) -> None:
+    """The right map is consistent, its closures' residuals within their chi-square quantile; the same graph with
+    half of it turned by 4.6 deg is flagged: its closures (which the DCS scales still count as kept) now end far
+    beyond their covariance, and its scans land in space other passes saw through (double walls)."""
+    _, _, out = runs
+    good = out[True][0]
+    ok, msg = good.consistency()
+    st = good.consistency_statistics()
+    assert ok, msg
+    assert st["closures_added"] >= 1 and st["closure_chi2_over"] == 0
+    bad = _rotated_half(good, 0.08)
+    ok_bad, msg_bad = bad.consistency()
+    st_bad = bad.consistency_statistics()
+    print(msg, "|", msg_bad)
+    assert not ok_bad, msg_bad
+    assert st_bad["closures_kept"] == st["closures_kept"]  # the old check's input did not see it
+    assert st_bad["closure_chi2_over"] == st_bad["closures_added"]
+    assert st_bad["free_hits"] > 5 * st["free_hits"] + 0.002

@@ -15,6 +15,9 @@ from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
 from assistloc_host.slam.scan import OdometryBuffer, Scan, scan_points, scan_time
 
 
+CHI2_3_999 = 16.266  # the chi-square distribution's 99.9 % quantile at 3 degrees of freedom (x, y, yaw)
+
+
 @dataclass
 class SlamConfig:
     resolution: float = 0.05
@@ -249,16 +252,19 @@ class Slam:
 
     def consistency(self) -> tuple[bool, str]:
         """(consistent, message): the graph is inconsistent when its verified closures disagree: more than one in
-        four of them was switched off by the back end, failed the chain gate, or contradicted another one.
-        The message also gives the statistics of consistency_statistics()."""
+        four of them failed the chain gate, contradicted another one, or ends with a residual its covariance makes
+        improbable (chi-square above the chi2(3) 99.9 % quantile at the final nodes). Not the DCS scale: it falls
+        below one half from chi-square 3 (phi = 1), which a right closure with a right covariance exceeds 39 % of
+        the time, so it switched off closures of good maps (docs/slam.md, "More Radish logs").
+        The message also gives the other statistics of consistency_statistics()."""
         st = self.consistency_statistics()
-        disagreements = st["closures_off"] + st["closures_rejected"]
+        disagreements = st["closure_chi2_over"] + st["closures_rejected"]
         total = st["closures_added"] + st["closures_rejected"]
         msg = (f"{st['closures_kept']} loop closures kept, {st['closures_off']} switched off by the robust back end, "
-               f"{st['closures_rejected']} rejected by the chain gate or as contradicting each other; "
-               f"closure chi2 above its 99.9 % quantile: {st['closure_chi2_over']} of {st['closures_added']}; "
-               f"chain chi2 per dof {st['chain_chi2_per_dof']}; hits in free space "
-               f"{st['free_hits']} (keyframes above {st['free_hits_kf_limit']}: {st['free_hit_keyframes']})")
+               f"{st['closures_rejected']} rejected by the chain gate or as contradicting each other, "
+               f"{st['closure_chi2_over']} of {st['closures_added']} with a residual chi2 above its 99.9 % quantile; "
+               f"chain edges' chi2 per dof {st['chain_chi2_per_dof']}; mapped hits in free space {st['free_hits']} "
+               f"(keyframes with more than {st['free_hits_kf_limit']:.0%} of theirs: {st['free_hit_keyframes']})")
         return total == 0 or disagreements * 4 <= total, msg
 
     def consistency_statistics(self) -> dict:
@@ -276,7 +282,7 @@ class Slam:
         chi2 = self.graph.edge_chi2()
         loop = np.zeros(len(chi2), bool)
         loop[self._loop_edges] = True
-        q = 16.266  # chi2(3) 99.9 % quantile
+        q = CHI2_3_999
         grid = self.grid
         occ = np.pad(grid.occupied(), 1)
         near_occ = np.zeros_like(occ)
