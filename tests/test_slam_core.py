@@ -460,6 +460,34 @@ def test_disagreeing_closures_make_the_graph_inconsistent() -> None:
     assert not consistent and "switched off by the robust back end" in message
 
 
+def test_closures_within_their_chi_square_quantile_are_consistent() -> None:
+    """Closures whose residual is within what their covariance allows (chi2 ~ 6 of 3 dof, below the 99.9 % quantile
+    16.3) are consistent though the DCS scale (below one half from chi2 3) switches them off; residuals of chi2 ~ 36
+    are not."""
+    n = 40
+    truth = [np.array([0.25 * k, 0.0, 0.0]) for k in range(n)]
+    stiff, info = np.diag([1e8, 1e8, 1e9]), np.diag([1e4, 1e4, 1e5])
+
+    def slam_with(offset: float) -> Slam:
+        slam = Slam(SlamConfig())
+        for k in range(n):
+            slam.graph.add_node(truth[k])
+            if k:
+                slam.graph.add_edge(k - 1, k, relative(truth[k - 1], truth[k]), stiff)
+        for k in range(4):
+            slam.add_loop_edge(k, 30 + k, relative(truth[k], truth[30 + k]) + [offset, 0.0, 0.0], info)
+        slam.graph.optimize()
+        return slam
+
+    near = slam_with(0.025)
+    st = near.consistency_statistics()
+    assert st["closures_off"] == 4 and st["closure_chi2_over"] == 0  # the old check's 4 of 4 disagreeing
+    assert near.consistency()[0]
+    far = slam_with(0.06)
+    assert far.consistency_statistics()["closure_chi2_over"] == 4
+    assert not far.consistency()[0]
+
+
 def test_score_counts_known_space_only_and_overlap_is_separate() -> None:
     """Half the scan in never-observed space: the score is that of the other half, the overlap says half."""
     g = mapped_room()
