@@ -272,54 +272,54 @@ class Slam:
         the closure counts; each closure's chi-square e^T Omega e at the final nodes (unscaled) against chi2(3) at
         p = 0.001, the quantile it exceeds once in 1,000 if its covariance is right; the chain (match and odometry)
         edges' chi-square per degree of freedom (1 when the stated covariances hold); and the map explaining its
-        own scans: the share of mapped hits, keyframes at their optimised poses, that lie more than one cell (the
-        hits' mapped precision, map_max_sigma_cells) from any occupied cell of the final map, i.e. in space
-        other passes saw through, overall and the share of keyframes where more than free_hits_kf_limit do."""
+        own scans: the share of mapped hits, keyframes at their optimised poses, that lie more than one cell (a
+        mapped hit's precision, map_max_sigma_cells) from any occupied cell of the final map, in space other passes
+        saw through (a double wall), overall and the share of keyframes where more than free_hits_kf_limit do."""
         self.finish()
-        cfg = self.config
         added = len(self._loop_edges)
-        kept = self.loop_closures_accepted
         chi2 = self.graph.edge_chi2()
         loop = np.zeros(len(chi2), bool)
         loop[self._loop_edges] = True
-        q = CHI2_3_999
+        chain = ~loop
+        shares, free_hits = self._hits_in_free_space()
+        limit = 0.1  # a keyframe with more than a tenth of its hits in free space: reported, not judged
+        return {
+            "closures_added": added, "closures_kept": self.loop_closures_accepted,
+            "closures_off": added - self.loop_closures_accepted, "closures_rejected": self.loop_rejected,
+            "closure_chi2_over": int(np.sum(chi2[loop] > CHI2_3_999)),
+            "closure_chi2_median": round(float(np.median(chi2[loop])), 2) if added else 0.0,
+            "chain_chi2_per_dof": round(float(chi2[chain].sum() / (3 * max(1, chain.sum()))), 3),
+            "chain_chi2_over": round(float(np.mean(chi2[chain] > CHI2_3_999)), 4) if chain.any() else 0.0,
+            "free_hits": round(free_hits, 4),
+            "free_hits_kf_limit": limit,
+            "free_hit_keyframes": round(float(np.mean(shares > limit)), 4) if len(shares) else 0.0,
+            "free_hits_kf_p90": round(float(np.percentile(shares, 90)), 4) if len(shares) else 0.0,
+        }
+
+    def _hits_in_free_space(self, max_keyframes: int = 400) -> tuple[np.ndarray, float]:
+        """(per scored keyframe, overall) share of mapped hits, at the keyframes' optimised poses, in net-free
+        cells of the final map (log-odds < 0) with no occupied cell among their 8 neighbours; at most about
+        max_keyframes keyframes, evenly strided, bound the cost."""
         grid = self.grid
         occ = np.pad(grid.occupied(), 1)
         near_occ = np.zeros_like(occ)
         for dr in (-1, 0, 1):
             for dc in (-1, 0, 1):
                 near_occ |= np.roll(np.roll(occ, dr, 0), dc, 1)
-        near_occ = near_occ[1:-1, 1:-1]
-        free = grid.logodds < 0.0
-        limit = 0.1
-        n_kf = len(self.keyframes)
-        stride = max(1, n_kf // 400)  # a few hundred keyframes bound the cost (about a ms each)
-        shares, n_hits, n_free = [], 0, 0
-        for k in range(0, n_kf, stride):
+        contradicted = (grid.logodds < 0.0) & ~near_occ[1:-1, 1:-1]
+        rows, cols = grid.shape
+        shares, n_hits, n_bad = [], 0, 0
+        for k in range(0, len(self.keyframes), max(1, len(self.keyframes) // max_keyframes)):
             kf = self.keyframes[k]
-            hits = transform_points(self.graph.nodes[k], kf.points[kf.mapped].astype(float))
-            if not len(hits):
+            c = grid.cell_of(transform_points(self.graph.nodes[k], kf.points[kf.mapped].astype(float)))
+            if not len(c):
                 continue
-            c = grid.cell_of(hits)
-            inside = (c[:, 0] >= 0) & (c[:, 1] >= 0) & (c[:, 0] < grid.shape[1]) & (c[:, 1] < grid.shape[0])
-            c = c[inside]
-            bad = int(np.sum(free[c[:, 1], c[:, 0]] & ~near_occ[c[:, 1], c[:, 0]]))
-            shares.append(bad / len(hits))
-            n_hits += len(hits)
-            n_free += bad
-        chain = ~loop
-        return {
-            "closures_added": added, "closures_kept": kept, "closures_off": added - kept,
-            "closures_rejected": self.loop_rejected,
-            "closure_chi2_over": int(np.sum(chi2[loop] > q)),
-            "closure_chi2_median": round(float(np.median(chi2[loop])), 2) if added else 0.0,
-            "chain_chi2_per_dof": round(float(chi2[chain].sum() / (3 * max(1, chain.sum()))), 3),
-            "chain_chi2_over": round(float(np.mean(chi2[chain] > q)), 4) if chain.any() else 0.0,
-            "free_hits": round(n_free / max(1, n_hits), 4),
-            "free_hits_kf_limit": limit,
-            "free_hit_keyframes": round(float(np.mean(np.array(shares) > limit)), 4) if shares else 0.0,
-            "free_hits_kf_p90": round(float(np.percentile(shares, 90)), 4) if shares else 0.0,
-        }
+            c = c[(c[:, 0] >= 0) & (c[:, 1] >= 0) & (c[:, 0] < cols) & (c[:, 1] < rows)]
+            bad = int(contradicted[c[:, 1], c[:, 0]].sum())
+            shares.append(bad / len(kf.points[kf.mapped]))
+            n_hits += int(kf.mapped.sum())
+            n_bad += bad
+        return np.array(shares), n_bad / max(1, n_hits)
 
     # ---------------------------------------------------------------- output
     def trajectory(self, corrected: bool = True) -> np.ndarray:
