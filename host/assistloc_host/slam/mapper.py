@@ -15,6 +15,9 @@ from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
 from assistloc_host.slam.scan import OdometryBuffer, Scan, scan_points, scan_time
 
 
+CHI2_3_999 = 16.266  # the chi-square distribution's 99.9 % quantile at 3 degrees of freedom (x, y, yaw)
+
+
 @dataclass
 class SlamConfig:
     resolution: float = 0.05
@@ -249,14 +252,74 @@ class Slam:
 
     def consistency(self) -> tuple[bool, str]:
         """(consistent, message): the graph is inconsistent when its verified closures disagree: more than one in
-        four of them was switched off by the back end, failed the chain gate, or contradicted another one."""
-        added = len(self._loop_edges)
-        off = added - self.loop_closures_accepted
-        disagreements = self.loop_rejected + off
-        total = added + self.loop_rejected
-        msg = (f"{self.loop_closures_accepted} loop closures kept, {off} switched off by the robust back end, "
-               f"{self.loop_rejected} rejected by the chain gate or as contradicting each other")
+        four of them failed the chain gate, contradicted another one, or ends with a residual its covariance makes
+        improbable (chi-square above the chi2(3) 99.9 % quantile at the final nodes). Not the DCS scale: it falls
+        below one half from chi-square 3 (phi = 1), which a right closure with a right covariance exceeds 39 % of
+        the time, so it switched off closures of good maps (docs/slam.md, "More Radish logs").
+        The message also gives the other statistics of consistency_statistics()."""
+        st = self.consistency_statistics()
+        disagreements = st["closure_chi2_over"] + st["closures_rejected"]
+        total = st["closures_added"] + st["closures_rejected"]
+        msg = (f"{st['closures_kept']} loop closures kept, {st['closures_off']} switched off by the robust back end, "
+               f"{st['closures_rejected']} rejected by the chain gate or as contradicting each other, "
+               f"{st['closure_chi2_over']} of {st['closures_added']} with a residual chi2 above its 99.9 % quantile; "
+               f"chain edges' chi2 per dof {st['chain_chi2_per_dof']}; mapped hits in free space {st['free_hits']} "
+               f"(keyframes with more than {st['free_hits_kf_limit']:.0%} of theirs: {st['free_hit_keyframes']})")
         return total == 0 or disagreements * 4 <= total, msg
+
+    def consistency_statistics(self) -> dict:
+        """Statistics of the optimised graph and map that a wrong map violates (docs/slam.md, "More Radish logs"):
+        the closure counts; each closure's chi-square e^T Omega e at the final nodes (unscaled) against chi2(3) at
+        p = 0.001, the quantile it exceeds once in 1,000 if its covariance is right; the chain (match and odometry)
+        edges' chi-square per degree of freedom (1 when the stated covariances hold); and the map explaining its
+        own scans: the share of mapped hits, keyframes at their optimised poses, that lie more than one cell (a
+        mapped hit's precision, map_max_sigma_cells) from any occupied cell of the final map, in space other passes
+        saw through (a double wall), overall and the share of keyframes where more than free_hits_kf_limit do."""
+        self.finish()
+        added = len(self._loop_edges)
+        chi2 = self.graph.edge_chi2()
+        loop = np.zeros(len(chi2), bool)
+        loop[self._loop_edges] = True
+        chain = ~loop
+        shares, free_hits = self._hits_in_free_space()
+        limit = 0.1  # a keyframe with more than a tenth of its hits in free space: reported, not judged
+        return {
+            "closures_added": added, "closures_kept": self.loop_closures_accepted,
+            "closures_off": added - self.loop_closures_accepted, "closures_rejected": self.loop_rejected,
+            "closure_chi2_over": int(np.sum(chi2[loop] > CHI2_3_999)),
+            "closure_chi2_median": round(float(np.median(chi2[loop])), 2) if added else 0.0,
+            "chain_chi2_per_dof": round(float(chi2[chain].sum() / (3 * max(1, chain.sum()))), 3),
+            "chain_chi2_over": round(float(np.mean(chi2[chain] > CHI2_3_999)), 4) if chain.any() else 0.0,
+            "free_hits": round(free_hits, 4),
+            "free_hits_kf_limit": limit,
+            "free_hit_keyframes": round(float(np.mean(shares > limit)), 4) if len(shares) else 0.0,
+            "free_hits_kf_p90": round(float(np.percentile(shares, 90)), 4) if len(shares) else 0.0,
+        }
+
+    def _hits_in_free_space(self, max_keyframes: int = 400) -> tuple[np.ndarray, float]:
+        """(per scored keyframe, overall) share of mapped hits, at the keyframes' optimised poses, in net-free
+        cells of the final map (log-odds < 0) with no occupied cell among their 8 neighbours; at most about
+        max_keyframes keyframes, evenly strided, bound the cost."""
+        grid = self.grid
+        occ = np.pad(grid.occupied(), 1)
+        near_occ = np.zeros_like(occ)
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                near_occ |= np.roll(np.roll(occ, dr, 0), dc, 1)
+        contradicted = (grid.logodds < 0.0) & ~near_occ[1:-1, 1:-1]
+        rows, cols = grid.shape
+        shares, n_hits, n_bad = [], 0, 0
+        for k in range(0, len(self.keyframes), max(1, len(self.keyframes) // max_keyframes)):
+            kf = self.keyframes[k]
+            c = grid.cell_of(transform_points(self.graph.nodes[k], kf.points[kf.mapped].astype(float)))
+            if not len(c):
+                continue
+            c = c[(c[:, 0] >= 0) & (c[:, 1] >= 0) & (c[:, 0] < cols) & (c[:, 1] < rows)]
+            bad = int(contradicted[c[:, 1], c[:, 0]].sum())
+            shares.append(bad / len(kf.points[kf.mapped]))
+            n_hits += int(kf.mapped.sum())
+            n_bad += bad
+        return np.array(shares), n_bad / max(1, n_hits)
 
     # ---------------------------------------------------------------- output
     def trajectory(self, corrected: bool = True) -> np.ndarray:
