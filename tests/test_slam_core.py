@@ -432,18 +432,23 @@ def test_robust_back_end_switches_off_a_wrong_closure() -> None:
     assert max(np.hypot(*(np.array(plain.nodes)[:, :2] - np.array(truth)[:, :2]).T)) > err_clean + 0.3
 
 
+def _straight_chain(chain_info: np.ndarray, n: int = 40) -> tuple[Slam, list[np.ndarray]]:
+    """A Slam whose graph is n keyframes 0.25 m apart on a line, chained by their true increments; and the truth."""
+    truth = [np.array([0.25 * k, 0.0, 0.0]) for k in range(n)]
+    slam = Slam(SlamConfig())
+    for k in range(n):
+        slam.graph.add_node(truth[k])
+        if k:
+            slam.graph.add_edge(k - 1, k, relative(truth[k - 1], truth[k]), chain_info)
+    return slam, truth
+
+
 def test_disagreeing_closures_make_the_graph_inconsistent() -> None:
     """Closures that contradict each other (a map that lost its heading) are reported, not silently kept."""
-    n = 40
-    truth = [np.array([0.25 * k, 0.0, 0.0]) for k in range(n)]
     info = np.diag([1e4, 1e4, 1e5])
 
     def slam_with(wrong: int) -> Slam:
-        slam = Slam(SlamConfig())
-        for k in range(n):
-            slam.graph.add_node(truth[k])
-            if k:
-                slam.graph.add_edge(k - 1, k, relative(truth[k - 1], truth[k]), info)
+        slam, truth = _straight_chain(info)
         for k in range(4):
             slam.add_loop_edge(k, 30 + k, relative(truth[k], truth[30 + k]), info)
         for k in range(wrong):  # rotated by 40 degrees
@@ -464,16 +469,10 @@ def test_closures_within_their_chi_square_quantile_are_consistent() -> None:
     """Closures whose residual is within what their covariance allows (chi2 ~ 6 of 3 dof, below the 99.9 % quantile
     16.3) are consistent though the DCS scale (below one half from chi2 3) switches them off; residuals of chi2 ~ 36
     are not."""
-    n = 40
-    truth = [np.array([0.25 * k, 0.0, 0.0]) for k in range(n)]
     stiff, info = np.diag([1e8, 1e8, 1e9]), np.diag([1e4, 1e4, 1e5])
 
     def slam_with(offset: float) -> Slam:
-        slam = Slam(SlamConfig())
-        for k in range(n):
-            slam.graph.add_node(truth[k])
-            if k:
-                slam.graph.add_edge(k - 1, k, relative(truth[k - 1], truth[k]), stiff)
+        slam, truth = _straight_chain(stiff)
         for k in range(4):
             slam.add_loop_edge(k, 30 + k, relative(truth[k], truth[30 + k]) + [offset, 0.0, 0.0], info)
         slam.graph.optimize()
