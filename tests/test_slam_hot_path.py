@@ -87,12 +87,52 @@ def test_integrate_equals_the_sample_by_sample_definition() -> None:
         flipped, window = ref_integrate(ref, pose[:2], hits)
         assert g.shape == ref.shape and np.array_equal(g.origin, ref.origin)
         assert np.array_equal(g.logodds, ref.logodds), f"scan {k}: log-odds differ"
-        grew = g.shape != shape  # then the fields are recomputed in full
-        assert g._dirty == ("all" if grew else flipped) and g._seen == window, f"scan {k}"
+        grew = g.shape != shape  # the fields are carried over: the boxes move with the cells
+        assert g._dirty == flipped and g._seen == window, f"scan {k}"
         grew_at += [k] * grew
     assert grew_at[0] == 0 and len(grew_at) < len(poses)  # grown at the first scan, flips tracked at others
     assert (g.logodds == g.clamp).any() and (g.logodds == -g.clamp).any()
     assert g.logodds.flags.c_contiguous
+
+
+def test_fields_carried_over_growth_equal_fields_made_anew() -> None:
+    """Growth on every side, by pads aligned with the coarse levels' blocks (4 cells) and not, with changes pending
+    (a scan integrated since the fields were made) and after scans that grow the grid themselves: the fields carried
+    over (padded, their old border redone; a misaligned level recomputed) and the known mask are those made from
+    scratch over the grown log-odds, to the bit, at every level."""
+    def check(g: OccupancyGrid, what: str) -> None:
+        fresh = OccupancyGrid.from_logodds(g.logodds, g.resolution, g.origin).likelihood_fields()
+        for a, b in zip(g.likelihood_fields(), fresh, strict=True):
+            assert np.array_equal(a.field, b.field) and np.array_equal(a.known, b.known), what
+            assert np.array_equal(a.origin, b.origin) and a.cell == b.cell and a.known_cell == b.known_cell
+
+    g = OccupancyGrid(0.05, size_m=2.0)
+    res, pads = g.resolution, set()
+    poses = [(0.0, 0.0, 0.0), (-1.0, 0.5, 0.3), (0.4, -1.1, 2.0), (2.2, 1.5, -1.0), (-2.4, -1.6, 1.0),
+             (1.0, -1.8, -2.5), (-2.2, 1.7, 0.7), (0.3, 0.2, 1.4)]
+    for k, (pose, extra) in enumerate(zip(poses, [4, 1, 2, 3, 2, 8, 5, 6])):
+        g.integrate(pose[:2], scan_hits(pose, seed=k))
+        origin = g.origin.copy()
+        rows, cols = g.shape
+        x1, y1 = origin + np.array([cols, rows]) * res
+        # a wall as near the side about to grow as a scan can map (0.5 m), whose field reaches into the new margin
+        side, along = k % 4, np.linspace(-0.3, 0.3, 13)
+        at = [origin[0] + 0.52, origin[1] + 0.52, x1 - 0.52, y1 - 0.52][side]
+        mid = (origin + np.array([x1, y1])) / 2
+        wall = np.column_stack([np.full(13, at), mid[1] + along] if side % 2 == 0 else [mid[0] + along, np.full(13, at)])
+        sensor = mid.copy()
+        sensor[side % 2] = at + (1.0 if side < 2 else -1.0)
+        g.integrate(sensor, wall)
+        g.likelihood_fields()  # the wall is in the fields, not pending, when its side grows
+        g.integrate(pose[:2], scan_hits(pose, seed=k + 20))  # pending then
+        box = [origin[0] + 1.0, origin[1] + 1.0, x1 - 1.0, y1 - 1.0]
+        box[k % 4] = [*origin, x1, y1][k % 4] + (extra - 0.5) * res * (1 if k % 4 > 1 else -1)  # `extra` cells out
+        g.ensure_contains(*box)
+        pads.update(int(p % 4 == 0) for p in np.rint((origin - g.origin) / res).astype(int) if p)
+        check(g, f"grown {k}")
+        g.integrate(pose[:2], scan_hits(pose, seed=k + 10))
+        check(g, f"scan {k}")
+    assert pads == {0, 1}  # aligned and misaligned pads on the left or below
 
 
 def ref_sample(fld: LikelihoodField, x: float, y: float) -> tuple[float, float, float]:

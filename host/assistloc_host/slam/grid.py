@@ -110,7 +110,40 @@ class OccupancyGrid:
         self.logodds = np.pad(self.logodds, ((bottom, top), (left, right)))
         self.origin = self.origin - np.array([left * res, bottom * res])
         self.version += 1
-        self._dirty = "all"
+        self._grow_fields(bottom, left, rows, cols)
+
+    def _grow_fields(self, bottom: int, left: int, rows: int, cols: int) -> None:
+        """Carry the fields over a growth that put `bottom` rows below and `left` columns left of the old rows x cols.
+
+        Recomputing them over the whole grid took 100-350 ms a growth on a 25 M-cell map. A level whose blocks stay
+        aligned (both pads multiples of its factor) pools the same cells: its field is the old one padded with zeros,
+        recomputed along the old border, where occupied cells reach into the new margin; another level is recomputed.
+        Pending changes (dirty, seen) move with the cells; a blank grid stays blank."""
+        shift = lambda box: None if box is None else (box[0] + bottom, box[1] + left, box[2] + bottom, box[3] + left)
+        if self._dirty == "all":
+            return
+        self._dirty, self._seen = shift(self._dirty), shift(self._seen)
+        if self._fields is None:
+            return
+        shape = self.logodds.shape
+        known = np.zeros(shape, bool)
+        known[bottom:bottom + rows, left:left + cols] = self._known
+        self._known = known
+        occ = None
+        for k, fld in enumerate(self._fields):
+            f = 1 << k
+            if bottom % f or left % f:
+                occ = self.occupied() if occ is None else occ
+                self._fields[k] = LikelihoodField.from_occupied(occ, fld.cell, self.origin, f, known=known)
+                continue
+            field = np.zeros((-(-shape[0] // f), -(-shape[1] // f)))
+            b, a = bottom // f, left // f
+            field[b:b + fld.field.shape[0], a:a + fld.field.shape[1]] = fld.field
+            new = self._fields[k] = LikelihoodField(field, fld.cell, self.origin, known, f)
+            r1, c1 = bottom + rows, left + cols
+            for r0_, c0_, r1_, c1_ in ((bottom, left, bottom + 1, c1), (r1 - 1, left, r1, c1),
+                                       (bottom, left, r1, left + 1), (bottom, c1 - 1, r1, c1)):
+                new.refresh(self.logodds, r0_, c0_, r1_, c1_, f)
 
     def integrate(self, sensor_xy, endpoints: np.ndarray) -> None:
         """Add one scan: cells along each ray are observed free, end cells occupied (inverse sensor model).
