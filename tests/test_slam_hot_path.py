@@ -119,7 +119,8 @@ def test_fields_carried_over_growth_equal_fields_made_anew() -> None:
         side, along = k % 4, np.linspace(-0.3, 0.3, 13)
         at = [origin[0] + 0.52, origin[1] + 0.52, x1 - 0.52, y1 - 0.52][side]
         mid = (origin + np.array([x1, y1])) / 2
-        wall = np.column_stack([np.full(13, at), mid[1] + along] if side % 2 == 0 else [mid[0] + along, np.full(13, at)])
+        wall = np.column_stack([np.full(13, at), mid[1] + along] if side % 2 == 0
+                               else [mid[0] + along, np.full(13, at)])
         sensor = mid.copy()
         sensor[side % 2] = at + (1.0 if side < 2 else -1.0)
         g.integrate(sensor, wall)
