@@ -119,10 +119,10 @@ class OccupancyGrid:
         aligned (both pads multiples of its factor) pools the same cells: its field is the old one padded with zeros,
         recomputed along the old border, where occupied cells reach into the new margin; another level is recomputed.
         Pending changes (dirty, seen) move with the cells; a blank grid stays blank."""
-        shift = lambda box: None if box is None else (box[0] + bottom, box[1] + left, box[2] + bottom, box[3] + left)
         if self._dirty == "all":
             return
-        self._dirty, self._seen = shift(self._dirty), shift(self._seen)
+        self._dirty, self._seen = (None if box is None else (box[0] + bottom, box[1] + left, box[2] + bottom,
+                                                             box[3] + left) for box in (self._dirty, self._seen))
         if self._fields is None:
             return
         shape = self.logodds.shape
