@@ -9,6 +9,7 @@ import numpy as np
 
 from assistloc_host.slam.geometry import compose, relative, transform_points, wrap
 from assistloc_host.slam.grid import OccupancyGrid, incidence_sin
+from assistloc_host.slam.loop_search import branch_and_bound_search, window_poses
 from assistloc_host.slam.matcher import (MatcherConfig, ScanMatcher, correlative_search, gauss_newton,
                                          mahalanobis2, scan_information, score_overlap)
 from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
@@ -70,9 +71,15 @@ class SlamConfig:
     loop_min_gap: int = 40  # a submap must end this many keyframes before the current one
     # Submaps whose centre is within this distance of the estimate are candidates (m), or within the scan's reach (the
     # median range of its match points) where that is farther: in an open hall a scan sees a place from 6-10 m off.
+    # Farther ones too where the uncertainty of the estimate relative to the submap (the graph's path covariance,
+    # PoseGraph.path_covariances) leaves their centre within that reach (Mahalanobis, the matcher's gate_chi2).
     loop_radius: float = 4.0
-    loop_window_xy: float = 1.5  # correlative search half-width around the estimate (m)
+    loop_window_xy: float = 1.5  # correlative search half-width around the estimate (m), at least ...
     loop_window_yaw: float = 0.2  # (rad)
+    # ... or as far as that uncertainty reaches (the gate's sqrt(gate_chi2) sigma), up to this (m, rad): beyond
+    # it the search is searched by branch and bound (loop_search.py) and its verification is stricter.
+    loop_window_max_xy: float = 5.0
+    loop_window_max_yaw: float = 0.5
     loop_min_score: float = 0.6
     loop_min_overlap: float = 0.5  # at least half the scan must land in the submap's known space
     loop_min_margin: float = 0.03  # best minus runner-up correlative score (mean per point) below this rejects
@@ -152,6 +159,9 @@ class Slam:
         self.loop_closures = 0  # closures added to the graph
         self.loop_rejected = 0  # verified matches that failed the chain gate or contradicted another one
         self._loop_edges: list[int] = []
+        self._chain_edges: list[int] = []  # the graph's chain (match) edges
+        self._solutions = 0  # solves applied (the nodes moved)
+        self._path_cov: tuple[tuple[int, int, int], np.ndarray] | None = None  # (graph state, path_covariances)
         self._chain_cov: list[np.ndarray] = []  # covariance of the chain edge into keyframe k + 1 (its frame)
         self.fallbacks = 0
         self.rejections = 0  # scans whose match failed the gate against the odometry prediction
@@ -382,7 +392,7 @@ class Slam:
         if k > 0:
             info = self._chain_information(k - 1)
             self._chain_cov.append(np.linalg.inv(info))
-            self.graph.add_edge(k - 1, k, relative(self.graph.nodes[k - 1], self.pose), info)
+            self._chain_edges.append(self.graph.add_edge(k - 1, k, relative(self.graph.nodes[k - 1], self.pose), info))
             # The odometry since the last keyframe as an edge of its own: a match that slid to a wrongly fitting
             # place is then contested in the graph by what the wheels measured, and a closure's correction can
             # go where the two disagree.
@@ -472,20 +482,53 @@ class Slam:
         reach = float(np.median(np.hypot(*(pts - np.asarray(self.config.laser_pose[:2])).T))) if len(pts) else 0.0
         return max(self.config.loop_radius, reach)
 
+    def _path_covariances(self, cur: int) -> np.ndarray:
+        """Covariance of keyframe cur's pose given each keyframe's (map frame), along the least uncertain path of
+        chain edges and closures (PoseGraph.path_covariances, closures weighted as the last solve left them);
+        computed once per graph state."""
+        key = (cur, len(self.graph.edges), self._solutions)
+        if self._path_cov is None or self._path_cov[0] != key:
+            self._path_cov = (key, self.graph.path_covariances(cur, np.r_[self._chain_edges, self._loop_edges]))
+        return self._path_cov[1]
+
     def _loop_candidates(self, cur: int, nodes: np.ndarray, pose: np.ndarray, radius: float
-                         ) -> tuple[np.ndarray, np.ndarray]:
-        """Submaps place recognition tries from keyframe cur at `pose` (given the node poses), nearest first: at
-        most two, centres within `radius`; and their anchors."""
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Submaps place recognition tries from keyframe cur at `pose` (given the node poses): at most two, those
+        whose centre may lie within `radius` of the robot given the uncertainty of cur relative to the submap's
+        first keyframe (the centre's distance beyond the radius, a Mahalanobis test along its direction against
+        that covariance, capped by the largest window), most likely first (then nearest); their anchors and those
+        covariances. Where the chain is certain this is the centres within `radius`, nearest first."""
         cfg = self.config
         n_sub = min(cur - cfg.loop_min_gap, len(nodes)) // cfg.submap_keyframes
         if n_sub <= 0:
-            return np.zeros(0, int), np.zeros((0, 3))
+            return np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3, 3))
         nodes = nodes[:n_sub * cfg.submap_keyframes]
         centre = nodes[:, :2].reshape(n_sub, cfg.submap_keyframes, 2).mean(axis=1)
-        dist = np.hypot(centre[:, 0] - pose[0], centre[:, 1] - pose[1])
-        near = np.argsort(dist)[:2]
-        near = near[dist[near] <= radius]
-        return near, nodes[::cfg.submap_keyframes][near]
+        delta = centre - pose[:2]
+        dist = np.hypot(delta[:, 0], delta[:, 1])
+        cov = self._path_covariances(cur)[:n_sub * cfg.submap_keyframes:cfg.submap_keyframes]
+        u = delta / np.maximum(dist, 1e-9)[:, None]
+        var = np.einsum("ki,kij,kj->k", u, np.nan_to_num(cov[:, :2, :2], posinf=1e18), u)
+        beyond = np.maximum(dist - radius, 0.0)
+        m2 = beyond ** 2 / np.maximum(var, 1e-18)
+        ok = (m2 <= cfg.matcher.gate_chi2) & (beyond <= cfg.loop_window_max_xy)
+        near = np.lexsort((dist, m2))
+        near = near[ok[near]][:2]
+        return near, nodes[::cfg.submap_keyframes][near], cov[near]
+
+    def _loop_window(self, cov: np.ndarray, recent: bool) -> tuple[float, float]:
+        """Correlative search half-widths (m, rad) for the uncertainty `cov` of the estimate relative to a submap:
+        as far as the gate reaches (sqrt(gate_chi2) sigma on the largest axis), at least the fixed window (the
+        smaller one shortly after a closure), at most loop_window_max_*."""
+        cfg = self.config
+        k2 = cfg.matcher.gate_chi2
+        xy = cfg.loop_recent_max_correction + 0.2 if recent else cfg.loop_window_xy
+        if not np.all(np.isfinite(cov)):
+            return cfg.loop_window_max_xy, cfg.loop_window_max_yaw
+        reach_xy = math.sqrt(k2 * max(float(np.linalg.eigvalsh(cov[:2, :2]).max()), 0.0))
+        reach_yaw = math.sqrt(k2 * max(float(cov[2, 2]), 0.0))
+        return (min(max(xy, reach_xy), cfg.loop_window_max_xy),
+                min(max(cfg.loop_window_yaw, reach_yaw), cfg.loop_window_max_yaw))
 
     def _prefetch_submap(self) -> None:
         """Build the fields of one submap the next place recognition will likely try (a nearest candidate not
@@ -501,19 +544,30 @@ class Slam:
                 self._submap_fields(int(s), nodes)
                 return
 
-    def _match_submap(self, sub: int, anchor: np.ndarray, pts: np.ndarray,
-                      window: float) -> tuple[np.ndarray, np.ndarray] | None:
+    def _match_submap(self, sub: int, anchor: np.ndarray, pts: np.ndarray, window: float,
+                      window_yaw: float) -> tuple[np.ndarray, np.ndarray] | None:
         """Place recognition: the current scan's pose in submap `sub`'s frame and its covariance, or None if not
         found for sure. Two independent checks: the correlative search's best must stand out from any pose farther
         than its exclusion radius on two resolutions (no aliasing), and the refined match must fit the submap's known
-        space well over most of the scan."""
+        space well over most of the scan.
+
+        A window larger than the fixed one is searched by branch and bound (same best pose, same aliasing test),
+        and its best must stand out by more: the best of N wrong poses rises with the window as the maximum of N
+        noisy scores does, about sqrt(2 ln N) spreads, so the margin grows by sqrt(ln N / ln N_fixed)."""
         cfg = self.config
         fields = self._submap_fields(sub)
         guess = relative(anchor, self.pose)
         few = pts[:: max(1, len(pts) // 180)]
-        seed, best, runner_up = correlative_search(fields[-1], few, guess, window, cfg.loop_window_yaw)
+        margin = cfg.loop_min_margin
+        if window > cfg.loop_window_xy or window_yaw > cfg.loop_window_yaw:
+            cell, rmax = fields[-1].cell, float(np.hypot(few[:, 0], few[:, 1]).max())
+            margin *= math.sqrt(math.log(window_poses(cell, rmax, window, window_yaw))
+                                / math.log(window_poses(cell, rmax, cfg.loop_window_xy, cfg.loop_window_yaw)))
+            seed, best, runner_up = branch_and_bound_search(fields[-1], few, guess, window, window_yaw, 0.3, margin)
+        else:
+            seed, best, runner_up = correlative_search(fields[-1], few, guess, window, window_yaw)
         seed2, best2, runner_up2 = correlative_search(fields[1], few, seed, 0.5, 0.05)
-        if best - runner_up < cfg.loop_min_margin or best2 - runner_up2 < cfg.loop_min_margin:
+        if best - runner_up < margin or best2 - runner_up2 < margin:
             return None  # another place in the window fits almost as well: aliasing, not recognition
         rel, _ = gauss_newton(fields, pts, seed2, cfg.matcher)
         sc, overlap = score_overlap(fields[0], pts, rel)
@@ -558,26 +612,32 @@ class Slam:
         if cur % cfg.loop_every or cur - self._last_loop_kf < cfg.loop_every:
             return False
         pts = self._match_points(self.keyframes[cur].points.astype(float))
-        subs, anchors = self._loop_candidates(cur, np.array(self.graph.nodes), self.pose, self._loop_radius(pts))
+        subs, anchors, covs = self._loop_candidates(cur, np.array(self.graph.nodes), self.pose,
+                                                    self._loop_radius(pts))
         if not len(subs):
             return False
+        # Shortly after a closure the estimate is already corrected: a small window is searched, unless the path
+        # covariance says the estimate may be farther off.
         recent = cur - self._last_loop_kf <= cfg.loop_recent
-        # Shortly after a closure the estimate is already corrected: a small window is searched.
-        window = cfg.loop_recent_max_correction + 0.2 if recent else cfg.loop_window_xy
         found = []  # (submap's first keyframe, relative pose, covariance, implied current pose) of the verified ones
-        for sub, anchor in zip(subs, anchors):
+        for sub, anchor, path_cov in zip(subs, anchors, covs):
             self._loop_work = True
-            m = self._match_submap(int(sub), anchor, pts, window)
+            window, window_yaw = self._loop_window(path_cov, recent)
+            m = self._match_submap(int(sub), anchor, pts, window, window_yaw)
             if m is None:
                 continue
             implied = compose(anchor, m[0])
             # The correction must fit the drift the chain since the submap can have accumulated: a Mahalanobis
-            # test of the implied pose against the chain's covariance plus the match's (in the map frame).
+            # test of the implied pose against the chain's covariance plus the match's (in the map frame); one
+            # found beyond the fixed window also against the path covariance it was searched with.
             k0 = int(sub) * cfg.submap_keyframes
             c, s_ = math.cos(anchor[2]), math.sin(anchor[2])
             rot = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
-            gate = self._chain_covariance(k0, cur) + rot @ m[1] @ rot.T
-            if mahalanobis2(implied - self.pose, gate) > cfg.matcher.gate_chi2:
+            match_cov = rot @ m[1] @ rot.T
+            gates = [self._chain_covariance(k0, cur) + match_cov]
+            if window > cfg.loop_window_xy or window_yaw > cfg.loop_window_yaw:
+                gates.append(path_cov + match_cov)
+            if any(mahalanobis2(implied - self.pose, g) > cfg.matcher.gate_chi2 for g in gates):
                 self.loop_rejected += 1
                 continue
             found.append((k0, m[0], m[1], implied))
@@ -649,6 +709,7 @@ class Slam:
         closures found meanwhile begins."""
         last = self.graph.nodes[-1].copy()
         self.graph.apply_solution()
+        self._solutions += 1
         self.pose = compose(self.graph.nodes[-1], relative(last, self.pose))
         self._update = None
         if self._resolve:

@@ -11,6 +11,7 @@ from typing import NamedTuple
 
 import numpy as np
 from scipy.sparse import coo_matrix, csc_matrix, diags
+from scipy.sparse.csgraph import dijkstra
 from scipy.sparse.linalg import splu
 
 from assistloc_host.slam.geometry import compose, relative, wrap
@@ -64,6 +65,56 @@ class PoseGraph:
             return np.zeros(0)
         err = self._linearise(np.array(self.nodes))[2]
         return _chi2(err, self._edge_arrays(len(self.edges))[3])
+
+    def path_covariances(self, target: int, edges: np.ndarray) -> np.ndarray:
+        """Covariance (map frame) of node `target`'s pose given each node's, along the path of the given edges
+        through the graph that makes it least uncertain in position (Dijkstra projection, Bosse et al., ICRA 2003:
+        one path, the others' information ignored, so on the loose side of the marginal). Each edge's covariance
+        (its information scaled by its DCS s², as the optimiser weighs it) is in the frame of its node j, whatever
+        way the path runs through it, and j's yaw error swings the path's rest about node j: its share of the
+        covariance at `target` is J C Jᵀ, J = [[R(θⱼ), perp(x_target - xⱼ)], [0, 1]], a sum along the path.
+        Nodes the edges do not reach get an infinite covariance."""
+        n = len(self.nodes)
+        out = np.full((n, 3, 3), np.inf)
+        edges = np.asarray(edges, int)
+        if n == 0:
+            return out
+        out[target] = 0.0
+        if not len(edges):
+            return out
+        ii, jj, _, om, _ = (a[edges] for a in self._edge_arrays(len(self.edges)))
+        x = np.array(self.nodes)
+        cov = np.linalg.inv(om * (self.scales[edges] ** 2)[:, None, None] + 1e-12 * np.eye(3))
+        c, s = np.cos(x[jj, 2]), np.sin(x[jj, 2])
+        lever = x[target, :2] - x[jj, :2]
+        jac = np.zeros((len(edges), 3, 3))
+        jac[:, 0, 0], jac[:, 0, 1], jac[:, 1, 0], jac[:, 1, 1] = c, -s, s, c
+        jac[:, 0, 2], jac[:, 1, 2], jac[:, 2, 2] = -lever[:, 1], lever[:, 0], 1.0
+        share = np.einsum("kij,kjl,kml->kim", jac, cov, jac)
+        weight = share[:, 0, 0] + share[:, 1, 1] + 1e-12
+        # one edge per node pair, the least uncertain (parallel edges would be summed by the sparse matrix)
+        lo, hi = np.minimum(ii, jj), np.maximum(ii, jj)
+        order = np.lexsort((weight, hi, lo))
+        first = np.r_[True, (np.diff(lo[order]) != 0) | (np.diff(hi[order]) != 0)]
+        e = order[first]
+        graph = coo_matrix((weight[e], (lo[e], hi[e])), shape=(n, n)).tocsr()
+        _, pred = dijkstra(graph, directed=False, indices=target, return_predecessors=True)
+        reached = pred >= 0
+        # each reached node's edge to its predecessor, found by the pair's key among the kept edges
+        keys = lo[e] * n + hi[e]
+        sort = np.argsort(keys)
+        node = np.flatnonzero(reached)
+        p = pred[node]
+        where = sort[np.searchsorted(keys[sort], np.minimum(node, p) * n + np.maximum(node, p))]
+        acc = np.zeros((n, 3, 3))
+        acc[node] = share[e[where]]
+        up = np.arange(n)
+        up[node] = p
+        # the sum along each node's path to the target by pointer jumping: acc[k] sums the edges from k to up[k]
+        while np.any(up != up[up]):
+            acc, up = acc + acc[up], up[up]
+        out[reached] = acc[reached]
+        return out
 
     def _dcs(self, err: np.ndarray, om: np.ndarray) -> np.ndarray:
         """DCS scale s of each of the first len(err) edges (1 for plain edges)."""
