@@ -1,0 +1,176 @@
+"""Loop-closure search sized by the graph's uncertainty: path covariances through the graph, the branch-and-bound
+correlative search, and place recognition after a long loop (found beyond the fixed window; an aliased corridor still
+rejected)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from assistloc_host.sim.world import Box, World
+from assistloc_host.slam.geometry import compose, relative
+from assistloc_host.slam.loop_search import branch_and_bound_search
+from assistloc_host.slam.mapper import Keyframe, Slam, SlamConfig
+from assistloc_host.slam.matcher import correlative_search
+
+from test_slam_core import ROOM, mapped_room, ring_scan
+
+
+def _chain_slam(cfg: SlamConfig, est: list[np.ndarray], scans: list[np.ndarray], edge_cov: np.ndarray) -> Slam:
+    """A Slam whose keyframes are `scans` (robot frame) at the estimated poses `est`, chained by their estimated
+    increments with covariance edge_cov (each chain edge's, in its node j's frame); the robot at the last one."""
+    slam = Slam(cfg)
+    for k, (pose, pts) in enumerate(zip(est, scans)):
+        kf = Keyframe(float(k), pts.astype(np.float32), np.zeros(2), 0.0)
+        kf.mapped = slam.mapped_hits(kf)
+        slam.keyframes.append(kf)
+        slam.graph.add_node(pose)
+        if k:
+            slam._chain_cov.append(edge_cov.copy())
+            slam._chain_edges.append(slam.graph.add_edge(k - 1, k, relative(est[k - 1], pose),
+                                                         np.linalg.inv(edge_cov)))
+    slam.pose = np.array(est[-1], float)
+    return slam
+
+
+def test_path_covariance_is_the_chains_and_shrinks_through_a_closure() -> None:
+    """Without closures the path covariance of the last keyframe given the first is the chain's first-order
+    propagation (Slam._chain_covariance); a tight closure from keyframe 2 to 38 makes the path through it the least
+    uncertain: the covariance is then that of keyframes 0..2, the closure and 38..39, far below the chain's."""
+    rng = np.random.default_rng(1)
+    est = [np.array([0.25 * k, 0.1 * math.sin(k / 5), 0.03 * k]) for k in range(40)]
+    cov = np.diag([1e-4, 4e-4, 1e-5])
+    slam = _chain_slam(SlamConfig(), est, [rng.normal(size=(5, 2))] * 40, cov)
+    paths = slam.graph.path_covariances(39, slam._chain_edges)
+    np.testing.assert_allclose(paths[0], slam._chain_covariance(0, 39), rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(paths[39], 0.0)
+    tight = np.diag([1e-6, 1e-6, 1e-8])
+    e = slam.add_loop_edge(2, 38, relative(est[2], est[38]), np.linalg.inv(tight))
+    closed = slam.graph.path_covariances(39, slam._chain_edges + [e])
+    assert np.trace(closed[0][:2, :2]) < 0.2 * np.trace(paths[0][:2, :2])
+    # the path 0 -> 1 -> 2 -> 38 -> 39 term by term: each edge's covariance at node j's yaw, its yaw levered to 39
+    expected = np.zeros((3, 3))
+    for (i, j, c) in ((0, 1, cov), (1, 2, cov), (2, 38, tight), (38, 39, cov)):
+        th, lever = est[j][2], est[39][:2] - est[j][:2]
+        jac = np.array([[math.cos(th), -math.sin(th), -lever[1]], [math.sin(th), math.cos(th), lever[0]],
+                        [0.0, 0.0, 1.0]])
+        expected += jac @ c @ jac.T
+    np.testing.assert_allclose(closed[0], expected, rtol=1e-6, atol=1e-14)
+
+
+@pytest.mark.parametrize("half_xy, half_yaw", [(1.5, 0.2), (3.0, 0.4), (5.0, 0.5)])
+def test_branch_and_bound_finds_the_exhaustive_searchs_best_and_its_aliasing_verdict(half_xy, half_yaw) -> None:
+    """Branch and bound returns the exhaustive search's best pose and score, and whether a pose farther than the
+    exclusion radius scores within the margin of it, on a distinct room and on a bare corridor (aliased)."""
+    room = mapped_room().likelihood_fields(3)[-1]
+    corridor_world = World(boxes=[Box(0.0, 1.0, 30.0, 0.1), Box(0.0, -1.0, 30.0, 0.1)])
+    from assistloc_host.slam.grid import OccupancyGrid
+    g = OccupancyGrid(0.05, size_m=4.0)
+    for x in np.arange(-6.0, 6.5, 1.0):
+        pts = ring_scan(corridor_world, (x, 0.0, 0.0), seed=int(x * 10) % 97)
+        g.integrate(np.array([x, 0.0]), pts + [x, 0.0])
+    corridor = g.likelihood_fields(3)[-1]
+    rng = np.random.default_rng(3)
+    for field, world in ((room, ROOM), (corridor, corridor_world)):
+        for trial in range(4):
+            truth = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2)])
+            pts = ring_scan(world, truth, seed=trial + 11)[::2]
+            guess = truth + rng.normal(0.0, [half_xy / 3, half_xy / 3, half_yaw / 3])
+            pose, best, runner = correlative_search(field, pts, guess, half_xy, half_yaw)
+            pose_b, best_b, runner_b = branch_and_bound_search(field, pts, guess, half_xy, half_yaw, 0.3, 0.03)
+            assert best_b == pytest.approx(best, abs=1e-9)
+            np.testing.assert_allclose(pose_b, pose, atol=1e-9)
+            assert (best_b - runner_b < 0.03) == (best - runner < 0.03)
+            if best - runner < 0.03:
+                assert runner_b == pytest.approx(runner, abs=1e-9)
+
+
+# A hall with distinct furniture around the start (so the place is recognisable), walls far enough that a pose 3.5 m
+# off still sees into it.
+HALL = World(boxes=[Box(0.0, 6.0, 16.2, 0.2), Box(0.0, -6.0, 16.2, 0.2), Box(8.0, 0.0, 0.2, 12.2),
+                    Box(-8.0, 0.0, 0.2, 12.2), Box(1.5, 1.0, 1.0, 0.4), Box(1.2, 0.6, 0.4, 0.8, 0.3),
+                    Box(-1.8, -1.2, 0.3, 0.3, 0.4), Box(-4.0, 3.0, 1.2, 0.6, 0.7), Box(4.5, -3.5, 0.5, 1.5, 0.2),
+                    Box(-5.5, -3.0, 0.8, 0.8, 0.5), Box(5.0, 3.8, 1.5, 0.3, -0.4)])
+
+
+def _long_loop(world: World, start: list[np.ndarray], here: np.ndarray, offset, cfg: SlamConfig,
+               edge_cov: np.ndarray, max_range: float = 12.0) -> Slam:
+    """Submap 0 = keyframes at the poses `start` (true), then 41 keyframes round a loop of 6 m radius (80 m of
+    chain, their scans beside the point), then the current keyframe at true pose `here`, estimated `offset` away:
+    the drift of the loop, which the chain's covariance edge_cov per edge allows."""
+    loop = [np.array([6.0 * math.sin(a), 6.0 - 6.0 * math.cos(a), a]) + [0.0, 20.0, 0.0]
+            for a in np.linspace(0.3, 2 * math.pi - 0.3, 41)]
+    est = [*start, *loop, here + np.asarray(offset)]
+    scans = [ring_scan(world, p, max_range=max_range, seed=k) for k, p in enumerate(start)]
+    scans += [scans[0]] * len(loop) + [ring_scan(world, here, max_range=max_range, seed=99)]
+    return _chain_slam(cfg, est, scans, edge_cov)
+
+
+START = [np.array([0.3 * k - 1.5, 0.1 * math.sin(k), 0.05 * k]) for k in range(10)]
+LOOSE = np.diag([0.03 ** 2, 0.03 ** 2, 0.02 ** 2])  # a chain that drifts 1-2 m round 80 m
+
+
+def test_long_loop_closes_beyond_the_fixed_window() -> None:
+    """Back at the start after a long loop, the estimate is 3.5 m off: beyond the fixed 1.5 m window, within what the
+    chain's uncertainty allows. The window sized by the path covariance finds the place and the closure puts the
+    robot where it is; with the window capped at the fixed one no closure is found."""
+    here = np.array([0.4, -0.3, 0.1])
+    offset = [3.5, -0.5, 0.1]
+    cfg = SlamConfig()
+    slam = _long_loop(HALL, START, here, offset, cfg, LOOSE)
+    cur = len(slam.graph.nodes) - 1
+    assert cur % cfg.loop_every == 0
+    subs, _, covs = slam._loop_candidates(cur, np.array(slam.graph.nodes), slam.pose, cfg.loop_radius)
+    window, window_yaw = slam._loop_window(covs[0], False)
+    assert list(subs) == [0] and window > math.hypot(*offset[:2]) > cfg.loop_window_xy + 2.0
+    assert slam._try_loop_closure() and slam.loop_closures == 1
+    i, j, z, _ = slam.graph.edges[slam._loop_edges[0]]
+    implied = compose(START[i], z)
+    assert j == cur and math.hypot(*(implied[:2] - here[:2])) < 0.1 and abs(implied[2] - here[2]) < 0.02
+    fixed = dataclasses.replace(cfg, loop_window_max_xy=cfg.loop_window_xy, loop_window_max_yaw=cfg.loop_window_yaw)
+    capped = _long_loop(HALL, START, here, offset, fixed, LOOSE)
+    assert not capped._try_loop_closure() and capped.loop_closures == 0
+
+
+def test_certain_chain_keeps_the_fixed_window_and_radius() -> None:
+    """Where the chain is certain the search is today's: the fixed window, and the submaps whose centre lies within
+    the radius only (the start's centre 7 m off is not a candidate)."""
+    cfg = SlamConfig()
+    tight = np.diag([0.002 ** 2, 0.002 ** 2, 0.0002 ** 2])
+    slam = _long_loop(HALL, START, np.array([0.4, -0.3, 0.1]), [0.0, 0.0, 0.0], cfg, tight)
+    cur = len(slam.graph.nodes) - 1
+    subs, _, covs = slam._loop_candidates(cur, np.array(slam.graph.nodes), slam.pose, cfg.loop_radius)
+    assert list(subs) == [0] and slam._loop_window(covs[0], False) == (cfg.loop_window_xy, cfg.loop_window_yaw)
+    far = _long_loop(HALL, START, np.array([7.0, 0.0, 0.1]), [0.0, 0.0, 0.0], cfg, tight)
+    assert not len(far._loop_candidates(cur, np.array(far.graph.nodes), far.pose, cfg.loop_radius)[0])
+    loose = _long_loop(HALL, START, np.array([7.0, 0.0, 0.1]), [0.0, 0.0, 0.0], cfg, LOOSE)
+    assert list(loose._loop_candidates(cur, np.array(loose.graph.nodes), loose.pose, cfg.loop_radius)[0]) == [0]
+
+
+# A corridor with a door recess every 3.5 m: each door looks like the next (the aliasing of the issue's original
+# bug, a closure 3.5 m wrong along a corridor).
+DOORS = World(boxes=[Box(0.0, 1.5, 40.0, 0.1), Box(0.0, -1.5, 40.0, 0.1)]
+              + [Box(x, 1.5, 0.6, 0.8) for x in np.arange(-17.5, 18.0, 3.5)]
+              + [Box(x + 1.2, -1.5, 0.4, 0.6, 0.5) for x in np.arange(-17.5, 18.0, 3.5)])
+
+
+def test_aliased_corridor_closure_is_rejected_in_a_large_window() -> None:
+    """Back in the door corridor with the estimate one door period (3.5 m) off lengthwise: a fixed 1.5 m window
+    around it holds one door pattern, the wrong one, and the place looks recognised; the window the chain's
+    uncertainty asks for holds several alike, and the aliasing test rejects them all."""
+    start = [np.array([0.8 * k - 1.0, 0.05 * math.sin(k), 0.0]) for k in range(10)]
+    here = np.array([1.5, 0.1, 0.0])
+    offset = [3.5, 0.0, 0.0]
+    cfg = SlamConfig()
+    slam = _long_loop(DOORS, start, here, offset, cfg, LOOSE, 4.0)
+    assert slam._loop_window(slam._loop_candidates(len(slam.graph.nodes) - 1, np.array(slam.graph.nodes),
+                                                   slam.pose, cfg.loop_radius)[2][0], False)[0] > 3.5
+    assert not slam._try_loop_closure() and slam.loop_closures == 0
+    fixed = dataclasses.replace(cfg, loop_window_max_xy=cfg.loop_window_xy, loop_window_max_yaw=cfg.loop_window_yaw)
+    capped = _long_loop(DOORS, start, here, offset, fixed, LOOSE, 4.0)
+    assert capped._try_loop_closure()  # the fixed window: one door pattern in sight, a closure one door off
+    i, _, z, _ = capped.graph.edges[capped._loop_edges[0]]
+    assert abs(compose(start[i], z)[0] - here[0]) > 3.0
