@@ -86,6 +86,10 @@ def test_branch_and_bound_finds_the_exhaustive_searchs_best_and_its_aliasing_ver
             assert (best_b - runner_b < 0.03) == (best - runner < 0.03)
             if best - runner < 0.03:
                 assert runner_b == pytest.approx(runner, abs=1e-9)
+    # a window off the map: every pose scores 0, and the place is not recognised
+    pts = ring_scan(ROOM, (0.0, 0.0, 0.0), seed=5)
+    _, best_b, runner_b = branch_and_bound_search(room, pts, np.array([40.0, 0.0, 0.0]), half_xy, half_yaw)
+    assert best_b == 0.0 and best_b - runner_b < 0.03
 
 
 # A hall with distinct furniture around the start (so the place is recognisable), walls far enough that a pose 3.5 m

@@ -57,7 +57,7 @@ def branch_and_bound_search(field: LikelihoodField, pts: np.ndarray, center: np.
     dth, n_th, k = window_lattice(cell, float(np.hypot(pts[:, 0], pts[:, 1]).max()), half_xy, half_yaw)
     depth = max(0, int(math.floor(math.log2((2 * k + 1) / 4.0)))) if k > 1 else 0
     stride = 1 << depth
-    pad = k + stride + 1
+    pad = 2 * (k + stride) + 1
     pooled = [m.ravel() for m in _max_pooled(np.pad(field.field, pad), depth)]
     rows, width = field.field.shape[0] + 2 * pad, field.field.shape[1] + 2 * pad
     thetas = center[2] + dth * np.arange(-n_th, n_th + 1)
@@ -66,14 +66,18 @@ def branch_and_bound_search(field: LikelihoodField, pts: np.ndarray, center: np.
     wy = center[1] + s * pts[:, 0] + c * pts[:, 1]
     j = np.floor((wx - field.origin[0]) / cell).astype(np.int64) + pad
     i = np.floor((wy - field.origin[1]) / cell).astype(np.int64) + pad
-    # the points correlative_search keeps: at most a cell outside the field
+    # the points correlative_search keeps (at most a cell outside the field); the others read cell (k, k), whose
+    # whole reach lies in the zero padding
     valid = (j >= pad - 1) & (i >= pad - 1) & (j <= width - pad) & (i <= rows - pad)
-    base = np.where(valid, i * width + j, 0)
+    base = np.where(valid, i * width + j, k * width + k)
     n_pts = len(pts)
 
     def bounds(h: int, th: np.ndarray, oy: np.ndarray, ox: np.ndarray) -> np.ndarray:
-        idx = base[th] + (oy * width + ox)[:, None]
-        return np.where(valid[th], pooled[h][np.where(valid[th], idx, 0)], 0.0).sum(axis=1) / n_pts
+        out = np.empty(len(th))
+        for a in range(0, len(th), 2048):  # bounded temporaries
+            z = slice(a, a + 2048)
+            out[z] = pooled[h][base[th[z]] + (oy[z] * width + ox[z])[:, None]].sum(axis=1)
+        return out / n_pts
 
     def children(h: int, th, oy, ox):
         d = 1 << (h - 1)
@@ -84,25 +88,40 @@ def branch_and_bound_search(field: LikelihoodField, pts: np.ndarray, center: np.
         return th[keep], oy[keep], ox[keep]
 
     top = np.arange(-k, k + 1, stride)
-    th, oy, ox = (a.ravel() for a in np.meshgrid(np.arange(len(thetas)), top, top, indexing="ij"))
-    b = bounds(depth, th, oy, ox)
-    lower = 0.0  # the best score of a greedy descent from the best few top nodes
-    for n in np.argsort(-b)[:4]:
-        node = (th[n:n + 1], oy[n:n + 1], ox[n:n + 1])
+    top_nodes = tuple(a.ravel() for a in np.meshgrid(np.arange(len(thetas)), top, top, indexing="ij"))
+    top_bounds = bounds(depth, *top_nodes)
+
+    def leaves(floor: float, strict: bool = False):
+        """The window's poses whose score may reach `floor` (exceed it if strict), with their scores."""
+        (th, oy, ox), b = top_nodes, top_bounds
+        for h in range(depth, -1, -1):
+            keep = b > floor if strict else b >= floor
+            th, oy, ox, b = th[keep], oy[keep], ox[keep], b[keep]
+            if h:
+                th, oy, ox = children(h, th, oy, ox)
+                b = bounds(h - 1, th, oy, ox)
+        return th, oy, ox, b
+
+    greedy, lower = None, -1.0  # a greedy descent from the best few top nodes: a pose, its score a lower bound
+    for n in np.argsort(-top_bounds)[:16]:
+        node = tuple(a[n:n + 1] for a in top_nodes)
         for h in range(depth, 0, -1):
             node = children(h, *node)
             m = int(np.argmax(bounds(h - 1, *node)))
             node = tuple(a[m:m + 1] for a in node)
-        lower = max(lower, float(bounds(0, *node)[0]))
-    floor = lower - margin
-    for h in range(depth, 0, -1):
-        keep = b >= floor
-        th, oy, ox = children(h, th[keep], oy[keep], ox[keep])
-        b = bounds(h - 1, th, oy, ox)
-    keep = b >= floor
-    th, oy, ox, b = th[keep], oy[keep], ox[keep], b[keep]
+        score = float(bounds(0, *node)[0])
+        if score > lower:
+            greedy, lower = (*node, np.array([score])), score
+    if lower >= margin:
+        th, oy, ox, b = leaves(lower - margin)
+        low = False
+    else:  # every far pose is within the margin of a best below it (scores are >= 0): only the best is needed
+        th, oy, ox, b = (np.r_[g, f] for g, f in zip(greedy, leaves(lower, strict=True)))
+        low = b.max() < margin
+        if not low:
+            th, oy, ox, b = leaves(float(b.max()) - margin)
     n = int(np.argmax(b))
     far = np.hypot(oy - oy[n], ox - ox[n]) * cell > exclusion
-    runner_up = float(b[far].max()) if far.any() else floor - 1e-9
+    runner_up = float(b[far].max()) if far.any() else (0.0 if low else float(b[n]) - margin - 1e-9)
     pose = np.array([center[0] + ox[n] * cell, center[1] + oy[n] * cell, wrap(thetas[th[n]])])
     return pose, float(b[n]), runner_up
