@@ -482,22 +482,29 @@ class Slam:
         reach = float(np.median(np.hypot(*(pts - np.asarray(self.config.laser_pose[:2])).T))) if len(pts) else 0.0
         return max(self.config.loop_radius, reach)
 
-    def _path_covariances(self, cur: int) -> np.ndarray:
+    def _path_covariances(self, cur: int, fresh: bool = True) -> np.ndarray:
         """Covariance of keyframe cur's pose given each keyframe's (map frame), along the least uncertain path of
         chain edges and closures (PoseGraph.path_covariances, closures weighted as the last solve left them);
-        computed once per graph state."""
+        computed once per graph state. Not fresh: the last one computed will do, the keyframes since have none
+        (a prefetch's guess of the next attempt's candidates; a few ms a graph of 2,000 keyframes)."""
         key = (cur, len(self.graph.edges), self._solutions)
+        if self._path_cov is not None and not fresh:
+            cov = self._path_cov[1]
+            return np.concatenate([cov, np.full((cur + 1 - len(cov), 3, 3), np.inf)])[:cur + 1]
         if self._path_cov is None or self._path_cov[0] != key:
-            self._path_cov = (key, self.graph.path_covariances(cur, np.r_[self._chain_edges, self._loop_edges]))
+            nodes = np.array(self.graph.nodes)
+            self._path_cov = (key, self.graph.path_covariances(cur, np.r_[self._chain_edges, self._loop_edges],
+                                                               nodes))
         return self._path_cov[1]
 
-    def _loop_candidates(self, cur: int, nodes: np.ndarray, pose: np.ndarray, radius: float
+    def _loop_candidates(self, cur: int, nodes: np.ndarray, pose: np.ndarray, radius: float, fresh: bool = True
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Submaps place recognition tries from keyframe cur at `pose` (given the node poses): at most two, those
         whose centre may lie within `radius` of the robot given the uncertainty of cur relative to the submap's
         first keyframe (the centre's distance beyond the radius, a Mahalanobis test along its direction against
         that covariance, capped by the largest window), most likely first (then nearest); their anchors and those
-        covariances. Where the chain is certain this is the centres within `radius`, nearest first."""
+        covariances (fresh: see _path_covariances). Where the chain is certain this is the centres within
+        `radius`, nearest first."""
         cfg = self.config
         n_sub = min(cur - cfg.loop_min_gap, len(nodes)) // cfg.submap_keyframes
         if n_sub <= 0:
@@ -506,7 +513,7 @@ class Slam:
         centre = nodes[:, :2].reshape(n_sub, cfg.submap_keyframes, 2).mean(axis=1)
         delta = centre - pose[:2]
         dist = np.hypot(delta[:, 0], delta[:, 1])
-        cov = self._path_covariances(cur)[:n_sub * cfg.submap_keyframes:cfg.submap_keyframes]
+        cov = self._path_covariances(cur, fresh)[:n_sub * cfg.submap_keyframes:cfg.submap_keyframes]
         u = delta / np.maximum(dist, 1e-9)[:, None]
         var = np.einsum("ki,kij,kj->k", u, np.nan_to_num(cov[:, :2, :2], posinf=1e18), u)
         beyond = np.maximum(dist - radius, 0.0)
@@ -539,7 +546,7 @@ class Slam:
             return
         nodes = np.array(self.graph.nodes)
         radius = self._loop_radius(self._match_points(self.keyframes[-1].points.astype(float)))
-        for s in self._loop_candidates(len(nodes) - 1, nodes, self.pose, radius)[0]:
+        for s in self._loop_candidates(len(nodes) - 1, nodes, self.pose, radius, fresh=False)[0]:
             if not self._submap_cached(int(s), nodes):
                 self._submap_fields(int(s), nodes)
                 return

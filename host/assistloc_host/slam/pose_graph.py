@@ -46,6 +46,7 @@ class PoseGraph:
         self._ii = self._jj = np.zeros(0, int)  # the edges as arrays (_edge_arrays)
         self._z, self._om, self._robust_a = np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0, bool)
         self._pat: _Pattern | None = None  # the normal equations' sparsity for the solve under way
+        self._cov = np.zeros((0, 3, 3))  # the edges' covariances Ω⁻¹ (_edge_covariances)
 
     def add_node(self, pose) -> int:
         self.nodes.append(np.asarray(pose, float).copy())
@@ -66,14 +67,14 @@ class PoseGraph:
         err = self._linearise(np.array(self.nodes))[2]
         return _chi2(err, self._edge_arrays(len(self.edges))[3])
 
-    def path_covariances(self, target: int, edges: np.ndarray) -> np.ndarray:
+    def path_covariances(self, target: int, edges: np.ndarray, nodes: np.ndarray | None = None) -> np.ndarray:
         """Covariance (map frame) of node `target`'s pose given each node's, along the path of the given edges
         through the graph that makes it least uncertain in position (Dijkstra projection, Bosse et al., ICRA 2003:
         one path, the others' information ignored, so on the loose side of the marginal). Each edge's covariance
         (its information scaled by its DCS s², as the optimiser weighs it) is in the frame of its node j, whatever
         way the path runs through it, and j's yaw error swings the path's rest about node j: its share of the
         covariance at `target` is J C Jᵀ, J = [[R(θⱼ), perp(x_target - xⱼ)], [0, 1]], a sum along the path.
-        Nodes the edges do not reach get an infinite covariance."""
+        Nodes the edges do not reach get an infinite covariance. `nodes`: the nodes as an array, if at hand."""
         n = len(self.nodes)
         out = np.full((n, 3, 3), np.inf)
         edges = np.asarray(edges, int)
@@ -82,15 +83,15 @@ class PoseGraph:
         out[target] = 0.0
         if not len(edges):
             return out
-        ii, jj, _, om, _ = (a[edges] for a in self._edge_arrays(len(self.edges)))
-        x = np.array(self.nodes)
-        cov = np.linalg.inv(om * (self.scales[edges] ** 2)[:, None, None] + 1e-12 * np.eye(3))
+        ii, jj = (a[edges] for a in self._edge_arrays(len(self.edges))[:2])
+        x = np.array(self.nodes) if nodes is None else nodes
+        cov = self._edge_covariances()[edges] / (self.scales[edges] ** 2)[:, None, None]
         c, s = np.cos(x[jj, 2]), np.sin(x[jj, 2])
         lever = x[target, :2] - x[jj, :2]
         jac = np.zeros((len(edges), 3, 3))
         jac[:, 0, 0], jac[:, 0, 1], jac[:, 1, 0], jac[:, 1, 1] = c, -s, s, c
         jac[:, 0, 2], jac[:, 1, 2], jac[:, 2, 2] = -lever[:, 1], lever[:, 0], 1.0
-        share = np.einsum("kij,kjl,kml->kim", jac, cov, jac)
+        share = jac @ cov @ jac.transpose(0, 2, 1)
         weight = share[:, 0, 0] + share[:, 1, 1] + 1e-12
         # one edge per node pair, the least uncertain (parallel edges would be summed by the sparse matrix)
         lo, hi = np.minimum(ii, jj), np.maximum(ii, jj)
@@ -115,6 +116,14 @@ class PoseGraph:
             acc, up = acc + acc[up], up[up]
         out[reached] = acc[reached]
         return out
+
+    def _edge_covariances(self) -> np.ndarray:
+        """Ω⁻¹ of every edge, grown as edges are added (they are append-only)."""
+        om = self._edge_arrays(len(self.edges))[3]
+        have = len(self._cov)
+        if have < len(om):
+            self._cov = np.concatenate([self._cov, np.linalg.inv(om[have:])])
+        return self._cov
 
     def _dcs(self, err: np.ndarray, om: np.ndarray) -> np.ndarray:
         """DCS scale s of each of the first len(err) edges (1 for plain edges)."""
