@@ -648,11 +648,8 @@ class Slam:
             gates = [self._chain_covariance(k0, cur) + match_cov]
             if window > cfg.loop_window_xy or window_yaw > cfg.loop_window_yaw:
                 gates.append(path_cov + match_cov)
-            fails = [mahalanobis2(implied - self.pose, g) > cfg.matcher.gate_chi2 for g in gates]
-            if any(fails):
-                # Beyond the chain's reach the graph disagrees with a verified match (the consistency check counts
-                # it); beyond the path covariance's only, the large window's stricter verification rejects it.
-                self.loop_rejected += int(fails[0])
+            if any(mahalanobis2(implied - self.pose, g) > cfg.matcher.gate_chi2 for g in gates):
+                self.loop_rejected += 1
                 continue
             found.append((*self._tie_to_support(k0, m[0], m[1]), implied, len(gates) > 1))
         if not found:
