@@ -137,11 +137,11 @@ def test_long_loop_closes_beyond_the_fixed_window() -> None:
     subs, _, covs = slam._loop_candidates(cur, np.array(slam.graph.nodes), slam.pose, cfg.loop_radius)
     window, window_yaw = slam._loop_window(covs[0], False)
     assert list(subs) == [0] and window > math.hypot(*offset[:2]) > cfg.loop_window_xy + 2.0
-    assert not slam._try_loop_closure() and slam.loop_closures == 0 and len(slam._unconfirmed) == 1
+    assert not slam._try_loop_closure() and slam.loop_closures == 0 and len(slam._pending) == 1
     on = [compose(here, [0.3 * n, 0.0, 0.0]) for n in (1, 2, 3)]
     for n, pose in enumerate(on):
         _add_keyframe(slam, compose(pose, [0.0, 0.0, 0.0]) + offset, ring_scan(HALL, pose, seed=100 + n), LOOSE)
-    assert slam._try_loop_closure() and slam.loop_closures == 1 and not slam._unconfirmed
+    assert slam._try_loop_closure() and slam.loop_closures == 1 and not slam._pending
     for e, (j, truth) in zip(slam._loop_edges, [(cur, here), (cur + 3, on[-1])]):
         i, jj, z, _ = slam.graph.edges[e]
         implied = compose(START[i], z)

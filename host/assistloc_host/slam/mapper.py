@@ -163,7 +163,7 @@ class Slam:
         self._chain_edges: list[int] = []  # the graph's chain (match) edges
         # closures found beyond the fixed window awaiting a second that agrees: (keyframe, tie keyframe, relative
         # pose, covariance, implied pose, the estimate then)
-        self._unconfirmed: list[tuple] = []
+        self._pending: list[tuple] = []
         self._solutions = 0  # solves applied (the nodes moved)
         self._path_cov: tuple[tuple[int, int, int], np.ndarray] | None = None  # (graph state, path_covariances)
         self._chain_cov: list[np.ndarray] = []  # covariance of the chain edge into keyframe k + 1 (its frame)
@@ -663,14 +663,14 @@ class Slam:
         # A closure found beyond the fixed window alone waits for a second one that puts the robot in the same
         # place (another submap, or a later attempt: its correction carried along the chain since): in a large
         # window one wrong place can stand out by chance, two independent matches agreeing on it rarely do.
-        self._unconfirmed = [p for p in self._unconfirmed if cur - p[0] <= cfg.loop_confirm_keyframes]
-        support = [p for p in self._unconfirmed
+        self._pending = [p for p in self._pending if cur - p[0] <= cfg.loop_confirm_keyframes]
+        support = [p for p in self._pending
                    if math.hypot(*(compose(p[4], relative(p[5], self.pose))[:2] - found[0][3][:2]))
                    <= cfg.loop_agreement]
         if len(found) == 1 and found[0][4] and not support:
-            self._unconfirmed.append((cur, *found[0][:4], self.pose.copy()))
+            self._pending.append((cur, *found[0][:4], self.pose.copy()))
             return False
-        self._unconfirmed = [p for p in self._unconfirmed if all(p is not q for q in support)]
+        self._pending = [p for p in self._pending if all(p is not q for q in support)]
         floor = np.diag([cfg.edge_sigma_xy ** 2, cfg.edge_sigma_xy ** 2, cfg.edge_sigma_yaw ** 2])
         for j, k, rel, cov in [(p[0], *p[1:4]) for p in support] + [(cur, *f[:3]) for f in found]:
             # The match's covariance is in the tie keyframe's frame; the edge's error in the scan's own.
