@@ -23,23 +23,17 @@ def _chain_slam(cfg: SlamConfig, est: list[np.ndarray], scans: list[np.ndarray],
     """A Slam whose keyframes are `scans` (robot frame) at the estimated poses `est`, chained by their estimated
     increments with covariance edge_cov (each chain edge's, in its node j's frame); the robot at the last one."""
     slam = Slam(cfg)
-    for pose, pts in zip(est, scans):
-        _add_keyframe(slam, pose, pts, edge_cov)
+    for k, (pose, pts) in enumerate(zip(est, scans)):
+        kf = Keyframe(float(k), pts.astype(np.float32), np.zeros(2), 0.0)
+        kf.mapped = slam.mapped_hits(kf)
+        slam.keyframes.append(kf)
+        slam.graph.add_node(pose)
+        if k:
+            slam._chain_cov.append(edge_cov.copy())
+            slam._chain_edges.append(slam.graph.add_edge(k - 1, k, relative(est[k - 1], pose),
+                                                         np.linalg.inv(edge_cov)))
+    slam.pose = np.array(est[-1], float)
     return slam
-
-
-def _add_keyframe(slam: Slam, pose, pts: np.ndarray, edge_cov: np.ndarray) -> None:
-    """Keyframe `pts` at estimated pose `pose`, chained to the last one; the robot there."""
-    k = len(slam.keyframes)
-    kf = Keyframe(float(k), pts.astype(np.float32), np.zeros(2), 0.0)
-    kf.mapped = slam.mapped_hits(kf)
-    slam.keyframes.append(kf)
-    slam.graph.add_node(pose)
-    if k:
-        slam._chain_cov.append(edge_cov.copy())
-        slam._chain_edges.append(slam.graph.add_edge(k - 1, k, relative(slam.graph.nodes[k - 1], pose),
-                                                     np.linalg.inv(edge_cov)))
-    slam.pose = np.array(pose, float)
 
 
 def test_path_covariance_is_the_chains_and_shrinks_through_a_closure() -> None:
@@ -125,9 +119,8 @@ LOOSE = np.diag([0.03 ** 2, 0.03 ** 2, 0.02 ** 2])  # a chain that drifts 1-2 m 
 
 def test_long_loop_closes_beyond_the_fixed_window() -> None:
     """Back at the start after a long loop, the estimate is 3.5 m off: beyond the fixed 1.5 m window, within what the
-    chain's uncertainty allows. The window sized by the path covariance finds the place; alone, that closure waits
-    for a second: three keyframes on, the next attempt finds the place again with the same correction, and both
-    closures put the robot where it is. With the window capped at the fixed one no closure is found."""
+    chain's uncertainty allows. The window sized by the path covariance finds the place and the closure puts the
+    robot where it is; with the window capped at the fixed one no closure is found."""
     here = np.array([0.4, -0.3, 0.1])
     offset = [3.5, -0.5, 0.1]
     cfg = SlamConfig()
@@ -137,15 +130,10 @@ def test_long_loop_closes_beyond_the_fixed_window() -> None:
     subs, _, covs = slam._loop_candidates(cur, np.array(slam.graph.nodes), slam.pose, cfg.loop_radius)
     window, window_yaw = slam._loop_window(covs[0], False)
     assert list(subs) == [0] and window > math.hypot(*offset[:2]) > cfg.loop_window_xy + 2.0
-    assert not slam._try_loop_closure() and slam.loop_closures == 0 and len(slam._pending) == 1
-    on = [compose(here, [0.3 * n, 0.0, 0.0]) for n in (1, 2, 3)]
-    for n, pose in enumerate(on):
-        _add_keyframe(slam, compose(pose, [0.0, 0.0, 0.0]) + offset, ring_scan(HALL, pose, seed=100 + n), LOOSE)
-    assert slam._try_loop_closure() and slam.loop_closures == 1 and not slam._pending
-    for e, (j, truth) in zip(slam._loop_edges, [(cur, here), (cur + 3, on[-1])]):
-        i, jj, z, _ = slam.graph.edges[e]
-        implied = compose(START[i], z)
-        assert jj == j and math.hypot(*(implied[:2] - truth[:2])) < 0.1 and abs(implied[2] - truth[2]) < 0.02
+    assert slam._try_loop_closure() and slam.loop_closures == 1
+    i, j, z, _ = slam.graph.edges[slam._loop_edges[0]]
+    implied = compose(START[i], z)
+    assert j == cur and math.hypot(*(implied[:2] - here[:2])) < 0.1 and abs(implied[2] - here[2]) < 0.02
     fixed = dataclasses.replace(cfg, loop_window_max_xy=cfg.loop_window_xy, loop_window_max_yaw=cfg.loop_window_yaw)
     capped = _long_loop(HALL, START, here, offset, fixed, LOOSE)
     assert not capped._try_loop_closure() and capped.loop_closures == 0

@@ -80,7 +80,6 @@ class SlamConfig:
     # it the search is searched by branch and bound (loop_search.py) and its verification is stricter.
     loop_window_max_xy: float = 5.0
     loop_window_max_yaw: float = 0.5
-    loop_confirm_keyframes: int = 12  # ... and one found there is added once another agrees within this many
     loop_min_score: float = 0.6
     loop_min_overlap: float = 0.5  # at least half the scan must land in the submap's known space
     loop_min_margin: float = 0.03  # best minus runner-up correlative score (mean per point) below this rejects
@@ -161,9 +160,6 @@ class Slam:
         self.loop_rejected = 0  # verified matches that failed the chain gate or contradicted another one
         self._loop_edges: list[int] = []
         self._chain_edges: list[int] = []  # the graph's chain (match) edges
-        # closures found beyond the fixed window awaiting a second that agrees: (keyframe, tie keyframe, relative
-        # pose, covariance, implied pose, the estimate then)
-        self._pending: list[tuple] = []
         self._solutions = 0  # solves applied (the nodes moved)
         self._path_cov: tuple[tuple[int, int, int], np.ndarray] | None = None  # (graph state, path_covariances)
         self._chain_cov: list[np.ndarray] = []  # covariance of the chain edge into keyframe k + 1 (its frame)
@@ -651,7 +647,7 @@ class Slam:
             if any(mahalanobis2(implied - self.pose, g) > cfg.matcher.gate_chi2 for g in gates):
                 self.loop_rejected += 1
                 continue
-            found.append((*self._tie_to_support(k0, m[0], m[1]), implied, len(gates) > 1))
+            found.append((k0, m[0], m[1], implied))
         if not found:
             return False
         # Two submaps that put the robot in different places cannot both be right, and nothing here says which
@@ -660,22 +656,12 @@ class Slam:
                for a in found for b in found):
             self.loop_rejected += len(found)
             return False
-        # A closure found beyond the fixed window alone waits for a second one that puts the robot in the same
-        # place (another submap, or a later attempt: its correction carried along the chain since): in a large
-        # window one wrong place can stand out by chance, two independent matches agreeing on it rarely do.
-        self._pending = [p for p in self._pending if cur - p[0] <= cfg.loop_confirm_keyframes]
-        support = [p for p in self._pending
-                   if math.hypot(*(compose(p[4], relative(p[5], self.pose))[:2] - found[0][3][:2]))
-                   <= cfg.loop_agreement]
-        if len(found) == 1 and found[0][4] and not support:
-            self._pending.append((cur, *found[0][:4], self.pose.copy()))
-            return False
-        self._pending = [p for p in self._pending if all(p is not q for q in support)]
         floor = np.diag([cfg.edge_sigma_xy ** 2, cfg.edge_sigma_xy ** 2, cfg.edge_sigma_yaw ** 2])
-        for j, k, rel, cov in [(p[0], *p[1:4]) for p in support] + [(cur, *f[:3]) for f in found]:
+        for k0, rel0, cov0, _ in found:
+            k, rel, cov = self._tie_to_support(k0, rel0, cov0)
             # The match's covariance is in the tie keyframe's frame; the edge's error in the scan's own.
             info = np.linalg.inv(edge_covariance(cov, rel[2]) + floor)
-            self.add_loop_edge(k, j, rel, info)
+            self.add_loop_edge(k, cur, rel, info)
         self.loop_closures += 1
         self._last_loop_kf = cur
         # The solve and the map rebuild are spread over the next scans (bounded work each, keyed on scans, so runs
