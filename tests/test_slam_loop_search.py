@@ -12,6 +12,7 @@ import pytest
 
 from assistloc_host.sim.world import Box, World
 from assistloc_host.slam.geometry import compose, relative
+from assistloc_host.slam.grid import OccupancyGrid
 from assistloc_host.slam.loop_search import branch_and_bound_search
 from assistloc_host.slam.mapper import Keyframe, Slam, SlamConfig
 from assistloc_host.slam.matcher import correlative_search
@@ -67,7 +68,6 @@ def test_branch_and_bound_finds_the_exhaustive_searchs_best_and_its_aliasing_ver
     exclusion radius scores within the margin of it, on a distinct room and on a bare corridor (aliased)."""
     room = mapped_room().likelihood_fields(3)[-1]
     corridor_world = World(boxes=[Box(0.0, 1.0, 30.0, 0.1), Box(0.0, -1.0, 30.0, 0.1)])
-    from assistloc_host.slam.grid import OccupancyGrid
     g = OccupancyGrid(0.05, size_m=4.0)
     for x in np.arange(-6.0, 6.5, 1.0):
         pts = ring_scan(corridor_world, (x, 0.0, 0.0), seed=int(x * 10) % 97)
