@@ -55,6 +55,22 @@ def _logged(name: str):
     return method
 
 
+def _sampling(original):
+    """RobotAgent._on_range that also keeps, for a lead, RangeErrorMap.add's arguments for every range its bank
+    took (reference check or not) and whether its SLAM had a recent scan: a map of every lead ping, offline."""
+    from assistloc_host.agent.core import REFERENCE_SCAN_AGE_S
+
+    def on_range(self, t, beacon_id, time_us):
+        log = self.bank.__dict__.setdefault("_inputs", [])
+        n = len(log)
+        original(self, t, beacon_id, time_us)
+        if self.role == "lead" and self.ready and len(log) > n and log[-1][0] == "range":
+            ts, b, r, var = log[-1][1]
+            self.__dict__.setdefault("_samples", []).append(
+                (self._range_sample(ts, b, r, var), ts - self._last_scan_t <= REFERENCE_SCAN_AGE_S))
+    return on_range
+
+
 def _cells(emap: CellGPMap) -> dict:
     return {ch: {k: c.as_tuple() for k, c in cells.items()} for ch, cells in emap.cells.items()}
 
@@ -67,8 +83,11 @@ def _occupancy(omap) -> tuple | None:
 def capture(scenario_name: str, seed: int, out: str, max_sim_s: float | None, occupancy: bool = True) -> None:
     from assistloc_host.experiment.lockstep import LockstepExperiment
 
+    from assistloc_host.agent.core import RobotAgent
+
     for name in INPUTS:
         setattr(E.EstimatorBank, name, _logged(name))
+    RobotAgent._on_range = _sampling(RobotAgent._on_range)
     if not occupancy:  # the clients' range maps take no physical mean from the map they plan on: the code before it
         RangeErrorMap.use_physical_mean = lambda self, mean, refit=True: None
     scenario = load_scenario(scenario_name)
@@ -92,9 +111,12 @@ def capture(scenario_name: str, seed: int, out: str, max_sim_s: float | None, oc
                 "magnetic_cells": _cells(a.magnetic_map), "magnetic_config": a.magnetic_map.config,
                 "tracks": {v: tr.array() for v, tr in bank.tracks.items()},
                 "histories": {v: np.asarray(e.history) for v, e in bank.ranging.items()},
-                "occupancy": _occupancy(getattr(a, "shared_occupancy", None))}
+                "occupancy": _occupancy(getattr(a, "shared_occupancy", None)),
+                "speed_of_sound": a.window.speed_of_sound}
         lead = next((r for r in res.robots.values() if r.cfg.role == "lead"), None)
         data["lead_occupancy"] = _occupancy(lead.agent.occupancy_map()) if lead is not None else None
+        if lead is not None:  # (RangeErrorMap.add arguments, a scan at most REFERENCE_SCAN_AGE_S old) per ping
+            data["lead"] = {"id": lead.cfg.id, "t_end": lead.t_end, "samples": lead.agent.__dict__.get("_samples", [])}
     with open(out, "wb") as fh:
         pickle.dump(data, fh)
     print(f"captured {out}: wall {time.time() - t0:.0f} s, sim {res.sim_s:.0f} s, notes {res.notes}")
@@ -141,11 +163,14 @@ def estimator(d: dict, scenario, variant: str, rid: str, occupancy: bool = True,
     return est
 
 
-def replay(d: dict, est: E.RangeEstimator) -> np.ndarray:
-    """The captured inputs through `est`, as EstimatorBank feeds them; its history (t, x, y, yaw, Pxx, Pxy, Pyy)."""
+def replay(d: dict, est: E.RangeEstimator, hooks: dict | None = None) -> np.ndarray:
+    """The captured inputs through `est`, as EstimatorBank feeds them; its history (t, x, y, yaw, Pxx, Pxy, Pyy).
+    `hooks`: input name -> callable for inputs of other names (the budget's)."""
     init, icov = np.asarray(d["initial_state"]), np.asarray(d["initial_cov"])
     for name, a in d["inputs"]:
-        if name == "range_odometry":
+        if hooks and name in hooks:
+            hooks[name](*a)
+        elif name == "range_odometry":
             if not est.started:
                 est.start(a[0], init[:3], np.diag(icov[:3]))
             est.odometry(*a[1:])
@@ -189,7 +214,120 @@ def figures(d: dict, truth: np.ndarray, hist: np.ndarray) -> dict:
     last = h[:, 0] >= d["t_end"] - 600.0
     return {"rmse": round(float(np.sqrt(np.mean(e ** 2))), 4), "p95": round(float(np.percentile(e, 95)), 4),
             "last10min_p95": round(float(np.percentile(e[last], 95)), 4) if d["t_end"] - d["t_start"] > 1200 else None,
-            "nees_mean": round(float(np.mean(nees)), 2)}
+            "nees_mean": round(float(np.mean(nees)), 2), "worse_than_best_input": worse_than_best(d, truth, hist)}
+
+
+def worse_than_best(d: dict, truth: np.ndarray, hist: np.ndarray) -> float:
+    """report/assisted.py's worse_than_best_input_fraction of the replayed track against the captured odom_mag and
+    got_patched tracks."""
+    from types import SimpleNamespace
+
+    from assistloc_host.report.assisted import ASSISTED, worse_than_best_input
+
+    tracks = {v: SimpleNamespace(array=lambda a=a: a) for v, a in d["tracks"].items()}
+    tracks[ASSISTED] = SimpleNamespace(array=lambda: hist[:, :4])
+    run = SimpleNamespace(t_start=d["t_start"], t_end=d["t_end"], agent=SimpleNamespace(bank=SimpleNamespace(tracks=tracks)))
+    return worse_than_best_input(run, truth)
+
+
+class ExactRangeError:
+    """The simulator's noise-free range error at a receiver position as a range-error map (`correction`): the path
+    excess over the straight line (diffraction, wall reflection; sim/got.py), the beacon's interference zones and
+    the receivers' conversion with an assumed speed of sound against the air's at the range's time (`at`, set per
+    range). Not in it: the noise, late echoes (random phases) and multipath jumps, which no map can hold."""
+
+    def __init__(self, scenario, receiver_z: float, assumed_speed: float, sigma: float, length: float = 1.0) -> None:
+        from assistloc_host.sim.got import GotReceiver
+
+        self.p = scenario.got
+        self.beacons = {str(b.id): b for b in scenario.beacons}
+        self.z = receiver_z
+        self.assumed = assumed_speed
+        self.var, self.length = sigma ** 2, length
+        self.rx = GotReceiver(self.p, scenario.beacons, 0, np.random.default_rng(0),
+                              scenario.tall_obstacles(receiver_z))
+        self.t = 0.0
+
+    def at(self, t: float) -> None:
+        self.t = t
+
+    def error(self, beacon: str, x: float, y: float, t: float) -> float:
+        from assistloc_host.sim.got import air_speed
+
+        b = self.beacons[beacon]
+        r, bpos = np.array([x, y, self.z]), np.array([b.x, b.y, b.z])
+        true_d = float(np.linalg.norm(bpos - r))
+        d = true_d + self.rx.path_excess(r, bpos)
+        for zone in b.zones:
+            if zone.area.contains(x, y):
+                d = d * zone.scale + zone.bias
+        return d * self.assumed / air_speed(self.p, t) - true_d
+
+    def correction(self, beacon: str, x: float, y: float) -> tuple[float, float, float]:
+        return self.error(beacon, x, y, self.t), self.var, self.length
+
+
+def lead_map(data: dict, d: dict, scenario, against_truth: bool) -> RangeErrorMap | None:
+    """A client's range map made of every ping the lead took on its route (a recent scan, no reference check),
+    against its SLAM-fused pose or (`against_truth`) its true one; fitted as the client's replica is."""
+    lead = data.get("lead")
+    if lead is None:
+        return None
+    m = RangeErrorMap(d["range_config"])
+    truth = np.asarray(data["truth"][lead["id"]])
+    ox, oy, _ = scenario.robot(lead["id"]).receiver_offset
+    for args, recent in lead["samples"]:
+        t = args[1]
+        if not recent or (lead["t_end"] is not None and t > lead["t_end"]):
+            continue
+        if against_truth:
+            x, y = np.interp(t, truth[:, 0], truth[:, 1]), np.interp(t, truth[:, 0], truth[:, 2])
+            yaw = np.interp(t, truth[:, 0], np.unwrap(truth[:, 3]))
+            c, s = math.cos(yaw), math.sin(yaw)
+            args = (args[0], t, x + c * ox - s * oy, y + s * ox + c * oy, *args[4:8], None, args[9])
+        m.add(*args)
+    m.fit_prior()
+    if (detour := detour_mean(d, scenario)) is not None:
+        m.use_physical_mean(detour)
+    return m
+
+
+def budget(data: dict, scenario, rid: str, sigma: float = 0.01) -> dict:
+    """The assisted filter with one input at a time replaced by its truth: the exact range error as the map
+    (σ `sigma`), the true heading (σ 1°) instead of the magnetic map's, both, and a map of every lead ping."""
+    d = data["robots"][rid]
+    truth = np.asarray(data["truth"][rid])
+    yaw_true = np.unwrap(truth[:, 3])
+    speed = d.get("speed_of_sound")
+    if speed is None:
+        from assistloc_host.localization import speed_of_sound
+        speed = speed_of_sound()
+    out = {}
+    variants = {"as run": {}, "no map (odom_mag_ranges)": {"variant": "odom_mag_ranges"},
+                "true heading": {"heading": True}, "exact range error": {"exact": True},
+                "exact range error + true heading": {"exact": True, "heading": True},
+                "every lead ping, SLAM-fused pose": {"lead": False},
+                "every lead ping, true pose": {"lead": True}}
+    for name, v in variants.items():
+        est = estimator(d, scenario, v.get("variant", "odom_mag_ranges_assisted"), rid)
+        exact = None
+        if v.get("exact"):
+            exact = est.error_map = ExactRangeError(scenario, d["receiver_offset"][2], speed, sigma)
+        if "lead" in v:
+            est.error_map = lead_map(data, d, scenario, v["lead"])
+            if est.error_map is None:
+                continue
+        inputs = d["inputs"]
+        if v.get("heading"):
+            est.magnetic_map, est.heading_var = None, math.radians(1.0) ** 2
+            inputs = [(n, (a[0], float(np.interp(a[0], truth[:, 0], yaw_true))) if n == "range_heading" else a)
+                      for n, a in inputs]
+        if exact is not None:
+            inputs = [x for n, a in inputs for x in ((("_at", (a[0],)),) if n == "range" else ()) + ((n, a),)]
+        hist = replay({**d, "inputs": inputs}, est, {"_at": exact.at} if exact is not None else None)
+        out[name] = figures(d, truth, hist)
+        print(rid, name, out[name], flush=True)
+    return out
 
 
 def main() -> None:
@@ -203,6 +341,10 @@ def main() -> None:
                    help="sim-time limit (the experiment's default is 900 s; warehouse-long needs its 2,400 s)")
     c.add_argument("--no-occupancy", action="store_true",
                    help="run without the occupancy map's detour mean (the route of the code before it)")
+    b = sub.add_parser("budget", help="the assisted client's error budget: one input at a time as its truth")
+    b.add_argument("capture")
+    b.add_argument("--json", default=None)
+    b.add_argument("--clients", nargs="*", default=None)
     r = sub.add_parser("replay")
     r.add_argument("capture")
     r.add_argument("--check", action="store_true", help="compare with the captured tracks (same code: equal)")
@@ -219,6 +361,14 @@ def main() -> None:
         data = pickle.load(fh)
     scenario = load_scenario(data["scenario"])
     out = {}
+    if args.cmd == "budget":
+        for rid in data["robots"]:
+            if not args.clients or rid in args.clients:
+                out[rid] = budget(data, scenario, rid)
+        if args.json:
+            with open(args.json, "w") as fh:
+                json.dump(out, fh, indent=1)
+        return
     for rid, d in data["robots"].items():
         if args.clients and rid not in args.clients:
             continue

@@ -363,14 +363,18 @@ class RobotAgent:
         self.bank.range(t, beacon_id, r, var)
         if self.role != "lead" or not self.ready:
             return
-        if not self._reference_trusted(t):
-            return
+        if self._reference_trusted(t):
+            self.range_map.add(*self._range_sample(t, beacon_id, r, var))
+
+    def _range_sample(self, t: float, beacon_id: int, r: float, var: float) -> tuple:
+        """RangeErrorMap.add's arguments for one range of the lead: against its reference pose at t, at the
+        receiver's position (its offset and height included)."""
         at = self.bank.pose(t, REFERENCE_VARIANT[self.fingerprints.config.reference])
         b = self.cfg.beacons[beacon_id]
         ox, oy = self.cfg.receiver_xy
         c, s = math.cos(at.yaw), math.sin(at.yaw)
-        self.range_map.add(str(beacon_id), t, at.x + c * ox - s * oy, at.y + s * ox + c * oy, b.x, b.y, r, var,
-                           at.cov[:2, :2], b.z - self.cfg.receiver_z)
+        return (str(beacon_id), t, at.x + c * ox - s * oy, at.y + s * ox + c * oy, b.x, b.y, r, var,
+                at.cov[:2, :2], b.z - self.cfg.receiver_z)
 
     def on_scan(self, t: float, scan) -> None:
         """One lidar revolution (angles, ranges, per-point times) ending at t (lead)."""
