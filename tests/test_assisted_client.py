@@ -82,12 +82,11 @@ def test_lead_records_range_errors_only_against_a_live_reference(reference, reco
 
 @pytest.mark.emulator
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known miss (docs/localization.md): seed 1 assisted (range and magnetic maps, "
-                   "odometry error states) 0.045 / 0.033 m against "
-                   "0.044 / 0.041 m for the best unassisted (tightly coupled, with or without those states; ratio "
-                   "1.02 / 0.80); with the simulator's exact "
-                   "error field as its range map the filter reaches only 0.033 / 0.040 m and 70-72 % of the zone "
-                   "range error removed, so the ratio and zone targets are out of this filter's reach here")
+@pytest.mark.xfail(strict=True, reason="known miss (docs/localization.md, thesis-maze's error budget): seed 1 "
+                   "assisted 0.0315 / 0.0304 m against 0.0402 / 0.0461 m for the best unassisted (ratio 0.78 / "
+                   "0.66); with the simulator's exact range error as its map and the true heading the filter "
+                   "reaches only 0.0215 / 0.0212 m (ratio 0.53 / 0.46), and 67-72 % of the zone range error is "
+                   "removed even with the exact map, so the ratio and zone targets are out of this filter's reach")
 def test_assisted_client_beats_its_best_unassisted_estimator_in_thesis_maze(tmp_path):
     scenario = load_scenario("thesis-maze")
     with LockstepExperiment(scenario, tmp_path, seed=1) as exp:
