@@ -14,10 +14,16 @@ assisted map the detour mean from it (ranging.detour_mean, as `RobotAgent.use_ma
 the code before it, and the assisted variant's figures add the cost of its `correction` lookups over the route
 (first pass and cached).
 
+`budget OUT.pkl [--json J]` is the assisted client's error budget: the replay with one input at a time replaced by
+its truth (the simulator's noise-free range error as the map, the true heading, both) and with a map made of every
+ping the lead took (the capture keeps them, with or without the reference check's consent), against its SLAM-fused
+or its true pose (docs/localization.md, thesis-maze's error budget).
+
 Run: PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py capture warehouse-long 1 OUT.pkl \
          --max-sim-s 2400 [--no-occupancy]
      PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py replay OUT.pkl [--check] [--json J]
          [--no-occupancy] [--detour-blur N]
+     PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py budget OUT.pkl [--json J]
 """
 
 from __future__ import annotations
@@ -226,7 +232,8 @@ def worse_than_best(d: dict, truth: np.ndarray, hist: np.ndarray) -> float:
 
     tracks = {v: SimpleNamespace(array=lambda a=a: a) for v, a in d["tracks"].items()}
     tracks[ASSISTED] = SimpleNamespace(array=lambda: hist[:, :4])
-    run = SimpleNamespace(t_start=d["t_start"], t_end=d["t_end"], agent=SimpleNamespace(bank=SimpleNamespace(tracks=tracks)))
+    run = SimpleNamespace(t_start=d["t_start"], t_end=d["t_end"],
+                          agent=SimpleNamespace(bank=SimpleNamespace(tracks=tracks)))
     return worse_than_best_input(run, truth)
 
 
