@@ -14,8 +14,7 @@ from assistloc_host.slam.evaluation import trajectory_errors
 from assistloc_host.slam.geometry import compose, relative, transform_points as transform
 from assistloc_host.slam.grid import MAX_CELLS, LikelihoodField, MapTooLargeError, OccupancyGrid, _pool
 from assistloc_host.slam.map_io import MapFormatError, load_map, save_map
-from assistloc_host.slam.matcher import (MatcherConfig, ScanMatcher, gauss_newton, mahalanobis2, scan_information,
-                                         score_overlap)
+from assistloc_host.slam.matcher import MatcherConfig, ScanMatcher, gauss_newton, mahalanobis2, score_overlap
 from assistloc_host.slam.mapper import Keyframe, Slam, SlamConfig, supporting_keyframe
 from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
 from assistloc_host.slam.scan import OdometryBuffer, Scan, scan_points
@@ -348,35 +347,6 @@ def test_closure_is_tied_to_the_submap_keyframe_the_scan_was_matched_against() -
     np.testing.assert_allclose(compose(nodes[7], z), here, atol=1e-9)
     np.testing.assert_allclose(edge_covariance(cov_k, z[2]), edge_covariance(cov, rel[2]), atol=1e-12)
     assert supporting_keyframe(seen, [seen + 1.0, seen, seen - 1.0], 0.1) == 1
-
-
-def test_closure_covariance_holds_the_error_of_the_submaps_cell_lattice() -> None:
-    """A closure's match against a submap: a room at random offsets to the 5 cm cell lattice, mapped from three
-    poses, and a scan from a fourth matched against it (Gauss-Newton from 5 cm and 1 deg off). The matcher's
-    covariance (points as independent) is several times tighter than the error where the walls fall in their
-    cells; the closure covariance (plus the lattice's cell / sqrt(12) per axis) makes the errors' chi-square what
-    chi2(3) says: mean near 3 (not above), none beyond its 99.9 % quantile."""
-    slam, cfg = Slam(SlamConfig()), MatcherConfig()
-    rng = np.random.default_rng(1)
-    chi_match, chi_closure = [], []
-    for trial in range(40):
-        o = rng.uniform(0.0, 0.05, 2)
-        room = World(boxes=[Box(o[0] + b.cx, o[1] + b.cy, b.sx, b.sy, b.yaw) for b in (
-            Box(0, 2.05, 6.1, 0.1), Box(0, -2.05, 6.1, 0.1), Box(3.05, 0, 0.1, 4.1), Box(-3.05, 0, 0.1, 4.1),
-            Box(1.5, 1.0, 1.0, 0.4), Box(-1.8, -1.2, 0.3, 0.3, 0.4))])
-        grid = OccupancyGrid(0.05, size_m=8.0)
-        for k, p in enumerate([(-1.0, 0.3, 0.2), (-0.5, -0.4, -0.3), (0.2, 0.5, 1.0)]):
-            grid.integrate(np.array(p[:2]), transform(p, ring_scan(room, p, seed=100 * trial + k)))
-        fields = grid.likelihood_fields(3)
-        true = np.array([0.6, -0.3, 0.5]) + rng.normal(0.0, [0.3, 0.3, 0.2])
-        pts = ring_scan(room, true, seed=100 * trial + 9)
-        est, _ = gauss_newton(fields, pts, true + rng.normal(0.0, [0.05, 0.05, 0.02]), cfg)
-        cov = np.linalg.inv(scan_information(fields[1], pts, est, cfg))
-        chi_match.append(mahalanobis2(est - true, cov))
-        chi_closure.append(mahalanobis2(est - true, slam.closure_covariance(cov)))
-    assert np.mean(chi_match) > 6.0  # the match's own covariance: too tight
-    assert 1.0 < np.mean(chi_closure) <= 3.5
-    assert max(chi_closure) < 16.27
 
 
 def test_solve_spread_over_scans_matches_the_full_solve() -> None:

@@ -190,15 +190,3 @@ def test_map_that_lost_its_heading_is_inconsistent(runs) -> None:
     assert st_bad["closures_kept"] == st["closures_kept"]  # the old check's input did not see it
     assert st_bad["closure_chi2_over"] == st_bad["closures_added"]
     assert st_bad["free_hits"] > 5 * st["free_hits"] + 0.002
-
-
-def test_closure_edges_hold_the_submaps_lattice_error(runs) -> None:
-    """Every closure edge of the run carries at least the submap lattice's error (cell / sqrt(12) on each axis),
-    however tight its match: its information is that of Slam.closure_covariance."""
-    _, _, out = runs
-    slam = out[True][0]
-    floor = slam.config.resolution ** 2 / 12.0
-    assert slam._loop_edges
-    for e in slam._loop_edges:
-        cov = np.linalg.inv(slam.graph.edges[e][3])
-        assert np.linalg.eigvalsh(cov[:2, :2]).min() >= floor * (1 - 1e-9)

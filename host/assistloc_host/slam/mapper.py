@@ -552,17 +552,6 @@ class Slam:
         jac[:, 0, 2], jac[:, 1, 2], jac[:, 2, 2] = -lever[:, 1], lever[:, 0], 1.0
         return np.einsum("kij,kjl,kml->im", jac, cov, jac)
 
-    def closure_covariance(self, match_cov: np.ndarray) -> np.ndarray:
-        """A closure edge's covariance: its match's, plus the error of the submap's walls on their own cell lattice.
-
-        The submap is rendered anew in its first keyframe's frame, so where a wall falls inside its cell is an error
-        of its own, uniform over a cell: sigma = cell / sqrt(12) (1.4 cm at 5 cm cells) on each axis, which the
-        match's information (the points taken as independent) does not hold, and which no chain edge shares (a
-        chain edge is the difference of two matches on the same running map, where it cancels). Yaw keeps the
-        edges' floor: a lattice offset shifts the walls, it does not turn them."""
-        q = self.config.resolution ** 2 / 12.0
-        return match_cov + np.diag([q, q, self.config.edge_sigma_yaw ** 2])
-
     def _try_loop_closure(self) -> bool:
         cfg = self.config
         cur = len(self.graph.nodes) - 1
@@ -600,10 +589,11 @@ class Slam:
                for a in found for b in found):
             self.loop_rejected += len(found)
             return False
+        floor = np.diag([cfg.edge_sigma_xy ** 2, cfg.edge_sigma_xy ** 2, cfg.edge_sigma_yaw ** 2])
         for k0, rel0, cov0, _ in found:
             k, rel, cov = self._tie_to_support(k0, rel0, cov0)
             # The match's covariance is in the tie keyframe's frame; the edge's error in the scan's own.
-            info = np.linalg.inv(self.closure_covariance(edge_covariance(cov, rel[2])))
+            info = np.linalg.inv(edge_covariance(cov, rel[2]) + floor)
             self.add_loop_edge(k, cur, rel, info)
         self.loop_closures += 1
         self._last_loop_kf = cur
