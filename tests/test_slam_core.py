@@ -11,7 +11,7 @@ import pytest
 from assistloc_host.sim.lidar_model import RPLidarA1Model
 from assistloc_host.sim.world import Box, World
 from assistloc_host.slam.evaluation import trajectory_errors
-from assistloc_host.slam.geometry import compose, relative, transform_points as transform
+from assistloc_host.slam.geometry import compose, relative, transform_points as transform, wrap
 from assistloc_host.slam.grid import MAX_CELLS, LikelihoodField, MapTooLargeError, OccupancyGrid, _pool
 from assistloc_host.slam.map_io import MapFormatError, load_map, save_map
 from assistloc_host.slam.matcher import MatcherConfig, ScanMatcher, gauss_newton, mahalanobis2, score_overlap
@@ -485,6 +485,61 @@ def test_closures_within_their_chi_square_quantile_are_consistent() -> None:
     far = slam_with(0.06)
     assert far.consistency_statistics()["closure_chi2_over"] == 4
     assert not far.consistency()[0]
+
+
+def _noisy_loop_graph(slam: Slam, seed: int, n: int = 80) -> None:
+    """Keyframes around a 6 m circle, each joined to the last by a stiff match edge and a loose odometry edge, and
+    a closure every 4 keyframes to the one half a turn back; every edge measured with noise drawn from its stated
+    covariance (matches 1 cm / 5 mrad, odometry 4 cm / 20 mrad, closures 2 cm / 10 mrad)."""
+    rng = np.random.default_rng(seed)
+    truth = [np.array([3 * math.cos(a), 3 * math.sin(a), wrap(a + math.pi / 2)])
+             for a in np.linspace(0.0, 2 * math.pi, n, endpoint=False)]
+    covs = {"match": np.diag([0.01, 0.01, 0.005]) ** 2, "odom": np.diag([0.04, 0.04, 0.02]) ** 2,
+            "loop": np.diag([0.02, 0.02, 0.01]) ** 2}
+
+    def measured(i: int, j: int, kind: str) -> tuple[np.ndarray, np.ndarray]:
+        return (compose(relative(truth[i], truth[j]), rng.multivariate_normal(np.zeros(3), covs[kind])),
+                np.linalg.inv(covs[kind]))
+
+    for k, p in enumerate(truth):
+        slam.graph.add_node(p + rng.normal(0.0, [0.05, 0.05, 0.02]) * (k > 0))
+        if k:
+            slam.graph.add_edge(k - 1, k, *measured(k - 1, k, "match"))
+            slam.graph.add_edge(k - 1, k, *measured(k - 1, k, "odom"))
+    for k in range(0, n // 2, 4):  # closures without DCS: the sampled noise is all inliers
+        slam._loop_edges.append(slam.graph.add_edge(k, k + n // 2, *measured(k, k + n // 2, "loop")))
+
+
+def test_residual_chi2_per_redundancy_matches_known_noise() -> None:
+    """Edges measured with the noise their covariance states: after the solve each group's chi-square sum matches
+    its redundancy (PoseGraph.redundancy: the dof the solve left to the residuals) within sampling error, over 12
+    graphs; per 3 dof of an edge (chain_chi2_per_dof) the chain looks twice too loose instead, as the solve takes
+    up most of the stiff match edges' error."""
+    sums = {"match": [0.0, 0.0], "odom": [0.0, 0.0], "loop": [0.0, 0.0], "chain": [0.0, 0.0]}
+    per_dof, per_red = [], []
+    for seed in range(12):
+        slam = Slam(SlamConfig())
+        _noisy_loop_graph(slam, seed)
+        g = slam.graph
+        g.optimize(iterations=20)
+        chi2 = g.edge_chi2()
+        loop = np.zeros(len(chi2), bool)
+        loop[slam._loop_edges] = True
+        plain = np.flatnonzero(~loop)
+        match = np.zeros(len(chi2), bool)
+        match[plain[0::2]] = True
+        odom = ~loop & ~match
+        masks = {"match": match, "odom": odom, "loop": loop, "chain": ~loop}
+        for (name, mask), r in zip(masks.items(), g.redundancy(list(masks.values()))):
+            sums[name][0] += float(chi2[mask].sum())
+            sums[name][1] += r
+        st = slam.consistency_statistics()
+        per_dof.append(st["chain_chi2_per_dof"])
+        per_red.append(st["chain_chi2_per_redundancy"])
+    for name, (chi, r) in sums.items():
+        assert abs(chi / r - 1.0) < 4 * math.sqrt(2.0 / r), (name, chi / r, r)  # chi2(r): sd sqrt(2r)
+    assert sums["match"][1] < 0.5 * 3 * 79 * 12  # a stiff match edge keeps under half of its 3 dof
+    assert abs(np.mean(per_red) - 1.0) < 0.1 and np.mean(per_dof) < 0.7
 
 
 def test_score_counts_known_space_only_and_overlap_is_separate() -> None:

@@ -263,7 +263,9 @@ class Slam:
         msg = (f"{st['closures_kept']} loop closures kept, {st['closures_off']} switched off by the robust back end, "
                f"{st['closures_rejected']} rejected by the chain gate or as contradicting each other, "
                f"{st['closure_chi2_over']} of {st['closures_added']} with a residual chi2 above its 99.9 % quantile; "
-               f"chain edges' chi2 per dof {st['chain_chi2_per_dof']}; mapped hits in free space {st['free_hits']} "
+               f"chain edges' chi2 per dof {st['chain_chi2_per_dof']}, per redundant dof "
+               f"{st['chain_chi2_per_redundancy']} (closures {st['closure_chi2_per_redundancy']}); "
+               f"mapped hits in free space {st['free_hits']} "
                f"(keyframes with more than {st['free_hits_kf_limit']:.0%} of theirs: {st['free_hit_keyframes']})")
         return total == 0 or disagreements * 4 <= total, msg
 
@@ -271,7 +273,9 @@ class Slam:
         """Statistics of the optimised graph and map that a wrong map violates (docs/slam.md, "More Radish logs"):
         the closure counts; each closure's chi-square e^T Omega e at the final nodes (unscaled) against chi2(3) at
         p = 0.001, the quantile it exceeds once in 1,000 if its covariance is right; the chain (match and odometry)
-        edges' chi-square per degree of freedom (1 when the stated covariances hold); and the map explaining its
+        edges' chi-square per degree of freedom and, as the closures' (DCS-weighted), per redundant degree of freedom
+        (PoseGraph.redundancy: the dof the solve left to the residuals; 1 when the stated covariances hold, where
+        per dof is biased low by what the solve absorbed); and the map explaining its
         own scans: the share of mapped hits, keyframes at their optimised poses, that lie more than one cell (a
         mapped hit's precision, map_max_sigma_cells) from any occupied cell of the final map, in space other passes
         saw through (a double wall), overall and the share of keyframes where more than free_hits_kf_limit do."""
@@ -281,6 +285,7 @@ class Slam:
         loop = np.zeros(len(chi2), bool)
         loop[self._loop_edges] = True
         chain = ~loop
+        r_loop, r_chain = self.graph.redundancy([loop, chain])
         shares, free_hits = self._hits_in_free_space()
         limit = 0.1  # a keyframe with more than a tenth of its hits in free space: reported, not judged
         return {
@@ -289,6 +294,9 @@ class Slam:
             "closure_chi2_over": int(np.sum(chi2[loop] > CHI2_3_999)),
             "closure_chi2_median": round(float(np.median(chi2[loop])), 2) if added else 0.0,
             "chain_chi2_per_dof": round(float(chi2[chain].sum() / (3 * max(1, chain.sum()))), 3),
+            "chain_chi2_per_redundancy": round(float(chi2[chain].sum()) / max(1e-9, r_chain), 3),
+            "closure_chi2_per_redundancy": round(float(np.sum(self.graph.scales[loop] ** 2 * chi2[loop]))
+                                                 / max(1e-9, r_loop), 3),
             "chain_chi2_over": round(float(np.mean(chi2[chain] > CHI2_3_999)), 4) if chain.any() else 0.0,
             "free_hits": round(free_hits, 4),
             "free_hits_kf_limit": limit,

@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from scipy.sparse import coo_matrix, csc_matrix, diags
+from scipy.sparse import coo_matrix, csc_matrix, csr_matrix, diags
 from scipy.sparse.linalg import splu
 
 from assistloc_host.slam.geometry import compose, relative, wrap
@@ -64,6 +64,45 @@ class PoseGraph:
             return np.zeros(0)
         err = self._linearise(np.array(self.nodes))[2]
         return _chi2(err, self._edge_arrays(len(self.edges))[3])
+
+    def redundancy(self, masks: list[np.ndarray]) -> list[float]:
+        """Degrees of freedom of each mask's edges that the solution leaves to their residuals (Förstner's
+        redundancy): r = 3·|mask| - tr(H⁻¹H_mask), H the Gauss-Newton normal matrix at the current nodes (edges
+        weighted s²Ω with the last solve's DCS scales), H_mask the masked edges' share. The masked edges' Σ s²χ² at
+        the solution has expectation r when their covariances are right; divided by 3·|mask| instead it is biased
+        low by the share the solve absorbed (most of a stiff chain edge's, with an odometry edge beside it)."""
+        m, n = len(self.edges), len(self.nodes)
+        if m == 0 or n < 2:
+            return [0.0 for _ in masks]
+        ii, jj, _, c, s, d = self._linearise(np.array(self.nodes))
+        w = self._edge_arrays(m)[3] * (self.scales[:m] ** 2)[:, None, None]
+        jac_j = np.zeros((m, 3, 3))
+        jac_j[:, 0, 0], jac_j[:, 0, 1], jac_j[:, 1, 0], jac_j[:, 1, 1], jac_j[:, 2, 2] = c, s, -s, c, 1.0
+        jac_i = -jac_j
+        jac_i[:, :2, 2] += d
+        lt = np.linalg.cholesky(w).transpose(0, 2, 1)  # s²Ω = L Lᵀ: the rows of LᵀJ whiten the residual
+        rows = np.broadcast_to(np.arange(3 * m).reshape(m, 3, 1), (m, 3, 3))
+        cols = np.arange(3)[None, None, :]
+        wj = csr_matrix((np.r_[(lt @ jac_i).ravel(), (lt @ jac_j).ravel()],
+                         (np.r_[rows.ravel(), rows.ravel()],
+                          np.r_[np.broadcast_to(3 * ii[:, None, None] + cols, (m, 3, 3)).ravel(),
+                                np.broadcast_to(3 * jj[:, None, None] + cols, (m, 3, 3)).ravel()])),
+                        shape=(3 * m, 3 * n))
+        lu = splu((wj.T @ wj + diags(np.r_[np.full(3, 1e9), np.zeros(3 * n - 3)])).tocsc())
+        free = 3 * n - 1e9 * float(np.trace(lu.solve(np.eye(3 * n, 3))[:3]))  # tr(H⁻¹H) less the anchor's share
+
+        def trace(sel: np.ndarray) -> float:  # tr(H⁻¹H_sel), in blocks of right-hand sides to bound the memory
+            part = wj[np.flatnonzero(np.repeat(sel, 3))]
+            return sum(float(np.sum(part[k:k + 512].toarray().T * lu.solve(part[k:k + 512].T.toarray())))
+                       for k in range(0, part.shape[0], 512))
+
+        out = []
+        for mask in masks:
+            mask = np.asarray(mask, bool)
+            # the traces of the mask and of the rest sum to `free`: the smaller side is solved for
+            t = trace(mask) if 2 * mask.sum() <= m else free - trace(~mask)
+            out.append(3 * float(mask.sum()) - t)
+        return out
 
     def _dcs(self, err: np.ndarray, om: np.ndarray) -> np.ndarray:
         """DCS scale s of each of the first len(err) edges (1 for plain edges)."""
