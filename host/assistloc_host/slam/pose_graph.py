@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
+import qdldl
 from scipy.sparse import coo_matrix, csc_matrix, diags
 from scipy.sparse.linalg import splu
 
@@ -187,17 +188,20 @@ class PoseGraph:
         pat = self._pattern(n, ii, jj)
         vals = np.concatenate([h_ii.ravel(), h_ij.ravel(), h_ij.transpose(0, 2, 1).ravel(), h_jj.ravel(),
                                np.full(3, 1e9)])  # the last: node 0 anchored where it is
-        h = pat.matrix  # the pattern's matrix with this step's values (no index checks or copies per step)
-        h.data = np.bincount(pat.slot, vals, pat.nnz)
         g = np.bincount(pat.grad, np.concatenate([g_i.ravel(), g_j.ravel()]), 3 * n)
         # H is symmetric positive definite (every node tied to node 0, which is anchored) and already in a
-        # fill-reducing order (_pattern): LU without row pivoting is stable on it and keeps that order's fill.
+        # fill-reducing order (_pattern): LDLᵀ without pivoting is stable on it; the upper triangle is summed into
+        # the pattern's matrix, whose symbolic factorisation (elimination tree, L's pattern) the solve reuses.
+        pat.upper.data = np.bincount(pat.slot, vals[pat.keep], pat.nnz)
         try:
-            lu = splu(h, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-        except RuntimeError as exc:  # a zero pivot: a node the edges do not tie to node 0
+            if pat.ldl:
+                pat.ldl[0].update(pat.upper, upper=True)
+            else:
+                pat.ldl.append(qdldl.Solver(pat.upper, upper=True))
+        except RuntimeError as exc:  # an empty column or a zero pivot: a node the edges do not tie to node 0
             raise ValueError(f"pose graph: singular normal equations ({exc}); is every node joined to node 0?"
                              ) from exc
-        dx = lu.solve(-g)[pat.var].reshape(n, 3)
+        dx = pat.ldl[0].solve(-g)[pat.var].reshape(n, 3)
         x += dx
         x[:, 2] = wrap(x[:, 2])
         return bool(np.abs(dx).max() < tol)
@@ -230,21 +234,29 @@ class PoseGraph:
         slot = np.r_[where[block[:-1]].ravel(), where[block[-1]][r3, r3]]  # the anchor: its diagonal
         var = (3 * node_pos[:, None] + r3).ravel()  # place of variable 3k + r
         grad = np.r_[(3 * pi[:, None] + r3).ravel(), (3 * pj[:, None] + r3).ravel()]
-        # SuperLU takes C int indices: given as such, splu neither converts nor re-checks them each step.
-        matrix = csc_matrix((np.zeros(9 * len(keys)), indices.astype(np.intc), indptr.astype(np.intc)),
+        # LDLᵀ reads the upper triangle only: the entries above the diagonal keep their CSC order, the others go.
+        cols = np.repeat(np.arange(3 * n), np.diff(indptr))
+        upper = indices <= cols
+        place = np.cumsum(upper) - 1  # an upper entry's place among them
+        keep = np.flatnonzero(upper[slot])
+        matrix = csc_matrix((np.zeros(int(upper.sum())), indices[upper].astype(np.intc),
+                             np.r_[0, np.cumsum(np.bincount(cols[upper], minlength=3 * n))].astype(np.intc)),
                             shape=(3 * n, 3 * n))
-        self._pat = _Pattern(key, slot, 9 * len(keys), matrix, grad, var)
+        self._pat = _Pattern(key, keep, place[slot[keep]], matrix.nnz, matrix, [], grad, var)
         return self._pat
 
 
 class _Pattern(NamedTuple):
-    """Where the normal equations' entries go: H[slot-th entry] sums into CSC entry slot of matrix (its data
-    replaced each step), the gradient entries into grad, and variable 3k + r of the graph sits at place var[3k + r]."""
+    """Where the normal equations' entries go: H's keep-th entries (those of its upper triangle) sum into CSC entry
+    slot of upper (its data replaced each step), factored by ldl (the solve's qdldl.Solver once made, its symbolic
+    factorisation reused), the gradient entries into grad; variable 3k + r of the graph sits at place var[3k + r]."""
 
     key: tuple[int, int]
+    keep: np.ndarray
     slot: np.ndarray
     nnz: int
-    matrix: csc_matrix
+    upper: csc_matrix
+    ldl: list
     grad: np.ndarray
     var: np.ndarray
 
