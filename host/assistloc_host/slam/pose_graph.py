@@ -11,8 +11,7 @@ from typing import NamedTuple
 
 import numpy as np
 import qdldl
-from scipy.sparse import coo_matrix, csc_matrix, diags
-from scipy.sparse.linalg import splu
+from scipy.sparse import csc_matrix
 
 from assistloc_host.slam.geometry import compose, relative, wrap
 
@@ -189,9 +188,9 @@ class PoseGraph:
         vals = np.concatenate([h_ii.ravel(), h_ij.ravel(), h_ij.transpose(0, 2, 1).ravel(), h_jj.ravel(),
                                np.full(3, 1e9)])  # the last: node 0 anchored where it is
         g = np.bincount(pat.grad, np.concatenate([g_i.ravel(), g_j.ravel()]), 3 * n)
-        # H is symmetric positive definite (every node tied to node 0, which is anchored) and already in a
-        # fill-reducing order (_pattern): LDLᵀ without pivoting is stable on it; the upper triangle is summed into
-        # the pattern's matrix, whose symbolic factorisation (elimination tree, L's pattern) the solve reuses.
+        # H is symmetric positive definite (every node tied to node 0, which is anchored): LDLᵀ without pivoting is
+        # stable on it. Its upper triangle is summed into the pattern's matrix; qdldl orders it (approximate minimum
+        # degree) and analyses it (elimination tree, L's pattern) on the solve's first step, later steps refactor only.
         pat.upper.data = np.bincount(pat.slot, vals[pat.keep], pat.nnz)
         try:
             if pat.ldl:
@@ -201,26 +200,20 @@ class PoseGraph:
         except RuntimeError as exc:  # an empty column or a zero pivot: a node the edges do not tie to node 0
             raise ValueError(f"pose graph: singular normal equations ({exc}); is every node joined to node 0?"
                              ) from exc
-        dx = pat.ldl[0].solve(-g)[pat.var].reshape(n, 3)
+        dx = pat.ldl[0].solve(-g).reshape(n, 3)
         x += dx
         x[:, 2] = wrap(x[:, 2])
         return bool(np.abs(dx).max() < tol)
 
     def _pattern(self, n: int, ii: np.ndarray, jj: np.ndarray) -> _Pattern:
         """Sparsity of the normal equations of nodes 0..n-1 and edges ii, jj, built once per solve (both are fixed
-        while it runs), with the nodes in SuperLU's minimum-degree order on Aᵀ + A (suits the symmetric system),
-        computed on the n×n node graph and applied to each node's 3×3 block (the fill of ordering H itself)."""
+        while it runs): the node graph's pattern with a 3×3 block per entry, its upper triangle as LDLᵀ reads it."""
         key = (n, len(ii))
         if self._pat is not None and self._pat.key == key:
             return self._pat
-        adj = coo_matrix((np.ones(2 * len(ii)), (np.r_[ii, jj], np.r_[jj, ii])), shape=(n, n)).tocsc()
-        laplacian = diags(np.asarray(adj.sum(axis=1)).ravel() + 1.0) - adj  # + I: non-singular, the same pattern
-        node_pos = splu(laplacian.tocsc(), permc_spec="MMD_AT_PLUS_A").perm_c  # node k goes to place node_pos[k]
-        pi, pj = node_pos[ii], node_pos[jj]
         # H has the node graph's pattern with a 3×3 block per entry: the blocks H_ii, H_ij, H_ji, H_jj of every
         # edge, then the anchor's, found column by column (rows ascending) as CSC stores them.
-        keys, block = np.unique(np.r_[pi, pj, pi, pj, node_pos[0]] * n + np.r_[pi, pi, pj, pj, node_pos[0]],
-                                return_inverse=True)
+        keys, block = np.unique(np.r_[ii, jj, ii, jj, 0] * n + np.r_[ii, ii, jj, jj, 0], return_inverse=True)
         col = keys // n
         count = np.bincount(col, minlength=n)  # blocks per block column
         first = np.cumsum(count) - count  # the column's first block
@@ -232,8 +225,7 @@ class PoseGraph:
         indices[where] = 3 * (keys % n)[:, None, None] + r3[None, :, None]
         indptr = np.r_[(9 * first[:, None] + 3 * count[:, None] * r3).ravel(), 9 * len(keys)]
         slot = np.r_[where[block[:-1]].ravel(), where[block[-1]][r3, r3]]  # the anchor: its diagonal
-        var = (3 * node_pos[:, None] + r3).ravel()  # place of variable 3k + r
-        grad = np.r_[(3 * pi[:, None] + r3).ravel(), (3 * pj[:, None] + r3).ravel()]
+        grad = np.r_[(3 * ii[:, None] + r3).ravel(), (3 * jj[:, None] + r3).ravel()]
         # LDLᵀ reads the upper triangle only: the entries above the diagonal keep their CSC order, the others go.
         cols = np.repeat(np.arange(3 * n), np.diff(indptr))
         upper = indices <= cols
@@ -242,14 +234,14 @@ class PoseGraph:
         matrix = csc_matrix((np.zeros(int(upper.sum())), indices[upper].astype(np.intc),
                              np.r_[0, np.cumsum(np.bincount(cols[upper], minlength=3 * n))].astype(np.intc)),
                             shape=(3 * n, 3 * n))
-        self._pat = _Pattern(key, keep, place[slot[keep]], matrix.nnz, matrix, [], grad, var)
+        self._pat = _Pattern(key, keep, place[slot[keep]], matrix.nnz, matrix, [], grad)
         return self._pat
 
 
 class _Pattern(NamedTuple):
     """Where the normal equations' entries go: H's keep-th entries (those of its upper triangle) sum into CSC entry
     slot of upper (its data replaced each step), factored by ldl (the solve's qdldl.Solver once made, its symbolic
-    factorisation reused), the gradient entries into grad; variable 3k + r of the graph sits at place var[3k + r]."""
+    factorisation reused) and the gradient entries into grad."""
 
     key: tuple[int, int]
     keep: np.ndarray
@@ -258,7 +250,6 @@ class _Pattern(NamedTuple):
     upper: csc_matrix
     ldl: list
     grad: np.ndarray
-    var: np.ndarray
 
 
 def _chi2(err: np.ndarray, om: np.ndarray) -> np.ndarray:
