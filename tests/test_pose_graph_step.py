@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from assistloc_host.slam import pose_graph
 from assistloc_host.slam.geometry import compose, relative, wrap
 from assistloc_host.slam.pose_graph import PoseGraph
 
@@ -129,6 +130,39 @@ def test_steps_match_the_dense_reference(seed: int) -> None:
     np.testing.assert_allclose(g.solution, x2, rtol=0, atol=1e-9 * scale)
     g.apply_solution()
     np.testing.assert_allclose(g.scales, ref_dcs(edges, robust, x2), rtol=1e-9)
+
+
+@pytest.mark.parametrize("seed", [4, 5])
+def test_later_steps_refactor_on_the_first_steps_analysis(monkeypatch, seed: int) -> None:
+    """The LDLᵀ's ordering and symbolic analysis are made on a solve's first step and reused by the steps after it,
+    whose values differ (the nodes moved, the DCS scales switch wrong closures off): every step still equals the
+    dense reference; a solve over a graph with an edge more makes a new analysis."""
+    made = []
+    solver = pose_graph.qdldl.Solver
+
+    def counted(*args, **kwargs):
+        made.append(1)
+        return solver(*args, **kwargs)
+
+    monkeypatch.setattr(pose_graph.qdldl, "Solver", counted)
+    g, robust = random_graph(seed, n=20)
+    edges, x = list(g.edges), np.array(g.nodes)
+    fixed_w = g.scales ** 2
+    g.start_solve(iterations=3, tol=0.0)
+    for k in range(6):
+        g.solve_steps(1)
+        x_ref = ref_step(x, edges, fixed_w if k < 3 else ref_dcs(edges, robust, x) ** 2)
+        np.testing.assert_allclose(g.solution, x_ref, rtol=0, atol=1e-9 * np.abs(x_ref - x).max())
+        x = x_ref
+    assert len(made) == 1
+    g.apply_solution()
+    g.add_edge(0, len(g.nodes) - 1, relative(g.nodes[0], g.nodes[-1]) + 0.05, np.eye(3) * 100.0)
+    edges, x = list(g.edges), np.array(g.nodes)
+    g.start_solve(iterations=1, tol=0.0)
+    g.solve_steps(1)
+    x_ref = ref_step(x, edges, g.scales ** 2)
+    np.testing.assert_allclose(g.solution, x_ref, rtol=0, atol=1e-9 * np.abs(x_ref - x).max())
+    assert len(made) == 2
 
 
 def test_edges_added_between_steps_join_the_next_solve() -> None:
