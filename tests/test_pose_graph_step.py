@@ -223,3 +223,15 @@ def test_a_node_without_edges_is_a_clear_error() -> None:
     g.add_edge(0, 1, [1.0, 0.1, 0.0], np.eye(3))
     with pytest.raises(ValueError, match="every node joined to node 0"):
         g.optimize()
+
+
+def test_a_part_not_joined_to_node_zero_is_a_clear_error() -> None:
+    """Two nodes tied to each other but not to node 0 float freely (a zero pivot, not an empty column): the same
+    clear error."""
+    g = PoseGraph()
+    for p in ([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [3.0, 0.0, 0.0]):
+        g.add_node(p)
+    g.add_edge(0, 1, [1.0, 0.1, 0.0], np.eye(3))
+    g.add_edge(2, 3, [1.0, 0.0, 0.1], np.eye(3))
+    with pytest.raises(ValueError, match="every node joined to node 0"):
+        g.optimize()
