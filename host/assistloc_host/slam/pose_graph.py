@@ -1,4 +1,4 @@
-"""2-D pose graph: relative-pose constraints between nodes, optimised by sparse Gauss-Newton (scipy.sparse).
+"""2-D pose graph: relative-pose constraints between nodes, optimised by sparse Gauss-Newton (LDLᵀ by qdldl).
 
 Edges marked robust (loop closures) are weighted by dynamic covariance scaling (Agarwal et al., ICRA 2013):
 s = min(1, 2Φ / (Φ + χ²)) scales the edge's information by s², the closed form of switchable constraints, so a
