@@ -3,6 +3,7 @@ edges, the anchor on node 0), edge arrays kept in step with added edges, converg
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -235,3 +236,15 @@ def test_a_part_not_joined_to_node_zero_is_a_clear_error() -> None:
     g.add_edge(2, 3, [1.0, 0.0, 0.1], np.eye(3))
     with pytest.raises(ValueError, match="every node joined to node 0"):
         g.optimize()
+
+
+def test_a_copy_mid_solve_takes_the_same_steps() -> None:
+    """A graph copied (copy.deepcopy, as a Slam is) while a solve runs ends it with the same nodes as the original:
+    the copy remakes the LDLᵀ's analysis the original keeps."""
+    g, _ = random_graph(6)
+    g.start_solve(iterations=3, tol=0.0)
+    g.solve_steps(2)
+    c = copy.deepcopy(g)
+    g.solve_steps(1 << 30)
+    c.solve_steps(1 << 30)
+    np.testing.assert_array_equal(c.solution, g.solution)

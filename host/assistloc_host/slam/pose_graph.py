@@ -46,6 +46,11 @@ class PoseGraph:
         self._z, self._om, self._robust_a = np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0, bool)
         self._pat: _Pattern | None = None  # the normal equations' sparsity for the solve under way
 
+    def __getstate__(self) -> dict:
+        """A copy (copy.deepcopy, pickle) leaves the normal equations' pattern out: its LDLᵀ solver cannot be
+        copied, and a solve's next step remakes both (the same analysis: the same steps)."""
+        return {**self.__dict__, "_pat": None}
+
     def add_node(self, pose) -> int:
         self.nodes.append(np.asarray(pose, float).copy())
         return len(self.nodes) - 1
