@@ -13,6 +13,7 @@ import pytest
 from assistloc_host.sim.world import Box, World
 from assistloc_host.slam.geometry import transform_points
 from assistloc_host.slam.grid import LikelihoodField, OccupancyGrid, incidence_sin
+from assistloc_host.slam.mapper import supporting_keyframe
 from assistloc_host.slam.matcher import correlative_search
 
 # A room with a block and a post, off the cell lattice.
@@ -238,3 +239,26 @@ def test_integrate_many_equals_one_scan_after_the_other() -> None:
     for sensor, hits in scans[6:] + scans[:1]:
         ref.integrate(sensor, hits)
     assert np.array_equal(tail.logodds, ref.logodds) and tail._dirty == ref._dirty and tail._seen == ref._seen
+
+
+def test_supporting_keyframe_counts_as_set_by_set() -> None:
+    """The hit set sharing the most cells with the scan, against counting the scan's points in each set's cells one
+    set at a time (np.isin): points in one cell each counted, empty sets, ties to the first, no hits at all."""
+    rng = np.random.default_rng(5)
+
+    def keys(xy: np.ndarray, cell: float) -> np.ndarray:
+        c = np.floor(xy / cell).astype(np.int64)
+        return c[:, 0] * (1 << 32) + c[:, 1]
+
+    for trial in range(200):
+        base = rng.uniform(-4, 4, (150, 2))
+        hits = [base[rng.random(150) < rng.uniform(0.0, 0.9)] + rng.normal(0, rng.uniform(0, 0.2), 2)
+                for _ in range(int(rng.integers(1, 11)))]
+        if trial % 7 == 0:
+            hits[int(rng.integers(len(hits)))] = np.zeros((0, 2))
+        if trial % 5 == 0:
+            hits.append(hits[0].copy())  # a tie with the first set
+        scan = base[rng.random(150) < 0.6] + rng.normal(0, 0.02, 2)
+        ref = int(np.argmax([np.isin(keys(scan, 0.1), keys(h, 0.1)).sum() for h in hits]))
+        assert supporting_keyframe(scan, hits, 0.1) == ref
+    assert supporting_keyframe(np.ones((3, 2)), [np.zeros((0, 2)), np.zeros((0, 2))], 0.1) == 0

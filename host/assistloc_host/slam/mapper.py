@@ -122,8 +122,15 @@ def supporting_keyframe(scan_xy: np.ndarray, hits: list[np.ndarray], cell: float
         c = np.floor(xy / cell).astype(np.int64)
         return c[:, 0] * (1 << 32) + c[:, 1]
 
+    # Which sets hold each distinct cell, then a lookup per scan point: one sort instead of one np.isin per set.
+    cells, at = np.unique(keys(np.concatenate(hits)), return_inverse=True)
+    if not len(cells):
+        return 0
+    holds = np.zeros((len(cells), len(hits)), bool)
+    holds[at, np.repeat(np.arange(len(hits)), [len(h) for h in hits])] = True
     scan = keys(scan_xy)
-    return int(np.argmax([np.isin(scan, keys(h)).sum() for h in hits]))
+    pos = np.minimum(np.searchsorted(cells, scan), len(cells) - 1)
+    return int(np.argmax(holds[pos[cells[pos] == scan]].sum(axis=0)))
 
 
 class Slam:
