@@ -3,11 +3,13 @@ edges, the anchor on node 0), edge arrays kept in step with added edges, converg
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
 import pytest
 
+from assistloc_host.slam import pose_graph
 from assistloc_host.slam.geometry import compose, relative, wrap
 from assistloc_host.slam.pose_graph import PoseGraph
 
@@ -131,6 +133,39 @@ def test_steps_match_the_dense_reference(seed: int) -> None:
     np.testing.assert_allclose(g.scales, ref_dcs(edges, robust, x2), rtol=1e-9)
 
 
+@pytest.mark.parametrize("seed", [4, 5])
+def test_later_steps_refactor_on_the_first_steps_analysis(monkeypatch, seed: int) -> None:
+    """The LDLᵀ's ordering and symbolic analysis are made on a solve's first step and reused by the steps after it,
+    whose values differ (the nodes moved, the DCS scales switch wrong closures off): every step still equals the
+    dense reference; a solve over a graph with an edge more makes a new analysis."""
+    made = []
+    solver = pose_graph.qdldl.Solver
+
+    def counted(*args, **kwargs):
+        made.append(1)
+        return solver(*args, **kwargs)
+
+    monkeypatch.setattr(pose_graph.qdldl, "Solver", counted)
+    g, robust = random_graph(seed, n=20)
+    edges, x = list(g.edges), np.array(g.nodes)
+    fixed_w = g.scales ** 2
+    g.start_solve(iterations=3, tol=0.0)
+    for k in range(6):
+        g.solve_steps(1)
+        x_ref = ref_step(x, edges, fixed_w if k < 3 else ref_dcs(edges, robust, x) ** 2)
+        np.testing.assert_allclose(g.solution, x_ref, rtol=0, atol=1e-9 * np.abs(x_ref - x).max())
+        x = x_ref
+    assert len(made) == 1
+    g.apply_solution()
+    g.add_edge(0, len(g.nodes) - 1, relative(g.nodes[0], g.nodes[-1]) + 0.05, np.eye(3) * 100.0)
+    edges, x = list(g.edges), np.array(g.nodes)
+    g.start_solve(iterations=1, tol=0.0)
+    g.solve_steps(1)
+    x_ref = ref_step(x, edges, g.scales ** 2)
+    np.testing.assert_allclose(g.solution, x_ref, rtol=0, atol=1e-9 * np.abs(x_ref - x).max())
+    assert len(made) == 2
+
+
 def test_edges_added_between_steps_join_the_next_solve() -> None:
     """The edge arrays and the normal equations' pattern follow edges added after a solve (none stale)."""
     g, _ = random_graph(3)
@@ -189,3 +224,27 @@ def test_a_node_without_edges_is_a_clear_error() -> None:
     g.add_edge(0, 1, [1.0, 0.1, 0.0], np.eye(3))
     with pytest.raises(ValueError, match="every node joined to node 0"):
         g.optimize()
+
+
+def test_a_part_not_joined_to_node_zero_is_a_clear_error() -> None:
+    """Two nodes tied to each other but not to node 0 float freely (a zero pivot, not an empty column): the same
+    clear error."""
+    g = PoseGraph()
+    for p in ([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [3.0, 0.0, 0.0]):
+        g.add_node(p)
+    g.add_edge(0, 1, [1.0, 0.1, 0.0], np.eye(3))
+    g.add_edge(2, 3, [1.0, 0.0, 0.1], np.eye(3))
+    with pytest.raises(ValueError, match="every node joined to node 0"):
+        g.optimize()
+
+
+def test_a_copy_mid_solve_takes_the_same_steps() -> None:
+    """A graph copied (copy.deepcopy, as a Slam is) while a solve runs ends it with the same nodes as the original:
+    the copy remakes the LDLᵀ's analysis the original keeps."""
+    g, _ = random_graph(6)
+    g.start_solve(iterations=3, tol=0.0)
+    g.solve_steps(2)
+    c = copy.deepcopy(g)
+    g.solve_steps(1 << 30)
+    c.solve_steps(1 << 30)
+    np.testing.assert_array_equal(c.solution, g.solution)

@@ -1,4 +1,4 @@
-"""2-D pose graph: relative-pose constraints between nodes, optimised by sparse Gauss-Newton (scipy.sparse).
+"""2-D pose graph: relative-pose constraints between nodes, optimised by sparse Gauss-Newton (LDLᵀ by qdldl).
 
 Edges marked robust (loop closures) are weighted by dynamic covariance scaling (Agarwal et al., ICRA 2013):
 s = min(1, 2Φ / (Φ + χ²)) scales the edge's information by s², the closed form of switchable constraints, so a
@@ -10,7 +10,8 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from scipy.sparse import coo_matrix, csc_matrix, diags
+import qdldl
+from scipy.sparse import coo_matrix, csc_matrix, csr_matrix, diags
 from scipy.sparse.csgraph import dijkstra
 from scipy.sparse.linalg import splu
 
@@ -47,6 +48,11 @@ class PoseGraph:
         self._z, self._om, self._robust_a = np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0, bool)
         self._pat: _Pattern | None = None  # the normal equations' sparsity for the solve under way
         self._cov = np.zeros((0, 3, 3))  # the edges' covariances Ω⁻¹ (_edge_covariances)
+
+    def __getstate__(self) -> dict:
+        """A copy (copy.deepcopy, pickle) leaves the normal equations' pattern out: its LDLᵀ solver cannot be
+        copied, and a solve's next step remakes both (the same analysis: the same steps)."""
+        return {**self.__dict__, "_pat": None}
 
     def add_node(self, pose) -> int:
         self.nodes.append(np.asarray(pose, float).copy())
@@ -124,6 +130,45 @@ class PoseGraph:
         if have < len(om):
             self._cov = np.concatenate([self._cov, np.linalg.inv(om[have:])])
         return self._cov
+
+    def redundancy(self, masks: list[np.ndarray]) -> list[float]:
+        """Degrees of freedom of each mask's edges that the solution leaves to their residuals (Förstner's
+        redundancy): r = 3·|mask| - tr(H⁻¹H_mask), H the Gauss-Newton normal matrix at the current nodes (edges
+        weighted s²Ω with the last solve's DCS scales), H_mask the masked edges' share. The masked edges' Σ s²χ² at
+        the solution has expectation r when their covariances are right; divided by 3·|mask| instead it is biased
+        low by the share the solve absorbed (most of a stiff chain edge's, with an odometry edge beside it)."""
+        m, n = len(self.edges), len(self.nodes)
+        if m == 0 or n < 2:
+            return [0.0 for _ in masks]
+        ii, jj, _, c, s, d = self._linearise(np.array(self.nodes))
+        w = self._edge_arrays(m)[3] * (self.scales[:m] ** 2)[:, None, None]
+        jac_j = np.zeros((m, 3, 3))
+        jac_j[:, 0, 0], jac_j[:, 0, 1], jac_j[:, 1, 0], jac_j[:, 1, 1], jac_j[:, 2, 2] = c, s, -s, c, 1.0
+        jac_i = -jac_j
+        jac_i[:, :2, 2] += d
+        lt = np.linalg.cholesky(w).transpose(0, 2, 1)  # s²Ω = L Lᵀ: the rows of LᵀJ whiten the residual
+        rows = np.broadcast_to(np.arange(3 * m).reshape(m, 3, 1), (m, 3, 3))
+        cols = np.arange(3)[None, None, :]
+        wj = csr_matrix((np.r_[(lt @ jac_i).ravel(), (lt @ jac_j).ravel()],
+                         (np.r_[rows.ravel(), rows.ravel()],
+                          np.r_[np.broadcast_to(3 * ii[:, None, None] + cols, (m, 3, 3)).ravel(),
+                                np.broadcast_to(3 * jj[:, None, None] + cols, (m, 3, 3)).ravel()])),
+                        shape=(3 * m, 3 * n))
+        lu = splu((wj.T @ wj + diags(np.r_[np.full(3, 1e9), np.zeros(3 * n - 3)])).tocsc())
+        free = 3 * n - 1e9 * float(np.trace(lu.solve(np.eye(3 * n, 3))[:3]))  # tr(H⁻¹H) less the anchor's share
+
+        def trace(sel: np.ndarray) -> float:  # tr(H⁻¹H_sel), in blocks of right-hand sides to bound the memory
+            part = wj[np.flatnonzero(np.repeat(sel, 3))]
+            return sum(float(np.sum(part[k:k + 512].toarray().T * lu.solve(part[k:k + 512].T.toarray())))
+                       for k in range(0, part.shape[0], 512))
+
+        out = []
+        for mask in masks:
+            mask = np.asarray(mask, bool)
+            # the traces of the mask and of the rest sum to `free`: the smaller side is solved for
+            t = trace(mask) if 2 * mask.sum() <= m else free - trace(~mask)
+            out.append(3 * float(mask.sum()) - t)
+        return out
 
     def _dcs(self, err: np.ndarray, om: np.ndarray) -> np.ndarray:
         """DCS scale s of each of the first len(err) edges (1 for plain edges)."""
@@ -247,36 +292,33 @@ class PoseGraph:
         pat = self._pattern(n, ii, jj)
         vals = np.concatenate([h_ii.ravel(), h_ij.ravel(), h_ij.transpose(0, 2, 1).ravel(), h_jj.ravel(),
                                np.full(3, 1e9)])  # the last: node 0 anchored where it is
-        h = pat.matrix  # the pattern's matrix with this step's values (no index checks or copies per step)
-        h.data = np.bincount(pat.slot, vals, pat.nnz)
         g = np.bincount(pat.grad, np.concatenate([g_i.ravel(), g_j.ravel()]), 3 * n)
-        # H is symmetric positive definite (every node tied to node 0, which is anchored) and already in a
-        # fill-reducing order (_pattern): LU without row pivoting is stable on it and keeps that order's fill.
+        # H is symmetric positive definite (every node tied to node 0, which is anchored): LDLᵀ without pivoting is
+        # stable on it. Its upper triangle is summed into the pattern's matrix; qdldl orders it (approximate minimum
+        # degree) and analyses it (elimination tree, L's pattern) on the solve's first step, later steps refactor only.
+        pat.upper.data = np.bincount(pat.slot, vals[pat.keep], pat.nnz)
         try:
-            lu = splu(h, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-        except RuntimeError as exc:  # a zero pivot: a node the edges do not tie to node 0
+            if pat.ldl:
+                pat.ldl[0].update(pat.upper, upper=True)
+            else:
+                pat.ldl.append(qdldl.Solver(pat.upper, upper=True))
+        except RuntimeError as exc:  # an empty column or a zero pivot: a node the edges do not tie to node 0
             raise ValueError(f"pose graph: singular normal equations ({exc}); is every node joined to node 0?"
                              ) from exc
-        dx = lu.solve(-g)[pat.var].reshape(n, 3)
+        dx = pat.ldl[0].solve(-g).reshape(n, 3)
         x += dx
         x[:, 2] = wrap(x[:, 2])
         return bool(np.abs(dx).max() < tol)
 
     def _pattern(self, n: int, ii: np.ndarray, jj: np.ndarray) -> _Pattern:
         """Sparsity of the normal equations of nodes 0..n-1 and edges ii, jj, built once per solve (both are fixed
-        while it runs), with the nodes in SuperLU's minimum-degree order on Aᵀ + A (suits the symmetric system),
-        computed on the n×n node graph and applied to each node's 3×3 block (the fill of ordering H itself)."""
+        while it runs): the node graph's pattern with a 3×3 block per entry, its upper triangle as LDLᵀ reads it."""
         key = (n, len(ii))
         if self._pat is not None and self._pat.key == key:
             return self._pat
-        adj = coo_matrix((np.ones(2 * len(ii)), (np.r_[ii, jj], np.r_[jj, ii])), shape=(n, n)).tocsc()
-        laplacian = diags(np.asarray(adj.sum(axis=1)).ravel() + 1.0) - adj  # + I: non-singular, the same pattern
-        node_pos = splu(laplacian.tocsc(), permc_spec="MMD_AT_PLUS_A").perm_c  # node k goes to place node_pos[k]
-        pi, pj = node_pos[ii], node_pos[jj]
         # H has the node graph's pattern with a 3×3 block per entry: the blocks H_ii, H_ij, H_ji, H_jj of every
         # edge, then the anchor's, found column by column (rows ascending) as CSC stores them.
-        keys, block = np.unique(np.r_[pi, pj, pi, pj, node_pos[0]] * n + np.r_[pi, pi, pj, pj, node_pos[0]],
-                                return_inverse=True)
+        keys, block = np.unique(np.r_[ii, jj, ii, jj, 0] * n + np.r_[ii, ii, jj, jj, 0], return_inverse=True)
         col = keys // n
         count = np.bincount(col, minlength=n)  # blocks per block column
         first = np.cumsum(count) - count  # the column's first block
@@ -288,25 +330,31 @@ class PoseGraph:
         indices[where] = 3 * (keys % n)[:, None, None] + r3[None, :, None]
         indptr = np.r_[(9 * first[:, None] + 3 * count[:, None] * r3).ravel(), 9 * len(keys)]
         slot = np.r_[where[block[:-1]].ravel(), where[block[-1]][r3, r3]]  # the anchor: its diagonal
-        var = (3 * node_pos[:, None] + r3).ravel()  # place of variable 3k + r
-        grad = np.r_[(3 * pi[:, None] + r3).ravel(), (3 * pj[:, None] + r3).ravel()]
-        # SuperLU takes C int indices: given as such, splu neither converts nor re-checks them each step.
-        matrix = csc_matrix((np.zeros(9 * len(keys)), indices.astype(np.intc), indptr.astype(np.intc)),
+        grad = np.r_[(3 * ii[:, None] + r3).ravel(), (3 * jj[:, None] + r3).ravel()]
+        # LDLᵀ reads the upper triangle only: the entries above the diagonal keep their CSC order, the others go.
+        cols = np.repeat(np.arange(3 * n), np.diff(indptr))
+        upper = indices <= cols
+        place = np.cumsum(upper) - 1  # an upper entry's place among them
+        keep = np.flatnonzero(upper[slot])
+        matrix = csc_matrix((np.zeros(int(upper.sum())), indices[upper].astype(np.intc),
+                             np.r_[0, np.cumsum(np.bincount(cols[upper], minlength=3 * n))].astype(np.intc)),
                             shape=(3 * n, 3 * n))
-        self._pat = _Pattern(key, slot, 9 * len(keys), matrix, grad, var)
+        self._pat = _Pattern(key, keep, place[slot[keep]], matrix.nnz, matrix, [], grad)
         return self._pat
 
 
 class _Pattern(NamedTuple):
-    """Where the normal equations' entries go: H[slot-th entry] sums into CSC entry slot of matrix (its data
-    replaced each step), the gradient entries into grad, and variable 3k + r of the graph sits at place var[3k + r]."""
+    """Where the normal equations' entries go: H's keep-th entries (those of its upper triangle) sum into CSC entry
+    slot of upper (its data replaced each step), factored by ldl (the solve's qdldl.Solver once made, its symbolic
+    factorisation reused) and the gradient entries into grad."""
 
     key: tuple[int, int]
+    keep: np.ndarray
     slot: np.ndarray
     nnz: int
-    matrix: csc_matrix
+    upper: csc_matrix
+    ldl: list
     grad: np.ndarray
-    var: np.ndarray
 
 
 def _chi2(err: np.ndarray, om: np.ndarray) -> np.ndarray:
