@@ -117,20 +117,36 @@ START = [np.array([0.3 * k - 1.5, 0.1 * math.sin(k), 0.05 * k]) for k in range(1
 LOOSE = np.diag([0.03 ** 2, 0.03 ** 2, 0.02 ** 2])  # a chain that drifts 1-2 m round 80 m
 
 
+def _windows(slam: Slam) -> list[tuple[float, float]]:
+    """Record the windows (xy, yaw) slam's place recognition searches, in order."""
+    seen = []
+    match = slam._match_submap
+
+    def spy(sub, anchor, pts, window, window_yaw):
+        seen.append((window, window_yaw))
+        return match(sub, anchor, pts, window, window_yaw)
+
+    slam._match_submap = spy
+    return seen
+
+
 def test_long_loop_closes_beyond_the_fixed_window() -> None:
     """Back at the start after a long loop, the estimate is 3.5 m off: beyond the fixed 1.5 m window, within what the
-    chain's uncertainty allows. The window sized by the path covariance finds the place and the closure puts the
-    robot where it is; with the window capped at the fixed one no closure is found."""
+    chain's uncertainty allows. The fixed search finds nothing; the second stage's window, sized by the path
+    covariance, finds the place and the closure puts the robot where it is; with the window capped at the fixed one
+    no closure is found."""
     here = np.array([0.4, -0.3, 0.1])
     offset = [3.5, -0.5, 0.1]
     cfg = SlamConfig()
     slam = _long_loop(HALL, START, here, offset, cfg, LOOSE)
     cur = len(slam.graph.nodes) - 1
     assert cur % cfg.loop_every == 0
-    subs, _, covs = slam._loop_candidates(cur, np.array(slam.graph.nodes), slam.pose, cfg.loop_radius)
-    window, window_yaw = slam._loop_window(covs[0], False)
-    assert list(subs) == [0] and window > math.hypot(*offset[:2]) > cfg.loop_window_xy + 2.0
-    assert slam._try_loop_closure() and slam.loop_closures == 1
+    subs, _, _, windows = slam._wide_loop_candidates(cur, np.array(slam.graph.nodes), slam.pose, cfg.loop_radius,
+                                                     False)
+    assert list(subs) == [0] and windows[0][0] > math.hypot(*offset[:2]) > cfg.loop_window_xy + 2.0
+    seen = _windows(slam)
+    assert slam._try_loop_closure() and slam.loop_closures == 1 and slam.loop_closures_wide == 1
+    assert seen[-1] == tuple(windows[0]) and all(w == (cfg.loop_window_xy, cfg.loop_window_yaw) for w in seen[:-1])
     i, j, z, _ = slam.graph.edges[slam._loop_edges[0]]
     implied = compose(START[i], z)
     assert j == cur and math.hypot(*(implied[:2] - here[:2])) < 0.1 and abs(implied[2] - here[2]) < 0.02
@@ -139,19 +155,45 @@ def test_long_loop_closes_beyond_the_fixed_window() -> None:
     assert not capped._try_loop_closure() and capped.loop_closures == 0
 
 
-def test_certain_chain_keeps_the_fixed_window_and_radius() -> None:
-    """Where the chain is certain the search is today's: the fixed window, and the submaps whose centre lies within
-    the radius only (the start's centre 7 m off is not a candidate)."""
+def test_a_closure_the_fixed_search_finds_is_todays() -> None:
+    """Where the fixed search finds a verified closure the second stage is not tried, however loose the chain: the
+    windows searched are the fixed one and the closure's edge is the one found with the window capped at it."""
+    here = np.array([0.4, -0.3, 0.1])
+    offset = [0.6, -0.3, 0.05]
+    cfg = SlamConfig()
+    slam = _long_loop(HALL, START, here, offset, cfg, LOOSE)
+    cur = len(slam.graph.nodes) - 1
+    assert slam._loop_window(slam._path_covariances(cur)[0], False)[0] > 2 * cfg.loop_window_xy  # loose
+    seen = _windows(slam)
+    assert slam._try_loop_closure() and slam.loop_closures == 1 and slam.loop_closures_wide == 0
+    assert seen and all(w == (cfg.loop_window_xy, cfg.loop_window_yaw) for w in seen)
+    fixed = dataclasses.replace(cfg, loop_window_max_xy=cfg.loop_window_xy, loop_window_max_yaw=cfg.loop_window_yaw)
+    capped = _long_loop(HALL, START, here, offset, fixed, LOOSE)
+    assert capped._try_loop_closure()
+    assert [(i, j) for i, j, _, _ in slam.graph.edges] == [(i, j) for i, j, _, _ in capped.graph.edges]
+    np.testing.assert_array_equal(slam.graph.edges[-1][2], capped.graph.edges[-1][2])
+    np.testing.assert_array_equal(slam.graph.edges[-1][3], capped.graph.edges[-1][3])
+
+
+def test_certain_chain_has_no_second_stage() -> None:
+    """Where the chain is certain the search is today's only: the fixed search's candidates are the centres within
+    the radius, and the second stage has none (its window would be the fixed one), the start's centre 7 m off
+    included; a loose chain makes that one a second-stage candidate."""
     cfg = SlamConfig()
     tight = np.diag([0.002 ** 2, 0.002 ** 2, 0.0002 ** 2])
     slam = _long_loop(HALL, START, np.array([0.4, -0.3, 0.1]), [0.0, 0.0, 0.0], cfg, tight)
     cur = len(slam.graph.nodes) - 1
-    subs, _, covs = slam._loop_candidates(cur, np.array(slam.graph.nodes), slam.pose, cfg.loop_radius)
-    assert list(subs) == [0] and slam._loop_window(covs[0], False) == (cfg.loop_window_xy, cfg.loop_window_yaw)
+    nodes = np.array(slam.graph.nodes)
+    assert list(slam._loop_candidates(cur, nodes, slam.pose, cfg.loop_radius)[0]) == [0]
+    assert not len(slam._wide_loop_candidates(cur, nodes, slam.pose, cfg.loop_radius, False)[0])
     far = _long_loop(HALL, START, np.array([7.0, 0.0, 0.1]), [0.0, 0.0, 0.0], cfg, tight)
-    assert not len(far._loop_candidates(cur, np.array(far.graph.nodes), far.pose, cfg.loop_radius)[0])
+    nodes = np.array(far.graph.nodes)
+    assert not len(far._loop_candidates(cur, nodes, far.pose, cfg.loop_radius)[0])
+    assert not len(far._wide_loop_candidates(cur, nodes, far.pose, cfg.loop_radius, False)[0])
     loose = _long_loop(HALL, START, np.array([7.0, 0.0, 0.1]), [0.0, 0.0, 0.0], cfg, LOOSE)
-    assert list(loose._loop_candidates(cur, np.array(loose.graph.nodes), loose.pose, cfg.loop_radius)[0]) == [0]
+    nodes = np.array(loose.graph.nodes)
+    assert not len(loose._loop_candidates(cur, nodes, loose.pose, cfg.loop_radius)[0])
+    assert list(loose._wide_loop_candidates(cur, nodes, loose.pose, cfg.loop_radius, False)[0]) == [0]
 
 
 # A corridor with a door recess every 3.5 m: each door looks like the next (the aliasing of the issue's original
@@ -161,20 +203,24 @@ DOORS = World(boxes=[Box(0.0, 1.5, 40.0, 0.1), Box(0.0, -1.5, 40.0, 0.1)]
               + [Box(x + 1.2, -1.5, 0.4, 0.6, 0.5) for x in np.arange(-17.5, 18.0, 3.5)])
 
 
-def test_aliased_corridor_closure_is_rejected_in_a_large_window() -> None:
-    """Back in the door corridor with the estimate one door period (3.5 m) off lengthwise: a fixed 1.5 m window
-    around it holds one door pattern, the wrong one, and the place looks recognised; the window the chain's
-    uncertainty asks for holds several alike, and the aliasing test rejects them all."""
+def test_aliased_corridor_is_rejected_by_the_second_stage() -> None:
+    """Back in the door corridor with the estimate one door period (3.5 m) off lengthwise: the window the chain's
+    uncertainty asks for holds several door patterns alike, and the second stage's aliasing test rejects them
+    all. (The fixed 1.5 m window holds one, the wrong one, and the fixed search closes one door off, as it did
+    before the second stage: a limit of the fixed search the second stage neither adds nor removes.)"""
     start = [np.array([0.8 * k - 1.0, 0.05 * math.sin(k), 0.0]) for k in range(10)]
     here = np.array([1.5, 0.1, 0.0])
     offset = [3.5, 0.0, 0.0]
     cfg = SlamConfig()
     slam = _long_loop(DOORS, start, here, offset, cfg, LOOSE, 4.0)
-    assert slam._loop_window(slam._loop_candidates(len(slam.graph.nodes) - 1, np.array(slam.graph.nodes),
-                                                   slam.pose, cfg.loop_radius)[2][0], False)[0] > 3.5
-    assert not slam._try_loop_closure() and slam.loop_closures == 0
-    fixed = dataclasses.replace(cfg, loop_window_max_xy=cfg.loop_window_xy, loop_window_max_yaw=cfg.loop_window_yaw)
-    capped = _long_loop(DOORS, start, here, offset, fixed, LOOSE, 4.0)
-    assert capped._try_loop_closure()  # the fixed window: one door pattern in sight, a closure one door off
-    i, _, z, _ = capped.graph.edges[capped._loop_edges[0]]
+    cur = len(slam.graph.nodes) - 1
+    pts = slam._match_points(slam.keyframes[cur].points.astype(float))
+    subs, anchors, covs, windows = slam._wide_loop_candidates(cur, np.array(slam.graph.nodes), slam.pose,
+                                                              cfg.loop_radius, False)
+    assert list(subs) == [0] and windows[0][0] > 3.5
+    assert slam._verified_closures(cur, pts, [(subs[0], anchors[0], *windows[0], covs[0])]) == []
+    assert slam._verified_closures(cur, pts, [(subs[0], anchors[0], cfg.loop_window_xy, cfg.loop_window_yaw,
+                                               None)])  # the fixed window: a closure one door off
+    assert slam._try_loop_closure() and slam.loop_closures_wide == 0
+    i, _, z, _ = slam.graph.edges[slam._loop_edges[0]]
     assert abs(compose(start[i], z)[0] - here[0]) > 3.0

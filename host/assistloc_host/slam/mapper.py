@@ -165,6 +165,8 @@ class Slam:
         self._last_loop_kf = -10**9
         self.loop_closures = 0  # closures added to the graph
         self.loop_rejected = 0  # verified matches that failed the chain gate or contradicted another one
+        self.loop_closures_wide = 0  # closures (attempts) the second stage found, beyond the fixed search
+        self.loop_rejected_wide = 0  # the second stage's verified matches that failed a gate or contradicted
         self._loop_edges: list[int] = []
         self._chain_edges: list[int] = []  # the graph's chain (match) edges
         self._solutions = 0  # solves applied (the nodes moved)
@@ -308,6 +310,7 @@ class Slam:
         return {
             "closures_added": added, "closures_kept": self.loop_closures_accepted,
             "closures_off": added - self.loop_closures_accepted, "closures_rejected": self.loop_rejected,
+            "closures_wide": self.loop_closures_wide, "closures_wide_rejected": self.loop_rejected_wide,
             "closure_chi2_over": int(np.sum(chi2[loop] > CHI2_3_999)),
             "closure_chi2_median": round(float(np.median(chi2[loop])), 2) if added else 0.0,
             "chain_chi2_per_dof": round(float(chi2[chain].sum() / (3 * max(1, chain.sum()))), 3),
@@ -497,46 +500,60 @@ class Slam:
         reach = float(np.median(np.hypot(*(pts - np.asarray(self.config.laser_pose[:2])).T))) if len(pts) else 0.0
         return max(self.config.loop_radius, reach)
 
-    def _path_covariances(self, cur: int, fresh: bool = True) -> np.ndarray:
+    def _path_covariances(self, cur: int) -> np.ndarray:
         """Covariance of keyframe cur's pose given each keyframe's (map frame), along the least uncertain path of
         chain edges and closures (PoseGraph.path_covariances, closures weighted as the last solve left them);
-        computed once per graph state. Not fresh: the last one computed will do, the keyframes since have none
-        (a prefetch's guess of the next attempt's candidates; a few ms a graph of 2,000 keyframes)."""
+        computed once per graph state (a few ms a graph of 2,000 keyframes)."""
         key = (cur, len(self.graph.edges), self._solutions)
-        if self._path_cov is not None and not fresh:
-            cov = self._path_cov[1]
-            return np.concatenate([cov, np.full((cur + 1 - len(cov), 3, 3), np.inf)])[:cur + 1]
         if self._path_cov is None or self._path_cov[0] != key:
             nodes = np.array(self.graph.nodes)
             self._path_cov = (key, self.graph.path_covariances(cur, np.r_[self._chain_edges, self._loop_edges],
                                                                nodes))
         return self._path_cov[1]
 
-    def _loop_candidates(self, cur: int, nodes: np.ndarray, pose: np.ndarray, radius: float, fresh: bool = True
-                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Submaps place recognition tries from keyframe cur at `pose` (given the node poses): at most two, those
-        whose centre may lie within `radius` of the robot given the uncertainty of cur relative to the submap's
-        first keyframe (the centre's distance beyond the radius, a Mahalanobis test along its direction against
-        that covariance, capped by the largest window), most likely first (then nearest); their anchors and those
-        covariances (fresh: see _path_covariances). Where the chain is certain this is the centres within
-        `radius`, nearest first."""
+    def _loop_candidates(self, cur: int, nodes: np.ndarray, pose: np.ndarray, radius: float
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """Submaps place recognition tries first from keyframe cur at `pose` (given the node poses), nearest
+        first: at most two, centres within `radius`; and their anchors."""
         cfg = self.config
         n_sub = min(cur - cfg.loop_min_gap, len(nodes)) // cfg.submap_keyframes
         if n_sub <= 0:
-            return np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3, 3))
+            return np.zeros(0, int), np.zeros((0, 3))
+        nodes = nodes[:n_sub * cfg.submap_keyframes]
+        centre = nodes[:, :2].reshape(n_sub, cfg.submap_keyframes, 2).mean(axis=1)
+        dist = np.hypot(centre[:, 0] - pose[0], centre[:, 1] - pose[1])
+        near = np.argsort(dist)[:2]
+        near = near[dist[near] <= radius]
+        return near, nodes[::cfg.submap_keyframes][near]
+
+    def _wide_loop_candidates(self, cur: int, nodes: np.ndarray, pose: np.ndarray, radius: float, recent: bool
+                              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The second stage's submaps from keyframe cur at `pose`, for an attempt the fixed search found nothing
+        in: at most two, those whose centre may lie within `radius` of the robot given the uncertainty of cur
+        relative to the submap's first keyframe (the centre's distance beyond the radius, a Mahalanobis test along
+        its direction against that covariance, capped by the largest window) and where that uncertainty reaches
+        beyond the fixed window (else the first stage has searched all it allows); most likely first (then
+        nearest). Their anchors, those covariances and the windows (m, rad) they size (_loop_window)."""
+        cfg = self.config
+        n_sub = min(cur - cfg.loop_min_gap, len(nodes)) // cfg.submap_keyframes
+        if n_sub <= 0:
+            return np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 2))
         nodes = nodes[:n_sub * cfg.submap_keyframes]
         centre = nodes[:, :2].reshape(n_sub, cfg.submap_keyframes, 2).mean(axis=1)
         delta = centre - pose[:2]
         dist = np.hypot(delta[:, 0], delta[:, 1])
-        cov = self._path_covariances(cur, fresh)[:n_sub * cfg.submap_keyframes:cfg.submap_keyframes]
+        cov = self._path_covariances(cur)[:n_sub * cfg.submap_keyframes:cfg.submap_keyframes]
         u = delta / np.maximum(dist, 1e-9)[:, None]
         var = np.einsum("ki,kij,kj->k", u, np.nan_to_num(cov[:, :2, :2], posinf=1e18), u)
         beyond = np.maximum(dist - radius, 0.0)
         m2 = beyond ** 2 / np.maximum(var, 1e-18)
-        ok = (m2 <= cfg.matcher.gate_chi2) & (beyond <= cfg.loop_window_max_xy)
-        near = np.lexsort((dist, m2))
-        near = near[ok[near]][:2]
-        return near, nodes[::cfg.submap_keyframes][near], cov[near]
+        ok = np.flatnonzero((m2 <= cfg.matcher.gate_chi2) & (beyond <= cfg.loop_window_max_xy))
+        windows = np.array([self._loop_window(cov[k], recent) for k in ok]).reshape(-1, 2)
+        wide = (windows[:, 0] > cfg.loop_window_xy) | (windows[:, 1] > cfg.loop_window_yaw)
+        ok, windows = ok[wide], windows[wide]
+        order = np.lexsort((dist[ok], m2[ok]))[:2]
+        near = ok[order]
+        return near, nodes[::cfg.submap_keyframes][near], cov[near], windows[order]
 
     def _loop_window(self, cov: np.ndarray, recent: bool) -> tuple[float, float]:
         """Correlative search half-widths (m, rad) for the uncertainty `cov` of the estimate relative to a submap:
@@ -561,7 +578,7 @@ class Slam:
             return
         nodes = np.array(self.graph.nodes)
         radius = self._loop_radius(self._match_points(self.keyframes[-1].points.astype(float)))
-        for s in self._loop_candidates(len(nodes) - 1, nodes, self.pose, radius, fresh=False)[0]:
+        for s in self._loop_candidates(len(nodes) - 1, nodes, self.pose, radius)[0]:
             if not self._submap_cached(int(s), nodes):
                 self._submap_fields(int(s), nodes)
                 return
@@ -628,48 +645,72 @@ class Slam:
         jac[:, 0, 2], jac[:, 1, 2], jac[:, 2, 2] = -lever[:, 1], lever[:, 0], 1.0
         return np.einsum("kij,kjl,kml->im", jac, cov, jac)
 
+    def _verified_closures(self, cur: int, pts: np.ndarray, tries) -> list | None:
+        """Place recognition of keyframe cur (match points `pts`) in each of `tries` (submap, anchor, window xy,
+        window yaw, path covariance or None): (submap's first keyframe, relative pose, covariance, implied current
+        pose) of the verified ones, or None if they contradict each other. The correction must fit the drift the
+        chain since the submap can have accumulated: a Mahalanobis test of the implied pose against the chain's
+        covariance plus the match's (in the map frame); one searched beyond the fixed window also against the path
+        covariance it was searched with. Two submaps that put the robot in different places cannot both be right,
+        and nothing here says which one is: both are dropped. Which closure to believe is the back end's call,
+        never "least motion wins". Failures are counted in loop_rejected (first stage) or loop_rejected_wide."""
+        cfg = self.config
+        found = []
+        for sub, anchor, window, window_yaw, path_cov in tries:
+            m = self._match_submap(int(sub), anchor, pts, window, window_yaw)
+            if m is None:
+                continue
+            implied = compose(anchor, m[0])
+            k0 = int(sub) * cfg.submap_keyframes
+            c, s_ = math.cos(anchor[2]), math.sin(anchor[2])
+            rot = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+            match_cov = rot @ m[1] @ rot.T
+            gates = [self._chain_covariance(k0, cur) + match_cov]
+            if path_cov is not None:
+                gates.append(path_cov + match_cov)
+            if any(mahalanobis2(implied - self.pose, g) > cfg.matcher.gate_chi2 for g in gates):
+                if path_cov is None:
+                    self.loop_rejected += 1
+                else:
+                    self.loop_rejected_wide += 1
+                continue
+            found.append((k0, m[0], m[1], implied))
+        if any(math.hypot(a[3][0] - b[3][0], a[3][1] - b[3][1]) > cfg.loop_agreement
+               for a in found for b in found):
+            if tries and tries[0][4] is None:
+                self.loop_rejected += len(found)
+            else:
+                self.loop_rejected_wide += len(found)
+            return None
+        return found
+
     def _try_loop_closure(self) -> bool:
         cfg = self.config
         cur = len(self.graph.nodes) - 1
         if cur % cfg.loop_every or cur - self._last_loop_kf < cfg.loop_every:
             return False
         pts = self._match_points(self.keyframes[cur].points.astype(float))
-        subs, anchors, covs = self._loop_candidates(cur, np.array(self.graph.nodes), self.pose,
-                                                    self._loop_radius(pts))
-        if not len(subs):
-            return False
-        # Shortly after a closure the estimate is already corrected: a small window is searched, unless the path
-        # covariance says the estimate may be farther off.
+        nodes = np.array(self.graph.nodes)
+        radius = self._loop_radius(pts)
+        # First stage: the submaps whose centre is within reach, nearest first, in the fixed window (exhaustive
+        # search). Shortly after a closure the estimate is already corrected: a smaller window is searched.
         recent = cur - self._last_loop_kf <= cfg.loop_recent
-        found = []  # (submap's first keyframe, relative pose, covariance, implied current pose) of the verified ones
-        for sub, anchor, path_cov in zip(subs, anchors, covs):
-            self._loop_work = True
-            window, window_yaw = self._loop_window(path_cov, recent)
-            m = self._match_submap(int(sub), anchor, pts, window, window_yaw)
-            if m is None:
-                continue
-            implied = compose(anchor, m[0])
-            # The correction must fit the drift the chain since the submap can have accumulated: a Mahalanobis
-            # test of the implied pose against the chain's covariance plus the match's (in the map frame); one
-            # found beyond the fixed window also against the path covariance it was searched with.
-            k0 = int(sub) * cfg.submap_keyframes
-            c, s_ = math.cos(anchor[2]), math.sin(anchor[2])
-            rot = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
-            match_cov = rot @ m[1] @ rot.T
-            gates = [self._chain_covariance(k0, cur) + match_cov]
-            if window > cfg.loop_window_xy or window_yaw > cfg.loop_window_yaw:
-                gates.append(path_cov + match_cov)
-            if any(mahalanobis2(implied - self.pose, g) > cfg.matcher.gate_chi2 for g in gates):
-                self.loop_rejected += 1
-                continue
-            found.append((k0, m[0], m[1], implied))
+        subs, anchors = self._loop_candidates(cur, nodes, self.pose, radius)
+        window = cfg.loop_recent_max_correction + 0.2 if recent else cfg.loop_window_xy
+        self._loop_work = self._loop_work or bool(len(subs))
+        found = self._verified_closures(cur, pts, [(s, a, window, cfg.loop_window_yaw, None)
+                                                   for s, a in zip(subs, anchors)])
+        wide = False
+        if found == []:
+            # Second stage, only where the first found nothing: the submaps the graph's path covariance says the
+            # estimate may be beyond the fixed window of (or the reach from), in a window sized to it (branch and
+            # bound, stricter margin, the path covariance's gate). Its work is the scan's extra: the solve and
+            # prefetch keep the first stage's schedule, so where it accepts nothing the run is the fixed search's.
+            subs, anchors, covs, windows = self._wide_loop_candidates(cur, nodes, self.pose, radius, recent)
+            found = self._verified_closures(cur, pts, [(s, a, w[0], w[1], c)
+                                                       for s, a, c, w in zip(subs, anchors, covs, windows)])
+            wide = True
         if not found:
-            return False
-        # Two submaps that put the robot in different places cannot both be right, and nothing here says which
-        # one is: both are dropped. Which closure to believe is the back end's call, never "least motion wins".
-        if any(math.hypot(a[3][0] - b[3][0], a[3][1] - b[3][1]) > cfg.loop_agreement
-               for a in found for b in found):
-            self.loop_rejected += len(found)
             return False
         floor = np.diag([cfg.edge_sigma_xy ** 2, cfg.edge_sigma_xy ** 2, cfg.edge_sigma_yaw ** 2])
         for k0, rel0, cov0, _ in found:
@@ -678,6 +719,7 @@ class Slam:
             info = np.linalg.inv(edge_covariance(cov, rel[2]) + floor)
             self.add_loop_edge(k, cur, rel, info)
         self.loop_closures += 1
+        self.loop_closures_wide += int(wide)
         self._last_loop_kf = cur
         # The solve and the map rebuild are spread over the next scans (bounded work each, keyed on scans, so runs
         # repeat); the scans keep matching in the frame they started in until the result is applied.
