@@ -175,6 +175,25 @@ def test_a_closure_the_fixed_search_finds_is_todays() -> None:
     np.testing.assert_array_equal(slam.graph.edges[-1][3], capped.graph.edges[-1][3])
 
 
+def test_second_stage_leaves_a_correction_within_the_fixed_window_to_the_first() -> None:
+    """A match the second stage's large window finds with a correction inside the fixed window is not its closure
+    (the first stage's candidates and search decide there): the same submap and match searched as the first stage
+    does is verified."""
+    here = np.array([0.4, -0.3, 0.1])
+    cfg = SlamConfig()
+    slam = _long_loop(HALL, START, here, [0.6, -0.3, 0.05], cfg, LOOSE)
+    cur = len(slam.graph.nodes) - 1
+    pts = slam._match_points(slam.keyframes[cur].points.astype(float))
+    nodes = np.array(slam.graph.nodes)
+    anchor, cov = nodes[0], slam._path_covariances(cur)[0]
+    window = slam._loop_window(cov, False)
+    assert window[0] > cfg.loop_window_xy
+    first = slam._verified_closures(cur, pts, [(0, anchor, cfg.loop_window_xy, cfg.loop_window_yaw, None)])
+    assert len(first) == 1 and math.hypot(*(first[0][3][:2] - here[:2])) < 0.1
+    assert slam._verified_closures(cur, pts, [(0, anchor, *window, cov)]) == []
+    assert slam.loop_rejected == slam.loop_rejected_wide == 0
+
+
 def test_certain_chain_has_no_second_stage() -> None:
     """Where the chain is certain the search is today's only: the fixed search's candidates are the centres within
     the radius, and the second stage has none (its window would be the fixed one), the start's centre 7 m off

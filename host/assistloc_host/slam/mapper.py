@@ -650,10 +650,13 @@ class Slam:
         window yaw, path covariance or None): (submap's first keyframe, relative pose, covariance, implied current
         pose) of the verified ones, or None if they contradict each other. The correction must fit the drift the
         chain since the submap can have accumulated: a Mahalanobis test of the implied pose against the chain's
-        covariance plus the match's (in the map frame); one searched beyond the fixed window also against the path
-        covariance it was searched with. Two submaps that put the robot in different places cannot both be right,
-        and nothing here says which one is: both are dropped. Which closure to believe is the back end's call,
-        never "least motion wins". Failures are counted in loop_rejected (first stage) or loop_rejected_wide."""
+        covariance plus the match's (in the map frame). One searched with a path covariance (the second stage) must
+        also pass that test against it, and its correction must lie beyond the fixed window: the second stage is
+        for an estimate farther off than the first searches, and within that window the first stage's candidates
+        and search decide, as before the second existed. Two submaps that put the robot in different places cannot
+        both be right, and nothing here says which one is: both are dropped. Which closure to believe is the back
+        end's call, never "least motion wins". Failures are counted in loop_rejected (first stage) or
+        loop_rejected_wide (second; a correction within the fixed window is not counted)."""
         cfg = self.config
         found = []
         for sub, anchor, window, window_yaw, path_cov in tries:
@@ -668,7 +671,11 @@ class Slam:
             gates = [self._chain_covariance(k0, cur) + match_cov]
             if path_cov is not None:
                 gates.append(path_cov + match_cov)
-            if any(mahalanobis2(implied - self.pose, g) > cfg.matcher.gate_chi2 for g in gates):
+            d = implied - self.pose
+            if path_cov is not None and (math.hypot(d[0], d[1]) <= cfg.loop_window_xy
+                                         and abs(wrap(d[2])) <= cfg.loop_window_yaw):
+                continue  # within the fixed window: the first stage's to find, not the second's (not counted)
+            if any(mahalanobis2(d, g) > cfg.matcher.gate_chi2 for g in gates):
                 if path_cov is None:
                     self.loop_rejected += 1
                 else:
