@@ -115,6 +115,8 @@ def _long_loop(world: World, start: list[np.ndarray], here: np.ndarray, offset, 
 
 START = [np.array([0.3 * k - 1.5, 0.1 * math.sin(k), 0.05 * k]) for k in range(10)]
 LOOSE = np.diag([0.03 ** 2, 0.03 ** 2, 0.02 ** 2])  # a chain that drifts 1-2 m round 80 m
+# looser than the fixed window, not than the largest: the gate's reach after the loop is 5.0 m (1.2 m sigma along x)
+DRIFTING = 0.12 * LOOSE
 
 
 def _windows(slam: Slam) -> list[tuple[float, float]]:
@@ -131,14 +133,14 @@ def _windows(slam: Slam) -> list[tuple[float, float]]:
 
 
 def test_long_loop_closes_beyond_the_fixed_window() -> None:
-    """Back at the start after a long loop, the estimate is 3.5 m off: beyond the fixed 1.5 m window, within what the
-    chain's uncertainty allows. The fixed search finds nothing; the second stage's window, sized by the path
-    covariance, finds the place and the closure puts the robot where it is; with the window capped at the fixed one
-    no closure is found."""
+    """Back at the start after a long loop, the estimate is 3.6 m off (along the chain's least certain direction):
+    beyond the fixed 1.5 m window, within what the chain's uncertainty allows. The fixed search finds nothing; the
+    second stage's window, sized by the path covariance, finds the place and the closure puts the robot where it
+    is; with the window capped at the fixed one no closure is found."""
     here = np.array([0.4, -0.3, 0.1])
-    offset = [3.5, -0.5, 0.1]
+    offset = [-3.6, -0.05, -0.13]
     cfg = SlamConfig()
-    slam = _long_loop(HALL, START, here, offset, cfg, LOOSE)
+    slam = _long_loop(HALL, START, here, offset, cfg, DRIFTING)
     cur = len(slam.graph.nodes) - 1
     assert cur % cfg.loop_every == 0
     subs, _, _, windows = slam._wide_loop_candidates(cur, np.array(slam.graph.nodes), slam.pose, cfg.loop_radius,
@@ -151,7 +153,7 @@ def test_long_loop_closes_beyond_the_fixed_window() -> None:
     implied = compose(START[i], z)
     assert j == cur and math.hypot(*(implied[:2] - here[:2])) < 0.1 and abs(implied[2] - here[2]) < 0.02
     fixed = dataclasses.replace(cfg, loop_window_max_xy=cfg.loop_window_xy, loop_window_max_yaw=cfg.loop_window_yaw)
-    capped = _long_loop(HALL, START, here, offset, fixed, LOOSE)
+    capped = _long_loop(HALL, START, here, offset, fixed, DRIFTING)
     assert not capped._try_loop_closure() and capped.loop_closures == 0
 
 
@@ -209,10 +211,22 @@ def test_certain_chain_has_no_second_stage() -> None:
     nodes = np.array(far.graph.nodes)
     assert not len(far._loop_candidates(cur, nodes, far.pose, cfg.loop_radius)[0])
     assert not len(far._wide_loop_candidates(cur, nodes, far.pose, cfg.loop_radius, False)[0])
-    loose = _long_loop(HALL, START, np.array([7.0, 0.0, 0.1]), [0.0, 0.0, 0.0], cfg, LOOSE)
+    loose = _long_loop(HALL, START, np.array([7.0, 0.0, 0.1]), [0.0, 0.0, 0.0], cfg, DRIFTING)
     nodes = np.array(loose.graph.nodes)
     assert not len(loose._loop_candidates(cur, nodes, loose.pose, cfg.loop_radius)[0])
     assert list(loose._wide_loop_candidates(cur, nodes, loose.pose, cfg.loop_radius, False)[0]) == [0]
+
+
+def test_no_second_stage_where_the_largest_window_cannot_hold_the_uncertainty() -> None:
+    """A chain so loose that the gate's reach exceeds the largest window: the window could not hold the true pose,
+    so there is no second stage (the long loop of test_long_loop_closes_beyond_the_fixed_window stays open)."""
+    cfg = SlamConfig()
+    slam = _long_loop(HALL, START, np.array([0.4, -0.3, 0.1]), [-3.6, -0.05, -0.13], cfg, LOOSE)
+    cur = len(slam.graph.nodes) - 1
+    nodes = np.array(slam.graph.nodes)
+    assert not slam._window_covers(slam._path_covariances(cur)[0])
+    assert not len(slam._wide_loop_candidates(cur, nodes, slam.pose, cfg.loop_radius, False)[0])
+    assert not slam._try_loop_closure() and slam.loop_closures == 0
 
 
 # A corridor with a door recess every 3.5 m: each door looks like the next (the aliasing of the issue's original
@@ -231,7 +245,7 @@ def test_aliased_corridor_is_rejected_by_the_second_stage() -> None:
     here = np.array([1.5, 0.1, 0.0])
     offset = [3.5, 0.0, 0.0]
     cfg = SlamConfig()
-    slam = _long_loop(DOORS, start, here, offset, cfg, LOOSE, 4.0)
+    slam = _long_loop(DOORS, start, here, offset, cfg, DRIFTING, 4.0)
     cur = len(slam.graph.nodes) - 1
     pts = slam._match_points(slam.keyframes[cur].points.astype(float))
     subs, anchors, covs, windows = slam._wide_loop_candidates(cur, np.array(slam.graph.nodes), slam.pose,

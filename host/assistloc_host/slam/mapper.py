@@ -532,8 +532,8 @@ class Slam:
         in: at most two, those whose centre may lie within `radius` of the robot given the uncertainty of cur
         relative to the submap's first keyframe (the centre's distance beyond the radius, a Mahalanobis test along
         its direction against that covariance, capped by the largest window) and where that uncertainty reaches
-        beyond the fixed window (else the first stage has searched all it allows); most likely first (then
-        nearest). Their anchors, those covariances and the windows (m, rad) they size (_loop_window)."""
+        beyond the fixed window (else the first stage has searched all it allows) but not beyond the largest
+        (_window_covers); most likely first (then nearest). Their anchors, those covariances and the windows (m, rad) they size (_loop_window)."""
         cfg = self.config
         n_sub = min(cur - cfg.loop_min_gap, len(nodes)) // cfg.submap_keyframes
         if n_sub <= 0:
@@ -550,10 +550,23 @@ class Slam:
         ok = np.flatnonzero((m2 <= cfg.matcher.gate_chi2) & (beyond <= cfg.loop_window_max_xy))
         windows = np.array([self._loop_window(cov[k], recent) for k in ok]).reshape(-1, 2)
         wide = (windows[:, 0] > cfg.loop_window_xy) | (windows[:, 1] > cfg.loop_window_yaw)
+        # A window capped below the uncertainty's reach need not hold the true pose: its best is then the best of
+        # wrong places, so the second stage searches only where the window covers the reach.
+        wide &= np.array([self._window_covers(cov[k]) for k in ok], bool).reshape(-1)
         ok, windows = ok[wide], windows[wide]
         order = np.lexsort((dist[ok], m2[ok]))[:2]
         near = ok[order]
         return near, nodes[::cfg.submap_keyframes][near], cov[near], windows[order]
+
+    def _window_covers(self, cov: np.ndarray) -> bool:
+        """The largest window (loop_window_max_*) holds the gate's reach of the uncertainty `cov` (sqrt(gate_chi2)
+        sigma on the largest axis, and in yaw)."""
+        cfg = self.config
+        if not np.all(np.isfinite(cov)):
+            return False
+        k2 = cfg.matcher.gate_chi2
+        return (k2 * float(np.linalg.eigvalsh(cov[:2, :2]).max()) <= cfg.loop_window_max_xy ** 2
+                and k2 * float(cov[2, 2]) <= cfg.loop_window_max_yaw ** 2)
 
     def _loop_window(self, cov: np.ndarray, recent: bool) -> tuple[float, float]:
         """Correlative search half-widths (m, rad) for the uncertainty `cov` of the estimate relative to a submap:
