@@ -71,13 +71,15 @@ class SlamConfig:
     loop_min_gap: int = 40  # a submap must end this many keyframes before the current one
     # Submaps whose centre is within this distance of the estimate are candidates (m), or within the scan's reach (the
     # median range of its match points) where that is farther: in an open hall a scan sees a place from 6-10 m off.
-    # Farther ones too where the uncertainty of the estimate relative to the submap (the graph's path covariance,
+    # Where the fixed search (these candidates, the window below) finds no verified closure, a second stage tries
+    # farther ones too where the uncertainty of the estimate relative to the submap (the graph's path covariance,
     # PoseGraph.path_covariances) leaves their centre within that reach (Mahalanobis, the matcher's gate_chi2).
     loop_radius: float = 4.0
-    loop_window_xy: float = 1.5  # correlative search half-width around the estimate (m), at least ...
+    loop_window_xy: float = 1.5  # correlative search half-width around the estimate (m)
     loop_window_yaw: float = 0.2  # (rad)
-    # ... or as far as that uncertainty reaches (the gate's sqrt(gate_chi2) sigma), up to this (m, rad): beyond
-    # it the search is searched by branch and bound (loop_search.py) and its verification is stricter.
+    # The second stage's window: as far as that uncertainty reaches (the gate's sqrt(gate_chi2) sigma), where that
+    # is beyond the fixed window and within this (m, rad); searched by branch and bound (loop_search.py), its
+    # verification stricter, its correction beyond the fixed window.
     loop_window_max_xy: float = 5.0
     loop_window_max_yaw: float = 0.5
     loop_min_score: float = 0.6
@@ -533,7 +535,8 @@ class Slam:
         relative to the submap's first keyframe (the centre's distance beyond the radius, a Mahalanobis test along
         its direction against that covariance, capped by the largest window) and where that uncertainty reaches
         beyond the fixed window (else the first stage has searched all it allows) but not beyond the largest
-        (_window_covers); most likely first (then nearest). Their anchors, those covariances and the windows (m, rad) they size (_loop_window)."""
+        (_window_covers); most likely first (then nearest). Their anchors, those covariances and the windows (m,
+        rad) they size (_loop_window)."""
         cfg = self.config
         n_sub = min(cur - cfg.loop_min_gap, len(nodes)) // cfg.submap_keyframes
         if n_sub <= 0:
