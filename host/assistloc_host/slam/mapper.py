@@ -9,6 +9,7 @@ import numpy as np
 
 from assistloc_host.slam.geometry import compose, relative, transform_points, wrap
 from assistloc_host.slam.grid import OccupancyGrid, incidence_sin
+from assistloc_host.slam.loop_search import branch_and_bound_search, window_poses
 from assistloc_host.slam.matcher import (MatcherConfig, ScanMatcher, correlative_search, gauss_newton,
                                          mahalanobis2, scan_information, score_overlap)
 from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
@@ -70,9 +71,17 @@ class SlamConfig:
     loop_min_gap: int = 40  # a submap must end this many keyframes before the current one
     # Submaps whose centre is within this distance of the estimate are candidates (m), or within the scan's reach (the
     # median range of its match points) where that is farther: in an open hall a scan sees a place from 6-10 m off.
+    # Where the fixed search (these candidates, the window below) finds no verified closure, a second stage tries
+    # farther ones too where the uncertainty of the estimate relative to the submap (the graph's path covariance,
+    # PoseGraph.path_covariances) leaves their centre within that reach (Mahalanobis, the matcher's gate_chi2).
     loop_radius: float = 4.0
     loop_window_xy: float = 1.5  # correlative search half-width around the estimate (m)
     loop_window_yaw: float = 0.2  # (rad)
+    # The second stage's window: as far as that uncertainty reaches (the gate's sqrt(gate_chi2) sigma), where that
+    # is beyond the fixed window and within this (m, rad); searched by branch and bound (loop_search.py), its
+    # verification stricter, its correction beyond the fixed window.
+    loop_window_max_xy: float = 5.0
+    loop_window_max_yaw: float = 0.5
     loop_min_score: float = 0.6
     loop_min_overlap: float = 0.5  # at least half the scan must land in the submap's known space
     loop_min_margin: float = 0.03  # best minus runner-up correlative score (mean per point) below this rejects
@@ -158,7 +167,12 @@ class Slam:
         self._last_loop_kf = -10**9
         self.loop_closures = 0  # closures added to the graph
         self.loop_rejected = 0  # verified matches that failed the chain gate or contradicted another one
+        self.loop_closures_wide = 0  # closures (attempts) the second stage found, beyond the fixed search
+        self.loop_rejected_wide = 0  # the second stage's verified matches that failed a gate or contradicted
         self._loop_edges: list[int] = []
+        self._chain_edges: list[int] = []  # the graph's chain (match) edges
+        self._solutions = 0  # solves applied (the nodes moved)
+        self._path_cov: tuple[tuple[int, int, int], np.ndarray] | None = None  # (graph state, path_covariances)
         self._chain_cov: list[np.ndarray] = []  # covariance of the chain edge into keyframe k + 1 (its frame)
         self.fallbacks = 0
         self.rejections = 0  # scans whose match failed the gate against the odometry prediction
@@ -298,6 +312,7 @@ class Slam:
         return {
             "closures_added": added, "closures_kept": self.loop_closures_accepted,
             "closures_off": added - self.loop_closures_accepted, "closures_rejected": self.loop_rejected,
+            "closures_wide": self.loop_closures_wide, "closures_wide_rejected": self.loop_rejected_wide,
             "closure_chi2_over": int(np.sum(chi2[loop] > CHI2_3_999)),
             "closure_chi2_median": round(float(np.median(chi2[loop])), 2) if added else 0.0,
             "chain_chi2_per_dof": round(float(chi2[chain].sum() / (3 * max(1, chain.sum()))), 3),
@@ -397,7 +412,7 @@ class Slam:
         if k > 0:
             info = self._chain_information(k - 1)
             self._chain_cov.append(np.linalg.inv(info))
-            self.graph.add_edge(k - 1, k, relative(self.graph.nodes[k - 1], self.pose), info)
+            self._chain_edges.append(self.graph.add_edge(k - 1, k, relative(self.graph.nodes[k - 1], self.pose), info))
             # The odometry since the last keyframe as an edge of its own: a match that slid to a wrongly fitting
             # place is then contested in the graph by what the wheels measured, and a closure's correction can
             # go where the two disagree.
@@ -487,10 +502,21 @@ class Slam:
         reach = float(np.median(np.hypot(*(pts - np.asarray(self.config.laser_pose[:2])).T))) if len(pts) else 0.0
         return max(self.config.loop_radius, reach)
 
+    def _path_covariances(self, cur: int) -> np.ndarray:
+        """Covariance of keyframe cur's pose given each keyframe's (map frame), along the least uncertain path of
+        chain edges and closures (PoseGraph.path_covariances, closures weighted as the last solve left them);
+        computed once per graph state (a few ms a graph of 2,000 keyframes)."""
+        key = (cur, len(self.graph.edges), self._solutions)
+        if self._path_cov is None or self._path_cov[0] != key:
+            nodes = np.array(self.graph.nodes)
+            self._path_cov = (key, self.graph.path_covariances(cur, np.r_[self._chain_edges, self._loop_edges],
+                                                               nodes))
+        return self._path_cov[1]
+
     def _loop_candidates(self, cur: int, nodes: np.ndarray, pose: np.ndarray, radius: float
                          ) -> tuple[np.ndarray, np.ndarray]:
-        """Submaps place recognition tries from keyframe cur at `pose` (given the node poses), nearest first: at
-        most two, centres within `radius`; and their anchors."""
+        """Submaps place recognition tries first from keyframe cur at `pose` (given the node poses), nearest
+        first: at most two, centres within `radius`; and their anchors."""
         cfg = self.config
         n_sub = min(cur - cfg.loop_min_gap, len(nodes)) // cfg.submap_keyframes
         if n_sub <= 0:
@@ -501,6 +527,63 @@ class Slam:
         near = np.argsort(dist)[:2]
         near = near[dist[near] <= radius]
         return near, nodes[::cfg.submap_keyframes][near]
+
+    def _wide_loop_candidates(self, cur: int, nodes: np.ndarray, pose: np.ndarray, radius: float, recent: bool
+                              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The second stage's submaps from keyframe cur at `pose`, for an attempt the fixed search found nothing
+        in: at most two, those whose centre may lie within `radius` of the robot given the uncertainty of cur
+        relative to the submap's first keyframe (the centre's distance beyond the radius, a Mahalanobis test along
+        its direction against that covariance, capped by the largest window) and where that uncertainty reaches
+        beyond the fixed window (else the first stage has searched all it allows) but not beyond the largest
+        (_window_covers); most likely first (then nearest). Their anchors, those covariances and the windows (m,
+        rad) they size (_loop_window)."""
+        cfg = self.config
+        n_sub = min(cur - cfg.loop_min_gap, len(nodes)) // cfg.submap_keyframes
+        if n_sub <= 0:
+            return np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 2))
+        nodes = nodes[:n_sub * cfg.submap_keyframes]
+        centre = nodes[:, :2].reshape(n_sub, cfg.submap_keyframes, 2).mean(axis=1)
+        delta = centre - pose[:2]
+        dist = np.hypot(delta[:, 0], delta[:, 1])
+        cov = self._path_covariances(cur)[:n_sub * cfg.submap_keyframes:cfg.submap_keyframes]
+        u = delta / np.maximum(dist, 1e-9)[:, None]
+        var = np.einsum("ki,kij,kj->k", u, np.nan_to_num(cov[:, :2, :2], posinf=1e18), u)
+        beyond = np.maximum(dist - radius, 0.0)
+        m2 = beyond ** 2 / np.maximum(var, 1e-18)
+        ok = np.flatnonzero((m2 <= cfg.matcher.gate_chi2) & (beyond <= cfg.loop_window_max_xy))
+        windows = np.array([self._loop_window(cov[k], recent) for k in ok]).reshape(-1, 2)
+        wide = (windows[:, 0] > cfg.loop_window_xy) | (windows[:, 1] > cfg.loop_window_yaw)
+        # A window capped below the uncertainty's reach need not hold the true pose: its best is then the best of
+        # wrong places, so the second stage searches only where the window covers the reach.
+        wide &= np.array([self._window_covers(cov[k]) for k in ok], bool).reshape(-1)
+        ok, windows = ok[wide], windows[wide]
+        order = np.lexsort((dist[ok], m2[ok]))[:2]
+        near = ok[order]
+        return near, nodes[::cfg.submap_keyframes][near], cov[near], windows[order]
+
+    def _window_covers(self, cov: np.ndarray) -> bool:
+        """The largest window (loop_window_max_*) holds the gate's reach of the uncertainty `cov` (sqrt(gate_chi2)
+        sigma on the largest axis, and in yaw)."""
+        cfg = self.config
+        if not np.all(np.isfinite(cov)):
+            return False
+        k2 = cfg.matcher.gate_chi2
+        return (k2 * float(np.linalg.eigvalsh(cov[:2, :2]).max()) <= cfg.loop_window_max_xy ** 2
+                and k2 * float(cov[2, 2]) <= cfg.loop_window_max_yaw ** 2)
+
+    def _loop_window(self, cov: np.ndarray, recent: bool) -> tuple[float, float]:
+        """Correlative search half-widths (m, rad) for the uncertainty `cov` of the estimate relative to a submap:
+        as far as the gate reaches (sqrt(gate_chi2) sigma on the largest axis), at least the fixed window (the
+        smaller one shortly after a closure), at most loop_window_max_*."""
+        cfg = self.config
+        k2 = cfg.matcher.gate_chi2
+        xy = cfg.loop_recent_max_correction + 0.2 if recent else cfg.loop_window_xy
+        if not np.all(np.isfinite(cov)):
+            return cfg.loop_window_max_xy, cfg.loop_window_max_yaw
+        reach_xy = math.sqrt(k2 * max(float(np.linalg.eigvalsh(cov[:2, :2]).max()), 0.0))
+        reach_yaw = math.sqrt(k2 * max(float(cov[2, 2]), 0.0))
+        return (min(max(xy, reach_xy), cfg.loop_window_max_xy),
+                min(max(cfg.loop_window_yaw, reach_yaw), cfg.loop_window_max_yaw))
 
     def _prefetch_submap(self) -> None:
         """Build the fields of one submap the next place recognition will likely try (a nearest candidate not
@@ -516,19 +599,30 @@ class Slam:
                 self._submap_fields(int(s), nodes)
                 return
 
-    def _match_submap(self, sub: int, anchor: np.ndarray, pts: np.ndarray,
-                      window: float) -> tuple[np.ndarray, np.ndarray] | None:
+    def _match_submap(self, sub: int, anchor: np.ndarray, pts: np.ndarray, window: float,
+                      window_yaw: float) -> tuple[np.ndarray, np.ndarray] | None:
         """Place recognition: the current scan's pose in submap `sub`'s frame and its covariance, or None if not
         found for sure. Two independent checks: the correlative search's best must stand out from any pose farther
         than its exclusion radius on two resolutions (no aliasing), and the refined match must fit the submap's known
-        space well over most of the scan."""
+        space well over most of the scan.
+
+        A window larger than the fixed one is searched by branch and bound (same best pose, same aliasing test),
+        and its best must stand out by more: the best of N wrong poses rises with the window as the maximum of N
+        noisy scores does, about sqrt(2 ln N) spreads, so the margin grows by sqrt(ln N / ln N_fixed)."""
         cfg = self.config
         fields = self._submap_fields(sub)
         guess = relative(anchor, self.pose)
         few = pts[:: max(1, len(pts) // 180)]
-        seed, best, runner_up = correlative_search(fields[-1], few, guess, window, cfg.loop_window_yaw)
+        margin = cfg.loop_min_margin
+        if window > cfg.loop_window_xy or window_yaw > cfg.loop_window_yaw:
+            cell, rmax = fields[-1].cell, float(np.hypot(few[:, 0], few[:, 1]).max())
+            margin *= math.sqrt(math.log(window_poses(cell, rmax, window, window_yaw))
+                                / math.log(window_poses(cell, rmax, cfg.loop_window_xy, cfg.loop_window_yaw)))
+            seed, best, runner_up = branch_and_bound_search(fields[-1], few, guess, window, window_yaw, 0.3, margin)
+        else:
+            seed, best, runner_up = correlative_search(fields[-1], few, guess, window, window_yaw)
         seed2, best2, runner_up2 = correlative_search(fields[1], few, seed, 0.5, 0.05)
-        if best - runner_up < cfg.loop_min_margin or best2 - runner_up2 < cfg.loop_min_margin:
+        if best - runner_up < margin or best2 - runner_up2 < margin:
             return None  # another place in the window fits almost as well: aliasing, not recognition
         rel, _ = gauss_newton(fields, pts, seed2, cfg.matcher)
         sc, overlap = score_overlap(fields[0], pts, rel)
@@ -567,42 +661,79 @@ class Slam:
         jac[:, 0, 2], jac[:, 1, 2], jac[:, 2, 2] = -lever[:, 1], lever[:, 0], 1.0
         return np.einsum("kij,kjl,kml->im", jac, cov, jac)
 
+    def _verified_closures(self, cur: int, pts: np.ndarray, tries) -> list | None:
+        """Place recognition of keyframe cur (match points `pts`) in each of `tries` (submap, anchor, window xy,
+        window yaw, path covariance or None): (submap's first keyframe, relative pose, covariance, implied current
+        pose) of the verified ones, or None if they contradict each other. The correction must fit the drift the
+        chain since the submap can have accumulated: a Mahalanobis test of the implied pose against the chain's
+        covariance plus the match's (in the map frame). One searched with a path covariance (the second stage) must
+        also pass that test against it, and its correction must lie beyond the fixed window: the second stage is
+        for an estimate farther off than the first searches, and within that window the first stage's candidates
+        and search decide, as before the second existed. Two submaps that put the robot in different places cannot
+        both be right, and nothing here says which one is: both are dropped. Which closure to believe is the back
+        end's call, never "least motion wins". Failures are counted in loop_rejected (first stage) or
+        loop_rejected_wide (second; a correction within the fixed window is not counted)."""
+        cfg = self.config
+        found = []
+        for sub, anchor, window, window_yaw, path_cov in tries:
+            m = self._match_submap(int(sub), anchor, pts, window, window_yaw)
+            if m is None:
+                continue
+            implied = compose(anchor, m[0])
+            k0 = int(sub) * cfg.submap_keyframes
+            c, s_ = math.cos(anchor[2]), math.sin(anchor[2])
+            rot = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+            match_cov = rot @ m[1] @ rot.T
+            gates = [self._chain_covariance(k0, cur) + match_cov]
+            if path_cov is not None:
+                gates.append(path_cov + match_cov)
+            d = implied - self.pose
+            if path_cov is not None and (math.hypot(d[0], d[1]) <= cfg.loop_window_xy
+                                         and abs(wrap(d[2])) <= cfg.loop_window_yaw):
+                continue  # within the fixed window: the first stage's to find, not the second's (not counted)
+            if any(mahalanobis2(d, g) > cfg.matcher.gate_chi2 for g in gates):
+                if path_cov is None:
+                    self.loop_rejected += 1
+                else:
+                    self.loop_rejected_wide += 1
+                continue
+            found.append((k0, m[0], m[1], implied))
+        if any(math.hypot(a[3][0] - b[3][0], a[3][1] - b[3][1]) > cfg.loop_agreement
+               for a in found for b in found):
+            if tries and tries[0][4] is None:
+                self.loop_rejected += len(found)
+            else:
+                self.loop_rejected_wide += len(found)
+            return None
+        return found
+
     def _try_loop_closure(self) -> bool:
         cfg = self.config
         cur = len(self.graph.nodes) - 1
         if cur % cfg.loop_every or cur - self._last_loop_kf < cfg.loop_every:
             return False
         pts = self._match_points(self.keyframes[cur].points.astype(float))
-        subs, anchors = self._loop_candidates(cur, np.array(self.graph.nodes), self.pose, self._loop_radius(pts))
-        if not len(subs):
-            return False
+        nodes = np.array(self.graph.nodes)
+        radius = self._loop_radius(pts)
+        # First stage: the submaps whose centre is within reach, nearest first, in the fixed window (exhaustive
+        # search). Shortly after a closure the estimate is already corrected: a smaller window is searched.
         recent = cur - self._last_loop_kf <= cfg.loop_recent
-        # Shortly after a closure the estimate is already corrected: a small window is searched.
+        subs, anchors = self._loop_candidates(cur, nodes, self.pose, radius)
         window = cfg.loop_recent_max_correction + 0.2 if recent else cfg.loop_window_xy
-        found = []  # (submap's first keyframe, relative pose, covariance, implied current pose) of the verified ones
-        for sub, anchor in zip(subs, anchors):
-            self._loop_work = True
-            m = self._match_submap(int(sub), anchor, pts, window)
-            if m is None:
-                continue
-            implied = compose(anchor, m[0])
-            # The correction must fit the drift the chain since the submap can have accumulated: a Mahalanobis
-            # test of the implied pose against the chain's covariance plus the match's (in the map frame).
-            k0 = int(sub) * cfg.submap_keyframes
-            c, s_ = math.cos(anchor[2]), math.sin(anchor[2])
-            rot = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
-            gate = self._chain_covariance(k0, cur) + rot @ m[1] @ rot.T
-            if mahalanobis2(implied - self.pose, gate) > cfg.matcher.gate_chi2:
-                self.loop_rejected += 1
-                continue
-            found.append((k0, m[0], m[1], implied))
+        self._loop_work = self._loop_work or bool(len(subs))
+        found = self._verified_closures(cur, pts, [(s, a, window, cfg.loop_window_yaw, None)
+                                                   for s, a in zip(subs, anchors)])
+        wide = False
+        if found == []:
+            # Second stage, only where the first found nothing: the submaps the graph's path covariance says the
+            # estimate may be beyond the fixed window of (or the reach from), in a window sized to it (branch and
+            # bound, stricter margin, the path covariance's gate). Its work is the scan's extra: the solve and
+            # prefetch keep the first stage's schedule, so where it accepts nothing the run is the fixed search's.
+            subs, anchors, covs, windows = self._wide_loop_candidates(cur, nodes, self.pose, radius, recent)
+            found = self._verified_closures(cur, pts, [(s, a, w[0], w[1], c)
+                                                       for s, a, c, w in zip(subs, anchors, covs, windows)])
+            wide = True
         if not found:
-            return False
-        # Two submaps that put the robot in different places cannot both be right, and nothing here says which
-        # one is: both are dropped. Which closure to believe is the back end's call, never "least motion wins".
-        if any(math.hypot(a[3][0] - b[3][0], a[3][1] - b[3][1]) > cfg.loop_agreement
-               for a in found for b in found):
-            self.loop_rejected += len(found)
             return False
         floor = np.diag([cfg.edge_sigma_xy ** 2, cfg.edge_sigma_xy ** 2, cfg.edge_sigma_yaw ** 2])
         for k0, rel0, cov0, _ in found:
@@ -611,6 +742,7 @@ class Slam:
             info = np.linalg.inv(edge_covariance(cov, rel[2]) + floor)
             self.add_loop_edge(k, cur, rel, info)
         self.loop_closures += 1
+        self.loop_closures_wide += int(wide)
         self._last_loop_kf = cur
         # The solve and the map rebuild are spread over the next scans (bounded work each, keyed on scans, so runs
         # repeat); the scans keep matching in the frame they started in until the result is applied.
@@ -664,6 +796,7 @@ class Slam:
         closures found meanwhile begins."""
         last = self.graph.nodes[-1].copy()
         self.graph.apply_solution()
+        self._solutions += 1
         self.pose = compose(self.graph.nodes[-1], relative(last, self.pose))
         self._update = None
         if self._resolve:
