@@ -513,20 +513,28 @@ class Slam:
                                                                nodes))
         return self._path_cov[1]
 
+    def _submap_centres(self, cur: int, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The centres (mean keyframe position) and anchors (first keyframe's pose) of the submaps place
+        recognition may try from keyframe cur: whole submaps ending loop_min_gap keyframes before it."""
+        cfg = self.config
+        n_sub = min(cur - cfg.loop_min_gap, len(nodes)) // cfg.submap_keyframes
+        if n_sub <= 0:
+            return np.zeros((0, 2)), np.zeros((0, 3))
+        nodes = nodes[:n_sub * cfg.submap_keyframes]
+        return (nodes[:, :2].reshape(n_sub, cfg.submap_keyframes, 2).mean(axis=1),
+                nodes[::cfg.submap_keyframes])
+
     def _loop_candidates(self, cur: int, nodes: np.ndarray, pose: np.ndarray, radius: float
                          ) -> tuple[np.ndarray, np.ndarray]:
         """Submaps place recognition tries first from keyframe cur at `pose` (given the node poses), nearest
         first: at most two, centres within `radius`; and their anchors."""
-        cfg = self.config
-        n_sub = min(cur - cfg.loop_min_gap, len(nodes)) // cfg.submap_keyframes
-        if n_sub <= 0:
+        centre, anchors = self._submap_centres(cur, nodes)
+        if not len(centre):
             return np.zeros(0, int), np.zeros((0, 3))
-        nodes = nodes[:n_sub * cfg.submap_keyframes]
-        centre = nodes[:, :2].reshape(n_sub, cfg.submap_keyframes, 2).mean(axis=1)
         dist = np.hypot(centre[:, 0] - pose[0], centre[:, 1] - pose[1])
         near = np.argsort(dist)[:2]
         near = near[dist[near] <= radius]
-        return near, nodes[::cfg.submap_keyframes][near]
+        return near, anchors[near]
 
     def _wide_loop_candidates(self, cur: int, nodes: np.ndarray, pose: np.ndarray, radius: float, recent: bool
                               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -538,11 +546,10 @@ class Slam:
         (_window_covers); most likely first (then nearest). Their anchors, those covariances and the windows (m,
         rad) they size (_loop_window)."""
         cfg = self.config
-        n_sub = min(cur - cfg.loop_min_gap, len(nodes)) // cfg.submap_keyframes
-        if n_sub <= 0:
+        centre, anchors = self._submap_centres(cur, nodes)
+        n_sub = len(centre)
+        if not n_sub:
             return np.zeros(0, int), np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, 2))
-        nodes = nodes[:n_sub * cfg.submap_keyframes]
-        centre = nodes[:, :2].reshape(n_sub, cfg.submap_keyframes, 2).mean(axis=1)
         delta = centre - pose[:2]
         dist = np.hypot(delta[:, 0], delta[:, 1])
         cov = self._path_covariances(cur)[:n_sub * cfg.submap_keyframes:cfg.submap_keyframes]
@@ -559,7 +566,7 @@ class Slam:
         ok, windows = ok[wide], windows[wide]
         order = np.lexsort((dist[ok], m2[ok]))[:2]
         near = ok[order]
-        return near, nodes[::cfg.submap_keyframes][near], cov[near], windows[order]
+        return near, anchors[near], cov[near], windows[order]
 
     def _window_covers(self, cov: np.ndarray) -> bool:
         """The largest window (loop_window_max_*) holds the gate's reach of the uncertainty `cov` (sqrt(gate_chi2)
