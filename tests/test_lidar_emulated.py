@@ -51,9 +51,10 @@ def check_against_world(world: World, revs, complete: bool) -> None:
         assert np.median(err) < 0.02 and np.mean(err < 0.1) > 0.97  # noise, and the odd beam at an edge
         assert np.all(np.diff(r.times) >= 0)
         # About 5.5 Hz (0.18 s), stamped on arrival: a reader that stalls at the start of a revolution then gets
-        # its first bytes late and in a burst (0.1497 s seen under load). Half (0.09 s) or two (0.36 s)
-        # revolutions still fail, and so does the point count above.
-        assert 0.11 < r.end_time - r.start_time < 0.3
+        # its first bytes late and in a burst (0.1497 s seen under load), and one that stalls within it stretches
+        # it (0.321 s seen with the suite on both cores). Half a revolution (0.09 s) still fails here; two merged
+        # ones fail the point count above (at most 370).
+        assert 0.11 < r.end_time - r.start_time < 0.5
 
 
 @pytest.mark.parametrize("express", [False, True])
