@@ -12,6 +12,7 @@ from assistloc_host.slam.grid import OccupancyGrid, incidence_sin
 from assistloc_host.slam.loop_search import branch_and_bound_search, window_poses
 from assistloc_host.slam.matcher import (MatcherConfig, ScanMatcher, correlative_search, gauss_newton,
                                          mahalanobis2, scan_information, score_overlap)
+from assistloc_host.slam.place_recognition import PlaceRecognition, PlaceRecognitionConfig
 from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
 from assistloc_host.slam.scan import OdometryBuffer, Scan, scan_points, scan_time
 
@@ -82,6 +83,9 @@ class SlamConfig:
     # verification stricter, its correction beyond the fixed window.
     loop_window_max_xy: float = 5.0
     loop_window_max_yaw: float = 0.5
+    # Third stage, where neither finds anything and the uncertainty exceeds that window: global place recognition
+    # (place_recognition.py).
+    place: PlaceRecognitionConfig = field(default_factory=PlaceRecognitionConfig)
     loop_min_score: float = 0.6
     loop_min_overlap: float = 0.5  # at least half the scan must land in the submap's known space
     loop_min_margin: float = 0.03  # best minus runner-up correlative score (mean per point) below this rejects
@@ -169,6 +173,7 @@ class Slam:
         self.loop_rejected = 0  # verified matches that failed the chain gate or contradicted another one
         self.loop_closures_wide = 0  # closures (attempts) the second stage found, beyond the fixed search
         self.loop_rejected_wide = 0  # the second stage's verified matches that failed a gate or contradicted
+        self.place = PlaceRecognition(cfg.place)  # the third stage (its own counters)
         self._loop_edges: list[int] = []
         self._chain_edges: list[int] = []  # the graph's chain (match) edges
         self._solutions = 0  # solves applied (the nodes moved)
@@ -313,6 +318,7 @@ class Slam:
             "closures_added": added, "closures_kept": self.loop_closures_accepted,
             "closures_off": added - self.loop_closures_accepted, "closures_rejected": self.loop_rejected,
             "closures_wide": self.loop_closures_wide, "closures_wide_rejected": self.loop_rejected_wide,
+            "closures_global": self.place.closures, "recognitions_global": self.place.recognitions,
             "closure_chi2_over": int(np.sum(chi2[loop] > CHI2_3_999)),
             "closure_chi2_median": round(float(np.median(chi2[loop])), 2) if added else 0.0,
             "chain_chi2_per_dof": round(float(chi2[chain].sum() / (3 * max(1, chain.sum()))), 3),
@@ -606,8 +612,8 @@ class Slam:
                 self._submap_fields(int(s), nodes)
                 return
 
-    def _match_submap(self, sub: int, anchor: np.ndarray, pts: np.ndarray, window: float,
-                      window_yaw: float) -> tuple[np.ndarray, np.ndarray] | None:
+    def _match_submap(self, sub: int, anchor: np.ndarray, pts: np.ndarray, window: float, window_yaw: float,
+                      guess: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
         """Place recognition: the current scan's pose in submap `sub`'s frame and its covariance, or None if not
         found for sure. Two independent checks: the correlative search's best must stand out from any pose farther
         than its exclusion radius on two resolutions (no aliasing), and the refined match must fit the submap's known
@@ -615,10 +621,11 @@ class Slam:
 
         A window larger than the fixed one is searched by branch and bound (same best pose, same aliasing test),
         and its best must stand out by more: the best of N wrong poses rises with the window as the maximum of N
-        noisy scores does, about sqrt(2 ln N) spreads, so the margin grows by sqrt(ln N / ln N_fixed)."""
+        noisy scores does, about sqrt(2 ln N) spreads, so the margin grows by sqrt(ln N / ln N_fixed). The window is
+        centred on `guess` (the scan's pose in the submap's frame), by default the estimate's."""
         cfg = self.config
         fields = self._submap_fields(sub)
-        guess = relative(anchor, self.pose)
+        guess = relative(anchor, self.pose) if guess is None else guess
         few = pts[:: max(1, len(pts) // 180)]
         margin = cfg.loop_min_margin
         if window > cfg.loop_window_xy or window_yaw > cfg.loop_window_yaw:
@@ -643,12 +650,13 @@ class Slam:
             return None
         return rel, cov
 
-    def _tie_to_support(self, k0: int, rel: np.ndarray, cov: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
-        """A closure found in the submap that begins at keyframe k0 (scan pose `rel` and its covariance, in k0's
-        frame), re-expressed on the submap keyframe whose mapped hits the scan's points land on most: the scan was
+    def _tie_to_support(self, k0: int, rel: np.ndarray, cov: np.ndarray, cur: int = -1
+                        ) -> tuple[int, np.ndarray, np.ndarray]:
+        """A closure of keyframe cur found in the submap that begins at keyframe k0 (cur's pose `rel` and its
+        covariance, in k0's frame), re-expressed on the submap keyframe whose mapped hits the scan's points land on most: the scan was
         matched against that part of the submap, so the edge does not carry the submap's own chain from k0 there."""
         poses = self._submap_cache[k0 // self.config.submap_keyframes][2]
-        scan = transform_points(rel, self._match_points(self.keyframes[-1].points.astype(float)))
+        scan = transform_points(rel, self._match_points(self.keyframes[cur].points.astype(float)))
         hits = [transform_points(p, kf.points[kf.mapped].astype(float))
                 for p, kf in zip(poses, self.keyframes[k0:k0 + len(poses)])]
         n = supporting_keyframe(scan, hits, 2 * self.config.resolution)
@@ -740,14 +748,19 @@ class Slam:
             found = self._verified_closures(cur, pts, [(s, a, w[0], w[1], c)
                                                        for s, a, c, w in zip(subs, anchors, covs, windows)])
             wide = True
-        if not found:
+        closures = [(cur, k0, rel, cov) for k0, rel, cov, _ in found or []]
+        if found == [] and cfg.place.enabled:
+            # Third stage, only where both found nothing: global place recognition over the old submaps the path
+            # covariance puts beyond the second stage's largest window (none on a certain chain: nothing runs).
+            closures = self.place.attempt(self, cur, pts, nodes, self._path_covariances(cur))
+        if not closures:
             return False
         floor = np.diag([cfg.edge_sigma_xy ** 2, cfg.edge_sigma_xy ** 2, cfg.edge_sigma_yaw ** 2])
-        for k0, rel0, cov0, _ in found:
-            k, rel, cov = self._tie_to_support(k0, rel0, cov0)
+        for j, k0, rel0, cov0 in closures:
+            k, rel, cov = self._tie_to_support(k0, rel0, cov0, j)
             # The match's covariance is in the tie keyframe's frame; the edge's error in the scan's own.
             info = np.linalg.inv(edge_covariance(cov, rel[2]) + floor)
-            self.add_loop_edge(k, cur, rel, info)
+            self.add_loop_edge(k, j, rel, info)
         self.loop_closures += 1
         self.loop_closures_wide += int(wide)
         self._last_loop_kf = cur

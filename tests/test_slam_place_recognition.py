@@ -1,0 +1,166 @@
+"""Global place recognition, the third loop-search stage: the descriptor's heading, a long loop whose revisit lies
+beyond the second stage's reach closed, a corridor of repeated doors not closed wrong, and a run the stage adds
+nothing to equal to the two-stage run."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from assistloc_host.slam.geometry import compose, relative, wrap
+from assistloc_host.slam.mapper import Keyframe, Slam, SlamConfig
+from assistloc_host.slam.place_recognition import align, polar_descriptor, windows_cover
+
+from test_slam_core import ring_scan
+from test_slam_loop_search import DOORS, HALL
+
+
+def test_descriptor_alignment_gives_the_relative_heading() -> None:
+    """A scan seen from a heading turned by dyaw aligns with the first at dyaw (to a sector), and a scan of another
+    place aligns worse than the same place's."""
+    here = np.array([0.5, -0.5, 0.2])
+    ref = polar_descriptor(ring_scan(HALL, here, seed=1), 20, 60, 20.0)
+    for dyaw in (0.0, 0.6, -1.3, 2.9):
+        turned = polar_descriptor(ring_scan(HALL, here + [0.0, 0.0, dyaw], seed=2), 20, 60, 20.0)
+        other = polar_descriptor(ring_scan(HALL, np.array([-5.0, 3.5, dyaw]), seed=3), 20, 60, 20.0)
+        sim, shift = align(turned, np.stack([ref, other]))
+        assert abs(wrap(shift[0] * 2 * math.pi / 60 - dyaw)) <= 2 * math.pi / 60
+        assert sim[0] > sim[1] + 0.1
+
+
+def test_windows_cover_is_the_second_stages_test() -> None:
+    """The closed-form test equals Slam._window_covers on covariances either side of the largest window."""
+    slam = Slam()
+    rng = np.random.default_rng(4)
+    covs = []
+    for _ in range(200):
+        a = rng.normal(size=(3, 3)) * rng.uniform(0.05, 2.0)
+        covs.append(a @ a.T)
+    covs.append(np.full((3, 3), np.inf))
+    covs = np.array(covs)
+    cfg = slam.config
+    got = windows_cover(covs, cfg.matcher.gate_chi2, cfg.loop_window_max_xy, cfg.loop_window_max_yaw)
+    assert list(got) == [slam._window_covers(c) for c in covs]
+    assert got.any() and not got.all()
+
+
+VERY_LOOSE = np.diag([0.05 ** 2, 0.05 ** 2, 0.03 ** 2])  # round 41 keyframes: a yaw sigma of 0.19 rad, metres of drift
+
+
+def _revisit(world, path: list[np.ndarray], again: list[np.ndarray], off, cfg: SlamConfig,
+             max_range: float = 12.0) -> tuple[Slam, list[np.ndarray]]:
+    """Keyframes along `path` (true poses in world), 41 round a loop of 6 m radius 20 m away (nothing in reach),
+    then the keyframes of `again` (true poses) one by one, estimated through the rigid drift `off` (a map-frame
+    transform the loop's chain, VERY_LOOSE per edge, allows), each followed by a loop-closure attempt. Returns the
+    Slam and the estimated poses (all keyframes)."""
+    loop = [np.array([6.0 * math.sin(a), 6.0 - 6.0 * math.cos(a), a]) + [0.0, 20.0, 0.0]
+            for a in np.linspace(0.3, 2 * math.pi - 0.3, 41)]
+    est = [*path, *loop]
+    scans = [ring_scan(world, p, max_range=max_range, seed=k) for k, p in enumerate(path)]
+    scans += [np.zeros((0, 2))] * len(loop)
+    slam = Slam(cfg)
+
+    def add(pose, pts) -> None:
+        k = len(slam.keyframes)
+        kf = Keyframe(float(k), pts.astype(np.float32), np.zeros(2), 0.0)
+        kf.mapped = slam.mapped_hits(kf)
+        slam.keyframes.append(kf)
+        slam.graph.add_node(pose)
+        if k:
+            prev = slam.graph.nodes[k - 1]
+            slam._chain_cov.append(VERY_LOOSE.copy())
+            slam._chain_edges.append(slam.graph.add_edge(k - 1, k, relative(prev, pose), np.linalg.inv(VERY_LOOSE)))
+        slam.pose = np.array(pose, float)
+
+    for pose, pts in zip(est, scans):
+        add(pose, pts)
+    for r, true in enumerate(again):
+        pose = compose(np.asarray(off, float), true)
+        est.append(pose)
+        add(pose, ring_scan(world, true, max_range=max_range, seed=100 + r))
+        slam._try_loop_closure()
+    return slam, est
+
+
+def _closure_errors(slam: Slam, truth: list[np.ndarray]) -> list[tuple[float, float]]:
+    """Each loop edge's error (m, rad) against the true relative pose of its keyframes."""
+    out = []
+    for e in slam._loop_edges:
+        i, j, z, _ = slam.graph.edges[e]
+        t = relative(truth[i], truth[j])
+        out.append((math.hypot(*(z[:2] - t[:2])), abs(wrap(z[2] - t[2]))))
+    return out
+
+
+HALL_PATH = [np.array([0.4 * k - 6.0, -1.0 + 0.3 * math.sin(k / 5), 0.015 * k]) for k in range(30)]
+HALL_AGAIN = [p + [0.1, 0.15, 0.4] for p in HALL_PATH]  # turned 0.4 rad from the first pass
+DRIFT = [11.0, 2.8, 0.5]  # 0.5 rad about the loop (0, 23): 11-12 m and 29 degrees, beyond any local window
+
+
+def test_long_loop_beyond_the_second_stages_reach_is_closed() -> None:
+    """Back along the start's path after a long loop, the estimate 15 m and 17 deg off and the chain's uncertainty
+    beyond the second stage's largest window: neither local stage finds the place; the third recognises it twice
+    (two keyframes, two submaps) and closes it, every edge within 0.1 m and 0.02 rad of the truth. Without the third
+    stage no closure is found."""
+    cfg = SlamConfig()
+    slam, _ = _revisit(HALL, HALL_PATH, HALL_AGAIN, DRIFT, cfg)
+    truth = [*HALL_PATH, *([None] * 41), *HALL_AGAIN]
+    assert slam.place.closures >= 1 and slam.loop_closures >= 1
+    assert len({slam.graph.edges[e][1] for e in slam._loop_edges}) >= 2  # two keyframes recognised
+    assert all(dxy < 0.1 and dyaw < 0.02 for dxy, dyaw in _closure_errors(slam, truth))
+    two = dataclasses.replace(cfg, place=dataclasses.replace(cfg.place, enabled=False))
+    slam2, _ = _revisit(HALL, HALL_PATH, HALL_AGAIN, DRIFT, two)
+    assert slam2.loop_closures == 0 and not slam2._loop_edges
+
+
+DOOR_PATH = [np.array([0.8 * k - 12.0, 0.05 * math.sin(k), 0.0]) for k in range(30)]
+DOOR_AGAIN = [p + [0.2, 0.1, 0.0] for p in DOOR_PATH]
+DOOR_DRIFT = [14.8, 5.4, 0.7]  # 0.7 rad about the loop (0, 23): 15.8 m and 40 degrees
+
+
+def test_repeated_doors_give_no_wrong_global_closure() -> None:
+    """The corridor of doors every 3.5 m revisited with the estimate 16 m and 40 deg off: every door looks like the
+    next, the descriptors retrieve places one or two doors off, and the full match in a window that holds the doors
+    alike rejects them all: no closure at all, so none wrong. With the window at 3 m (less than a door period), a
+    place two doors off is verified."""
+    cfg = SlamConfig()
+    truth = [*DOOR_PATH, *([None] * 41), *DOOR_AGAIN]
+    slam, _ = _revisit(DOORS, DOOR_PATH, DOOR_AGAIN, DOOR_DRIFT, cfg)
+    assert slam.place.candidates >= 6
+    assert slam.loop_closures == 0 and not _closure_errors(slam, truth)
+    narrow = dataclasses.replace(cfg, place=dataclasses.replace(cfg.place, window_xy=3.0))
+    slam3, _ = _revisit(DOORS, DOOR_PATH, DOOR_AGAIN, DOOR_DRIFT, narrow)
+    wrong = [math.hypot(*(f[3][:2] - truth[k][:2])) for k, found in slam3.place._pending for f in found]
+    assert wrong and max(wrong) > 3.0
+
+
+def test_a_third_stage_that_finds_nothing_is_the_two_stage_run() -> None:
+    """Where the third stage runs and accepts nothing (the door corridor), the graph is the two-stage run's edge
+    for edge; on a certain chain it does not run at all (no submap's uncertainty exceeds the second stage's)."""
+    cfg = SlamConfig()
+    two = dataclasses.replace(cfg, place=dataclasses.replace(cfg.place, enabled=False))
+    runs = [_revisit(DOORS, DOOR_PATH, DOOR_AGAIN, DOOR_DRIFT, c)[0] for c in (cfg, two)]
+    assert runs[0].place.candidates > 0 and runs[1].place.candidates == 0
+    for a, b in zip(runs[0].graph.edges, runs[1].graph.edges):
+        assert a[:2] == b[:2]
+        np.testing.assert_array_equal(a[2], b[2])
+    assert len(runs[0].graph.edges) == len(runs[1].graph.edges)
+    assert runs[0].loop_closures == runs[1].loop_closures == 0
+    slam = Slam(cfg)
+    pose = np.zeros(3)
+    for k in range(70):  # a straight, certain chain past the start: nothing beyond the second stage
+        kf = Keyframe(float(k), ring_scan(HALL, pose, seed=k).astype(np.float32), np.zeros(2), 0.0)
+        kf.mapped = slam.mapped_hits(kf)
+        slam.keyframes.append(kf)
+        slam.graph.add_node(pose.copy())
+        if k:
+            tight = np.diag([1e-6, 1e-6, 1e-8])
+            slam._chain_cov.append(tight)
+            slam._chain_edges.append(slam.graph.add_edge(k - 1, k, relative(slam.graph.nodes[k - 1], pose),
+                                                         np.linalg.inv(tight)))
+        slam.pose = pose.copy()
+        slam._try_loop_closure()
+        pose = pose + [0.0, 0.0, 0.09]
+    assert slam.place._attempts == 0 and not slam.place._descs
