@@ -115,7 +115,7 @@ def test_long_loop_beyond_the_second_stages_reach_is_closed() -> None:
     assert slam2.loop_closures == 0 and not slam2._loop_edges
 
 
-DOOR_PATH = [np.array([0.8 * k - 12.0, 0.05 * math.sin(k), 0.0]) for k in range(30)]
+DOOR_PATH = [np.array([0.8 * k - 16.0, 0.05 * math.sin(k), 0.0]) for k in range(40)]
 DOOR_AGAIN = [p + [0.2, 0.1, 0.0] for p in DOOR_PATH]
 DOOR_DRIFT = [14.8, 5.4, 0.7]  # 0.7 rad about the loop (0, 23): 15.8 m and 40 degrees
 
@@ -123,8 +123,8 @@ DOOR_DRIFT = [14.8, 5.4, 0.7]  # 0.7 rad about the loop (0, 23): 15.8 m and 40 d
 def test_repeated_doors_give_no_wrong_global_closure() -> None:
     """The corridor of doors every 3.5 m revisited with the estimate 16 m and 40 deg off: every door looks like the
     next, the descriptors retrieve places one or two doors off, and the full match in a window that holds the doors
-    alike rejects them all: no closure at all, so none wrong. With the window at 3 m (less than a door period), a
-    place two doors off is verified."""
+    alike rejects them all: no closure at all, so none wrong. With the window at 3 m (less than a door period) places
+    two doors off are verified in two submaps, agree, and close the loop 7 m wrong."""
     cfg = SlamConfig()
     truth = [*DOOR_PATH, *([None] * 41), *DOOR_AGAIN]
     slam, _ = _revisit(DOORS, DOOR_PATH, DOOR_AGAIN, DOOR_DRIFT, cfg)
@@ -132,8 +132,7 @@ def test_repeated_doors_give_no_wrong_global_closure() -> None:
     assert slam.loop_closures == 0 and not _closure_errors(slam, truth)
     narrow = dataclasses.replace(cfg, place=dataclasses.replace(cfg.place, window_xy=3.0))
     slam3, _ = _revisit(DOORS, DOOR_PATH, DOOR_AGAIN, DOOR_DRIFT, narrow)
-    wrong = [math.hypot(*(f[3][:2] - truth[k][:2])) for k, found in slam3.place._pending for f in found]
-    assert wrong and max(wrong) > 3.0
+    assert slam3.place.closures and max(dxy for dxy, _ in _closure_errors(slam3, truth)) > 3.0
 
 
 def test_a_third_stage_that_finds_nothing_is_the_two_stage_run() -> None:
