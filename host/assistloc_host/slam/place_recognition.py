@@ -100,7 +100,7 @@ class PlaceRecognition:
         self.candidates = 0  # places the descriptors retrieved and the full match tried
         self.recognitions = 0  # verified recognitions (each waits for a second)
         self.closures = 0  # closures added by this stage (pairs of agreeing recognitions)
-        self.contradicted = 0  # recognitions dropped: disagreeing in one attempt or with a pending one
+        self.contradicted = 0  # verified matches dropped: failing a gate, or disagreeing within one attempt
         self.edges: list[tuple[int, int]] = []  # (submap's first keyframe, current keyframe) of each closure it added
 
     def descriptor(self, slam, k: int, nodes: np.ndarray) -> np.ndarray:
@@ -115,7 +115,9 @@ class PlaceRecognition:
     def attempt(self, slam, cur: int, pts: np.ndarray, nodes: np.ndarray, path_cov: np.ndarray) -> list:
         """Closures (current keyframe, submap's first keyframe, relative pose, covariance) the stage accepts at
         keyframe cur (match points pts), or []: candidates are the old keyframes of submaps whose uncertainty
-        relative to cur (path_cov, per keyframe) the second stage cannot hold and that lie within it (the gate)."""
+        relative to cur (path_cov, per keyframe) the second stage cannot hold and that lie within it (the gate);
+        searched at every `every`-th attempt that has such submaps, descriptors built at most
+        descriptors_per_attempt at a time. A recognition waits (pending) for a second that agrees."""
         cfg, scfg = self.config, slam.config
         self._pending = [p for p in self._pending if cur - p[0] <= cfg.agree_keyframes]
         n_sub = min(cur - scfg.loop_min_gap, len(nodes)) // scfg.submap_keyframes
@@ -168,7 +170,8 @@ class PlaceRecognition:
             return []
         self.recognitions += len(found)
         for k_a, found_a in self._pending:
-            chained = compose(found_a[0][3], relative(nodes[k_a], nodes[cur]))
+            # k_a's recognised pose (through its submap's anchor as the graph now has it) carried along the chain
+            chained = compose(compose(nodes[found_a[0][0]], found_a[0][1]), relative(nodes[k_a], nodes[cur]))
             d = found[0][3] - chained
             if (math.hypot(d[0], d[1]) <= cfg.agree_xy and abs(wrap(d[2])) <= cfg.agree_yaw
                     and {f[4] for f in found_a}.isdisjoint({f[4] for f in found})):
