@@ -100,7 +100,7 @@ DRIFT = [11.0, 2.8, 0.5]  # 0.5 rad about the loop (0, 23): 11-12 m and 29 degre
 
 
 def test_long_loop_beyond_the_second_stages_reach_is_closed() -> None:
-    """Back along the start's path after a long loop, the estimate 15 m and 17 deg off and the chain's uncertainty
+    """Back along the start's path after a long loop, the estimate 11-12 m and 29 deg off and the chain's uncertainty
     beyond the second stage's largest window: neither local stage finds the place; the third recognises it twice
     (two keyframes, two submaps) and closes it, every edge within 0.1 m and 0.02 rad of the truth. Without the third
     stage no closure is found."""

@@ -653,8 +653,9 @@ class Slam:
     def _tie_to_support(self, k0: int, rel: np.ndarray, cov: np.ndarray, cur: int = -1
                         ) -> tuple[int, np.ndarray, np.ndarray]:
         """A closure of keyframe cur found in the submap that begins at keyframe k0 (cur's pose `rel` and its
-        covariance, in k0's frame), re-expressed on the submap keyframe whose mapped hits the scan's points land on most: the scan was
-        matched against that part of the submap, so the edge does not carry the submap's own chain from k0 there."""
+        covariance, in k0's frame), re-expressed on the submap keyframe whose mapped hits the scan's points land on
+        most: the scan was matched against that part of the submap, so the edge does not carry the submap's own chain
+        from k0 there."""
         poses = self._submap_cache[k0 // self.config.submap_keyframes][2]
         scan = transform_points(rel, self._match_points(self.keyframes[cur].points.astype(float)))
         hits = [transform_points(p, kf.points[kf.mapped].astype(float))
@@ -752,7 +753,7 @@ class Slam:
         if found == [] and cfg.place.enabled:
             # Third stage, only where both found nothing: global place recognition over the old submaps the path
             # covariance puts beyond the second stage's largest window (none on a certain chain: nothing runs).
-            closures = self.place.attempt(self, cur, pts, nodes, self._path_covariances(cur))
+            closures = self.place.attempt(self, cur, pts, nodes)
         if not closures:
             return False
         floor = np.diag([cfg.edge_sigma_xy ** 2, cfg.edge_sigma_xy ** 2, cfg.edge_sigma_yaw ** 2])

@@ -112,17 +112,18 @@ class PlaceRecognition:
             self._descs[k] = polar_descriptor(np.concatenate(parts), cfg.rings, cfg.sectors, cfg.reach)
         return self._descs[k]
 
-    def attempt(self, slam, cur: int, pts: np.ndarray, nodes: np.ndarray, path_cov: np.ndarray) -> list:
+    def attempt(self, slam, cur: int, pts: np.ndarray, nodes: np.ndarray) -> list:
         """Closures (current keyframe, submap's first keyframe, relative pose, covariance) the stage accepts at
-        keyframe cur (match points pts), or []: candidates are the old keyframes of submaps whose uncertainty
-        relative to cur (path_cov, per keyframe) the second stage cannot hold and that lie within it (the gate);
-        searched at every `every`-th attempt that has such submaps, descriptors built at most
+        keyframe cur (match points pts, graph nodes `nodes`), or []: candidates are the old keyframes of submaps whose
+        uncertainty relative to cur (Slam._path_covariances) the second stage cannot hold and that lie within it
+        (the gate); searched at every `every`-th attempt that has such submaps, descriptors built at most
         descriptors_per_attempt at a time. A recognition waits (pending) for a second that agrees."""
         cfg, scfg = self.config, slam.config
         self._pending = [p for p in self._pending if cur - p[0] <= cfg.agree_keyframes]
         n_sub = min(cur - scfg.loop_min_gap, len(nodes)) // scfg.submap_keyframes
         if n_sub <= 0:
             return []
+        path_cov = slam._path_covariances(cur)
         beyond = np.flatnonzero(~windows_cover(path_cov[:n_sub * scfg.submap_keyframes:scfg.submap_keyframes],
                                                scfg.matcher.gate_chi2, scfg.loop_window_max_xy,
                                                scfg.loop_window_max_yaw))
