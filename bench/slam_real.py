@@ -21,6 +21,7 @@ import platform
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -75,6 +76,10 @@ def bench_log(gz: Path, work: Path, seed: int, with_judge: bool = False) -> dict
     write_csv(traj, traj_rows)
     write_csv(odo, odo_rows)
     s, o = score(ref, traj), score(ref, odo)
+    slam.finish()
+    c0 = time.process_time()
+    verified = slam.verification().verified  # the graph vouches for every place a revisit may be (once, cached)
+    verification_cpu = time.process_time() - c0
     consistent, detail = slam.consistency()
     ms_a, cpu_a = np.array(ms), np.array(cpu)
     extra = judge(log, ref_rows, slam.trajectory()) if with_judge else {}
@@ -96,6 +101,8 @@ def bench_log(gz: Path, work: Path, seed: int, with_judge: bool = False) -> dict
         "map_rebuilds": slam.rebuilds,
         "consistent": consistent,
         "consistency_detail": slam.consistency_statistics(),
+        "verified": verified,  # its reason and worst pair: consistency_detail["verification"]
+        "verification_cpu_s": round(verification_cpu, 3),
         **extra,
     }
 

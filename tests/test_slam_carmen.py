@@ -136,6 +136,24 @@ def test_inconsistent_graph_is_said_in_output_and_log(tmp_path: Path, capsys, mo
     assert (out / "map.yaml").exists()
 
 
+def test_unverified_map_is_said_in_output_and_log(tmp_path: Path, capsys) -> None:
+    """The command's side of the verification: the lead square driven round once with the loop search off comes
+    back to its start with nothing in the graph tying the two (no closure, no window to find one), so the graph
+    cannot vouch for the overlap: a warning naming the keyframes on stderr and in slam.log, the map still written.
+    With the loop search on, the same log is verified (test_command_writes_map_and_trajectory: no WARNING)."""
+    log = tmp_path / "run.log"
+    write_log(log, World.from_csv(MAZE_CSV))
+    out = tmp_path / "out"
+    assert main(["slam", "--carmen", str(log), "--out", str(out), "--no-loop-closure"]) == 0
+    captured = capsys.readouterr()
+    text = (out / "slam.log").read_text()
+    for where in (captured.err, text):
+        assert "WARNING: the map is unverified" in where and "keyframes 0-" in where
+        assert "relative sigma" in where
+    assert "pose graph is inconsistent" not in text  # no closure disagrees: the other verdict says nothing
+    assert (out / "map.yaml").exists()
+
+
 def test_command_reports_bad_input(tmp_path: Path, capsys) -> None:
     log = tmp_path / "bad.log"
     log.write_text("ODOM 0 0 0 0 0 0 1.0 h 1.0\nFLASER 3 1 2\n")

@@ -190,3 +190,18 @@ def test_map_that_lost_its_heading_is_inconsistent(runs) -> None:
     assert st_bad["closures_kept"] == st["closures_kept"]  # the old check's input did not see it
     assert st_bad["closure_chi2_over"] == st_bad["closures_added"]
     assert st_bad["free_hits"] > 5 * st["free_hits"] + 0.002
+
+
+def test_long_loop_is_verified_by_its_closure_and_not_without(runs) -> None:
+    """The 90 m ring comes back to its start: with its closure the graph ties the return to the start (relative
+    sigma within what the loop search reaches: verified); without the loop search nothing ties them but the chain
+    round the ring, and the return is reported unverified, the start and the end named."""
+    _, _, out = runs
+    closed = out[True][0].verification()
+    assert closed.verified and closed.pairs > 0, closed.message()
+    assert closed.worst_sigma_xy < 0.5
+    open_ = out[False][0].verification()
+    n = len(out[False][0].keyframes)
+    assert not open_.verified, open_.message()
+    assert open_.regions[0][0] == 0 and open_.regions[-1][1] >= n - 1 - out[False][0].config.submap_keyframes
+    print(closed.message(), "|", open_.message())

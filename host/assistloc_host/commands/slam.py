@@ -104,19 +104,26 @@ def run(args: argparse.Namespace) -> int:
             f.write(f"{t:.6f},{x:.4f},{y:.4f},{yaw:.5f}\n")
     write_tum(args.out / "trajectory.tum", traj, retimed)
     consistent, detail = slam.consistency()
+    verification = slam.verification()
     summary = (f"{scans} scans, {len(slam.keyframes)} keyframes, {slam.loop_closures_accepted} loop closures, "
                f"{slam.rejections} matches rejected against odometry -> {args.out}")
-    lines = [f"log: {args.carmen}", summary, detail]
+    lines = [f"log: {args.carmen}", summary, detail, verification.message()]
     stamps = log.stamp_warning()
     if stamps:
         lines.append(f"WARNING: {stamps}")
         print(f"assistloc slam: {lines[-1]}", file=sys.stderr)
+    warnings = []
     if not consistent:
-        lines.append("WARNING: the pose graph is inconsistent (its loop closures disagree); the map may be wrong "
-                     "(bent or rotated) and should not be used as a reference")
-    (args.out / "slam.log").write_text("\n".join(lines) + "\n")
+        warnings.append("WARNING: the pose graph is inconsistent (its loop closures disagree); the map may be wrong "
+                        "(bent or rotated) and should not be used as a reference")
+    if not verification.verified:
+        warnings.append(f"WARNING: the map is unverified where the pose graph cannot vouch for it: "
+                        f"{verification.message().removeprefix('map unverified: ')}; overlapping or duplicated "
+                        f"parts there cannot be trusted")
+    (args.out / "slam.log").write_text("\n".join(lines + warnings) + "\n")
     print(summary)
     print(detail)
-    if not consistent:
-        print(f"assistloc slam: {lines[-1]}", file=sys.stderr)
+    print(verification.message())
+    for w in warnings:
+        print(f"assistloc slam: {w}", file=sys.stderr)
     return 0

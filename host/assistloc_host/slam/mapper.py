@@ -14,6 +14,7 @@ from assistloc_host.slam.matcher import (MatcherConfig, ScanMatcher, correlative
                                          mahalanobis2, scan_information, score_overlap)
 from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
 from assistloc_host.slam.scan import OdometryBuffer, Scan, scan_points, scan_time
+from assistloc_host.slam.verification import Verification, unverified_revisits
 
 
 CHI2_3_999 = 16.266  # the chi-square distribution's 99.9 % quantile at 3 degrees of freedom (x, y, yaw)
@@ -173,6 +174,7 @@ class Slam:
         self._chain_edges: list[int] = []  # the graph's chain (match) edges
         self._solutions = 0  # solves applied (the nodes moved)
         self._path_cov: tuple[tuple[int, int, int], np.ndarray] | None = None  # (graph state, path_covariances)
+        self._verification: tuple[tuple[int, int, int], Verification] | None = None  # (graph state, verification)
         self._chain_cov: list[np.ndarray] = []  # covariance of the chain edge into keyframe k + 1 (its frame)
         self.fallbacks = 0
         self.rejections = 0  # scans whose match failed the gate against the odometry prediction
@@ -324,7 +326,23 @@ class Slam:
             "free_hits_kf_limit": limit,
             "free_hit_keyframes": round(float(np.mean(shares > limit)), 4) if len(shares) else 0.0,
             "free_hits_kf_p90": round(float(np.percentile(shares, 90)), 4) if len(shares) else 0.0,
+            "verification": self.verification().as_dict(),
         }
+
+    def verification(self) -> Verification:
+        """Where the final graph cannot vouch for the map (slam/verification.py): keyframe pairs that may be a
+        revisit but are more uncertain relative to each other than the loop search's largest window reaches (none
+        reached with loop closure off). Once per graph state; message(): the reason, naming the keyframes."""
+        self.finish()
+        cfg = self.config
+        key = (len(self.graph.nodes), len(self.graph.edges), self._solutions)
+        if self._verification is None or self._verification[0] != key:
+            reach = np.array([self._loop_radius(self._match_points(kf.points.astype(float))) for kf in self.keyframes])
+            on = float(cfg.loop_closure)
+            self._verification = (key, unverified_revisits(
+                self.graph, reach, cfg.loop_min_gap, cfg.submap_keyframes, on * cfg.loop_window_max_xy,
+                on * cfg.loop_window_max_yaw, cfg.matcher.gate_chi2))
+        return self._verification[1]
 
     def _hits_in_free_space(self, max_keyframes: int = 400) -> tuple[np.ndarray, float]:
         """(per scored keyframe, overall) share of mapped hits, at the keyframes' optimised poses, in net-free

@@ -11,7 +11,7 @@ from typing import NamedTuple
 
 import numpy as np
 import qdldl
-from scipy.sparse import coo_matrix, csc_matrix, csr_matrix, diags
+from scipy.sparse import coo_matrix, csc_matrix, csr_matrix, diags, triu
 from scipy.sparse.csgraph import dijkstra
 from scipy.sparse.linalg import splu
 
@@ -131,15 +131,10 @@ class PoseGraph:
             self._cov = np.concatenate([self._cov, np.linalg.inv(om[have:])])
         return self._cov
 
-    def redundancy(self, masks: list[np.ndarray]) -> list[float]:
-        """Degrees of freedom of each mask's edges that the solution leaves to their residuals (Förstner's
-        redundancy): r = 3·|mask| - tr(H⁻¹H_mask), H the Gauss-Newton normal matrix at the current nodes (edges
-        weighted s²Ω with the last solve's DCS scales), H_mask the masked edges' share. The masked edges' Σ s²χ² at
-        the solution has expectation r when their covariances are right; divided by 3·|mask| instead it is biased
-        low by the share the solve absorbed (most of a stiff chain edge's, with an odometry edge beside it)."""
+    def _normal_matrix(self) -> tuple[csr_matrix, csc_matrix]:
+        """The whitened Jacobian W (rows Lᵀ Jᵢ, Lᵀ Jⱼ of each edge, s²Ω = L Lᵀ with the last solve's DCS scales) at
+        the current nodes and the normal matrix H = WᵀW with node 0 held (a 10⁹ prior)."""
         m, n = len(self.edges), len(self.nodes)
-        if m == 0 or n < 2:
-            return [0.0 for _ in masks]
         ii, jj, _, c, s, d = self._linearise(np.array(self.nodes))
         w = self._edge_arrays(m)[3] * (self.scales[:m] ** 2)[:, None, None]
         jac_j = np.zeros((m, 3, 3))
@@ -154,7 +149,62 @@ class PoseGraph:
                           np.r_[np.broadcast_to(3 * ii[:, None, None] + cols, (m, 3, 3)).ravel(),
                                 np.broadcast_to(3 * jj[:, None, None] + cols, (m, 3, 3)).ravel()])),
                         shape=(3 * m, 3 * n))
-        lu = splu((wj.T @ wj + diags(np.r_[np.full(3, 1e9), np.zeros(3 * n - 3)])).tocsc())
+        return wj, (wj.T @ wj + diags(np.r_[np.full(3, 1e9), np.zeros(3 * n - 3)])).tocsc()
+
+    def relative_covariances(self, nodes: np.ndarray) -> np.ndarray:
+        """Covariance (map frame) of node b's pose given node a's, for every pair (a, b) of the given nodes, from
+        the solution's own uncertainty: the marginal Σ = H⁻¹ of the Gauss-Newton information at the current nodes
+        (every edge, closures weighted s²Ω as the last solve left them), C = L Σ_ab Lᵀ with L the derivative of
+        b's pose relative to a's, re-expressed in the map frame: (t_b - t_a - perp(t_b - t_a) θ_a, θ_b - θ_a).
+        Gauge-free (the held node 0 drops out); unlike path_covariances every path's information counts, so on a
+        chain of single edges the two agree and with parallel paths this is the tighter. Σ's columns by LDLᵀ
+        (qdldl), one solve per column of the given nodes."""
+        nodes = np.asarray(nodes, int)
+        k, n = len(nodes), len(self.nodes)
+        if k == 0 or not self.edges:
+            return np.full((k, k, 3, 3), np.inf)
+        try:
+            ldl = qdldl.Solver(triu(self._normal_matrix()[1], format="csc"), upper=True)  # as the solve's steps
+        except RuntimeError:  # a node the edges do not tie to node 0: nothing relative to it is known
+            return np.full((k, k, 3, 3), np.inf)
+        rows = (3 * nodes[:, None] + np.arange(3)).ravel()
+        sig = np.zeros((3 * k, 3 * k))
+        e = np.zeros(3 * n)
+        for c, r in enumerate(rows):  # Σ's columns of the given nodes, their rows kept
+            e[r] = 1.0
+            sig[:, c] = ldl.solve(e)[rows]
+            e[r] = 0.0
+        sig = 0.5 * (sig + sig.T)
+        blocks = sig.reshape(k, 3, k, 3).transpose(0, 2, 1, 3)  # blocks[a, b] = Σ_ab
+        x = np.array(self.nodes)[nodes]
+        diag = blocks[np.arange(k), np.arange(k)]
+        out = np.empty((k, k, 3, 3))
+        for a0 in range(0, k, 32):  # rows of pairs in blocks, to bound the memory
+            a = slice(a0, min(k, a0 + 32))
+            delta = x[None, :, :2] - x[a, None, :2]  # [a, b] = t_b - t_a
+            lift = np.zeros(delta.shape[:2] + (3, 6))  # over (a's pose, b's pose)
+            lift[..., 0, 0] = lift[..., 1, 1] = lift[..., 2, 2] = -1.0
+            lift[..., 0, 3] = lift[..., 1, 4] = lift[..., 2, 5] = 1.0
+            lift[..., 0, 2], lift[..., 1, 2] = delta[..., 1], -delta[..., 0]
+            joint = np.zeros(delta.shape[:2] + (6, 6))
+            joint[..., :3, :3] = diag[a, None]
+            joint[..., 3:, 3:] = diag[None, :]
+            joint[..., :3, 3:] = blocks[a]
+            joint[..., 3:, :3] = blocks[a].transpose(0, 1, 3, 2)
+            out[a] = lift @ joint @ lift.transpose(0, 1, 3, 2)
+        return out
+
+    def redundancy(self, masks: list[np.ndarray]) -> list[float]:
+        """Degrees of freedom of each mask's edges that the solution leaves to their residuals (Förstner's
+        redundancy): r = 3·|mask| - tr(H⁻¹H_mask), H the Gauss-Newton normal matrix at the current nodes (edges
+        weighted s²Ω with the last solve's DCS scales), H_mask the masked edges' share. The masked edges' Σ s²χ² at
+        the solution has expectation r when their covariances are right; divided by 3·|mask| instead it is biased
+        low by the share the solve absorbed (most of a stiff chain edge's, with an odometry edge beside it)."""
+        m, n = len(self.edges), len(self.nodes)
+        if m == 0 or n < 2:
+            return [0.0 for _ in masks]
+        wj, h = self._normal_matrix()
+        lu = splu(h)
         free = 3 * n - 1e9 * float(np.trace(lu.solve(np.eye(3 * n, 3))[:3]))  # tr(H⁻¹H) less the anchor's share
 
         def trace(sel: np.ndarray) -> float:  # tr(H⁻¹H_sel), in blocks of right-hand sides to bound the memory

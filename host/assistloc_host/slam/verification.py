@@ -1,0 +1,111 @@
+"""Where the pose graph cannot vouch for its map: keyframe pairs that may be a revisit of one place given their
+relative uncertainty, yet so uncertain relative to each other that the loop search could not have checked them.
+
+A closure that disagrees shows a wrong map (Slam.consistency); a revisit never closed shows nothing, and a missed
+one leaves the same place mapped twice, apart. The graph knows where that can have happened: for keyframes a and b
+at least loop_min_gap apart, C = the covariance of b's pose given a's from the final solution's own information
+(the marginal, every edge and closure as weighted: PoseGraph.relative_covariances). The pair may overlap when the
+part of their estimated distance beyond the scans' reach is within the gate (Mahalanobis along that direction, chi2
+at the matcher's gate); the loop search could not have verified it when the gate's reach of C (sqrt(chi2) sigma,
+largest axis; yaw alike) exceeds the largest window it searches (loop_window_max_*): the second stage does not
+search there, the first searches less. Such a pair is "unverified": the map there may hold a missed revisit, and
+what overlaps (or is duplicated) there cannot be trusted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from assistloc_host.slam.pose_graph import PoseGraph
+
+
+@dataclass
+class Verification:
+    verified: bool
+    pairs: int  # keyframe pairs (an anchor and any keyframe loop_min_gap away) that may overlap
+    unverified_pairs: int  # of those, the ones whose uncertainty the search's largest window cannot cover
+    worst_pair: tuple[int, int] | None  # the pair that may overlap with the largest position uncertainty ...
+    worst_sigma_xy: float  # ... its sigma on the largest axis (m) ...
+    worst_sigma_yaw: float  # ... and in yaw (rad), and ...
+    worst_distance: float  # ... their estimated distance (m)
+    worst_position: tuple[float, float] | None  # the worst pair's first keyframe in the map frame (m)
+    regions: list[tuple[int, int]] = field(default_factory=list)  # keyframe ranges in unverified pairs
+    window: tuple[float, float] = (0.0, 0.0)  # the loop search's largest window (m, rad) the pairs were held to
+
+    def as_dict(self) -> dict:
+        return {"verified": self.verified, "pairs_may_overlap": self.pairs, "pairs_unverified": self.unverified_pairs,
+                "worst_pair": list(self.worst_pair) if self.worst_pair else None,
+                "worst_sigma_xy_m": round(self.worst_sigma_xy, 3), "worst_sigma_yaw_rad": round(self.worst_sigma_yaw, 4),
+                "worst_distance_m": round(self.worst_distance, 2),
+                "worst_position_m": [round(v, 2) for v in self.worst_position] if self.worst_position else None,
+                "unverified_keyframes": [list(r) for r in self.regions]}
+
+    def message(self) -> str:
+        window_xy, window_yaw = self.window
+        if self.worst_pair is None:
+            return "map verified: no two keyframes far apart on the chain may overlap"
+        a, b = self.worst_pair
+        worst = (f"worst: keyframes {a} and {b} (keyframe {a} at x {self.worst_position[0]:.1f}, "
+                 f"y {self.worst_position[1]:.1f} m), {self.worst_distance:.1f} m apart, relative sigma "
+                 f"{self.worst_sigma_xy:.2f} m, {np.degrees(self.worst_sigma_yaw):.1f} deg")
+        if self.verified:
+            return (f"map verified: the {self.pairs} keyframe pairs that may overlap are within the loop search's "
+                    f"reach (+-{window_xy:g} m, +-{window_yaw:g} rad); {worst}")
+        shown = ", ".join(f"{s}-{e}" for s, e in self.regions[:6]) + (", ..." if len(self.regions) > 6 else "")
+        if window_xy > 0:
+            why = (f"{self.unverified_pairs} of {self.pairs} keyframe pairs that may overlap are more uncertain "
+                   f"relative to each other than the loop search reaches (+-{window_xy:g} m, +-{window_yaw:g} rad "
+                   f"at the gate)")
+        else:
+            why = f"the loop search is off: nothing checks the {self.pairs} keyframe pairs that may overlap"
+        return f"map unverified: {why}; a revisit there may have been missed: keyframes {shown}; {worst}"
+
+
+def _largest_eig2(c: np.ndarray) -> np.ndarray:
+    """Largest eigenvalue of each 2x2 symmetric block c[..., :2, :2]."""
+    a, b, d = c[..., 0, 0], c[..., 0, 1], c[..., 1, 1]
+    return 0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b ** 2)
+
+
+def _ranges(flags: np.ndarray, join: int) -> list[tuple[int, int]]:
+    """Index ranges (first, last) of the set flags, ranges fewer than `join` apart merged."""
+    idx = np.flatnonzero(flags)
+    if not len(idx):
+        return []
+    cut = np.flatnonzero(np.diff(idx) > join)
+    return [(int(idx[s]), int(idx[e])) for s, e in zip(np.r_[0, cut + 1], np.r_[cut, len(idx) - 1])]
+
+
+def unverified_revisits(graph: PoseGraph, reach: np.ndarray, min_gap: int, stride: int, window_xy: float,
+                        window_yaw: float, chi2: float) -> Verification:
+    """Test every pair of anchors (each stride-th keyframe, as the loop search's submaps begin) at least min_gap
+    keyframes apart: may overlap when the distance beyond max(reach) of both is within sqrt(chi2) sigma of C
+    (PoseGraph.relative_covariances) along it, and is unverified when chi2 * lambda_max(C_xy) > window_xy^2 or
+    chi2 * C_yaw > window_yaw^2 (a window of 0, the loop search off, verifies nothing)."""
+    nodes = np.array(graph.nodes)
+    anchors = np.arange(0, len(nodes), stride)
+    pair = np.abs(anchors[:, None] - anchors[None, :]) >= min_gap
+    flagged = np.zeros(len(nodes), bool)
+    if not pair.any():
+        return Verification(True, 0, 0, None, 0.0, 0.0, 0.0, None, [], (window_xy, window_yaw))
+    cov = graph.relative_covariances(anchors)
+    delta = nodes[anchors][None, :, :2] - nodes[anchors][:, None, :2]
+    dist = np.hypot(delta[..., 0], delta[..., 1])
+    u = delta / np.maximum(dist, 1e-9)[..., None]
+    var = np.einsum("abi,abij,abj->ab", u, cov[..., :2, :2], u)
+    beyond = np.maximum(dist - np.maximum(reach[anchors][:, None], reach[anchors][None, :]), 0.0)
+    may = pair & (beyond ** 2 <= chi2 * var)
+    lam = np.maximum(_largest_eig2(cov), 0.0)
+    hit = may & ((chi2 * lam > window_xy ** 2) | (chi2 * cov[..., 2, 2] > window_yaw ** 2))
+    flagged[anchors[hit.any(axis=1)]] = True
+    worst_pair, sig_xy, sig_yaw, far, pos = None, 0.0, 0.0, 0.0, None
+    if may.any():
+        a, b = np.unravel_index(int(np.argmax(np.where(may, lam, -1.0))), lam.shape)
+        worst_pair = (int(anchors[a]), int(anchors[b]))
+        sig_xy, sig_yaw = float(np.sqrt(lam[a, b])), float(np.sqrt(max(cov[a, b, 2, 2], 0.0)))
+        far, pos = float(dist[a, b]), (float(nodes[anchors[a], 0]), float(nodes[anchors[a], 1]))
+    # each unordered pair is counted once
+    return Verification(not hit.any(), int(may.sum()) // 2, int(hit.sum()) // 2, worst_pair, sig_xy, sig_yaw, far,
+                        pos, _ranges(flagged, stride), (window_xy, window_yaw))
