@@ -337,7 +337,9 @@ class Slam:
         cfg = self.config
         key = (len(self.graph.nodes), len(self.graph.edges), self._solutions)
         if self._verification is None or self._verification[0] != key:
-            reach = np.array([self._loop_radius(self._match_points(kf.points.astype(float))) for kf in self.keyframes])
+            reach = np.full(len(self.graph.nodes), cfg.loop_radius)  # a node without its scan (a graph made by hand)
+            reach[:len(self.keyframes)] = [self._loop_radius(self._match_points(kf.points.astype(float)))
+                                           for kf in self.keyframes]
             on = float(cfg.loop_closure)
             self._verification = (key, unverified_revisits(
                 self.graph, reach, cfg.loop_min_gap, cfg.submap_keyframes, on * cfg.loop_window_max_xy,
