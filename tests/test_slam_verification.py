@@ -62,8 +62,8 @@ def test_long_loop_never_closed_is_unverified_and_closed_is_verified() -> None:
     assert v.worst_sigma_xy > BOUND and v.worst_distance < CFG.loop_radius
     assert v.regions[0][0] == 0 and v.regions[-1][1] == n - 1  # the start and the end are the unverified parts
     assert "map unverified" in v.message() and f"{n - 1}" in v.message()
-    closure = g.add_edge(0, n - 1, relative(g.nodes[0], g.nodes[n - 1]), np.linalg.inv(np.diag([0.02, 0.02, 0.01]) ** 2),
-                         robust=True)
+    tight = np.linalg.inv(np.diag([0.02, 0.02, 0.01]) ** 2)
+    closure = g.add_edge(0, n - 1, relative(g.nodes[0], g.nodes[n - 1]), tight, robust=True)
     closed = verdict(g, edges + [closure])
     assert closed.verified and closed.pairs > 0 and closed.worst_sigma_xy < BOUND
     assert "map verified" in closed.message()

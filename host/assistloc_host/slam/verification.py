@@ -24,7 +24,7 @@ from assistloc_host.slam.pose_graph import PoseGraph
 @dataclass
 class Verification:
     verified: bool
-    pairs: int  # keyframe pairs (an anchor and any keyframe loop_min_gap away) that may overlap
+    pairs: int  # pairs of submap-first keyframes loop_min_gap or more apart that may overlap
     unverified_pairs: int  # of those, the ones whose uncertainty the search's largest window cannot cover
     worst_pair: tuple[int, int] | None  # the pair that may overlap with the largest position uncertainty ...
     worst_sigma_xy: float  # ... its sigma on the largest axis (m) ...
@@ -37,7 +37,8 @@ class Verification:
     def as_dict(self) -> dict:
         return {"verified": self.verified, "pairs_may_overlap": self.pairs, "pairs_unverified": self.unverified_pairs,
                 "worst_pair": list(self.worst_pair) if self.worst_pair else None,
-                "worst_sigma_xy_m": round(self.worst_sigma_xy, 3), "worst_sigma_yaw_rad": round(self.worst_sigma_yaw, 4),
+                "worst_sigma_xy_m": round(self.worst_sigma_xy, 3),
+                "worst_sigma_yaw_rad": round(self.worst_sigma_yaw, 4),
                 "worst_distance_m": round(self.worst_distance, 2),
                 "worst_position_m": [round(v, 2) for v in self.worst_position] if self.worst_position else None,
                 "unverified_keyframes": [list(r) for r in self.regions]}
@@ -95,6 +96,7 @@ def unverified_revisits(graph: PoseGraph, reach: np.ndarray, min_gap: int, strid
     dist = np.hypot(delta[..., 0], delta[..., 1])
     u = delta / np.maximum(dist, 1e-9)[..., None]
     var = np.einsum("abi,abij,abj->ab", u, cov[..., :2, :2], u)
+    var = np.where(np.isfinite(var), var, np.inf)  # a node the edges do not tie to the rest: anything may be
     beyond = np.maximum(dist - np.maximum(reach[anchors][:, None], reach[anchors][None, :]), 0.0)
     may = pair & (beyond ** 2 <= chi2 * var)
     lam = np.maximum(_largest_eig2(cov), 0.0)
