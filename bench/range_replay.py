@@ -43,6 +43,7 @@ from assistloc_host.agent import estimators as E  # noqa: E402
 from assistloc_host.localization import Beacon, BeaconTable  # noqa: E402
 from assistloc_host.localization.magnetic_map import MagneticMap  # noqa: E402
 from assistloc_host.nav.occupancy import OccupancyMap  # noqa: E402
+from assistloc_host.ranging.detour_mean import AMPLITUDES as DETOUR_AMPLITUDES  # noqa: E402
 from assistloc_host.ranging.detour_mean import BLUR_CELLS, DetourMean  # noqa: E402
 from assistloc_host.ranging.error_map import CellGPMap, RangeErrorMap  # noqa: E402
 from assistloc_host.ranging.range_filter import RangeFilterConfig  # noqa: E402
@@ -141,6 +142,9 @@ def _rebuild(kind: type[CellGPMap], config, cells: dict) -> CellGPMap:
     return m
 
 
+AMPLITUDES = tuple(DETOUR_AMPLITUDES)  # `--amplitudes 1`: the detour mean before its amplitude
+
+
 def detour_mean(d: dict, scenario, blur: int = BLUR_CELLS) -> DetourMean | None:
     """The physical mean the client's agent takes from the occupancy map it received (`use_map`); None without."""
     if d.get("occupancy") is None:
@@ -148,7 +152,7 @@ def detour_mean(d: dict, scenario, blur: int = BLUR_CELLS) -> DetourMean | None:
     data, resolution, origin = d["occupancy"]
     beacons = {str(b.id): (b.x, b.y, b.z) for b in scenario.beacons}
     return DetourMean(OccupancyMap(data, resolution, origin), beacons, d["receiver_offset"][2],
-                      d["range_config"].cell, blur=blur)
+                      d["range_config"].cell, blur=blur, amplitudes=AMPLITUDES)
 
 
 def estimator(d: dict, scenario, variant: str, rid: str, occupancy: bool = True,
@@ -273,6 +277,24 @@ class ExactRangeError:
     def correction(self, beacon: str, x: float, y: float) -> tuple[float, float, float]:
         return self.error(beacon, x, y, self.t), self.var, self.length
 
+    def shadowed(self, beacon: str, x: float, y: float) -> bool:
+        """Whether the straight path from the beacon to a receiver at (x, y) is blocked (an NLOS detour)."""
+        b = self.beacons[beacon]
+        return self.rx.path_excess(np.array([x, y, self.z]), np.array([b.x, b.y, b.z])) > 0.0
+
+
+class PartlyExact:
+    """A range map that is the exact error (`ExactRangeError`) where `where(beacon, x, y)` holds and `base`'s
+    elsewhere: which part of the map costs what."""
+
+    def __init__(self, exact: ExactRangeError, base, where) -> None:
+        self.exact, self.base, self.where = exact, base, where
+
+    def correction(self, beacon: str, x: float, y: float) -> tuple[float, float, float]:
+        if self.where(beacon, x, y):
+            return self.exact.correction(beacon, x, y)
+        return self.base.correction(beacon, x, y)
+
 
 def lead_map(data: dict, d: dict, scenario, against_truth: bool) -> RangeErrorMap | None:
     """A client's range map made of every ping the lead took on its route (a recent scan, no reference check),
@@ -299,27 +321,46 @@ def lead_map(data: dict, d: dict, scenario, against_truth: bool) -> RangeErrorMa
     return m
 
 
-def budget(data: dict, scenario, rid: str, sigma: float = 0.01) -> dict:
+def _true_receiver(d: dict, truth: np.ndarray, yaw_true: np.ndarray, t: float) -> tuple[float, float]:
+    """The client's receiver position at t from its true pose."""
+    ox, oy, _ = d["receiver_offset"]
+    x, y = np.interp(t, truth[:, 0], truth[:, 1]), np.interp(t, truth[:, 0], truth[:, 2])
+    yaw = float(np.interp(t, truth[:, 0], yaw_true))
+    c, s = math.cos(yaw), math.sin(yaw)
+    return float(x + c * ox - s * oy), float(y + s * ox + c * oy)
+
+
+BUDGET_VARIANTS = ("as run", "no map (odom_mag_ranges)", "true heading", "exact range error",
+                   "exact range error + true heading", "every lead ping, SLAM-fused pose", "every lead ping, true pose")
+PART_VARIANTS = ("exact in line of sight only", "exact in shelf shadow only")  # + "exact for beacon B only"
+
+
+def budget(data: dict, scenario, rid: str, sigma: float = 0.01, names=BUDGET_VARIANTS) -> dict:
     """The assisted filter with one input at a time replaced by its truth: the exact range error as the map
-    (σ `sigma`), the true heading (σ 1°) instead of the magnetic map's, both, and a map of every lead ping."""
+    (σ `sigma`), the true heading (σ 1°) instead of the magnetic map's, both, and a map of every lead ping; with
+    `names` from PART_VARIANTS (or "exact for beacon B only"), the exact error in a part of the map, the lead's
+    elsewhere."""
     d = data["robots"][rid]
     truth = np.asarray(data["truth"][rid])
     yaw_true = np.unwrap(truth[:, 3])
-    speed = d.get("speed_of_sound")
-    if speed is None:
-        from assistloc_host.localization import speed_of_sound
-        speed = speed_of_sound()
+    speed = _speed(d)
     out = {}
     variants = {"as run": {}, "no map (odom_mag_ranges)": {"variant": "odom_mag_ranges"},
                 "true heading": {"heading": True}, "exact range error": {"exact": True},
                 "exact range error + true heading": {"exact": True, "heading": True},
                 "every lead ping, SLAM-fused pose": {"lead": False},
-                "every lead ping, true pose": {"lead": True}}
-    for name, v in variants.items():
+                "every lead ping, true pose": {"lead": True},
+                "exact in line of sight only": {"part": lambda ex: lambda b, x, y: not ex.shadowed(b, x, y)},
+                "exact in shelf shadow only": {"part": lambda ex: lambda b, x, y: ex.shadowed(b, x, y)}}
+    for b in scenario.beacons:
+        variants[f"exact for beacon {b.id} only"] = {"part": lambda ex, only=str(b.id): lambda bb, x, y: bb == only}
+    for name in names:
+        v = variants[name]
         est = estimator(d, scenario, v.get("variant", "odom_mag_ranges_assisted"), rid)
         exact = None
-        if v.get("exact"):
-            exact = est.error_map = ExactRangeError(scenario, d["receiver_offset"][2], speed, sigma)
+        if v.get("exact") or "part" in v:
+            exact = ExactRangeError(scenario, d["receiver_offset"][2], speed, sigma)
+            est.error_map = exact if "part" not in v else PartlyExact(exact, est.error_map, v["part"](exact))
         if "lead" in v:
             est.error_map = lead_map(data, d, scenario, v["lead"])
             if est.error_map is None:
@@ -334,6 +375,130 @@ def budget(data: dict, scenario, rid: str, sigma: float = 0.01) -> dict:
         hist = replay({**d, "inputs": inputs}, est, {"_at": exact.at} if exact is not None else None)
         out[name] = figures(d, truth, hist)
         print(rid, name, out[name], flush=True)
+    return out
+
+
+def _speed(d: dict) -> float:
+    speed = d.get("speed_of_sound")
+    if speed is None:
+        from assistloc_host.localization import speed_of_sound
+        speed = speed_of_sound()
+    return speed
+
+
+def map_error(data: dict, scenario, rid: str, maps: dict | None = None, place_cell: float = 1.0) -> dict:
+    """A map's error at the client: per range the client heard, the map's correction at its TRUE receiver
+    position against the simulator's noise-free error there (`ExactRangeError`), per beacon and per place (line
+    of sight or shelf shadow, the distance to the beacon's nearest lead cell, `place_cell` squares), with z the
+    error over the map's stated σ (1 if the variance is honest). `maps`: name -> map (default: as run, and every
+    lead ping against the SLAM-fused and the true pose). Also the noise left: measured - geometric - exact."""
+    d = data["robots"][rid]
+    truth = np.asarray(data["truth"][rid])
+    yaw_true = np.unwrap(truth[:, 3])
+    exact = ExactRangeError(scenario, d["receiver_offset"][2], _speed(d), 0.01)
+    if maps is None:
+        maps = {"as run": estimator(d, scenario, "odom_mag_ranges_assisted", rid).error_map,
+                "every lead ping, SLAM-fused pose": lead_map(data, d, scenario, False),
+                "every lead ping, true pose": lead_map(data, d, scenario, True)}
+        maps = {k: m for k, m in maps.items() if m is not None}
+    beacons = {b.id: b for b in scenario.beacons}
+    dz = {b.id: b.z - d["receiver_offset"][2] for b in scenario.beacons}
+    rows = []  # (t, beacon, x, y, exact, noise, shadowed)
+    for name, a in d["inputs"]:
+        if name != "range" or not d["t_start"] <= a[0] <= d["t_end"] or a[1] not in beacons:
+            continue
+        t, bid, r = a[0], a[1], a[2]
+        x, y = _true_receiver(d, truth, yaw_true, t)
+        b = beacons[bid]
+        e = exact.error(str(bid), x, y, t)
+        geo = math.sqrt((x - b.x) ** 2 + (y - b.y) ** 2 + dz[bid] ** 2)
+        rows.append((t, bid, x, y, e, r - geo - e, exact.shadowed(str(bid), x, y)))
+    t_, bid_, x_, y_, e_, noise_, shadow_ = (np.array(c) for c in zip(*rows))
+    out: dict = {"noise": {}}
+    for bid in sorted(beacons):
+        n = noise_[bid_ == bid]
+        if len(n):
+            med = float(np.median(n))
+            out["noise"][str(bid)] = {"median_m": round(med, 4),
+                                      "core_sigma_m": round(1.4826 * float(np.median(np.abs(n - med))), 4),
+                                      "late_share": round(float(np.mean(n > 0.2)), 4)}
+    for mname, m in maps.items():
+        corr = np.array([m.correction(str(b), x, y) for b, x, y in zip(bid_, x_, y_)])
+        mean, var = corr[:, 0], corr[:, 1]
+        covered = var > 0.0
+        err = mean - e_
+        z = np.where(covered, err / np.sqrt(np.where(covered, var, 1.0)), np.nan)
+        near = _nearest_cell(m, bid_, x_, y_)
+
+        def stats(sel: np.ndarray) -> dict:
+            sel = sel & covered
+            if not sel.any():
+                return {"ranges": 0}
+            return {"ranges": int(sel.sum()), "err_rms_m": round(float(np.sqrt(np.mean(err[sel] ** 2))), 4),
+                    "err_mean_m": round(float(np.mean(err[sel])), 4),
+                    "sigma_median_m": round(float(np.median(np.sqrt(var[sel]))), 4),
+                    "z_rms": round(float(np.sqrt(np.mean(z[sel] ** 2))), 2),
+                    "exact_rms_m": round(float(np.sqrt(np.mean(e_[sel] ** 2))), 4)}
+
+        res = {"all": stats(np.ones(len(err), bool)), "covered_share": round(float(covered.mean()), 3),
+               "line_of_sight": stats(~shadow_), "shelf_shadow": stats(shadow_), "beacons": {}, "from_lead_cells": {},
+               "places": []}
+        for bid in sorted(beacons):
+            sb = bid_ == bid
+            res["beacons"][str(bid)] = {"all": stats(sb), "line_of_sight": stats(sb & ~shadow_),
+                                        "shelf_shadow": stats(sb & shadow_), "shadow_share": round(float(
+                                            shadow_[sb].mean()), 3) if sb.any() else None}
+        for lo, hi in ((0.0, 0.2), (0.2, 0.5), (0.5, 1.0), (1.0, 2.0), (2.0, math.inf)):
+            res["from_lead_cells"][f"{lo}-{hi} m"] = stats((near >= lo) & (near < hi))
+        # the squares holding most of the squared map error (covered ranges), and each one's worst beacon
+        keys = np.floor(np.column_stack([x_, y_]) / place_cell).astype(int)
+        sq = np.where(covered, err ** 2, 0.0)
+        total = float(sq.sum())
+        places: dict = {}
+        for i, (kx, ky) in enumerate(map(tuple, keys)):
+            p = places.setdefault((kx, ky), {})
+            p[int(bid_[i])] = p.get(int(bid_[i]), 0.0) + sq[i]
+        ranked = sorted(places.items(), key=lambda kv: -sum(kv[1].values()))[:8]
+        for (kx, ky), per in ranked:
+            sel = (keys[:, 0] == kx) & (keys[:, 1] == ky)
+            worst = max(per, key=per.get)
+            res["places"].append({"x": [kx * place_cell, (kx + 1) * place_cell],
+                                  "y": [ky * place_cell, (ky + 1) * place_cell],
+                                  "share_of_sq_err": round(sum(per.values()) / total, 3) if total else 0.0,
+                                  "worst_beacon": worst, "worst_beacon_share": round(per[worst] / total, 3),
+                                  "all": stats(sel), "worst": stats(sel & (bid_ == worst))})
+        # how slowly the map error changes along the route: correlation of one beacon's error 5 s apart
+        lag = []
+        for bid in sorted(beacons):
+            sb = (bid_ == bid) & covered
+            if sb.sum() > 50:
+                tt, ee = t_[sb], err[sb] - err[sb].mean()
+                shifted = np.interp(tt + 5.0, tt, ee)
+                ok = tt + 5.0 <= tt[-1]
+                lag.append(float(np.corrcoef(ee[ok], shifted[ok])[0, 1]))
+        res["corr_5s_median"] = round(float(np.median(lag)), 2) if lag else None
+        out[mname] = res
+        print(rid, mname, json.dumps({k: res[k] for k in ("all", "line_of_sight", "shelf_shadow")}), flush=True)
+    return out
+
+
+def _nearest_cell(m, bid: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Distance (m) from each point to the nearest cell centre of its beacon in map `m` (inf: none)."""
+    cells = getattr(m, "cells", {})
+    out = np.full(len(x), math.inf)
+    cs = getattr(getattr(m, "config", None), "cell", 0.2)
+    for b in np.unique(bid):
+        keys = list(cells.get(str(b), {}))
+        if not keys:
+            continue
+        c = (np.array(keys, float) + 0.5) * cs
+        sel = bid == b
+        p = np.column_stack([x[sel], y[sel]])
+        best = np.full(len(p), math.inf)
+        for i in range(0, len(c), 500):
+            dd = np.min(np.hypot(p[:, None, 0] - c[None, i:i + 500, 0], p[:, None, 1] - c[None, i:i + 500, 1]), 1)
+            best = np.minimum(best, dd)
+        out[sel] = best
     return out
 
 
@@ -352,6 +517,10 @@ def main() -> None:
     b.add_argument("capture")
     b.add_argument("--json", default=None)
     b.add_argument("--clients", nargs="*", default=None)
+    b.add_argument("--variants", nargs="*", default=None,
+                   help=f"which replays (default: {', '.join(BUDGET_VARIANTS)}); also {', '.join(PART_VARIANTS)}, "
+                        "'exact for beacon B only'; 'none': only the map's error at the clients")
+    b.add_argument("--no-map-error", action="store_true", help="skip the map's error at the clients' positions")
     r = sub.add_parser("replay")
     r.add_argument("capture")
     r.add_argument("--check", action="store_true", help="compare with the captured tracks (same code: equal)")
@@ -360,7 +529,14 @@ def main() -> None:
     r.add_argument("--detour-blur", type=int, default=BLUR_CELLS, help="the detour mean's averaging, cells each side")
     r.add_argument("--no-occupancy", action="store_true",
                    help="replay without the captured occupancy map's detour mean (the code before it)")
+    for p in (b, r):
+        p.add_argument("--amplitudes", nargs="*", type=float, default=None,
+                       help="the detour mean's amplitudes the fit chooses from (default: ranging.detour_mean's; "
+                            "1: the code before the amplitude)")
     args = ap.parse_args()
+    if getattr(args, "amplitudes", None):
+        global AMPLITUDES
+        AMPLITUDES = tuple(args.amplitudes)
     if args.cmd == "capture":
         capture(args.scenario, args.seed, args.out, args.max_sim_s, not args.no_occupancy)
         return
@@ -371,7 +547,10 @@ def main() -> None:
     if args.cmd == "budget":
         for rid in data["robots"]:
             if not args.clients or rid in args.clients:
-                out[rid] = budget(data, scenario, rid)
+                names = BUDGET_VARIANTS if args.variants is None else [v for v in args.variants if v != "none"]
+                out[rid] = budget(data, scenario, rid, names=names)
+                if not args.no_map_error:
+                    out[rid]["map_error_at_client"] = map_error(data, scenario, rid)
         if args.json:
             with open(args.json, "w") as fh:
                 json.dump(out, fh, indent=1)

@@ -40,6 +40,13 @@ from ..nav.occupancy import OCCUPIED, OccupancyMap
 # receiver above the floor: the zero mean). Up to a room's height; the beacons of the built-ins hang at 4.8-6 m.
 HEIGHTS = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0)
 
+# the share of the solid obstacle's detour that the first arrival takes, the fit chooses from (1: a solid obstacle).
+# A lidar map shows a footprint, not what it is made of: racking, shelving, tables and partitions are open in
+# places, and sound through a gap or round a bay's end arrives before the string over the top. Fitted with the
+# height, one for the map (warehouse-long seed 1: the solid-obstacle mean is 0.07 m too long on average behind the
+# shelf rows at the clients, 0.13 m RMS); the BIC charges it as a second parameter unless it is 1.
+AMPLITUDES = (0.25, 0.5, 0.75, 1.0, 1.25)
+
 # lookup cells each side over which the mean is averaged: a 3 x 3 block of 0.2 m cells is a position spread of
 # 0.6 / sqrt(12) = 0.17 m, the client's position error in warehouse-long (0.1-0.2 m RMS); a sharp shadow edge taken
 # at a position that far off is a wrong correction with a small variance
@@ -57,7 +64,7 @@ class DetourMean:
 
     def __init__(self, occupancy: OccupancyMap, beacons: Mapping[str, Sequence[float]], receiver_z: float,
                  cell: float = 0.2, heights: Sequence[float] = HEIGHTS, blur: int = BLUR_CELLS,
-                 previous: DetourMean | None = None) -> None:
+                 previous: DetourMean | None = None, amplitudes: Sequence[float] = AMPLITUDES) -> None:
         if not (cell > 0 and math.isfinite(receiver_z)):
             raise ValueError(f"cell must be > 0 and receiver_z finite, got {cell}, {receiver_z}")
         self.occupancy = occupancy
@@ -65,6 +72,7 @@ class DetourMean:
         self.receiver_z = float(receiver_z)
         self.cell = float(cell)
         self.heights = tuple(float(h) for h in heights)
+        self.amplitudes = tuple(float(a) for a in amplitudes)
         self.blur = int(blur)
         # beacon -> cell -> (mean, variance) of the averaged excess for every height of `heights`
         self._blurred: dict[str, dict[tuple[int, int], tuple[tuple[float, float], ...]]] = {}
@@ -89,19 +97,35 @@ class DetourMean:
         self._blurred.clear()
         self._inherited = None
 
-    def params(self, beacon: str) -> tuple[float, ...]:
-        """Candidate obstacle heights (one for the map: the same for every beacon), the null (0 m) first."""
-        return self.heights
+    def params(self, beacon: str) -> tuple:
+        """Candidate parameters (one for the map: the same for every beacon), the null (0 m) first, then every
+        (obstacle height, amplitude) pair of `heights` and `amplitudes`."""
+        return (self.heights[0],) + tuple((h, a) for h in self.heights[1:] for a in self.amplitudes)
 
-    def values(self, beacon: str, pts: np.ndarray, height: float | None) -> np.ndarray:
-        """The mean at points (n x 2) for obstacles `height` m high (None or 0: zero): the excess averaged over the
-        `blur` cells around each point's cell, the receiver's position uncertainty."""
-        return self._moments(beacon, pts, height)[:, 0]
+    @staticmethod
+    def free_parameters(param) -> int:
+        """What the fit charges a parameter (the BIC's count): the height, and the amplitude unless it is 1."""
+        if not isinstance(param, tuple):
+            return 1 if param else 0
+        return 1 + (param[1] != 1.0) if param[0] else 0
 
-    def variances(self, beacon: str, pts: np.ndarray, height: float | None) -> np.ndarray:
-        """The spread of the excess over those cells: what the mean's error is where the position is uncertain
-        by a cell or so across a shadow's edge."""
-        return self._moments(beacon, pts, height)[:, 1]
+    @staticmethod
+    def _split(param) -> tuple[float | None, float]:
+        """(height, amplitude) of a parameter: a pair, or a height alone (amplitude 1)."""
+        return param if isinstance(param, tuple) else (param, 1.0)
+
+    def values(self, beacon: str, pts: np.ndarray, param) -> np.ndarray:
+        """The mean at points (n x 2) for obstacles `param` = (height m, amplitude) or a height alone (amplitude 1;
+        None or 0 m: zero): the amplitude times the excess averaged over the `blur` cells around each point's
+        cell, the receiver's position uncertainty."""
+        height, amplitude = self._split(param)
+        return amplitude * self._moments(beacon, pts, height)[:, 0]
+
+    def variances(self, beacon: str, pts: np.ndarray, param) -> np.ndarray:
+        """The spread of the (scaled) excess over those cells: what the mean's error is where the position is
+        uncertain by a cell or so across a shadow's edge."""
+        height, amplitude = self._split(param)
+        return amplitude * amplitude * self._moments(beacon, pts, height)[:, 1]
 
     def _moments(self, beacon: str, pts: np.ndarray, height: float | None) -> np.ndarray:
         pts = np.asarray(pts, float).reshape(-1, 2)

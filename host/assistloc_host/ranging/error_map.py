@@ -51,6 +51,9 @@ class PhysicalMean(Protocol):
     def clear_caches(self) -> None:
         """Forget what the model cached (for timing a cold lookup)."""
 
+    def free_parameters(self, param) -> int:
+        """How many free parameters a candidate value counts as in the fit's BIC (0 for the null)."""
+
 
 @dataclass(frozen=True)
 class CellMapConfig:
@@ -377,7 +380,8 @@ class CellGPMap:
                                self.config.length_scale, None)
         if fits:
             n = sum(f[0] for f in fits.values())
-            occam = [0.0] + [0.5 * math.log(n)] * (len(params) - 1)  # one more free parameter
+            # the BIC's charge, 1/2 log n per free parameter the value adds
+            occam = [0.0] + [0.5 * math.log(n) * self._free_parameters(p) for p in params[1:]]
             totals = [sum(f[1][i][0] for f in fits.values()) - occam[i] for i in range(len(params))]
             which = max(range(len(params)), key=lambda i: (totals[i], -i))  # ties: the simpler (earlier) value
             param = None if which == 0 else params[which]
@@ -385,6 +389,10 @@ class CellGPMap:
                 _, trend, var, ell = table[which]
                 out[beacon] = (trend, var, ell, param)
         return out
+
+    def _free_parameters(self, param) -> int:
+        count = getattr(self.prior_mean, "free_parameters", None)
+        return 1 if count is None else count(param)
 
     def _fit_channel(self, beacon: str, cells: dict[CellKey, CellSums], lengths, sigmas, max_cells: int,
                      params: list) -> tuple[int, list[tuple[float, tuple[float, float, float], float, float]]]:
