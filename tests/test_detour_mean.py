@@ -94,7 +94,7 @@ def test_the_height_is_fitted_from_the_lead_cells_and_predicts_the_detour_where_
     survey(emap, lambda x, y: detour_field(m, x, y), xs=np.arange(0.3, 2.4, 0.2))
     emap.fit_prior()
     # in use; 2.5 or 3 m (where the path round the wall's south end is the shorter, the height does not show)
-    assert emap.hyper["1"][3] in (2.5, 3.0)
+    assert emap.hyper["1"][3] in ((2.5, 1.0), (3.0, 1.0))
     plain = RangeErrorMap()
     survey(plain, lambda x, y: detour_field(m, x, y), xs=np.arange(0.3, 2.4, 0.2))
     plain.fit_prior()
@@ -106,6 +106,33 @@ def test_the_height_is_fitted_from_the_lead_cells_and_predicts_the_detour_where_
     without = np.array([plain.lookup("1", x, y)[0] for x, y in far])
     assert np.sqrt(np.mean((with_mean - truth) ** 2)) < 0.02
     assert np.sqrt(np.mean((without - truth) ** 2)) > 2 * np.sqrt(np.mean((with_mean - truth) ** 2))
+
+
+def test_an_obstacle_sound_partly_passes_gets_its_amplitude_fitted_and_its_detour_predicted_where_never_driven():
+    """Racking or a table is open in places: the first arrival takes a share of the solid obstacle's detour. A
+    wall whose detour is half the solid one's: the fit takes the height and the amplitude 0.5 from the lead's
+    cells; the solid-obstacle mean (amplitude 1 only, the code before: its fit falls back to a lower wall or none)
+    is far off where the lead never drove."""
+    occ = grid((5.0, 2.0, 5.05, 4.0))
+    m = DetourMean(occ, {"1": BEACON}, RECEIVER_Z)
+    half = lambda x, y: 0.5 * m.excess("1", x, y, 2.5) + 0.02  # noqa: E731
+    emap = RangeErrorMap(prior_mean=m)
+    survey(emap, half, xs=np.arange(0.3, 2.4, 0.2))
+    emap.fit_prior()
+    assert emap.hyper["1"][3] in ((2.5, 0.5), (3.0, 0.5))
+    solid = RangeErrorMap(prior_mean=DetourMean(occ, {"1": BEACON}, RECEIVER_Z, amplitudes=(1.0,)))
+    survey(solid, half, xs=np.arange(0.3, 2.4, 0.2))
+    solid.fit_prior()
+    far = [(x, y) for x in (3.9, 4.3, 4.7) for y in (2.7, 3.1, 3.5)]
+    truth = np.array([half(x, y) for x, y in far])
+    err = np.sqrt(np.mean((np.array([emap.correction("1", x, y)[0] for x, y in far]) - truth) ** 2))
+    err_solid = np.sqrt(np.mean((np.array([solid.correction("1", x, y)[0] for x, y in far]) - truth) ** 2))
+    assert err < 0.02 and err_solid > 2 * err
+    # the amplitude is charged as a second parameter: with the solid wall's own detour in the cells it stays 1
+    again = RangeErrorMap(prior_mean=m)
+    survey(again, lambda x, y: detour_field(m, x, y), xs=np.arange(0.3, 2.4, 0.2))
+    again.fit_prior()
+    assert again.hyper["1"][3][1] == 1.0
 
 
 def test_without_support_in_the_cells_the_fit_falls_back_to_the_zero_mean_and_the_map_of_today():
@@ -142,7 +169,7 @@ def test_lead_and_client_compute_the_same_correction_from_the_map_received_over_
     client.fit_prior()
     received = decode_occupancy(encode_occupancy(occ, 1)).map
     client.use_physical_mean(DetourMean(received, beacons, RECEIVER_Z))
-    assert client.hyper["1"][3] == lead.hyper["1"][3] == 2.5
+    assert client.hyper["1"][3] == lead.hyper["1"][3] == (2.5, 1.0)
     pts = [(x, y) for x in np.linspace(0.1, 9.9, 25) for y in np.linspace(0.1, 3.9, 9)]
     got = np.array([client.correction("1", x, y) for x, y in pts])
     assert np.array_equal(got, np.array([lead.correction("1", x, y) for x, y in pts]))
@@ -276,11 +303,15 @@ class ReferenceMean:
             out.append(v)
         return np.array(out).reshape(len(pts), 9)
 
-    def values(self, channel, pts, h):
-        return self._blocks(channel, pts, h).mean(axis=1) if h else np.zeros(len(pts))
+    free_parameters = staticmethod(DetourMean.free_parameters)
 
-    def variances(self, channel, pts, h):
-        return self._blocks(channel, pts, h).var(axis=1) if h else np.zeros(len(pts))
+    def values(self, channel, pts, param):
+        h, a = param if isinstance(param, tuple) else (param, 1.0)
+        return a * self._blocks(channel, pts, h).mean(axis=1) if h else np.zeros(len(pts))
+
+    def variances(self, channel, pts, param):
+        h, a = param if isinstance(param, tuple) else (param, 1.0)
+        return a * a * self._blocks(channel, pts, h).var(axis=1) if h else np.zeros(len(pts))
 
     def clear_caches(self):
         self.geo.clear()
@@ -295,7 +326,8 @@ def test_the_fitted_prior_and_every_correction_equal_those_of_the_cell_by_cell_m
             survey(emap, lambda x, y: truth.excess(name, x, y, 2.5) + 0.01, seed=int(name), channel=name)
     fast.fit_prior()
     slow.use_physical_mean(ReferenceMean(occ))
-    assert {b: h[3] for b, h in fast.hyper.items()} == {b: 2.5 for b in BEACONS}
+    assert {b: h[3] for b, h in fast.hyper.items()} == {b: h[3] for b, h in slow.hyper.items()}
+    assert {h[3][0] for h in fast.hyper.values()} == {2.5}
     for b in BEACONS:
         (tf, vf, lf, _), (ts, vs, ls, _) = fast.hyper[b], slow.hyper[b]
         assert (vf, lf) == (vs, ls) and np.abs(np.subtract(tf, ts)).max() < 1e-12
