@@ -17,13 +17,18 @@ the code before it, and the assisted variant's figures add the cost of its `corr
 `budget OUT.pkl [--json J]` is the assisted client's error budget: the replay with one input at a time replaced by
 its truth (the simulator's noise-free range error as the map, the true heading, both) and with a map made of every
 ping the lead took (the capture keeps them, with or without the reference check's consent), against its SLAM-fused
-or its true pose (docs/localization.md, thesis-maze's error budget).
+or its true pose (docs/localization.md, thesis-maze's error budget); `--variants` picks replays, among them the
+exact error only behind an obstacle or in line of sight, or for one beacon (`PART_VARIANTS`, `PartlyExact`). Its
+JSON adds `map_error_at_client` (`map_error`): each map's correction at the client's true receiver position against
+the exact error, per beacon, line of sight or shadow, distance to the lead's cells and 1 m square, with z = error over
+the stated sigma. `--amplitudes 1` replays the detour mean without its fitted amplitude (the code before it).
 
 Run: PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py capture warehouse-long 1 OUT.pkl \
          --max-sim-s 2400 [--no-occupancy]
      PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py replay OUT.pkl [--check] [--json J]
          [--no-occupancy] [--detour-blur N]
      PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py budget OUT.pkl [--json J]
+         [--clients C ...] [--variants V ...] [--no-map-error] [--amplitudes A ...]
 """
 
 from __future__ import annotations
