@@ -301,24 +301,35 @@ class PartlyExact:
         return self.base.correction(beacon, x, y)
 
 
-def lead_map(data: dict, d: dict, scenario, against_truth: bool) -> RangeErrorMap | None:
+def lead_map(data: dict, d: dict, scenario, against_truth: bool, honest_cov: bool = False) -> RangeErrorMap | None:
     """A client's range map made of every ping the lead took on its route (a recent scan, no reference check),
-    against its SLAM-fused pose or (`against_truth`) its true one; fitted as the client's replica is."""
+    against its SLAM-fused pose or (`against_truth`) its true one; fitted as the client's replica is. `honest_cov`:
+    each sample's pose covariance replaced by the reference's measured error covariance over the route (from the
+    truth: what an honest reference covariance would give the map)."""
     lead = data.get("lead")
     if lead is None:
         return None
     m = RangeErrorMap(d["range_config"])
     truth = np.asarray(data["truth"][lead["id"]])
+    yaw_true = np.unwrap(truth[:, 3])
     ox, oy, _ = scenario.robot(lead["id"]).receiver_offset
-    for args, recent in lead["samples"]:
+    samples = [(a, r) for a, r in lead["samples"] if r and (lead["t_end"] is None or a[1] <= lead["t_end"])]
+
+    def true_receiver(t: float) -> tuple[float, float]:
+        x, y = np.interp(t, truth[:, 0], truth[:, 1]), np.interp(t, truth[:, 0], truth[:, 2])
+        yaw = float(np.interp(t, truth[:, 0], yaw_true))
+        c, s = math.cos(yaw), math.sin(yaw)
+        return float(x + c * ox - s * oy), float(y + s * ox + c * oy)
+    cov = None
+    if honest_cov and samples:
+        err = np.array([(a[2] - tx, a[3] - ty) for a, _ in samples for tx, ty in (true_receiver(a[1]),)])
+        cov = err.T @ err / len(err)
+    for args, _ in samples:
         t = args[1]
-        if not recent or (lead["t_end"] is not None and t > lead["t_end"]):
-            continue
         if against_truth:
-            x, y = np.interp(t, truth[:, 0], truth[:, 1]), np.interp(t, truth[:, 0], truth[:, 2])
-            yaw = np.interp(t, truth[:, 0], np.unwrap(truth[:, 3]))
-            c, s = math.cos(yaw), math.sin(yaw)
-            args = (args[0], t, x + c * ox - s * oy, y + s * ox + c * oy, *args[4:8], None, args[9])
+            args = (args[0], t, *true_receiver(t), *args[4:8], None, args[9])
+        elif cov is not None:
+            args = (*args[:8], cov, args[9])
         m.add(*args)
     m.fit_prior()
     if (detour := detour_mean(d, scenario)) is not None:
@@ -355,6 +366,7 @@ def budget(data: dict, scenario, rid: str, sigma: float = 0.01, names=BUDGET_VAR
                 "exact range error + true heading": {"exact": True, "heading": True},
                 "every lead ping, SLAM-fused pose": {"lead": False},
                 "every lead ping, true pose": {"lead": True},
+                "every lead ping, SLAM-fused pose, its measured error covariance": {"lead": False, "honest": True},
                 "exact in line of sight only": {"part": lambda ex: lambda b, x, y: not ex.shadowed(b, x, y)},
                 "exact in shelf shadow only": {"part": lambda ex: lambda b, x, y: ex.shadowed(b, x, y)}}
     for b in scenario.beacons:
@@ -367,7 +379,7 @@ def budget(data: dict, scenario, rid: str, sigma: float = 0.01, names=BUDGET_VAR
             exact = ExactRangeError(scenario, d["receiver_offset"][2], speed, sigma)
             est.error_map = exact if "part" not in v else PartlyExact(exact, est.error_map, v["part"](exact))
         if "lead" in v:
-            est.error_map = lead_map(data, d, scenario, v["lead"])
+            est.error_map = lead_map(data, d, scenario, v["lead"], v.get("honest", False))
             if est.error_map is None:
                 continue
         inputs = d["inputs"]
