@@ -21,7 +21,8 @@ or its true pose (docs/localization.md, thesis-maze's error budget); `--variants
 exact error only behind an obstacle or in line of sight, or for one beacon (`PART_VARIANTS`, `PartlyExact`). Its
 JSON adds `map_error_at_client` (`map_error`): each map's correction at the client's true receiver position against
 the exact error, per beacon, line of sight or shadow, distance to the lead's cells and 1 m square, with z = error over
-the stated sigma. `--amplitudes 1` replays the detour mean without its fitted amplitude (the code before it).
+the stated sigma. `--amplitudes 0.25 0.5 0.75 1 1.25` replays the detour mean with its amplitude fitted
+(ranging.detour_mean.OPEN_AMPLITUDES; measured, not the default).
 
 Run: PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py capture warehouse-long 1 OUT.pkl \
          --max-sim-s 2400 [--no-occupancy]
@@ -147,7 +148,7 @@ def _rebuild(kind: type[CellGPMap], config, cells: dict) -> CellGPMap:
     return m
 
 
-AMPLITUDES = tuple(DETOUR_AMPLITUDES)  # `--amplitudes 1`: the detour mean before its amplitude
+AMPLITUDES = tuple(DETOUR_AMPLITUDES)  # the default solid obstacle; `--amplitudes ...` fits a share of its detour
 
 
 def detour_mean(d: dict, scenario, blur: int = BLUR_CELLS) -> DetourMean | None:
@@ -548,8 +549,8 @@ def main() -> None:
                    help="replay without the captured occupancy map's detour mean (the code before it)")
     for p in (b, r):
         p.add_argument("--amplitudes", nargs="*", type=float, default=None,
-                       help="the detour mean's amplitudes the fit chooses from (default: ranging.detour_mean's; "
-                            "1: the code before the amplitude)")
+                       help="the detour mean's amplitudes the fit chooses from (default: ranging.detour_mean's, 1 "
+                            "only, a solid obstacle)")
     args = ap.parse_args()
     if getattr(args, "amplitudes", None):
         global AMPLITUDES

@@ -11,7 +11,7 @@ import pytest
 
 from assistloc_host.nav.occupancy import OccupancyMap
 from assistloc_host.nav.occupancy_codec import decode_occupancy, encode_occupancy
-from assistloc_host.ranging.detour_mean import DetourMean
+from assistloc_host.ranging.detour_mean import OPEN_AMPLITUDES, DetourMean
 from assistloc_host.ranging.error_map import CellSums, RangeErrorMap
 
 RES = 0.05
@@ -114,7 +114,7 @@ def test_an_obstacle_sound_partly_passes_gets_its_amplitude_fitted_and_its_detou
     cells; the solid-obstacle mean (amplitude 1 only, the code before: its fit falls back to a lower wall or none)
     is far off where the lead never drove."""
     occ = grid((5.0, 2.0, 5.05, 4.0))
-    m = DetourMean(occ, {"1": BEACON}, RECEIVER_Z)
+    m = DetourMean(occ, {"1": BEACON}, RECEIVER_Z, amplitudes=OPEN_AMPLITUDES)
     half = lambda x, y: 0.5 * m.excess("1", x, y, 2.5) + 0.02  # noqa: E731
     emap = RangeErrorMap(prior_mean=m)
     survey(emap, half, xs=np.arange(0.3, 2.4, 0.2))

@@ -44,8 +44,11 @@ HEIGHTS = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0)
 # A lidar map shows a footprint, not what it is made of: racking, shelving, tables and partitions are open in
 # places, and sound through a gap or round a bay's end arrives before the string over the top. Fitted with the
 # height, one for the map (warehouse-long seed 1: the solid-obstacle mean is 0.07 m too long on average behind the
-# shelf rows at the clients, 0.13 m RMS); the BIC charges it as a second parameter unless it is 1.
-AMPLITUDES = (0.25, 0.5, 0.75, 1.0, 1.25)
+# shelf rows at the clients, 0.13 m RMS); the BIC charges it as a second parameter unless it is 1. Not the default:
+# measured on four warehouse-long clients it helped three and hurt one (docs/localization.md, the warehouse-long
+# budget), so DetourMean fits the solid obstacle only (AMPLITUDES) unless given OPEN_AMPLITUDES.
+OPEN_AMPLITUDES = (0.25, 0.5, 0.75, 1.0, 1.25)
+AMPLITUDES = (1.0,)
 
 # lookup cells each side over which the mean is averaged: a 3 x 3 block of 0.2 m cells is a position spread of
 # 0.6 / sqrt(12) = 0.17 m, the client's position error in warehouse-long (0.1-0.2 m RMS); a sharp shadow edge taken
