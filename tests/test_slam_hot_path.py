@@ -5,6 +5,7 @@ trajectory changes."""
 from __future__ import annotations
 
 import copy
+import itertools
 import math
 
 import numpy as np
@@ -13,7 +14,7 @@ import pytest
 from assistloc_host.sim.world import Box, World
 from assistloc_host.slam.geometry import transform_points
 from assistloc_host.slam.grid import LikelihoodField, OccupancyGrid, incidence_sin
-from assistloc_host.slam.mapper import supporting_keyframe
+from assistloc_host.slam.mapper import balanced_runs, supporting_keyframe
 from assistloc_host.slam.matcher import correlative_search
 
 # A room with a block and a post, off the cell lattice.
@@ -262,3 +263,24 @@ def test_supporting_keyframe_counts_as_set_by_set() -> None:
         ref = int(np.argmax([np.isin(keys(scan, 0.1), keys(h, 0.1)).sum() for h in hits]))
         assert supporting_keyframe(scan, hits, 0.1) == ref
     assert supporting_keyframe(np.ones((3, 2)), [np.zeros((0, 2)), np.zeros((0, 2))], 0.1) == 0
+
+
+def test_balanced_runs_split_in_order_into_the_least_largest_cost() -> None:
+    """balanced_runs: `parts` consecutive non-empty runs covering every item once whose largest run cost (the
+    last's with what it carries besides) is the least of all such splits (every split tried, up to 10 items), and
+    on skewed costs (a few keyframes with long rays) lower than equal counts give."""
+    rng = np.random.default_rng(4)
+    for _ in range(150):
+        n = int(rng.integers(1, 11))
+        parts = int(rng.integers(1, n + 1))
+        cost = rng.lognormal(0.0, 1.0, n)
+        last = float(rng.choice([0.0, rng.uniform(0.0, 3.0)]))  # what the last run carries besides
+        runs = balanced_runs(cost, parts, last)
+        assert len(runs) == parts and min(runs) >= 1 and sum(runs) == n
+        run_cost = np.diff(np.r_[0.0, np.cumsum(cost)[np.cumsum(runs) - 1]]) + np.r_[np.zeros(parts - 1), last]
+        least = min(max(cost[a:b].sum() + last * (b == n) for a, b in zip((0, *cuts), (*cuts, n)))
+                    for cuts in itertools.combinations(range(1, n), parts - 1))
+        assert run_cost.max() <= least * (1 + 1e-6)
+    cost = np.r_[np.full(30, 3.0), np.full(30, 1.0)]  # the first 30 cost thrice the rest
+    assert balanced_runs(cost, 2) == [20, 40]  # 60 and 60, where 30 and 30 keyframes cost 90 and 30
+    assert balanced_runs(np.array([1.0, 1.0, 100.0]), 3) == [1, 1, 1]

@@ -68,6 +68,36 @@ def _count_prefetched_uses(slam: Slam) -> None:
     slam._submap_fields = counted
 
 
+def _record_rebuild_shares(slam: Slam) -> None:
+    """Record in slam.rebuild_shares each map rebuild's keyframes' costs, the cost of those mapped since its solve
+    began (integrated with the last share) and its shares, and in slam.share_log per scan the keyframes integrated
+    into a rebuilt map."""
+    slam.rebuild_shares, slam.share_log = [], []
+    shares, integrate, process = slam._rebuild_shares, slam._integrate_many, slam.process
+    count = [0]
+
+    def recorded(near):
+        out = shares(near)
+        cost = np.array([slam.keyframes[k].ray_length for k in near]) + slam.config.rebuild_keyframe_cost_m
+        later = sum(kf.ray_length + slam.config.rebuild_keyframe_cost_m
+                    for kf in slam.keyframes[len(slam.graph.solution):])  # integrated with the last share
+        slam.rebuild_shares.append((cost, later, list(out)))
+        return out
+
+    def counted_integrate(grid, poses, kfs):
+        if slam._update and grid is slam._update[0]:
+            count[0] += len(kfs)
+        return integrate(grid, poses, kfs)
+
+    def counted_process(*args, **kwargs):
+        count[0] = 0
+        res = process(*args, **kwargs)
+        slam.share_log.append(count[0])
+        return res
+
+    slam._rebuild_shares, slam._integrate_many, slam.process = recorded, counted_integrate, counted_process
+
+
 @pytest.fixture(scope="module")
 def runs():
     world = ring_world()
@@ -132,6 +162,39 @@ def test_prefetched_submaps_leave_the_run_unchanged(runs) -> None:
     assert slam.loop_closures == plain.loop_closures >= 1
     np.testing.assert_array_equal(slam.trajectory(corrected=True), plain.trajectory(corrected=True))
     np.testing.assert_array_equal(slam.trajectory(corrected=False), plain.trajectory(corrected=False))
+
+
+def test_rebuild_shares_are_even_in_cost_and_leave_the_run_unchanged(runs) -> None:
+    """A map rebuild of N keyframes takes ceil(N / rebuild_keyframes_per_scan) scans, as with that many keyframes
+    a scan, but its keyframes are split among them by cost (the least largest share, balanced_runs): the
+    costliest share is never above, and in some rebuild well below, that of that many keyframes a scan and the
+    rest in the last.
+    The run equals that one to the last bit, rebuilds on the same scans. (10 keyframes a scan: this run's
+    rebuilds have 20-30 keyframes.)"""
+    _, run, _ = runs
+    cfg = SlamConfig(loop_closure=True, rebuild_keyframes_per_scan=10)
+    slam, fixed = Slam(cfg), Slam(cfg)
+    fixed._rebuild_shares = lambda near: [10] * (len(near) // 10) + [len(near) % 10] * bool(len(near) % 10) or [0]
+    for s in (slam, fixed):
+        _record_rebuild_shares(s)
+        run_slam(s, run)
+    assert slam.rebuilds == fixed.rebuilds >= 1 and any(len(c) > 10 for c, _, _ in slam.rebuild_shares)
+    for cost, _, shares in slam.rebuild_shares:
+        assert len(shares) == -(-len(cost) // 10) and min(shares) >= 1 and sum(shares) == len(cost)
+
+    def peaks(rebuilds):  # the costliest scan of each rebuild, the keyframes mapped meanwhile on the last
+        out = []
+        for cost, later, shares in rebuilds:
+            run = np.diff(np.r_[0.0, np.cumsum(cost)[np.cumsum(shares) - 1]])
+            run[-1] += later
+            out.append(run.max())
+        return np.array(out)
+
+    lower, fixed_peak = peaks(slam.rebuild_shares), peaks(fixed.rebuild_shares)
+    assert np.all(lower <= fixed_peak + 1e-9) and np.any(lower < 0.9 * fixed_peak)
+    np.testing.assert_array_equal(np.flatnonzero(fixed.share_log), np.flatnonzero(slam.share_log))
+    np.testing.assert_array_equal(slam.trajectory(corrected=True), fixed.trajectory(corrected=True))
+    np.testing.assert_array_equal(slam.trajectory(corrected=False), fixed.trajectory(corrected=False))
 
 
 def test_prefetched_submap_is_rebuilt_when_its_nodes_moved(runs) -> None:

@@ -101,7 +101,12 @@ class SlamConfig:
     # is built, so many keyframes a scan. 6,600 is the 3,000 steps per keyframe of the graph without odometry edges
     # (about 1.2 edges per node) in these units, so a solve takes as much CPU a scan as it did there.
     solve_work_per_scan: int = 6600
-    rebuild_keyframes_per_scan: int = 30  # keyframes integrated into the new matching map (about 1 ms each)
+    # Keyframes integrated into the new matching map per scan, on average: a rebuild of N keyframes takes
+    # ceil(N / this) scans, its keyframes split among them in order by their cost (Slam._rebuild_shares).
+    rebuild_keyframes_per_scan: int = 30
+    # A keyframe's integration costs about this much as its rays' length (m) does: on freiburg-079 0.27 ms a
+    # keyframe plus 1.15 us a metre of mapped ray (least squares over 1,241 rebuild shares; docs/slam.md).
+    rebuild_keyframe_cost_m: float = 230.0
 
 
 @dataclass
@@ -122,6 +127,7 @@ class Keyframe:
     sensor: np.ndarray  # laser position in the base frame
     yaw_sigma: float = 0.0  # the keyframe's yaw uncertainty (1 sigma) from its match (rad)
     mapped: np.ndarray | None = None  # per point: goes into the map (Slam.mapped_hits)
+    ray_length: float = 0.0  # the mapped hits' summed range (m): what integrating the keyframe costs
 
 
 def supporting_keyframe(scan_xy: np.ndarray, hits: list[np.ndarray], cell: float) -> int:
@@ -140,6 +146,28 @@ def supporting_keyframe(scan_xy: np.ndarray, hits: list[np.ndarray], cell: float
     scan = keys(scan_xy)
     pos = np.minimum(np.searchsorted(cells, scan), len(cells) - 1)
     return int(np.argmax(holds[pos[cells[pos] == scan]].sum(axis=0)))
+
+
+def balanced_runs(cost: np.ndarray, parts: int, last: float = 0.0) -> list[int]:
+    """Lengths of `parts` consecutive non-empty runs of the items of `cost` (in order; 1 <= parts <= len(cost))
+    whose largest run cost, the last run's counted with `last` more, is least (to 1e-6 of it): bisection on that
+    cost, the runs but the last filled greedily up to it, an item left for each run after (which leaves the last
+    run the least it can be)."""
+    cost = np.asarray(cost, float)
+    cum = np.r_[0.0, np.cumsum(cost)]
+
+    def fill(cap: float) -> list[int]:  # the runs' ends, or [] if the last run would cost more than cap
+        ends = [0]
+        for i in range(parts - 1):  # as far as cap allows, leaving an item for each run after
+            end = int(np.searchsorted(cum, cum[ends[-1]] + cap, side="right")) - 1
+            ends.append(max(ends[-1] + 1, min(end, len(cost) - (parts - 1 - i))))
+        return ends[1:] + [len(cost)] if cum[-1] - cum[ends[-1]] + last <= cap else []
+
+    lo, hi = max(cost.max(), (cum[-1] + last) / parts), cum[-1] + last
+    while hi - lo > 1e-6 * hi:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if fill(mid) else (mid, hi)
+    return [int(r) for r in np.diff(np.r_[0, fill(hi)])]
 
 
 class Slam:
@@ -407,6 +435,7 @@ class Slam:
         sensor = np.array(self.config.laser_pose[:2], float)
         kf = Keyframe(t, pts.astype(np.float32), sensor, math.sqrt(max(float(self.covariance[2, 2]), 0.0)))
         kf.mapped = self.mapped_hits(kf)
+        kf.ray_length = float(np.hypot(*(kf.points[kf.mapped] - sensor).T).sum())
         self.keyframes.append(kf)
         k = self.graph.add_node(self.pose)
         if k > 0:
@@ -763,14 +792,14 @@ class Slam:
     def _advance_update(self, solve_steps: int | None = None, keyframes: int | None = None) -> None:
         """Advance the pose-graph update under way by a bounded amount: `solve_steps` Gauss-Newton steps while
         the solve runs; then a fresh matching map is built from the keyframes near the robot at their optimised
-        poses, `keyframes` of them per call; then the result is applied at once: nodes, the robot's pose (it moves
-        with its keyframe), and the new map (a running local map, see rebuild_map)."""
+        poses, `keyframes` of them per call (by default the call's share, _rebuild_shares); then the result is
+        applied at once: nodes, the robot's pose (it moves with its keyframe), and the new map (a running local
+        map, see rebuild_map)."""
         g, cfg = self.graph, self.config
         if self._update is None:
             return
         if solve_steps is None:
             solve_steps = max(1, cfg.solve_work_per_scan // (len(g.nodes) + len(g.edges)))
-        keyframes = cfg.rebuild_keyframes_per_scan if keyframes is None else keyframes
         if g.solving:
             g.solve_steps(solve_steps)
             return
@@ -783,8 +812,9 @@ class Slam:
                 return
             here = compose(sol[-1], relative(g.nodes[n0 - 1], self.pose))
             near = np.flatnonzero(np.hypot(sol[:, 0] - here[0], sol[:, 1] - here[1]) <= cfg.rebuild_radius)
-            self._update = [self._grid.empty_like(), near.tolist(), set(near.tolist())]
-        grid, todo, near = self._update
+            self._update = [self._grid.empty_like(), near.tolist(), set(near.tolist()), self._rebuild_shares(near)]
+        grid, todo, near, shares = self._update
+        keyframes = shares.pop(0) if keyframes is None else keyframes
         self._integrate_many(grid, sol[todo[:keyframes]], [self.keyframes[k] for k in todo[:keyframes]])
         del todo[:keyframes]
         if todo:
@@ -797,6 +827,18 @@ class Slam:
         self._pending = [k for k in range(len(g.nodes)) if k not in near]
         self._graph_version += 1
         self.rebuilds += 1
+
+    def _rebuild_shares(self, near: np.ndarray) -> list[int]:
+        """How many of the keyframes `near` (in order) each scan of a map rebuild integrates: as many scans as
+        rebuild_keyframes_per_scan a scan makes (so the rebuild ends on the same scan), the keyframes split among
+        them so that the costliest scan costs least (ray_length plus rebuild_keyframe_cost_m a keyframe; the last
+        scan also integrates the keyframes mapped since the solve began)."""
+        cfg = self.config
+        if not len(near):
+            return [0]  # nothing to integrate: applied on the first scan
+        cost = np.array([self.keyframes[k].ray_length for k in near]) + cfg.rebuild_keyframe_cost_m
+        later = sum(kf.ray_length + cfg.rebuild_keyframe_cost_m for kf in self.keyframes[len(self.graph.solution):])
+        return balanced_runs(cost, -(-len(near) // cfg.rebuild_keyframes_per_scan), later)
 
     def _apply_solution(self) -> None:
         """The ended solve becomes the graph; the robot's pose moves with the last keyframe; a solve queued by
