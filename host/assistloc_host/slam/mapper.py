@@ -104,8 +104,9 @@ class SlamConfig:
     # Keyframes integrated into the new matching map per scan, on average: a rebuild of N keyframes takes
     # ceil(N / this) scans, its keyframes split among them in order by their cost (Slam._rebuild_shares).
     rebuild_keyframes_per_scan: int = 30
-    # A keyframe's integration costs about this much as its rays' length (m) does: on freiburg-079 0.27 ms a
-    # keyframe plus 1.15 us a metre of mapped ray (least squares over 1,241 rebuild shares; docs/slam.md).
+    # A keyframe's integration costs its overhead plus its mapped rays' summed length; the overhead costs as much
+    # as this many metres of rays: on freiburg-079 0.27 ms a keyframe plus 1.15 us a metre of mapped ray (least
+    # squares over 1,241 rebuild shares; docs/slam.md).
     rebuild_keyframe_cost_m: float = 230.0
 
 
