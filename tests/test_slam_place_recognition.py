@@ -14,7 +14,7 @@ from assistloc_host.slam.mapper import Keyframe, Slam, SlamConfig
 from assistloc_host.slam.place_recognition import align, polar_descriptor, windows_cover
 
 from test_slam_core import ring_scan
-from test_slam_loop_search import DOORS, HALL
+from test_slam_loop_search import DOORS, DRIFTING, HALL, LOOSE, START, _long_loop
 
 
 def test_descriptor_alignment_gives_the_relative_heading() -> None:
@@ -163,3 +163,41 @@ def test_a_third_stage_that_finds_nothing_is_the_two_stage_run() -> None:
         slam._try_loop_closure()
         pose = pose + [0.0, 0.0, 0.09]
     assert slam.place._attempts == 0 and not slam.place._descs
+
+
+
+def test_fixed_window_match_beyond_every_local_window_must_stand_out_in_the_largest() -> None:
+    """Back in the door corridor with the estimate one door period (3.5 m) off lengthwise and the chain so loose
+    that the path covariance's reach exceeds the largest local window: the fixed window holds one door pattern, the
+    wrong one, and verifies it (its aliasing test sees only its window), yet no closure is kept: in the largest
+    window the doors alike fail the stricter margin. Where the largest window holds the reach (DRIFTING) the fixed
+    search's closure one door off is kept, as before (a limit of the first stage, tests/test_slam_loop_search.py)."""
+    start = [np.array([0.8 * k - 1.0, 0.05 * math.sin(k), 0.0]) for k in range(10)]
+    here, offset = np.array([1.5, 0.1, 0.0]), [3.5, 0.0, 0.0]
+    cfg = SlamConfig()
+    slam = _long_loop(DOORS, start, here, offset, cfg, LOOSE, 4.0)
+    cur = len(slam.graph.nodes) - 1
+    pts = slam._match_points(slam.keyframes[cur].points.astype(float))
+    assert not slam._window_covers(slam._path_covariances(cur)[0])
+    one_off = slam._verified_closures(cur, pts, [(0, np.array(slam.graph.nodes[0]), cfg.loop_window_xy,
+                                                  cfg.loop_window_yaw, None)])
+    assert len(one_off) == 1 and abs(one_off[0][3][0] - here[0]) > 3.0  # verified, one door off
+    assert not slam._try_loop_closure() and slam.loop_closures == 0 and not slam._loop_edges
+    assert slam.loop_unvouched == 1 and slam.loop_rejected == 0
+    vouched = _long_loop(DOORS, start, here, offset, cfg, DRIFTING, 4.0)
+    assert vouched._try_loop_closure() and vouched.loop_closures == 1 and vouched.loop_unvouched == 0
+
+
+def test_fixed_window_match_beyond_every_local_window_that_stands_out_is_kept() -> None:
+    """A long loop's return to a distinct place, the estimate 0.7 m off (within the fixed window) and the chain's
+    uncertainty beyond the largest local window: the fixed search's match stands out in the largest window too, at
+    the same pose, and is kept at once; the robot is put where it is."""
+    here = np.array([0.4, -0.3, 0.1])
+    cfg = SlamConfig()
+    slam = _long_loop(HALL, START, here, [0.6, -0.3, 0.05], cfg, LOOSE)
+    cur = len(slam.graph.nodes) - 1
+    assert not slam._window_covers(slam._path_covariances(cur)[0])
+    assert slam._try_loop_closure() and slam.loop_closures == 1 and slam.loop_unvouched == 0
+    i, j, z, _ = slam.graph.edges[slam._loop_edges[0]]
+    implied = compose(START[i], z)
+    assert j == cur and math.hypot(*(implied[:2] - here[:2])) < 0.1 and abs(implied[2] - here[2]) < 0.02
