@@ -185,7 +185,7 @@ def test_fixed_window_match_beyond_every_local_window_must_stand_out_in_the_larg
                                                   cfg.loop_window_yaw, None)])
     assert len(one_off) == 1 and abs(one_off[0][3][0] - here[0]) > 3.0  # verified, one door off
     assert not slam._try_loop_closure() and slam.loop_closures == 0 and not slam._loop_edges
-    assert slam.loop_unvouched == 1 and slam.loop_rejected == 0
+    assert slam.loop_unvouched == 1 and slam.loop_rejected == 0 and slam.place.held == 0
     vouched = _long_loop(DOORS, start, here, offset, cfg, DRIFTING, 4.0)
     assert vouched._try_loop_closure() and vouched.loop_closures == 1 and vouched.loop_unvouched == 0
 
@@ -215,7 +215,8 @@ def test_look_alike_unique_in_the_largest_window_is_not_closed_where_the_truth_i
     """Back at the second pattern (x = 10 m) with the estimate 10 m off, at the first one, and the chain's
     uncertainty (6 m sigma lengthwise) such that the largest window around the estimate holds the true pose with
     probability 0.29: the look-alike verifies in the fixed window and stands out, at the same pose, in the largest
-    window too (the truth is outside both), yet no closure is kept. The same revisit with the chain at 3.4 m sigma
+    window too (the truth is outside both), yet no closure is kept: the match is held for a second recognition in
+    another submap, as the third stage's, and none comes. The same revisit with the chain at 3.4 m sigma
     (probability 0.66) is closed at the look-alike: the window's probability, not the pattern, decides (a limit)."""
     start = [np.array([0.3 * k - 1.5, 0.05 * math.sin(k), 0.0]) for k in range(10)]
     here = np.array([10.2, 0.1, 0.02])
@@ -230,7 +231,8 @@ def test_look_alike_unique_in_the_largest_window_is_not_closed_where_the_truth_i
     assert len(fixed) == 1 and abs(fixed[0][3][0] - here[0]) > 9.0  # the look-alike, 10 m wrong
     largest = slam._match_submap(0, anchor, pts, cfg.loop_window_max_xy, cfg.loop_window_max_yaw)
     assert largest is not None and math.hypot(*(compose(anchor, largest[0])[:2] - fixed[0][3][:2])) < 0.05
-    assert not slam._try_loop_closure() and slam.loop_closures == 0 and slam.loop_unvouched == 1
+    assert not slam._try_loop_closure() and slam.loop_closures == 0 and not slam._loop_edges
+    assert slam.place.held == 1 and slam.loop_unvouched == 0  # waits for a second recognition; none comes
     likely = _long_loop(TWINS, start, here, [-10.0, 0.0, 0.0], cfg, LOOSE, 4.0)
     assert likely._window_probability(likely._path_covariances(cur)[0]) > 0.5
     assert likely._try_loop_closure() and likely.loop_closures == 1

@@ -175,6 +175,7 @@ class Slam:
         self.loop_closures_wide = 0  # closures (attempts) the second stage found, beyond the fixed search
         self.loop_rejected_wide = 0  # the second stage's verified matches that failed a gate or contradicted
         self.loop_unvouched = 0  # first-stage matches ambiguous in the largest window where it holds not the reach
+        # (those it holds but likely misses the truth in wait for a second recognition: place.held)
         self.place = PlaceRecognition(cfg.place)  # the third stage (its own counters)
         self._loop_edges: list[int] = []
         self._chain_edges: list[int] = []  # the graph's chain (match) edges
@@ -322,7 +323,7 @@ class Slam:
             "closures_off": added - self.loop_closures_accepted, "closures_rejected": self.loop_rejected,
             "closures_wide": self.loop_closures_wide, "closures_wide_rejected": self.loop_rejected_wide,
             "closures_global": self.place.closures, "recognitions_global": self.place.recognitions,
-            "closures_unvouched": self.loop_unvouched,
+            "closures_unvouched": self.loop_unvouched, "closures_held": self.place.held,
             "closure_chi2_over": int(np.sum(chi2[loop] > CHI2_3_999)),
             "closure_chi2_median": round(float(np.median(chi2[loop])), 2) if added else 0.0,
             "chain_chi2_per_dof": round(float(chi2[chain].sum() / (3 * max(1, chain.sum()))), 3),
@@ -745,32 +746,34 @@ class Slam:
             return None
         return found
 
-    def _vouched(self, cur: int, pts: np.ndarray, nodes: np.ndarray, found: list) -> list:
-        """The first stage's verified matches `found` of keyframe cur, each kept only if its aliasing test is
-        evidence. Where the path covariance relative to its submap reaches beyond the largest window (a long loop's
-        return, a region a global closure left uncertain) the true pose may lie outside the fixed window, and then
-        whatever verifies inside it is a look-alike (a corridor revisited 10 m off). So the match must also stand
-        out in the largest window around the estimate (that window's stricter margin) at the same pose (within
-        loop_agreement), and that window must hold the true pose more likely than not (_window_probability): then
-        the match is more likely right than wrong however aliased the place is, as long as a look-alike verifies no
-        more often than the true place does. Elsewhere the third stage's rules decide. Where the largest window
-        holds the reach, a match is kept as it is. The ones dropped are counted in loop_unvouched (not
-        disagreements: the place is ambiguous, not contradicted)."""
+    def _vouched(self, cur: int, pts: np.ndarray, nodes: np.ndarray, found: list) -> tuple[list, list]:
+        """The first stage's verified matches `found` of keyframe cur, split into those kept and those held for a
+        second recognition (PlaceRecognition.corroborate). Where the path covariance relative to a match's submap
+        reaches beyond the largest window (a long loop's return, a region a global closure left uncertain) the
+        true pose may lie outside the fixed window, and then whatever verifies inside it is a look-alike (a
+        corridor revisited 10 m off). So the match must also stand out in the largest window around the estimate
+        (that window's stricter margin) at the same pose (within loop_agreement), else it is dropped (counted in
+        loop_unvouched: ambiguous, not a disagreement). It is kept if that window holds the true pose more likely
+        than not (_window_probability): it is then more likely right than wrong however aliased the place is, as
+        long as a look-alike verifies no more often than the true place does. If not, it is held to the third
+        stage's standard: a second recognition, in another submap, must agree. Where the largest window holds the
+        reach, a match is kept as it is."""
         cfg = self.config
         path_cov = self._path_covariances(cur)
-        kept = []
+        kept, held = [], []
         for f in found:
             k0 = f[0]
             if not self._window_covers(path_cov[k0]):
-                m = None
-                if self._window_probability(path_cov[k0]) >= 0.5:
-                    m = self._match_submap(k0 // cfg.submap_keyframes, nodes[k0], pts, cfg.loop_window_max_xy,
-                                           cfg.loop_window_max_yaw)
+                m = self._match_submap(k0 // cfg.submap_keyframes, nodes[k0], pts, cfg.loop_window_max_xy,
+                                       cfg.loop_window_max_yaw)
                 if m is None or math.hypot(*(compose(nodes[k0], m[0])[:2] - f[3][:2])) > cfg.loop_agreement:
                     self.loop_unvouched += 1
                     continue
+                if self._window_probability(path_cov[k0]) < 0.5:
+                    held.append((*f, k0 // cfg.submap_keyframes))
+                    continue
             kept.append(f)
-        return kept
+        return kept, held
 
     def _window_probability(self, cov: np.ndarray) -> float:
         """A lower bound on the probability that the largest window (loop_window_max_*) around the estimate holds
@@ -800,8 +803,9 @@ class Slam:
         found = self._verified_closures(cur, pts, [(s, a, window, cfg.loop_window_yaw, None)
                                                    for s, a in zip(subs, anchors)])
         wide = False
+        held = []
         if found:
-            found = self._vouched(cur, pts, nodes, found)
+            found, held = self._vouched(cur, pts, nodes, found)
         if found == []:
             # Second stage, only where the first found nothing: the submaps the graph's path covariance says the
             # estimate may be beyond the fixed window of (or the reach from), in a window sized to it (branch and
@@ -812,7 +816,9 @@ class Slam:
                                                        for s, a, c, w in zip(subs, anchors, covs, windows)])
             wide = True
         closures = [(cur, k0, rel, cov) for k0, rel, cov, _ in found or []]
-        if found == [] and cfg.place.enabled:
+        if held and not closures:
+            closures = self.place.corroborate(cur, nodes, held)
+        elif found == [] and cfg.place.enabled:
             # Third stage, only where both found nothing: global place recognition over the old submaps the path
             # covariance puts beyond the second stage's largest window (none on a certain chain: nothing runs).
             closures = self.place.attempt(self, cur, pts, nodes)
