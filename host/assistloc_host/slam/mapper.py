@@ -174,8 +174,7 @@ class Slam:
         self.loop_rejected = 0  # verified matches that failed the chain gate or contradicted another one
         self.loop_closures_wide = 0  # closures (attempts) the second stage found, beyond the fixed search
         self.loop_rejected_wide = 0  # the second stage's verified matches that failed a gate or contradicted
-        self.loop_unvouched = 0  # first-stage matches ambiguous in the largest window where it holds not the reach
-        # (those it holds but likely misses the truth in wait for a second recognition: place.held)
+        self.loop_unvouched = 0  # first-stage matches beyond every local window that the largest finds ambiguous
         self.place = PlaceRecognition(cfg.place)  # the third stage (its own counters)
         self._loop_edges: list[int] = []
         self._chain_edges: list[int] = []  # the graph's chain (match) edges
