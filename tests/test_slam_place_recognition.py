@@ -108,6 +108,7 @@ def test_long_loop_beyond_the_second_stages_reach_is_closed() -> None:
     slam, _ = _revisit(HALL, HALL_PATH, HALL_AGAIN, DRIFT, cfg)
     truth = [*HALL_PATH, *([None] * 41), *HALL_AGAIN]
     assert slam.place.closures >= 1 and slam.loop_closures >= 1
+    assert slam.loop_closures_wide == 0  # the third stage's closures are not counted as the second's
     assert len({slam.graph.edges[e][1] for e in slam._loop_edges}) >= 2  # two keyframes recognised
     assert all(dxy < 0.1 and dyaw < 0.02 for dxy, dyaw in _closure_errors(slam, truth))
     two = dataclasses.replace(cfg, place=dataclasses.replace(cfg.place, enabled=False))

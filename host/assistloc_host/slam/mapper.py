@@ -813,7 +813,7 @@ class Slam:
             info = np.linalg.inv(edge_covariance(cov, rel[2]) + floor)
             self.add_loop_edge(k, j, rel, info)
         self.loop_closures += 1
-        self.loop_closures_wide += int(wide)
+        self.loop_closures_wide += int(wide and bool(found))  # the second stage's; the third counts its own
         self._last_loop_kf = cur
         # The solve and the map rebuild are spread over the next scans (bounded work each, keyed on scans, so runs
         # repeat); the scans keep matching in the frame they started in until the result is applied.
