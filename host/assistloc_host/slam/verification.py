@@ -1,5 +1,5 @@
 """Where the pose graph cannot vouch for its map: keyframe pairs that may be a revisit of one place given their
-relative uncertainty, yet so uncertain relative to each other that the loop search could not have checked them.
+relative uncertainty, yet so uncertain relative to each other that the local loop search could not have checked them.
 
 A closure that disagrees shows a wrong map (Slam.consistency); a revisit never closed shows nothing, and a missed
 one leaves the same place mapped twice, apart. The graph knows where that can have happened: for keyframes a and b
@@ -8,8 +8,9 @@ at least loop_min_gap apart, C = the covariance of b's pose given a's from the f
 part of their estimated distance beyond the scans' reach is within the gate (Mahalanobis along that direction, chi2
 at the matcher's gate); the loop search could not have verified it when the gate's reach of C (sqrt(chi2) sigma,
 largest axis; yaw alike) exceeds the largest window it searches (loop_window_max_*): the second stage does not
-search there, the first searches less. Such a pair is "unverified": the map there may hold a missed revisit, and
-what overlaps (or is duplicated) there cannot be trusted.
+search there, the first searches less; only the third stage (place_recognition.py) looks beyond, and a pair it
+tied by a closure is no longer that uncertain. Such a pair is "unverified": the map there may hold a missed revisit,
+and what overlaps (or is duplicated) there cannot be trusted.
 """
 
 from __future__ import annotations
@@ -57,8 +58,8 @@ class Verification:
         shown = ", ".join(f"{s}-{e}" for s, e in self.regions[:6]) + (", ..." if len(self.regions) > 6 else "")
         if window_xy > 0:
             why = (f"{self.unverified_pairs} of {self.pairs} keyframe pairs that may overlap are more uncertain "
-                   f"relative to each other than the loop search reaches (+-{window_xy:g} m, +-{window_yaw:g} rad "
-                   f"at the gate)")
+                   f"relative to each other than the local loop search reaches (+-{window_xy:g} m, "
+                   f"+-{window_yaw:g} rad at the gate; only place recognition looks beyond, and found no closure)")
         else:
             why = f"the loop search is off: nothing checks the {self.pairs} keyframe pairs that may overlap"
         return f"map unverified: {why}; a revisit there may have been missed: keyframes {shown}; {worst}"
