@@ -313,22 +313,17 @@ def lead_map(data: dict, d: dict, scenario, against_truth: bool, honest_cov: boo
     m = RangeErrorMap(d["range_config"])
     truth = np.asarray(data["truth"][lead["id"]])
     yaw_true = np.unwrap(truth[:, 3])
-    ox, oy, _ = scenario.robot(lead["id"]).receiver_offset
+    offset = scenario.robot(lead["id"]).receiver_offset
     samples = [(a, r) for a, r in lead["samples"] if r and (lead["t_end"] is None or a[1] <= lead["t_end"])]
-
-    def true_receiver(t: float) -> tuple[float, float]:
-        x, y = np.interp(t, truth[:, 0], truth[:, 1]), np.interp(t, truth[:, 0], truth[:, 2])
-        yaw = float(np.interp(t, truth[:, 0], yaw_true))
-        c, s = math.cos(yaw), math.sin(yaw)
-        return float(x + c * ox - s * oy), float(y + s * ox + c * oy)
     cov = None
     if honest_cov and samples:
-        err = np.array([(a[2] - tx, a[3] - ty) for a, _ in samples for tx, ty in (true_receiver(a[1]),)])
+        true_xy = np.array([_true_receiver(offset, truth, yaw_true, a[1]) for a, _ in samples])
+        err = np.array([(a[2], a[3]) for a, _ in samples]) - true_xy
         cov = err.T @ err / len(err)
     for args, _ in samples:
         t = args[1]
         if against_truth:
-            args = (args[0], t, *true_receiver(t), *args[4:8], None, args[9])
+            args = (args[0], t, *_true_receiver(offset, truth, yaw_true, t), *args[4:8], None, args[9])
         elif cov is not None:
             args = (*args[:8], cov, args[9])
         m.add(*args)
@@ -338,9 +333,9 @@ def lead_map(data: dict, d: dict, scenario, against_truth: bool, honest_cov: boo
     return m
 
 
-def _true_receiver(d: dict, truth: np.ndarray, yaw_true: np.ndarray, t: float) -> tuple[float, float]:
-    """The client's receiver position at t from its true pose."""
-    ox, oy, _ = d["receiver_offset"]
+def _true_receiver(offset, truth: np.ndarray, yaw_true: np.ndarray, t: float) -> tuple[float, float]:
+    """A robot's receiver position at t (its offset (x, y, z) in the base frame) from its true pose."""
+    ox, oy = offset[0], offset[1]
     x, y = np.interp(t, truth[:, 0], truth[:, 1]), np.interp(t, truth[:, 0], truth[:, 2])
     yaw = float(np.interp(t, truth[:, 0], yaw_true))
     c, s = math.cos(yaw), math.sin(yaw)
@@ -426,7 +421,7 @@ def map_error(data: dict, scenario, rid: str, maps: dict | None = None, place_ce
         if name != "range" or not d["t_start"] <= a[0] <= d["t_end"] or a[1] not in beacons:
             continue
         t, bid, r = a[0], a[1], a[2]
-        x, y = _true_receiver(d, truth, yaw_true, t)
+        x, y = _true_receiver(d["receiver_offset"], truth, yaw_true, t)
         b = beacons[bid]
         e = exact.error(str(bid), x, y, t)
         geo = math.sqrt((x - b.x) ** 2 + (y - b.y) ** 2 + dz[bid] ** 2)
