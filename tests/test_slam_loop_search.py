@@ -159,7 +159,9 @@ def test_long_loop_closes_beyond_the_fixed_window() -> None:
 
 def test_a_closure_the_fixed_search_finds_is_todays() -> None:
     """Where the fixed search finds a verified closure the second stage is not tried, however loose the chain: the
-    windows searched are the fixed one and the closure's edge is the one found with the window capped at it."""
+    windows searched are the fixed one and, as the chain's uncertainty exceeds the largest window, the largest once
+    (the match must stand out there too, at the same pose: Slam._vouched), and the closure's edge is the fixed
+    search's own."""
     here = np.array([0.4, -0.3, 0.1])
     offset = [0.6, -0.3, 0.05]
     cfg = SlamConfig()
@@ -168,9 +170,10 @@ def test_a_closure_the_fixed_search_finds_is_todays() -> None:
     assert slam._loop_window(slam._path_covariances(cur)[0], False)[0] > 2 * cfg.loop_window_xy  # loose
     seen = _windows(slam)
     assert slam._try_loop_closure() and slam.loop_closures == 1 and slam.loop_closures_wide == 0
-    assert seen and all(w == (cfg.loop_window_xy, cfg.loop_window_yaw) for w in seen)
-    fixed = dataclasses.replace(cfg, loop_window_max_xy=cfg.loop_window_xy, loop_window_max_yaw=cfg.loop_window_yaw)
-    capped = _long_loop(HALL, START, here, offset, fixed, LOOSE)
+    assert seen == [(cfg.loop_window_xy, cfg.loop_window_yaw), (cfg.loop_window_max_xy, cfg.loop_window_max_yaw)]
+    capped = _long_loop(HALL, START, here, offset, cfg, LOOSE)
+    capped._vouched = lambda cur, pts, nodes, found: (found, [])  # the fixed search alone
+    capped._wide_loop_candidates = None  # never called: the fixed search found the closure
     assert capped._try_loop_closure()
     assert [(i, j) for i, j, _, _ in slam.graph.edges] == [(i, j) for i, j, _, _ in capped.graph.edges]
     np.testing.assert_array_equal(slam.graph.edges[-1][2], capped.graph.edges[-1][2])

@@ -1,6 +1,7 @@
 """Global place recognition, the third loop-search stage: the descriptor's heading, a long loop whose revisit lies
 beyond the second stage's reach closed, a corridor of repeated doors not closed wrong, and a run the stage adds
-nothing to equal to the two-stage run."""
+nothing to equal to the two-stage run; a first-stage match where the uncertainty exceeds every local window kept only
+where it stands out in the largest window and that window likely holds the true pose."""
 
 from __future__ import annotations
 
@@ -9,12 +10,13 @@ import math
 
 import numpy as np
 
+from assistloc_host.sim.world import Box, World
 from assistloc_host.slam.geometry import compose, relative, wrap
 from assistloc_host.slam.mapper import Keyframe, Slam, SlamConfig
 from assistloc_host.slam.place_recognition import align, polar_descriptor, windows_cover
 
 from test_slam_core import ring_scan
-from test_slam_loop_search import DOORS, HALL
+from test_slam_loop_search import DOORS, DRIFTING, HALL, LOOSE, START, _long_loop
 
 
 def test_descriptor_alignment_gives_the_relative_heading() -> None:
@@ -164,3 +166,74 @@ def test_a_third_stage_that_finds_nothing_is_the_two_stage_run() -> None:
         slam._try_loop_closure()
         pose = pose + [0.0, 0.0, 0.09]
     assert slam.place._attempts == 0 and not slam.place._descs
+
+
+
+def test_fixed_window_match_beyond_every_local_window_must_stand_out_in_the_largest() -> None:
+    """Back in the door corridor with the estimate one door period (3.5 m) off lengthwise and the chain so loose
+    that the path covariance's reach exceeds the largest local window: the fixed window holds one door pattern, the
+    wrong one, and verifies it (its aliasing test sees only its window), yet no closure is kept: in the largest
+    window the doors alike fail the stricter margin. Where the largest window holds the reach (DRIFTING) the fixed
+    search's closure one door off is kept, as before (a limit of the first stage, tests/test_slam_loop_search.py)."""
+    start = [np.array([0.8 * k - 1.0, 0.05 * math.sin(k), 0.0]) for k in range(10)]
+    here, offset = np.array([1.5, 0.1, 0.0]), [3.5, 0.0, 0.0]
+    cfg = SlamConfig()
+    slam = _long_loop(DOORS, start, here, offset, cfg, LOOSE, 4.0)
+    cur = len(slam.graph.nodes) - 1
+    pts = slam._match_points(slam.keyframes[cur].points.astype(float))
+    assert not slam._window_covers(slam._path_covariances(cur)[0])
+    one_off = slam._verified_closures(cur, pts, [(0, np.array(slam.graph.nodes[0]), cfg.loop_window_xy,
+                                                  cfg.loop_window_yaw, None)])
+    assert len(one_off) == 1 and abs(one_off[0][3][0] - here[0]) > 3.0  # verified, one door off
+    assert not slam._try_loop_closure() and slam.loop_closures == 0 and not slam._loop_edges
+    assert slam.loop_unvouched == 1 and slam.loop_rejected == 0 and slam.place.held == 0
+    vouched = _long_loop(DOORS, start, here, offset, cfg, DRIFTING, 4.0)
+    assert vouched._try_loop_closure() and vouched.loop_closures == 1 and vouched.loop_unvouched == 0
+
+
+def test_fixed_window_match_beyond_every_local_window_that_stands_out_is_kept() -> None:
+    """A long loop's return to a distinct place, the estimate 0.7 m off (within the fixed window) and the chain's
+    uncertainty beyond the largest local window: the fixed search's match stands out in the largest window too, at
+    the same pose, and is kept at once; the robot is put where it is."""
+    here = np.array([0.4, -0.3, 0.1])
+    cfg = SlamConfig()
+    slam = _long_loop(HALL, START, here, [0.6, -0.3, 0.05], cfg, LOOSE)
+    cur = len(slam.graph.nodes) - 1
+    assert not slam._window_covers(slam._path_covariances(cur)[0])
+    assert slam._try_loop_closure() and slam.loop_closures == 1 and slam.loop_unvouched == 0
+    i, j, z, _ = slam.graph.edges[slam._loop_edges[0]]
+    implied = compose(START[i], z)
+    assert j == cur and math.hypot(*(implied[:2] - here[:2])) < 0.1 and abs(implied[2] - here[2]) < 0.02
+
+
+# A corridor with the same pattern of recesses at x = 0 and x = 10 m: within 5 m each is unique, 10 m apart alike.
+TWINS = World(boxes=[Box(5.0, 1.5, 60.0, 0.1), Box(5.0, -1.5, 60.0, 0.1)]
+              + [b for x in (0.0, 10.0) for b in (Box(x, 1.5, 0.6, 0.8), Box(x + 1.2, -1.5, 0.4, 0.6, 0.5),
+                                                   Box(x - 1.4, 1.3, 0.3, 0.3, 0.3))])
+
+
+def test_look_alike_unique_in_the_largest_window_is_not_closed_where_the_truth_is_likely_outside() -> None:
+    """Back at the second pattern (x = 10 m) with the estimate 10 m off, at the first one, and the chain's
+    uncertainty (6 m sigma lengthwise) such that the largest window around the estimate holds the true pose with
+    probability 0.29: the look-alike verifies in the fixed window and stands out, at the same pose, in the largest
+    window too (the truth is outside both), yet no closure is kept: the match is held for a second recognition in
+    another submap, as the third stage's, and none comes. The same revisit with the chain at 3.4 m sigma
+    (probability 0.66) is closed at the look-alike: the window's probability, not the pattern, decides (a limit)."""
+    start = [np.array([0.3 * k - 1.5, 0.05 * math.sin(k), 0.0]) for k in range(10)]
+    here = np.array([10.2, 0.1, 0.02])
+    cfg = SlamConfig()
+    slam = _long_loop(TWINS, start, here, [-10.0, 0.0, 0.0], cfg, 3.0 * LOOSE, 4.0)
+    cur = len(slam.graph.nodes) - 1
+    pts = slam._match_points(slam.keyframes[cur].points.astype(float))
+    cov = slam._path_covariances(cur)[0]
+    assert not slam._window_covers(cov) and slam._window_probability(cov) < 0.5
+    anchor = np.array(slam.graph.nodes[0])
+    fixed = slam._verified_closures(cur, pts, [(0, anchor, cfg.loop_window_xy, cfg.loop_window_yaw, None)])
+    assert len(fixed) == 1 and abs(fixed[0][3][0] - here[0]) > 9.0  # the look-alike, 10 m wrong
+    largest = slam._match_submap(0, anchor, pts, cfg.loop_window_max_xy, cfg.loop_window_max_yaw)
+    assert largest is not None and math.hypot(*(compose(anchor, largest[0])[:2] - fixed[0][3][:2])) < 0.05
+    assert not slam._try_loop_closure() and slam.loop_closures == 0 and not slam._loop_edges
+    assert slam.place.held == 1 and slam.loop_unvouched == 0  # waits for a second recognition; none comes
+    likely = _long_loop(TWINS, start, here, [-10.0, 0.0, 0.0], cfg, LOOSE, 4.0)
+    assert likely._window_probability(likely._path_covariances(cur)[0]) > 0.5
+    assert likely._try_loop_closure() and likely.loop_closures == 1

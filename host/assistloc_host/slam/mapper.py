@@ -203,6 +203,7 @@ class Slam:
         self.loop_rejected = 0  # verified matches that failed the chain gate or contradicted another one
         self.loop_closures_wide = 0  # closures (attempts) the second stage found, beyond the fixed search
         self.loop_rejected_wide = 0  # the second stage's verified matches that failed a gate or contradicted
+        self.loop_unvouched = 0  # first-stage matches beyond every local window that the largest finds ambiguous
         self.place = PlaceRecognition(cfg.place)  # the third stage (its own counters)
         self._loop_edges: list[int] = []
         self._chain_edges: list[int] = []  # the graph's chain (match) edges
@@ -350,6 +351,7 @@ class Slam:
             "closures_off": added - self.loop_closures_accepted, "closures_rejected": self.loop_rejected,
             "closures_wide": self.loop_closures_wide, "closures_wide_rejected": self.loop_rejected_wide,
             "closures_global": self.place.closures, "recognitions_global": self.place.recognitions,
+            "closures_unvouched": self.loop_unvouched, "closures_held": self.place.held,
             "closure_chi2_over": int(np.sum(chi2[loop] > CHI2_3_999)),
             "closure_chi2_median": round(float(np.median(chi2[loop])), 2) if added else 0.0,
             "chain_chi2_per_dof": round(float(chi2[chain].sum() / (3 * max(1, chain.sum()))), 3),
@@ -773,6 +775,46 @@ class Slam:
             return None
         return found
 
+    def _vouched(self, cur: int, pts: np.ndarray, nodes: np.ndarray, found: list) -> tuple[list, list]:
+        """The first stage's verified matches `found` of keyframe cur, split into those kept and those held for a
+        second recognition (PlaceRecognition.corroborate). Where the path covariance relative to a match's submap
+        reaches beyond the largest window (a long loop's return, a region a global closure left uncertain) the
+        true pose may lie outside the fixed window, and then whatever verifies inside it is a look-alike (a
+        corridor revisited 10 m off). So the match must also stand out in the largest window around the estimate
+        (that window's stricter margin) at the same pose (within loop_agreement), else it is dropped (counted in
+        loop_unvouched: ambiguous, not a disagreement). It is kept if that window holds the true pose more likely
+        than not (_window_probability): it is then more likely right than wrong however aliased the place is, as
+        long as a look-alike verifies no more often than the true place does. If not, it is held to the third
+        stage's standard: a second recognition, in another submap, must agree. Where the largest window holds the
+        reach, a match is kept as it is."""
+        cfg = self.config
+        path_cov = self._path_covariances(cur)
+        kept, held = [], []
+        for f in found:
+            k0 = f[0]
+            if not self._window_covers(path_cov[k0]):
+                m = self._match_submap(k0 // cfg.submap_keyframes, nodes[k0], pts, cfg.loop_window_max_xy,
+                                       cfg.loop_window_max_yaw)
+                if m is None or math.hypot(*(compose(nodes[k0], m[0])[:2] - f[3][:2])) > cfg.loop_agreement:
+                    self.loop_unvouched += 1
+                    continue
+                if self._window_probability(path_cov[k0]) < 0.5:
+                    held.append((*f, k0 // cfg.submap_keyframes))
+                    continue
+            kept.append(f)
+        return kept, held
+
+    def _window_probability(self, cov: np.ndarray) -> float:
+        """A lower bound on the probability that the largest window (loop_window_max_*) around the estimate holds
+        the true pose, given its covariance `cov`: the disc inscribed in the window at the largest axis's sigma
+        (chi-square, 2 dof), times the yaw interval's (normal), as if independent."""
+        cfg = self.config
+        if not np.all(np.isfinite(cov)):
+            return 0.0
+        var_xy = max(float(np.linalg.eigvalsh(cov[:2, :2]).max()), 1e-18)
+        p_xy = 1.0 - math.exp(-0.5 * cfg.loop_window_max_xy ** 2 / var_xy)
+        return p_xy * math.erf(cfg.loop_window_max_yaw / math.sqrt(2.0 * max(float(cov[2, 2]), 1e-18)))
+
     def _try_loop_closure(self) -> bool:
         cfg = self.config
         cur = len(self.graph.nodes) - 1
@@ -790,6 +832,9 @@ class Slam:
         found = self._verified_closures(cur, pts, [(s, a, window, cfg.loop_window_yaw, None)
                                                    for s, a in zip(subs, anchors)])
         wide = False
+        held = []
+        if found:
+            found, held = self._vouched(cur, pts, nodes, found)
         if found == []:
             # Second stage, only where the first found nothing: the submaps the graph's path covariance says the
             # estimate may be beyond the fixed window of (or the reach from), in a window sized to it (branch and
@@ -800,7 +845,9 @@ class Slam:
                                                        for s, a, c, w in zip(subs, anchors, covs, windows)])
             wide = True
         closures = [(cur, k0, rel, cov) for k0, rel, cov, _ in found or []]
-        if found == [] and cfg.place.enabled:
+        if held and not closures:
+            closures = self.place.corroborate(cur, nodes, held)
+        elif found == [] and cfg.place.enabled:
             # Third stage, only where both found nothing: global place recognition over the old submaps the path
             # covariance puts beyond the second stage's largest window (none on a certain chain: nothing runs).
             closures = self.place.attempt(self, cur, pts, nodes)

@@ -101,6 +101,7 @@ class PlaceRecognition:
         self.recognitions = 0  # verified recognitions (each waits for a second)
         self.closures = 0  # closures added by this stage (pairs of agreeing recognitions)
         self.contradicted = 0  # verified matches dropped: failing a gate, or disagreeing within one attempt
+        self.held = 0  # the first stage's matches held as recognitions (corroborate)
         self.edges: list[tuple[int, int]] = []  # (submap's first keyframe, current keyframe) of each closure it added
 
     def descriptor(self, slam, k: int, nodes: np.ndarray) -> np.ndarray:
@@ -119,7 +120,7 @@ class PlaceRecognition:
         (the gate); searched at every `every`-th attempt that has such submaps, descriptors built at most
         descriptors_per_attempt at a time. A recognition waits (pending) for a second that agrees."""
         cfg, scfg = self.config, slam.config
-        self._pending = [p for p in self._pending if cur - p[0] <= cfg.agree_keyframes]
+        self._expire(cur)
         n_sub = min(cur - scfg.loop_min_gap, len(nodes)) // scfg.submap_keyframes
         if n_sub <= 0:
             return []
@@ -170,6 +171,24 @@ class PlaceRecognition:
         if not found:
             return []
         self.recognitions += len(found)
+        return self._accept(cur, nodes, found)
+
+    def corroborate(self, cur: int, nodes: np.ndarray, found: list) -> list:
+        """The first stage's verified matches (k0, relative pose, covariance, implied pose, submap) of keyframe cur
+        where the largest local window likely misses the true pose (Slam._vouched): recognitions as this stage's,
+        each waiting for a second that agrees. The closures accepted (as attempt's), or []."""
+        self._expire(cur)
+        self.held += len(found)
+        return self._accept(cur, nodes, found)
+
+    def _expire(self, cur: int) -> None:
+        self._pending = [p for p in self._pending if cur - p[0] <= self.config.agree_keyframes]
+
+    def _accept(self, cur: int, nodes: np.ndarray, found: list) -> list:
+        """Closures of the recognitions `found` at keyframe cur with a pending one they agree with (its pose
+        carried along the chain to cur within agree_xy / agree_yaw of theirs, in other submaps), or [] (found then
+        waits)."""
+        cfg = self.config
         for k_a, found_a in self._pending:
             # k_a's recognised pose (through its submap's anchor as the graph now has it) carried along the chain
             chained = compose(compose(nodes[found_a[0][0]], found_a[0][1]), relative(nodes[k_a], nodes[cur]))
