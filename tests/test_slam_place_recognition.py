@@ -13,6 +13,7 @@ import numpy as np
 from assistloc_host.sim.world import Box, World
 from assistloc_host.slam.geometry import compose, relative, wrap
 from assistloc_host.slam.mapper import Keyframe, Slam, SlamConfig
+from assistloc_host.slam.pose_graph import edge_covariance
 from assistloc_host.slam.place_recognition import align, polar_descriptor, windows_cover
 
 from test_slam_core import ring_scan
@@ -237,3 +238,49 @@ def test_look_alike_unique_in_the_largest_window_is_not_closed_where_the_truth_i
     likely = _long_loop(TWINS, start, here, [-10.0, 0.0, 0.0], cfg, LOOSE, 4.0)
     assert likely._window_probability(likely._path_covariances(cur)[0]) > 0.5
     assert likely._try_loop_closure() and likely.loop_closures == 1
+
+
+def _doors_return(edge_scale: float, ring_closed: bool) -> Slam:
+    """Back in the door corridor at x = 1.5 m, the estimate 0.45 m off (within the fixed window, which holds one
+    door: the true one) after the 80 m ring of _long_loop with its chain at edge_scale x LOOSE; ring_closed: the
+    ring's two ends (keyframes 10 and 50, 3.5 m apart) also joined by a closure as uncertain as 1.2 times the ring's
+    own chain between them (a loop closed elsewhere in the graph: a second path round it)."""
+    start = [np.array([0.8 * k - 1.0, 0.05 * math.sin(k), 0.0]) for k in range(10)]
+    slam = _long_loop(DOORS, start, np.array([1.5, 0.1, 0.0]), [0.4, -0.2, 0.03], SlamConfig(), edge_scale * LOOSE,
+                      4.0)
+    if ring_closed:
+        a, b = 10, 50
+        ring = edge_covariance(slam.graph.path_covariances(b, slam._chain_edges)[a], slam.graph.nodes[b][2])
+        slam.add_loop_edge(a, b, relative(slam.graph.nodes[a], slam.graph.nodes[b]), np.linalg.inv(1.2 * ring))
+    return slam
+
+
+def test_right_return_the_marginal_covariance_puts_within_the_largest_window_is_kept_at_once() -> None:
+    """The door corridor revisited after the ring, the ring also closed on itself: the path covariance (one path,
+    round the ring) reaches beyond the largest window (sigma 1.55 m), the marginal of the whole graph (both paths
+    round the ring) does not (1.15 m): the true pose is then within the fixed window as far as the graph knows, and
+    the fixed search's match there, the right door, is kept at once, though the largest window holds the doors
+    alike. Judged by the path covariance instead, the same match must stand out in the largest window, fails to
+    and is dropped; with the ring open the marginal is the path's, and the match is dropped too."""
+    here = np.array([1.5, 0.1, 0.0])
+    slam = _doors_return(0.2, True)
+    cur = len(slam.graph.nodes) - 1
+    path = slam._path_covariances(cur)[0]
+    marginal = slam._marginal_covariances(cur, [0])[0]
+    assert not slam._window_covers(path) and slam._window_covers(marginal)
+    assert np.linalg.eigvalsh(marginal[:2, :2]).max() < 0.6 * np.linalg.eigvalsh(path[:2, :2]).max()
+    pts = slam._match_points(slam.keyframes[cur].points.astype(float))
+    anchor = np.array(slam.graph.nodes[0])
+    assert slam._match_submap(0, anchor, pts, slam.config.loop_window_max_xy,
+                              slam.config.loop_window_max_yaw) is None  # the doors alike within 5 m
+    closures = slam.loop_closures
+    assert slam._try_loop_closure() and slam.loop_closures == closures + 1 and slam.loop_unvouched == 0
+    i, j, z, _ = slam.graph.edges[slam._loop_edges[-1]]
+    implied = compose(slam.graph.nodes[i], z)
+    assert j == cur and math.hypot(*(implied[:2] - here[:2])) < 0.1 and abs(implied[2] - here[2]) < 0.02
+    by_path = _doors_return(0.2, True)
+    by_path._marginal_covariances = lambda cur, anchors: by_path._path_covariances(cur)[anchors]
+    assert not by_path._try_loop_closure() and by_path.loop_unvouched == 1
+    open_ring = _doors_return(0.2, False)
+    assert not open_ring._window_covers(open_ring._marginal_covariances(cur, [0])[0])
+    assert not open_ring._try_loop_closure() and open_ring.loop_unvouched == 1

@@ -204,6 +204,7 @@ class Slam:
         self.loop_closures_wide = 0  # closures (attempts) the second stage found, beyond the fixed search
         self.loop_rejected_wide = 0  # the second stage's verified matches that failed a gate or contradicted
         self.loop_unvouched = 0  # first-stage matches beyond every local window that the largest finds ambiguous
+        self.marginal_calls = 0  # marginal covariances computed for first-stage matches (_vouched)
         self.place = PlaceRecognition(cfg.place)  # the third stage (its own counters)
         self._loop_edges: list[int] = []
         self._chain_edges: list[int] = []  # the graph's chain (match) edges
@@ -352,6 +353,7 @@ class Slam:
             "closures_wide": self.loop_closures_wide, "closures_wide_rejected": self.loop_rejected_wide,
             "closures_global": self.place.closures, "recognitions_global": self.place.recognitions,
             "closures_unvouched": self.loop_unvouched, "closures_held": self.place.held,
+            "marginal_calls": self.marginal_calls,
             "closure_chi2_over": int(np.sum(chi2[loop] > CHI2_3_999)),
             "closure_chi2_median": round(float(np.median(chi2[loop])), 2) if added else 0.0,
             "chain_chi2_per_dof": round(float(chi2[chain].sum() / (3 * max(1, chain.sum()))), 3),
@@ -789,20 +791,32 @@ class Slam:
         reach, a match is kept as it is."""
         cfg = self.config
         path_cov = self._path_covariances(cur)
+        loose = [f[0] for f in found if not self._window_covers(path_cov[f[0]])]
+        # The path covariance bounds the marginal from above (one path's information of all the graph's): where it
+        # says the largest window holds the reach, so would the marginal, and only the others need the marginal.
+        marginal = dict(zip(loose, self._marginal_covariances(cur, loose))) if loose else {}
         kept, held = [], []
         for f in found:
             k0 = f[0]
-            if not self._window_covers(path_cov[k0]):
+            if k0 in marginal and not self._window_covers(marginal[k0]):
                 m = self._match_submap(k0 // cfg.submap_keyframes, nodes[k0], pts, cfg.loop_window_max_xy,
                                        cfg.loop_window_max_yaw)
                 if m is None or math.hypot(*(compose(nodes[k0], m[0])[:2] - f[3][:2])) > cfg.loop_agreement:
                     self.loop_unvouched += 1
                     continue
-                if self._window_probability(path_cov[k0]) < 0.5:
+                if self._window_probability(marginal[k0]) < 0.5:
                     held.append((*f, k0 // cfg.submap_keyframes))
                     continue
             kept.append(f)
         return kept, held
+
+    def _marginal_covariances(self, cur: int, anchors: list[int]) -> np.ndarray:
+        """Covariance (map frame) of keyframe cur's pose given each of the `anchors` keyframes', from the whole
+        graph's information (PoseGraph.relative_covariances: the marginal of H⁻¹ at the current nodes, closures
+        weighted as the last solve left them; one LDLᵀ of H, three column solves per keyframe), counted in
+        marginal_calls."""
+        self.marginal_calls += 1
+        return self.graph.relative_covariances(np.r_[anchors, cur].astype(int))[:-1, -1]
 
     def _window_probability(self, cov: np.ndarray) -> float:
         """A lower bound on the probability that the largest window (loop_window_max_*) around the estimate holds
