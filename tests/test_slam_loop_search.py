@@ -159,9 +159,9 @@ def test_long_loop_closes_beyond_the_fixed_window() -> None:
 
 def test_a_closure_the_fixed_search_finds_is_todays() -> None:
     """Where the fixed search finds a verified closure the second stage is not tried, however loose the chain: the
-    windows searched are the fixed one and, as the chain's uncertainty exceeds the largest window, the largest once
-    (the match must stand out there too, at the same pose: Slam._vouched), and the closure's edge is the fixed
-    search's own."""
+    windows searched are the fixed one only (the chain's uncertainty exceeds the largest window, but that window
+    still likely holds the true pose, so the match need not stand out there: Slam._vouched), and the closure's edge
+    is the fixed search's own."""
     here = np.array([0.4, -0.3, 0.1])
     offset = [0.6, -0.3, 0.05]
     cfg = SlamConfig()
@@ -170,7 +170,7 @@ def test_a_closure_the_fixed_search_finds_is_todays() -> None:
     assert slam._loop_window(slam._path_covariances(cur)[0], False)[0] > 2 * cfg.loop_window_xy  # loose
     seen = _windows(slam)
     assert slam._try_loop_closure() and slam.loop_closures == 1 and slam.loop_closures_wide == 0
-    assert seen == [(cfg.loop_window_xy, cfg.loop_window_yaw), (cfg.loop_window_max_xy, cfg.loop_window_max_yaw)]
+    assert seen and all(w == (cfg.loop_window_xy, cfg.loop_window_yaw) for w in seen)
     capped = _long_loop(HALL, START, here, offset, cfg, LOOSE)
     capped._vouched = lambda cur, pts, nodes, found: (found, [])  # the fixed search alone
     capped._wide_loop_candidates = None  # never called: the fixed search found the closure

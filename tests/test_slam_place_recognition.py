@@ -170,37 +170,42 @@ def test_a_third_stage_that_finds_nothing_is_the_two_stage_run() -> None:
 
 
 
-def test_fixed_window_match_beyond_every_local_window_must_stand_out_in_the_largest() -> None:
+def test_fixed_window_match_where_the_largest_window_likely_misses_the_truth_must_stand_out_in_it() -> None:
     """Back in the door corridor with the estimate one door period (3.5 m) off lengthwise and the chain so loose
-    that the path covariance's reach exceeds the largest local window: the fixed window holds one door pattern, the
-    wrong one, and verifies it (its aliasing test sees only its window), yet no closure is kept: in the largest
-    window the doors alike fail the stricter margin. Where the largest window holds the reach (DRIFTING) the fixed
-    search's closure one door off is kept, as before (a limit of the first stage, tests/test_slam_loop_search.py)."""
+    that even the largest local window holds the true pose with probability under one half: the fixed window holds
+    one door pattern, the wrong one, and verifies it (its aliasing test sees only its window), yet no closure is
+    kept: in the largest window the doors alike fail the stricter margin, and the match is dropped. Where that
+    window likely holds the truth the fixed search's closure one door off is kept, as before (a limit of the first
+    stage, tests/test_slam_loop_search.py): with the chain's reach within the largest window (DRIFTING), and with
+    it beyond but the probability above one half (LOOSE, 0.65)."""
     start = [np.array([0.8 * k - 1.0, 0.05 * math.sin(k), 0.0]) for k in range(10)]
     here, offset = np.array([1.5, 0.1, 0.0]), [3.5, 0.0, 0.0]
     cfg = SlamConfig()
-    slam = _long_loop(DOORS, start, here, offset, cfg, LOOSE, 4.0)
+    slam = _long_loop(DOORS, start, here, offset, cfg, 3.0 * LOOSE, 4.0)
     cur = len(slam.graph.nodes) - 1
     pts = slam._match_points(slam.keyframes[cur].points.astype(float))
-    assert not slam._window_covers(slam._path_covariances(cur)[0])
+    assert slam._window_probability(slam._marginal_covariances(cur, [0])[0]) < 0.5
     one_off = slam._verified_closures(cur, pts, [(0, np.array(slam.graph.nodes[0]), cfg.loop_window_xy,
                                                   cfg.loop_window_yaw, None)])
     assert len(one_off) == 1 and abs(one_off[0][3][0] - here[0]) > 3.0  # verified, one door off
     assert not slam._try_loop_closure() and slam.loop_closures == 0 and not slam._loop_edges
     assert slam.loop_unvouched == 1 and slam.loop_rejected == 0 and slam.place.held == 0
-    vouched = _long_loop(DOORS, start, here, offset, cfg, DRIFTING, 4.0)
-    assert vouched._try_loop_closure() and vouched.loop_closures == 1 and vouched.loop_unvouched == 0
+    for chain in (DRIFTING, LOOSE):
+        likely = _long_loop(DOORS, start, here, offset, cfg, chain, 4.0)
+        assert likely._window_probability(likely._marginal_covariances(cur, [0])[0]) > 0.6
+        assert likely._try_loop_closure() and likely.loop_closures == 1 and likely.loop_unvouched == 0
 
 
-def test_fixed_window_match_beyond_every_local_window_that_stands_out_is_kept() -> None:
+def test_fixed_window_match_beyond_every_local_window_likely_within_the_largest_is_kept() -> None:
     """A long loop's return to a distinct place, the estimate 0.7 m off (within the fixed window) and the chain's
-    uncertainty beyond the largest local window: the fixed search's match stands out in the largest window too, at
-    the same pose, and is kept at once; the robot is put where it is."""
+    uncertainty beyond the largest local window, which still holds the true pose more likely than not: the fixed
+    search's match is kept at once; the robot is put where it is."""
     here = np.array([0.4, -0.3, 0.1])
     cfg = SlamConfig()
     slam = _long_loop(HALL, START, here, [0.6, -0.3, 0.05], cfg, LOOSE)
     cur = len(slam.graph.nodes) - 1
-    assert not slam._window_covers(slam._path_covariances(cur)[0])
+    marginal = slam._marginal_covariances(cur, [0])[0]
+    assert not slam._window_covers(marginal) and slam._window_probability(marginal) > 0.5
     assert slam._try_loop_closure() and slam.loop_closures == 1 and slam.loop_unvouched == 0
     i, j, z, _ = slam.graph.edges[slam._loop_edges[0]]
     implied = compose(START[i], z)
@@ -240,14 +245,12 @@ def test_look_alike_unique_in_the_largest_window_is_not_closed_where_the_truth_i
     assert likely._try_loop_closure() and likely.loop_closures == 1
 
 
-def _doors_return(edge_scale: float, ring_closed: bool) -> Slam:
-    """Back in the door corridor at x = 1.5 m, the estimate 0.45 m off (within the fixed window, which holds one
-    door: the true one) after the 80 m ring of _long_loop with its chain at edge_scale x LOOSE; ring_closed: the
-    ring's two ends (keyframes 10 and 50, 3.5 m apart) also joined by a closure as uncertain as 1.2 times the ring's
-    own chain between them (a loop closed elsewhere in the graph: a second path round it)."""
-    start = [np.array([0.8 * k - 1.0, 0.05 * math.sin(k), 0.0]) for k in range(10)]
-    slam = _long_loop(DOORS, start, np.array([1.5, 0.1, 0.0]), [0.4, -0.2, 0.03], SlamConfig(), edge_scale * LOOSE,
-                      4.0)
+def _hall_return(edge_scale: float, ring_closed: bool) -> Slam:
+    """Back at the hall's start, the estimate 0.7 m off (within the fixed window), after the 80 m ring of _long_loop
+    with its chain at edge_scale x LOOSE; ring_closed: the ring's two ends (keyframes 10 and 50, 3.5 m apart) also
+    joined by a closure as uncertain as 1.2 times the ring's own chain between them (a loop closed elsewhere in the
+    graph: a second path round the ring, which the path covariance, one path, leaves out)."""
+    slam = _long_loop(HALL, START, np.array([0.4, -0.3, 0.1]), [0.6, -0.3, 0.05], SlamConfig(), edge_scale * LOOSE)
     if ring_closed:
         a, b = 10, 50
         ring = edge_covariance(slam.graph.path_covariances(b, slam._chain_edges)[a], slam.graph.nodes[b][2])
@@ -255,32 +258,27 @@ def _doors_return(edge_scale: float, ring_closed: bool) -> Slam:
     return slam
 
 
-def test_right_return_the_marginal_covariance_puts_within_the_largest_window_is_kept_at_once() -> None:
-    """The door corridor revisited after the ring, the ring also closed on itself: the path covariance (one path,
-    round the ring) reaches beyond the largest window (sigma 1.55 m), the marginal of the whole graph (both paths
-    round the ring) does not (1.15 m): the true pose is then within the fixed window as far as the graph knows, and
-    the fixed search's match there, the right door, is kept at once, though the largest window holds the doors
-    alike. Judged by the path covariance instead, the same match must stand out in the largest window, fails to
-    and is dropped; with the ring open the marginal is the path's, and the match is dropped too."""
-    here = np.array([1.5, 0.1, 0.0])
-    slam = _doors_return(0.2, True)
+def test_right_return_the_marginal_covariance_puts_likely_within_the_largest_window_is_kept_at_once() -> None:
+    """A long loop's return to a distinct place, the ring also closed on itself: by the path covariance (one path,
+    round the ring; sigma 5.0 m) the largest window holds the true pose with probability 0.39 only, by the
+    marginal of the whole graph (both paths round the ring; sigma 3.7 m) with 0.60: the fixed search's match is
+    kept at once, and the robot put where it is. Judged by the path covariance instead, the same match is held for
+    a second recognition (no closure); with the ring open the marginal is the path's, and it is held too."""
+    here = np.array([0.4, -0.3, 0.1])
+    slam = _hall_return(2.0, True)
     cur = len(slam.graph.nodes) - 1
     path = slam._path_covariances(cur)[0]
     marginal = slam._marginal_covariances(cur, [0])[0]
-    assert not slam._window_covers(path) and slam._window_covers(marginal)
-    assert np.linalg.eigvalsh(marginal[:2, :2]).max() < 0.6 * np.linalg.eigvalsh(path[:2, :2]).max()
-    pts = slam._match_points(slam.keyframes[cur].points.astype(float))
-    anchor = np.array(slam.graph.nodes[0])
-    assert slam._match_submap(0, anchor, pts, slam.config.loop_window_max_xy,
-                              slam.config.loop_window_max_yaw) is None  # the doors alike within 5 m
+    assert slam._window_probability(path) < 0.45 and slam._window_probability(marginal) > 0.55
+    assert np.all(np.linalg.eigvalsh(path - marginal) > -1e-9)  # the path's the looser
     closures = slam.loop_closures
-    assert slam._try_loop_closure() and slam.loop_closures == closures + 1 and slam.loop_unvouched == 0
+    assert slam._try_loop_closure() and slam.loop_closures == closures + 1 and slam.place.held == 0
     i, j, z, _ = slam.graph.edges[slam._loop_edges[-1]]
     implied = compose(slam.graph.nodes[i], z)
     assert j == cur and math.hypot(*(implied[:2] - here[:2])) < 0.1 and abs(implied[2] - here[2]) < 0.02
-    by_path = _doors_return(0.2, True)
+    by_path = _hall_return(2.0, True)
     by_path._marginal_covariances = lambda cur, anchors: by_path._path_covariances(cur)[anchors]
-    assert not by_path._try_loop_closure() and by_path.loop_unvouched == 1
-    open_ring = _doors_return(0.2, False)
-    assert not open_ring._window_covers(open_ring._marginal_covariances(cur, [0])[0])
-    assert not open_ring._try_loop_closure() and open_ring.loop_unvouched == 1
+    assert not by_path._try_loop_closure() and by_path.place.held == 1 and by_path.loop_unvouched == 0
+    open_ring = _hall_return(2.0, False)
+    assert open_ring._window_probability(open_ring._marginal_covariances(cur, [0])[0]) < 0.45
+    assert not open_ring._try_loop_closure() and open_ring.place.held == 1

@@ -779,34 +779,33 @@ class Slam:
 
     def _vouched(self, cur: int, pts: np.ndarray, nodes: np.ndarray, found: list) -> tuple[list, list]:
         """The first stage's verified matches `found` of keyframe cur, split into those kept and those held for a
-        second recognition (PlaceRecognition.corroborate). Where the path covariance relative to a match's submap
-        reaches beyond the largest window (a long loop's return, a region a global closure left uncertain) the
-        true pose may lie outside the fixed window, and then whatever verifies inside it is a look-alike (a
-        corridor revisited 10 m off). So the match must also stand out in the largest window around the estimate
-        (that window's stricter margin) at the same pose (within loop_agreement), else it is dropped (counted in
-        loop_unvouched: ambiguous, not a disagreement). It is kept if that window holds the true pose more likely
-        than not (_window_probability): it is then more likely right than wrong however aliased the place is, as
-        long as a look-alike verifies no more often than the true place does. If not, it is held to the third
-        stage's standard: a second recognition, in another submap, must agree. Where the largest window holds the
-        reach, a match is kept as it is."""
+        second recognition (PlaceRecognition.corroborate). Where the uncertainty of keyframe cur relative to a
+        match's submap is such that even the largest window (loop_window_max_*) around the estimate more likely
+        misses the true pose than holds it (_window_probability below one half: a long loop's return, a region a
+        global closure left uncertain), whatever verifies in the fixed window is more likely a look-alike (a
+        corridor revisited 10 m off) than the place. Such a match must stand out in the largest window too (its
+        stricter margin) at the same pose (within loop_agreement), else it is dropped (counted in loop_unvouched:
+        ambiguous, not a disagreement); if it does, it is held to the third stage's standard: a second
+        recognition, in another submap, must agree. Every other match is kept as the fixed search found it. The
+        uncertainty is the marginal of the whole graph (_marginal_covariances), computed only where the path
+        covariance (one path: the looser, so its probability the lower) puts the reach beyond the largest window."""
         cfg = self.config
         path_cov = self._path_covariances(cur)
         loose = [f[0] for f in found if not self._window_covers(path_cov[f[0]])]
         # The path covariance bounds the marginal from above (one path's information of all the graph's): where it
-        # says the largest window holds the reach, so would the marginal, and only the others need the marginal.
+        # says the largest window holds the reach, the marginal's probability is near one, and nothing is checked.
         marginal = dict(zip(loose, self._marginal_covariances(cur, loose))) if loose else {}
         kept, held = [], []
         for f in found:
             k0 = f[0]
-            if k0 in marginal and not self._window_covers(marginal[k0]):
+            if k0 in marginal and self._window_probability(marginal[k0]) < 0.5:
                 m = self._match_submap(k0 // cfg.submap_keyframes, nodes[k0], pts, cfg.loop_window_max_xy,
                                        cfg.loop_window_max_yaw)
                 if m is None or math.hypot(*(compose(nodes[k0], m[0])[:2] - f[3][:2])) > cfg.loop_agreement:
                     self.loop_unvouched += 1
-                    continue
-                if self._window_probability(marginal[k0]) < 0.5:
+                else:
                     held.append((*f, k0 // cfg.submap_keyframes))
-                    continue
+                continue
             kept.append(f)
         return kept, held
 
