@@ -177,7 +177,7 @@ def test_fixed_window_match_where_the_largest_window_likely_misses_the_truth_mus
     kept: in the largest window the doors alike fail the stricter margin, and the match is dropped. Where that
     window likely holds the truth the fixed search's closure one door off is kept, as before (a limit of the first
     stage, tests/test_slam_loop_search.py): with the chain's reach within the largest window (DRIFTING), and with
-    it beyond but the probability above one half (LOOSE, 0.65)."""
+    it beyond but the probability above one half (LOOSE, 0.64)."""
     start = [np.array([0.8 * k - 1.0, 0.05 * math.sin(k), 0.0]) for k in range(10)]
     here, offset = np.array([1.5, 0.1, 0.0]), [3.5, 0.0, 0.0]
     cfg = SlamConfig()
