@@ -1,6 +1,7 @@
 """Global place recognition, the third loop-search stage: the descriptor's heading, a long loop whose revisit lies
 beyond the second stage's reach closed, a corridor of repeated doors not closed wrong, and a run the stage adds
-nothing to equal to the two-stage run."""
+nothing to equal to the two-stage run; a first-stage match where the uncertainty exceeds every local window kept only
+where it stands out in the largest window and that window likely holds the true pose."""
 
 from __future__ import annotations
 
@@ -9,12 +10,14 @@ import math
 
 import numpy as np
 
+from assistloc_host.sim.world import Box, World
 from assistloc_host.slam.geometry import compose, relative, wrap
 from assistloc_host.slam.mapper import Keyframe, Slam, SlamConfig
+from assistloc_host.slam.pose_graph import edge_covariance
 from assistloc_host.slam.place_recognition import align, polar_descriptor, windows_cover
 
 from test_slam_core import ring_scan
-from test_slam_loop_search import DOORS, HALL
+from test_slam_loop_search import DOORS, DRIFTING, HALL, LOOSE, START, _long_loop
 
 
 def test_descriptor_alignment_gives_the_relative_heading() -> None:
@@ -164,3 +167,118 @@ def test_a_third_stage_that_finds_nothing_is_the_two_stage_run() -> None:
         slam._try_loop_closure()
         pose = pose + [0.0, 0.0, 0.09]
     assert slam.place._attempts == 0 and not slam.place._descs
+
+
+
+def test_fixed_window_match_where_the_largest_window_likely_misses_the_truth_must_stand_out_in_it() -> None:
+    """Back in the door corridor with the estimate one door period (3.5 m) off lengthwise and the chain so loose
+    that even the largest local window holds the true pose with probability under one half: the fixed window holds
+    one door pattern, the wrong one, and verifies it (its aliasing test sees only its window), yet no closure is
+    kept: in the largest window the doors alike fail the stricter margin, and the match is dropped. Where that
+    window likely holds the truth the fixed search's closure one door off is kept, as before (a limit of the first
+    stage, tests/test_slam_loop_search.py): with the chain's reach within the largest window (DRIFTING), and with
+    it beyond but the probability above one half (LOOSE, 0.64)."""
+    start = [np.array([0.8 * k - 1.0, 0.05 * math.sin(k), 0.0]) for k in range(10)]
+    here, offset = np.array([1.5, 0.1, 0.0]), [3.5, 0.0, 0.0]
+    cfg = SlamConfig()
+    slam = _long_loop(DOORS, start, here, offset, cfg, 3.0 * LOOSE, 4.0)
+    cur = len(slam.graph.nodes) - 1
+    pts = slam._match_points(slam.keyframes[cur].points.astype(float))
+    assert slam._window_probability(slam._marginal_covariances(cur, [0])[0]) < 0.5
+    one_off = slam._verified_closures(cur, pts, [(0, np.array(slam.graph.nodes[0]), cfg.loop_window_xy,
+                                                  cfg.loop_window_yaw, None)])
+    assert len(one_off) == 1 and abs(one_off[0][3][0] - here[0]) > 3.0  # verified, one door off
+    assert not slam._try_loop_closure() and slam.loop_closures == 0 and not slam._loop_edges
+    assert slam.loop_unvouched == 1 and slam.loop_rejected == 0 and slam.place.held == 0
+    for chain in (DRIFTING, LOOSE):
+        likely = _long_loop(DOORS, start, here, offset, cfg, chain, 4.0)
+        assert likely._window_probability(likely._marginal_covariances(cur, [0])[0]) > 0.6
+        assert likely._try_loop_closure() and likely.loop_closures == 1 and likely.loop_unvouched == 0
+
+
+def test_fixed_window_match_beyond_every_local_window_likely_within_the_largest_is_kept() -> None:
+    """A long loop's return to a distinct place, the estimate 0.7 m off (within the fixed window) and the chain's
+    uncertainty beyond the largest local window, which still holds the true pose more likely than not: the fixed
+    search's match is kept at once; the robot is put where it is."""
+    here = np.array([0.4, -0.3, 0.1])
+    cfg = SlamConfig()
+    slam = _long_loop(HALL, START, here, [0.6, -0.3, 0.05], cfg, LOOSE)
+    cur = len(slam.graph.nodes) - 1
+    marginal = slam._marginal_covariances(cur, [0])[0]
+    assert not slam._window_covers(marginal) and slam._window_probability(marginal) > 0.5
+    assert slam._try_loop_closure() and slam.loop_closures == 1 and slam.loop_unvouched == 0
+    i, j, z, _ = slam.graph.edges[slam._loop_edges[0]]
+    implied = compose(START[i], z)
+    assert j == cur and math.hypot(*(implied[:2] - here[:2])) < 0.1 and abs(implied[2] - here[2]) < 0.02
+
+
+# A corridor with the same pattern of recesses at x = 0 and x = 10 m: within 5 m each is unique, 10 m apart alike.
+TWINS = World(boxes=[Box(5.0, 1.5, 60.0, 0.1), Box(5.0, -1.5, 60.0, 0.1)]
+              + [b for x in (0.0, 10.0) for b in (Box(x, 1.5, 0.6, 0.8), Box(x + 1.2, -1.5, 0.4, 0.6, 0.5),
+                                                   Box(x - 1.4, 1.3, 0.3, 0.3, 0.3))])
+
+
+def test_look_alike_unique_in_the_largest_window_is_not_closed_where_the_truth_is_likely_outside() -> None:
+    """Back at the second pattern (x = 10 m) with the estimate 10 m off, at the first one, and the chain's
+    uncertainty (6 m sigma lengthwise) such that the largest window around the estimate holds the true pose with
+    probability 0.29: the look-alike verifies in the fixed window and stands out, at the same pose, in the largest
+    window too (the truth is outside both), yet no closure is kept: the match is held for a second recognition in
+    another submap, as the third stage's, and none comes. The same revisit with the chain at 3.4 m sigma
+    (probability 0.66) is closed at the look-alike: the window's probability, not the pattern, decides (a limit)."""
+    start = [np.array([0.3 * k - 1.5, 0.05 * math.sin(k), 0.0]) for k in range(10)]
+    here = np.array([10.2, 0.1, 0.02])
+    cfg = SlamConfig()
+    slam = _long_loop(TWINS, start, here, [-10.0, 0.0, 0.0], cfg, 3.0 * LOOSE, 4.0)
+    cur = len(slam.graph.nodes) - 1
+    pts = slam._match_points(slam.keyframes[cur].points.astype(float))
+    cov = slam._path_covariances(cur)[0]
+    assert not slam._window_covers(cov) and slam._window_probability(cov) < 0.5
+    anchor = np.array(slam.graph.nodes[0])
+    fixed = slam._verified_closures(cur, pts, [(0, anchor, cfg.loop_window_xy, cfg.loop_window_yaw, None)])
+    assert len(fixed) == 1 and abs(fixed[0][3][0] - here[0]) > 9.0  # the look-alike, 10 m wrong
+    largest = slam._match_submap(0, anchor, pts, cfg.loop_window_max_xy, cfg.loop_window_max_yaw)
+    assert largest is not None and math.hypot(*(compose(anchor, largest[0])[:2] - fixed[0][3][:2])) < 0.05
+    assert not slam._try_loop_closure() and slam.loop_closures == 0 and not slam._loop_edges
+    assert slam.place.held == 1 and slam.loop_unvouched == 0  # waits for a second recognition; none comes
+    likely = _long_loop(TWINS, start, here, [-10.0, 0.0, 0.0], cfg, LOOSE, 4.0)
+    assert likely._window_probability(likely._path_covariances(cur)[0]) > 0.5
+    assert likely._try_loop_closure() and likely.loop_closures == 1
+
+
+def _hall_return(edge_scale: float, ring_closed: bool) -> Slam:
+    """Back at the hall's start, the estimate 0.7 m off (within the fixed window), after the 80 m ring of _long_loop
+    with its chain at edge_scale x LOOSE; ring_closed: the ring's two ends (keyframes 10 and 50, 3.5 m apart) also
+    joined by a closure as uncertain as 1.2 times the ring's own chain between them (a loop closed elsewhere in the
+    graph: a second path round the ring, which the path covariance, one path, leaves out)."""
+    slam = _long_loop(HALL, START, np.array([0.4, -0.3, 0.1]), [0.6, -0.3, 0.05], SlamConfig(), edge_scale * LOOSE)
+    if ring_closed:
+        a, b = 10, 50
+        ring = edge_covariance(slam.graph.path_covariances(b, slam._chain_edges)[a], slam.graph.nodes[b][2])
+        slam.add_loop_edge(a, b, relative(slam.graph.nodes[a], slam.graph.nodes[b]), np.linalg.inv(1.2 * ring))
+    return slam
+
+
+def test_right_return_the_marginal_covariance_puts_likely_within_the_largest_window_is_kept_at_once() -> None:
+    """A long loop's return to a distinct place, the ring also closed on itself: by the path covariance (one path,
+    round the ring; sigma 5.0 m) the largest window holds the true pose with probability 0.39 only, by the
+    marginal of the whole graph (both paths round the ring; sigma 3.7 m) with 0.60: the fixed search's match is
+    kept at once, and the robot put where it is. Judged by the path covariance instead, the same match is held for
+    a second recognition (no closure); with the ring open the marginal is the path's, and it is held too."""
+    here = np.array([0.4, -0.3, 0.1])
+    slam = _hall_return(2.0, True)
+    cur = len(slam.graph.nodes) - 1
+    path = slam._path_covariances(cur)[0]
+    marginal = slam._marginal_covariances(cur, [0])[0]
+    assert slam._window_probability(path) < 0.45 and slam._window_probability(marginal) > 0.55
+    assert np.all(np.linalg.eigvalsh(path - marginal) > -1e-9)  # the path's the looser
+    closures = slam.loop_closures
+    assert slam._try_loop_closure() and slam.loop_closures == closures + 1 and slam.place.held == 0
+    i, j, z, _ = slam.graph.edges[slam._loop_edges[-1]]
+    implied = compose(slam.graph.nodes[i], z)
+    assert j == cur and math.hypot(*(implied[:2] - here[:2])) < 0.1 and abs(implied[2] - here[2]) < 0.02
+    by_path = _hall_return(2.0, True)
+    by_path._marginal_covariances = lambda cur, anchors: by_path._path_covariances(cur)[anchors]
+    assert not by_path._try_loop_closure() and by_path.place.held == 1 and by_path.loop_unvouched == 0
+    open_ring = _hall_return(2.0, False)
+    assert open_ring._window_probability(open_ring._marginal_covariances(cur, [0])[0]) < 0.45
+    assert not open_ring._try_loop_closure() and open_ring.place.held == 1

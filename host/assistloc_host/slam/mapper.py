@@ -203,6 +203,8 @@ class Slam:
         self.loop_rejected = 0  # verified matches that failed the chain gate or contradicted another one
         self.loop_closures_wide = 0  # closures (attempts) the second stage found, beyond the fixed search
         self.loop_rejected_wide = 0  # the second stage's verified matches that failed a gate or contradicted
+        self.loop_unvouched = 0  # first-stage matches beyond every local window that the largest finds ambiguous
+        self.marginal_calls = 0  # marginal covariances computed for first-stage matches (_vouched)
         self.place = PlaceRecognition(cfg.place)  # the third stage (its own counters)
         self._loop_edges: list[int] = []
         self._chain_edges: list[int] = []  # the graph's chain (match) edges
@@ -350,6 +352,8 @@ class Slam:
             "closures_off": added - self.loop_closures_accepted, "closures_rejected": self.loop_rejected,
             "closures_wide": self.loop_closures_wide, "closures_wide_rejected": self.loop_rejected_wide,
             "closures_global": self.place.closures, "recognitions_global": self.place.recognitions,
+            "closures_unvouched": self.loop_unvouched, "closures_held": self.place.held,
+            "marginal_calls": self.marginal_calls,
             "closure_chi2_over": int(np.sum(chi2[loop] > CHI2_3_999)),
             "closure_chi2_median": round(float(np.median(chi2[loop])), 2) if added else 0.0,
             "chain_chi2_per_dof": round(float(chi2[chain].sum() / (3 * max(1, chain.sum()))), 3),
@@ -773,6 +777,57 @@ class Slam:
             return None
         return found
 
+    def _vouched(self, cur: int, pts: np.ndarray, nodes: np.ndarray, found: list) -> tuple[list, list]:
+        """The first stage's verified matches `found` of keyframe cur, split into those kept and those held for a
+        second recognition (PlaceRecognition.corroborate). Where the uncertainty of keyframe cur relative to a
+        match's submap is such that even the largest window (loop_window_max_*) around the estimate more likely
+        misses the true pose than holds it (_window_probability below one half: a long loop's return, a region a
+        global closure left uncertain), whatever verifies in the fixed window is more likely a look-alike (a
+        corridor revisited 10 m off) than the place. Such a match must stand out in the largest window too (its
+        stricter margin) at the same pose (within loop_agreement), else it is dropped (counted in loop_unvouched:
+        ambiguous, not a disagreement); if it does, it is held to the third stage's standard: a second
+        recognition, in another submap, must agree. Every other match is kept as the fixed search found it. The
+        uncertainty is the marginal of the whole graph (_marginal_covariances), computed only where the path
+        covariance (one path: the looser, so its probability the lower) puts the reach beyond the largest window."""
+        cfg = self.config
+        path_cov = self._path_covariances(cur)
+        loose = [f[0] for f in found if not self._window_covers(path_cov[f[0]])]
+        # The path covariance bounds the marginal from above (one path's information of all the graph's): where it
+        # says the largest window holds the reach, the marginal's probability is near one, and nothing is checked.
+        marginal = dict(zip(loose, self._marginal_covariances(cur, loose))) if loose else {}
+        kept, held = [], []
+        for f in found:
+            k0 = f[0]
+            if k0 in marginal and self._window_probability(marginal[k0]) < 0.5:
+                m = self._match_submap(k0 // cfg.submap_keyframes, nodes[k0], pts, cfg.loop_window_max_xy,
+                                       cfg.loop_window_max_yaw)
+                if m is None or math.hypot(*(compose(nodes[k0], m[0])[:2] - f[3][:2])) > cfg.loop_agreement:
+                    self.loop_unvouched += 1
+                else:
+                    held.append((*f, k0 // cfg.submap_keyframes))
+                continue
+            kept.append(f)
+        return kept, held
+
+    def _marginal_covariances(self, cur: int, anchors: list[int]) -> np.ndarray:
+        """Covariance (map frame) of keyframe cur's pose given each of the `anchors` keyframes', from the whole
+        graph's information (PoseGraph.relative_covariances: the marginal of H⁻¹ at the current nodes, closures
+        weighted as the last solve left them; one LDLᵀ of H, three column solves per keyframe), counted in
+        marginal_calls."""
+        self.marginal_calls += 1
+        return self.graph.relative_covariances(np.r_[anchors, cur].astype(int))[:-1, -1]
+
+    def _window_probability(self, cov: np.ndarray) -> float:
+        """A lower bound on the probability that the largest window (loop_window_max_*) around the estimate holds
+        the true pose, given its covariance `cov`: the disc inscribed in the window at the largest axis's sigma
+        (chi-square, 2 dof), times the yaw interval's (normal), as if independent."""
+        cfg = self.config
+        if not np.all(np.isfinite(cov)):
+            return 0.0
+        var_xy = max(float(np.linalg.eigvalsh(cov[:2, :2]).max()), 1e-18)
+        p_xy = 1.0 - math.exp(-0.5 * cfg.loop_window_max_xy ** 2 / var_xy)
+        return p_xy * math.erf(cfg.loop_window_max_yaw / math.sqrt(2.0 * max(float(cov[2, 2]), 1e-18)))
+
     def _try_loop_closure(self) -> bool:
         cfg = self.config
         cur = len(self.graph.nodes) - 1
@@ -790,6 +845,9 @@ class Slam:
         found = self._verified_closures(cur, pts, [(s, a, window, cfg.loop_window_yaw, None)
                                                    for s, a in zip(subs, anchors)])
         wide = False
+        held = []
+        if found:
+            found, held = self._vouched(cur, pts, nodes, found)
         if found == []:
             # Second stage, only where the first found nothing: the submaps the graph's path covariance says the
             # estimate may be beyond the fixed window of (or the reach from), in a window sized to it (branch and
@@ -800,7 +858,9 @@ class Slam:
                                                        for s, a, c, w in zip(subs, anchors, covs, windows)])
             wide = True
         closures = [(cur, k0, rel, cov) for k0, rel, cov, _ in found or []]
-        if found == [] and cfg.place.enabled:
+        if held and not closures:
+            closures = self.place.corroborate(cur, nodes, held)
+        elif found == [] and cfg.place.enabled:
             # Third stage, only where both found nothing: global place recognition over the old submaps the path
             # covariance puts beyond the second stage's largest window (none on a certain chain: nothing runs).
             closures = self.place.attempt(self, cur, pts, nodes)
