@@ -330,23 +330,26 @@ class PoseGraph:
         ii, jj, err, c, s, d = self._linearise(x, m)
         om = self._edge_arrays(m)[3]
         w = om * ((self._dcs(err, om) ** 2)[:, None, None] if rescale else fixed)
+        # The edges' blocks with the edge index last, (3, 3, m): each product below then runs over all edges at once
+        # (on (m, 3, 3) the slices step through rows of three). The same products, so the same values.
+        wt = np.ascontiguousarray(w.transpose(1, 2, 0))
         # W·J_j turns W's first two columns by R; W·J_i = -W·J_j + (W d̂)e₃ᵀ.
-        wj = w.copy()
-        wj[:, :, 0] = c[:, None] * w[:, :, 0] - s[:, None] * w[:, :, 1]
-        wj[:, :, 1] = s[:, None] * w[:, :, 0] + c[:, None] * w[:, :, 1]
+        wj = wt.copy()
+        wj[:, 0] = c * wt[:, 0] - s * wt[:, 1]
+        wj[:, 1] = s * wt[:, 0] + c * wt[:, 1]
         wi = -wj
-        wi[:, :, 2] += w[:, :, 0] * d[:, :1] + w[:, :, 1] * d[:, 1:]
-        h_ii, _ = _jacobians_t(c, s, d, wi)
-        h_ij, h_jj = _jacobians_t(c, s, d, wj)
-        g_i, g_j = _jacobians_t(c, s, d, np.einsum("mij,mj->mi", w, err))
+        d0, d1 = np.ascontiguousarray(d.T)
+        wi[:, 2] += wt[:, 0] * d0 + wt[:, 1] * d1
+        h_ii, _ = _jacobians_t(c, s, d0, d1, wi)
+        h_ij, h_jj = _jacobians_t(c, s, d0, d1, wj)
+        g_i, g_j = _jacobians_t(c, s, d0, d1, np.ascontiguousarray(np.einsum("mij,mj->mi", w, err).T))
         pat = self._pattern(n, ii, jj)
-        vals = np.concatenate([h_ii.ravel(), h_ij.ravel(), h_ij.transpose(0, 2, 1).ravel(), h_jj.ravel(),
-                               np.full(3, 1e9)])  # the last: node 0 anchored where it is
-        g = np.bincount(pat.grad, np.concatenate([g_i.ravel(), g_j.ravel()]), 3 * n)
+        vals = np.concatenate([h_ii.ravel(), h_ij.ravel(), h_jj.ravel(), np.full(3, 1e9)])  # the last: node 0 anchored
+        g = np.bincount(pat.grad, np.concatenate([g_i.ravel(), g_j.ravel()])[pat.grad_at], 3 * n)
         # H is symmetric positive definite (every node tied to node 0, which is anchored): LDLᵀ without pivoting is
         # stable on it. Its upper triangle is summed into the pattern's matrix; qdldl orders it (approximate minimum
         # degree) and analyses it (elimination tree, L's pattern) on the solve's first step, later steps refactor only.
-        pat.upper.data = np.bincount(pat.slot, vals[pat.keep], pat.nnz)
+        pat.upper.data = np.bincount(pat.slot, vals[pat.keep_at], pat.nnz)
         try:
             if pat.ldl:
                 pat.ldl[0].update(pat.upper, upper=True)
@@ -363,7 +366,8 @@ class PoseGraph:
     def _pattern(self, n: int, ii: np.ndarray, jj: np.ndarray) -> _Pattern:
         """Sparsity of the normal equations of nodes 0..n-1 and edges ii, jj, built once per solve (both are fixed
         while it runs): the node graph's pattern with a 3×3 block per entry, its upper triangle as LDLᵀ reads it."""
-        key = (n, len(ii))
+        m = len(ii)
+        key = (n, m)
         if self._pat is not None and self._pat.key == key:
             return self._pat
         # H has the node graph's pattern with a 3×3 block per entry: the blocks H_ii, H_ij, H_ji, H_jj of every
@@ -389,22 +393,32 @@ class PoseGraph:
         matrix = csc_matrix((np.zeros(int(upper.sum())), indices[upper].astype(np.intc),
                              np.r_[0, np.cumsum(np.bincount(cols[upper], minlength=3 * n))].astype(np.intc)),
                             shape=(3 * n, 3 * n))
-        self._pat = _Pattern(key, keep, place[slot[keep]], matrix.nnz, matrix, [], grad)
+        # The step lays the blocks out edge index last ((3, 3, m): H_ii, H_ij, H_jj; H_ji is H_ij transposed) and the
+        # gradients so ((3, m): g_i, g_j); where the entries above (edge by edge, (m, 3, 3) each) are found there. The
+        # sums take their terms in the same order as before, so the same values.
+        e, r, c = np.arange(m)[:, None, None], r3[None, :, None], r3[None, None, :]
+        block = (3 * r + c) * m + e
+        at = np.r_[block.ravel(), 9 * m + block.ravel(), 9 * m + ((3 * c + r) * m + e).ravel(), 18 * m + block.ravel(),
+                   27 * m + r3]
+        grad_at = np.r_[(r3[None, :] * m + np.arange(m)[:, None]).ravel(),
+                        3 * m + (r3[None, :] * m + np.arange(m)[:, None]).ravel()]
+        self._pat = _Pattern(key, at[keep], place[slot[keep]], matrix.nnz, matrix, [], grad, grad_at)
         return self._pat
 
 
 class _Pattern(NamedTuple):
-    """Where the normal equations' entries go: H's keep-th entries (those of its upper triangle) sum into CSC entry
-    slot of upper (its data replaced each step), factored by ldl (the solve's qdldl.Solver once made, its symbolic
-    factorisation reused) and the gradient entries into grad."""
+    """Where the normal equations' entries go: the step's block values at keep_at (those of H's upper triangle) sum
+    into CSC entry slot of upper (its data replaced each step), factored by ldl (the solve's qdldl.Solver once made,
+    its symbolic factorisation reused); its gradient values at grad_at into entry grad of the gradient."""
 
     key: tuple[int, int]
-    keep: np.ndarray
+    keep_at: np.ndarray
     slot: np.ndarray
     nnz: int
     upper: csc_matrix
     ldl: list
     grad: np.ndarray
+    grad_at: np.ndarray
 
 
 def _chi2(err: np.ndarray, om: np.ndarray) -> np.ndarray:
@@ -412,14 +426,13 @@ def _chi2(err: np.ndarray, om: np.ndarray) -> np.ndarray:
     return np.einsum("mi,mi->m", err, np.einsum("mij,mj->mi", om, err))
 
 
-def _jacobians_t(c: np.ndarray, s: np.ndarray, d: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(J_iᵀy, J_jᵀy) per edge for y of shape (m, 3) or (m, 3, k): J_j = blockdiag(R, 1), R = [[c, s], [-s, c]];
-    J_i = -J_j + d̂e₃ᵀ with d̂ = (d, 0)."""
-    shape = (-1,) + (1,) * (y.ndim - 2)
-    c, s, d0, d1 = c.reshape(shape), s.reshape(shape), d[:, 0].reshape(shape), d[:, 1].reshape(shape)
+def _jacobians_t(c: np.ndarray, s: np.ndarray, d0: np.ndarray, d1: np.ndarray, y: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(J_iᵀy, J_jᵀy) per edge for y of shape (3, m) or (3, k, m), edge index last: J_j = blockdiag(R, 1),
+    R = [[c, s], [-s, c]]; J_i = -J_j + d̂e₃ᵀ with d̂ = (d0, d1, 0)."""
     jy = y.copy()
-    jy[:, 0] = c * y[:, 0] - s * y[:, 1]
-    jy[:, 1] = s * y[:, 0] + c * y[:, 1]
+    jy[0] = c * y[0] - s * y[1]
+    jy[1] = s * y[0] + c * y[1]
     iy = -jy
-    iy[:, 2] += d0 * y[:, 0] + d1 * y[:, 1]
+    iy[2] += d0 * y[0] + d1 * y[1]
     return iy, jy
