@@ -48,6 +48,7 @@ class PoseGraph:
         self._z, self._om, self._robust_a = np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0, bool)
         self._pat: _Pattern | None = None  # the normal equations' sparsity for the solve under way
         self._cov = np.zeros((0, 3, 3))  # the edges' covariances Ω⁻¹ (_edge_covariances)
+        self._turns: tuple[int, np.ndarray, np.ndarray] = (-1, np.zeros(0), np.zeros(0))  # (_edge_turns)
 
     def __getstate__(self) -> dict:
         """A copy (copy.deepcopy, pickle) leaves the normal equations' pattern out: its LDLᵀ solver cannot be
@@ -91,7 +92,7 @@ class PoseGraph:
             return out
         ii, jj = (a[edges] for a in self._edge_arrays(len(self.edges))[:2])
         x = np.array(self.nodes) if nodes is None else nodes
-        cov = self._edge_covariances()[edges] / (self.scales[edges] ** 2)[:, None, None]
+        cov = np.take(self._edge_covariances(), edges, axis=0) / (self.scales[edges] ** 2)[:, None, None]
         c, s = np.cos(x[jj, 2]), np.sin(x[jj, 2])
         lever = x[target, :2] - x[jj, :2]
         jac = np.zeros((len(edges), 3, 3))
@@ -114,12 +115,12 @@ class PoseGraph:
         p = pred[node]
         where = sort[np.searchsorted(keys[sort], np.minimum(node, p) * n + np.maximum(node, p))]
         acc = np.zeros((n, 3, 3))
-        acc[node] = share[e[where]]
+        acc[node] = np.take(share, e[where], axis=0)  # np.take: x[idx] of rows, faster
         up = np.arange(n)
         up[node] = p
         # the sum along each node's path to the target by pointer jumping: acc[k] sums the edges from k to up[k]
         while np.any(up != up[up]):
-            acc, up = acc + acc[up], up[up]
+            acc, up = acc + np.take(acc, up, axis=0), up[up]
         out[reached] = acc[reached]
         return out
 
@@ -242,20 +243,29 @@ class PoseGraph:
         """Errors of the first m edges (all by default) at nodes x and what their Jacobians need: with
         R = R_zᵀR_iᵀ = [[c, s], [-s, c]] and d = ∂e_xy/∂θᵢ, J_j = blockdiag(R, 1) and J_i = -J_j + (d, 0)e₃ᵀ."""
         ii, jj, z, _, _ = self._edge_arrays(len(self.edges) if m is None else m)
-        xi, xj = x[ii], x[jj]
+        xi, xj = np.take(x, ii, axis=0), np.take(x, jj, axis=0)  # as x[ii], x[jj], ten times faster on rows
         ci, si = np.cos(xi[:, 2]), np.sin(xi[:, 2])
-        cz, sz = np.cos(z[:, 2]), np.sin(z[:, 2])
+        cz, sz = self._edge_turns(len(ii))
         dx, dy = xj[:, 0] - xi[:, 0], xj[:, 1] - xi[:, 1]
         # Rᵢᵀ(tⱼ - tᵢ), then Rzᵀ(· - tz)
         lx, ly = ci * dx + si * dy, -si * dx + ci * dy
-        ex = cz * (lx - z[:, 0]) + sz * (ly - z[:, 1])
-        ey = -sz * (lx - z[:, 0]) + cz * (ly - z[:, 1])
+        ax, ay = lx - z[:, 0], ly - z[:, 1]
+        msz, mlx = -sz, -lx
+        ex = cz * ax + sz * ay
+        ey = msz * ax + cz * ay
         et = wrap(xj[:, 2] - xi[:, 2] - z[:, 2])
         err = np.column_stack([ex, ey, et])
         c, s = cz * ci - sz * si, cz * si + sz * ci
         # d(Rᵢᵀ(tⱼ - tᵢ))/dθᵢ = (-sᵢdx + cᵢdy, -cᵢdx - sᵢdy) = (ly, -lx), rotated by Rzᵀ
-        d = np.column_stack([cz * ly + sz * (-lx), -sz * ly + cz * (-lx)])
+        d = np.column_stack([cz * ly + sz * mlx, msz * ly + cz * mlx])
         return ii, jj, err, c, s, d
+
+    def _edge_turns(self, m: int) -> tuple[np.ndarray, np.ndarray]:
+        """cos and sin of the first m edges' measured yaw, kept while m stays (a solve's steps all ask for theirs)."""
+        if self._turns[0] != m:
+            z = self._edge_arrays(m)[2]
+            self._turns = (m, np.cos(z[:, 2]), np.sin(z[:, 2]))
+        return self._turns[1], self._turns[2]
 
     def chi2(self) -> float:
         """Σ s²·eᵀΩe at the current nodes (robust edges scaled as the optimiser sees them)."""
