@@ -345,7 +345,7 @@ def _field_of(occ: np.ndarray, cell: float) -> np.ndarray:
     r = _REACH_SIGMAS
     width = cols + 2 * r
     padded = np.zeros((rows + 2 * r) * width)
-    i, j = np.nonzero(occ)
+    i, j = np.divmod(np.flatnonzero(occ), cols)  # np.nonzero(occ), a tenth of its cost on a 2-D raster
     base = (i + r) * width + (j + r)
     for di, dj, value in zip(*_DISK):
         padded[base + (di * width + dj)] = value
@@ -448,10 +448,26 @@ class LikelihoodField:
 
     def observed(self, xy: np.ndarray) -> np.ndarray:
         """True where the point lies in an observed map cell (all True without a known mask)."""
+        return self._observed(xy[:, 0] - self.origin[0], xy[:, 1] - self.origin[1])
+
+    def sample(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Bilinear value and gradient (d/dx, d/dy) at points (N, 2); 0 outside the map."""
+        gx, gy = np.empty(len(xy)), np.empty(len(xy))
+        return self._sample(xy[:, 0] - self.origin[0], xy[:, 1] - self.origin[1], gx, gy), gx, gy
+
+    def sample_observed(self, x: np.ndarray, y: np.ndarray, gx: np.ndarray, gy: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """sample() and observed() of the points (x, y) at once (the matcher's inner loop): the value and the known
+        mask, the gradient written into gx, gy (which may be views: the Jacobian's columns)."""
+        dx, dy = x - self.origin[0], y - self.origin[1]
+        return self._sample(dx, dy, gx, gy), self._observed(dx, dy)
+
+    def _observed(self, dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
+        """observed() of points given by their offsets from the origin."""
         if self.known is None:
-            return np.ones(len(xy), bool)
-        j = np.floor((xy[:, 0] - self.origin[0]) / self.known_cell).astype(np.int64)
-        i = np.floor((xy[:, 1] - self.origin[1]) / self.known_cell).astype(np.int64)
+            return np.ones(len(dx), bool)
+        j = np.floor(dx / self.known_cell).astype(np.int64)
+        i = np.floor(dy / self.known_cell).astype(np.int64)
         rows, cols = self.known.shape
         ok = (j >= 0) & (i >= 0) & (j < cols) & (i < rows)
         i *= cols
@@ -459,14 +475,14 @@ class LikelihoodField:
         known = self.known.ravel()
         if ok.all():
             return known[i]
-        out = np.zeros(len(xy), bool)
+        out = np.zeros(len(dx), bool)
         out[ok] = known[i[ok]]
         return out
 
-    def sample(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Bilinear value and gradient (d/dx, d/dy) at points (N, 2); 0 outside the map."""
-        u = (xy[:, 0] - self.origin[0]) / self.cell - 0.5
-        v = (xy[:, 1] - self.origin[1]) / self.cell - 0.5
+    def _sample(self, dx: np.ndarray, dy: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+        """sample() of points given by their offsets from the origin: the value; the gradient into gx, gy."""
+        u = dx / self.cell - 0.5
+        v = dy / self.cell - 0.5
         j = np.floor(u).astype(np.int64)
         i = np.floor(v).astype(np.int64)
         fu, fv = u - j, v - i
@@ -482,8 +498,10 @@ class LikelihoodField:
         m10, m11 = f[at], f[at + 1]
         gu, gv = 1 - fu, 1 - fv
         val = gv * (gu * m00 + fu * m01) + fv * (gu * m10 + fu * m11)
-        gx = (gv * (m01 - m00) + fv * (m11 - m10)) / self.cell
-        gy = (gu * (m10 - m00) + fu * (m11 - m01)) / self.cell
+        np.divide(gv * (m01 - m00) + fv * (m11 - m10), self.cell, out=gx)
+        np.divide(gu * (m10 - m00) + fu * (m11 - m01), self.cell, out=gy)
         if inside:
-            return val, gx, gy
-        return np.where(ok, val, 0.0), np.where(ok, gx, 0.0), np.where(ok, gy, 0.0)
+            return val
+        gx[~ok] = 0.0
+        gy[~ok] = 0.0
+        return np.where(ok, val, 0.0)

@@ -58,22 +58,22 @@ def gauss_newton(fields: list[LikelihoodField], pts: np.ndarray, guess: np.ndarr
     p_info = prior_information(cfg) if prior_info is None else prior_info
     iters = cfg.iterations[-len(fields):]
     h = np.eye(3)
+    px, py = pts[:, 0], pts[:, 1]
+    jac = np.empty((len(pts), 3))  # d/dx, d/dy, d/dθ per point, written in place each iteration
     for level in range(len(fields) - 1, -1, -1):
         field = fields[level]
         for _ in range(iters[len(fields) - 1 - level]):
             c, s = math.cos(xi[2]), math.sin(xi[2])
-            wx = xi[0] + c * pts[:, 0] - s * pts[:, 1]
-            wy = xi[1] + s * pts[:, 0] + c * pts[:, 1]
-            wxy = np.column_stack([wx, wy])
-            m, gx, gy = field.sample(wxy)
-            dth = gx * (-s * pts[:, 0] - c * pts[:, 1]) + gy * (c * pts[:, 0] - s * pts[:, 1])
-            seen = field.observed(wxy)
-            jac = np.column_stack([gx, gy, dth])
+            wx = xi[0] + c * px - s * py
+            wy = xi[1] + s * px + c * py
+            m, seen = field.sample_observed(wx, wy, jac[:, 0], jac[:, 1])
+            np.add(jac[:, 0] * (-s * px - c * py), jac[:, 1] * (c * px - s * py), out=jac[:, 2])
             r = 1.0 - m
+            used = jac
             if not seen.all():
-                jac, r = jac[seen], r[seen]
-            h = w_scan * (jac.T @ jac)
-            g = w_scan * (jac.T @ r)
+                used, r = jac[seen], r[seen]
+            h = w_scan * (used.T @ used)
+            g = w_scan * (used.T @ r)
             if prior is not None:
                 d = prior - xi
                 d[2] = wrap(d[2])
@@ -94,9 +94,10 @@ def scan_information(field: LikelihoodField, pts: np.ndarray, pose, cfg: Matcher
     """Gauss-Newton information JᵀJ/σ² of the scan at pose on one field (no prior)."""
     c, s = math.cos(pose[2]), math.sin(pose[2])
     wxy = transform_points(pose, pts)
-    _, gx, gy = field.sample(wxy)
-    dth = gx * (-s * pts[:, 0] - c * pts[:, 1]) + gy * (c * pts[:, 0] - s * pts[:, 1])
-    jac = np.column_stack([gx, gy, dth])[field.observed(wxy)]
+    jac = np.empty((len(pts), 3))
+    _, seen = field.sample_observed(wxy[:, 0], wxy[:, 1], jac[:, 0], jac[:, 1])
+    np.add(jac[:, 0] * (-s * pts[:, 0] - c * pts[:, 1]), jac[:, 1] * (c * pts[:, 0] - s * pts[:, 1]), out=jac[:, 2])
+    jac = jac[seen]
     return (jac.T @ jac) / cfg.residual_sigma ** 2
 
 
