@@ -248,3 +248,87 @@ def test_a_copy_mid_solve_takes_the_same_steps() -> None:
     g.solve_steps(1 << 30)
     c.solve_steps(1 << 30)
     np.testing.assert_array_equal(c.solution, g.solution)
+
+
+def ref_linearise(x: np.ndarray, i: int, j: int, z: np.ndarray):
+    """One edge's error e and what its Jacobians need (c, s of R = R_zᵀRᵢᵀ, d = ∂e_xy/∂θᵢ), by _linearise's formulas."""
+    ci, si, cz, sz = np.cos(x[i, 2]), np.sin(x[i, 2]), np.cos(z[2]), np.sin(z[2])
+    dx, dy = x[j, 0] - x[i, 0], x[j, 1] - x[i, 1]
+    lx, ly = ci * dx + si * dy, -si * dx + ci * dy
+    e = np.array([cz * (lx - z[0]) + sz * (ly - z[1]), -sz * (lx - z[0]) + cz * (ly - z[1]),
+                  wrap(x[j, 2] - x[i, 2] - z[2])])
+    return e, cz * ci - sz * si, cz * si + sz * ci, cz * ly + sz * (-lx), -sz * ly + cz * (-lx)
+
+
+def ref_normal_equations(g: PoseGraph, x: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The step's H (upper triangle, dense) and gradient summed as the sparse step sums them, written edge by edge:
+    each edge's blocks W = wΩ, Jᵢᵀ W Jᵢ, Jᵢᵀ W Jⱼ, (its transpose), Jⱼᵀ W Jⱼ and Jᵢᵀ W e, Jⱼᵀ W e from the error
+    and Jacobians of _linearise's formulas, each entry added in turn: all edges' H_ii, then H_ij, H_ji, H_jj, the
+    anchor last; g_i of all edges, then g_j. The same terms in the same order: the same sums to the bit."""
+    n = len(x)
+    h, grad = np.zeros((3 * n, 3 * n)), np.zeros(3 * n)
+    blocks = {"ii": [], "ij": [], "ji": [], "jj": []}
+    gi, gj = [], []
+    for (i, j, z, om), w in zip(g.edges, weights):
+        e, c, s, d0, d1 = ref_linearise(x, i, j, z)
+        ww = om * w
+        wj = ww.copy()  # W·J_j: W's first two columns turned by R = [[c, s], [-s, c]]
+        wj[:, 0], wj[:, 1] = c * ww[:, 0] - s * ww[:, 1], s * ww[:, 0] + c * ww[:, 1]
+        wi = -wj
+        wi[:, 2] += ww[:, 0] * d0 + ww[:, 1] * d1
+
+        def jt(y):  # (J_iᵀ y, J_jᵀ y)
+            jy = y.copy()
+            jy[0], jy[1] = c * y[0] - s * y[1], s * y[0] + c * y[1]
+            iy = -jy
+            iy[2] += d0 * y[0] + d1 * y[1]
+            return iy, jy
+
+        blocks["ii"].append((i, i, jt(wi)[0]))
+        h_ij, h_jj = jt(wj)
+        blocks["ij"].append((i, j, h_ij))
+        blocks["ji"].append((j, i, h_ij.T))
+        blocks["jj"].append((j, j, h_jj))
+        y = np.einsum("mij,mj->mi", ww[None], e[None])[0]  # W e, summed as the step's einsum sums it
+        a, b = jt(y)
+        gi.append((i, a))
+        gj.append((j, b))
+    for name in ("ii", "ij", "ji", "jj"):
+        for i, j, blk in blocks[name]:
+            for r in range(3):
+                for c in range(3):
+                    if 3 * i + r <= 3 * j + c:
+                        h[3 * i + r, 3 * j + c] += blk[r, c]
+    for r in range(3):
+        h[r, r] += 1e9
+    for k, v in gi + gj:
+        for r in range(3):
+            grad[3 * k + r] += v[r]
+    return h, grad
+
+
+@pytest.mark.parametrize("seed", [0, 6])
+def test_step_sums_the_normal_equations_edge_by_edge_to_the_bit(seed: int) -> None:
+    """The step's blocks laid out edge index last and gathered into the LDLᵀ's matrix by a permuted index: the
+    matrix and the step equal the edge-by-edge sums above to the bit, with fixed scales and re-evaluated DCS scales,
+    and again on the next solve of a graph with more edges (the pattern and the edges' kept turns made anew)."""
+    g, robust = random_graph(seed)
+    for extra in (False, True):
+        if extra:
+            g.apply_solution()
+            n = len(g.nodes)
+            g.add_node(compose(g.nodes[-1], [0.4, 0.1, 0.2]))
+            g.add_edge(n - 1, n, [0.4, 0.1, 0.2], np.diag([300.0, 200.0, 500.0]))
+            g.add_edge(0, n, relative(g.nodes[0], g.nodes[n]) + 0.1, np.eye(3) * 50.0, robust=True)
+        g.start_solve(iterations=1, tol=0.0)
+        for rescale in (False, True):
+            x = g.solution.copy()
+            err = np.array([ref_linearise(x, i, j, z)[0] for i, j, z, _ in g.edges])
+            weights = g._dcs(err, np.array([e[3] for e in g.edges])) ** 2 if rescale else g.scales ** 2
+            h_ref, g_ref = ref_normal_equations(g, x, weights)
+            g.solve_steps(1)
+            pat = g._pat
+            assert np.array_equal(pat.upper.toarray(), h_ref)
+            want = x + pose_graph.qdldl.Solver(pat.upper, upper=True).solve(-g_ref).reshape(-1, 3)
+            want[:, 2] = wrap(want[:, 2])
+            assert np.array_equal(g.solution, want)

@@ -1,4 +1,4 @@
-"""The SLAM hot path (grid update, field sampling, correlative search) against references written from their
+"""The SLAM hot path (grid update, field sampling and values, Gauss-Newton, correlative search) against references written from their
 definitions, point by point: the vectorised versions must give the same numbers to the bit, or a SLAM run's
 trajectory changes."""
 
@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 
 from assistloc_host.sim.world import Box, World
-from assistloc_host.slam.geometry import transform_points
-from assistloc_host.slam.grid import LikelihoodField, OccupancyGrid, incidence_sin
+from assistloc_host.slam.geometry import transform_points, wrap
+from assistloc_host.slam.grid import LikelihoodField, OccupancyGrid, _field_of, incidence_sin
 from assistloc_host.slam.mapper import balanced_runs, supporting_keyframe
-from assistloc_host.slam.matcher import correlative_search
+from assistloc_host.slam.matcher import (MatcherConfig, correlative_search, gauss_newton, prior_information,
+                                         scan_information)
 
 # A room with a block and a post, off the cell lattice.
 ROOM = World(boxes=[Box(0.013 + b.cx, 0.021 + b.cy, b.sx, b.sy, b.yaw) for b in (
@@ -284,3 +285,90 @@ def test_balanced_runs_split_in_order_into_the_least_largest_cost() -> None:
     cost = np.r_[np.full(30, 3.0), np.full(30, 1.0)]  # the first 30 cost thrice the rest
     assert balanced_runs(cost, 2) == [20, 40]  # 60 and 60, where 30 and 30 keyframes cost 90 and 30
     assert balanced_runs(np.array([1.0, 1.0, 100.0]), 3) == [1, 1, 1]
+
+
+def ref_known(fld: LikelihoodField, x: float, y: float) -> bool:
+    """The known mask at (x, y): the fine cell holding it observed; False off the mask."""
+    j, i = math.floor((x - fld.origin[0]) / fld.known_cell), math.floor((y - fld.origin[1]) / fld.known_cell)
+    rows, cols = fld.known.shape
+    return bool(0 <= j < cols and 0 <= i < rows and fld.known[i, j])
+
+
+def ref_gauss_newton(fields, pts, guess, cfg, prior=None, prior_info=None):
+    """gauss_newton written out: per iteration the points at ξ, each one's field value, gradient and known flag from
+    the per-point definitions, the Jacobian stacked from its columns, H and g over the known points."""
+    xi = np.array(guess, float)
+    w_scan = 1.0 / cfg.residual_sigma ** 2
+    h = np.eye(3)
+    for level, iters in zip(range(len(fields) - 1, -1, -1), cfg.iterations[-len(fields):]):
+        fld = fields[level]
+        for _ in range(iters):
+            c, s = math.cos(xi[2]), math.sin(xi[2])
+            wx = xi[0] + c * pts[:, 0] - s * pts[:, 1]
+            wy = xi[1] + s * pts[:, 0] + c * pts[:, 1]
+            m, gx, gy = np.array([ref_sample(fld, a, b) for a, b in zip(wx, wy)]).T
+            seen = np.array([ref_known(fld, a, b) for a, b in zip(wx, wy)])
+            dth = gx * (-s * pts[:, 0] - c * pts[:, 1]) + gy * (c * pts[:, 0] - s * pts[:, 1])
+            jac, r = np.column_stack([gx, gy, dth])[seen], (1.0 - m)[seen]
+            h = w_scan * (jac.T @ jac)
+            g = w_scan * (jac.T @ r)
+            if prior is not None:
+                d = prior - xi
+                d[2] = wrap(d[2])
+                h = h + prior_info
+                g = g + prior_info @ d
+            step = np.linalg.solve(h + 1e-9 * np.eye(3), g)
+            xi = xi + step
+            xi[2] = wrap(xi[2])
+            if abs(step[0]) + abs(step[1]) < 1e-4 and abs(step[2]) < 1e-4:
+                break
+    return xi, h
+
+
+@pytest.mark.parametrize("offset", [(0.05, -0.04, 0.03), (1.2, 0.3, 0.2)])
+def test_gauss_newton_and_scan_information_equal_their_definition(offset) -> None:
+    """The matcher's Gauss-Newton (Jacobian written in place, value and known mask from one call) gives the pose and
+    information of the written-out iteration to the bit, with and without the prior, on a scan that lies partly
+    outside the known map (the second guess also partly off the grid); scan_information too."""
+    g = OccupancyGrid(0.05, size_m=6.0)
+    for k, pose in enumerate([(0.0, 0.0, 0.0), (-1.0, 0.5, 0.3)]):
+        g.integrate(pose[:2], scan_hits(pose, seed=k))
+    fields = g.likelihood_fields()
+    true = np.array([0.3, -0.2, 0.1])
+    pts = transform_points(np.array([0.0, 0.0, -true[2]]),
+                           scan_hits(true, 180, seed=5) - true[:2])  # in the robot frame at `true`
+    pts = np.vstack([pts, [[4.0, 3.5], [-3.9, 0.2]]])  # beyond the mapped room
+    guess = true + np.array(offset)
+    cfg = MatcherConfig()
+    info = np.diag([400.0, 400.0, 400.0])
+    for prior in (None, guess):
+        got = gauss_newton(fields, pts, guess, cfg, prior, info if prior is not None else None)
+        want = ref_gauss_newton(fields, pts, guess, cfg, prior, info if prior is not None else prior_information(cfg))
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+    seen_all = [ref_known(fields[1], *p) for p in transform_points(guess, pts)]
+    assert not all(seen_all) and any(seen_all)
+    wxy = transform_points(guess, pts)
+    c, s = math.cos(guess[2]), math.sin(guess[2])
+    m, gx, gy = np.array([ref_sample(fields[1], a, b) for a, b in wxy]).T
+    dth = gx * (-s * pts[:, 0] - c * pts[:, 1]) + gy * (c * pts[:, 0] - s * pts[:, 1])
+    jac = np.column_stack([gx, gy, dth])[np.array(seen_all)]
+    assert np.array_equal(scan_information(fields[1], pts, guess, cfg), (jac.T @ jac) / cfg.residual_sigma ** 2)
+
+
+def test_field_equals_the_nearest_occupied_cell_definition() -> None:
+    """_field_of: exp(-d²/2) of the distance (in cells) to the nearest occupied cell within the reach, 0 beyond,
+    cell by cell to the bit, on rasters with occupied cells on the borders, clustered and none."""
+    rng = np.random.default_rng(3)
+    for shape, p in (((23, 31), 0.04), ((9, 7), 0.3), ((5, 6), 0.0), ((1, 12), 0.2)):
+        occ = rng.uniform(size=shape) < p
+        occ[0, 0] = occ[-1, -1] = p > 0
+        got = _field_of(occ, 0.1)
+        want = np.zeros(shape)
+        oi, oj = np.nonzero(occ)
+        for i in range(shape[0]):
+            for j in range(shape[1]):
+                n = (oi - i) ** 2 + (oj - j) ** 2
+                n = n[n <= 9]
+                if len(n):
+                    want[i, j] = np.exp(-0.5 * np.sqrt(float(n.min())) ** 2)
+        assert np.array_equal(got, want), shape
