@@ -350,12 +350,16 @@ class PoseGraph:
         wi = -wj
         d0, d1 = np.ascontiguousarray(d.T)
         wi[:, 2] += wt[:, 0] * d0 + wt[:, 1] * d1
-        h_ii, _ = _jacobians_t(c, s, d0, d1, wi)
-        h_ij, h_jj = _jacobians_t(c, s, d0, d1, wj)
-        g_i, g_j = _jacobians_t(c, s, d0, d1, np.ascontiguousarray(np.einsum("mij,mj->mi", w, err).T))
+        # H_ii, H_ij, H_jj and node 0's anchor laid end to end, as the pattern reads them
+        vals = np.empty(27 * m + 3)
+        blocks = vals[:27 * m].reshape(3, 3, 3, m)
+        _jacobians_t(c, s, d0, d1, wi, (blocks[0], np.empty_like(wi)))
+        _jacobians_t(c, s, d0, d1, wj, (blocks[1], blocks[2]))
+        vals[27 * m:] = 1e9  # node 0 anchored where it is
+        grads = np.empty((2, 3, m))  # g_i, g_j
+        _jacobians_t(c, s, d0, d1, np.einsum("mij,mj->mi", w, err).T, (grads[0], grads[1]))
         pat = self._pattern(n, ii, jj)
-        vals = np.concatenate([h_ii.ravel(), h_ij.ravel(), h_jj.ravel(), np.full(3, 1e9)])  # the last: node 0 anchored
-        g = np.bincount(pat.grad, np.concatenate([g_i.ravel(), g_j.ravel()])[pat.grad_at], 3 * n)
+        g = np.bincount(pat.grad, grads.ravel()[pat.grad_at], 3 * n)
         # H is symmetric positive definite (every node tied to node 0, which is anchored): LDLᵀ without pivoting is
         # stable on it. Its upper triangle is summed into the pattern's matrix; qdldl orders it (approximate minimum
         # degree) and analyses it (elimination tree, L's pattern) on the solve's first step, later steps refactor only.
@@ -436,13 +440,13 @@ def _chi2(err: np.ndarray, om: np.ndarray) -> np.ndarray:
     return np.einsum("mi,mi->m", err, np.einsum("mij,mj->mi", om, err))
 
 
-def _jacobians_t(c: np.ndarray, s: np.ndarray, d0: np.ndarray, d1: np.ndarray, y: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """(J_iᵀy, J_jᵀy) per edge for y of shape (3, m) or (3, k, m), edge index last: J_j = blockdiag(R, 1),
+def _jacobians_t(c: np.ndarray, s: np.ndarray, d0: np.ndarray, d1: np.ndarray, y: np.ndarray,
+                 out: tuple[np.ndarray, np.ndarray]) -> None:
+    """(J_iᵀy, J_jᵀy) per edge into out, for y of shape (3, m) or (3, k, m), edge index last: J_j = blockdiag(R, 1),
     R = [[c, s], [-s, c]]; J_i = -J_j + d̂e₃ᵀ with d̂ = (d0, d1, 0)."""
-    jy = y.copy()
+    iy, jy = out
+    jy[2] = y[2]
     jy[0] = c * y[0] - s * y[1]
     jy[1] = s * y[0] + c * y[1]
-    iy = -jy
+    np.negative(jy, out=iy)
     iy[2] += d0 * y[0] + d1 * y[1]
-    return iy, jy
