@@ -48,6 +48,9 @@ class OccupancyGrid:
         # (`_seen`), so a long ray does not make its whole box's distance transform be redone.
         self._dirty: tuple[int, int, int, int] | str | None = None
         self._seen: tuple[int, int, int, int] | None = None
+        # Every cell ever updated lies in this box (None: none), so the log-odds, the known mask and the fields are 0
+        # outside it (the fields beyond their reach around it): a growth copies that box, not the grid.
+        self._content: tuple[int, int, int, int] | None = None
 
     def empty_like(self) -> "OccupancyGrid":
         """An unobserved grid over the same cells (a rebuild that need not grow step by step)."""
@@ -63,6 +66,7 @@ class OccupancyGrid:
         g.logodds = np.ascontiguousarray(logodds, dtype=np.float32)
         g.origin = np.asarray(origin, float)[:2].copy()
         g._dirty = "all"
+        g._content = (0, 0, *g.logodds.shape)
         return g
 
     @property
@@ -107,7 +111,8 @@ class OccupancyGrid:
                 f"map would span x {min(xmin, self.origin[0]):.1f}..{max(xmax, x1):.1f} m, "
                 f"y {min(ymin, self.origin[1]):.1f}..{max(ymax, y1):.1f} m: more than {MAX_CELLS:,} cells of "
                 f"{res} m (a pose far off the mapped area: corrupt input or a diverged estimate)")
-        self.logodds = np.pad(self.logodds, ((bottom, top), (left, right)))
+        shape = (rows + bottom + top, cols + left + right)
+        self.logodds = _moved(self.logodds, shape, bottom, left, self._content)
         self.origin = self.origin - np.array([left * res, bottom * res])
         self.version += 1
         self._grow_fields(bottom, left, rows, cols)
@@ -115,35 +120,38 @@ class OccupancyGrid:
     def _grow_fields(self, bottom: int, left: int, rows: int, cols: int) -> None:
         """Carry the fields over a growth that put `bottom` rows below and `left` columns left of the old rows x cols.
 
-        Recomputing them over the whole grid took 100-350 ms a growth on a 25 M-cell map. A level whose blocks stay
-        aligned (both pads multiples of its factor) pools the same cells: its field is the old one padded with zeros,
-        recomputed along the old border, where occupied cells reach into the new margin; another level is recomputed.
-        Pending changes (dirty, seen) move with the cells; a blank grid stays blank."""
-        if self._dirty == "all":
-            return
-        self._dirty, self._seen = (None if box is None else (box[0] + bottom, box[1] + left, box[2] + bottom,
-                                                             box[3] + left) for box in (self._dirty, self._seen))
-        if self._fields is None:
+        Recomputing them over the whole grid took 100-350 ms a growth on a 25 M-cell map, and copying the padded
+        arrays about as much: only the box of updated cells (`_content`, plus the fields' reach) is copied into the
+        new zeros (np.zeros maps its pages lazily) or recomputed. A level whose blocks stay aligned (both pads
+        multiples of its factor) pools the same cells: its field is the old one moved, recomputed along the old
+        border, where occupied cells reach into the new margin; another level is recomputed over the box. Pending
+        changes (dirty, seen) move with the cells; a blank grid stays blank."""
+        old = self._content
+        self._dirty, self._seen, self._content = (
+            box if box is None or box == "all" else (box[0] + bottom, box[1] + left, box[2] + bottom, box[3] + left)
+            for box in (self._dirty, self._seen, self._content))
+        if self._dirty == "all" or self._fields is None:
             return
         shape = self.logodds.shape
-        known = np.zeros(shape, bool)
-        known[bottom:bottom + rows, left:left + cols] = self._known
-        self._known = known
-        occ = None
+        known = self._known = _moved(self._known, shape, bottom, left, old)
         for k, fld in enumerate(self._fields):
             f = 1 << k
+            own = (-(-shape[0] // f), -(-shape[1] // f))
             if bottom % f or left % f:
-                occ = self.occupied() if occ is None else occ
-                self._fields[k] = LikelihoodField.from_occupied(occ, fld.cell, self.origin, f, known=known)
+                new = self._fields[k] = LikelihoodField(np.zeros(own), fld.cell, self.origin, known, f)
+                if self._content is not None:
+                    new.refresh(self.logodds, *self._content, f)
                 continue
-            field = np.zeros((-(-shape[0] // f), -(-shape[1] // f)))
-            b, a = bottom // f, left // f
-            field[b:b + fld.field.shape[0], a:a + fld.field.shape[1]] = fld.field
-            new = self._fields[k] = LikelihoodField(field, fld.cell, self.origin, known, f)
-            r1, c1 = bottom + rows, left + cols
-            for r0_, c0_, r1_, c1_ in ((bottom, left, bottom + 1, c1), (r1 - 1, left, r1, c1),
-                                       (bottom, left, r1, left + 1), (bottom, c1 - 1, r1, c1)):
-                new.refresh(self.logodds, r0_, c0_, r1_, c1_, f)
+            reach = None if old is None else _reach_box(old, f, fld.field.shape)
+            new = self._fields[k] = LikelihoodField(_moved(fld.field, own, bottom // f, left // f, reach), fld.cell,
+                                                    self.origin, known, f)
+            if old is None:
+                continue
+            (r0, c0, r1, c1), b1, a1 = self._content, bottom + rows, left + cols
+            for box in ((bottom, c0, bottom + 1, c1), (b1 - 1, c0, b1, c1), (r0, left, r1, left + 1),
+                        (r0, a1 - 1, r1, a1)):  # the old border where the box meets it
+                if box[0] < box[2] and box[1] < box[3]:
+                    new.refresh(self.logodds, *box, f)
 
     def integrate(self, sensor_xy, endpoints: np.ndarray) -> None:
         """Add one scan: cells along each ray are observed free, end cells occupied (inverse sensor model).
@@ -231,6 +239,7 @@ class OccupancyGrid:
                    for mask, value in ((free, self.l_free), (hit, self.l_occ))]
         self.version += 1
         self._seen = _union(self._seen, (r0, c0, r1, c1))
+        self._content = _union(self._content, (r0, c0, r1, c1))
         if self._dirty == "all":  # the fields are recomputed in full anyway
             return
         cells = np.concatenate(flipped)
@@ -305,6 +314,25 @@ def _union(box: tuple[int, int, int, int] | None, other: tuple[int, int, int, in
 
 
 _REACH_SIGMAS = 3  # the field is cut to 0 beyond 3 sigma, so a change reaches only that far
+
+
+def _moved(a: np.ndarray, shape: tuple[int, int], dr: int, dc: int, box: tuple[int, int, int, int] | None
+           ) -> np.ndarray:
+    """a at offset (dr, dc) in zeros of `shape`, a being 0 outside the box (r0, c0, r1, c1; None: all 0): only the
+    box is copied, the rest of the new array's pages are left to np.zeros (mapped when first touched)."""
+    out = np.zeros(shape, a.dtype)
+    if box is not None:
+        r0, c0, r1, c1 = box
+        out[r0 + dr:r1 + dr, c0 + dc:c1 + dc] = a[r0:r1, c0:c1]
+    return out
+
+
+def _reach_box(box: tuple[int, int, int, int], factor: int, shape: tuple[int, int]) -> tuple[int, int, int, int]:
+    """The cells of a level (cells `factor` fine cells wide, `shape` of them) that the field of occupied fine cells
+    within box reaches: the box's blocks and _REACH_SIGMAS cells around them."""
+    r = _REACH_SIGMAS
+    return (max(box[0] // factor - r, 0), max(box[1] // factor - r, 0),
+            min((box[2] - 1) // factor + 1 + r, shape[0]), min((box[3] - 1) // factor + 1 + r, shape[1]))
 
 
 def _pool(occ: np.ndarray, factor: int) -> np.ndarray:
