@@ -19,10 +19,9 @@ def assert_fields_made_anew(g: OccupancyGrid, what: str) -> None:
 
 def test_growth_of_a_large_grid_carries_its_fields_without_recomputing_them(monkeypatch) -> None:
     """A 60 m grid, blank but for a room in the middle and a wall half a metre from the side about to grow (its
-    field reaches into the new margin): grown on every side by 1-8 cells past the edge (plus the margin), with a scan
-    pending, every level equals its computation from scratch on the grown log-odds (a misaligned level or a stale
-    border breaks it), the growth computed no level's field from the occupancy, and every pad is a multiple of the
-    coarsest level's blocks (4 cells)."""
+    field reaches into the new margin): grown on every side by pads that are and are not multiples of the coarse
+    levels' blocks, with a scan pending, every level equals its computation from scratch on the grown log-odds (a
+    misaligned level or a stale border breaks it) and the growth computed no level's field from the occupancy."""
     g = OccupancyGrid(0.05, size_m=2.0)
     g.ensure_contains(-30.0, -30.0, 30.0, 30.0)
     g = g.empty_like()
@@ -53,7 +52,6 @@ def test_growth_of_a_large_grid_carries_its_fields_without_recomputing_them(monk
         made.clear()
         g.ensure_contains(*box)
         assert made == [], f"growth {k} computed fields from the occupancy of {made}"
-        offsets.update(int(p) % 4 for p in np.rint((origin - g.origin) / res).astype(int))
-        offsets.update(int(p) % 4 for p in g.shape)
+        offsets.update(int(p) % 4 for p in np.rint((origin - g.origin) / res).astype(int) if p)
         assert_fields_made_anew(g, f"grown {k}")
-    assert offsets == {0}
+    assert {1, 2, 3} <= offsets  # pads misaligned with the coarse levels' blocks, every way

@@ -99,9 +99,9 @@ def test_integrate_equals_the_sample_by_sample_definition() -> None:
 
 
 def test_fields_carried_over_growth_equal_fields_made_anew() -> None:
-    """Growth on every side (the grid rounds each pad up to the coarse levels' blocks, 4 cells), with changes pending
+    """Growth on every side, by pads aligned with the coarse levels' blocks (4 cells) and not, with changes pending
     (a scan integrated since the fields were made) and after scans that grow the grid themselves: the fields carried
-    over (padded, their old border redone) and the known mask are those made from
+    over (padded, their old border redone; a misaligned level recomputed) and the known mask are those made from
     scratch over the grown log-odds, to the bit, at every level."""
     def check(g: OccupancyGrid, what: str) -> None:
         fresh = OccupancyGrid.from_logodds(g.logodds, g.resolution, g.origin).likelihood_fields()
@@ -136,7 +136,7 @@ def test_fields_carried_over_growth_equal_fields_made_anew() -> None:
         check(g, f"grown {k}")
         g.integrate(pose[:2], scan_hits(pose, seed=k + 10))
         check(g, f"scan {k}")
-    assert pads == {1}  # every pad on the left or below aligned
+    assert pads == {0, 1}  # aligned and misaligned pads on the left or below
 
 
 def ref_sample(fld: LikelihoodField, x: float, y: float) -> tuple[float, float, float]:

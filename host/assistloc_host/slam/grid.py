@@ -7,9 +7,6 @@ import math
 import numpy as np
 
 _GROW_MARGIN_M = 4.0  # grow by at least this much so growth is rare
-# Pads are multiples of this many cells (at least): the coarsest field level's factor with SlamConfig.levels = 3, so
-# a grid's pooling lattice stays where the grid began, and that of a grid made over its cells (empty_like) with it.
-_PAD_BLOCK = 4
 _BATCH_SCANS = 32  # integrate_many samples at most this many scans' rays together (bounded temporaries)
 # 10⁸ cells: 400 MB of log-odds plus about as much for the likelihood fields; 500 m x 500 m at 5 cm, larger than any
 # building in the public SLAM logs. A pose from a corrupt or diverged input must not make the grid allocate TiB.
@@ -96,9 +93,7 @@ class OccupancyGrid:
         return bool(xmin >= self.origin[0] and ymin >= self.origin[1] and xmax < x1 and ymax < y1)
 
     def ensure_contains(self, xmin: float, ymin: float, xmax: float, ymax: float) -> None:
-        """Grow the arrays (keeping content) so the box fits with a margin; each pad a multiple of the coarsest
-        field level's factor, so every level's blocks pool the same cells after as before (its field is carried over,
-        `_grow_fields`, never recomputed over the grid)."""
+        """Grow the arrays (keeping content) so the box fits with a margin."""
         if self.contains(xmin, ymin, xmax, ymax):
             return
         res = self.resolution
@@ -111,8 +106,6 @@ class OccupancyGrid:
         bottom += max(0, int(math.ceil((self.origin[1] - ymin) / res)))
         right = (pad + max(0, int(math.ceil((xmax - x1) / res)))) if xmax >= x1 else 0
         top = (pad + max(0, int(math.ceil((ymax - y1) / res)))) if ymax >= y1 else 0
-        f = max(_PAD_BLOCK, 1 << (len(self._fields) - 1) if self._fields else 1)
-        left, bottom, right, top = (-(-p // f) * f for p in (left, bottom, right, top))
         if (rows + bottom + top) * (cols + left + right) > MAX_CELLS:
             raise MapTooLargeError(
                 f"map would span x {min(xmin, self.origin[0]):.1f}..{max(xmax, x1):.1f} m, "
@@ -129,9 +122,10 @@ class OccupancyGrid:
 
         Recomputing them over the whole grid took 100-350 ms a growth on a 25 M-cell map, and copying the padded
         arrays about as much: only the box of updated cells (`_content`, plus the fields' reach) is copied into the
-        new zeros (np.zeros maps its pages lazily). Both pads are multiples of every level's factor, so a level pools
-        the same cells: its field is the old one moved, recomputed along the old border, where occupied cells reach
-        into the new margin. Pending changes (dirty, seen) move with the cells; a blank grid stays blank."""
+        new zeros (np.zeros maps its pages lazily) or recomputed. A level whose blocks stay aligned (both pads
+        multiples of its factor) pools the same cells: its field is the old one moved, recomputed along the old
+        border, where occupied cells reach into the new margin; another level is recomputed over the box. Pending
+        changes (dirty, seen) move with the cells; a blank grid stays blank."""
         old = self._content
         self._dirty, self._seen, self._content = (
             box if box is None or box == "all" else (box[0] + bottom, box[1] + left, box[2] + bottom, box[3] + left)
@@ -143,6 +137,11 @@ class OccupancyGrid:
         for k, fld in enumerate(self._fields):
             f = 1 << k
             own = (-(-shape[0] // f), -(-shape[1] // f))
+            if bottom % f or left % f:
+                new = self._fields[k] = LikelihoodField(np.zeros(own), fld.cell, self.origin, known, f)
+                if self._content is not None:
+                    new.refresh(self.logodds, *self._content, f)
+                continue
             reach = None if old is None else _reach_box(old, f, fld.field.shape)
             new = self._fields[k] = LikelihoodField(_moved(fld.field, own, bottom // f, left // f, reach), fld.cell,
                                                     self.origin, known, f)
