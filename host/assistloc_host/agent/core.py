@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -118,6 +118,9 @@ class RobotAgent:
         self._cycle_s = 0.08 * len(cfg.beacons) + 0.04
         self._last_fix_t = -math.inf
         self._last_scan_t = -math.inf
+        # what the SLAM's match covariance (the one its pose is fused with) leaves out of its propagated one (m², map
+        # frame): the drift along a direction its scans do not see, which every fused pose since shares
+        self._slam_drift = np.zeros((2, 2))
         self._origin = np.asarray(cfg.initial_pose, float)
         self._odo_acc = np.zeros(3)  # dt, v dt, w dt
         self._odo_cov = np.zeros((2, 2))
@@ -297,7 +300,7 @@ class RobotAgent:
             return
         if not self._reference_trusted(tm):
             return  # same rule as the range-error map
-        at = self.bank.pose(tm, REFERENCE_VARIANT[self.fingerprints.config.reference])
+        at = self._reference_pose(tm)
         self.magnetic_map.add_field(tm, at.x, at.y, at.yaw, bx, by, var, at.cov[2, 2], at.cov[:2, :2])
 
     def _reference_trusted(self, t: float) -> bool:
@@ -335,7 +338,7 @@ class RobotAgent:
         self.bank.tracks["got_raw"].add(t, fix.x, fix.y)
         if self.role == "lead":
             # The reference is taken before this fix enters the filter, so the error is not measured against itself.
-            at = self.bank.pose(t, REFERENCE_VARIANT[self.fingerprints.config.reference])
+            at = self._reference_pose(t)
             self.references.add(t, at.x, at.y)
             if self.fingerprints.add_sample(t, (fix.x, fix.y), (at.x, at.y), at.cov[:2, :2]):
                 self.counters.fingerprint_samples += 1
@@ -366,10 +369,22 @@ class RobotAgent:
         if self._reference_trusted(t):
             self.range_map.add(*self._range_sample(t, beacon_id, r, var))
 
+    def _reference_pose(self, t: float):
+        """The lead's reference pose at t, with the SLAM-fused reference's covariance widened by the SLAM's drift
+        (`Slam.propagated_covariance` beyond its match covariance): the fusion takes each scan's pose as an
+        independent measurement with the match covariance, so its own covariance misses a slide along an aisle
+        that every scan shares."""
+        at = self.bank.pose(t, REFERENCE_VARIANT[self.fingerprints.config.reference])
+        if self.fingerprints.config.reference != "fused_slam" or not self._slam_drift.any():
+            return at
+        cov = np.array(at.cov, float)
+        cov[:2, :2] += self._slam_drift
+        return replace(at, cov=cov)
+
     def _range_sample(self, t: float, beacon_id: int, r: float, var: float) -> tuple:
         """RangeErrorMap.add's arguments for one range of the lead: against its reference pose at t, at the
         receiver's position (its offset and height included)."""
-        at = self.bank.pose(t, REFERENCE_VARIANT[self.fingerprints.config.reference])
+        at = self._reference_pose(t)
         b = self.cfg.beacons[beacon_id]
         ox, oy = self.cfg.receiver_xy
         c, s = math.cos(at.yaw), math.sin(at.yaw)
@@ -386,6 +401,9 @@ class RobotAgent:
         pose = res.pose
         self.bank.tracks["slam"].add(t, pose[0], pose[1], pose[2])
         self.bank.process(t, "slam", tuple(pose), res.covariance)
+        if res.propagated_covariance is not None:
+            w, v = np.linalg.eigh(res.propagated_covariance[:2, :2] - res.covariance[:2, :2])
+            self._slam_drift = (v * np.maximum(w, 0.0)) @ v.T
         self._check_reference(t)
         ranges = np.asarray(scan.ranges, float)
         angles = np.asarray(scan.angles, float)
@@ -401,7 +419,7 @@ class RobotAgent:
         started = [v for v in CHECK_VARIANTS if v in self.bank.ranging and self.bank.ranging[v].started]
         if not started or not self.ready:
             return
-        ref = self.bank.pose(t, REFERENCE_VARIANT["fused_slam"])
+        ref = self._reference_pose(t)
         independent = [self.bank.pose(t, v) for v in started]
         self.reference_check.update(t, (ref.x, ref.y, ref.yaw), ref.cov[:2, :2],
                                     [((p.x, p.y), p.cov[:2, :2]) for p in independent], self._dr_pose)

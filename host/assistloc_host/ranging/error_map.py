@@ -74,7 +74,19 @@ class CellMapConfig:
 
 @dataclass(frozen=True)
 class RangeErrorMapConfig(CellMapConfig):
-    """The range-error map's settings (m): the defaults of CellMapConfig."""
+    """The range-error map's settings (m): the defaults of CellMapConfig, and how sure a ping's pose must be."""
+
+    # A ping whose pose variance along its range (u^T Sigma_p u) exceeds this multiple of its range variance is
+    # refused (`RangeErrorMap.add`): its error would be mostly the reference's, and a reference's error is a slide
+    # shared by every ping of a pass (the lead's SLAM along an aisle), which the cells pool as independent, so a
+    # wider variance per ping leaves the cell's mean as wrong and still sure. At 1 a mapped ping's reference errs
+    # along its range by no more than the range itself does (GoT's stated noise).
+    max_pose_share: float = 1.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not self.max_pose_share > 0:
+            raise ValueError(f"range-error map: max_pose_share must be > 0, got {self.max_pose_share}")
 
 
 class CellSums:
@@ -478,13 +490,18 @@ class RangeErrorMap(CellGPMap):
     def add(self, beacon: str, t: float, x: float, y: float, bx: float, by: float, measured: float,
             range_var: float, pose_cov: np.ndarray | None = None, dz: float = 0.0) -> bool:
         """One ping heard at the lead's pose (x, y) with covariance `pose_cov` (2x2); dz is the beacon's height
-        above the receiver. Returns False for a blunder."""
+        above the receiver. Returns False for a blunder, or for a pose too unsure along the range
+        (`RangeErrorMapConfig.max_pose_share`)."""
         dx, dy = x - bx, y - by
         geometric = math.sqrt(dx * dx + dy * dy + dz * dz)
         var = range_var
         if pose_cov is not None and geometric > 1e-9:
             ux, uy = dx / geometric, dy / geometric
-            var += ux * ux * pose_cov[0][0] + 2.0 * ux * uy * pose_cov[0][1] + uy * uy * pose_cov[1][1]
+            pose_var = ux * ux * pose_cov[0][0] + 2.0 * ux * uy * pose_cov[0][1] + uy * uy * pose_cov[1][1]
+            if pose_var > self.config.max_pose_share * range_var:
+                return self._reject(f"{beacon}: pose sigma {math.sqrt(pose_var):.3g} m along the range beyond "
+                                    f"{math.sqrt(self.config.max_pose_share * range_var):.3g} m")
+            var += pose_var
         return self.add_error(beacon, t, x, y, measured - geometric, var)
 
     def correction(self, beacon: str, x: float, y: float) -> tuple[float, float, float]:

@@ -124,6 +124,9 @@ class SlamResult:
     fallback: bool
     map_updated: bool
     loop_closed: bool
+    # The pose's covariance in the map frame, propagated (Slam.propagated_covariance); None where `covariance` is
+    # already that (a localizer against a fixed map).
+    propagated_covariance: np.ndarray | None = None
 
 
 @dataclass
@@ -192,6 +195,10 @@ class Slam:
         self.keyframes: list[Keyframe] = []
         self.pose: np.ndarray | None = None
         self.covariance = np.zeros((3, 3))
+        # The pose's covariance in the map frame, propagated (odometry) and kept by the scans where they see
+        # (Slam._observe); the one each keyframe had when inserted
+        self.propagated_covariance = np.zeros((3, 3))
+        self._kf_propagated: list[np.ndarray] = []
         self._last_odom: np.ndarray | None = None
         self._scan_refs: list[tuple[float, int, np.ndarray]] = []  # (t, keyframe, pose relative to it)
         self._online: list[tuple[float, np.ndarray]] = []
@@ -240,6 +247,7 @@ class Slam:
         u = inc - np.array([0.0, 0.0, self.odom_yaw_bias * moving])
         guess = compose(self.pose, u)
         self._accumulate_odometry(u, self.odometry_covariance(inc))
+        self._propagate(u, self.odometry_covariance(inc) if moving else np.zeros((3, 3)))
         self._last_odom = odom_pose
         if len(pts) < 10:  # nothing to match: dead-reckon
             self.pose = guess
@@ -249,6 +257,7 @@ class Slam:
         res = self.matcher.match(self._grid.likelihood_fields(cfg.levels), self._match_points(pts), guess,
                                  prior_cov=self.odometry_covariance(inc))
         self.pose, self.covariance = res.pose, res.covariance
+        self._observe(res.information)
         if moving and not res.rejected:  # the innovation is the bias left in the prediction, plus noise
             self.odom_yaw_bias -= wrap(res.pose[2] - guess[2]) / cfg.odom_bias_steps
         self.fallbacks += int(res.fallback)
@@ -276,6 +285,44 @@ class Slam:
         sxy = cfg.odom_sigma_xy + cfg.odom_trans_frac * d
         syaw = cfg.odom_sigma_yaw + cfg.odom_rot_frac * abs(inc[2])
         return np.diag([sxy ** 2, sxy ** 2, syaw ** 2])
+
+    def _propagate(self, u: np.ndarray, q: np.ndarray) -> None:
+        """EKF prediction of the propagated covariance: P <- J P Jᵀ + R q Rᵀ for pose ⊕ u, q in the robot frame."""
+        c, s = math.cos(self.pose[2]), math.sin(self.pose[2])
+        rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        d = rot[:2, :2] @ u[:2]
+        jac = np.eye(3)
+        jac[0, 2], jac[1, 2] = -d[1], d[0]
+        self.propagated_covariance = jac @ self.propagated_covariance @ jac.T + rot @ q @ rot.T
+
+    def _observe(self, information: np.ndarray) -> None:
+        """The propagated covariance after a match, from the scan's own information I (map frame, no prior).
+
+        A position direction is observed where I says more about it than one odometry step's prior does (the
+        information's eigen-directions against the increment's, the matcher's floor); yaw alike. The map the scan
+        matched is the robot's own, so a match tells the pose relative to that map, not to the world: in an observed
+        direction the covariance becomes the match's (the EKF update P (1 + I_o P)⁻¹, I_o the information on the
+        observed directions) plus the map's, taken as that of the best-known keyframe within matching reach (its
+        propagated covariance when it was inserted) on those directions. An unobserved direction (along a bare
+        corridor, an aisle between racking rows) keeps the odometry's accumulated uncertainty, and a map made while
+        sliding there does not make the slide certain when its end wall comes into view; back among keyframes
+        made while the pose was well known, it is that again.
+        """
+        cfg = self.config
+        prior = np.diag(1.0 / np.diag(self.odometry_covariance(np.zeros(3))))
+        w, v = np.linalg.eigh(information[:2, :2])
+        proj = np.zeros((3, 3))
+        keep = v[:, w > prior[0, 0]]
+        proj[:2, :2] = keep @ keep.T
+        proj[2, 2] = float(information[2, 2] > prior[2, 2])
+        p = self.propagated_covariance
+        p = p @ np.linalg.inv(np.eye(3) + proj @ information @ proj @ p)  # = (P⁻¹ + I_o)⁻¹, defined for a singular P
+        nodes = np.asarray(self.graph.nodes)
+        near = np.flatnonzero(np.hypot(*(nodes[:, :2] - self.pose[:2]).T) <= cfg.match_max_range)
+        if len(near):
+            anchors = np.asarray(self._kf_propagated)[near]
+            p = p + proj @ anchors[int(np.argmin(np.trace(anchors[:, :2, :2], axis1=1, axis2=2)))] @ proj
+        self.propagated_covariance = 0.5 * (p + p.T)
 
     def _accumulate_odometry(self, u: np.ndarray, q: np.ndarray) -> None:
         """Compose the increment u (covariance q, robot frame) onto the odometry since the last keyframe, first
@@ -419,7 +466,8 @@ class Slam:
     # ---------------------------------------------------------------- internals
     def _result(self, t, sc, fallback, updated, loop) -> SlamResult:
         self._online.append((t, self.pose.copy()))
-        return SlamResult(t, self.pose.copy(), self.covariance.copy(), sc, fallback, updated, loop)
+        return SlamResult(t, self.pose.copy(), self.covariance.copy(), sc, fallback, updated, loop,
+                          self.propagated_covariance.copy())
 
     def _match_points(self, pts: np.ndarray) -> np.ndarray:
         cfg = self.config
@@ -464,6 +512,7 @@ class Slam:
         kf.mapped = self.mapped_hits(kf)
         kf.ray_length = float(np.hypot(*(kf.points[kf.mapped] - sensor).T).sum())
         self.keyframes.append(kf)
+        self._kf_propagated.append(self.propagated_covariance.copy())
         k = self.graph.add_node(self.pose)
         if k > 0:
             info = self._chain_information(k - 1)

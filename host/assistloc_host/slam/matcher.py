@@ -25,6 +25,7 @@ class MatchResult:
     fallback: bool  # the correlative search was used
     overlap: float = 1.0  # share of the points that land in known space
     rejected: bool = False  # no candidate passed the gate against the prediction: the prediction is returned
+    information: np.ndarray | None = None  # the scan's own information at the pose (no prior); zero if rejected
 
 
 @dataclass
@@ -215,7 +216,8 @@ class ScanMatcher:
                 best, fallback = alt, True
         pose, sc, ov, info, ok = best
         if not ok:
-            return MatchResult(guess.copy(), prior_cov.copy(), sc, fallback, ov, True)
+            return MatchResult(guess.copy(), prior_cov.copy(), sc, fallback, ov, True, np.zeros((3, 3)))
+        scan_info = info
         if p_info is not None:
             info = info + p_info
-        return MatchResult(pose, _inverse(info), sc, fallback, ov, False)
+        return MatchResult(pose, _inverse(info), sc, fallback, ov, False, scan_info)
