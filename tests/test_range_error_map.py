@@ -213,3 +213,27 @@ def test_noise_scale_is_measured_from_repeat_samples_and_keeps_the_map_honest():
         for y in (0.5, 1.5, 2.5, 3.5):
             loud.add_error("A", 100.0 + x, x, y, field(x, y) + 0.3, 0.05 ** 2)
     assert loud.noise_scale("A") > 1.5 * s
+
+
+def test_a_reference_sliding_along_an_aisle_makes_no_sure_but_wrong_cells():
+    """One pass along an aisle (y = 1, x 2..8) with the lead's reference slid 0.2 m back along it, the same for every
+    ping (a scan match sliding between racking rows), and its stated covariance honest about it (0.15 m along, 1 cm
+    across): the beacon down the aisle, whose ranges the slide lengthens by 0.2 m, gets no cell claiming that error
+    as sure; the beacon across the aisle, whose ranges the slide hardly touches, is mapped as if the pose were
+    exact. Pooled as independent pings, each with the slide's variance added, the down-aisle cells would state
+    a few cm and be 0.2 m wrong."""
+    emap = RangeErrorMap()
+    rng = np.random.default_rng(7)
+    beacons = {"down": (20.0, 1.0), "across": (5.0, 40.0)}
+    cov = np.diag([0.15 ** 2, 0.01 ** 2])
+    for k, x in enumerate(np.linspace(2.0, 8.0, 400)):
+        for b, (bx, by) in beacons.items():
+            r = math.hypot(x - bx, 1.0 - by) + 0.1 + rng.normal(0.0, 0.05)  # a constant +0.1 m error (the truth)
+            emap.add(b, 0.08 * k, x - 0.2, 1.0, bx, by, r, 0.05 ** 2, pose_cov=cov)
+    emap.fit_prior()
+    for x in (3.0, 5.0, 7.0):
+        mean, var = emap.lookup("across", x - 0.2, 1.0)
+        assert mean == pytest.approx(0.1, abs=0.03)
+        if emap.covers("down", x - 0.2, 1.0):
+            mean, var = emap.lookup("down", x - 0.2, 1.0)
+            assert abs(mean - 0.1) < 2.0 * math.sqrt(var)

@@ -1,0 +1,56 @@
+"""The SLAM's propagated pose covariance (`SlamResult.propagated_covariance`): along a bare corridor, where the scans
+see only the two side walls, the stated along-corridor sigma grows with the distance driven while the across one
+stays small, and the slide stays within it; the match covariance (what the lead's fusion took as the reference's)
+stays a cm however far the robot slid."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from assistloc_host.sim.world import Box, World
+from assistloc_host.slam.geometry import compose
+from assistloc_host.slam.mapper import Slam, SlamConfig
+from assistloc_host.slam.scan import Scan
+
+# A 40 m corridor 2.2 m wide, a room with posts at its west end (every direction seen there); the corridor's far end
+# is beyond the matcher's 5 m reach from everywhere the robot drives in it.
+CORRIDOR = World(boxes=[Box(10.0, 1.1, 40.0, 0.1), Box(10.0, -1.1, 40.0, 0.1), Box(30.05, 0.0, 0.1, 2.3),
+                        Box(-10.05, 0.0, 0.1, 2.3), Box(-8.0, 0.6, 0.3, 0.3), Box(-7.0, -0.5, 0.4, 0.2, 0.5),
+                        Box(-9.0, -0.2, 0.2, 0.5)])
+ANGLES = np.linspace(-math.pi, math.pi, 360, endpoint=False)
+
+
+def _drive(xs: np.ndarray, scale: float = 1.03, seed: int = 3) -> list:
+    """Drive along y = 0 through xs (one scan a step), odometry 3 % long; the SLAM results."""
+    rng = np.random.default_rng(seed)
+    slam = Slam(SlamConfig(loop_closure=False))
+    odom = np.array([xs[0], 0.0, 0.0])
+    out = []
+    for k, x in enumerate(xs):
+        if k:
+            odom = compose(odom, np.array([scale * (x - xs[k - 1]), 0.0, 0.0]))
+        r = CORRIDOR.raycast(x, 0.0, ANGLES, 12.0) + 0.005 * rng.standard_normal(len(ANGLES))
+        out.append(slam.process(0.2 * k, Scan(ANGLES, np.where(np.isfinite(r), r, 0.0)), odom))
+    return out
+
+
+def test_along_a_bare_corridor_the_stated_along_sigma_grows_with_the_distance_while_across_stays() -> None:
+    xs = np.arange(-8.0, 12.0, 0.05)
+    res = _drive(xs)
+    sx = np.array([math.sqrt(r.propagated_covariance[0, 0]) for r in res])
+    sy = np.array([math.sqrt(r.propagated_covariance[1, 1]) for r in res])
+    match_sx = np.array([math.sqrt(r.covariance[0, 0]) for r in res])
+    at = {x: int(np.argmin(np.abs(xs - x))) for x in (-2.0, 4.0, 10.0)}
+    # along: grows with the distance driven in the bare part (odometry 0.01 m a step floor, 5 % of it)
+    assert 0.05 < sx[at[-2.0]] < sx[at[4.0]] < sx[at[10.0]]
+    assert sx[at[10.0]] > 0.15
+    # across: the side walls are seen at every scan
+    assert sy[at[10.0]] < 0.03
+    # the match covariance says a few cm all along: what the fusion took as the reference's
+    assert match_sx[at[10.0]] < 0.03
+    # the slide (0.1-0.2 m past x = 6) is within the propagated sigma, many times the match's
+    err_x = np.abs(np.array([r.pose[0] for r in res]) - xs)
+    assert err_x[at[10.0]] > 5 * match_sx[at[10.0]]
+    assert np.all(err_x[at[-2.0]:] < 2.0 * sx[at[-2.0]:])
