@@ -35,6 +35,7 @@ Run: PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -302,15 +303,20 @@ class PartlyExact:
         return self.base.correction(beacon, x, y)
 
 
-def lead_map(data: dict, d: dict, scenario, against_truth: bool, honest_cov: bool = False) -> RangeErrorMap | None:
+def lead_map(data: dict, d: dict, scenario, against_truth: bool, honest_cov: bool = False,
+             pose_share: float | None = None) -> RangeErrorMap | None:
     """A client's range map made of every ping the lead took on its route (a recent scan, no reference check),
     against its SLAM-fused pose or (`against_truth`) its true one; fitted as the client's replica is. `honest_cov`:
     each sample's pose covariance replaced by the reference's measured error covariance over the route (from the
-    truth: what an honest reference covariance would give the map)."""
+    truth: what an honest reference covariance would give the map). `pose_share`: the map's max_pose_share instead
+    of the capture's (`RangeErrorMapConfig`; inf: every ping, its pose variance added)."""
     lead = data.get("lead")
     if lead is None:
         return None
-    m = RangeErrorMap(d["range_config"])
+    config = d["range_config"]
+    if pose_share is not None:
+        config = dataclasses.replace(config, max_pose_share=pose_share)
+    m = RangeErrorMap(config)
     truth = np.asarray(data["truth"][lead["id"]])
     yaw_true = np.unwrap(truth[:, 3])
     offset = scenario.robot(lead["id"]).receiver_offset
@@ -363,6 +369,8 @@ def budget(data: dict, scenario, rid: str, sigma: float = 0.01, names=BUDGET_VAR
                 "every lead ping, SLAM-fused pose": {"lead": False},
                 "every lead ping, true pose": {"lead": True},
                 "every lead ping, SLAM-fused pose, its measured error covariance": {"lead": False, "honest": True},
+                "every lead ping, SLAM-fused pose, no pose rule": {"lead": False, "share": math.inf},
+                "every lead ping, SLAM-fused pose, pose share 4": {"lead": False, "share": 4.0},
                 "exact in line of sight only": {"part": lambda ex: lambda b, x, y: not ex.shadowed(b, x, y)},
                 "exact in shelf shadow only": {"part": lambda ex: lambda b, x, y: ex.shadowed(b, x, y)}}
     for b in scenario.beacons:
@@ -375,7 +383,7 @@ def budget(data: dict, scenario, rid: str, sigma: float = 0.01, names=BUDGET_VAR
             exact = ExactRangeError(scenario, d["receiver_offset"][2], speed, sigma)
             est.error_map = exact if "part" not in v else PartlyExact(exact, est.error_map, v["part"](exact))
         if "lead" in v:
-            est.error_map = lead_map(data, d, scenario, v["lead"], v.get("honest", False))
+            est.error_map = lead_map(data, d, scenario, v["lead"], v.get("honest", False), v.get("share"))
             if est.error_map is None:
                 continue
         inputs = d["inputs"]

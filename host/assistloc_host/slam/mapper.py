@@ -67,6 +67,11 @@ class SlamConfig:
     # estimated online as the running mean of the matches' yaw innovations over about this many moving steps and
     # taken out of the prediction: with the tight prior above a bias left in would pull every match towards it.
     odom_bias_steps: int = 50
+    # A direction of the position is observed by a scan (Slam._observe, the propagated covariance) where the scan
+    # alone places the pose to within this (1 sigma): half a map cell. The weakest direction's scan sigma: thesis-
+    # maze lead route median 0.015 m (95 % 0.029 m); warehouse-long's aisles median 0.051 m (5 % 0.029 m); elsewhere
+    # in the warehouse 0.011 m (bench/slam_warehouse.py's runs, lidar seeds 1 and 3; docs/localization.md).
+    observed_sigma: float = 0.025
     loop_closure: bool = True
     submap_keyframes: int = 10  # consecutive keyframes per loop-closure submap
     loop_every: int = 3  # try place recognition every n keyframes
@@ -298,8 +303,8 @@ class Slam:
     def _observe(self, information: np.ndarray) -> None:
         """The propagated covariance after a match, from the scan's own information I (map frame, no prior).
 
-        A position direction is observed where I says more about it than one odometry step's prior does (the
-        information's eigen-directions against the increment's, the matcher's floor); yaw alike. The map the scan
+        A position direction is observed where I alone gives it a sigma below `observed_sigma` (I's eigen-directions),
+        yaw where I says more about it than one odometry step's prior does (the matcher's floor). The map the scan
         matched is the robot's own, so a match tells the pose relative to that map, not to the world: in an observed
         direction the covariance becomes the match's (the EKF update P (1 + I_o P)⁻¹, I_o the information on the
         observed directions) plus the map's, taken as that of the best-known keyframe within matching reach (its
@@ -309,12 +314,11 @@ class Slam:
         made while the pose was well known, it is that again.
         """
         cfg = self.config
-        prior = np.diag(1.0 / np.diag(self.odometry_covariance(np.zeros(3))))
         w, v = np.linalg.eigh(information[:2, :2])
         proj = np.zeros((3, 3))
-        keep = v[:, w > prior[0, 0]]
+        keep = v[:, w > cfg.observed_sigma ** -2]
         proj[:2, :2] = keep @ keep.T
-        proj[2, 2] = float(information[2, 2] > prior[2, 2])
+        proj[2, 2] = float(information[2, 2] > cfg.odom_sigma_yaw ** -2)
         p = self.propagated_covariance
         p = p @ np.linalg.inv(np.eye(3) + proj @ information @ proj @ p)  # = (P⁻¹ + I_o)⁻¹, defined for a singular P
         nodes = np.asarray(self.graph.nodes)
