@@ -42,7 +42,9 @@ def test_along_a_bare_corridor_the_stated_along_sigma_grows_with_the_distance_wh
     sx = np.array([math.sqrt(r.propagated_covariance[0, 0]) for r in res])
     sy = np.array([math.sqrt(r.propagated_covariance[1, 1]) for r in res])
     match_sx = np.array([math.sqrt(r.covariance[0, 0]) for r in res])
-    at = {x: int(np.argmin(np.abs(xs - x))) for x in (-2.0, 4.0, 10.0)}
+    at = {x: int(np.argmin(np.abs(xs - x))) for x in (-6.0, -2.0, 4.0, 10.0)}
+    # in the room at the start (posts: every direction seen) it stays the match's order
+    assert sx[at[-6.0]] < 0.02 and sy[at[-6.0]] < 0.02
     # along: grows with the distance driven in the bare part (odometry 0.01 m a step floor, 5 % of it)
     assert 0.05 < sx[at[-2.0]] < sx[at[4.0]] < sx[at[10.0]]
     assert sx[at[10.0]] > 0.15
