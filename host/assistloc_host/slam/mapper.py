@@ -204,6 +204,7 @@ class Slam:
         # (Slam._observe); the one each keyframe had when inserted
         self.propagated_covariance = np.zeros((3, 3))
         self._kf_propagated: list[np.ndarray] = []
+        self._kf_arrays: tuple | None = None  # (solves applied, keyframe positions, traces): _keyframe_positions
         self._last_odom: np.ndarray | None = None
         self._scan_refs: list[tuple[float, int, np.ndarray]] = []  # (t, keyframe, pose relative to it)
         self._online: list[tuple[float, np.ndarray]] = []
@@ -321,12 +322,25 @@ class Slam:
         proj[2, 2] = float(information[2, 2] > cfg.odom_sigma_yaw ** -2)
         p = self.propagated_covariance
         p = p @ np.linalg.inv(np.eye(3) + proj @ information @ proj @ p)  # = (P⁻¹ + I_o)⁻¹, defined for a singular P
-        nodes = np.asarray(self.graph.nodes)
-        near = np.flatnonzero(np.hypot(*(nodes[:, :2] - self.pose[:2]).T) <= cfg.match_max_range)
+        xy, trace = self._keyframe_positions()
+        near = np.flatnonzero(np.hypot(*(xy - self.pose[:2]).T) <= cfg.match_max_range)
         if len(near):
-            anchors = np.asarray(self._kf_propagated)[near]
-            p = p + proj @ anchors[int(np.argmin(np.trace(anchors[:, :2, :2], axis1=1, axis2=2)))] @ proj
+            p = p + proj @ self._kf_propagated[int(near[np.argmin(trace[near])])] @ proj
         self.propagated_covariance = 0.5 * (p + p.T)
+
+    def _keyframe_positions(self) -> tuple[np.ndarray, np.ndarray]:
+        """The keyframes' positions (as the graph has them) and their propagated covariances' position traces, as
+        arrays: rebuilt after a solve moved the nodes, else extended by the keyframes added since."""
+        n, arrays = len(self.graph.nodes), self._kf_arrays
+        if arrays is None or arrays[0] != self._solutions:
+            arrays = (self._solutions, np.zeros((0, 2)), np.zeros(0))
+        if len(arrays[1]) < n:
+            k = len(arrays[1])
+            cov = np.asarray(self._kf_propagated[k:n])
+            arrays = (self._solutions, np.vstack([arrays[1], np.asarray(self.graph.nodes[k:n])[:, :2]]),
+                      np.r_[arrays[2], cov[:, 0, 0] + cov[:, 1, 1]])
+        self._kf_arrays = arrays
+        return arrays[1], arrays[2]
 
     def _accumulate_odometry(self, u: np.ndarray, q: np.ndarray) -> None:
         """Compose the increment u (covariance q, robot frame) onto the odometry since the last keyframe, first
