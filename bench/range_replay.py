@@ -17,7 +17,8 @@ the code before it, and the assisted variant's figures add the cost of its `corr
 `budget OUT.pkl [--json J]` is the assisted client's error budget: the replay with one input at a time replaced by
 its truth (the simulator's noise-free range error as the map, the true heading, both) and with a map made of every
 ping the lead took (the capture keeps them, with or without the reference check's consent), against its SLAM-fused
-or its true pose (docs/localization.md, thesis-maze's error budget); `--variants` picks replays, among them the
+or its true pose (docs/localization.md, thesis-maze's error budget), also with the map's pose rule off or at another
+share (`RangeErrorMapConfig.max_pose_share`: `every lead ping, SLAM-fused pose, no pose rule` / `, pose share 4`); `--variants` picks replays, among them the
 exact error only behind an obstacle or in line of sight, or for one beacon (`PART_VARIANTS`, `PartlyExact`). Its
 JSON adds `map_error_at_client` (`map_error`): each map's correction at the client's true receiver position against
 the exact error, per beacon, line of sight or shadow, distance to the lead's cells and 1 m square, with z = error over
