@@ -485,6 +485,7 @@ class CellGPMap:
 class RangeErrorMap(CellGPMap):
     """e_b(p) for every beacon b. `add(...)` a ping, `lookup(b, x, y)` -> (mean, variance) in m and m^2."""
 
+    config: RangeErrorMapConfig
     config_class = RangeErrorMapConfig
 
     def add(self, beacon: str, t: float, x: float, y: float, bx: float, by: float, measured: float,

@@ -253,7 +253,7 @@ class Slam:
         u = inc - np.array([0.0, 0.0, self.odom_yaw_bias * moving])
         guess = compose(self.pose, u)
         self._accumulate_odometry(u, self.odometry_covariance(inc))
-        self._propagate(u, self.odometry_covariance(inc) if moving else np.zeros((3, 3)))
+        self._propagate(self.pose[2], u, self.odometry_covariance(inc) if moving else np.zeros((3, 3)))
         self._last_odom = odom_pose
         if len(pts) < 10:  # nothing to match: dead-reckon
             self.pose = guess
@@ -263,7 +263,7 @@ class Slam:
         res = self.matcher.match(self._grid.likelihood_fields(cfg.levels), self._match_points(pts), guess,
                                  prior_cov=self.odometry_covariance(inc))
         self.pose, self.covariance = res.pose, res.covariance
-        self._observe(res.information)
+        self._observe(res.pose[:2], res.information)
         if moving and not res.rejected:  # the innovation is the bias left in the prediction, plus noise
             self.odom_yaw_bias -= wrap(res.pose[2] - guess[2]) / cfg.odom_bias_steps
         self.fallbacks += int(res.fallback)
@@ -292,17 +292,18 @@ class Slam:
         syaw = cfg.odom_sigma_yaw + cfg.odom_rot_frac * abs(inc[2])
         return np.diag([sxy ** 2, sxy ** 2, syaw ** 2])
 
-    def _propagate(self, u: np.ndarray, q: np.ndarray) -> None:
-        """EKF prediction of the propagated covariance: P <- J P Jᵀ + R q Rᵀ for pose ⊕ u, q in the robot frame."""
-        c, s = math.cos(self.pose[2]), math.sin(self.pose[2])
+    def _propagate(self, yaw: float, u: np.ndarray, q: np.ndarray) -> None:
+        """EKF prediction of the propagated covariance: P <- J P Jᵀ + R q Rᵀ for pose ⊕ u (q: robot frame)."""
+        c, s = math.cos(yaw), math.sin(yaw)
         rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         d = rot[:2, :2] @ u[:2]
         jac = np.eye(3)
         jac[0, 2], jac[1, 2] = -d[1], d[0]
         self.propagated_covariance = jac @ self.propagated_covariance @ jac.T + rot @ q @ rot.T
 
-    def _observe(self, information: np.ndarray) -> None:
-        """The propagated covariance after a match, from the scan's own information I (map frame, no prior).
+    def _observe(self, xy: np.ndarray, information: np.ndarray) -> None:
+        """The propagated covariance after a match at position xy, from the scan's own information I (map frame, no
+        prior).
 
         A position direction is observed where I alone gives it a sigma below `observed_sigma` (I's eigen-directions),
         yaw where I says more about it than one odometry step's prior does (the matcher's floor). The map the scan
@@ -321,9 +322,10 @@ class Slam:
         proj[:2, :2] = keep @ keep.T
         proj[2, 2] = float(information[2, 2] > cfg.odom_sigma_yaw ** -2)
         p = self.propagated_covariance
-        p = p @ np.linalg.inv(np.eye(3) + proj @ information @ proj @ p)  # = (P⁻¹ + I_o)⁻¹, defined for a singular P
-        xy, trace = self._keyframe_positions()
-        near = np.flatnonzero(np.hypot(*(xy - self.pose[:2]).T) <= cfg.match_max_range)
+        # (P⁻¹ + I_o)⁻¹, written so that it holds for a singular P (the start)
+        p = p @ np.linalg.inv(np.eye(3) + proj @ information @ proj @ p)
+        kf_xy, trace = self._keyframe_positions()
+        near = np.flatnonzero(np.hypot(*(kf_xy - xy).T) <= cfg.match_max_range)
         if len(near):
             p = p + proj @ self._kf_propagated[int(near[np.argmin(trace[near])])] @ proj
         self.propagated_covariance = 0.5 * (p + p.T)

@@ -9,7 +9,7 @@ plus the scan-only covariance (chi-square, 3 degrees of freedom).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -25,7 +25,8 @@ class MatchResult:
     fallback: bool  # the correlative search was used
     overlap: float = 1.0  # share of the points that land in known space
     rejected: bool = False  # no candidate passed the gate against the prediction: the prediction is returned
-    information: np.ndarray | None = None  # the scan's own information at the pose (no prior); zero if rejected
+    # the scan's own information at the pose (no prior); zero if rejected
+    information: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
 
 
 @dataclass
