@@ -67,6 +67,11 @@ class SlamConfig:
     # estimated online as the running mean of the matches' yaw innovations over about this many moving steps and
     # taken out of the prediction: with the tight prior above a bias left in would pull every match towards it.
     odom_bias_steps: int = 50
+    # A direction of the position is observed by a scan (Slam._observe, the propagated covariance) where the scan
+    # alone places the pose to within this (1 sigma): half a map cell. The weakest direction's scan sigma: thesis-
+    # maze lead route median 0.015 m (95 % 0.029 m); warehouse-long's aisles median 0.051 m (5 % 0.029 m); elsewhere
+    # in the warehouse 0.011 m (bench/slam_warehouse.py's runs, lidar seeds 1 and 3; docs/localization.md).
+    observed_sigma: float = 0.025
     loop_closure: bool = True
     submap_keyframes: int = 10  # consecutive keyframes per loop-closure submap
     loop_every: int = 3  # try place recognition every n keyframes
@@ -124,6 +129,9 @@ class SlamResult:
     fallback: bool
     map_updated: bool
     loop_closed: bool
+    # The pose's covariance in the map frame, propagated (Slam.propagated_covariance); None where `covariance` is
+    # already that (a localizer against a fixed map).
+    propagated_covariance: np.ndarray | None = None
 
 
 @dataclass
@@ -192,6 +200,11 @@ class Slam:
         self.keyframes: list[Keyframe] = []
         self.pose: np.ndarray | None = None
         self.covariance = np.zeros((3, 3))
+        # The pose's covariance in the map frame, propagated (odometry) and kept by the scans where they see
+        # (Slam._observe); the one each keyframe had when inserted
+        self.propagated_covariance = np.zeros((3, 3))
+        self._kf_propagated: list[np.ndarray] = []
+        self._kf_arrays: tuple | None = None  # (solves applied, keyframe positions, traces): _keyframe_positions
         self._last_odom: np.ndarray | None = None
         self._scan_refs: list[tuple[float, int, np.ndarray]] = []  # (t, keyframe, pose relative to it)
         self._online: list[tuple[float, np.ndarray]] = []
@@ -242,6 +255,7 @@ class Slam:
         u = inc - np.array([0.0, 0.0, self.odom_yaw_bias * moving])
         guess = compose(self.pose, u)
         self._accumulate_odometry(u, self.odometry_covariance(inc))
+        self._propagate(self.pose[2], u, self.odometry_covariance(inc) if moving else np.zeros((3, 3)))
         self._last_odom = odom_pose
         if len(pts) < 10:  # nothing to match: dead-reckon
             self.pose = guess
@@ -251,6 +265,7 @@ class Slam:
         res = self.matcher.match(self._grid.likelihood_fields(cfg.levels), self._match_points(pts), guess,
                                  prior_cov=self.odometry_covariance(inc))
         self.pose, self.covariance = res.pose, res.covariance
+        self._observe(res.pose[:2], res.information)
         if moving and not res.rejected:  # the innovation is the bias left in the prediction, plus noise
             self.odom_yaw_bias -= wrap(res.pose[2] - guess[2]) / cfg.odom_bias_steps
         self.fallbacks += int(res.fallback)
@@ -278,6 +293,58 @@ class Slam:
         sxy = cfg.odom_sigma_xy + cfg.odom_trans_frac * d
         syaw = cfg.odom_sigma_yaw + cfg.odom_rot_frac * abs(inc[2])
         return np.diag([sxy ** 2, sxy ** 2, syaw ** 2])
+
+    def _propagate(self, yaw: float, u: np.ndarray, q: np.ndarray) -> None:
+        """EKF prediction of the propagated covariance: P <- J P Jᵀ + R q Rᵀ for pose ⊕ u (q: robot frame)."""
+        c, s = math.cos(yaw), math.sin(yaw)
+        rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        d = rot[:2, :2] @ u[:2]
+        jac = np.eye(3)
+        jac[0, 2], jac[1, 2] = -d[1], d[0]
+        self.propagated_covariance = jac @ self.propagated_covariance @ jac.T + rot @ q @ rot.T
+
+    def _observe(self, xy: np.ndarray, information: np.ndarray) -> None:
+        """The propagated covariance after a match at position xy, from the scan's own information I (map frame, no
+        prior).
+
+        A position direction is observed where I alone gives it a sigma below `observed_sigma` (I's eigen-directions),
+        yaw where I says more about it than one odometry step's prior does (the matcher's floor). The map the scan
+        matched is the robot's own, so a match tells the pose relative to that map, not to the world: in an observed
+        direction the covariance becomes the match's (the EKF update P (1 + I_o P)⁻¹, I_o the information on the
+        observed directions) plus the map's, taken as that of the best-known keyframe within matching reach (its
+        propagated covariance when it was inserted) on those directions. An unobserved direction (along a bare
+        corridor, an aisle between racking rows) keeps the odometry's accumulated uncertainty, and a map made while
+        sliding there does not make the slide certain when its end wall comes into view; back among keyframes
+        made while the pose was well known, it is that again.
+        """
+        cfg = self.config
+        w, v = np.linalg.eigh(information[:2, :2])
+        proj = np.zeros((3, 3))
+        keep = v[:, w > cfg.observed_sigma ** -2]
+        proj[:2, :2] = keep @ keep.T
+        proj[2, 2] = float(information[2, 2] > cfg.odom_sigma_yaw ** -2)
+        p = self.propagated_covariance
+        # (P⁻¹ + I_o)⁻¹, written so that it holds for a singular P (the start)
+        p = p @ np.linalg.inv(np.eye(3) + proj @ information @ proj @ p)
+        kf_xy, trace = self._keyframe_positions()
+        near = np.flatnonzero(np.hypot(*(kf_xy - xy).T) <= cfg.match_max_range)
+        if len(near):
+            p = p + proj @ self._kf_propagated[int(near[np.argmin(trace[near])])] @ proj
+        self.propagated_covariance = 0.5 * (p + p.T)
+
+    def _keyframe_positions(self) -> tuple[np.ndarray, np.ndarray]:
+        """The keyframes' positions (as the graph has them) and their propagated covariances' position traces, as
+        arrays: rebuilt after a solve moved the nodes, else extended by the keyframes added since."""
+        n, arrays = len(self.graph.nodes), self._kf_arrays
+        if arrays is None or arrays[0] != self._solutions:
+            arrays = (self._solutions, np.zeros((0, 2)), np.zeros(0))
+        if len(arrays[1]) < n:
+            k = len(arrays[1])
+            cov = np.asarray(self._kf_propagated[k:n])
+            arrays = (self._solutions, np.vstack([arrays[1], np.asarray(self.graph.nodes[k:n])[:, :2]]),
+                      np.r_[arrays[2], cov[:, 0, 0] + cov[:, 1, 1]])
+        self._kf_arrays = arrays
+        return arrays[1], arrays[2]
 
     def _accumulate_odometry(self, u: np.ndarray, q: np.ndarray) -> None:
         """Compose the increment u (covariance q, robot frame) onto the odometry since the last keyframe, first
@@ -423,7 +490,8 @@ class Slam:
     # ---------------------------------------------------------------- internals
     def _result(self, t, sc, fallback, updated, loop) -> SlamResult:
         self._online.append((t, self.pose.copy()))
-        return SlamResult(t, self.pose.copy(), self.covariance.copy(), sc, fallback, updated, loop)
+        return SlamResult(t, self.pose.copy(), self.covariance.copy(), sc, fallback, updated, loop,
+                          self.propagated_covariance.copy())
 
     def _match_points(self, pts: np.ndarray) -> np.ndarray:
         cfg = self.config
@@ -468,6 +536,7 @@ class Slam:
         kf.mapped = self.mapped_hits(kf)
         kf.ray_length = float(np.hypot(*(kf.points[kf.mapped] - sensor).T).sum())
         self.keyframes.append(kf)
+        self._kf_propagated.append(self.propagated_covariance.copy())
         k = self.graph.add_node(self.pose)
         if k > 0:
             info = self._chain_information(k - 1)
