@@ -221,8 +221,8 @@ def test_a_reference_sliding_along_an_aisle_makes_no_sure_but_wrong_cells():
     across): the beacon down the aisle, whose ranges the slide lengthens by 0.2 m, gets no cell claiming that error
     as sure; the beacon across the aisle, whose ranges the slide hardly touches, is mapped as if the pose were
     exact. Pooled as independent pings, each with the slide's variance added, the down-aisle cells would state
-    a few cm and be 0.2 m wrong."""
-    emap = RangeErrorMap()
+    a few cm and be 0.2 m wrong (the rule `FingerprintConfig.reference_drift` turns on)."""
+    emap = RangeErrorMap(RangeErrorMapConfig(max_pose_share=1.0))
     rng = np.random.default_rng(7)
     beacons = {"down": (20.0, 1.0), "across": (5.0, 40.0)}
     cov = np.diag([0.15 ** 2, 0.01 ** 2])
@@ -237,3 +237,18 @@ def test_a_reference_sliding_along_an_aisle_makes_no_sure_but_wrong_cells():
         if emap.covers("down", x - 0.2, 1.0):
             mean, var = emap.lookup("down", x - 0.2, 1.0)
             assert abs(mean - 0.1) < 2.0 * math.sqrt(var)
+
+
+def test_a_store_reopened_with_an_admission_rule_keeps_its_map(tmp_path):
+    """The pose-share rule decides which pings are mapped, not what the map is: a store written with the default
+    config opens again with the rule set (the agent with the drift-widened reference) and holds what it held."""
+    path = tmp_path / "r.sqlite"
+    store = ErrorMapStore(path, RangeErrorMapConfig())
+    emap = RangeErrorMap(store.config)
+    for k in range(20):
+        emap.add("101", 0.1 * k, 1.0 + 0.05 * k, 1.0, 5.0, 5.0, math.hypot(4.0 - 0.05 * k, 4.0) + 0.1, 0.05 ** 2)
+    store.sync(emap)
+    store.close()
+    again = ErrorMapStore(path, RangeErrorMapConfig(max_pose_share=1.0))
+    assert again.config.max_pose_share == 1.0
+    assert again.load().lookup("101", 1.5, 1.0)[0] == pytest.approx(emap.lookup("101", 1.5, 1.0)[0])

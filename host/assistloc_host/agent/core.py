@@ -94,6 +94,9 @@ class RobotAgent:
         # lead: the per-beacon range-error map and the magnetic map it records; client: its replicas of the lead's
         # (empty: prior only; an unfitted magnetic map gives no heading)
         self.range_map = range_map if range_map is not None else RangeErrorMap()
+        if cfg.fingerprint.reference_drift and math.isinf(self.range_map.config.max_pose_share):
+            # a reference widened by the drift maps only the pings its slide leaves sure (RangeErrorMapConfig)
+            self.range_map.config = replace(self.range_map.config, max_pose_share=1.0)
         self.magnetic_map = magnetic_map if magnetic_map is not None else MagneticMap()
         self.role = cfg.role
         self.counters = AgentCounters()
@@ -375,7 +378,8 @@ class RobotAgent:
         independent measurement with the match covariance, so its own covariance misses a slide along an aisle
         that every scan shares."""
         at = self.bank.pose(t, REFERENCE_VARIANT[self.fingerprints.config.reference])
-        if self.fingerprints.config.reference != "fused_slam" or not self._slam_drift.any():
+        if (not self.fingerprints.config.reference_drift or self.fingerprints.config.reference != "fused_slam"
+                or not self._slam_drift.any()):
             return at
         cov = np.array(at.cov, float)
         cov[:2, :2] += self._slam_drift

@@ -31,6 +31,11 @@ class FingerprintConfig:
     resolution: float = 0.1        # cell edge
     tile_size: float = 2.0         # tile edge, a whole number of cells
     reference: str = "fused_slam"  # which lead estimate the errors are measured against
+    # The SLAM-fused reference's covariance widened by the SLAM's drift along what its scans do not see
+    # (RobotAgent._reference_pose), with the range map refusing pings less sure along the range than the range
+    # (RangeErrorMapConfig.max_pose_share = 1). warehouse-long better on 4 of 4 clients in RMSE, thesis-maze seed 1
+    # client2 0.0304 -> 0.0319 m (docs/localization.md): mixed, so off by default.
+    reference_drift: bool = False
     key_by: str = "reference"      # cells keyed by the reference pose (looked up at a prior) or by the GoT fix
     kernel_sigma: float = 0.2      # interpolation kernel standard deviation
     kernel_radius: float = 0.6     # kernel truncation: no correction further than this from any visited cell

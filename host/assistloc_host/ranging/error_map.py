@@ -80,8 +80,10 @@ class RangeErrorMapConfig(CellMapConfig):
     # refused (`RangeErrorMap.add`): its error would be mostly the reference's, and a reference's error is a slide
     # shared by every ping of a pass (the lead's SLAM along an aisle), which the cells pool as independent, so a
     # wider variance per ping leaves the cell's mean as wrong and still sure. At 1 a mapped ping's reference errs
-    # along its range by no more than the range itself does (GoT's stated noise).
-    max_pose_share: float = 1.0
+    # along its range by no more than the range itself does (GoT's stated noise). Off (inf) unless the lead's
+    # reference is widened by the SLAM's drift (`FingerprintConfig.reference_drift`, which sets 1): measured mixed
+    # (docs/localization.md), so not the default.
+    max_pose_share: float = math.inf
 
     def __post_init__(self) -> None:
         super().__post_init__()

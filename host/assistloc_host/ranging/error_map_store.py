@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import sqlite3
 import threading
-from dataclasses import asdict, fields
+from dataclasses import fields
 from pathlib import Path
 
 from assistloc_host.ranging.error_map import CellGPMap, CellKey, CellMapConfig, CellSums, RangeErrorMap
@@ -49,7 +49,7 @@ class ErrorMapStore:
         if not meta:
             config = config or self.kind.config_class()
             rows = [("schema", str(SCHEMA_VERSION)), ("version", "0"), ("kind", kind)]
-            rows += [(k, repr(v)) for k, v in asdict(config).items()]
+            rows += [(k, repr(getattr(config, k))) for k in _CONFIG_KEYS]
             self._db.executemany("INSERT INTO meta VALUES (?, ?)", rows)
             return config
         if meta.get("schema") != str(SCHEMA_VERSION):
@@ -62,7 +62,8 @@ class ErrorMapStore:
             types = {f.name: f.type for f in fields(CellMapConfig)}
             conv = {"float": float, "int": int}
             return self.kind.config_class(**{k: conv[types[k]](v) for k, v in stored.items() if v is not None})
-        wanted = {k: repr(v) for k, v in asdict(config).items()}
+        # the map's cells and kernel; an admission rule (RangeErrorMapConfig.max_pose_share) is not the map's
+        wanted = {k: repr(getattr(config, k)) for k in _CONFIG_KEYS}
         if wanted != stored:
             raise ErrorMapStoreError(f"{self.path} holds a map with {stored}, not {wanted}")
         return config
