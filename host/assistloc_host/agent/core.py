@@ -122,7 +122,8 @@ class RobotAgent:
         self._last_fix_t = -math.inf
         self._last_scan_t = -math.inf
         # what the SLAM's match covariance (the one its pose is fused with) leaves out of its propagated one (m², map
-        # frame): the drift along a direction its scans do not see, which every fused pose since shares
+        # frame): the drift along a direction its scans do not see, which every fused pose since shares; kept only with
+        # fingerprint.reference_drift (0 otherwise)
         self._slam_drift = np.zeros((2, 2))
         self._origin = np.asarray(cfg.initial_pose, float)
         self._odo_acc = np.zeros(3)  # dt, v dt, w dt
@@ -378,8 +379,7 @@ class RobotAgent:
         independent measurement with the match covariance, so its own covariance misses a slide along an aisle
         that every scan shares."""
         at = self.bank.pose(t, REFERENCE_VARIANT[self.fingerprints.config.reference])
-        if (not self.fingerprints.config.reference_drift or self.fingerprints.config.reference != "fused_slam"
-                or not self._slam_drift.any()):
+        if self.fingerprints.config.reference != "fused_slam" or not self._slam_drift.any():
             return at
         cov = np.array(at.cov, float)
         cov[:2, :2] += self._slam_drift
@@ -405,7 +405,7 @@ class RobotAgent:
         pose = res.pose
         self.bank.tracks["slam"].add(t, pose[0], pose[1], pose[2])
         self.bank.process(t, "slam", tuple(pose), res.covariance)
-        if res.propagated_covariance is not None:
+        if res.propagated_covariance is not None and self.fingerprints.config.reference_drift:  # else it stays 0
             w, v = np.linalg.eigh(res.propagated_covariance[:2, :2] - res.covariance[:2, :2])
             self._slam_drift = (v * np.maximum(w, 0.0)) @ v.T
         self._check_reference(t)

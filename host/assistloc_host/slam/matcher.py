@@ -218,7 +218,7 @@ class ScanMatcher:
                 best, fallback = alt, True
         pose, sc, ov, info, ok = best
         if not ok:
-            return MatchResult(guess.copy(), prior_cov.copy(), sc, fallback, ov, True, np.zeros((3, 3)))
+            return MatchResult(guess.copy(), prior_cov.copy(), sc, fallback, ov, True)
         scan_info = info
         if p_info is not None:
             info = info + p_info
