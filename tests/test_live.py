@@ -323,14 +323,50 @@ def test_a_port_in_use_is_a_clear_error():
             LiveServer("127.0.0.1", first.port)
 
 
+def test_every_topic_of_the_run_exists_before_the_server_listens(monkeypatch):
+    """A channel made while a viewer connects can reach it before the server knows it: the viewer's subscription
+    is refused as an unknown channel and it never gets that topic (seen once in CI: no /scene/robots at all)."""
+    import argparse
+
+    import foxglove
+
+    from assistloc_host.commands._live import open_live
+    from assistloc_host.live.sink import sink_topics
+
+    scenario = load_scenario("thesis-maze")
+    at_start: list[set[str]] = []
+    real_start = foxglove.start_server
+
+    def start_server(**kwargs):
+        at_start.append(set(servers[-1]._channels) if servers else set())
+        return real_start(**kwargs)
+
+    servers: list[LiveServer] = []
+    real_advertise = LiveServer.advertise
+
+    def advertise(self, topics):
+        if self not in servers:
+            servers.append(self)
+        real_advertise(self, topics)
+
+    monkeypatch.setattr(foxglove, "start_server", start_server)
+    monkeypatch.setattr(LiveServer, "advertise", advertise)
+    live = open_live(argparse.Namespace(live="127.0.0.1:0"), scenario=scenario)
+    try:
+        session = C.Session()
+        asyncio.run(C.watch(live.server.url, session, until_closed_s=1.0))
+    finally:
+        live.close()
+    wanted = {topic for topic, _ in sink_topics(scenario)}
+    assert len(wanted) > 30 and at_start == [wanted]
+    assert {ch.topic for ch in session.channels.values()} == wanted and not session.statuses
+
+
 def test_the_layout_names_only_topics_the_demo_advertises():
-    from assistloc_host.live.sink import FLEET_TOPICS, robot_topics
+    from assistloc_host.live.sink import sink_topics
 
     layout = json.loads((Path(__file__).parent.parent / "tools/foxglove/assistloc-layout.json").read_text())
-    scenario = load_scenario("thesis-maze")
-    advertised = dict(FLEET_TOPICS)
-    for r in scenario.robots:
-        advertised.update(robot_topics(r.id, r.role, lidar="lidar" in r.sensors))
+    advertised = dict(sink_topics(load_scenario("thesis-maze")))
     named = set()
     for panel_id, cfg in layout["configById"].items():
         kind = panel_id.split("!")[0]

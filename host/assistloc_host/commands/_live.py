@@ -54,8 +54,8 @@ def open_live(args: argparse.Namespace, scenario=None, vda=None, clock=time.mono
     if args.live is None:
         return None
     from assistloc_host.live.server import LiveServer, parse_address
-    from assistloc_host.live.sink import LiveSink
+    from assistloc_host.live.sink import LiveSink, sink_topics
 
-    server = LiveServer(*parse_address(args.live))
+    server = LiveServer(*parse_address(args.live), topics=sink_topics(scenario))
     print(f"live: Foxglove can connect to {server.url} (docs/live.md)", file=sys.stderr, flush=True)
     return LiveSession(server, LiveSink(server, scenario=scenario, vda=vda), clock)

@@ -104,7 +104,8 @@ class LiveServer:
     """Advertise topics, `publish` to them; `close()` sends what is queued (up to flush_s) and stops."""
 
     def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *, name: str = "assistloc",
-                 queue_size: int = QUEUE_SIZE, viewer_backlog: int = VIEWER_BACKLOG) -> None:
+                 queue_size: int = QUEUE_SIZE, viewer_backlog: int = VIEWER_BACKLOG,
+                 topics: Iterable[tuple[str, str]] = ()) -> None:
         self.stats = LiveStats()
         self._queue: deque = deque()
         self._queue_size = queue_size
@@ -118,6 +119,9 @@ class LiveServer:
         if sdk_log.getEffectiveLevel() > logging.INFO:
             sdk_log.setLevel(logging.INFO)
         sdk_log.propagate = False  # counted and shown in the summary instead
+        # Channels made before the server listens: one made while a viewer connects can be advertised to it before
+        # the server knows it, and the viewer's subscription is refused ("unknown channel"): it never gets data.
+        self.advertise(topics)
         try:
             self._server = foxglove.start_server(name=name, host=host, port=port, context=self._context,
                                                  server_listener=self._subs, message_backlog_size=viewer_backlog)

@@ -62,6 +62,15 @@ FLEET_TOPICS = [(T.WORLD_TOPIC, "foxglove.SceneUpdate"), (T.ROBOTS_TOPIC, "foxgl
                 (T.CELLS_TOPIC, "assistloc.FingerprintUpdate")]
 
 
+def sink_topics(scenario=None) -> list[tuple[str, str]]:
+    """Every topic a LiveSink for this scenario publishes (fleet-wide, then each scenario robot's)."""
+    out = list(FLEET_TOPICS)
+    if scenario is not None:
+        for r in scenario.robots:
+            out += robot_topics(r.id, r.role, lidar="lidar" in r.sensors)
+    return out
+
+
 def _guarded(hook):
     """The live view must never take a run down: a hook that fails is counted (and logged thrice), not raised."""
     @functools.wraps(hook)
@@ -104,10 +113,7 @@ class LiveSink:
         self._next_scene = self._next_world = self._next_stats = 0.0
         self._world_joined = 0
         self._t = 0.0
-        server.advertise(FLEET_TOPICS)
-        if scenario is not None:
-            for r in scenario.robots:
-                server.advertise(robot_topics(r.id, r.role, lidar="lidar" in r.sensors))
+        server.advertise(sink_topics(scenario))
 
     def show_vda(self, robot_id: str, vda) -> None:
         """Show this Vda5050Agent's state for the robot (the one that talks to the fleet manager)."""
