@@ -15,7 +15,7 @@ from assistloc_host.emulator.board import EmulatedBoard
 from assistloc_host.emulator.realtime import run_realtime
 from assistloc_host.emulator.robot_model import SimpleRobot
 from assistloc_host.live.server import LiveServer
-from assistloc_host.live.sink import LiveSink, advertise_agent
+from assistloc_host.live.sink import FLEET_TOPICS, LiveSink, robot_topics
 from assistloc_host.localization import Beacon, BeaconTable, OdometryConfig
 from assistloc_host.record import iter_messages
 from assistloc_host.record.catalog import control_topic
@@ -41,9 +41,8 @@ def test_the_agent_shows_its_commands_live_and_a_vanished_viewer_does_not_stop_i
         stop = threading.Event()
         runner = threading.Thread(target=run_realtime, args=(board, stop.is_set), daemon=True)
         runner.start()
-        server = LiveServer("127.0.0.1", 0)
+        server = LiveServer("127.0.0.1", 0, topics=FLEET_TOPICS + robot_topics("r1", "client", lidar=False))
         try:
-            advertise_agent(server, "r1", "client", lidar=False)
             sink = LiveSink(server)
             reading, vanishing = C.Session(), C.Session()
             viewers = [_viewer(server.url, reading), _viewer(server.url, vanishing, stop_reading_after=5)]

@@ -6,6 +6,7 @@ import argparse
 import logging
 import sys
 import time
+from collections.abc import Iterable
 
 DEFAULT = "127.0.0.1:8765"
 
@@ -49,13 +50,18 @@ class LiveSession:
         return self.server.summary()
 
 
-def open_live(args: argparse.Namespace, scenario=None, vda=None, clock=time.monotonic) -> LiveSession | None:
-    """A LiveSession when --live was given, None when not; LiveError (exit 2) when it cannot start."""
+def open_live(args: argparse.Namespace, scenario=None, vda=None, clock=time.monotonic,
+              robots: Iterable[tuple[str, str, bool]] = ()) -> LiveSession | None:
+    """A LiveSession when --live was given, None when not; LiveError (exit 2) when it cannot start. robots: (id,
+    role, has a lidar) of robots outside the scenario whose topics are to exist before the server listens."""
     if args.live is None:
         return None
     from assistloc_host.live.server import LiveServer, parse_address
-    from assistloc_host.live.sink import LiveSink, sink_topics
+    from assistloc_host.live.sink import LiveSink, robot_topics, sink_topics
 
-    server = LiveServer(*parse_address(args.live), topics=sink_topics(scenario))
+    topics = sink_topics(scenario)
+    for robot_id, role, lidar in robots:
+        topics += robot_topics(robot_id, role, lidar)
+    server = LiveServer(*parse_address(args.live), topics=topics)
     print(f"live: Foxglove can connect to {server.url} (docs/live.md)", file=sys.stderr, flush=True)
     return LiveSession(server, LiveSink(server, scenario=scenario, vda=vda), clock)

@@ -44,14 +44,10 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace, cfg) -> int:
     from assistloc_host.agent.shell import AgentShell
 
-    live = open_live(args)
+    live = open_live(args, robots=[(cfg.robot_id, cfg.role, bool(cfg.lidar))])
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
-        if live is not None:
-            from assistloc_host.live.sink import advertise_agent
-
-            advertise_agent(live.server, cfg.robot_id, cfg.role, lidar=bool(cfg.lidar))
         # a board or broker that fails: LinkError, exit 1; a bad setting: exit 2
         shell = AgentShell(cfg, observers=[live.sink] if live is not None else ())
         if live is not None:

@@ -342,8 +342,3 @@ class LiveLogHandler(logging.Handler):
             self.sink.event(record.getMessage(), record.levelname, record.name, t=self.clock())
         except Exception:  # the live view must never break logging
             self.handleError(record)
-
-
-def advertise_agent(server: LiveServer, robot_id: str, role: str, lidar: bool) -> None:
-    server.advertise(FLEET_TOPICS + robot_topics(robot_id, role, lidar))
-
