@@ -15,7 +15,7 @@ from assistloc_host.slam.matcher import (MatcherConfig, ScanMatcher, correlative
 from assistloc_host.slam.place_recognition import PlaceRecognition, PlaceRecognitionConfig
 from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
 from assistloc_host.slam.scan import OdometryBuffer, Scan, scan_points, scan_time
-from assistloc_host.slam.verification import Verification, unverified_revisits
+from assistloc_host.slam.verification import Verification, lone_closures, unverified_revisits, with_lone_closures
 
 
 CHI2_3_999 = 16.266  # the chi-square distribution's 99.9 % quantile at 3 degrees of freedom (x, y, yaw)
@@ -447,10 +447,31 @@ class Slam:
             reach[:len(self.keyframes)] = [self._loop_radius(self._match_points(kf.points.astype(float)))
                                            for kf in self.keyframes]
             on = float(cfg.loop_closure)
-            self._verification = (key, unverified_revisits(
-                self.graph, reach, cfg.loop_min_gap, cfg.submap_keyframes, on * cfg.loop_window_max_xy,
-                on * cfg.loop_window_max_yaw, cfg.matcher.gate_chi2))
+            pairs = unverified_revisits(self.graph, reach, cfg.loop_min_gap, cfg.submap_keyframes,
+                                        on * cfg.loop_window_max_xy, on * cfg.loop_window_max_yaw,
+                                        cfg.matcher.gate_chi2)
+            kept = [e for e in self._loop_edges if self.graph.scales[e] >= cfg.loop_reject_scale]
+            lone = lone_closures(self.graph, kept, cfg.loop_window_max_xy, cfg.loop_window_max_yaw,
+                                 cfg.matcher.gate_chi2)
+            ends = [tuple(int(k) for k in self.graph.edges[e][:2]) for e in lone]
+            self._verification = (key, with_lone_closures(pairs, ends, [c for c, e in zip(ends, lone)
+                                                                       if not self._stands_out(e)]))
         return self._verification[1]
+
+    def _stands_out(self, edge: int) -> bool:
+        """Closure `edge` (old keyframe i -> new j) re-matched at the end: j's scan in the largest window round its
+        final pose in the submap holding i (_match_submap: its aliasing margin for that window) is found where the
+        closure puts it (within loop_agreement), as _vouched asks of a match whose window likely misses the truth."""
+        cfg = self.config
+        i, j, z = self.graph.edges[edge][:3]
+        nodes = np.array(self.graph.nodes)
+        sub = i // cfg.submap_keyframes
+        anchor = nodes[sub * cfg.submap_keyframes]
+        pts = self._match_points(self.keyframes[j].points.astype(float))
+        m = self._match_submap(sub, anchor, pts, cfg.loop_window_max_xy, cfg.loop_window_max_yaw,
+                               relative(anchor, nodes[j]))
+        return m is not None and math.hypot(*(compose(anchor, m[0])[:2] - compose(nodes[i], z)[:2])) \
+            <= cfg.loop_agreement
 
     def _hits_in_free_space(self, max_keyframes: int = 400) -> tuple[np.ndarray, float]:
         """(per scored keyframe, overall) share of mapped hits, at the keyframes' optimised poses, in net-free

@@ -195,6 +195,43 @@ class PoseGraph:
             out[a] = lift @ joint @ lift.transpose(0, 1, 3, 2)
         return out
 
+    def others_covariances(self, edges: np.ndarray) -> np.ndarray:
+        """For each of the given edges, the covariance (in its error's frame) of its relative pose as every other
+        edge puts it, at the current nodes: with C = J H⁻¹ Jᵀ from the whole graph (J the edge's Jacobian, H the
+        normal matrix of _normal_matrix, edges weighted s²Ω), removing the edge's own information W = s²Ω from H
+        gives (C⁻¹ - W)⁻¹ (Woodbury). A direction the other edges do not observe gets a variance of 10⁹."""
+        edges = np.asarray(edges, int)
+        if not len(edges):
+            return np.zeros((0, 3, 3))
+        ii, jj, _, c, s, d = self._linearise(np.array(self.nodes))
+        ii, jj, c, s, d = ii[edges], jj[edges], c[edges], s[edges], d[edges]
+        jac = np.zeros((len(edges), 3, 6))  # over (i's pose, j's pose), as in _normal_matrix
+        jac[:, 0, 3], jac[:, 0, 4], jac[:, 1, 3], jac[:, 1, 4], jac[:, 2, 5] = c, s, -s, c, 1.0
+        jac[:, :, :3] = -jac[:, :, 3:]
+        jac[:, :2, 2] += d
+        try:
+            ldl = qdldl.Solver(triu(self._normal_matrix()[1], format="csc"), upper=True)
+        except RuntimeError:  # a node the edges do not tie to node 0
+            return np.broadcast_to(np.eye(3) * 1e9, (len(edges), 3, 3)).copy()
+        ends = np.unique(np.r_[ii, jj])
+        rows = (3 * ends[:, None] + np.arange(3)).ravel()
+        at = {int(k): 3 * n for n, k in enumerate(ends)}
+        sig = np.zeros((len(rows), len(rows)))
+        e = np.zeros(3 * len(self.nodes))
+        for col, r in enumerate(rows):  # Σ's columns of the edges' ends, their rows kept
+            e[r] = 1.0
+            sig[:, col] = ldl.solve(e)[rows]
+            e[r] = 0.0
+        w = self._edge_arrays(len(self.edges))[3][edges] * (self.scales[edges] ** 2)[:, None, None]
+        out = np.empty((len(edges), 3, 3))
+        for k, (a, b) in enumerate(zip(ii, jj)):
+            sel = np.r_[at[int(a)]:at[int(a)] + 3, at[int(b)]:at[int(b)] + 3]
+            cov = jac[k] @ sig[np.ix_(sel, sel)] @ jac[k].T
+            info = np.linalg.inv(0.5 * (cov + cov.T)) - w[k]
+            val, vec = np.linalg.eigh(0.5 * (info + info.T))
+            out[k] = (vec / np.maximum(val, 1e-9)) @ vec.T
+        return out
+
     def redundancy(self, masks: list[np.ndarray]) -> list[float]:
         """Degrees of freedom of each mask's edges that the solution leaves to their residuals (Förstner's
         redundancy): r = 3·|mask| - tr(H⁻¹H_mask), H the Gauss-Newton normal matrix at the current nodes (edges

@@ -11,6 +11,14 @@ largest axis; yaw alike) exceeds the largest window it searches (loop_window_max
 search there, the first searches less; only the third stage (place_recognition.py) looks beyond, and a pair it
 tied by a closure is no longer that uncertain. Such a pair is "unverified": the map there may hold a missed revisit,
 and what overlaps (or is duplicated) there cannot be trusted.
+
+A closure can also be all that vouches for a place: a long loop closed once. Then every pair it ties is certain,
+yet only as certain as that one match, and nothing disagrees with it when it is a look-alike (a corridor's next door,
+a twin recess: aces with the grid one cell moved, 4.3 m wrong at full weight, chi-square 0.1). Such a closure is
+"lone" when the covariance of its relative pose from every other edge (PoseGraph.others_covariances) has a reach
+beyond the largest window, the bound above: without it the place would be unverified. A lone closure is vouched for
+only if its match stands out in the largest window at its pose (Slam.verification: the search's own aliasing test
+there, as for a first-stage match whose window likely misses the truth); else the map is unverified there too.
 """
 
 from __future__ import annotations
@@ -34,6 +42,8 @@ class Verification:
     worst_position: tuple[float, float] | None  # the worst pair's first keyframe in the map frame (m)
     regions: list[tuple[int, int]] = field(default_factory=list)  # keyframe ranges in unverified pairs
     window: tuple[float, float] = (0.0, 0.0)  # the loop search's largest window (m, rad) the pairs were held to
+    lone: list[tuple[int, int]] = field(default_factory=list)  # kept closures (old, new keyframe) alone vouching ...
+    unvouched: list[tuple[int, int]] = field(default_factory=list)  # ... of those, the ones not standing out
 
     def as_dict(self) -> dict:
         return {"verified": self.verified, "pairs_may_overlap": self.pairs, "pairs_unverified": self.unverified_pairs,
@@ -42,27 +52,60 @@ class Verification:
                 "worst_sigma_yaw_rad": round(self.worst_sigma_yaw, 4),
                 "worst_distance_m": round(self.worst_distance, 2),
                 "worst_position_m": [round(v, 2) for v in self.worst_position] if self.worst_position else None,
-                "unverified_keyframes": [list(r) for r in self.regions]}
+                "unverified_keyframes": [list(r) for r in self.regions],
+                "closures_lone": [list(c) for c in self.lone],
+                "closures_lone_unvouched": [list(c) for c in self.unvouched]}
 
     def message(self) -> str:
         window_xy, window_yaw = self.window
-        if self.worst_pair is None:
-            return "map verified: no two keyframes far apart on the chain may overlap"
-        a, b = self.worst_pair
-        worst = (f"worst: keyframes {a} and {b} (keyframe {a} at x {self.worst_position[0]:.1f}, "
-                 f"y {self.worst_position[1]:.1f} m), {self.worst_distance:.1f} m apart, relative sigma "
-                 f"{self.worst_sigma_xy:.2f} m, {np.degrees(self.worst_sigma_yaw):.1f} deg")
+        reach = f"+-{window_xy:g} m, +-{window_yaw:g} rad"
+        worst = ""
+        if self.worst_pair is not None:
+            a, b = self.worst_pair
+            worst = (f"; worst: keyframes {a} and {b} (keyframe {a} at x {self.worst_position[0]:.1f}, "
+                     f"y {self.worst_position[1]:.1f} m), {self.worst_distance:.1f} m apart, relative sigma "
+                     f"{self.worst_sigma_xy:.2f} m, {np.degrees(self.worst_sigma_yaw):.1f} deg")
+        lone = ""
+        if self.unvouched:
+            lone = (f"the loop closure(s) {', '.join(f'{a} -> {b}' for a, b in self.unvouched)} alone tie keyframes "
+                    f"that without them are more uncertain relative to each other than the loop search reaches "
+                    f"({reach} at the gate), and their match does not stand out in that window: a look-alike "
+                    f"place may have been closed")
+        elif self.lone:
+            lone = f"; {len(self.lone)} loop closure(s) alone vouch for a place, each standing out in that window"
         if self.verified:
+            if self.worst_pair is None:
+                return f"map verified: no two keyframes far apart on the chain may overlap{lone}"
             return (f"map verified: the {self.pairs} keyframe pairs that may overlap are within the loop search's "
-                    f"reach (+-{window_xy:g} m, +-{window_yaw:g} rad); {worst}")
+                    f"reach ({reach}){lone}{worst}")
+        if not self.unverified_pairs:
+            return f"map unverified: {lone}{worst}"
         shown = ", ".join(f"{s}-{e}" for s, e in self.regions[:6]) + (", ..." if len(self.regions) > 6 else "")
         if window_xy > 0:
             why = (f"{self.unverified_pairs} of {self.pairs} keyframe pairs that may overlap are more uncertain "
-                   f"relative to each other than the local loop search reaches (+-{window_xy:g} m, "
-                   f"+-{window_yaw:g} rad at the gate; only place recognition looks beyond, and found no closure)")
+                   f"relative to each other than the local loop search reaches ({reach} at the gate; only place "
+                   f"recognition looks beyond, and found no closure)")
         else:
             why = f"the loop search is off: nothing checks the {self.pairs} keyframe pairs that may overlap"
-        return f"map unverified: {why}; a revisit there may have been missed: keyframes {shown}; {worst}"
+        also = f"; and {lone}" if self.unvouched else ""
+        return f"map unverified: {why}; a revisit there may have been missed: keyframes {shown}{also}{worst}"
+
+
+def with_lone_closures(v: "Verification", lone: list[tuple[int, int]],
+                       unvouched: list[tuple[int, int]]) -> "Verification":
+    """v with the lone closures and those of them not vouched for (unverified if any)."""
+    return Verification(v.verified and not unvouched, v.pairs, v.unverified_pairs, v.worst_pair, v.worst_sigma_xy,
+                        v.worst_sigma_yaw, v.worst_distance, v.worst_position, v.regions, v.window, list(lone),
+                        list(unvouched))
+
+
+def lone_closures(graph: PoseGraph, edges: list[int], window_xy: float, window_yaw: float,
+                  chi2: float) -> list[int]:
+    """The edges (closures) whose relative pose the other edges leave with a gate's reach beyond the window:
+    chi2 * lambda_max(C_xy) > window_xy^2 or chi2 * C_yaw > window_yaw^2, C = PoseGraph.others_covariances."""
+    cov = graph.others_covariances(np.asarray(edges, int))
+    far = (chi2 * _largest_eig2(cov) > window_xy ** 2) | (chi2 * cov[:, 2, 2] > window_yaw ** 2)
+    return [int(e) for e, f in zip(edges, far) if f]
 
 
 def _largest_eig2(c: np.ndarray) -> np.ndarray:
