@@ -15,7 +15,8 @@ from assistloc_host.slam.matcher import (MatcherConfig, ScanMatcher, correlative
 from assistloc_host.slam.place_recognition import PlaceRecognition, PlaceRecognitionConfig
 from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
 from assistloc_host.slam.scan import OdometryBuffer, Scan, scan_points, scan_time
-from assistloc_host.slam.verification import Verification, lone_closures, unverified_revisits, with_lone_closures
+from assistloc_host.slam.verification import (Verification, lone_closures, standing_rejections, unverified_revisits,
+                                              with_lone_closures)
 
 
 CHI2_3_999 = 16.266  # the chi-square distribution's 99.9 % quantile at 3 degrees of freedom (x, y, yaw)
@@ -214,6 +215,9 @@ class Slam:
         self._last_loop_kf = -10**9
         self.loop_closures = 0  # closures added to the graph
         self.loop_rejected = 0  # verified matches that failed the chain gate or contradicted another one
+        # ... each as (keyframe, submap's first keyframe, the keyframe's pose in its frame, covariance), re-tested
+        # against the final graph (rejections_standing)
+        self._rejected_matches: list[tuple[int, int, np.ndarray, np.ndarray]] = []
         self.loop_closures_wide = 0  # closures (attempts) the second stage found, beyond the fixed search
         self.loop_rejected_wide = 0  # the second stage's verified matches that failed a gate or contradicted
         self.loop_unvouched = 0  # first-stage matches beyond every local window that the largest finds ambiguous
@@ -378,16 +382,19 @@ class Slam:
 
     def consistency(self) -> tuple[bool, str]:
         """(consistent, message): the graph is inconsistent when its verified closures disagree: more than one in
-        four of them failed the chain gate, contradicted another one, or ends with a residual its covariance makes
-        improbable (chi-square above the chi2(3) 99.9 % quantile at the final nodes). Not the DCS scale: it falls
+        four of them failed the chain gate or contradicted another one and still disagree with the final graph
+        (verification.standing_rejections: a match rejected against a drifted estimate that the solved graph agrees
+        with is no disagreement), or ends with a residual its covariance makes improbable (chi-square above the
+        chi2(3) 99.9 % quantile at the final nodes). Not the DCS scale: it falls
         below one half from chi-square 3 (phi = 1), which a right closure with a right covariance exceeds 39 % of
         the time, so it switched off closures of good maps (docs/slam.md, "More Radish logs").
         The message also gives the other statistics of consistency_statistics()."""
         st = self.consistency_statistics()
-        disagreements = st["closure_chi2_over"] + st["closures_rejected"]
+        disagreements = st["closure_chi2_over"] + st["closures_rejected_standing"]
         total = st["closures_added"] + st["closures_rejected"]
         msg = (f"{st['closures_kept']} loop closures kept, {st['closures_off']} switched off by the robust back end, "
-               f"{st['closures_rejected']} rejected by the chain gate or as contradicting each other, "
+               f"{st['closures_rejected']} rejected by the chain gate or as contradicting each other "
+               f"({st['closures_rejected_standing']} of them still disagreeing with the final graph), "
                f"{st['closure_chi2_over']} of {st['closures_added']} with a residual chi2 above its 99.9 % quantile; "
                f"chain edges' chi2 per dof {st['chain_chi2_per_dof']}, per redundant dof "
                f"{st['chain_chi2_per_redundancy']} (closures {st['closure_chi2_per_redundancy']}); "
@@ -417,6 +424,8 @@ class Slam:
         return {
             "closures_added": added, "closures_kept": self.loop_closures_accepted,
             "closures_off": added - self.loop_closures_accepted, "closures_rejected": self.loop_rejected,
+            "closures_rejected_standing": standing_rejections(self.graph, self._rejected_matches,
+                                                              self.config.matcher.gate_chi2),
             "closures_wide": self.loop_closures_wide, "closures_wide_rejected": self.loop_rejected_wide,
             "closures_global": self.place.closures, "recognitions_global": self.place.recognitions,
             "closures_unvouched": self.loop_unvouched, "closures_held": self.place.held,
@@ -854,6 +863,7 @@ class Slam:
             if any(mahalanobis2(d, g) > cfg.matcher.gate_chi2 for g in gates):
                 if path_cov is None:
                     self.loop_rejected += 1
+                    self._rejected_matches.append((cur, k0, m[0], m[1]))
                 else:
                     self.loop_rejected_wide += 1
                 continue
@@ -862,6 +872,7 @@ class Slam:
                for a in found for b in found):
             if tries and tries[0][4] is None:
                 self.loop_rejected += len(found)
+                self._rejected_matches += [(cur, k0, rel, cov) for k0, rel, cov, _ in found]
             else:
                 self.loop_rejected_wide += len(found)
             return None

@@ -27,6 +27,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from assistloc_host.slam.geometry import compose, wrap
+from assistloc_host.slam.matcher import mahalanobis2
 from assistloc_host.slam.pose_graph import PoseGraph
 
 
@@ -106,6 +108,29 @@ def lone_closures(graph: PoseGraph, edges: list[int], window_xy: float, window_y
     cov = graph.others_covariances(np.asarray(edges, int))
     far = (chi2 * _largest_eig2(cov) > window_xy ** 2) | (chi2 * cov[:, 2, 2] > window_yaw ** 2)
     return [int(e) for e, f in zip(edges, far) if f]
+
+
+def standing_rejections(graph: PoseGraph, rejected: list[tuple[int, int, np.ndarray, np.ndarray]],
+                        chi2: float) -> int:
+    """How many of the `rejected` matches (keyframe j, keyframe a, j's pose in a's frame, its covariance) the final
+    graph still disagrees with: j's pose they imply against its final one, Mahalanobis under the final relative
+    covariance of j given a (PoseGraph.relative_covariances) plus the match's (map frame), above chi2. A match
+    rejected against a drifted estimate that the solved graph now agrees with is no disagreement of the graph."""
+    if not rejected:
+        return 0
+    keys = np.unique([k for j, a, _, _ in rejected for k in (a, j)])
+    at = {int(k): n for n, k in enumerate(keys)}
+    cov = graph.relative_covariances(keys)
+    nodes = np.array(graph.nodes)
+    count = 0
+    for j, a, rel, match_cov in rejected:
+        c, s = np.cos(nodes[a, 2]), np.sin(nodes[a, 2])
+        rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        d = compose(nodes[a], rel) - nodes[j]
+        d[2] = wrap(d[2])
+        gate = cov[at[int(a)], at[int(j)]] + rot @ match_cov @ rot.T
+        count += int(not np.all(np.isfinite(gate)) or mahalanobis2(d, gate) > chi2)
+    return count
 
 
 def _largest_eig2(c: np.ndarray) -> np.ndarray:

@@ -1,6 +1,7 @@
 """A closure that alone vouches for a place (slam/verification.py, lone_closures; Slam.verification): a long loop
 closed once by a look-alike leaves every pair certain and no closure that disagrees, so neither the consistency flag
-nor the pairs' verdict sees it; the verdict re-matches such a closure in the largest window at the end."""
+nor the pairs' verdict sees it; the verdict re-matches such a closure in the largest window at the end. And the
+consistency flag's rejected matches re-tested against the final graph (verification.standing_rejections)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import numpy as np
 from assistloc_host.slam.geometry import relative
 from assistloc_host.slam.mapper import SlamConfig
 from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
+from test_slam_core import _straight_chain
 from test_slam_loop_search import DOORS, DRIFTING, HALL, LOOSE, START, _long_loop
 
 # Back in the door corridor (a door every 3.5 m), the estimate one door period off lengthwise: the fixed window
@@ -97,3 +99,33 @@ def test_a_closure_whose_others_reach_is_within_the_largest_window_is_not_re_mat
     slam._stands_out = lambda e: called.append(e) or True
     v = slam.verification()
     assert v.lone == [] and called == [] and v.verified
+
+
+def test_a_rejected_match_the_final_graph_agrees_with_is_no_disagreement() -> None:
+    """Four closures on a straight chain and two matches rejected during the run (as orebro seed 7's keyframe 168,
+    matched in two submaps 0.6 m apart: both dropped). The final graph agrees with the right one (it was refused
+    against a drifted estimate or for its twin) and not with the one 0.6 m off: one standing disagreement of six,
+    consistent (main counted both: inconsistent, more than one in four). Both 0.6 m off: inconsistent."""
+    info = np.diag([1e4, 1e4, 1e5])
+    cov = np.linalg.inv(info)
+
+    def slam_with(rejected: list[np.ndarray]):
+        slam, truth = _straight_chain(info)
+        for k in range(4):
+            slam.add_loop_edge(k, 30 + k, relative(truth[k], truth[30 + k]), info)
+        slam.graph.optimize()
+        for rel in rejected:  # keyframe 36 matched in the submap beginning at keyframe 0
+            slam._rejected_matches.append((36, 0, rel, cov))
+        slam.loop_rejected = len(rejected)
+        return slam, truth
+
+    _, truth = _straight_chain(info)
+    right = relative(truth[0], truth[36])
+    off = right + [0.6, 0.0, 0.0]
+    one, _ = slam_with([right, off])
+    st = one.consistency_statistics()
+    assert st["closures_rejected"] == 2 and st["closures_rejected_standing"] == 1
+    consistent, message = one.consistency()
+    assert consistent and "1 of them still disagreeing with the final graph" in message
+    both, _ = slam_with([off, off + [0.0, 0.05, 0.0]])
+    assert both.consistency_statistics()["closures_rejected_standing"] == 2 and not both.consistency()[0]
