@@ -216,7 +216,7 @@ class Slam:
         self.loop_closures = 0  # closures added to the graph
         self.loop_rejected = 0  # verified matches that failed the chain gate or contradicted another one
         # ... each as (keyframe, submap's first keyframe, the keyframe's pose in its frame, covariance), re-tested
-        # against the final graph (rejections_standing)
+        # against the final graph (verification.standing_rejections)
         self._rejected_matches: list[tuple[int, int, np.ndarray, np.ndarray]] = []
         self.loop_closures_wide = 0  # closures (attempts) the second stage found, beyond the fixed search
         self.loop_rejected_wide = 0  # the second stage's verified matches that failed a gate or contradicted
@@ -470,9 +470,12 @@ class Slam:
     def _stands_out(self, edge: int) -> bool:
         """Closure `edge` (old keyframe i -> new j) re-matched at the end: j's scan in the largest window round its
         final pose in the submap holding i (_match_submap: its aliasing margin for that window) is found where the
-        closure puts it (within loop_agreement), as _vouched asks of a match whose window likely misses the truth."""
+        closure puts it (within loop_agreement), as _vouched asks of a match whose window likely misses the truth.
+        A node without its scan (a graph made by hand) cannot be re-matched: not vouched for."""
         cfg = self.config
         i, j, z = self.graph.edges[edge][:3]
+        if max(i, j) >= len(self.keyframes):
+            return False
         nodes = np.array(self.graph.nodes)
         sub = i // cfg.submap_keyframes
         anchor = nodes[sub * cfg.submap_keyframes]

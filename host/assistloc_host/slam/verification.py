@@ -23,7 +23,7 @@ there, as for a first-stage match whose window likely misses the truth); else th
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -93,12 +93,10 @@ class Verification:
         return f"map unverified: {why}; a revisit there may have been missed: keyframes {shown}{also}{worst}"
 
 
-def with_lone_closures(v: "Verification", lone: list[tuple[int, int]],
-                       unvouched: list[tuple[int, int]]) -> "Verification":
+def with_lone_closures(v: Verification, lone: list[tuple[int, int]],
+                       unvouched: list[tuple[int, int]]) -> Verification:
     """v with the lone closures and those of them not vouched for (unverified if any)."""
-    return Verification(v.verified and not unvouched, v.pairs, v.unverified_pairs, v.worst_pair, v.worst_sigma_xy,
-                        v.worst_sigma_yaw, v.worst_distance, v.worst_position, v.regions, v.window, list(lone),
-                        list(unvouched))
+    return replace(v, verified=v.verified and not unvouched, lone=list(lone), unvouched=list(unvouched))
 
 
 def lone_closures(graph: PoseGraph, edges: list[int], window_xy: float, window_yaw: float,
