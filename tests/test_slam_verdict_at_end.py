@@ -1,7 +1,7 @@
 """A closure that alone vouches for a place (slam/verification.py, lone_closures; Slam.verification): a long loop
 closed once by a look-alike leaves every pair certain and no closure that disagrees, so neither the consistency flag
 nor the pairs' verdict sees it; the verdict re-matches such a closure in the largest window at the end. And the
-consistency flag's rejected matches re-tested against the final graph (verification.standing_rejections)."""
+consistency flag's rejected matches re-tested against the final graph (standing_rejections: reported)."""
 
 from __future__ import annotations
 
@@ -101,11 +101,11 @@ def test_a_closure_whose_others_reach_is_within_the_largest_window_is_not_re_mat
     assert v.lone == [] and called == [] and v.verified
 
 
-def test_a_rejected_match_the_final_graph_agrees_with_is_no_disagreement() -> None:
+def test_rejected_matches_are_re_tested_against_the_final_graph() -> None:
     """Four closures on a straight chain and two matches rejected during the run (as orebro seed 7's keyframe 168,
-    matched in two submaps 0.6 m apart: both dropped). The final graph agrees with the right one (it was refused
-    against a drifted estimate or for its twin) and not with the one 0.6 m off: one standing disagreement of six,
-    consistent (main counted both: inconsistent, more than one in four). Both 0.6 m off: inconsistent."""
+    matched in two submaps 0.6 m apart: both dropped). The final graph agrees with the right one and not with the one
+    0.6 m off: one of the two still disagrees (reported; the flag still counts both: more than one in four of six,
+    inconsistent, as main). Both 0.6 m off: both still disagree."""
     info = np.diag([1e4, 1e4, 1e5])
     cov = np.linalg.inv(info)
 
@@ -117,15 +117,15 @@ def test_a_rejected_match_the_final_graph_agrees_with_is_no_disagreement() -> No
         for rel in rejected:  # keyframe 36 matched in the submap beginning at keyframe 0
             slam._rejected_matches.append((36, 0, rel, cov))
         slam.loop_rejected = len(rejected)
-        return slam, truth
+        return slam
 
     _, truth = _straight_chain(info)
     right = relative(truth[0], truth[36])
     off = right + [0.6, 0.0, 0.0]
-    one, _ = slam_with([right, off])
+    one = slam_with([right, off])
     st = one.consistency_statistics()
     assert st["closures_rejected"] == 2 and st["closures_rejected_standing"] == 1
     consistent, message = one.consistency()
-    assert consistent and "1 of them still disagreeing with the final graph" in message
-    both, _ = slam_with([off, off + [0.0, 0.05, 0.0]])
-    assert both.consistency_statistics()["closures_rejected_standing"] == 2 and not both.consistency()[0]
+    assert not consistent and "1 of them still disagreeing with the final graph" in message
+    both = slam_with([off, off + [0.0, 0.05, 0.0]])
+    assert both.consistency_statistics()["closures_rejected_standing"] == 2

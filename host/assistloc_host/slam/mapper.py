@@ -382,15 +382,15 @@ class Slam:
 
     def consistency(self) -> tuple[bool, str]:
         """(consistent, message): the graph is inconsistent when its verified closures disagree: more than one in
-        four of them failed the chain gate or contradicted another one and still disagree with the final graph
-        (verification.standing_rejections: a match rejected against a drifted estimate that the solved graph agrees
-        with is no disagreement), or ends with a residual its covariance makes improbable (chi-square above the
-        chi2(3) 99.9 % quantile at the final nodes). Not the DCS scale: it falls
+        four of them failed the chain gate, contradicted another one, or ends with a residual its covariance makes
+        improbable (chi-square above the chi2(3) 99.9 % quantile at the final nodes). How many of the rejected the
+        final graph still disagrees with is reported, not judged (verification.standing_rejections; docs/slam.md,
+        "A closure that alone vouches for a place"). Not the DCS scale: it falls
         below one half from chi-square 3 (phi = 1), which a right closure with a right covariance exceeds 39 % of
         the time, so it switched off closures of good maps (docs/slam.md, "More Radish logs").
         The message also gives the other statistics of consistency_statistics()."""
         st = self.consistency_statistics()
-        disagreements = st["closure_chi2_over"] + st["closures_rejected_standing"]
+        disagreements = st["closure_chi2_over"] + st["closures_rejected"]
         total = st["closures_added"] + st["closures_rejected"]
         msg = (f"{st['closures_kept']} loop closures kept, {st['closures_off']} switched off by the robust back end, "
                f"{st['closures_rejected']} rejected by the chain gate or as contradicting each other "
