@@ -15,7 +15,8 @@ from assistloc_host.slam.matcher import (MatcherConfig, ScanMatcher, correlative
 from assistloc_host.slam.place_recognition import PlaceRecognition, PlaceRecognitionConfig
 from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
 from assistloc_host.slam.scan import OdometryBuffer, Scan, scan_points, scan_time
-from assistloc_host.slam.verification import Verification, unverified_revisits
+from assistloc_host.slam.verification import (Verification, lone_closures, standing_rejections, unverified_revisits,
+                                              with_lone_closures)
 
 
 CHI2_3_999 = 16.266  # the chi-square distribution's 99.9 % quantile at 3 degrees of freedom (x, y, yaw)
@@ -214,6 +215,9 @@ class Slam:
         self._last_loop_kf = -10**9
         self.loop_closures = 0  # closures added to the graph
         self.loop_rejected = 0  # verified matches that failed the chain gate or contradicted another one
+        # ... each as (keyframe, submap's first keyframe, the keyframe's pose in its frame, covariance), re-tested
+        # against the final graph (verification.standing_rejections)
+        self._rejected_matches: list[tuple[int, int, np.ndarray, np.ndarray]] = []
         self.loop_closures_wide = 0  # closures (attempts) the second stage found, beyond the fixed search
         self.loop_rejected_wide = 0  # the second stage's verified matches that failed a gate or contradicted
         self.loop_unvouched = 0  # first-stage matches beyond every local window that the largest finds ambiguous
@@ -379,7 +383,9 @@ class Slam:
     def consistency(self) -> tuple[bool, str]:
         """(consistent, message): the graph is inconsistent when its verified closures disagree: more than one in
         four of them failed the chain gate, contradicted another one, or ends with a residual its covariance makes
-        improbable (chi-square above the chi2(3) 99.9 % quantile at the final nodes). Not the DCS scale: it falls
+        improbable (chi-square above the chi2(3) 99.9 % quantile at the final nodes). How many of the rejected the
+        final graph still disagrees with is reported, not judged (verification.standing_rejections; docs/slam.md,
+        "A closure that alone vouches for a place"). Not the DCS scale: it falls
         below one half from chi-square 3 (phi = 1), which a right closure with a right covariance exceeds 39 % of
         the time, so it switched off closures of good maps (docs/slam.md, "More Radish logs").
         The message also gives the other statistics of consistency_statistics()."""
@@ -387,7 +393,8 @@ class Slam:
         disagreements = st["closure_chi2_over"] + st["closures_rejected"]
         total = st["closures_added"] + st["closures_rejected"]
         msg = (f"{st['closures_kept']} loop closures kept, {st['closures_off']} switched off by the robust back end, "
-               f"{st['closures_rejected']} rejected by the chain gate or as contradicting each other, "
+               f"{st['closures_rejected']} rejected by the chain gate or as contradicting each other "
+               f"({st['closures_rejected_standing']} of them still disagreeing with the final graph), "
                f"{st['closure_chi2_over']} of {st['closures_added']} with a residual chi2 above its 99.9 % quantile; "
                f"chain edges' chi2 per dof {st['chain_chi2_per_dof']}, per redundant dof "
                f"{st['chain_chi2_per_redundancy']} (closures {st['closure_chi2_per_redundancy']}); "
@@ -417,6 +424,8 @@ class Slam:
         return {
             "closures_added": added, "closures_kept": self.loop_closures_accepted,
             "closures_off": added - self.loop_closures_accepted, "closures_rejected": self.loop_rejected,
+            "closures_rejected_standing": standing_rejections(self.graph, self._rejected_matches,
+                                                              self.config.matcher.gate_chi2),
             "closures_wide": self.loop_closures_wide, "closures_wide_rejected": self.loop_rejected_wide,
             "closures_global": self.place.closures, "recognitions_global": self.place.recognitions,
             "closures_unvouched": self.loop_unvouched, "closures_held": self.place.held,
@@ -447,10 +456,34 @@ class Slam:
             reach[:len(self.keyframes)] = [self._loop_radius(self._match_points(kf.points.astype(float)))
                                            for kf in self.keyframes]
             on = float(cfg.loop_closure)
-            self._verification = (key, unverified_revisits(
-                self.graph, reach, cfg.loop_min_gap, cfg.submap_keyframes, on * cfg.loop_window_max_xy,
-                on * cfg.loop_window_max_yaw, cfg.matcher.gate_chi2))
+            pairs = unverified_revisits(self.graph, reach, cfg.loop_min_gap, cfg.submap_keyframes,
+                                        on * cfg.loop_window_max_xy, on * cfg.loop_window_max_yaw,
+                                        cfg.matcher.gate_chi2)
+            kept = [e for e in self._loop_edges if self.graph.scales[e] >= cfg.loop_reject_scale]
+            lone = lone_closures(self.graph, kept, cfg.loop_window_max_xy, cfg.loop_window_max_yaw,
+                                 cfg.matcher.gate_chi2)
+            ends = [tuple(int(k) for k in self.graph.edges[e][:2]) for e in lone]
+            self._verification = (key, with_lone_closures(pairs, ends, [c for c, e in zip(ends, lone)
+                                                                       if not self._stands_out(e)]))
         return self._verification[1]
+
+    def _stands_out(self, edge: int) -> bool:
+        """Closure `edge` (old keyframe i -> new j) re-matched at the end: j's scan in the largest window round its
+        final pose in the submap holding i (_match_submap: its aliasing margin for that window) is found where the
+        closure puts it (within loop_agreement), as _vouched asks of a match whose window likely misses the truth.
+        A node without its scan (a graph made by hand) cannot be re-matched: not vouched for."""
+        cfg = self.config
+        i, j, z = self.graph.edges[edge][:3]
+        if max(i, j) >= len(self.keyframes):
+            return False
+        nodes = np.array(self.graph.nodes)
+        sub = i // cfg.submap_keyframes
+        anchor = nodes[sub * cfg.submap_keyframes]
+        pts = self._match_points(self.keyframes[j].points.astype(float))
+        m = self._match_submap(sub, anchor, pts, cfg.loop_window_max_xy, cfg.loop_window_max_yaw,
+                               relative(anchor, nodes[j]))
+        return m is not None and math.hypot(*(compose(anchor, m[0])[:2] - compose(nodes[i], z)[:2])) \
+            <= cfg.loop_agreement
 
     def _hits_in_free_space(self, max_keyframes: int = 400) -> tuple[np.ndarray, float]:
         """(per scored keyframe, overall) share of mapped hits, at the keyframes' optimised poses, in net-free
@@ -833,6 +866,7 @@ class Slam:
             if any(mahalanobis2(d, g) > cfg.matcher.gate_chi2 for g in gates):
                 if path_cov is None:
                     self.loop_rejected += 1
+                    self._rejected_matches.append((cur, k0, m[0], m[1]))
                 else:
                     self.loop_rejected_wide += 1
                 continue
@@ -841,6 +875,7 @@ class Slam:
                for a in found for b in found):
             if tries and tries[0][4] is None:
                 self.loop_rejected += len(found)
+                self._rejected_matches += [(cur, k0, rel, cov) for k0, rel, cov, _ in found]
             else:
                 self.loop_rejected_wide += len(found)
             return None

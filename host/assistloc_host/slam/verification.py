@@ -11,14 +11,24 @@ largest axis; yaw alike) exceeds the largest window it searches (loop_window_max
 search there, the first searches less; only the third stage (place_recognition.py) looks beyond, and a pair it
 tied by a closure is no longer that uncertain. Such a pair is "unverified": the map there may hold a missed revisit,
 and what overlaps (or is duplicated) there cannot be trusted.
+
+A closure can also be all that vouches for a place: a long loop closed once. Then every pair it ties is certain,
+yet only as certain as that one match, and nothing disagrees with it when it is a look-alike (a corridor's next door,
+a twin recess: aces with the grid one cell moved, 4.3 m wrong at full weight, chi-square 0.1). Such a closure is
+"lone" when the covariance of its relative pose from every other edge (PoseGraph.others_covariances) has a reach
+beyond the largest window, the bound above: without it the place would be unverified. A lone closure is vouched for
+only if its match stands out in the largest window at its pose (Slam.verification: the search's own aliasing test
+there, as for a first-stage match whose window likely misses the truth); else the map is unverified there too.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from assistloc_host.slam.geometry import compose, wrap
+from assistloc_host.slam.matcher import mahalanobis2
 from assistloc_host.slam.pose_graph import PoseGraph
 
 
@@ -34,6 +44,8 @@ class Verification:
     worst_position: tuple[float, float] | None  # the worst pair's first keyframe in the map frame (m)
     regions: list[tuple[int, int]] = field(default_factory=list)  # keyframe ranges in unverified pairs
     window: tuple[float, float] = (0.0, 0.0)  # the loop search's largest window (m, rad) the pairs were held to
+    lone: list[tuple[int, int]] = field(default_factory=list)  # kept closures (old, new keyframe) alone vouching ...
+    unvouched: list[tuple[int, int]] = field(default_factory=list)  # ... of those, the ones not standing out
 
     def as_dict(self) -> dict:
         return {"verified": self.verified, "pairs_may_overlap": self.pairs, "pairs_unverified": self.unverified_pairs,
@@ -42,27 +54,81 @@ class Verification:
                 "worst_sigma_yaw_rad": round(self.worst_sigma_yaw, 4),
                 "worst_distance_m": round(self.worst_distance, 2),
                 "worst_position_m": [round(v, 2) for v in self.worst_position] if self.worst_position else None,
-                "unverified_keyframes": [list(r) for r in self.regions]}
+                "unverified_keyframes": [list(r) for r in self.regions],
+                "closures_lone": [list(c) for c in self.lone],
+                "closures_lone_unvouched": [list(c) for c in self.unvouched]}
 
     def message(self) -> str:
         window_xy, window_yaw = self.window
-        if self.worst_pair is None:
-            return "map verified: no two keyframes far apart on the chain may overlap"
-        a, b = self.worst_pair
-        worst = (f"worst: keyframes {a} and {b} (keyframe {a} at x {self.worst_position[0]:.1f}, "
-                 f"y {self.worst_position[1]:.1f} m), {self.worst_distance:.1f} m apart, relative sigma "
-                 f"{self.worst_sigma_xy:.2f} m, {np.degrees(self.worst_sigma_yaw):.1f} deg")
+        reach = f"+-{window_xy:g} m, +-{window_yaw:g} rad"
+        worst = ""
+        if self.worst_pair is not None:
+            a, b = self.worst_pair
+            worst = (f"; worst: keyframes {a} and {b} (keyframe {a} at x {self.worst_position[0]:.1f}, "
+                     f"y {self.worst_position[1]:.1f} m), {self.worst_distance:.1f} m apart, relative sigma "
+                     f"{self.worst_sigma_xy:.2f} m, {np.degrees(self.worst_sigma_yaw):.1f} deg")
+        lone = ""
+        if self.unvouched:
+            lone = (f"the loop closure(s) {', '.join(f'{a} -> {b}' for a, b in self.unvouched)} alone tie keyframes "
+                    f"that without them are more uncertain relative to each other than the loop search reaches "
+                    f"({reach} at the gate), and their match does not stand out in that window: a look-alike "
+                    f"place may have been closed")
+        elif self.lone:
+            lone = f"; {len(self.lone)} loop closure(s) alone vouch for a place, each standing out in that window"
         if self.verified:
+            if self.worst_pair is None:
+                return f"map verified: no two keyframes far apart on the chain may overlap{lone}"
             return (f"map verified: the {self.pairs} keyframe pairs that may overlap are within the loop search's "
-                    f"reach (+-{window_xy:g} m, +-{window_yaw:g} rad); {worst}")
+                    f"reach ({reach}){lone}{worst}")
+        if not self.unverified_pairs:
+            return f"map unverified: {lone}{worst}"
         shown = ", ".join(f"{s}-{e}" for s, e in self.regions[:6]) + (", ..." if len(self.regions) > 6 else "")
         if window_xy > 0:
             why = (f"{self.unverified_pairs} of {self.pairs} keyframe pairs that may overlap are more uncertain "
-                   f"relative to each other than the local loop search reaches (+-{window_xy:g} m, "
-                   f"+-{window_yaw:g} rad at the gate; only place recognition looks beyond, and found no closure)")
+                   f"relative to each other than the local loop search reaches ({reach} at the gate; only place "
+                   f"recognition looks beyond, and found no closure)")
         else:
             why = f"the loop search is off: nothing checks the {self.pairs} keyframe pairs that may overlap"
-        return f"map unverified: {why}; a revisit there may have been missed: keyframes {shown}; {worst}"
+        also = f"; and {lone}" if self.unvouched else ""
+        return f"map unverified: {why}; a revisit there may have been missed: keyframes {shown}{also}{worst}"
+
+
+def with_lone_closures(v: Verification, lone: list[tuple[int, int]],
+                       unvouched: list[tuple[int, int]]) -> Verification:
+    """v with the lone closures and those of them not vouched for (unverified if any)."""
+    return replace(v, verified=v.verified and not unvouched, lone=list(lone), unvouched=list(unvouched))
+
+
+def lone_closures(graph: PoseGraph, edges: list[int], window_xy: float, window_yaw: float,
+                  chi2: float) -> list[int]:
+    """The edges (closures) whose relative pose the other edges leave with a gate's reach beyond the window:
+    chi2 * lambda_max(C_xy) > window_xy^2 or chi2 * C_yaw > window_yaw^2, C = PoseGraph.others_covariances."""
+    cov = graph.others_covariances(np.asarray(edges, int))
+    far = (chi2 * _largest_eig2(cov) > window_xy ** 2) | (chi2 * cov[:, 2, 2] > window_yaw ** 2)
+    return [int(e) for e, f in zip(edges, far) if f]
+
+
+def standing_rejections(graph: PoseGraph, rejected: list[tuple[int, int, np.ndarray, np.ndarray]],
+                        chi2: float) -> int:
+    """How many of the `rejected` matches (keyframe j, keyframe a, j's pose in a's frame, its covariance) the final
+    graph still disagrees with: j's pose they imply against its final one, Mahalanobis under the final relative
+    covariance of j given a (PoseGraph.relative_covariances) plus the match's (map frame), above chi2. A match
+    rejected against a drifted estimate that the solved graph now agrees with is no disagreement of the graph."""
+    if not rejected:
+        return 0
+    keys = np.unique([k for j, a, _, _ in rejected for k in (a, j)])
+    at = {int(k): n for n, k in enumerate(keys)}
+    cov = graph.relative_covariances(keys)
+    nodes = np.array(graph.nodes)
+    count = 0
+    for j, a, rel, match_cov in rejected:
+        c, s = np.cos(nodes[a, 2]), np.sin(nodes[a, 2])
+        rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        d = compose(nodes[a], rel) - nodes[j]
+        d[2] = wrap(d[2])
+        gate = cov[at[int(a)], at[int(j)]] + rot @ match_cov @ rot.T
+        count += int(not np.all(np.isfinite(gate)) or mahalanobis2(d, gate) > chi2)
+    return count
 
 
 def _largest_eig2(c: np.ndarray) -> np.ndarray:
