@@ -28,7 +28,7 @@ the stated sigma. `--amplitudes 0.25 0.5 0.75 1 1.25` replays the detour mean wi
 Run: PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py capture warehouse-long 1 OUT.pkl \
          --max-sim-s 2400 [--no-occupancy]
      PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py replay OUT.pkl [--check] [--json J]
-         [--no-occupancy] [--detour-blur N]
+         [--no-occupancy] [--detour-blur N] [--map-gradient off|jacobian|input] [--map-spread cells|sigma] [--variants V ...]
      PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py budget OUT.pkl [--json J]
          [--clients C ...] [--variants V ...] [--no-map-error] [--amplitudes A ...]
 """
@@ -54,9 +54,10 @@ from assistloc_host.nav.occupancy import OccupancyMap  # noqa: E402
 from assistloc_host.ranging.detour_mean import AMPLITUDES as DETOUR_AMPLITUDES  # noqa: E402
 from assistloc_host.ranging.detour_mean import BLUR_CELLS, DetourMean  # noqa: E402
 from assistloc_host.ranging.error_map import CellGPMap, RangeErrorMap  # noqa: E402
-from assistloc_host.ranging.range_filter import RangeFilterConfig  # noqa: E402
+from assistloc_host.ranging.range_filter import MAP_GRADIENTS, MAP_SPREADS, RangeFilterConfig  # noqa: E402
 from assistloc_host.sim.scenario import load_scenario  # noqa: E402
 
+REPLAYED = ("odom_mag_ranges_assisted", "odom_mag_ranges", "odom_mag_ranges_wheel_errors")  # `replay`'s variants
 INPUTS = ("range_odometry", "range_heading", "range_field", "range", "record")
 
 
@@ -164,9 +165,10 @@ def detour_mean(d: dict, scenario, blur: int = BLUR_CELLS) -> DetourMean | None:
 
 
 def estimator(d: dict, scenario, variant: str, rid: str, occupancy: bool = True,
-              blur: int = BLUR_CELLS) -> E.RangeEstimator:
+              blur: int = BLUR_CELLS, overrides: dict | None = None) -> E.RangeEstimator:
     """A fresh range variant of client `rid`, configured as its agent configures it (`range_config`); with the
-    captured occupancy map's detour mean unless `occupancy` is False (the code before it)."""
+    captured occupancy map's detour mean unless `occupancy` is False (the code before it); `overrides`: fields of
+    the filter's `RangeFilterConfig` set otherwise (the map's gradient, `--map-gradient`, `--map-spread`)."""
     assisted = E.RANGE_VARIANTS[variant]
     beacons = BeaconTable(Beacon(b.id, b.x, b.y, b.z) for b in scenario.beacons)
     rmap = _rebuild(RangeErrorMap, d["range_config"], d["range_cells"]) if assisted else None
@@ -175,6 +177,8 @@ def estimator(d: dict, scenario, variant: str, rid: str, occupancy: bool = True,
     mmap = _rebuild(MagneticMap, d["magnetic_config"], d["magnetic_cells"]) if assisted else None
     config = E.range_config(variant, RangeFilterConfig(stated_sigma=d["range_sigma"]),
                             scenario.robot(rid).drive.wheel_base)
+    if overrides:
+        config = dataclasses.replace(config, **overrides)
     est = E.RangeEstimator(beacons, d["receiver_offset"][2], tuple(d["receiver_offset"][:2]), config,
                            d["heading_var"], rmap, mmap)
     est.heading_reference = d["mag_reference"]
@@ -206,7 +210,8 @@ def replay(d: dict, est: E.RangeEstimator, hooks: dict | None = None) -> np.ndar
 
 def correction_cost(est: E.RangeEstimator, hist: np.ndarray) -> dict:
     """µs per `correction` of the assisted map over the replayed positions and every beacon: the first pass (the
-    physical mean's path geometry computed as it is met) and a second one (cached)."""
+    physical mean's path geometry computed as it is met) and a second one (cached); then per `correction_gradient`
+    and per `correction_spread` (at the replayed covariance), cached."""
     emap = est.error_map
     beacons = sorted(emap.cells)
     pts = hist[:, 1:3].tolist()
@@ -217,6 +222,19 @@ def correction_cost(est: E.RangeEstimator, hist: np.ndarray) -> dict:
             for b in beacons:
                 emap.correction(b, x, y)
         out[name] = round((time.perf_counter() - t0) / max(len(pts) * len(beacons), 1) * 1e6, 2)
+    # the map's slope as the filter asks for it (cached cells): central differences, and the statistical
+    # linearisation over the replayed position covariance
+    t0 = time.perf_counter()
+    for x, y in pts:
+        for b in beacons:
+            emap.correction_gradient(b, x, y)
+    out["correction_gradient_us"] = round((time.perf_counter() - t0) / max(len(pts) * len(beacons), 1) * 1e6, 2)
+    covs = [((pxx, pxy), (pxy, pyy)) for pxx, pxy, pyy in hist[:, 4:7].tolist()]
+    t0 = time.perf_counter()
+    for (x, y), cov in zip(pts, covs):
+        for b in beacons:
+            emap.correction_spread(b, x, y, cov)
+    out["correction_spread_us"] = round((time.perf_counter() - t0) / max(len(pts) * len(beacons), 1) * 1e6, 2)
     return out
 
 
@@ -549,6 +567,12 @@ def main() -> None:
     r.add_argument("--clients", nargs="*", default=None)
     r.add_argument("--json", default=None)
     r.add_argument("--detour-blur", type=int, default=BLUR_CELLS, help="the detour mean's averaging, cells each side")
+    r.add_argument("--map-gradient", choices=MAP_GRADIENTS, default=None,
+                   help="how the map's gradient enters the range model (RangeFilterConfig.map_gradient; default: its "
+                        "default)")
+    r.add_argument("--map-spread", choices=MAP_SPREADS, default=None,
+                   help="where the map's slope comes from (RangeFilterConfig.map_spread; default: its default)")
+    r.add_argument("--variants", nargs="*", default=None, help=f"which range variants (default: {', '.join(REPLAYED)})")
     r.add_argument("--no-occupancy", action="store_true",
                    help="replay without the captured occupancy map's detour mean (the code before it)")
     for p in (b, r):
@@ -582,9 +606,11 @@ def main() -> None:
             continue
         truth = np.asarray(data["truth"][rid])
         out[rid] = {}
-        for variant in ("odom_mag_ranges_assisted", "odom_mag_ranges", "odom_mag_ranges_wheel_errors"):
+        for variant in args.variants or REPLAYED:
             t0 = time.perf_counter()
-            est = estimator(d, scenario, variant, rid, not args.no_occupancy, args.detour_blur)
+            overrides = {k: v for k, v in (("map_gradient", args.map_gradient), ("map_spread", args.map_spread))
+                         if v is not None}
+            est = estimator(d, scenario, variant, rid, not args.no_occupancy, args.detour_blur, overrides)
             hist = replay(d, est)
             f = figures(d, truth, hist)
             if est.error_map is not None:

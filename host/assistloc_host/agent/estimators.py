@@ -218,13 +218,22 @@ class RangeEstimator:
         ox, oy = self.receiver_xy
         c, s = math.cos(yaw), math.sin(yaw)
         rx, ry = c * ox - s * oy, s * ox + c * oy  # receiver offset in the map frame
-        corr, corr_var, length = 0.0, 0.0, math.inf
+        corr, corr_var, length, grad, spread = 0.0, 0.0, math.inf, (0.0, 0.0), 0.0
+        cfg = self.filter.config
         if self.error_map is not None:
-            corr, corr_var, length = self.error_map.correction(str(beacon_id), x + rx, y + ry)
+            if cfg.map_gradient != "off" and cfg.map_spread == "sigma":
+                got = self.error_map.correction_spread(str(beacon_id), x + rx, y + ry, now[1][:2, :2])
+                if got is not None:
+                    corr, corr_var, length, grad, spread = got
+            else:
+                corr, corr_var, length = self.error_map.correction(str(beacon_id), x + rx, y + ry)
+                if corr_var > 0.0 and cfg.map_gradient != "off":
+                    grad = self.error_map.correction_gradient(str(beacon_id), x + rx, y + ry)
         self.ranges.append((t, beacon_id, r, corr, corr_var))
-        # the filter's position is base_link's: a beacon moved by -offset is at the same range from it
+        # the filter's position is base_link's: a beacon moved by -offset is at the same range from it (and the
+        # correction's gradient in the receiver's position is the one in base_link's at a fixed heading)
         self.filter.range(t, str(beacon_id), b.x - rx, b.y - ry, r, var, corr, corr_var, b.z - self.receiver_z,
-                          length)
+                          length, grad, spread)
 
     def pose_at(self, t: float) -> PoseEstimate:
         (x, y, yaw), P = self.filter.pose()

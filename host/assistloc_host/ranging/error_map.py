@@ -522,3 +522,77 @@ class RangeErrorMap(CellGPMap):
         mean, var, detour = self._prior_lookup(beacon, math.floor(x / self.config.cell),
                                                math.floor(y / self.config.cell))
         return (mean, var, self.residual_length(beacon)) if detour else (0.0, 0.0, math.inf)
+
+    def correction_gradient(self, beacon: str, x: float, y: float) -> tuple[float, float]:
+        """d(correction mean)/d(x, y) (m/m) at (x, y): central differences of `correction` over the neighbouring
+        lookup cells (the slope of the piecewise-linear surface through the cells' values, GP mean and physical
+        mean alike), one-sided where a neighbour gets no correction, 0 along an axis where neither does or (x, y)
+        itself gets none."""
+        here, here_var, _ = self.correction(beacon, x, y)
+        if here_var <= 0.0:
+            return 0.0, 0.0
+        c = self.config.cell
+        return (self._slope(beacon, here, (x + c, y), (x - c, y)), self._slope(beacon, here, (x, y + c), (x, y - c)))
+
+    def correction_spread(self, beacon: str, x: float, y: float, cov) -> tuple[float, float, float, tuple[float, float],
+                                                                              float] | None:
+        """The correction at an uncertain position N((x, y), cov) by statistical linear regression (the unscented
+        transform of the map's surface, bilinear through the lookup cells' values, at 2n + 1 = 5 sigma points
+        sqrt(3) sigma out): (E e_b, the map's variance at (x, y), its decorrelation length, the regression slope g =
+        cov^-1 Cov(p, e_b), the residual variance Var e_b - g^T cov g that no linear model of e_b holds); None where
+        (x, y) gets no correction. A neighbour cell that gets none takes the value of (x, y)'s cell."""
+        here, here_var, length = self.correction(beacon, x, y)
+        if here_var <= 0.0:
+            return None
+        a, b, d = float(cov[0][0]), float(cov[0][1]), float(cov[1][1])
+        l11 = math.sqrt(max(a, 0.0))
+        l21 = b / l11 if l11 > 0.0 else 0.0
+        l22 = math.sqrt(max(d - l21 * l21, 0.0))
+        k = math.sqrt(3.0)  # n + kappa = 3: the Gaussian's fourth moment along each axis
+        cells: dict[tuple[int, int], float] = {}
+        pts = ((x, y), (x + k * l11, y + k * l21), (x - k * l11, y - k * l21), (x, y + k * l22), (x, y - k * l22))
+        vals = [self._bilinear(beacon, px, py, here, cells) for px, py in pts]
+        w0, wi = 1.0 / 3.0, 1.0 / 6.0
+        mean = w0 * vals[0] + wi * (vals[1] + vals[2] + vals[3] + vals[4])
+        var = w0 * (vals[0] - mean) ** 2 + wi * sum((v - mean) ** 2 for v in vals[1:])
+        # Cov(p, e) = sum w (p_i - p)(e_i - mean): along the Cholesky columns, k L_i (e_+ - e_-) / 6
+        c1, c2 = k * wi * (vals[1] - vals[2]), k * wi * (vals[3] - vals[4])
+        cx, cy = l11 * c1, l21 * c1 + l22 * c2
+        det = a * d - b * b
+        if det <= 0.0:
+            return mean, here_var, length, (0.0, 0.0), var
+        gx, gy = (d * cx - b * cy) / det, (a * cy - b * cx) / det
+        linear = gx * cx + gy * cy  # g^T cov g = g^T Cov(p, e)
+        return mean, here_var, length, (gx, gy), max(var - linear, 0.0)
+
+    def _bilinear(self, beacon: str, x: float, y: float, fallback: float, cells: dict) -> float:
+        """The map's surface at (x, y): bilinear between the four nearest cell centres' correction means."""
+        c = self.config.cell
+        u, v = x / c - 0.5, y / c - 0.5
+        i, j = math.floor(u), math.floor(v)
+        fu, fv = u - i, v - j
+        out = 0.0
+        for di, dj, wt in ((0, 0, (1 - fu) * (1 - fv)), (1, 0, fu * (1 - fv)), (0, 1, (1 - fu) * fv), (1, 1, fu * fv)):
+            if wt == 0.0:
+                continue
+            key = (i + di, j + dj)
+            val = cells.get(key)
+            if val is None:
+                m, mv, _ = self.correction(beacon, (key[0] + 0.5) * c, (key[1] + 0.5) * c)
+                val = cells[key] = m if mv > 0.0 else fallback
+            out += wt * val
+        return out
+
+    def _slope(self, beacon: str, here: float, ahead: tuple[float, float], behind: tuple[float, float]) -> float:
+        """The correction's slope between two neighbours one cell either side (one of them and here if the other
+        gets none)."""
+        up, up_var, _ = self.correction(beacon, *ahead)
+        down, down_var, _ = self.correction(beacon, *behind)
+        c = self.config.cell
+        if up_var > 0.0 and down_var > 0.0:
+            return (up - down) / (2.0 * c)
+        if up_var > 0.0:
+            return (up - here) / c
+        if down_var > 0.0:
+            return (here - down) / c
+        return 0.0

@@ -50,6 +50,8 @@ WHEEL_BASE_SPREAD = 0.015
 TYRE_CONTACT_WIDTH = 0.007
 TYRE_CONTACT_SPREAD = 0.0029
 SCRUB = "odometry:scrub"
+MAP_GRADIENTS = ("off", "jacobian", "input")  # RangeFilterConfig.map_gradient
+MAP_SPREADS = ("cells", "sigma")  # RangeFilterConfig.map_spread
 
 
 def turn_scrub(wheel_base: float, contact_width: float = TYRE_CONTACT_WIDTH,
@@ -96,6 +98,23 @@ class RangeFilterConfig:
     # 0.0125); sigma 0: not modelled
     turn_scrub: tuple[float, float] = (0.0, 0.0)
     wheel_base: float = 0.0  # m: the nominal base, for the spin share of turn_scrub
+    # How a map's correction e_b(p) enters the range model h(p) = |p - b| + beta + e_b(p) + delta, given its gradient
+    # g = grad e_b at the predicted position (`range(correction_grad=)`): "off", e_b a constant looked up there (H_p
+    # = u); "jacobian", the model linearised with it (H_p = u + g: the EKF's own linearisation, so the spread of e_b
+    # over the position's uncertainty, g^T P g, is in the innovation's variance and the range observes the position
+    # through the map's slope too); "input", e_b's uncertain-input variance g^T P_p g added to R with H_p = u (the
+    # first-order uncertain-input GP prediction: the map's slope only widens the range, never informs the position)
+    map_gradient: str = "off"
+    # where the map's slope and spread come from: "cells", central differences over the lookup cells at the predicted
+    # position; "sigma", statistical linear regression of the map over the position's covariance (sigma points:
+    # the mean over the covariance, its slope, and the residual variance added to R)
+    map_spread: str = "cells"
+
+    def __post_init__(self) -> None:
+        if self.map_gradient not in MAP_GRADIENTS:
+            raise ValueError(f"map_gradient must be one of {MAP_GRADIENTS}, got {self.map_gradient!r}")
+        if self.map_spread not in MAP_SPREADS:
+            raise ValueError(f"map_spread must be one of {MAP_SPREADS}, got {self.map_spread!r}")
 
 
 class _Hypothesis:
@@ -146,20 +165,22 @@ class RangeLocalizer:
 
     def range(self, t: float, beacon: str, bx: float, by: float, r: float, var: float,
               correction: float = 0.0, correction_var: float = 0.0, dz: float = 0.0,
-              correction_length: float = math.inf) -> None:
+              correction_length: float = math.inf, correction_grad: tuple[float, float] = (0.0, 0.0),
+              correction_spread: float = 0.0) -> None:
         """One range r (3-D: dz is the beacon's height above the receiver) with its noise variance; a map's
-        correction with its variance and the distance over which its error decorrelates (correction_var 0: no
-        map)."""
+        correction with its variance, the distance over which its error decorrelates (correction_var 0: no map)
+        and its gradient in the position (used as `RangeFilterConfig.map_gradient` says)."""
         if not self.bank:
             self._start_before(t)
         if not self.bank:
             self._pending.append(("range", t, beacon, bx, by, r, var, correction, correction_var, dz,
-                                  correction_length))
+                                  correction_length, correction_grad, correction_spread))
             return
         for h in self.bank:
             if t > h.t:
                 self._predict(h, t, self._vel, self._vel_var)
-            self._update(h, beacon, bx, by, r, var, correction, correction_var, dz, correction_length)
+            self._update(h, beacon, bx, by, r, var, correction, correction_var, dz, correction_length,
+                         correction_grad, correction_spread)
         self.ranges_used += 1
         self._prune()
 
@@ -288,7 +309,8 @@ class RangeLocalizer:
 
     def _update(self, h: _Hypothesis, beacon: str, bx: float, by: float, r: float, var: float,
                 correction: float, correction_var: float, dz: float = 0.0,
-                correction_length: float = math.inf) -> None:
+                correction_length: float = math.inf, correction_grad: tuple[float, float] = (0.0, 0.0),
+                correction_spread: float = 0.0) -> None:
         j = h.slot.get(beacon)
         if j is None:
             j = self._add_bias(h, beacon)
@@ -300,11 +322,18 @@ class RangeLocalizer:
             return
         ux, uy = dx / dist, dy / dist
         nu = r - dist - x[j] - correction
+        gx, gy = correction_grad if correction_var > 0.0 else (0.0, 0.0)
+        input_var = correction_spread if correction_var > 0.0 else 0.0
+        mode = self.config.map_gradient
+        if mode == "jacobian":  # h = |p - b| + e_b(p) + ..: d h / d p = u + grad e_b
+            ux, uy = ux + gx, uy + gy
+        elif mode == "input" and (gx or gy):  # e_b at an uncertain position: its variance g^T P_p g to R
+            input_var += gx * gx * P[0, 0] + 2.0 * gx * gy * P[0, 1] + gy * gy * P[1, 1]
         ph = P[:, 0] * ux + P[:, 1] * uy + P[:, j]  # P H^T with H = (ux, uy, 0, .., 1 at j, 1 at m)
         if m is not None:
             nu -= x[m]
             ph += P[:, m]
-        s_state = ph[0] * ux + ph[1] * uy + ph[j] + (ph[m] if m is not None else 0.0)
+        s_state = ph[0] * ux + ph[1] * uy + ph[j] + (ph[m] if m is not None else 0.0) + input_var
         mix = h.mixture
         sigma2 = mix.sigma ** 2
         var_k = sigma2 + s_state
