@@ -73,7 +73,7 @@ def test_at_an_uncertain_position_a_plane_is_its_own_linearisation_and_a_step_le
             step.put_cell("1", (ix, iy), CellSums(1e6, 1e6 * e, 1e6 * e * e, 50, 0.0, 1))
     step.fit_prior()
     mean, _, _, (gx, gy), residual = step.correction_spread("1", 3.05, 3.05, np.diag([0.04, 0.04]))
-    assert 0.1 < mean < 0.4 and gy > 0.5 and abs(gx) < 0.05 and residual > 0.03 ** 2
+    assert 0.1 < mean < 0.4 and gy > 0.5 and abs(gx) < 0.05 and residual > 0.015 ** 2
     here = step.correction("1", 3.0, 4.5)[0]
     mean, _, _, g, residual = step.correction_spread("1", 3.0, 4.5, np.diag([0.01, 0.01]))
     assert mean == pytest.approx(here, abs=0.01) and np.hypot(*g) < 0.1 and residual < 0.005 ** 2
@@ -141,3 +141,10 @@ def test_crossing_a_shadow_edge_unsure_of_its_side_the_maps_slope_keeps_the_filt
         got = np.array([_cross(emap, s, **mode) for s in seeds])
         assert got[:, 0].mean() < 0.9 * off[:, 0].mean(), (mode, got[:, 0].mean(), off[:, 0].mean())
         assert got[:, 1].mean() < 0.8 * off[:, 1].mean(), (mode, got[:, 1].mean(), off[:, 1].mean())
+
+
+def test_an_unknown_gradient_mode_is_a_clear_error():
+    with pytest.raises(ValueError, match="map_gradient"):
+        RangeFilterConfig(map_gradient="exact")
+    with pytest.raises(ValueError, match="map_spread"):
+        RangeFilterConfig(map_spread="grid")

@@ -40,10 +40,19 @@ RANGE_BIAS_DRIFT_S = {"odom_mag_ranges_fast_bias": 3.0}
 RANGE_ODOMETRY_STATES = ("odom_mag_ranges_assisted", "odom_mag_ranges_wheel_errors")
 
 
+# How the assisted variant's range model takes the map's slope (RangeFilterConfig.map_gradient, .map_spread). Measured
+# on replays (docs/localization.md, "The range-error map in the measurement model"): ("input", "sigma") better on
+# all four warehouse-long clients of seeds 1-2, worse by 0.6-0.9 mm on thesis-maze `client` of seeds 1-2; mixed, so
+# off by default.
+ASSISTED_MAP_GRADIENT = ("off", "cells")
+
+
 def range_config(variant: str, base: RangeFilterConfig, wheel_base: float) -> RangeFilterConfig:
     """The RangeFilterConfig of one range variant of a robot with this nominal wheelbase (m)."""
     if variant in RANGE_BIAS_DRIFT_S:
         base = replace(base, bias_drift_time=RANGE_BIAS_DRIFT_S[variant])
+    if RANGE_VARIANTS[variant]:
+        base = replace(base, map_gradient=ASSISTED_MAP_GRADIENT[0], map_spread=ASSISTED_MAP_GRADIENT[1])
     if variant in RANGE_ODOMETRY_STATES:
         base = replace(base, odometry_error_sigmas=odometry_error_sigmas(wheel_base),
                        turn_scrub=turn_scrub(wheel_base), wheel_base=wheel_base)

@@ -484,6 +484,31 @@ class CellGPMap:
         return (float(coef[0] - coef[1] * centre[0] - coef[2] * centre[1]), float(coef[1]), float(coef[2]))
 
 
+def unscented_regression(f, x: float, y: float, cov) -> tuple[float, tuple[float, float], float]:
+    """Statistical linear regression of a scalar f(p) over p ~ N((x, y), cov) by the unscented transform (2n + 1 =
+    5 sigma points sqrt(3) sigma out along the Cholesky columns, weights 1/3 and 1/6: the Gaussian's fourth moment
+    along each axis): (E f, the slope g = cov^-1 Cov(p, f), the residual variance Var f - g^T cov g)."""
+    a, b, d = float(cov[0][0]), float(cov[0][1]), float(cov[1][1])
+    l11 = math.sqrt(max(a, 0.0))
+    l21 = b / l11 if l11 > 0.0 else 0.0
+    l22 = math.sqrt(max(d - l21 * l21, 0.0))
+    k = math.sqrt(3.0)
+    pts = ((x, y), (x + k * l11, y + k * l21), (x - k * l11, y - k * l21), (x, y + k * l22), (x, y - k * l22))
+    vals = [f(px, py) for px, py in pts]
+    w0, wi = 1.0 / 3.0, 1.0 / 6.0
+    mean = w0 * vals[0] + wi * (vals[1] + vals[2] + vals[3] + vals[4])
+    var = w0 * (vals[0] - mean) ** 2 + wi * sum((v - mean) ** 2 for v in vals[1:])
+    # Cov(p, f) = sum w (p_i - p)(f_i - mean): along the Cholesky columns, k L_i (f_+ - f_-) / 6
+    c1, c2 = k * wi * (vals[1] - vals[2]), k * wi * (vals[3] - vals[4])
+    cx, cy = l11 * c1, l21 * c1 + l22 * c2
+    det = a * d - b * b
+    if det <= 0.0:
+        return mean, (0.0, 0.0), var
+    gx, gy = (d * cx - b * cy) / det, (a * cy - b * cx) / det
+    linear = gx * cx + gy * cy  # g^T cov g = g^T Cov(p, f)
+    return mean, (gx, gy), max(var - linear, 0.0)
+
+
 class RangeErrorMap(CellGPMap):
     """e_b(p) for every beacon b. `add(...)` a ping, `lookup(b, x, y)` -> (mean, variance) in m and m^2."""
 
@@ -514,56 +539,51 @@ class RangeErrorMap(CellGPMap):
         and weaken every range it is added to; and its fitted trend, carried from where the lead mapped to where it
         never did, is an extrapolation (a lead that refused the samples of half the floor fits it on the other
         half). Where the physical mean predicts a detour, the prior (that mean, the trend, the prior variance)."""
-        if self.covers(beacon, x, y):
-            mean, var = self.lookup(beacon, x, y)
-            return mean, var, self.residual_length(beacon)
+        got = self._cell_correction(beacon, math.floor(x / self.config.cell), math.floor(y / self.config.cell))
+        return (0.0, 0.0, math.inf) if got is None else (got[0], got[1], self.residual_length(beacon))
+
+    def _cell_correction(self, beacon: str, ix: int, iy: int) -> tuple[float, float] | None:
+        """`correction`'s (mean, variance) at a lookup cell; None where it gives none."""
+        n = self.config.tile_cells
+        tile = (beacon, (ix // n, iy // n))
+        if tile in self._dirty:
+            self._build(tile)
+        g = self._grids.get(tile)
+        if g is not None:  # a cell of the channel within the prediction's reach (`covers`)
+            i = (ix % n) * n + iy % n
+            return g[0][i], g[1][i]
         if self.prior_mean is None or self._prior(beacon)[3] is None:
-            return 0.0, 0.0, math.inf
-        mean, var, detour = self._prior_lookup(beacon, math.floor(x / self.config.cell),
-                                               math.floor(y / self.config.cell))
-        return (mean, var, self.residual_length(beacon)) if detour else (0.0, 0.0, math.inf)
+            return None
+        mean, var, detour = self._prior_lookup(beacon, ix, iy)
+        return (mean, var) if detour else None
 
     def correction_gradient(self, beacon: str, x: float, y: float) -> tuple[float, float]:
         """d(correction mean)/d(x, y) (m/m) at (x, y): central differences of `correction` over the neighbouring
         lookup cells (the slope of the piecewise-linear surface through the cells' values, GP mean and physical
         mean alike), one-sided where a neighbour gets no correction, 0 along an axis where neither does or (x, y)
         itself gets none."""
-        here, here_var, _ = self.correction(beacon, x, y)
-        if here_var <= 0.0:
-            return 0.0, 0.0
         c = self.config.cell
-        return (self._slope(beacon, here, (x + c, y), (x - c, y)), self._slope(beacon, here, (x, y + c), (x, y - c)))
+        ix, iy = math.floor(x / c), math.floor(y / c)
+        here = self._cell_correction(beacon, ix, iy)
+        if here is None:
+            return 0.0, 0.0
+        return (self._slope(beacon, here[0], (ix + 1, iy), (ix - 1, iy)),
+                self._slope(beacon, here[0], (ix, iy + 1), (ix, iy - 1)))
 
     def correction_spread(self, beacon: str, x: float, y: float, cov) -> tuple[float, float, float, tuple[float, float],
                                                                               float] | None:
-        """The correction at an uncertain position N((x, y), cov) by statistical linear regression (the unscented
-        transform of the map's surface, bilinear through the lookup cells' values, at 2n + 1 = 5 sigma points
-        sqrt(3) sigma out): (E e_b, the map's variance at (x, y), its decorrelation length, the regression slope g =
-        cov^-1 Cov(p, e_b), the residual variance Var e_b - g^T cov g that no linear model of e_b holds); None where
-        (x, y) gets no correction. A neighbour cell that gets none takes the value of (x, y)'s cell."""
+        """The correction at an uncertain position N((x, y), cov) by statistical linear regression
+        (`unscented_regression`) of the map's surface, bilinear through the lookup cells' values (the mean over the
+        position's covariance instead of at its cell): (E e_b, the map's variance at (x, y), its decorrelation
+        length, the regression slope g, the residual variance Var e_b - g^T cov g that no linear model of e_b
+        holds); None where (x, y) gets no correction. A neighbour cell that gets none takes (x, y)'s cell's value."""
         here, here_var, length = self.correction(beacon, x, y)
         if here_var <= 0.0:
             return None
-        a, b, d = float(cov[0][0]), float(cov[0][1]), float(cov[1][1])
-        l11 = math.sqrt(max(a, 0.0))
-        l21 = b / l11 if l11 > 0.0 else 0.0
-        l22 = math.sqrt(max(d - l21 * l21, 0.0))
-        k = math.sqrt(3.0)  # n + kappa = 3: the Gaussian's fourth moment along each axis
         cells: dict[tuple[int, int], float] = {}
-        pts = ((x, y), (x + k * l11, y + k * l21), (x - k * l11, y - k * l21), (x, y + k * l22), (x, y - k * l22))
-        vals = [self._bilinear(beacon, px, py, here, cells) for px, py in pts]
-        w0, wi = 1.0 / 3.0, 1.0 / 6.0
-        mean = w0 * vals[0] + wi * (vals[1] + vals[2] + vals[3] + vals[4])
-        var = w0 * (vals[0] - mean) ** 2 + wi * sum((v - mean) ** 2 for v in vals[1:])
-        # Cov(p, e) = sum w (p_i - p)(e_i - mean): along the Cholesky columns, k L_i (e_+ - e_-) / 6
-        c1, c2 = k * wi * (vals[1] - vals[2]), k * wi * (vals[3] - vals[4])
-        cx, cy = l11 * c1, l21 * c1 + l22 * c2
-        det = a * d - b * b
-        if det <= 0.0:
-            return mean, here_var, length, (0.0, 0.0), var
-        gx, gy = (d * cx - b * cy) / det, (a * cy - b * cx) / det
-        linear = gx * cx + gy * cy  # g^T cov g = g^T Cov(p, e)
-        return mean, here_var, length, (gx, gy), max(var - linear, 0.0)
+        mean, slope, residual = unscented_regression(lambda px, py: self._bilinear(beacon, px, py, here, cells),
+                                                     x, y, cov)
+        return mean, here_var, length, slope, residual
 
     def _bilinear(self, beacon: str, x: float, y: float, fallback: float, cells: dict) -> float:
         """The map's surface at (x, y): bilinear between the four nearest cell centres' correction means."""
@@ -578,21 +598,19 @@ class RangeErrorMap(CellGPMap):
             key = (i + di, j + dj)
             val = cells.get(key)
             if val is None:
-                m, mv, _ = self.correction(beacon, (key[0] + 0.5) * c, (key[1] + 0.5) * c)
-                val = cells[key] = m if mv > 0.0 else fallback
+                got = self._cell_correction(beacon, *key)
+                val = cells[key] = fallback if got is None else got[0]
             out += wt * val
         return out
 
-    def _slope(self, beacon: str, here: float, ahead: tuple[float, float], behind: tuple[float, float]) -> float:
-        """The correction's slope between two neighbours one cell either side (one of them and here if the other
-        gets none)."""
-        up, up_var, _ = self.correction(beacon, *ahead)
-        down, down_var, _ = self.correction(beacon, *behind)
+    def _slope(self, beacon: str, here: float, ahead: CellKey, behind: CellKey) -> float:
+        """The correction's slope between the cells either side (one of them and here if the other gets none)."""
+        up, down = self._cell_correction(beacon, *ahead), self._cell_correction(beacon, *behind)
         c = self.config.cell
-        if up_var > 0.0 and down_var > 0.0:
-            return (up - down) / (2.0 * c)
-        if up_var > 0.0:
-            return (up - here) / c
-        if down_var > 0.0:
-            return (here - down) / c
+        if up is not None and down is not None:
+            return (up[0] - down[0]) / (2.0 * c)
+        if up is not None:
+            return (up[0] - here) / c
+        if down is not None:
+            return (here - down[0]) / c
         return 0.0
