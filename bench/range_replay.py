@@ -12,7 +12,10 @@ capture, `replay --check` reproduces the run's assisted and twin tracks to the l
 The capture also keeps the occupancy map each client received (and the lead's own at the end); replay gives the
 assisted map the detour mean from it (ranging.detour_mean, as `RobotAgent.use_map` does), `--no-occupancy` replays
 the code before it, and the assisted variant's figures add the cost of its `correction` lookups over the route
-(first pass and cached).
+(first pass and cached), and of the map's slope as the filter would ask for it (`correction_gradient`,
+`correction_spread` at the replayed covariance). `--map-gradient` / `--map-spread` replay the assisted filter with the
+map's slope in its range model (`RangeFilterConfig.map_gradient`, `.map_spread`; measured mixed, off by default:
+docs/localization.md, "The range-error map in the measurement model"); `--variants` replays only those range variants.
 
 `budget OUT.pkl [--json J]` is the assisted client's error budget: the replay with one input at a time replaced by
 its truth (the simulator's noise-free range error as the map, the true heading, both) and with a map made of every
