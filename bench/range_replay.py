@@ -31,7 +31,8 @@ the stated sigma. `--amplitudes 0.25 0.5 0.75 1 1.25` replays the detour mean wi
 Run: PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py capture warehouse-long 1 OUT.pkl \
          --max-sim-s 2400 [--no-occupancy]
      PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py replay OUT.pkl [--check] [--json J]
-         [--no-occupancy] [--detour-blur N] [--map-gradient off|jacobian|input] [--map-spread cells|sigma] [--variants V ...]
+         [--no-occupancy] [--detour-blur N] [--map-gradient off|jacobian|input] [--map-spread cells|sigma]
+         [--variants V ...]
      PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py budget OUT.pkl [--json J]
          [--clients C ...] [--variants V ...] [--no-map-error] [--amplitudes A ...]
 """

@@ -168,8 +168,9 @@ class RangeLocalizer:
               correction_length: float = math.inf, correction_grad: tuple[float, float] = (0.0, 0.0),
               correction_spread: float = 0.0) -> None:
         """One range r (3-D: dz is the beacon's height above the receiver) with its noise variance; a map's
-        correction with its variance, the distance over which its error decorrelates (correction_var 0: no map)
-        and its gradient in the position (used as `RangeFilterConfig.map_gradient` says)."""
+        correction with its variance, the distance over which its error decorrelates (correction_var 0: no map),
+        its gradient in the position (used as `RangeFilterConfig.map_gradient` says) and the variance of it a linear
+        model leaves over the position's uncertainty (white, added to R)."""
         if not self.bank:
             self._start_before(t)
         if not self.bank:
