@@ -40,10 +40,19 @@ RANGE_BIAS_DRIFT_S = {"odom_mag_ranges_fast_bias": 3.0}
 RANGE_ODOMETRY_STATES = ("odom_mag_ranges_assisted", "odom_mag_ranges_wheel_errors")
 
 
+# How the assisted variant's range model takes the map's slope (RangeFilterConfig.map_gradient, .map_spread). Measured
+# on replays (docs/localization.md, "The range-error map in the measurement model"): ("input", "sigma") better on
+# all four warehouse-long clients of seeds 1-2, worse by 0.6-0.9 mm on thesis-maze `client` of seeds 1-2; mixed, so
+# off by default.
+ASSISTED_MAP_GRADIENT = ("off", "cells")
+
+
 def range_config(variant: str, base: RangeFilterConfig, wheel_base: float) -> RangeFilterConfig:
     """The RangeFilterConfig of one range variant of a robot with this nominal wheelbase (m)."""
     if variant in RANGE_BIAS_DRIFT_S:
         base = replace(base, bias_drift_time=RANGE_BIAS_DRIFT_S[variant])
+    if RANGE_VARIANTS[variant]:
+        base = replace(base, map_gradient=ASSISTED_MAP_GRADIENT[0], map_spread=ASSISTED_MAP_GRADIENT[1])
     if variant in RANGE_ODOMETRY_STATES:
         base = replace(base, odometry_error_sigmas=odometry_error_sigmas(wheel_base),
                        turn_scrub=turn_scrub(wheel_base), wheel_base=wheel_base)
@@ -218,13 +227,22 @@ class RangeEstimator:
         ox, oy = self.receiver_xy
         c, s = math.cos(yaw), math.sin(yaw)
         rx, ry = c * ox - s * oy, s * ox + c * oy  # receiver offset in the map frame
-        corr, corr_var, length = 0.0, 0.0, math.inf
+        corr, corr_var, length, grad, spread = 0.0, 0.0, math.inf, (0.0, 0.0), 0.0
+        cfg = self.filter.config
         if self.error_map is not None:
-            corr, corr_var, length = self.error_map.correction(str(beacon_id), x + rx, y + ry)
+            if cfg.map_gradient != "off" and cfg.map_spread == "sigma":
+                got = self.error_map.correction_spread(str(beacon_id), x + rx, y + ry, now[1][:2, :2])
+                if got is not None:
+                    corr, corr_var, length, grad, spread = got
+            else:
+                corr, corr_var, length = self.error_map.correction(str(beacon_id), x + rx, y + ry)
+                if corr_var > 0.0 and cfg.map_gradient != "off":
+                    grad = self.error_map.correction_gradient(str(beacon_id), x + rx, y + ry)
         self.ranges.append((t, beacon_id, r, corr, corr_var))
-        # the filter's position is base_link's: a beacon moved by -offset is at the same range from it
+        # the filter's position is base_link's: a beacon moved by -offset is at the same range from it (and the
+        # correction's gradient in the receiver's position is the one in base_link's at a fixed heading)
         self.filter.range(t, str(beacon_id), b.x - rx, b.y - ry, r, var, corr, corr_var, b.z - self.receiver_z,
-                          length)
+                          length, grad, spread)
 
     def pose_at(self, t: float) -> PoseEstimate:
         (x, y, yaw), P = self.filter.pose()
