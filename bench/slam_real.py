@@ -59,7 +59,7 @@ def bench_log(gz: Path, work: Path, seed: int, with_judge: bool = False) -> dict
     log, ref = work / f"{name}.log", work / f"{name}.ref.csv"
     subprocess.run([sys.executable, str(TOOL), "degrade", str(gz), str(log), str(ref), "--seed", str(seed)],
                    check=True)
-    slam, ms, cpu, _ = run_log(log)
+    slam, ms, cpu, _, refine_cpu = run_log(log)
     ref_rows = np.loadtxt(ref, delimiter=",", skiprows=1, ndmin=2)
     traj_rows = slam.trajectory(corrected=True)
     odo_rows = np.array([[float(v) for v in ln.split()[1:4]] + [float(ln.split()[7])]
@@ -95,6 +95,7 @@ def bench_log(gz: Path, work: Path, seed: int, with_judge: bool = False) -> dict
         "cpu_ms_per_scan_median": round(float(np.median(cpu_a)), 2),
         "cpu_ms_per_scan_p95": round(float(np.percentile(cpu_a, 95)), 2),
         "cpu_ms_per_scan_max": round(float(cpu_a.max()), 1),
+        "closure_refinement_cpu_s": round(refine_cpu, 2),  # once, after the last scan (Slam.refine_closures)
         "loop_closures_accepted": slam.loop_closures_accepted,
         "loop_closures_rejected": slam.loop_closures_rejected,
         "matches_rejected": slam.rejections,

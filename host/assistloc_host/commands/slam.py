@@ -52,9 +52,10 @@ def _out_dir(out: Path) -> str | None:
 
 
 def run_log(path: Path, resolution: float = 0.05, max_range: float = 20.0,
-            loop_closure: bool = True) -> tuple[Slam | None, list[float], list[float], CarmenLog]:
+            loop_closure: bool = True) -> tuple[Slam | None, list[float], list[float], CarmenLog, float]:
     """SLAM over a CARMEN log; returns the Slam (None without laser lines), the wall and CPU milliseconds each
-    scan took (on a shared machine the CPU time is the fairer figure) and the log as read (its stamp check)."""
+    scan took (on a shared machine the CPU time is the fairer figure), the log as read (its stamp check) and the
+    CPU seconds of the closures' refinement after the last scan (Slam.refine_closures; 0 without loop closure)."""
     slam: Slam | None = None
     ms: list[float] = []
     cpu: list[float] = []
@@ -70,7 +71,12 @@ def run_log(path: Path, resolution: float = 0.05, max_range: float = 20.0,
         slam.process(rec.t, Scan(rec.angles, rec.ranges), rec.odom_pose)
         ms.append((time.perf_counter() - t0) * 1e3)
         cpu.append((time.process_time() - c0) * 1e3)
-    return slam, ms, cpu, log
+    refine_cpu = 0.0
+    if slam is not None and loop_closure:
+        c0 = time.process_time()
+        slam.refine_closures()
+        refine_cpu = time.process_time() - c0
+    return slam, ms, cpu, log, refine_cpu
 
 
 def run(args: argparse.Namespace) -> int:
@@ -81,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"assistloc slam: --out {args.out} exists and is not a folder", file=sys.stderr)
         return 2
     try:
-        slam, ms, _, log = run_log(args.carmen, args.resolution, args.max_range, not args.no_loop_closure)
+        slam, ms, _, log, refine_cpu = run_log(args.carmen, args.resolution, args.max_range, not args.no_loop_closure)
     except (CarmenFormatError, MapTooLargeError) as exc:
         print(f"assistloc slam: {exc}", file=sys.stderr)
         return 2
@@ -105,7 +111,8 @@ def run(args: argparse.Namespace) -> int:
     write_tum(args.out / "trajectory.tum", traj, retimed)
     consistent, detail = slam.consistency()
     verification = slam.verification()
-    summary = (f"{scans} scans, {len(slam.keyframes)} keyframes, {slam.loop_closures_accepted} loop closures, "
+    summary = (f"{scans} scans, {len(slam.keyframes)} keyframes, {slam.loop_closures_accepted} loop closures "
+               f"(refined after the last scan in {refine_cpu:.1f} s CPU), "
                f"{slam.rejections} matches rejected against odometry -> {args.out}")
     lines = [f"log: {args.carmen}", summary, detail, verification.message()]
     stamps = log.stamp_warning()

@@ -1021,3 +1021,87 @@ class Slam:
         """Complete a pose-graph update still under way (trajectory, grid and consistency call it)."""
         while self._update is not None:
             self._advance_update(1 << 30, 1 << 30)
+
+    def refine_closures(self, max_passes: int = 3) -> int:
+        """Once, after the last scan: every closure re-matched on the optimised graph, then the graph solved again,
+        pass after pass while a closure still moves (at most max_passes); returns the passes run.
+
+        Online a closure is matched against its submap as the submap's keyframes stood when it was found (online
+        poses, before the closures that came later) and is tied to the keyframe its scan landed on most. Here the
+        scan is matched again (Gauss-Newton from the graph's pose, no prior) against a map centred on that tie
+        keyframe: the keyframes within half a submap of it along the chain, at their optimised poses, none within
+        loop_min_gap keyframes of the scan (not its own pass). It passes the checks a closure passes online (score,
+        overlap, sigma) and must agree with the closure it replaces (the difference of both implied poses within
+        the matcher's chi-square gate of their summed covariances), else the closure stays as it is; the new
+        edge is tied to the map keyframe the scan lands on most, with the match's covariance. The map the grid
+        holds is rebuilt from the new nodes when it is next asked for."""
+        self.finish()
+        if not self._loop_edges:
+            return 0
+        passes = 0
+        for passes in range(1, max_passes + 1):
+            moved = [self._refine_closure(e) for e in self._loop_edges]
+            if not any(moved):
+                break
+            self.graph.optimize(10)
+            self._solutions += 1
+            self._graph_version += 1
+        self._grid = self._grid.empty_like()
+        self._pending = list(range(len(self.graph.nodes)))
+        return passes
+
+    def _refine_closure(self, e: int, tol: float = 1e-3) -> bool:
+        """Closure edge e re-matched on the optimised graph (refine_closures); True if it moved by more than tol
+        (m, rad) or was re-tied."""
+        cfg, g = self.config, self.graph
+        if g.scales[e] < cfg.loop_reject_scale:  # switched off: not part of the map, so nothing to refine it on
+            return False
+        k, j, z, om = g.edges[e]
+        half = cfg.submap_keyframes // 2
+        near = [m for m in range(max(0, k - half), min(len(self.keyframes), k + half + 1))
+                if abs(m - j) >= cfg.loop_min_gap]
+        if k not in near:
+            return False
+        base = g.nodes[k]
+        poses = [relative(base, g.nodes[m]) for m in near]
+        grid = OccupancyGrid(cfg.resolution)
+        self._integrate_many(grid, poses, [self.keyframes[m] for m in near])
+        fields = grid.likelihood_fields(cfg.levels)
+        pts = self._match_points(self.keyframes[j].points.astype(float))
+        # The prior: the closure as found, give or take what the online submap's drawing of this stretch of chain
+        # may have been off by (the chain covariance across the window, here in keyframe k's frame): the scan moves
+        # the closure only as far as its fit to the optimised map outweighs that, not along a corridor it cannot
+        # hold.
+        c, s = math.cos(base[2]), math.sin(base[2])
+        to_k = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        c, s = math.cos(z[2]), math.sin(z[2])
+        from_j = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        drawing = to_k @ self._chain_covariance(near[0], near[-1]) @ to_k.T
+        prior_info = np.linalg.inv(from_j @ np.linalg.inv(om) @ from_j.T + drawing)
+        rel, _ = gauss_newton(fields, pts, z, cfg.matcher, prior=z, prior_info=prior_info)
+        sc, overlap = score_overlap(fields[0], pts, rel)
+        if sc < cfg.loop_min_score or overlap < cfg.loop_min_overlap:
+            return False
+        try:
+            cov = np.linalg.inv(scan_information(fields[1], pts, rel, cfg.matcher))
+        except np.linalg.LinAlgError:
+            return False
+        if not np.all(np.isfinite(cov)) or math.sqrt(max(np.linalg.eigvalsh(cov[:2, :2]))) > cfg.loop_max_sigma:
+            return False
+        hits = [transform_points(p, self.keyframes[m].points[self.keyframes[m].mapped].astype(float))
+                for p, m in zip(poses, near)]
+        n = supporting_keyframe(transform_points(rel, pts), hits, 2 * cfg.resolution)
+        tie, z_new = near[n], relative(poses[n], rel)
+        floor = np.diag([cfg.edge_sigma_xy ** 2, cfg.edge_sigma_xy ** 2, cfg.edge_sigma_yaw ** 2])
+        info = np.linalg.inv(edge_covariance(edge_covariance(cov, poses[n][2]), z_new[2]) + floor)
+        # Both as j's pose in the map frame, their covariances there (each edge's is in j's frame), plus what the
+        # online submap's drawing of this stretch of chain may have been off by: the error the refinement is for.
+        was, now = compose(g.nodes[k], z), compose(g.nodes[tie], z_new)
+        c, s = math.cos(now[2]), math.sin(now[2])
+        rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        cov_both = rot @ (np.linalg.inv(om) + np.linalg.inv(info)) @ rot.T + self._chain_covariance(near[0], near[-1])
+        if mahalanobis2(now - was, cov_both) > cfg.matcher.gate_chi2:
+            return False
+        d = relative(compose(g.nodes[tie], z_new), compose(g.nodes[k], z))
+        g.replace_edge(e, tie, z_new, info)
+        return tie != k or max(abs(d[0]), abs(d[1]), abs(wrap(d[2]))) > tol

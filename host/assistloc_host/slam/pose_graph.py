@@ -67,6 +67,22 @@ class PoseGraph:
         self.scales = np.append(self.scales, 1.0)
         return len(self.edges) - 1
 
+    def replace_edge(self, e: int, i: int, z, information) -> None:
+        """Edge e (i', j) replaced by (i, j, z, information), its robustness kept: a refined measurement, possibly
+        re-tied to another node; not while a solve is under way (it measures the edges it began with)."""
+        if self.solving:
+            raise RuntimeError("replace_edge during a solve: apply or finish it first")
+        j = self.edges[e][1]
+        if not 0 <= i < len(self.nodes) or i == j:
+            raise ValueError(f"edge ({i}, {j}) needs two distinct existing nodes (have {len(self.nodes)})")
+        self.edges[e] = (i, j, np.asarray(z, float), np.asarray(information, float))
+        if e < len(self._ii):  # the cached arrays hold it: update them in place
+            self._ii[e], self._z[e], self._om[e] = i, self.edges[e][2], self.edges[e][3]
+        if e < len(self._cov):
+            self._cov[e] = np.linalg.inv(self.edges[e][3])
+        self._turns = (-1, np.zeros(0), np.zeros(0))
+        self._pat = None  # the sparsity may have changed
+
     def edge_chi2(self) -> np.ndarray:
         """χ² of every edge at the current nodes, unscaled."""
         if not self.edges:
