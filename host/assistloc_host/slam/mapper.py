@@ -1023,18 +1023,20 @@ class Slam:
             self._advance_update(1 << 30, 1 << 30)
 
     def refine_closures(self, max_passes: int = 3) -> int:
-        """Once, after the last scan: every closure re-matched on the optimised graph, then the graph solved again,
-        pass after pass while a closure still moves (at most max_passes); returns the passes run.
+        """Once, after the last scan: every closure the back end keeps re-matched on the optimised graph, then the
+        graph solved again, pass after pass while a closure still moves (at most max_passes); returns the passes run.
 
         Online a closure is matched against its submap as the submap's keyframes stood when it was found (online
-        poses, before the closures that came later) and is tied to the keyframe its scan landed on most. Here the
-        scan is matched again (Gauss-Newton from the graph's pose, no prior) against a map centred on that tie
-        keyframe: the keyframes within half a submap of it along the chain, at their optimised poses, none within
-        loop_min_gap keyframes of the scan (not its own pass). It passes the checks a closure passes online (score,
-        overlap, sigma) and must agree with the closure it replaces (the difference of both implied poses within
-        the matcher's chi-square gate of their summed covariances), else the closure stays as it is; the new
-        edge is tied to the map keyframe the scan lands on most, with the match's covariance. The map the grid
-        holds is rebuilt from the new nodes when it is next asked for."""
+        poses, before the closures that came later) and tied to the keyframe its scan landed on most. Here the scan
+        is matched again against a map centred on that tie keyframe: the keyframes within half a submap of it along
+        the chain, at their optimised poses, none within loop_min_gap keyframes of the scan (not its own pass); by
+        Gauss-Newton with the closure as found for a prior, as uncertain as its covariance plus the chain covariance
+        across those keyframes (what the online drawing of them may have been off by). It must pass the checks a
+        closure passes online (score, overlap, sigma) and stay within the matcher's chi-square gate of the closure
+        it replaces (their covariances and that chain covariance summed), else the closure stays as it is; the new
+        edge is tied to the map keyframe the scan lands on most, with the match's own covariance. The map the grid
+        holds is rebuilt from the new nodes when it is next asked for (docs/slam.md, "Closures refined on the
+        optimised graph")."""
         self.finish()
         if not self._loop_edges:
             return 0
@@ -1068,10 +1070,8 @@ class Slam:
         self._integrate_many(grid, poses, [self.keyframes[m] for m in near])
         fields = grid.likelihood_fields(cfg.levels)
         pts = self._match_points(self.keyframes[j].points.astype(float))
-        # The prior: the closure as found, give or take what the online submap's drawing of this stretch of chain
-        # may have been off by (the chain covariance across the window, here in keyframe k's frame): the scan moves
-        # the closure only as far as its fit to the optimised map outweighs that, not along a corridor it cannot
-        # hold.
+        # The prior in keyframe k's frame: the scan moves the closure only as far as its fit to the optimised map
+        # outweighs the closure's and the drawing's uncertainty, not along a corridor it cannot hold.
         c, s = math.cos(base[2]), math.sin(base[2])
         to_k = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
         c, s = math.cos(z[2]), math.sin(z[2])
@@ -1094,8 +1094,7 @@ class Slam:
         tie, z_new = near[n], relative(poses[n], rel)
         floor = np.diag([cfg.edge_sigma_xy ** 2, cfg.edge_sigma_xy ** 2, cfg.edge_sigma_yaw ** 2])
         info = np.linalg.inv(edge_covariance(edge_covariance(cov, poses[n][2]), z_new[2]) + floor)
-        # Both as j's pose in the map frame, their covariances there (each edge's is in j's frame), plus what the
-        # online submap's drawing of this stretch of chain may have been off by: the error the refinement is for.
+        # Both as j's pose in the map frame, their covariances there (each edge's is in j's frame), plus the drawing's.
         was, now = compose(g.nodes[k], z), compose(g.nodes[tie], z_new)
         c, s = math.cos(now[2]), math.sin(now[2])
         rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
