@@ -54,12 +54,12 @@ def by_scan_index(rows: np.ndarray) -> np.ndarray:
     return out
 
 
-def bench_log(gz: Path, work: Path, seed: int, with_judge: bool = False) -> dict:
+def bench_log(gz: Path, work: Path, seed: int, with_judge: bool = False, refine_closures: bool = False) -> dict:
     name = gz.name.removesuffix(".log.gz").removesuffix("-corrected")
     log, ref = work / f"{name}.log", work / f"{name}.ref.csv"
     subprocess.run([sys.executable, str(TOOL), "degrade", str(gz), str(log), str(ref), "--seed", str(seed)],
                    check=True)
-    slam, ms, cpu, _, refine_cpu = run_log(log)
+    slam, ms, cpu, _, refine_cpu = run_log(log, refine_closures=refine_closures)
     ref_rows = np.loadtxt(ref, delimiter=",", skiprows=1, ndmin=2)
     traj_rows = slam.trajectory(corrected=True)
     odo_rows = np.array([[float(v) for v in ln.split()[1:4]] + [float(ln.split()[7])]
@@ -114,6 +114,8 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--only", action="append", help="log name prefix to run (default: every log)")
     ap.add_argument("--judge", action="store_true", help="also compare with pairwise ICP (minutes per log)")
+    ap.add_argument("--refine-closures", action="store_true",
+                    help="refine the closures on the optimised graph after the last scan (assistloc slam's option)")
     ap.add_argument("--data", type=Path, default=DATA,
                     help="folder of corrected CARMEN logs (*.log.gz) to run (default: ../shared/data/carmen)")
     args = ap.parse_args()
@@ -125,7 +127,7 @@ def main() -> int:
     results = []
     with tempfile.TemporaryDirectory() as tmp:
         for gz in logs:
-            r = bench_log(gz, Path(tmp), args.seed, args.judge)
+            r = bench_log(gz, Path(tmp), args.seed, args.judge, args.refine_closures)
             results.append(r)
             print(json.dumps(r))
     out = {"machine": platform.processor() or platform.machine(), "seed": args.seed, "logs": results}

@@ -121,6 +121,31 @@ def test_command_writes_map_and_trajectory(tmp_path: Path, capsys) -> None:
     assert "loop closures kept" in log_text and "WARNING" not in log_text
 
 
+def test_refine_closures_is_asked_for_and_then_refines_the_written_trajectory(tmp_path: Path, capsys,
+                                                                             monkeypatch) -> None:
+    """`--refine-closures` runs Slam.refine_closures after the last scan, before the trajectory is written (it is
+    measured mixed on the validation logs, so it is off by default and the plain command never calls it)."""
+    from assistloc_host.slam.mapper import Slam
+    log = tmp_path / "run.log"
+    times, truth = write_log(log, World.from_csv(MAZE_CSV))
+    calls: list[int] = []
+    real = Slam.refine_closures
+
+    def counted(self, *args, **kwargs):
+        calls.append(len(self.graph.edges))
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(Slam, "refine_closures", counted)
+    assert main(["slam", "--carmen", str(log), "--out", str(tmp_path / "plain")]) == 0
+    assert calls == [] and "refined" not in capsys.readouterr().out
+    out = tmp_path / "refined"
+    assert main(["slam", "--carmen", str(log), "--out", str(out), "--refine-closures"]) == 0
+    assert len(calls) == 1 and "refined after the last scan in" in capsys.readouterr().out
+    rows = np.loadtxt(out / "trajectory.csv", delimiter=",", skiprows=1)
+    err = np.hypot(rows[:, 1] - truth[:, 0], rows[:, 2] - truth[:, 1])
+    assert len(rows) == len(times) and np.sqrt(np.mean(err ** 2)) < 0.05
+
+
 def test_inconsistent_graph_is_said_in_output_and_log(tmp_path: Path, capsys, monkeypatch) -> None:
     """The command's side of the consistency check: a graph whose closures disagree is reported on stderr and in
     slam.log, and the map is still written (flagged, not silently)."""

@@ -29,6 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-range", type=float, default=20.0,
                         help="readings at or beyond this are no returns (m, default 20)")
     parser.add_argument("--no-loop-closure", action="store_true", help="scan-to-map matching only")
+    parser.add_argument("--refine-closures", action="store_true",
+                        help="re-match every closure on the optimised graph after the last scan (measured mixed on "
+                             "the validation logs, docs/slam.md: off by default)")
 
 
 def write_tum(path: Path, traj: np.ndarray, comment: str | None = None) -> None:
@@ -51,11 +54,11 @@ def _out_dir(out: Path) -> str | None:
     return None
 
 
-def run_log(path: Path, resolution: float = 0.05, max_range: float = 20.0,
-            loop_closure: bool = True) -> tuple[Slam | None, list[float], list[float], CarmenLog, float]:
+def run_log(path: Path, resolution: float = 0.05, max_range: float = 20.0, loop_closure: bool = True,
+            refine_closures: bool = False) -> tuple[Slam | None, list[float], list[float], CarmenLog, float]:
     """SLAM over a CARMEN log; returns the Slam (None without laser lines), the wall and CPU milliseconds each
     scan took (on a shared machine the CPU time is the fairer figure), the log as read (its stamp check) and the
-    CPU seconds of the closures' refinement after the last scan (Slam.refine_closures; 0 without loop closure)."""
+    CPU seconds of the closures' refinement after the last scan (Slam.refine_closures; 0 when not asked for)."""
     slam: Slam | None = None
     ms: list[float] = []
     cpu: list[float] = []
@@ -72,7 +75,7 @@ def run_log(path: Path, resolution: float = 0.05, max_range: float = 20.0,
         ms.append((time.perf_counter() - t0) * 1e3)
         cpu.append((time.process_time() - c0) * 1e3)
     refine_cpu = 0.0
-    if slam is not None and loop_closure:
+    if slam is not None and loop_closure and refine_closures:
         c0 = time.process_time()
         slam.refine_closures()
         refine_cpu = time.process_time() - c0
@@ -87,7 +90,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"assistloc slam: --out {args.out} exists and is not a folder", file=sys.stderr)
         return 2
     try:
-        slam, ms, _, log, refine_cpu = run_log(args.carmen, args.resolution, args.max_range, not args.no_loop_closure)
+        slam, ms, _, log, refine_cpu = run_log(args.carmen, args.resolution, args.max_range, not args.no_loop_closure,
+                                               args.refine_closures)
     except (CarmenFormatError, MapTooLargeError) as exc:
         print(f"assistloc slam: {exc}", file=sys.stderr)
         return 2
@@ -111,9 +115,9 @@ def run(args: argparse.Namespace) -> int:
     write_tum(args.out / "trajectory.tum", traj, retimed)
     consistent, detail = slam.consistency()
     verification = slam.verification()
-    summary = (f"{scans} scans, {len(slam.keyframes)} keyframes, {slam.loop_closures_accepted} loop closures "
-               f"(refined after the last scan in {refine_cpu:.1f} s CPU), "
-               f"{slam.rejections} matches rejected against odometry -> {args.out}")
+    refined = f" (refined after the last scan in {refine_cpu:.1f} s CPU)" if args.refine_closures else ""
+    summary = (f"{scans} scans, {len(slam.keyframes)} keyframes, {slam.loop_closures_accepted} loop closures"
+               f"{refined}, {slam.rejections} matches rejected against odometry -> {args.out}")
     lines = [f"log: {args.carmen}", summary, detail, verification.message()]
     stamps = log.stamp_warning()
     if stamps:
