@@ -4,7 +4,12 @@ those made from scratch, and no level is recomputed over the whole grid (that to
 
 from __future__ import annotations
 
+import os
+import tracemalloc
+from pathlib import Path
+
 import numpy as np
+import pytest
 
 from assistloc_host.slam.grid import LikelihoodField, OccupancyGrid
 from test_slam_hot_path import scan_hits
@@ -55,3 +60,70 @@ def test_growth_of_a_large_grid_carries_its_fields_without_recomputing_them(monk
         offsets.update(int(p) % 4 for p in np.rint((origin - g.origin) / res).astype(int) if p)
         assert_fields_made_anew(g, f"grown {k}")
     assert {1, 2, 3} <= offsets  # pads misaligned with the coarse levels' blocks, every way
+
+
+def grown_on_every_side(g: OccupancyGrid, forget_room: bool) -> list[int]:
+    """g grown 84 cells (4.2 m: pads that keep every level's blocks) on each side in turn, a scan integrated and
+    the fields made after each growth; with forget_room the grid's buffers are dropped before each growth (every
+    growth then allocates and copies, as before buffers had room). Returns the peak bytes allocated by each."""
+    peaks = []
+    res = g.resolution
+    for k in range(4):
+        rows, cols = g.shape
+        x1, y1 = g.origin + np.array([cols, rows]) * res
+        box = [-1.0, -1.0, 1.0, 1.0]
+        box[k] = [*g.origin, x1, y1][k] + 3.5 * res * (1 if k > 1 else -1)
+        if forget_room:
+            g._room.clear()
+        tracemalloc.start()
+        try:
+            g.ensure_contains(*box)
+            peaks.append(tracemalloc.get_traced_memory()[1])
+        finally:
+            tracemalloc.stop()
+        pose = (0.5 * k - 1.0, 0.3, 0.4 * k)
+        g.integrate(pose[:2], scan_hits(pose, seed=k + 20))
+        g.likelihood_fields()
+    return peaks
+
+
+def test_most_growths_move_a_view_instead_of_copying() -> None:
+    """A rebuilt 60 m grid (arrays of 22 MB) with a room mapped, grown on each side by 4.2 m (within the quarter of
+    its extent its buffers leave around it): no growth allocates a twentieth of the arrays (before: a new array of
+    the grown size each), and the log-odds, the known mask and every level are those of growing by copies, to the
+    bit (and those made from scratch)."""
+    def rebuilt() -> OccupancyGrid:
+        g = OccupancyGrid(0.05, size_m=2.0)
+        g.ensure_contains(-30.0, -30.0, 30.0, 30.0)
+        g = g.empty_like()
+        for k, pose in enumerate([(0.0, 0.0, 0.0), (-1.0, 0.5, 0.3)]):
+            g.integrate(pose[:2], scan_hits(pose, seed=k))
+        g.likelihood_fields()
+        return g
+
+    moved, copied = rebuilt(), rebuilt()
+    arrays = moved.logodds.nbytes + moved._known.nbytes + sum(f.field.nbytes for f in moved.likelihood_fields())
+    peaks = grown_on_every_side(moved, forget_room=False)
+    assert max(peaks) < arrays / 20, f"growths allocated {peaks} bytes, arrays of {arrays}"
+    assert min(grown_on_every_side(copied, forget_room=True)) > arrays / 2  # the copying growth, for scale
+    assert np.array_equal(moved.origin, copied.origin) and np.array_equal(moved.logodds, copied.logodds)
+    assert np.array_equal(moved._known, copied._known)
+    for a, b in zip(moved.likelihood_fields(), copied.likelihood_fields(), strict=True):
+        assert np.array_equal(a.field, b.field)
+    assert_fields_made_anew(moved, "moved views")
+
+
+def test_a_rebuilt_grid_touches_no_memory_until_mapped() -> None:
+    """empty_like of a 25 M-cell grid (100 MB of log-odds) leaves its pages unmapped (np.zeros_like wrote every one:
+    60-90 ms on the long-loop logs' rebuild scans)."""
+    statm = Path("/proc/self/statm")
+    if not statm.exists():
+        pytest.skip("resident memory is read from /proc/self/statm (Linux)")
+    g = OccupancyGrid(0.05, size_m=2.0)
+    g.ensure_contains(-125.0, -125.0, 125.0, 125.0)
+    page = os.sysconf("SC_PAGE_SIZE")
+    before = int(statm.read_text().split()[1]) * page
+    fresh = g.empty_like()
+    grown = int(statm.read_text().split()[1]) * page - before
+    assert fresh.shape == g.shape and not fresh.logodds.any()
+    assert grown < g.logodds.nbytes / 10, f"{grown / 1e6:.0f} MB resident for {g.logodds.nbytes / 1e6:.0f} MB"

@@ -95,7 +95,7 @@ def test_integrate_equals_the_sample_by_sample_definition() -> None:
         grew_at += [k] * grew
     assert grew_at[0] == 0 and len(grew_at) < len(poses)  # grown at the first scan, flips tracked at others
     assert (g.logodds == g.clamp).any() and (g.logodds == -g.clamp).any()
-    assert g.logodds.flags.c_contiguous
+    assert g.logodds.strides[1] == g.logodds.itemsize  # rows contiguous: updated through a flat view of them
 
 
 def test_fields_carried_over_growth_equal_fields_made_anew() -> None:

@@ -8,6 +8,10 @@ import numpy as np
 
 _GROW_MARGIN_M = 4.0  # grow by at least this much so growth is rare
 _BATCH_SCANS = 32  # integrate_many samples at most this many scans' rays together (bounded temporaries)
+# A grown array is a view into a buffer with a quarter of its extent spare on each side (2.25 times the cells, only
+# virtual: np.zeros maps a page when first touched, and nothing is written outside the view), so most growths
+# move the view instead of copying what is mapped.
+_SPARE = 4
 # 10⁸ cells: 400 MB of log-odds plus about as much for the likelihood fields; 500 m x 500 m at 5 cm, larger than any
 # building in the public SLAM logs. A pose from a corrupt or diverged input must not make the grid allocate TiB.
 MAX_CELLS = 100_000_000
@@ -51,11 +55,14 @@ class OccupancyGrid:
         # Every cell ever updated lies in this box (None: none), so the log-odds, the known mask and the fields are 0
         # outside it (the fields beyond their reach around it): a growth copies that box, not the grid.
         self._content: tuple[int, int, int, int] | None = None
+        # What a growth left: per array ("logodds", "known", field level k), (the array, its buffer, its first row
+        # and column in it); the buffer is zero outside the array.
+        self._room: dict[str | int, tuple[np.ndarray, np.ndarray, int, int]] = {}
 
     def empty_like(self) -> "OccupancyGrid":
         """An unobserved grid over the same cells (a rebuild that need not grow step by step)."""
         g = OccupancyGrid(self.resolution, size_m=self.resolution)
-        g.logodds = np.zeros_like(self.logodds)
+        g.logodds = g._roomy("logodds", self.shape, self.logodds.dtype)  # with room: its first growth moves a view
         g.origin = self.origin.copy()
         g.l_free, g.l_occ, g.clamp = self.l_free, self.l_occ, self.clamp
         return g
@@ -112,19 +119,47 @@ class OccupancyGrid:
                 f"y {min(ymin, self.origin[1]):.1f}..{max(ymax, y1):.1f} m: more than {MAX_CELLS:,} cells of "
                 f"{res} m (a pose far off the mapped area: corrupt input or a diverged estimate)")
         shape = (rows + bottom + top, cols + left + right)
-        self.logodds = _moved(self.logodds, shape, bottom, left, self._content)
+        self.logodds = self._moved("logodds", self.logodds, shape, bottom, left, self._content)
         self.origin = self.origin - np.array([left * res, bottom * res])
         self.version += 1
         self._grow_fields(bottom, left, rows, cols)
+
+    def _moved(self, key: str | int, a: np.ndarray, shape: tuple[int, int], dr: int, dc: int,
+               box: tuple[int, int, int, int] | None) -> np.ndarray:
+        """a at offset (dr, dc) in zeros of `shape`, a being 0 outside the box (r0, c0, r1, c1; None: all 0): where
+        a is the view a growth left (`_room`) and its buffer holds the new extent, a view of it moved by (dr, dc)
+        (nothing copied); else a view into a new buffer with room around it, only the box copied in."""
+        room = self._room.get(key)
+        if room is not None and room[0] is a:
+            _, buf, r, c = room
+            r, c = r - dr, c - dc
+            if r >= 0 and c >= 0 and r + shape[0] <= buf.shape[0] and c + shape[1] <= buf.shape[1]:
+                out = buf[r:r + shape[0], c:c + shape[1]]
+                self._room[key] = (out, buf, r, c)
+                return out
+        out = self._roomy(key, shape, a.dtype)
+        if box is not None:
+            r0, c0, r1, c1 = box
+            out[r0 + dr:r1 + dr, c0 + dc:c1 + dc] = a[r0:r1, c0:c1]
+        return out
+
+    def _roomy(self, key: str | int, shape: tuple[int, int], dtype) -> np.ndarray:
+        """Zeros of `shape`, a view into a new buffer _SPARE-th of the extent larger on each side (`_room`)."""
+        sr, sc = -(-shape[0] // _SPARE), -(-shape[1] // _SPARE)
+        buf = np.zeros((shape[0] + 2 * sr, shape[1] + 2 * sc), dtype)
+        out = buf[sr:sr + shape[0], sc:sc + shape[1]]
+        self._room[key] = (out, buf, sr, sc)
+        return out
 
     def _grow_fields(self, bottom: int, left: int, rows: int, cols: int) -> None:
         """Carry the fields over a growth that put `bottom` rows below and `left` columns left of the old rows x cols.
 
         Recomputing them over the whole grid took 100-350 ms a growth on a 25 M-cell map, and copying the padded
-        arrays about as much: only the box of updated cells (`_content`, plus the fields' reach) is copied into the
-        new zeros (np.zeros maps its pages lazily) or recomputed. A level whose blocks stay aligned (both pads
-        multiples of its factor) pools the same cells: its field is the old one moved, recomputed along the old
-        border, where occupied cells reach into the new margin; another level is recomputed over the box. Pending
+        arrays about as much: each array is moved (`_moved`: most growths move a view in its buffer, the others copy
+        the box of updated cells, `_content`, plus the fields' reach) or recomputed over that box. A level whose
+        blocks stay aligned (both pads multiples of its factor) pools the same cells: its field is the old one
+        moved, recomputed along the old border, where occupied cells reach into the new margin; another level is
+        recomputed over the box. Pending
         changes (dirty, seen) move with the cells; a blank grid stays blank."""
         old = self._content
         self._dirty, self._seen, self._content = (
@@ -133,18 +168,19 @@ class OccupancyGrid:
         if self._dirty == "all" or self._fields is None:
             return
         shape = self.logodds.shape
-        known = self._known = _moved(self._known, shape, bottom, left, old)
+        known = self._known = self._moved("known", self._known, shape, bottom, left, old)
         for k, fld in enumerate(self._fields):
             f = 1 << k
             own = (-(-shape[0] // f), -(-shape[1] // f))
             if bottom % f or left % f:
-                new = self._fields[k] = LikelihoodField(np.zeros(own), fld.cell, self.origin, known, f)
+                new = self._fields[k] = LikelihoodField(self._roomy(k, own, fld.field.dtype), fld.cell, self.origin,
+                                                        known, f)
                 if self._content is not None:
                     new.refresh(self.logodds, *self._content, f)
                 continue
             reach = None if old is None else _reach_box(old, f, fld.field.shape)
-            new = self._fields[k] = LikelihoodField(_moved(fld.field, own, bottom // f, left // f, reach), fld.cell,
-                                                    self.origin, known, f)
+            new = self._fields[k] = LikelihoodField(self._moved(k, fld.field, own, bottom // f, left // f, reach),
+                                                    fld.cell, self.origin, known, f)
             if old is None:
                 continue
             (r0, c0, r1, c1), b1, a1 = self._content, bottom + rows, left + cols
@@ -184,7 +220,7 @@ class OccupancyGrid:
 
     def _integrate_fitting(self, todo: list) -> None:
         """integrate() of scans ((sx, sy), endpoints, box) the grid already holds."""
-        if not self.logodds.flags.c_contiguous:  # updated through a flat view below
+        if self.logodds.strides[1] != self.logodds.itemsize:  # updated through a flat view below
             self.logodds = np.ascontiguousarray(self.logodds)
         res = self.resolution
         counts = np.array([len(t[1]) for t in todo])
@@ -221,7 +257,8 @@ class OccupancyGrid:
         (hc0, hr0), (hc1, hr1) = hc.min(axis=0), hc.max(axis=0)
         c0, r0 = fx.min(initial=hc0), fy.min(initial=hr0)
         c1, r1 = fx.max(initial=hc1) + 1, fy.max(initial=hr1) + 1
-        width, full_width = c1 - c0, self.logodds.shape[1]
+        width = c1 - c0
+        flat, full_width = _flat(self.logodds)
         # Window masks keep one update per cell; the touched cells are then addressed by flat index into the grid.
         hit_cells = (hc[:, 1] - r0) * width + (hc[:, 0] - c0)
         hit = np.zeros((r1 - r0) * width, bool)
@@ -234,7 +271,7 @@ class OccupancyGrid:
         free[fy] = True
         free[hit_cells] = False
         # Only the touched cells change (the others are within the clamp already), so the window is not swept.
-        flipped = [_add_clamped(self.logodds.reshape(-1), np.flatnonzero(mask), width, full_width,
+        flipped = [_add_clamped(flat, np.flatnonzero(mask), width, full_width,
                                 r0 * full_width + c0, value, self.clamp)
                    for mask, value in ((free, self.l_free), (hit, self.l_occ))]
         self.version += 1
@@ -256,9 +293,9 @@ class OccupancyGrid:
         keyframes cover, not the whole building.
         """
         if self._fields is None and self._dirty != "all":  # blank so far: a fresh grid being rebuilt near the robot
-            self._known = np.zeros(self.shape, bool)
+            self._known = self._roomy("known", self.shape, bool)
             rows, cols = self.shape
-            self._fields = [LikelihoodField(np.zeros((-(-rows // (1 << k)), -(-cols // (1 << k)))),
+            self._fields = [LikelihoodField(self._roomy(k, (-(-rows // (1 << k)), -(-cols // (1 << k))), float),
                                             self.resolution * (1 << k), self.origin, self._known, 1 << k)
                             for k in range(levels)]
         if self._fields is None or len(self._fields) != levels or self._dirty == "all":
@@ -293,7 +330,7 @@ def _free_cells(d: np.ndarray, n: np.ndarray, frac: np.ndarray, sensor: np.ndarr
 def _add_clamped(logodds: np.ndarray, cells: np.ndarray, width: int, full_width: int, base: int, value: float,
                  clamp: float) -> np.ndarray:
     """Add value to the log-odds (the grid, flat) of the given cells, flat indices into a window `width` cells wide
-    whose first cell is at `base` in a grid `full_width` wide, clamped to ±clamp; returns the cells (window indices)
+    whose first cell is at `base` in a grid of rows `full_width` apart, clamped to ±clamp; returns the cells (window indices)
     whose occupancy (log-odds > 0) flipped."""
     at = cells // width
     at *= full_width - width
@@ -316,15 +353,12 @@ def _union(box: tuple[int, int, int, int] | None, other: tuple[int, int, int, in
 _REACH_SIGMAS = 3  # the field is cut to 0 beyond 3 sigma, so a change reaches only that far
 
 
-def _moved(a: np.ndarray, shape: tuple[int, int], dr: int, dc: int, box: tuple[int, int, int, int] | None
-           ) -> np.ndarray:
-    """a at offset (dr, dc) in zeros of `shape`, a being 0 outside the box (r0, c0, r1, c1; None: all 0): only the
-    box is copied, the rest of the new array's pages are left to np.zeros (mapped when first touched)."""
-    out = np.zeros(shape, a.dtype)
-    if box is not None:
-        r0, c0, r1, c1 = box
-        out[r0 + dr:r1 + dr, c0 + dc:c1 + dc] = a[r0:r1, c0:c1]
-    return out
+def _flat(a: np.ndarray) -> tuple[np.ndarray, int]:
+    """A 2-D array whose rows are contiguous (a view into a larger buffer, say) as a 1-D view of its memory from
+    a[0, 0] to a[-1, -1], and its row stride in elements: a[i, j] is flat[i * stride + j]."""
+    stride = a.strides[0] // a.itemsize
+    n = (a.shape[0] - 1) * stride + a.shape[1] if a.size else 0
+    return np.lib.stride_tricks.as_strided(a, shape=(n,), strides=(a.itemsize,)), stride
 
 
 def _reach_box(box: tuple[int, int, int, int], factor: int, shape: tuple[int, int]) -> tuple[int, int, int, int]:
@@ -447,10 +481,13 @@ class LikelihoodField:
 
     def __init__(self, field: np.ndarray, cell: float, origin, known: np.ndarray | None = None,
                  factor: int = 1) -> None:
-        self.field = np.ascontiguousarray(field)  # sample() reads it by flat index
+        # sample() reads it by flat index: its rows must be contiguous (a view into a grown grid's buffer is)
+        self.field = field if field.strides[1] == field.itemsize else np.ascontiguousarray(field)
+        self._flat_field = _flat(self.field)
         self.cell = cell
         self.origin = np.asarray(origin, float)
         self.known = known
+        self._flat_known = None if known is None else _flat(known)
         self.known_cell = cell / factor
 
     @classmethod
@@ -498,9 +535,9 @@ class LikelihoodField:
         i = np.floor(dy / self.known_cell).astype(np.int64)
         rows, cols = self.known.shape
         ok = (j >= 0) & (i >= 0) & (j < cols) & (i < rows)
-        i *= cols
+        known, stride = self._flat_known
+        i *= stride
         i += j  # flat index
-        known = self.known.ravel()
         if ok.all():
             return known[i]
         out = np.zeros(len(dx), bool)
@@ -517,12 +554,12 @@ class LikelihoodField:
         rows, cols = self.field.shape
         ok = (j >= 0) & (i >= 0) & (j < cols - 1) & (i < rows - 1)
         inside = bool(ok.all())
-        at = i * cols + j  # flat index of the lower-left neighbour (the field is C-contiguous)
+        f, stride = self._flat_field
+        at = i * stride + j  # flat index of the lower-left neighbour
         if not inside:
             at[~ok] = 0
-        f = self.field.ravel()
         m00, m01 = f[at], f[at + 1]
-        at += cols
+        at += stride
         m10, m11 = f[at], f[at + 1]
         gu, gv = 1 - fu, 1 - fv
         val = gv * (gu * m00 + fu * m01) + fv * (gu * m10 + fu * m11)

@@ -146,22 +146,31 @@ def correlative_search(field: LikelihoodField, pts: np.ndarray, center: np.ndarr
     dth = math.atan2(cell, rmax)
     n_th = int(math.ceil(half_yaw / dth))
     k = int(math.ceil(half_xy / cell))
-    f = np.pad(field.field, k + 1)
+    rows, cols = field.field.shape
     offs = np.arange(-k, k + 1)
     thetas = center[2] + dth * np.arange(-n_th, n_th + 1)
-    volume = np.zeros((len(thetas), 2 * k + 1, 2 * k + 1))
-    flat, width = f.ravel(), f.shape[1]
-    window = offs[:, None] * width + offs[None, :]  # the window's cells as flat offsets in f
-    for n, th in enumerate(thetas):
+    cells = []  # per rotation, the (row, col) of the points counted: those at most a cell outside the field
+    for th in thetas:
         c, s = math.cos(th), math.sin(th)
         wx = center[0] + c * pts[:, 0] - s * pts[:, 1]
         wy = center[1] + s * pts[:, 0] + c * pts[:, 1]
-        j = np.floor((wx - field.origin[0]) / cell).astype(np.int64) + k + 1
-        i = np.floor((wy - field.origin[1]) / cell).astype(np.int64) + k + 1
-        inside = (j - k >= 0) & (i - k >= 0) & (j + k < f.shape[1]) & (i + k < f.shape[0])
-        j, i = j[inside], i[inside]
-        if len(j):
-            volume[n] = flat[(i * width + j)[:, None, None] + window[None]].sum(axis=0)
+        j = np.floor((wx - field.origin[0]) / cell).astype(np.int64)
+        i = np.floor((wy - field.origin[1]) / cell).astype(np.int64)
+        inside = (j >= -1) & (i >= -1) & (j <= cols) & (i <= rows)
+        cells.append((i[inside], j[inside]))
+    volume = np.zeros((len(thetas), 2 * k + 1, 2 * k + 1))
+    used = [ij for ij in cells if len(ij[0])]
+    if used:
+        # Only the box the windows read is cut out (zeros beyond the field), not the whole field padded: on a
+        # building-sized map the coarse field is millions of cells and the window a few hundred thousand.
+        i_all, j_all = (np.concatenate(a) for a in zip(*used))
+        r0, c0 = int(i_all.min()) - k, int(j_all.min()) - k
+        f = _cut(field.field, r0, c0, int(i_all.max()) + k + 1, int(j_all.max()) + k + 1)
+        flat, width = f.ravel(), f.shape[1]
+        window = offs[:, None] * width + offs[None, :]  # the window's cells as flat offsets in f
+        for n, (i, j) in enumerate(cells):
+            if len(j):
+                volume[n] = flat[((i - r0) * width + (j - c0))[:, None, None] + window[None]].sum(axis=0)
     volume /= len(pts)
     b = np.unravel_index(int(np.argmax(volume)), volume.shape)
     best = float(volume[b])
@@ -169,6 +178,16 @@ def correlative_search(field: LikelihoodField, pts: np.ndarray, center: np.ndarr
     runner_up = float(volume[:, far].max()) if far.any() else 0.0
     pose = np.array([center[0] + offs[b[2]] * cell, center[1] + offs[b[1]] * cell, wrap(thetas[b[0]])])
     return pose, best, runner_up
+
+
+def _cut(a: np.ndarray, r0: int, c0: int, r1: int, c1: int) -> np.ndarray:
+    """a[r0:r1, c0:c1] with the rows and columns beyond a's edges as zeros (the box may reach past them)."""
+    out = np.zeros((r1 - r0, c1 - c0), a.dtype)
+    rows, cols = a.shape
+    a0, b0, a1, b1 = max(r0, 0), max(c0, 0), min(r1, rows), min(c1, cols)
+    if a0 < a1 and b0 < b1:
+        out[a0 - r0:a1 - r0, b0 - c0:b1 - c0] = a[a0:a1, b0:b1]
+    return out
 
 
 class ScanMatcher:
