@@ -129,18 +129,27 @@ class OccupancyGrid:
         """a at offset (dr, dc) in zeros of `shape`, a being 0 outside the box (r0, c0, r1, c1; None: all 0): where
         a is the view a growth left (`_room`) and its buffer holds the new extent, a view of it moved by (dr, dc)
         (nothing copied); else a view into a new buffer with room around it, only the box copied in."""
-        room = self._room.get(key)
-        if room is not None and room[0] is a:
-            _, buf, r, c = room
-            r, c = r - dr, c - dc
-            if r >= 0 and c >= 0 and r + shape[0] <= buf.shape[0] and c + shape[1] <= buf.shape[1]:
-                out = buf[r:r + shape[0], c:c + shape[1]]
-                self._room[key] = (out, buf, r, c)
-                return out
+        out = self._view_moved(key, a, shape, dr, dc)
+        if out is not None:
+            return out
         out = self._roomy(key, shape, a.dtype)
         if box is not None:
             r0, c0, r1, c1 = box
             out[r0 + dr:r1 + dr, c0 + dc:c1 + dc] = a[r0:r1, c0:c1]
+        return out
+
+    def _view_moved(self, key: str | int, a: np.ndarray, shape: tuple[int, int], dr: int, dc: int
+                    ) -> np.ndarray | None:
+        """_moved's view of the buffer a growth left for a, if a is that view and the buffer holds the new extent."""
+        room = self._room.get(key)
+        if room is None or room[0] is not a:
+            return None
+        _, buf, r, c = room
+        r, c = r - dr, c - dc
+        if r < 0 or c < 0 or r + shape[0] > buf.shape[0] or c + shape[1] > buf.shape[1]:
+            return None
+        out = buf[r:r + shape[0], c:c + shape[1]]
+        self._room[key] = (out, buf, r, c)
         return out
 
     def _roomy(self, key: str | int, shape: tuple[int, int], dtype) -> np.ndarray:
@@ -155,12 +164,13 @@ class OccupancyGrid:
         """Carry the fields over a growth that put `bottom` rows below and `left` columns left of the old rows x cols.
 
         Recomputing them over the whole grid took 100-350 ms a growth on a 25 M-cell map, and copying the padded
-        arrays about as much: each array is moved (`_moved`: most growths move a view in its buffer, the others copy
-        the box of updated cells, `_content`, plus the fields' reach) or recomputed over that box. A level whose
-        blocks stay aligned (both pads multiples of its factor) pools the same cells: its field is the old one
-        moved, recomputed along the old border, where occupied cells reach into the new margin; another level is
-        recomputed over the box. Pending
-        changes (dirty, seen) move with the cells; a blank grid stays blank."""
+        arrays about as much, and recomputing a level densely over the box of updated cells (`_content`) 70-120 ms.
+        Most growths now move a view in a buffer with room (`_view_moved`): the log-odds and the known mask, and a
+        level whose blocks stay aligned (both pads multiples of its factor: it pools the same cells), which is then
+        recomputed along the old border only, where occupied cells reach into the new margin. A level that is not
+        aligned (or has no room left) is stamped anew from the occupied cells (`_stamp`: they are few, walls are
+        lines); where the log-odds or the known mask have no room left, the box is copied (`_moved`). Pending changes
+        (dirty, seen) move with the cells; a blank grid stays blank."""
         old = self._content
         self._dirty, self._seen, self._content = (
             box if box is None or box == "all" else (box[0] + bottom, box[1] + left, box[2] + bottom, box[3] + left)
@@ -169,18 +179,19 @@ class OccupancyGrid:
             return
         shape = self.logodds.shape
         known = self._known = self._moved("known", self._known, shape, bottom, left, old)
+        occupied = None
         for k, fld in enumerate(self._fields):
             f = 1 << k
             own = (-(-shape[0] // f), -(-shape[1] // f))
-            if bottom % f or left % f:
+            moved = None if bottom % f or left % f else self._view_moved(k, fld.field, own, bottom // f, left // f)
+            if moved is None:
                 new = self._fields[k] = LikelihoodField(self._roomy(k, own, fld.field.dtype), fld.cell, self.origin,
                                                         known, f)
                 if self._content is not None:
-                    new.refresh(self.logodds, *self._content, f)
+                    occupied = self._occupied_cells() if occupied is None else occupied
+                    _stamp(new.field, *occupied, f)
                 continue
-            reach = None if old is None else _reach_box(old, f, fld.field.shape)
-            new = self._fields[k] = LikelihoodField(self._moved(k, fld.field, own, bottom // f, left // f, reach),
-                                                    fld.cell, self.origin, known, f)
+            new = self._fields[k] = LikelihoodField(moved, fld.cell, self.origin, known, f)
             if old is None:
                 continue
             (r0, c0, r1, c1), b1, a1 = self._content, bottom + rows, left + cols
@@ -188,6 +199,12 @@ class OccupancyGrid:
                         (r0, a1 - 1, r1, a1)):  # the old border where the box meets it
                 if box[0] < box[2] and box[1] < box[3]:
                     new.refresh(self.logodds, *box, f)
+
+    def _occupied_cells(self) -> tuple[np.ndarray, np.ndarray]:
+        """Rows and columns of the occupied cells (all in the content box)."""
+        r0, c0, r1, c1 = self._content
+        i, j = np.divmod(np.flatnonzero(self.logodds[r0:r1, c0:c1] > 0.0), c1 - c0)
+        return i + r0, j + c0
 
     def integrate(self, sensor_xy, endpoints: np.ndarray) -> None:
         """Add one scan: cells along each ray are observed free, end cells occupied (inverse sensor model).
@@ -361,12 +378,6 @@ def _flat(a: np.ndarray) -> tuple[np.ndarray, int]:
     return np.lib.stride_tricks.as_strided(a, shape=(n,), strides=(a.itemsize,)), stride
 
 
-def _reach_box(box: tuple[int, int, int, int], factor: int, shape: tuple[int, int]) -> tuple[int, int, int, int]:
-    """The cells of a level (cells `factor` fine cells wide, `shape` of them) that the field of occupied fine cells
-    within box reaches: the box's blocks and _REACH_SIGMAS cells around them."""
-    r = _REACH_SIGMAS
-    return (max(box[0] // factor - r, 0), max(box[1] // factor - r, 0),
-            min((box[2] - 1) // factor + 1 + r, shape[0]), min((box[3] - 1) // factor + 1 + r, shape[1]))
 
 
 def _pool(occ: np.ndarray, factor: int) -> np.ndarray:
@@ -412,6 +423,25 @@ def _field_of(occ: np.ndarray, cell: float) -> np.ndarray:
     for di, dj, value in zip(*_DISK):
         padded[base + (di * width + dj)] = value
     return padded.reshape(rows + 2 * r, width)[r:r + rows, r:r + cols]
+
+
+def _stamp(field: np.ndarray, i: np.ndarray, j: np.ndarray, factor: int) -> None:
+    """_field_of into `field` (zeros, cells `factor` fine cells wide) from the occupied fine cells (i, j), without
+    a raster of the occupancy: each cell holding one stamps its disk (cut at the field's edges), farthest offsets
+    first, so the values are _field_of's of the max-pooled occupancy, to the bit."""
+    rows, cols = field.shape
+    at = np.unique((i // factor) * cols + j // factor)
+    oi, oj = np.divmod(at, cols)
+    flat, stride = _flat(field)
+    r = _REACH_SIGMAS
+    edge = (oi < r) | (oj < r) | (oi >= rows - r) | (oj >= cols - r)
+    inner = oi[~edge] * stride + oj[~edge]
+    ei, ej = oi[edge], oj[edge]
+    for di, dj, value in zip(*_DISK):
+        flat[inner + (di * stride + dj)] = value
+        ti, tj = ei + di, ej + dj
+        ok = (ti >= 0) & (tj >= 0) & (ti < rows) & (tj < cols)
+        flat[ti[ok] * stride + tj[ok]] = value
 
 
 def _surface_fill(hits: np.ndarray, counts: np.ndarray, res: float, max_gap: float = 0.25
