@@ -168,9 +168,10 @@ class OccupancyGrid:
         Most growths now move a view in a buffer with room (`_view_moved`): the log-odds and the known mask, and a
         level whose blocks stay aligned (both pads multiples of its factor: it pools the same cells), which is then
         recomputed along the old border only, where occupied cells reach into the new margin. A level that is not
-        aligned (or has no room left) is stamped anew from the occupied cells (`_stamp`: they are few, walls are
-        lines); where the log-odds or the known mask have no room left, the box is copied (`_moved`). Pending changes
-        (dirty, seen) move with the cells; a blank grid stays blank."""
+        aligned is stamped anew from the occupied cells (`_stamp`: they are few, walls are lines) into its buffer
+        cleared where it held values (writing to pages not yet mapped costs a fault each: 80 ms on 20 M cells), and
+        a level without room left into new zeros; where the log-odds or the known mask have no room left, the box is
+        copied (`_moved`). Pending changes (dirty, seen) move with the cells; a blank grid stays blank."""
         old = self._content
         self._dirty, self._seen, self._content = (
             box if box is None or box == "all" else (box[0] + bottom, box[1] + left, box[2] + bottom, box[3] + left)
@@ -183,10 +184,14 @@ class OccupancyGrid:
         for k, fld in enumerate(self._fields):
             f = 1 << k
             own = (-(-shape[0] // f), -(-shape[1] // f))
-            moved = None if bottom % f or left % f else self._view_moved(k, fld.field, own, bottom // f, left // f)
-            if moved is None:
-                new = self._fields[k] = LikelihoodField(self._roomy(k, own, fld.field.dtype), fld.cell, self.origin,
-                                                        known, f)
+            moved = self._view_moved(k, fld.field, own, bottom // f, left // f)
+            if moved is None or bottom % f or left % f:
+                if moved is None:
+                    moved = self._roomy(k, own, fld.field.dtype)
+                elif old is not None:  # the same buffer, about where the content was (its pages already mapped)
+                    r0, c0, r1, c1 = _reach_box(old, f, fld.field.shape)
+                    fld.field[r0:r1, c0:c1] = 0.0
+                new = self._fields[k] = LikelihoodField(moved, fld.cell, self.origin, known, f)
                 if self._content is not None:
                     occupied = self._occupied_cells() if occupied is None else occupied
                     _stamp(new.field, *occupied, f)
@@ -380,6 +385,14 @@ def _flat(a: np.ndarray) -> tuple[np.ndarray, int]:
 
 
 
+def _reach_box(box: tuple[int, int, int, int], factor: int, shape: tuple[int, int]) -> tuple[int, int, int, int]:
+    """The cells of a level (cells `factor` fine cells wide, `shape` of them) that the field of occupied fine cells
+    within box reaches: the box's blocks and _REACH_SIGMAS cells around them."""
+    r = _REACH_SIGMAS
+    return (max(box[0] // factor - r, 0), max(box[1] // factor - r, 0),
+            min((box[2] - 1) // factor + 1 + r, shape[0]), min((box[3] - 1) // factor + 1 + r, shape[1]))
+
+
 def _pool(occ: np.ndarray, factor: int) -> np.ndarray:
     """Max-pool a boolean raster by an integer factor (ragged edges padded free): the OR of its factor² strided
     sub-rasters (numpy's any over the two block axes of a reshape is ten times slower)."""
@@ -430,7 +443,9 @@ def _stamp(field: np.ndarray, i: np.ndarray, j: np.ndarray, factor: int) -> None
     a raster of the occupancy: each cell holding one stamps its disk (cut at the field's edges), farthest offsets
     first, so the values are _field_of's of the max-pooled occupancy, to the bit."""
     rows, cols = field.shape
-    at = np.unique((i // factor) * cols + j // factor)
+    at = np.sort((i // factor) * cols + j // factor)
+    if len(at):
+        at = at[np.r_[True, at[1:] != at[:-1]]]  # unique (np.unique: ten times slower here)
     oi, oj = np.divmod(at, cols)
     flat, stride = _flat(field)
     r = _REACH_SIGMAS
