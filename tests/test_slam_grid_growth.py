@@ -62,17 +62,18 @@ def test_growth_of_a_large_grid_carries_its_fields_without_recomputing_them(monk
     assert {1, 2, 3} <= offsets  # pads misaligned with the coarse levels' blocks, every way
 
 
-def grown_on_every_side(g: OccupancyGrid, forget_room: bool) -> list[int]:
-    """g grown 84 cells (4.2 m: pads that keep every level's blocks) on each side in turn, a scan integrated and
-    the fields made after each growth; with forget_room the grid's buffers are dropped before each growth (every
-    growth then allocates and copies, as before buffers had room). Returns the peak bytes allocated by each."""
+def grown_on_every_side(g: OccupancyGrid, forget_room: bool, cells: int = 84) -> list[int]:
+    """g grown `cells` cells (84, 4.2 m: pads that keep every level's blocks) on each side in turn, a scan
+    integrated and the fields made after each growth; with forget_room the grid's buffers are dropped before each
+    growth (every growth then allocates and copies, as before buffers had room). Returns the peak bytes allocated by
+    each."""
     peaks = []
     res = g.resolution
     for k in range(4):
         rows, cols = g.shape
         x1, y1 = g.origin + np.array([cols, rows]) * res
         box = [-1.0, -1.0, 1.0, 1.0]
-        box[k] = [*g.origin, x1, y1][k] + 3.5 * res * (1 if k > 1 else -1)
+        box[k] = [*g.origin, x1, y1][k] + (cells - 80.5) * res * (1 if k > 1 else -1)
         if forget_room:
             g._room.clear()
         tracemalloc.start()
@@ -88,13 +89,14 @@ def grown_on_every_side(g: OccupancyGrid, forget_room: bool) -> list[int]:
 
 
 def test_most_growths_move_a_view_instead_of_copying() -> None:
-    """A rebuilt 60 m grid (arrays of 22 MB) with a room mapped, grown on each side by 4.2 m (within the quarter of
+    """A rebuilt 120 m grid (arrays of 88 MB) with a room mapped, grown on each side by 4.2 m (within the half of
     its extent its buffers leave around it): no growth allocates a twentieth of the arrays (before: a new array of
     the grown size each), and the log-odds, the known mask and every level are those of growing by copies, to the
-    bit (and those made from scratch)."""
+    bit (and those made from scratch); so they are after growths by 83 cells, which misalign the coarse levels
+    (stamped anew in their buffers, cleared first)."""
     def rebuilt() -> OccupancyGrid:
         g = OccupancyGrid(0.05, size_m=2.0)
-        g.ensure_contains(-30.0, -30.0, 30.0, 30.0)
+        g.ensure_contains(-60.0, -60.0, 60.0, 60.0)
         g = g.empty_like()
         for k, pose in enumerate([(0.0, 0.0, 0.0), (-1.0, 0.5, 0.3)]):
             g.integrate(pose[:2], scan_hits(pose, seed=k))
@@ -111,6 +113,12 @@ def test_most_growths_move_a_view_instead_of_copying() -> None:
     for a, b in zip(moved.likelihood_fields(), copied.likelihood_fields(), strict=True):
         assert np.array_equal(a.field, b.field)
     assert_fields_made_anew(moved, "moved views")
+    grown_on_every_side(moved, forget_room=False, cells=83)
+    grown_on_every_side(copied, forget_room=True, cells=83)
+    assert np.array_equal(moved.logodds, copied.logodds) and np.array_equal(moved._known, copied._known)
+    for a, b in zip(moved.likelihood_fields(), copied.likelihood_fields(), strict=True):
+        assert np.array_equal(a.field, b.field)
+    assert_fields_made_anew(moved, "misaligned in the same buffers")
 
 
 def test_a_rebuilt_grid_touches_no_memory_until_mapped() -> None:

@@ -8,10 +8,11 @@ import numpy as np
 
 _GROW_MARGIN_M = 4.0  # grow by at least this much so growth is rare
 _BATCH_SCANS = 32  # integrate_many samples at most this many scans' rays together (bounded temporaries)
-# A grown array is a view into a buffer with a quarter of its extent spare on each side (2.25 times the cells, only
-# virtual: np.zeros maps a page when first touched, and nothing is written outside the view), so most growths
-# move the view instead of copying what is mapped.
-_SPARE = 4
+# A grown array of at least _ROOM_MIN_CELLS is a view into a buffer with up to half its extent spare on each side
+# (up to 4 times the cells, within MAX_CELLS: only virtual, np.zeros maps a page when first touched and nothing is
+# written outside the view), so most growths move the view instead of copying what is mapped. Smaller arrays (a
+# loop-closure submap's) copy in a millisecond and are cached by the hundred: no room.
+_ROOM_MIN_CELLS = 1 << 22
 # 10⁸ cells: 400 MB of log-odds plus about as much for the likelihood fields; 500 m x 500 m at 5 cm, larger than any
 # building in the public SLAM logs. A pose from a corrupt or diverged input must not make the grid allocate TiB.
 MAX_CELLS = 100_000_000
@@ -153,8 +154,11 @@ class OccupancyGrid:
         return out
 
     def _roomy(self, key: str | int, shape: tuple[int, int], dtype) -> np.ndarray:
-        """Zeros of `shape`, a view into a new buffer _SPARE-th of the extent larger on each side (`_room`)."""
-        sr, sc = -(-shape[0] // _SPARE), -(-shape[1] // _SPARE)
+        """Zeros of `shape`, a view into a new buffer with room on each side (`_room`): half the extent, less where
+        the buffer would exceed MAX_CELLS, none below _ROOM_MIN_CELLS (counted in fine cells: level k's are 4^k)."""
+        cells = shape[0] * shape[1] * (1 << 2 * key if isinstance(key, int) else 1)
+        share = 0.0 if cells < _ROOM_MIN_CELLS else min(0.5, (math.sqrt(MAX_CELLS / cells) - 1.0) / 2.0)
+        sr, sc = int(shape[0] * share), int(shape[1] * share)
         buf = np.zeros((shape[0] + 2 * sr, shape[1] + 2 * sc), dtype)
         out = buf[sr:sr + shape[0], sc:sc + shape[1]]
         self._room[key] = (out, buf, sr, sc)
