@@ -89,8 +89,8 @@ def grown_on_every_side(g: OccupancyGrid, forget_room: bool, cells: int = 84) ->
 
 
 def test_most_growths_move_a_view_instead_of_copying() -> None:
-    """A rebuilt 120 m grid (arrays of 88 MB) with a room mapped, grown on each side by 4.2 m (within the half of
-    its extent its buffers leave around it): no growth allocates a twentieth of the arrays (before: a new array of
+    """A rebuilt 120 m grid (arrays of 88 MB) with a room mapped, grown on each side by 4.2 m (within the room its
+    buffers leave around it): no growth allocates a twentieth of the arrays (before: a new array of
     the grown size each), and the log-odds, the known mask and every level are those of growing by copies, to the
     bit (and those made from scratch); so they are after growths by 83 cells, which misalign the coarse levels
     (stamped anew in their buffers, cleared first)."""

@@ -8,10 +8,10 @@ import numpy as np
 
 _GROW_MARGIN_M = 4.0  # grow by at least this much so growth is rare
 _BATCH_SCANS = 32  # integrate_many samples at most this many scans' rays together (bounded temporaries)
-# A grown array of at least _ROOM_MIN_CELLS is a view into a buffer with up to half its extent spare on each side
-# (up to 4 times the cells, within MAX_CELLS: only virtual, np.zeros maps a page when first touched and nothing is
-# written outside the view), so most growths move the view instead of copying what is mapped. Smaller arrays (a
-# loop-closure submap's) copy in a millisecond and are cached by the hundred: no room.
+# A grown array of at least _ROOM_MIN_CELLS is a view into a buffer with room around it (`OccupancyGrid._roomy`:
+# only virtual, np.zeros maps a page when first touched and nothing is written outside the view), so most growths
+# move the view instead of copying what is mapped. Smaller arrays (a loop-closure submap's) copy in a millisecond
+# and are cached by the hundred: no room.
 _ROOM_MIN_CELLS = 1 << 22
 # 10⁸ cells: 400 MB of log-odds plus about as much for the likelihood fields; 500 m x 500 m at 5 cm, larger than any
 # building in the public SLAM logs. A pose from a corrupt or diverged input must not make the grid allocate TiB.
@@ -59,11 +59,13 @@ class OccupancyGrid:
         # What a growth left: per array ("logodds", "known", field level k), (the array, its buffer, its first row
         # and column in it); the buffer is zero outside the array.
         self._room: dict[str | int, tuple[np.ndarray, np.ndarray, int, int]] = {}
+        self._growing = (False, False, False, False)  # the sides (bottom, left, top, right) the last growth grew
 
     def empty_like(self) -> "OccupancyGrid":
         """An unobserved grid over the same cells (a rebuild that need not grow step by step)."""
         g = OccupancyGrid(self.resolution, size_m=self.resolution)
-        g.logodds = g._roomy("logodds", self.shape, self.logodds.dtype)  # with room: its first growth moves a view
+        g._growing = self._growing  # the map grows on where it grew
+        g.logodds = g._roomy("logodds", self.shape, self.logodds.dtype)  # with room: its first growths move a view
         g.origin = self.origin.copy()
         g.l_free, g.l_occ, g.clamp = self.l_free, self.l_occ, self.clamp
         return g
@@ -120,6 +122,7 @@ class OccupancyGrid:
                 f"y {min(ymin, self.origin[1]):.1f}..{max(ymax, y1):.1f} m: more than {MAX_CELLS:,} cells of "
                 f"{res} m (a pose far off the mapped area: corrupt input or a diverged estimate)")
         shape = (rows + bottom + top, cols + left + right)
+        self._growing = (bottom > 0, left > 0, top > 0, right > 0)
         self.logodds = self._moved("logodds", self.logodds, shape, bottom, left, self._content)
         self.origin = self.origin - np.array([left * res, bottom * res])
         self.version += 1
@@ -154,14 +157,22 @@ class OccupancyGrid:
         return out
 
     def _roomy(self, key: str | int, shape: tuple[int, int], dtype) -> np.ndarray:
-        """Zeros of `shape`, a view into a new buffer with room on each side (`_room`): half the extent, less where
-        the buffer would exceed MAX_CELLS, none below _ROOM_MIN_CELLS (counted in fine cells: level k's are 4^k)."""
-        cells = shape[0] * shape[1] * (1 << 2 * key if isinstance(key, int) else 1)
-        share = 0.0 if cells < _ROOM_MIN_CELLS else min(0.5, (math.sqrt(MAX_CELLS / cells) - 1.0) / 2.0)
-        sr, sc = int(shape[0] * share), int(shape[1] * share)
-        buf = np.zeros((shape[0] + 2 * sr, shape[1] + 2 * sc), dtype)
-        out = buf[sr:sr + shape[0], sc:sc + shape[1]]
-        self._room[key] = (out, buf, sr, sc)
+        """Zeros of `shape`, a view into a new buffer with room on each side (`_room`): the extent on a side the
+        last growth grew (a map grows on where it grew: the buffer doubles that way; a rebuilt grid's, where the
+        grid it replaces grew last), a quarter of it on the others, scaled down so the buffer holds at most MAX_CELLS (counted in fine cells:
+        level k's are 4^k); none below _ROOM_MIN_CELLS."""
+        scale = 1 << 2 * key if isinstance(key, int) else 1
+        if shape[0] * shape[1] * scale < _ROOM_MIN_CELLS:
+            share = np.zeros(4)
+        else:
+            share = np.where(self._growing, 1.0, 0.25)
+            fill = MAX_CELLS / (shape[0] * shape[1] * scale)
+            while (1 + share[0] + share[2]) * (1 + share[1] + share[3]) > fill:
+                share *= 0.8
+        b, l, t, r = (int(n * a) for n, a in zip(shape * 2, share))
+        buf = np.zeros((shape[0] + b + t, shape[1] + l + r), dtype)
+        out = buf[b:b + shape[0], l:l + shape[1]]
+        self._room[key] = (out, buf, b, l)
         return out
 
     def _grow_fields(self, bottom: int, left: int, rows: int, cols: int) -> None:
