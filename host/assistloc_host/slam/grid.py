@@ -59,12 +59,12 @@ class OccupancyGrid:
         # What a growth left: per array ("logodds", "known", field level k), (the array, its buffer, its first row
         # and column in it); the buffer is zero outside the array.
         self._room: dict[str | int, tuple[np.ndarray, np.ndarray, int, int]] = {}
-        self._growing = (False, False, False, False)  # the sides (bottom, left, top, right) the last growth grew
+        self._grown = (False, False, False, False)  # the sides (bottom, left, top, right) the map has grown on
 
     def empty_like(self) -> "OccupancyGrid":
         """An unobserved grid over the same cells (a rebuild that need not grow step by step)."""
         g = OccupancyGrid(self.resolution, size_m=self.resolution)
-        g._growing = self._growing  # the map grows on where it grew
+        g._grown = self._grown  # the map grows on where it grew
         g.logodds = g._roomy("logodds", self.shape, self.logodds.dtype)  # with room: its first growths move a view
         g.origin = self.origin.copy()
         g.l_free, g.l_occ, g.clamp = self.l_free, self.l_occ, self.clamp
@@ -122,7 +122,7 @@ class OccupancyGrid:
                 f"y {min(ymin, self.origin[1]):.1f}..{max(ymax, y1):.1f} m: more than {MAX_CELLS:,} cells of "
                 f"{res} m (a pose far off the mapped area: corrupt input or a diverged estimate)")
         shape = (rows + bottom + top, cols + left + right)
-        self._growing = (bottom > 0, left > 0, top > 0, right > 0)
+        self._grown = tuple(a or n > 0 for a, n in zip(self._grown, (bottom, left, top, right)))
         self.logodds = self._moved("logodds", self.logodds, shape, bottom, left, self._content)
         self.origin = self.origin - np.array([left * res, bottom * res])
         self.version += 1
@@ -157,15 +157,15 @@ class OccupancyGrid:
         return out
 
     def _roomy(self, key: str | int, shape: tuple[int, int], dtype) -> np.ndarray:
-        """Zeros of `shape`, a view into a new buffer with room on each side (`_room`): the extent on a side the
-        last growth grew (a map grows on where it grew: the buffer doubles that way; a rebuilt grid's, where the
-        grid it replaces grew last), a quarter of it on the others, scaled down so the buffer holds at most MAX_CELLS (counted in fine cells:
-        level k's are 4^k); none below _ROOM_MIN_CELLS."""
+        """Zeros of `shape`, a view into a new buffer with room on each side (`_room`): the extent on a side the map
+        has grown on (it grows on where it grew: the buffer doubles that way; a rebuilt grid's, the sides of the
+        grid it replaces), a quarter of it on the others, scaled down so the buffer holds at most MAX_CELLS (counted
+        in fine cells: level k's are 4^k); none below _ROOM_MIN_CELLS."""
         scale = 1 << 2 * key if isinstance(key, int) else 1
         if shape[0] * shape[1] * scale < _ROOM_MIN_CELLS:
             share = np.zeros(4)
         else:
-            share = np.where(self._growing, 1.0, 0.25)
+            share = np.where(self._grown, 1.0, 0.25)
             fill = MAX_CELLS / (shape[0] * shape[1] * scale)
             while (1 + share[0] + share[2]) * (1 + share[1] + share[3]) > fill:
                 share *= 0.8
