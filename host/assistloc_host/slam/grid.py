@@ -8,11 +8,11 @@ import numpy as np
 
 _GROW_MARGIN_M = 4.0  # grow by at least this much so growth is rare
 _BATCH_SCANS = 32  # integrate_many samples at most this many scans' rays together (bounded temporaries)
-# A grown array of at least _ROOM_MIN_CELLS is a view into a buffer with room around it (`OccupancyGrid._roomy`:
-# only virtual, np.zeros maps a page when first touched and nothing is written outside the view), so most growths
-# move the view instead of copying what is mapped. Smaller arrays (a loop-closure submap's) copy in a millisecond
-# and are cached by the hundred: no room.
-_ROOM_MIN_CELLS = 1 << 22
+# A grown array of at least _ROOM_MIN_CELLS is a view into a buffer of MAX_CELLS with room around it
+# (`OccupancyGrid._roomy`: only virtual, np.zeros maps a page when first touched and nothing is written outside the
+# view), so growths move the view instead of copying what is mapped. Smaller arrays (a loop-closure submap's) copy in
+# a millisecond and are cached by the hundred: no room.
+_ROOM_MIN_CELLS = 1 << 20
 # 10⁸ cells: 400 MB of log-odds plus about as much for the likelihood fields; 500 m x 500 m at 5 cm, larger than any
 # building in the public SLAM logs. A pose from a corrupt or diverged input must not make the grid allocate TiB.
 MAX_CELLS = 100_000_000
@@ -157,18 +157,18 @@ class OccupancyGrid:
         return out
 
     def _roomy(self, key: str | int, shape: tuple[int, int], dtype) -> np.ndarray:
-        """Zeros of `shape`, a view into a new buffer with room on each side (`_room`): the extent on a side the map
-        has grown on (it grows on where it grew: the buffer doubles that way; a rebuilt grid's, the sides of the
-        grid it replaces), a quarter of it on the others, scaled down so the buffer holds at most MAX_CELLS (counted
-        in fine cells: level k's are 4^k); none below _ROOM_MIN_CELLS."""
-        scale = 1 << 2 * key if isinstance(key, int) else 1
-        if shape[0] * shape[1] * scale < _ROOM_MIN_CELLS:
-            share = np.zeros(4)
-        else:
-            share = np.where(self._grown, 1.0, 0.25)
-            fill = MAX_CELLS / (shape[0] * shape[1] * scale)
-            while (1 + share[0] + share[2]) * (1 + share[1] + share[3]) > fill:
-                share *= 0.8
+        """Zeros of `shape`, a view into a new buffer with room on each side (`_room`): the buffer holds MAX_CELLS
+        (the most a grid may have; counted in fine cells, level k's are 4^k), its room on a side the map has grown on
+        four times that on another (it grows on where it grew; a rebuilt grid's, the sides of the grid it replaces);
+        none below _ROOM_MIN_CELLS."""
+        cells = shape[0] * shape[1] * (1 << 2 * key if isinstance(key, int) else 1)
+        share = np.zeros(4)
+        if cells >= _ROOM_MIN_CELLS:
+            # (1 + x (w_b + w_t)) (1 + x (w_l + w_r)) = MAX_CELLS / cells, for x
+            w = np.where(self._grown, 1.0, 0.25)
+            a, c = w[0] + w[2], w[1] + w[3]
+            x = (math.sqrt((a + c) ** 2 + 4 * a * c * (MAX_CELLS / cells - 1.0)) - (a + c)) / (2 * a * c)
+            share = x * w
         b, l, t, r = (int(n * a) for n, a in zip(shape * 2, share))
         buf = np.zeros((shape[0] + b + t, shape[1] + l + r), dtype)
         out = buf[b:b + shape[0], l:l + shape[1]]
