@@ -95,7 +95,7 @@ def test_most_growths_move_a_view_instead_of_copying() -> None:
     bit (and those made from scratch); so they are after growths by 83 cells, which misalign the coarse levels
     (stamped anew in their buffers, cleared first)."""
     def rebuilt() -> OccupancyGrid:
-        g = OccupancyGrid(0.05, size_m=2.0)
+        g = OccupancyGrid(0.05, size_m=2.0, room=True)
         g.ensure_contains(-60.0, -60.0, 60.0, 60.0)
         g = g.empty_like()
         for k, pose in enumerate([(0.0, 0.0, 0.0), (-1.0, 0.5, 0.3)]):
@@ -127,7 +127,7 @@ def test_a_rebuilt_grid_touches_no_memory_until_mapped() -> None:
     statm = Path("/proc/self/statm")
     if not statm.exists():
         pytest.skip("resident memory is read from /proc/self/statm (Linux)")
-    g = OccupancyGrid(0.05, size_m=2.0)
+    g = OccupancyGrid(0.05, size_m=2.0, room=True)
     g.ensure_contains(-125.0, -125.0, 125.0, 125.0)
     page = os.sysconf("SC_PAGE_SIZE")
     before = int(statm.read_text().split()[1]) * page

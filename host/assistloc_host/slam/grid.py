@@ -8,11 +8,6 @@ import numpy as np
 
 _GROW_MARGIN_M = 4.0  # grow by at least this much so growth is rare
 _BATCH_SCANS = 32  # integrate_many samples at most this many scans' rays together (bounded temporaries)
-# A grown array of at least _ROOM_MIN_CELLS is a view into a buffer of MAX_CELLS with room around it
-# (`OccupancyGrid._roomy`: only virtual, np.zeros maps a page when first touched and nothing is written outside the
-# view), so growths move the view instead of copying what is mapped. Smaller arrays (a loop-closure submap's) copy in
-# a millisecond and are cached by the hundred: no room.
-_ROOM_MIN_CELLS = 1 << 20
 # 10⁸ cells: 400 MB of log-odds plus about as much for the likelihood fields; 500 m x 500 m at 5 cm, larger than any
 # building in the public SLAM logs. A pose from a corrupt or diverged input must not make the grid allocate TiB.
 MAX_CELLS = 100_000_000
@@ -31,10 +26,15 @@ class OccupancyGrid:
 
     Free and occupied updates are the Hector values (p = 0.4 / 0.9). The log-odds are clamped, so a few passes that
     see through a cell clear it again: obstacles that move away fade out of the map.
+
+    With `room` (the map a robot matches against, which grows to a building's extent) the arrays are views into
+    buffers of MAX_CELLS cells (only virtual: np.zeros maps a page when first touched, and nothing is written outside
+    the views), so a growth moves the views instead of copying what is mapped; without (a loop-closure submap, small
+    and cached by the hundred) a growth copies.
     """
 
     def __init__(self, resolution: float = 0.05, size_m: float = 10.0, center: tuple[float, float] = (0.0, 0.0),
-                 p_free: float = 0.4, p_occ: float = 0.9, clamp: float = 3.5) -> None:
+                 p_free: float = 0.4, p_occ: float = 0.9, clamp: float = 3.5, room: bool = False) -> None:
         if resolution <= 0:
             raise ValueError(f"resolution must be > 0, got {resolution}")
         self.resolution = float(resolution)
@@ -56,6 +56,7 @@ class OccupancyGrid:
         # Every cell ever updated lies in this box (None: none), so the log-odds, the known mask and the fields are 0
         # outside it (the fields beyond their reach around it): a growth copies that box, not the grid.
         self._content: tuple[int, int, int, int] | None = None
+        self.room = room
         # What a growth left: per array ("logodds", "known", field level k), (the array, its buffer, its first row
         # and column in it); the buffer is zero outside the array.
         self._room: dict[str | int, tuple[np.ndarray, np.ndarray, int, int]] = {}
@@ -63,7 +64,7 @@ class OccupancyGrid:
 
     def empty_like(self) -> "OccupancyGrid":
         """An unobserved grid over the same cells (a rebuild that need not grow step by step)."""
-        g = OccupancyGrid(self.resolution, size_m=self.resolution)
+        g = OccupancyGrid(self.resolution, size_m=self.resolution, room=self.room)
         g._grown = self._grown  # the map grows on where it grew
         g.logodds = g._roomy("logodds", self.shape, self.logodds.dtype)  # with room: its first growths move a view
         g.origin = self.origin.copy()
@@ -157,13 +158,13 @@ class OccupancyGrid:
         return out
 
     def _roomy(self, key: str | int, shape: tuple[int, int], dtype) -> np.ndarray:
-        """Zeros of `shape`, a view into a new buffer with room on each side (`_room`): the buffer holds MAX_CELLS
-        (the most a grid may have; counted in fine cells, level k's are 4^k), its room on a side the map has grown on
-        four times that on another (it grows on where it grew; a rebuilt grid's, the sides of the grid it replaces);
-        none below _ROOM_MIN_CELLS."""
+        """Zeros of `shape`, on a grid with room a view into a new buffer with room on each side (`_room`): the
+        buffer holds MAX_CELLS (the most a grid may have; counted in fine cells, level k's are 4^k), its room on a
+        side the map has grown on four times that on another (it grows on where it grew; a rebuilt grid's, the sides
+        of the grid it replaces)."""
         cells = shape[0] * shape[1] * (1 << 2 * key if isinstance(key, int) else 1)
         share = np.zeros(4)
-        if cells >= _ROOM_MIN_CELLS:
+        if self.room:
             # (1 + x (w_b + w_t)) (1 + x (w_l + w_r)) = MAX_CELLS / cells, for x
             w = np.where(self._grown, 1.0, 0.25)
             a, c = w[0] + w[2], w[1] + w[3]

@@ -190,7 +190,7 @@ class Slam:
 
     def __init__(self, config: SlamConfig | None = None) -> None:
         self.config = cfg = config or SlamConfig()
-        self._grid = OccupancyGrid(cfg.resolution)
+        self._grid = OccupancyGrid(cfg.resolution, room=True)  # grows to the building: growths move views
         self._pending: list[int] = []  # keyframes not yet in the rebuilt grid, in time order
         # A closure's pose-graph update under way: None, [] while solving, then [new grid, keyframes to go, its set]
         self._update: list | None = None
