@@ -159,17 +159,17 @@ class OccupancyGrid:
 
     def _roomy(self, key: str | int, shape: tuple[int, int], dtype) -> np.ndarray:
         """Zeros of `shape`, on a grid with room a view into a new buffer with room on each side (`_room`): the
-        extent on a side the map has grown on (it grows on where it grew: the buffer doubles that way; a rebuilt
-        grid's, the sides of the grid it replaces), a quarter of it on the others, scaled down so the buffer holds
-        at most MAX_CELLS (counted in fine cells: level k's are 4^k). Not more: with transparent huge pages the rows
-        the map touches are resident over the buffer's whole width (a buffer of MAX_CELLS around intel's 1.7 M-cell
-        map took 130 MB more and a millisecond a scan)."""
+        buffer holds MAX_CELLS (the most a grid may have; counted in fine cells, level k's are 4^k), its room on a
+        side the map has grown on four times that on another (it grows on where it grew; a rebuilt grid's, the sides
+        of the grid it replaces)."""
         cells = shape[0] * shape[1] * (1 << 2 * key if isinstance(key, int) else 1)
         share = np.zeros(4)
         if self.room:
-            share = np.where(self._grown, 1.0, 0.25)
-            while (1 + share[0] + share[2]) * (1 + share[1] + share[3]) * cells > MAX_CELLS:
-                share *= 0.8
+            # (1 + x (w_b + w_t)) (1 + x (w_l + w_r)) = MAX_CELLS / cells, for x
+            w = np.where(self._grown, 1.0, 0.25)
+            a, c = w[0] + w[2], w[1] + w[3]
+            x = (math.sqrt((a + c) ** 2 + 4 * a * c * (MAX_CELLS / cells - 1.0)) - (a + c)) / (2 * a * c)
+            share = x * w
         b, l, t, r = (int(n * a) for n, a in zip(shape * 2, share))
         buf = np.zeros((shape[0] + b + t, shape[1] + l + r), dtype)
         out = buf[b:b + shape[0], l:l + shape[1]]
