@@ -105,9 +105,12 @@ def test_most_growths_move_a_view_instead_of_copying() -> None:
 
     moved, copied = rebuilt(), rebuilt()
     arrays = moved.logodds.nbytes + moved._known.nbytes + sum(f.field.nbytes for f in moved.likelihood_fields())
+    buffers = {key: room[1] for key, room in moved._room.items()}
     peaks = grown_on_every_side(moved, forget_room=False)
     assert max(peaks) < arrays / 20, f"growths allocated {peaks} bytes, arrays of {arrays}"
-    assert min(grown_on_every_side(copied, forget_room=True)) > arrays / 2  # the copying growth, for scale
+    assert all(moved._room[key][1] is buf for key, buf in buffers.items()), "a growth allocated a new buffer"
+    assert moved.logodds.base is not None  # a view
+    grown_on_every_side(copied, forget_room=True)
     assert np.array_equal(moved.origin, copied.origin) and np.array_equal(moved.logodds, copied.logodds)
     assert np.array_equal(moved._known, copied._known)
     for a, b in zip(moved.likelihood_fields(), copied.likelihood_fields(), strict=True):

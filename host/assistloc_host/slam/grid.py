@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import mmap
 
 import numpy as np
 
@@ -171,7 +172,7 @@ class OccupancyGrid:
             x = (math.sqrt((a + c) ** 2 + 4 * a * c * (MAX_CELLS / cells - 1.0)) - (a + c)) / (2 * a * c)
             share = x * w
         b, l, t, r = (int(n * a) for n, a in zip(shape * 2, share))
-        buf = np.zeros((shape[0] + b + t, shape[1] + l + r), dtype)
+        buf = _small_pages((shape[0] + b + t, shape[1] + l + r), dtype) if self.room else np.zeros(shape, dtype)
         out = buf[b:b + shape[0], l:l + shape[1]]
         self._room[key] = (out, buf, b, l)
         return out
@@ -389,6 +390,15 @@ def _union(box: tuple[int, int, int, int] | None, other: tuple[int, int, int, in
 
 
 _REACH_SIGMAS = 3  # the field is cut to 0 beyond 3 sigma, so a change reaches only that far
+
+
+def _small_pages(shape: tuple[int, int], dtype) -> np.ndarray:
+    """Zeros of `shape` in anonymous memory without transparent huge pages (numpy madvises them): a buffer far wider
+    than the map it holds would have the rows the map touches resident over its whole width (2 MB a fault)."""
+    count = shape[0] * shape[1]
+    mem = mmap.mmap(-1, max(count * np.dtype(dtype).itemsize, 1), flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+    mem.madvise(mmap.MADV_NOHUGEPAGE)
+    return np.frombuffer(mem, dtype, count=count).reshape(shape)
 
 
 def _flat(a: np.ndarray) -> tuple[np.ndarray, int]:
