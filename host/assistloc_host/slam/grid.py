@@ -8,6 +8,7 @@ import mmap
 import numpy as np
 
 _GROW_MARGIN_M = 4.0  # grow by at least this much so growth is rare
+_ROOM_MIN_CELLS = 1 << 20  # a grid with room gets it from this size on (below, a growth's copy is a few ms)
 _BATCH_SCANS = 32  # integrate_many samples at most this many scans' rays together (bounded temporaries)
 # 10⁸ cells: 400 MB of log-odds plus about as much for the likelihood fields; 500 m x 500 m at 5 cm, larger than any
 # building in the public SLAM logs. A pose from a corrupt or diverged input must not make the grid allocate TiB.
@@ -165,14 +166,14 @@ class OccupancyGrid:
         of the grid it replaces)."""
         cells = shape[0] * shape[1] * (1 << 2 * key if isinstance(key, int) else 1)
         share = np.zeros(4)
-        if self.room:
+        if self.room and cells >= _ROOM_MIN_CELLS:
             # (1 + x (w_b + w_t)) (1 + x (w_l + w_r)) = MAX_CELLS / cells, for x
             w = np.where(self._grown, 1.0, 0.25)
             a, c = w[0] + w[2], w[1] + w[3]
             x = (math.sqrt((a + c) ** 2 + 4 * a * c * (MAX_CELLS / cells - 1.0)) - (a + c)) / (2 * a * c)
             share = x * w
         b, l, t, r = (int(n * a) for n, a in zip(shape * 2, share))
-        buf = _small_pages((shape[0] + b + t, shape[1] + l + r), dtype) if self.room else np.zeros(shape, dtype)
+        buf = _small_pages((shape[0] + b + t, shape[1] + l + r), dtype) if share.any() else np.zeros(shape, dtype)
         out = buf[b:b + shape[0], l:l + shape[1]]
         self._room[key] = (out, buf, b, l)
         return out
