@@ -13,7 +13,6 @@ import base64
 import json
 import math
 import re
-import resource
 import sys
 import threading
 import time
@@ -37,25 +36,18 @@ ASSISTLOC = str(Path(sys.executable).with_name("assistloc"))
 URL = re.compile(r"live: Foxglove can connect to (ws://\S+)")
 SUMMARY = re.compile(r"live ws://\S+: (\d+) messages published, (\d+) dropped in the queue, (\d+) viewer outbox "
                      r"overflows, (\d+) errors")
-WALL = re.compile(r"sim ([\d.]+) s in ([\d.]+) s wall")
+WALL = re.compile(r"sim ([\d.]+) s in ([\d.]+) s wall, ([\d.]+) s CPU")
 
 
 class Run(NamedTuple):
     out: str
     session: C.Session
     exited_s: float  # wall seconds from the viewer's start to the command's exit
-    cpu_s: float  # CPU seconds of the command (every thread, user + system)
     closing_s: float  # wall seconds from the run's last line ("sim ... s wall") to the exit
-
-
-def _children_cpu() -> float:
-    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return ru.ru_utime + ru.ru_stime
 
 
 async def _run_sim(args: list[str], viewer: dict | None, command: str = "sim") -> Run:
     """Run `assistloc sim ARGS`; with viewer (kwargs of foxglove_ws_client.watch), watch it from its URL."""
-    cpu0 = _children_cpu()  # the command's CPU time: what its children used once it is reaped, minus before
     proc = await asyncio.create_subprocess_exec(ASSISTLOC, command, *args, stdout=asyncio.subprocess.PIPE,
                                                 stderr=asyncio.subprocess.PIPE)
     session, task, err_head = C.Session(), None, b""
@@ -78,7 +70,6 @@ async def _run_sim(args: list[str], viewer: dict | None, command: str = "sim") -
     _, err = await asyncio.wait_for(asyncio.gather(read_stdout(), proc.stderr.read()), 900)
     await proc.wait()
     exited = time.monotonic()
-    cpu_s = _children_cpu() - cpu0
     run_end = next((t for t, line in lines if WALL.search(line)), exited)
     if task is not None:
         if viewer.get("stop_reading_after") is not None:
@@ -88,7 +79,7 @@ async def _run_sim(args: list[str], viewer: dict | None, command: str = "sim") -
         except asyncio.CancelledError:
             pass
     assert proc.returncode == 0, (err_head + err).decode()[-3000:]
-    return Run("".join(line for _, line in lines), session, exited - t0, cpu_s, exited - run_end)
+    return Run("".join(line for _, line in lines), session, exited - t0, exited - run_end)
 
 
 def _strip(msg: dict) -> dict:
@@ -257,18 +248,26 @@ def test_simulate_live_shows_the_robots_following_their_routes(tmp_path):
 
 @pytest.mark.slow
 def test_a_viewer_that_stops_reading_neither_slows_the_run_nor_holds_it_at_exit(tmp_path):
-    """Against a viewer that reads everything, on the same command: the run's CPU time (not its wall time, which
-    the machine's other load sets) and the time from the run's end to the exit."""
-    args = ["--scenario", "thesis-maze", "--max-sim-s", "40", "--quiet", "--out", str(tmp_path), "--live",
-            "127.0.0.1:0"]
-    reading = asyncio.run(_run_sim(args, viewer={}))
-    stalled = asyncio.run(_run_sim(args, viewer={"stop_reading_after": 20, "recv_buffer": 4096}))
+    """Against a viewer that reads everything, on the same command run at the same time (so that both see the same
+    machine: run one after the other, the CPU time of one varied by 1.5x with what the other tests ran beside it):
+    the run's CPU time as the command reports it (not its wall time, which the machine's other load sets) and the
+    time from the run's end to the exit."""
+    def args(out: str) -> list[str]:
+        return ["--scenario", "thesis-maze", "--max-sim-s", "40", "--quiet", "--out", str(tmp_path / out),
+                "--live", "127.0.0.1:0"]
+
+    async def both() -> list[Run]:
+        return await asyncio.gather(_run_sim(args("reading"), viewer={}),
+                                    _run_sim(args("stalled"), viewer={"stop_reading_after": 20, "recv_buffer": 4096}))
+
+    reading, stalled = asyncio.run(both())
     assert len(stalled.session.messages) == 20 and len(stalled.session.channels) > 20
     assert len(reading.session.messages) > 1000  # the reference viewer did get the run
-    # Serving a viewer that stopped costs the run about what serving one that reads does (measured 14.9 against
-    # 13.2 CPU s over 40 sim s: each outbox overflow is a log record; CPU times of one command vary by ~10 % on
-    # a shared machine); a server that buffered, re-serialised or retried for it would burn far more.
-    assert stalled.cpu_s <= 1.25 * reading.cpu_s + 1.0, (stalled.cpu_s, reading.cpu_s)
+    # Serving a viewer that stopped costs the run about what serving one that reads does (measured 11.8-11.9
+    # against 12.3-13.2 CPU s over 40 sim s one after the other on a quiet machine: each outbox overflow is a log
+    # record); a server that buffered, re-serialised or retried for it would burn far more.
+    cpu = {name: float(WALL.search(run.out).group(3)) for name, run in (("reading", reading), ("stalled", stalled))}
+    assert cpu["stalled"] <= 1.25 * cpu["reading"] + 1.0, cpu
     published, dropped, overflows, errors = map(int, SUMMARY.search(stalled.out).groups())
     assert overflows + dropped > 0 and published > 1000  # dropped, not waited for
     # Waiting for the stalled viewer would show as a run that ends late or never; the run's end to the exit

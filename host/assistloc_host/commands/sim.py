@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import time
 
 from assistloc_host.commands._live import add_live_arguments, open_live
 
@@ -67,11 +68,13 @@ def run(args: argparse.Namespace) -> int:
             live.watch(exp.sim, lambda: exp.sim.t)
         if args.realtime is not None:
             exp.sim.add_consumer(RealtimePacer(args.realtime))
+        cpu0 = time.process_time()
         try:
             result = exp.run(None if args.quiet else tick)
         finally:
             if recorder is not None:
                 recorder.close()
+        cpu_s = time.process_time() - cpu0  # every thread's: the live server's publisher and the SDK's included
         if not args.quiet:
             print(file=sys.stderr)
         exp.sim.write_ground_truth(exp.out_dir / "ground_truth")
@@ -87,7 +90,8 @@ def run(args: argparse.Namespace) -> int:
                     print(f"  {label:28} {zone[f'{key}_mean_err']:11.3f} {zone[f'{key}_zone_mean_err']:13.3f}")
             print(f"  ({zone['zone_fixes']} fixes in the zone; the thesis map left "
                   f"{100 * zone.get('thesis_holes', 0):.0f} % of the client's fixes in holes)")
-        print(f"\nsim {result.sim_s:.1f} s in {result.wall_s:.1f} s wall ({result.sim_s / result.wall_s:.1f}x real time)")
+        print(f"\nsim {result.sim_s:.1f} s in {result.wall_s:.1f} s wall, {cpu_s:.1f} s CPU "
+              f"({result.sim_s / result.wall_s:.1f}x real time)")
         for note in result.notes:
             print(f"note: {note}")
         if args.report:
