@@ -421,7 +421,7 @@ def test_the_realtime_pacer_holds_sim_time_to_the_wall_clock():
 def test_sim_realtime_is_not_faster_than_the_wall_clock(tmp_path):
     out = asyncio.run(_run_sim(["--scenario", "thesis-maze", "--max-sim-s", "4", "--realtime", "--quiet",
                                  "--out", str(tmp_path)], viewer=None)).out
-    sim_s, wall_s = map(float, WALL.search(out).groups())
+    sim_s, wall_s, _ = map(float, WALL.search(out).groups())
     assert sim_s == 4.0 and wall_s >= 3.95
 
 
