@@ -795,6 +795,13 @@ class Slam:
         if best - runner_up < margin or best2 - runner_up2 < margin:
             return None  # another place in the window fits almost as well: aliasing, not recognition
         rel, _ = gauss_newton(fields, pts, seed2, cfg.matcher)
+        cov = self._loop_covariance(fields, pts, rel)
+        return None if cov is None else (rel, cov)
+
+    def _loop_covariance(self, fields: list, pts: np.ndarray, rel: np.ndarray) -> np.ndarray | None:
+        """A loop match's covariance (inverse scan information) if the match passes the loop checks: its score and
+        overlap in the map's known space, and a finite translation sigma below loop_max_sigma; else None."""
+        cfg = self.config
         sc, overlap = score_overlap(fields[0], pts, rel)
         if sc < cfg.loop_min_score or overlap < cfg.loop_min_overlap:
             return None
@@ -804,7 +811,7 @@ class Slam:
             return None
         if not np.all(np.isfinite(cov)) or math.sqrt(max(np.linalg.eigvalsh(cov[:2, :2]))) > cfg.loop_max_sigma:
             return None
-        return rel, cov
+        return cov
 
     def _tie_to_support(self, k0: int, rel: np.ndarray, cov: np.ndarray, cur: int = -1
                         ) -> tuple[int, np.ndarray, np.ndarray]:
@@ -1114,14 +1121,8 @@ class Slam:
         drawing = to_k @ self._chain_covariance(near[0], near[-1]) @ to_k.T
         prior_info = np.linalg.inv(from_j @ np.linalg.inv(om) @ from_j.T + drawing)
         rel, _ = gauss_newton(fields, pts, z, cfg.matcher, prior=z, prior_info=prior_info)
-        sc, overlap = score_overlap(fields[0], pts, rel)
-        if sc < cfg.loop_min_score or overlap < cfg.loop_min_overlap:
-            return False
-        try:
-            cov = np.linalg.inv(scan_information(fields[1], pts, rel, cfg.matcher))
-        except np.linalg.LinAlgError:
-            return False
-        if not np.all(np.isfinite(cov)) or math.sqrt(max(np.linalg.eigvalsh(cov[:2, :2]))) > cfg.loop_max_sigma:
+        cov = self._loop_covariance(fields, pts, rel)
+        if cov is None:
             return False
         hits = [transform_points(p, self.keyframes[m].points[self.keyframes[m].mapped].astype(float))
                 for p, m in zip(poses, near)]
