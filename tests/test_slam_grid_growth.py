@@ -138,3 +138,31 @@ def test_a_rebuilt_grid_touches_no_memory_until_mapped() -> None:
     grown = int(statm.read_text().split()[1]) * page - before
     assert fresh.shape == g.shape and not fresh.logodds.any()
     assert grown < g.logodds.nbytes / 10, f"{grown / 1e6:.0f} MB resident for {g.logodds.nbytes / 1e6:.0f} MB"
+
+
+def test_a_grid_without_address_space_for_its_room_grows_by_copies(monkeypatch) -> None:
+    """Where the room's buffer cannot be mapped (a 32-bit system has 3 GB of address space, a grid with room asks
+    for about 1.5 GB per grid, two during a rebuild), the grid grows by copies instead, to the same cells."""
+    import assistloc_host.slam.grid as grid_module
+
+    def no_room(shape, dtype):
+        raise OSError(12, "Cannot allocate memory")
+
+    def rebuilt() -> OccupancyGrid:
+        g = OccupancyGrid(0.05, size_m=2.0, room=True)
+        g.ensure_contains(-60.0, -60.0, 60.0, 60.0)
+        g = g.empty_like()
+        g.integrate((0.0, 0.0), scan_hits((0.0, 0.0, 0.0), seed=0))
+        g.likelihood_fields()
+        return g
+
+    roomy = rebuilt()
+    monkeypatch.setattr(grid_module, "_small_pages", no_room)
+    cramped = rebuilt()
+    assert cramped.logodds.base is None or cramped.logodds.base.shape == cramped.logodds.shape  # no room around it
+    grown_on_every_side(roomy, forget_room=False, cells=83)
+    grown_on_every_side(cramped, forget_room=False, cells=83)
+    assert np.array_equal(roomy.origin, cramped.origin) and np.array_equal(roomy.logodds, cramped.logodds)
+    for a, b in zip(roomy.likelihood_fields(), cramped.likelihood_fields(), strict=True):
+        assert np.array_equal(a.field, b.field)
+    assert_fields_made_anew(cramped, "grown by copies")

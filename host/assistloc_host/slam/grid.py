@@ -173,7 +173,14 @@ class OccupancyGrid:
             x = (math.sqrt((a + c) ** 2 + 4 * a * c * (MAX_CELLS / cells - 1.0)) - (a + c)) / (2 * a * c)
             share = x * w
         b, l, t, r = (int(n * a) for n, a in zip(shape * 2, share))
-        buf = _small_pages((shape[0] + b + t, shape[1] + l + r), dtype) if share.any() else np.zeros(shape, dtype)
+        buf = None
+        if share.any():
+            try:
+                buf = _small_pages((shape[0] + b + t, shape[1] + l + r), dtype)
+            except (OSError, OverflowError):  # no address space for the room (a 32-bit system): copy on growth
+                b = l = 0
+        if buf is None:
+            buf = np.zeros(shape, dtype)
         out = buf[b:b + shape[0], l:l + shape[1]]
         self._room[key] = (out, buf, b, l)
         return out
@@ -398,7 +405,8 @@ def _small_pages(shape: tuple[int, int], dtype) -> np.ndarray:
     than the map it holds would have the rows the map touches resident over its whole width (2 MB a fault)."""
     count = shape[0] * shape[1]
     mem = mmap.mmap(-1, max(count * np.dtype(dtype).itemsize, 1), flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
-    mem.madvise(mmap.MADV_NOHUGEPAGE)
+    if hasattr(mmap, "MADV_NOHUGEPAGE"):  # Linux only; elsewhere no huge pages to refuse
+        mem.madvise(mmap.MADV_NOHUGEPAGE)
     return np.frombuffer(mem, dtype, count=count).reshape(shape)
 
 
@@ -408,8 +416,6 @@ def _flat(a: np.ndarray) -> tuple[np.ndarray, int]:
     stride = a.strides[0] // a.itemsize
     n = (a.shape[0] - 1) * stride + a.shape[1] if a.size else 0
     return np.lib.stride_tricks.as_strided(a, shape=(n,), strides=(a.itemsize,)), stride
-
-
 
 
 def _reach_box(box: tuple[int, int, int, int], factor: int, shape: tuple[int, int]) -> tuple[int, int, int, int]:
