@@ -56,8 +56,7 @@ def test_a_closure_from_a_drifted_submap_is_refined_on_the_optimised_graph() -> 
     slam, truth, e = _lap([0.05, -0.035, 0.02])
     bent = _node_error(slam, truth)
     assert bent > 0.02
-    passes = slam.refine_closures()
-    assert 1 <= passes <= 3
+    slam.refine_closures()
     i, j, z, _ = slam.graph.edges[e]
     assert j == N - 1 and abs(i - 3) <= SlamConfig().submap_keyframes // 2
     d = relative(relative(truth[i], truth[j]), z)

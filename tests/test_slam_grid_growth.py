@@ -88,22 +88,24 @@ def grown_on_every_side(g: OccupancyGrid, forget_room: bool, cells: int = 84) ->
     return peaks
 
 
+def rebuilt_120m() -> OccupancyGrid:
+    """A matching grid (with room) grown to 120 m, rebuilt empty over it, two scans mapped and its fields made."""
+    g = OccupancyGrid(0.05, size_m=2.0, room=True)
+    g.ensure_contains(-60.0, -60.0, 60.0, 60.0)
+    g = g.empty_like()
+    for k, pose in enumerate([(0.0, 0.0, 0.0), (-1.0, 0.5, 0.3)]):
+        g.integrate(pose[:2], scan_hits(pose, seed=k))
+    g.likelihood_fields()
+    return g
+
+
 def test_most_growths_move_a_view_instead_of_copying() -> None:
     """A rebuilt 120 m grid (arrays of 88 MB) with a room mapped, grown on each side by 4.2 m (within the room its
     buffers leave around it): no growth allocates a twentieth of the arrays (before: a new array of
     the grown size each), and the log-odds, the known mask and every level are those of growing by copies, to the
     bit (and those made from scratch); so they are after growths by 83 cells, which misalign the coarse levels
     (stamped anew in their buffers, cleared first)."""
-    def rebuilt() -> OccupancyGrid:
-        g = OccupancyGrid(0.05, size_m=2.0, room=True)
-        g.ensure_contains(-60.0, -60.0, 60.0, 60.0)
-        g = g.empty_like()
-        for k, pose in enumerate([(0.0, 0.0, 0.0), (-1.0, 0.5, 0.3)]):
-            g.integrate(pose[:2], scan_hits(pose, seed=k))
-        g.likelihood_fields()
-        return g
-
-    moved, copied = rebuilt(), rebuilt()
+    moved, copied = rebuilt_120m(), rebuilt_120m()
     arrays = moved.logodds.nbytes + moved._known.nbytes + sum(f.field.nbytes for f in moved.likelihood_fields())
     buffers = {key: room[1] for key, room in moved._room.items()}
     peaks = grown_on_every_side(moved, forget_room=False)
@@ -148,17 +150,9 @@ def test_a_grid_without_address_space_for_its_room_grows_by_copies(monkeypatch) 
     def no_room(shape, dtype):
         raise OSError(12, "Cannot allocate memory")
 
-    def rebuilt() -> OccupancyGrid:
-        g = OccupancyGrid(0.05, size_m=2.0, room=True)
-        g.ensure_contains(-60.0, -60.0, 60.0, 60.0)
-        g = g.empty_like()
-        g.integrate((0.0, 0.0), scan_hits((0.0, 0.0, 0.0), seed=0))
-        g.likelihood_fields()
-        return g
-
-    roomy = rebuilt()
+    roomy = rebuilt_120m()
     monkeypatch.setattr(grid_module, "_small_pages", no_room)
-    cramped = rebuilt()
+    cramped = rebuilt_120m()
     assert cramped.logodds.base is None or cramped.logodds.base.shape == cramped.logodds.shape  # no room around it
     grown_on_every_side(roomy, forget_room=False, cells=83)
     grown_on_every_side(cramped, forget_room=False, cells=83)
