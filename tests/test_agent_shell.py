@@ -117,8 +117,11 @@ def test_shell_reports_vda5050_state_and_factsheet_while_calibrating(tmp_path):
         finally:
             stop.set()
             runner.join()
-    # The retained factsheet and a state at 1 Hz at least, all valid, while the robot calibrates.
-    assert len(got.get("factsheet", [])) == 1 and schemas.errors("factsheet", got["factsheet"][0]) == []
+    # The retained factsheet and a state at 1 Hz at least, all valid, while the robot calibrates. One factsheet:
+    # the same message may arrive twice (QoS 1 is at least once; a subscription that the broker registers while the
+    # retained message is being published gets it live and as retained: seen once in the suite), never two.
+    factsheets = {json.dumps(f, sort_keys=True) for f in got.get("factsheet", [])}
+    assert len(factsheets) == 1 and schemas.errors("factsheet", got["factsheet"][0]) == []
     states = got.get("state", [])
     assert len(states) >= 3 and all(schemas.errors("state", s) == [] for s in states)
     for s in states:
