@@ -334,7 +334,8 @@ def test_lockstep_runs_are_deterministic():
     assert len(first) > 5000 and first == run_once()
 
 
-def test_emulate_command_serves_a_pty_in_real_time():
+@pytest.mark.parametrize("stop_signal", ["SIGINT", "SIGTERM"])  # Ctrl-C, a service manager
+def test_emulate_command_serves_a_pty_in_real_time(stop_signal):
     import os
     import signal
     import subprocess
@@ -363,7 +364,7 @@ def test_emulate_command_serves_a_pty_in_real_time():
         span = (odom[-1] - odom[0]) * 1e-6
         assert 0.5 < span < 2.5  # paced by the wall clock, not run flat out
     finally:
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(getattr(signal, stop_signal))
         assert proc.wait(timeout=10) == 0
 
 

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 
 from assistloc_host.commands._robot import add_robot_arguments, emulated_robot, robot_of
 from assistloc_host.robot import MAG_CHIPS
@@ -49,11 +51,16 @@ def run(args: argparse.Namespace) -> int:
                               runtime=runtime)
     except ValueError as e:  # a board profile the chosen runtime cannot run
         raise UserInputError(str(e)) from None
-    with board:
-        print(board.device_path, flush=True)
-        print(f"emulated {config['board']} running; Ctrl-C to stop", file=sys.stderr, flush=True)
-        try:
-            run_realtime(board, speed=args.speed)
-        except KeyboardInterrupt:
-            pass
+    stop = threading.Event()
+    # Ctrl-C and SIGTERM set a flag the loop polls: a KeyboardInterrupt raised where Python only prints exceptions
+    # (a finaliser, a weakref callback) is lost, and the emulator ran on (seen once in the suite: no exit in 10 s).
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with board:
+            print(board.device_path, flush=True)
+            print(f"emulated {config['board']} running; Ctrl-C to stop", file=sys.stderr, flush=True)
+            run_realtime(board, stop.is_set, speed=args.speed)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return 0
