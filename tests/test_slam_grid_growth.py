@@ -88,6 +88,14 @@ def grown_on_every_side(g: OccupancyGrid, forget_room: bool, cells: int = 84) ->
     return peaks
 
 
+def assert_same_cells(a: OccupancyGrid, b: OccupancyGrid) -> None:
+    """Two grids holding the same cells: origin, log-odds, known mask and every level's field, to the bit."""
+    assert np.array_equal(a.origin, b.origin) and np.array_equal(a.logodds, b.logodds)
+    assert np.array_equal(a._known, b._known)
+    for fa, fb in zip(a.likelihood_fields(), b.likelihood_fields(), strict=True):
+        assert np.array_equal(fa.field, fb.field)
+
+
 def rebuilt_120m() -> OccupancyGrid:
     """A matching grid (with room) grown to 120 m, rebuilt empty over it, two scans mapped and its fields made."""
     g = OccupancyGrid(0.05, size_m=2.0, room=True)
@@ -113,16 +121,11 @@ def test_most_growths_move_a_view_instead_of_copying() -> None:
     assert all(moved._room[key][1] is buf for key, buf in buffers.items()), "a growth allocated a new buffer"
     assert moved.logodds.base is not None  # a view
     grown_on_every_side(copied, forget_room=True)
-    assert np.array_equal(moved.origin, copied.origin) and np.array_equal(moved.logodds, copied.logodds)
-    assert np.array_equal(moved._known, copied._known)
-    for a, b in zip(moved.likelihood_fields(), copied.likelihood_fields(), strict=True):
-        assert np.array_equal(a.field, b.field)
+    assert_same_cells(moved, copied)
     assert_fields_made_anew(moved, "moved views")
     grown_on_every_side(moved, forget_room=False, cells=83)
     grown_on_every_side(copied, forget_room=True, cells=83)
-    assert np.array_equal(moved.logodds, copied.logodds) and np.array_equal(moved._known, copied._known)
-    for a, b in zip(moved.likelihood_fields(), copied.likelihood_fields(), strict=True):
-        assert np.array_equal(a.field, b.field)
+    assert_same_cells(moved, copied)
     assert_fields_made_anew(moved, "misaligned in the same buffers")
 
 
@@ -156,7 +159,5 @@ def test_a_grid_without_address_space_for_its_room_grows_by_copies(monkeypatch) 
     assert cramped.logodds.base is None or cramped.logodds.base.shape == cramped.logodds.shape  # no room around it
     grown_on_every_side(roomy, forget_room=False, cells=83)
     grown_on_every_side(cramped, forget_room=False, cells=83)
-    assert np.array_equal(roomy.origin, cramped.origin) and np.array_equal(roomy.logodds, cramped.logodds)
-    for a, b in zip(roomy.likelihood_fields(), cramped.likelihood_fields(), strict=True):
-        assert np.array_equal(a.field, b.field)
+    assert_same_cells(roomy, cramped)
     assert_fields_made_anew(cramped, "grown by copies")
