@@ -34,6 +34,62 @@ CellKey = tuple[int, int]
 TileKey = tuple[int, int]
 RangeTileKey = tuple[str, TileKey]  # (beacon, tile)
 MIN_NOISE_CELLS = 30  # cells holding repeat samples below which a channel's stated noise is taken as is
+MIN_FIT_CELLS = 5  # cells below which a channel's prior is not fitted (nor a level of a step)
+
+
+class LevelStep:
+    """A sharp-edged zone in a channel (a beacon's interference zone: `d * scale + bias` inside an area): the cells
+    split in two levels, `delta` apart, by the threshold on their means that maximises the between-class variance
+    (Otsu's). At a point the upper level's share is a linear ramp over one cell either side of the boundary
+    half-way between the nearest cell of each class, p = clip(1/2 + (d_low - d_high) / 2 cell, 0, 1): the cells are
+    the data's resolution, so the boundary is known to about one cell. Mean delta p, variance delta^2 p (1 - p) (the
+    point lies on either side with those odds)."""
+
+    __slots__ = ("delta", "high", "low", "cell")
+
+    def __init__(self, delta: float, high: np.ndarray, low: np.ndarray, cell: float) -> None:
+        self.delta, self.high, self.low, self.cell = delta, high, low, cell
+
+    @staticmethod
+    def split(cells: dict[CellKey, CellSums], cell: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(the cells' centres (n x 2) in their order, whether each is of the upper level) by Otsu's threshold,
+        each class at least MIN_FIT_CELLS cells; None with fewer cells."""
+        keys = list(cells)
+        if len(keys) < 2 * MIN_FIT_CELLS:
+            return None
+        means = np.array([cells[k].mean for k in keys])
+        xy = (np.array(keys, float) + 0.5) * cell
+        s = np.sort(means)
+        n = len(s)
+        csum = np.cumsum(s)
+        i = np.arange(MIN_FIT_CELLS, n - MIN_FIT_CELLS + 1)
+        m1, m2 = csum[i - 1] / i, (csum[-1] - csum[i - 1]) / (n - i)
+        best = int(i[np.argmax(i * (n - i) * (m1 - m2) ** 2)])
+        return xy, means > 0.5 * (s[best - 1] + s[best])
+
+    def share(self, pts: np.ndarray, exclude: bool = False) -> np.ndarray:
+        """The upper level's share p at the points; `exclude`: the points are cell centres, each one's own cell
+        left out (a leave-one-out prediction of its level from its neighbours, what the fit scores)."""
+        d_high = _nearest(pts, self.high, exclude)
+        d_low = _nearest(pts, self.low, exclude)
+        return np.clip(0.5 + (d_low - d_high) / (2.0 * self.cell), 0.0, 1.0)
+
+    def values(self, pts: np.ndarray) -> np.ndarray:
+        return self.delta * self.share(pts)
+
+    def variances(self, pts: np.ndarray) -> np.ndarray:
+        p = self.share(pts)
+        return self.delta ** 2 * p * (1.0 - p)
+
+
+def _nearest(pts: np.ndarray, centres: np.ndarray, exclude: bool = False) -> np.ndarray:
+    """Distance from each point to the nearest centre; `exclude`: a centre at the point itself does not count."""
+    if len(centres) == 0:
+        return np.full(len(pts), math.inf)
+    d = np.hypot(pts[:, None, 0] - centres[None, :, 0], pts[:, None, 1] - centres[None, :, 1])
+    if exclude:
+        d[d < 1e-9] = math.inf
+    return d.min(axis=1)
 
 
 class PhysicalMean(Protocol):
@@ -118,6 +174,7 @@ class CellGPMap:
 
     config_class: type[CellMapConfig] = CellMapConfig
     trend_slopes = True  # fit_prior's mean may tilt (a plane); False: a fitted constant
+    level_steps = False  # fit_prior may add a sharp-edged level to a channel's mean (LevelStep) where it fits better
     prior_lengths: tuple[float, ...] = (0.2, 0.4, 0.6, 1.0, 1.5, 2.5)  # fit_prior's grid (m)
     prior_sigmas: tuple[float, ...] = (0.01, 0.02, 0.04, 0.08, 0.15, 0.3, 0.5)  # fit_prior's grid (channel unit)
 
@@ -137,8 +194,8 @@ class CellGPMap:
         self.last_rejected = ""  # why the last sample was refused
         self._prior_var = config.prior_sigma ** 2
         # beacon -> (trend (c, a, b): mean c + a x + b y, prior variance, length scale, the physical mean's parameter
-        # or None) from fit_prior(); others use the configuration around a zero mean
-        self.hyper: dict[str, tuple[tuple[float, float, float], float, float, object]] = {}
+        # or None, a LevelStep or None) from fit_prior(); others use the configuration around a zero mean
+        self.hyper: dict[str, tuple[tuple[float, float, float], float, float, object, LevelStep | None]] = {}
         self._noise_scales: dict[str, float] = {}  # channel -> noise_scale, until the channel's cells change
         self._uncovered: dict[tuple[str, int, int], tuple[float, float]] = {}  # _prior_lookup's cache
 
@@ -202,9 +259,9 @@ class CellGPMap:
         ell = max([self.config.length_scale] + [h[2] for h in self.hyper.values()])
         return math.ceil(self.config.support * ell / self.config.cell)
 
-    def _prior(self, beacon: str) -> tuple[tuple[float, float, float], float, float, object]:
-        """(mean trend, prior variance, length scale, physical mean's parameter) of a beacon's GP."""
-        return self.hyper.get(beacon, ((0.0, 0.0, 0.0), self._prior_var, self.config.length_scale, None))
+    def _prior(self, beacon: str) -> tuple[tuple[float, float, float], float, float, object, LevelStep | None]:
+        """(mean trend, prior variance, length scale, physical mean's parameter, level step) of a beacon's GP."""
+        return self.hyper.get(beacon, ((0.0, 0.0, 0.0), self._prior_var, self.config.length_scale, None, None))
 
     def _physical(self, beacon: str, pts: np.ndarray) -> np.ndarray:
         """The physical model's error at the points with its fitted parameter (0 without a model or a fit)."""
@@ -213,12 +270,15 @@ class CellGPMap:
             return np.zeros(len(pts))
         return self.prior_mean.values(beacon, pts, param)
 
-    def _physical_var(self, beacon: str, pts: np.ndarray) -> np.ndarray:
-        """The physical model's own variance at the points (0 without a model or a fit)."""
-        param = self._prior(beacon)[3]
-        if self.prior_mean is None or param is None:
-            return np.zeros(len(pts))
-        return self.prior_mean.variances(beacon, pts, param)
+    def _mean_var(self, beacon: str, pts: np.ndarray) -> np.ndarray:
+        """The mean's own variance at the points: the physical model's and the level step's (0 without them)."""
+        _, _, _, param, step = self._prior(beacon)
+        out = np.zeros(len(pts))
+        if self.prior_mean is not None and param is not None:
+            out += self.prior_mean.variances(beacon, pts, param)
+        if step is not None:
+            out += step.variances(pts)
+        return out
 
     def use_physical_mean(self, prior_mean: PhysicalMean | None, refit: bool = True) -> None:
         """A new physical model (a new occupancy map; None: none); `refit`: every channel's prior is refitted now
@@ -229,8 +289,9 @@ class CellGPMap:
             self.fit_prior()
 
     def _mean(self, beacon: str, pts: np.ndarray) -> np.ndarray:
-        c, a, b = self._prior(beacon)[0]
-        return self._physical(beacon, pts) + c + a * pts[:, 0] + b * pts[:, 1]
+        (c, a, b), step = self._prior(beacon)[0], self._prior(beacon)[4]
+        out = self._physical(beacon, pts) + c + a * pts[:, 0] + b * pts[:, 1]
+        return out if step is None else out + step.values(pts)
 
     def _touch(self, beacon: str, key: CellKey) -> None:
         self._changed.add((beacon, key))
@@ -261,7 +322,8 @@ class CellGPMap:
         g = self._grids.get(tile)
         if g is None:
             if self.prior_mean is None:
-                return float(self._mean(beacon, np.array([[x, y]]))[0]), self._prior(beacon)[1]
+                pt = np.array([[x, y]])
+                return float(self._mean(beacon, pt)[0]), self._prior(beacon)[1] + float(self._mean_var(beacon, pt)[0])
             return self._prior_lookup(beacon, ix, iy)[:2]
         i = (ix % n) * n + iy % n
         return g[0][i], g[1][i]
@@ -274,7 +336,7 @@ class CellGPMap:
         if hit is None:
             centre = np.array([[(ix + 0.5) * self.config.cell, (iy + 0.5) * self.config.cell]])
             hit = self._uncovered[key] = (float(self._mean(beacon, centre)[0]),
-                                          self._prior(beacon)[1] + float(self._physical_var(beacon, centre)[0]),
+                                          self._prior(beacon)[1] + float(self._mean_var(beacon, centre)[0]),
                                           bool(self._physical(beacon, centre)[0] != 0.0))
         return hit
 
@@ -304,7 +366,7 @@ class CellGPMap:
         cfg = self.config
         n = cfg.tile_cells
         cells = self.cells.get(beacon, {})
-        _, prior_var, ell, _ = self._prior(beacon)
+        prior_var, ell = self._prior(beacon)[1:3]
         reach = math.ceil(cfg.support * ell / cfg.cell)
         keys = [k for k in cells if tx * n - reach <= k[0] < (tx + 1) * n + reach
                 and ty * n - reach <= k[1] < (ty + 1) * n + reach]
@@ -324,7 +386,7 @@ class CellGPMap:
         v = solve_triangular(chol, k_qd.T, lower=True)
         alpha_half = solve_triangular(chol, e, lower=True)
         mean = self._mean(beacon, query) + v.T @ alpha_half
-        var = np.maximum(prior_var - np.sum(v * v, axis=0), 1e-12) + self._physical_var(beacon, query)
+        var = np.maximum(prior_var - np.sum(v * v, axis=0), 1e-12) + self._mean_var(beacon, query)
         self._grids[tile] = (mean.tolist(), var.tolist())
 
     def _cell_var(self, c: CellSums, scale: float = 1.0) -> float:
@@ -368,7 +430,7 @@ class CellGPMap:
         5 cells the trend is the pooled mean and sigma and length scale are the configured ones."""
         hyper = self.fitted_prior(lengths, sigmas, max_cells)
         self.use_prior(hyper)
-        return {b: (trend, math.sqrt(var), ell) for b, (trend, var, ell, _) in hyper.items()}
+        return {b: (h[0], math.sqrt(h[1]), h[2]) for b, h in hyper.items()}
 
     def fitted_prior(self, lengths=None, sigmas=None, max_cells: int = 300) -> dict:
         """What `fit_prior` fits, beacon -> (trend, prior variance, length scale, physical parameter), without using
@@ -387,11 +449,11 @@ class CellGPMap:
             w = sum(c.w for c in cells.values())
             if w <= 0.0:
                 continue
-            if len(cells) >= 5:
+            if len(cells) >= MIN_FIT_CELLS:
                 fits[beacon] = self._fit_channel(beacon, cells, lengths, sigmas, max_cells, params)
             else:
                 out[beacon] = ((sum(c.we for c in cells.values()) / w, 0.0, 0.0), self._prior_var,
-                               self.config.length_scale, None)
+                               self.config.length_scale, None, None)
         if fits:
             n = sum(f[0] for f in fits.values())
             # the BIC's charge, 1/2 log n per free parameter the value adds
@@ -400,8 +462,8 @@ class CellGPMap:
             which = max(range(len(params)), key=lambda i: (totals[i], -i))  # ties: the simpler (earlier) value
             param = None if which == 0 else params[which]
             for beacon, (_, table) in fits.items():
-                _, trend, var, ell = table[which]
-                out[beacon] = (trend, var, ell, param)
+                _, trend, var, ell, step = table[which]
+                out[beacon] = (trend, var, ell, param, step)
         return out
 
     def _free_parameters(self, param) -> int:
@@ -409,41 +471,52 @@ class CellGPMap:
         return 1 if count is None else count(param)
 
     def _fit_channel(self, beacon: str, cells: dict[CellKey, CellSums], lengths, sigmas, max_cells: int,
-                     params: list) -> tuple[int, list[tuple[float, tuple[float, float, float], float, float]]]:
+                     params: list) -> tuple[int, list[tuple[float, tuple[float, float, float], float, float,
+                                                              LevelStep | None]]]:
         """(cells fitted, per physical parameter (best log marginal likelihood, trend, prior variance, length
-        scale)) of one channel by type-II ML over the grids."""
-        all_keys = list(cells)
-        all_xy = np.array([[(k[0] + 0.5) * self.config.cell, (k[1] + 0.5) * self.config.cell] for k in all_keys])
+        scale, level step or None)) of one channel by type-II ML over the grids. With the map's `level_steps`, each
+        parameter is fitted around the trend alone and around the trend plus a LevelStep (its level fitted with the
+        trend), the step scored on each cell's level as its neighbours predict it (leave one out: a split of mere
+        noise predicts nothing) and charged the BIC's 1/2 log n for each of its two parameters, level and
+        threshold; the better one is kept."""
+        cfg = self.config
+        all_xy = (np.array(list(cells), float) + 0.5) * cfg.cell
         keys = sorted(cells)
         if len(keys) > max_cells:  # O(n^3): a regular subsample of the cells ranks a few candidates
             keys = keys[:: math.ceil(len(keys) / max_cells)]
-        data = np.array([[(k[0] + 0.5) * self.config.cell, (k[1] + 0.5) * self.config.cell] for k in keys])
+        data = (np.array(keys, float) + 0.5) * cfg.cell
         measured = np.array([cells[k].mean for k in keys])
-        residuals, trends = [], []
+        split = LevelStep.split(cells, cfg.cell) if self.level_steps else None
+        residuals, models = [], []  # per (parameter, step or not)
         for param in params:
             phys = None if param is None else self.prior_mean.values(beacon, all_xy, param)
-            trend = self._trend(beacon, cells, phys)
-            trends.append(trend)
-            at = None if param is None else self.prior_mean.values(beacon, data, param)
-            residuals.append(measured - (0.0 if at is None else at) - trend[0] - trend[1] * data[:, 0]
-                             - trend[2] * data[:, 1])
+            at = 0.0 if param is None else self.prior_mean.values(beacon, data, param)
+            for with_step in (False, True) if split is not None else (False,):
+                trend, delta = self._trend(beacon, cells, phys, split[1] if with_step else None)
+                step = LevelStep(delta, split[0][split[1]], split[0][~split[1]], cfg.cell) if with_step else None
+                offset = 0.0 if step is None else step.delta * step.share(data, exclude=True)
+                residuals.append(measured - at - offset - trend[0] - trend[1] * data[:, 0] - trend[2] * data[:, 1])
+                models.append((trend, step))
         scale = self.noise_scale(beacon)
         noise = np.diag([self._cell_var(cells[k], scale) for k in keys])
         d2 = np.sum((data[:, None, :] - data[None, :, :]) ** 2, axis=-1)
-        best = [(-math.inf, self._prior_var, self.config.length_scale)] * len(params)
-        columns = np.column_stack(residuals)  # one triangular solve for every parameter's residuals
+        best = [(-math.inf, self._prior_var, cfg.length_scale)] * len(models)
+        columns = np.column_stack(residuals)  # one triangular solve for every candidate mean's residuals
         for ell in lengths:
             corr = np.exp(-0.5 * d2 / ell ** 2)
             for sigma in sigmas:
                 chol = cholesky(sigma * sigma * corr + noise, lower=True)
                 logdet = float(np.sum(np.log(np.diag(chol))))
                 solved = solve_triangular(chol, columns, lower=True)
-                for i in range(len(params)):
+                for i in range(len(models)):
                     a = solved[:, i]
                     ll = -0.5 * float(a @ a) - logdet
                     if ll > best[i][0]:
                         best[i] = (ll, sigma * sigma, ell)
-        return len(keys), [(b[0], t, b[1], b[2]) for b, t in zip(best, trends)]
+        charge = math.log(len(keys))  # the step's two parameters, 1/2 log n each
+        table = [(b[0] - (charge if m[1] is not None else 0.0), m[0], b[1], b[2], m[1]) for b, m in zip(best, models)]
+        per = len(table) // len(params)
+        return len(keys), [max(table[i * per:(i + 1) * per], key=lambda r: r[0]) for i in range(len(params))]
 
     def use_prior(self, hyper: dict) -> None:
         """Make these (trend, prior variance, length scale) the beacons' GP priors (from `fitted_prior`)."""
@@ -457,31 +530,34 @@ class CellGPMap:
                 for j in range(ty - span, ty + span + 1):
                     self._dirty.add((b, (i, j)))
 
-    def _trend(self, beacon: str, cells: dict[CellKey, CellSums], phys: np.ndarray | None = None
-               ) -> tuple[float, float, float]:
+    def _trend(self, beacon: str, cells: dict[CellKey, CellSums], phys: np.ndarray | None = None,
+               upper: np.ndarray | None = None) -> tuple[tuple[float, float, float], float]:
         """Weighted least squares plane through a beacon's cells less the physical mean `phys` at them, in the
-        cells' order (weights: the cells' information); a constant under a physical mean that predicts a detour
-        at some cell: there the slopes take up the model's mismatch and carry it to where the lead never drove
-        (warehouse-long seed 1, beacon 105 over three shelf rows: a slope of 0.045 m/m, -0.30 m where the client
-        drove and the lead did not); the slopes
-        are 0 when the cells do not span the floor in two directions (a single straight pass) or the map's
-        `trend_slopes` is off."""
+        cells' order (weights: the cells' information), and with `upper` (whether each cell is of a LevelStep's
+        upper level) the step's level with it: ((c, a, b), level). A constant under a physical mean that predicts
+        a detour at some cell: there the slopes take up the model's mismatch and carry it to where the lead never
+        drove (warehouse-long seed 1, beacon 105 over three shelf rows: a slope of 0.045 m/m, -0.30 m where the
+        client drove and the lead did not); the slopes are 0 when the cells do not span the floor in two
+        directions (a single straight pass) or the map's `trend_slopes` is off."""
         keys = list(cells)
-        xy = np.array([[(k[0] + 0.5) * self.config.cell, (k[1] + 0.5) * self.config.cell] for k in keys])
+        xy = (np.array(keys, float) + 0.5) * self.config.cell
         e = np.array([cells[k].mean for k in keys]) - (0.0 if phys is None else phys)
         scale = self.noise_scale(beacon)
         w = np.array([1.0 / self._cell_var(cells[k], scale) for k in keys])
         centre = (w[:, None] * xy).sum(axis=0) / w.sum()
         d = xy - centre
         spread = np.linalg.eigvalsh((w[:, None, None] * d[:, :, None] * d[:, None, :]).sum(axis=0) / w.sum())
-        mean = float((w * e).sum() / w.sum())
-        if phys is not None and np.any(phys != 0.0):
-            return mean, 0.0, 0.0
-        if not self.trend_slopes or spread[0] < 0.5 ** 2:  # under 0.5 m of spread across the path: no plane
-            return mean, 0.0, 0.0
-        a = np.column_stack([np.ones(len(keys)), d])
+        slopes = (self.trend_slopes and spread[0] >= 0.5 ** 2  # under 0.5 m of spread across the path: no plane
+                  and (phys is None or not np.any(phys != 0.0)))
+        columns = [np.ones(len(keys))] + ([d[:, 0], d[:, 1]] if slopes else [])
+        if upper is not None:
+            columns.append(upper.astype(float))
+        a = np.column_stack(columns)
         coef = np.linalg.solve(a.T @ (w[:, None] * a), a.T @ (w * e))
-        return (float(coef[0] - coef[1] * centre[0] - coef[2] * centre[1]), float(coef[1]), float(coef[2]))
+        level = float(coef[-1]) if upper is not None else 0.0
+        if not slopes:
+            return (float(coef[0]), 0.0, 0.0), level
+        return (float(coef[0] - coef[1] * centre[0] - coef[2] * centre[1]), float(coef[1]), float(coef[2])), level
 
 
 def unscented_regression(f, x: float, y: float, cov) -> tuple[float, tuple[float, float], float]:
@@ -514,6 +590,7 @@ class RangeErrorMap(CellGPMap):
 
     config: RangeErrorMapConfig
     config_class = RangeErrorMapConfig
+    level_steps = True  # a beacon's interference zone is a sharp-edged level (docs/scenarios.md)
 
     def add(self, beacon: str, t: float, x: float, y: float, bx: float, by: float, measured: float,
             range_var: float, pose_cov: np.ndarray | None = None, dz: float = 0.0) -> bool:
