@@ -580,6 +580,9 @@ def main() -> None:
     r.add_argument("--no-occupancy", action="store_true",
                    help="replay without the captured occupancy map's detour mean (the code before it)")
     for p in (b, r):
+        p.add_argument("--no-level-steps", action="store_true",
+                       help="fit the range maps without a sharp-edged level (RangeErrorMap.level_steps off: the code "
+                            "before it)")
         p.add_argument("--amplitudes", nargs="*", type=float, default=None,
                        help="the detour mean's amplitudes the fit chooses from (default: ranging.detour_mean's, 1 "
                             "only, a solid obstacle)")
@@ -587,6 +590,8 @@ def main() -> None:
     if getattr(args, "amplitudes", None):
         global AMPLITUDES
         AMPLITUDES = tuple(args.amplitudes)
+    if getattr(args, "no_level_steps", False):
+        RangeErrorMap.level_steps = False
     if args.cmd == "capture":
         capture(args.scenario, args.seed, args.out, args.max_sim_s, not args.no_occupancy)
         return

@@ -329,8 +329,9 @@ def test_the_fitted_prior_and_every_correction_equal_those_of_the_cell_by_cell_m
     assert {b: h[3] for b, h in fast.hyper.items()} == {b: h[3] for b, h in slow.hyper.items()}
     assert {h[3][0] for h in fast.hyper.values()} == {2.5}
     for b in BEACONS:
-        (tf, vf, lf, _), (ts, vs, ls, _) = fast.hyper[b], slow.hyper[b]
+        (tf, vf, lf, _, sf), (ts, vs, ls, _, ss) = fast.hyper[b], slow.hyper[b]
         assert (vf, lf) == (vs, ls) and np.abs(np.subtract(tf, ts)).max() < 1e-12
+        assert (sf is None) == (ss is None) and (sf is None or abs(sf.delta - ss.delta) < 1e-12)
     pts = [(x, y) for x in np.linspace(0.1, 9.9, 25) for y in np.linspace(0.1, 3.9, 9)]
     got = np.array([fast.correction(b, x, y) for b in BEACONS for x, y in pts])
     want = np.array([slow.correction(b, x, y) for b in BEACONS for x, y in pts])

@@ -494,13 +494,16 @@ class CellGPMap:
             for with_step in (False, True) if split is not None else (False,):
                 trend, delta = self._trend(beacon, cells, phys, split[1] if with_step else None)
                 step = LevelStep(delta, split[0][split[1]], split[0][~split[1]], cfg.cell) if with_step else None
-                offset = 0.0 if step is None else step.delta * step.share(data, exclude=True)
-                residuals.append(measured - at - offset - trend[0] - trend[1] * data[:, 0] - trend[2] * data[:, 1])
+                base = measured - at - trend[0] - trend[1] * data[:, 0] - trend[2] * data[:, 1]
+                if step is None:
+                    residuals.append(base)
+                else:  # scored on the levels the neighbours predict, the GP fitted around the cells' own
+                    residuals += [base - step.delta * step.share(data, exclude=True), base - step.values(data)]
                 models.append((trend, step))
         scale = self.noise_scale(beacon)
         noise = np.diag([self._cell_var(cells[k], scale) for k in keys])
         d2 = np.sum((data[:, None, :] - data[None, :, :]) ** 2, axis=-1)
-        best = [(-math.inf, self._prior_var, cfg.length_scale)] * len(models)
+        best = [(-math.inf, self._prior_var, cfg.length_scale)] * len(residuals)
         columns = np.column_stack(residuals)  # one triangular solve for every candidate mean's residuals
         for ell in lengths:
             corr = np.exp(-0.5 * d2 / ell ** 2)
@@ -508,15 +511,23 @@ class CellGPMap:
                 chol = cholesky(sigma * sigma * corr + noise, lower=True)
                 logdet = float(np.sum(np.log(np.diag(chol))))
                 solved = solve_triangular(chol, columns, lower=True)
-                for i in range(len(models)):
+                for i in range(len(residuals)):
                     a = solved[:, i]
                     ll = -0.5 * float(a @ a) - logdet
                     if ll > best[i][0]:
                         best[i] = (ll, sigma * sigma, ell)
         charge = math.log(len(keys))  # the step's two parameters, 1/2 log n each
-        table = [(b[0] - (charge if m[1] is not None else 0.0), m[0], b[1], b[2], m[1]) for b, m in zip(best, models)]
-        per = len(table) // len(params)
-        return len(keys), [max(table[i * per:(i + 1) * per], key=lambda r: r[0]) for i in range(len(params))]
+        out, i = [], 0
+        for trend, step in models:
+            if step is None:
+                out.append((best[i][0], trend, best[i][1], best[i][2], None))
+                i += 1
+                continue
+            scored, fitted = best[i], best[i + 1]
+            i += 2
+            if scored[0] - charge > out[-1][0]:  # the step replaces the same parameter's fit without it
+                out[-1] = (scored[0] - charge, trend, fitted[1], fitted[2], step)
+        return len(keys), out
 
     def use_prior(self, hyper: dict) -> None:
         """Make these (trend, prior variance, length scale) the beacons' GP priors (from `fitted_prior`)."""
