@@ -17,6 +17,11 @@ the code before it, and the assisted variant's figures add the cost of its `corr
 map's slope in its range model (`RangeFilterConfig.map_gradient`, `.map_spread`; measured mixed, off by default:
 docs/localization.md, "The range-error map in the measurement model"); `--variants` replays only those range variants.
 
+`zone OUT.pkl [--json J]` is what limits the interference zones' range-error reduction (`zone_budget`): the floor
+an exact map leaves, the cost of looking it up at the estimate, the map's error per beacon at a zone's edge and
+deeper inside. `--level-steps` replays the range maps with a sharp-edged level where it fits (`RangeErrorMap.level_steps`,
+off by default).
+
 `budget OUT.pkl [--json J]` is the assisted client's error budget: the replay with one input at a time replaced by
 its truth (the simulator's noise-free range error as the map, the true heading, both) and with a map made of every
 ping the lead took (the capture keeps them, with or without the reference check's consent), against its SLAM-fused
@@ -526,6 +531,75 @@ def map_error(data: dict, scenario, rid: str, maps: dict | None = None, place_ce
     return out
 
 
+def zone_budget(data: dict, scenario, rid: str, edge: float = 0.5) -> dict:
+    """What limits `zone_range_err_reduction` (report/assisted.py: 1 - mean |raw - correction| / mean |raw| over the
+    assisted client's ranges heard inside an interference zone at its true receiver position): the replayed
+    reduction as run, and with the correction replaced by the simulator's noise-free error (`ExactRangeError`) at
+    the true receiver position (the floor the white noise, late echoes and multipath leave: no map does better), by
+    it at the filter's estimated position, and by the map at the true position; per beacon, within `edge` m of a
+    zone's boundary or deeper inside, the share of the raw error each correction leaves beyond the noise
+    (mean |raw - correction| - |raw - exact| over the zone's mean |raw| sum), the map's RMS error against the exact
+    one and the ranges the map does not cover."""
+    d = data["robots"][rid]
+    truth = np.asarray(data["truth"][rid])
+    yaw_true = np.unwrap(truth[:, 3])
+    est = estimator(d, scenario, "odom_mag_ranges_assisted", rid)
+    hist = replay(d, est)
+    exact = ExactRangeError(scenario, d["receiver_offset"][2], _speed(d), 0.01)
+    beacons = {b.id: b for b in scenario.beacons}
+    areas = [z.area for b in scenario.beacons for z in b.zones]
+    rows = [r for r in est.ranges if d["t_start"] <= r[0] <= d["t_end"] and r[1] in beacons]
+    t = np.array([r[0] for r in rows])
+    bid = np.array([r[1] for r in rows])
+    applied = np.array([r[3] for r in rows])
+    covered = np.array([r[4] for r in rows]) > 0.0
+    true_xy = np.array([_true_receiver(d["receiver_offset"], truth, yaw_true, tt) for tt in t])
+    (ox, oy), oz = d["receiver_offset"][:2], d["receiver_offset"][2]
+    hx, hy = (np.interp(t, hist[:, 0], hist[:, k]) for k in (1, 2))
+    hyaw = np.interp(t, hist[:, 0], np.unwrap(hist[:, 3]))
+    est_xy = np.column_stack([hx + np.cos(hyaw) * ox - np.sin(hyaw) * oy, hy + np.sin(hyaw) * ox + np.cos(hyaw) * oy])
+    geo = np.array([math.sqrt((x - beacons[b].x) ** 2 + (y - beacons[b].y) ** 2 + (beacons[b].z - oz) ** 2)
+                    for (x, y), b in zip(true_xy, bid)])
+    raw = np.array([r[2] for r in rows]) - geo
+    corrections = {"as run": applied,
+                   "exact at the true position (floor)": np.array(
+                       [exact.error(str(b), x, y, tt) for (x, y), b, tt in zip(true_xy, bid, t)]),
+                   "exact at the estimate": np.array(
+                       [exact.error(str(b), x, y, tt) for (x, y), b, tt in zip(est_xy, bid, t)]),
+                   "map at the true position": np.array(
+                       [est.error_map.correction(str(b), x, y)[0] for (x, y), b in zip(true_xy, bid)])}
+    inside = np.array([any(a.contains(x, y) for a in areas) for x, y in true_xy], bool)
+    if not inside.any():
+        return {"zone_ranges": 0}
+    # distance to the nearest zone boundary (circles: |r - radius|; other shapes: not split)
+    circles = [((z.area.cx, z.area.cy), z.area.radius) for b in scenario.beacons for z in b.zones
+               if hasattr(z.area, "radius")]
+    to_edge = np.full(len(t), math.inf)
+    for (cx, cy), rad in circles:
+        to_edge = np.minimum(to_edge, np.abs(np.hypot(true_xy[:, 0] - cx, true_xy[:, 1] - cy) - rad))
+    floor = corrections["exact at the true position (floor)"]
+    noise = raw - floor
+    total = float(np.sum(np.abs(raw[inside])))
+    out: dict = {"figures": figures(d, truth, hist), "zone_ranges": int(inside.sum()),
+                 "raw_mean_abs_m": round(total / inside.sum(), 4),
+                 "noise_mean_abs_m": round(float(np.mean(np.abs(noise[inside]))), 4),
+                 "noise_late_share": round(float(np.mean(noise[inside] > 0.2)), 4), "reduction": {}, "parts": {}}
+    for name, c in corrections.items():
+        out["reduction"][name] = round(1.0 - float(np.sum(np.abs(raw[inside] - c[inside]))) / total, 4)
+    for b in sorted(beacons):
+        for part, sel in ((f"within {edge} m of the edge", to_edge < edge), ("deeper inside", to_edge >= edge)):
+            m = inside & (bid == b) & sel
+            if not m.any():
+                continue
+            row = {"ranges": int(m.sum()), "uncovered": int((m & ~covered).sum())}
+            for name in ("as run", "map at the true position", "exact at the estimate"):
+                row[f"{name}: left beyond the noise"] = round(
+                    float(np.sum(np.abs(raw[m] - corrections[name][m]) - np.abs(noise[m]))) / total, 4)
+            row["map_err_rms_m"] = round(float(np.sqrt(np.mean((applied[m] - floor[m]) ** 2))), 4)
+            out["parts"][f"{b} {part}"] = row
+    return out
+
+
 def _nearest_cell(m, bid: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Distance (m) from each point to the nearest cell centre of its beacon in map `m` (inf: none)."""
     cells = getattr(m, "cells", {})
@@ -565,6 +639,10 @@ def main() -> None:
                    help=f"which replays (default: {', '.join(BUDGET_VARIANTS)}); also {', '.join(PART_VARIANTS)}, "
                         "'exact for beacon B only'; 'none': only the map's error at the clients")
     b.add_argument("--no-map-error", action="store_true", help="skip the map's error at the clients' positions")
+    z = sub.add_parser("zone", help="what limits the interference zones' range-error reduction (zone_budget)")
+    z.add_argument("capture")
+    z.add_argument("--json", default=None)
+    z.add_argument("--clients", nargs="*", default=None)
     r = sub.add_parser("replay")
     r.add_argument("capture")
     r.add_argument("--check", action="store_true", help="compare with the captured tracks (same code: equal)")
@@ -579,10 +657,10 @@ def main() -> None:
     r.add_argument("--variants", nargs="*", default=None, help=f"which range variants (default: {', '.join(REPLAYED)})")
     r.add_argument("--no-occupancy", action="store_true",
                    help="replay without the captured occupancy map's detour mean (the code before it)")
-    for p in (b, r):
-        p.add_argument("--no-level-steps", action="store_true",
-                       help="fit the range maps without a sharp-edged level (RangeErrorMap.level_steps off: the code "
-                            "before it)")
+    for p in (b, r, z):
+        p.add_argument("--level-steps", action="store_true",
+                       help="fit the range maps with a sharp-edged level where it fits better (RangeErrorMap.level_steps;"
+                            " measured mixed, off by default)")
         p.add_argument("--amplitudes", nargs="*", type=float, default=None,
                        help="the detour mean's amplitudes the fit chooses from (default: ranging.detour_mean's, 1 "
                             "only, a solid obstacle)")
@@ -590,8 +668,8 @@ def main() -> None:
     if getattr(args, "amplitudes", None):
         global AMPLITUDES
         AMPLITUDES = tuple(args.amplitudes)
-    if getattr(args, "no_level_steps", False):
-        RangeErrorMap.level_steps = False
+    if getattr(args, "level_steps", False):
+        RangeErrorMap.level_steps = True
     if args.cmd == "capture":
         capture(args.scenario, args.seed, args.out, args.max_sim_s, not args.no_occupancy)
         return
@@ -599,6 +677,15 @@ def main() -> None:
         data = pickle.load(fh)
     scenario = load_scenario(data["scenario"])
     out = {}
+    if args.cmd == "zone":
+        for rid in data["robots"]:
+            if not args.clients or rid in args.clients:
+                out[rid] = zone_budget(data, scenario, rid)
+                print(rid, json.dumps(out[rid], indent=1), flush=True)
+        if args.json:
+            with open(args.json, "w") as fh:
+                json.dump(out, fh, indent=1)
+        return
     if args.cmd == "budget":
         for rid in data["robots"]:
             if not args.clients or rid in args.clients:

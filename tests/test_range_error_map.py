@@ -252,3 +252,65 @@ def test_a_store_reopened_with_an_admission_rule_keeps_its_map(tmp_path):
     again = ErrorMapStore(path, RangeErrorMapConfig(max_pose_share=1.0))
     assert again.config.max_pose_share == 1.0
     assert again.load().lookup("101", 1.5, 1.0)[0] == pytest.approx(emap.lookup("101", 1.5, 1.0)[0])
+
+
+class SteppedMap(RangeErrorMap):
+    level_steps = True  # the option (off by default: measured mixed, docs/localization.md)
+
+
+def _zone_error(x: float, y: float) -> float:
+    """thesis-maze's beacon 0: 4.8 m above the receiver, x1.1 inside a 3 m circle around its foot, every range 1 %
+    short (the air's speed of sound against the assumed one)."""
+    d = math.sqrt(x * x + y * y + 4.8 ** 2)
+    return d * (1.1 if x * x + y * y < 9.0 else 1.0) * 0.99 - d
+
+
+def _zone_survey(emap: RangeErrorMap, seed: int = 1) -> None:
+    """Lead rows 0.9 m apart over 9 x 9 m across the zone, 0.06 m range noise (the built-ins' GoT sigma)."""
+    rng = np.random.default_rng(seed)
+    t = 0.0
+    for row, y in enumerate(np.arange(-4.5, 4.6, 0.9)):
+        xs = np.linspace(-4.5, 4.5, 450)
+        for x in (xs if row % 2 == 0 else xs[::-1]):
+            px, py = x + rng.normal(0, 0.01), y + rng.normal(0, 0.01)
+            emap.add_error("0", t, px, py, _zone_error(px, py) + rng.normal(0.0, 0.06), 0.06 ** 2)
+            t += 0.08
+
+
+def test_a_sharp_edged_zone_is_mapped_as_a_level_and_its_edge_as_uncertain():
+    """A stationary GP must fit the 0.5 m step with a large sigma and a short length: it follows the lead's noise on
+    either side, and at the edge it blurs the step with a variance that does not cover it. The level step maps
+    both sides flat and states the edge's ambiguity."""
+    emap = SteppedMap()
+    _zone_survey(emap)
+    emap.fit_prior()
+    step = emap.hyper["0"][4]
+    assert step is not None and step.delta == pytest.approx(0.5, abs=0.05)
+    on_rows = [(x, y) for y in (0.0, 0.9, 1.8, -2.7) for x in np.linspace(-4.4, 4.4, 89)
+               if abs(math.hypot(x, y) - 3.0) > 0.2]
+    err = np.array([emap.correction("0", x, y)[0] - _zone_error(x, y) for x, y in on_rows])
+    assert np.sqrt(np.mean(err ** 2)) < 0.015  # the stationary GP: 0.024 m
+    edge = [(3.0 * math.cos(a) + dr * math.cos(a), 3.0 * math.sin(a) + dr * math.sin(a))
+            for a in np.linspace(0.0, math.tau, 60, endpoint=False) for dr in (-0.15, -0.05, 0.05, 0.15)]
+    got = np.array([emap.correction("0", x, y)[:2] for x, y in edge])
+    z = (got[:, 0] - np.array([_zone_error(x, y) for x, y in edge])) / np.sqrt(got[:, 1])
+    assert np.sqrt(np.mean(z ** 2)) < 2.0  # the stationary GP: 4.9
+
+
+def test_no_level_step_in_noise_or_in_a_smooth_gradient():
+    """Otsu's threshold splits any channel in two; scored on the levels the neighbours predict, a split of noise or
+    of a plane predicts nothing and the BIC's charge keeps the map without it."""
+    emap = SteppedMap()
+    rng = np.random.default_rng(6)
+    t = 0.0
+    for row in range(8):
+        for x in np.linspace(0.0, 6.0, 200):
+            y = 0.4 * row
+            emap.add_error("flat", t, x, y, -0.08 + rng.normal(0.0, 0.06), 0.06 ** 2)
+            emap.add_error("plane", t, x, y, 0.03 * x - 0.02 * y + rng.normal(0.0, 0.06), 0.06 ** 2)
+            emap.add_error("zone", t, x, y, 0.3 * (2.0 < x < 4.0) + rng.normal(0.0, 0.06), 0.06 ** 2)
+            t += 0.1
+    emap.fit_prior()
+    assert emap.hyper["flat"][4] is None and emap.hyper["plane"][4] is None
+    assert emap.hyper["zone"][4] is not None and emap.hyper["zone"][4].delta == pytest.approx(0.3, abs=0.03)
+    assert RangeErrorMap.level_steps is False  # an option: measured mixed (docs/localization.md)

@@ -40,10 +40,11 @@ MIN_FIT_CELLS = 5  # cells below which a channel's prior is not fitted (nor a le
 class LevelStep:
     """A sharp-edged zone in a channel (a beacon's interference zone: `d * scale + bias` inside an area): the cells
     split in two levels, `delta` apart, by the threshold on their means that maximises the between-class variance
-    (Otsu's). At a point the upper level's share is a linear ramp over one cell either side of the boundary
-    half-way between the nearest cell of each class, p = clip(1/2 + (d_low - d_high) / 2 cell, 0, 1): the cells are
-    the data's resolution, so the boundary is known to about one cell. Mean delta p, variance delta^2 p (1 - p) (the
-    point lies on either side with those odds)."""
+    (Otsu's). The boundary is taken half-way between the nearest cell of each class, s = (d_low - d_high) / 2 past
+    it, and the true one uniform within +-h of it: h = one cell where the data are (two cells of either class side
+    by side: the edge crosses one of them, anywhere in it), plus the distance to the nearest cell away from them. So
+    the upper level's share is p = clip(1/2 + s / 2h, 0, 1), the mean delta p and the variance delta^2 p (1 - p)
+    (the point lies on either side with those odds)."""
 
     __slots__ = ("delta", "high", "low", "cell")
 
@@ -72,7 +73,8 @@ class LevelStep:
         left out (a leave-one-out prediction of its level from its neighbours, what the fit scores)."""
         d_high = _nearest(pts, self.high, exclude)
         d_low = _nearest(pts, self.low, exclude)
-        return np.clip(0.5 + (d_low - d_high) / (2.0 * self.cell), 0.0, 1.0)
+        h = self.cell + np.minimum(d_low, d_high)
+        return np.clip(0.5 + (d_low - d_high) / (4.0 * h), 0.0, 1.0)
 
     def values(self, pts: np.ndarray) -> np.ndarray:
         return self.delta * self.share(pts)
@@ -174,7 +176,11 @@ class CellGPMap:
 
     config_class: type[CellMapConfig] = CellMapConfig
     trend_slopes = True  # fit_prior's mean may tilt (a plane); False: a fitted constant
-    level_steps = False  # fit_prior may add a sharp-edged level to a channel's mean (LevelStep) where it fits better
+    # fit_prior may add a sharp-edged level to a channel's mean (LevelStep) where it fits better. Off: measured on
+    # replays it helps every thesis-maze client (its x1.1 zone) and warehouse-long seed 1, and makes warehouse-long
+    # seed 2's client2 worse (0.162 -> 0.190 m, NEES 24 -> 38: a shelf's shadow taken as a level makes the map sure
+    # where its cells are wrong at the client; docs/localization.md, "A beacon's interference zone as a level")
+    level_steps = False
     prior_lengths: tuple[float, ...] = (0.2, 0.4, 0.6, 1.0, 1.5, 2.5)  # fit_prior's grid (m)
     prior_sigmas: tuple[float, ...] = (0.01, 0.02, 0.04, 0.08, 0.15, 0.3, 0.5)  # fit_prior's grid (channel unit)
 
@@ -601,7 +607,6 @@ class RangeErrorMap(CellGPMap):
 
     config: RangeErrorMapConfig
     config_class = RangeErrorMapConfig
-    level_steps = True  # a beacon's interference zone is a sharp-edged level (docs/scenarios.md)
 
     def add(self, beacon: str, t: float, x: float, y: float, bx: float, by: float, measured: float,
             range_var: float, pose_cov: np.ndarray | None = None, dz: float = 0.0) -> bool:
