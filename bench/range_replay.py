@@ -539,7 +539,8 @@ def zone_budget(data: dict, scenario, rid: str, edge: float = 0.5) -> dict:
     it at the filter's estimated position, and by the map at the true position; per beacon, within `edge` m of a
     zone's boundary or deeper inside, the share of the raw error each correction leaves beyond the noise
     (mean |raw - correction| - |raw - exact| over the zone's mean |raw| sum), the map's RMS error against the exact
-    one and the ranges the map does not cover."""
+    one and the ranges the map does not cover; `reduction_zone_beacon_only`: the reductions over the ranges of the
+    beacon whose zone it is alone."""
     d = data["robots"][rid]
     truth = np.asarray(data["truth"][rid])
     yaw_true = np.unwrap(truth[:, 3])
@@ -584,8 +585,14 @@ def zone_budget(data: dict, scenario, rid: str, edge: float = 0.5) -> dict:
                  "raw_mean_abs_m": round(total / inside.sum(), 4),
                  "noise_mean_abs_m": round(float(np.mean(np.abs(noise[inside]))), 4),
                  "noise_late_share": round(float(np.mean(noise[inside] > 0.2)), 4), "reduction": {}, "parts": {}}
+    # the same over the ranges of the beacon whose zone it is only (the metric counts every beacon heard there)
+    own = np.array([any(z.area.contains(x, y) for z in beacons[b].zones) for (x, y), b in zip(true_xy, bid)], bool)
+    out["reduction_zone_beacon_only"] = {}
     for name, c in corrections.items():
         out["reduction"][name] = round(1.0 - float(np.sum(np.abs(raw[inside] - c[inside]))) / total, 4)
+        if own.any():
+            out["reduction_zone_beacon_only"][name] = round(
+                1.0 - float(np.sum(np.abs(raw[own] - c[own])) / np.sum(np.abs(raw[own]))), 4)
     for b in sorted(beacons):
         for part, sel in ((f"within {edge} m of the edge", to_edge < edge), ("deeper inside", to_edge >= edge)):
             m = inside & (bid == b) & sel

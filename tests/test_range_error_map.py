@@ -287,14 +287,14 @@ def test_a_sharp_edged_zone_is_mapped_as_a_level_and_its_edge_as_uncertain():
     step = emap.hyper["0"][4]
     assert step is not None and step.delta == pytest.approx(0.5, abs=0.05)
     on_rows = [(x, y) for y in (0.0, 0.9, 1.8, -2.7) for x in np.linspace(-4.4, 4.4, 89)
-               if abs(math.hypot(x, y) - 3.0) > 0.2]
+               if abs(math.hypot(x, y) - 3.0) > 0.4]
     err = np.array([emap.correction("0", x, y)[0] - _zone_error(x, y) for x, y in on_rows])
-    assert np.sqrt(np.mean(err ** 2)) < 0.015  # the stationary GP: 0.024 m
+    assert np.sqrt(np.mean(err ** 2)) < 0.015 and np.max(np.abs(err)) < 0.05  # the stationary GP: 0.020, 0.075 m
     edge = [(3.0 * math.cos(a) + dr * math.cos(a), 3.0 * math.sin(a) + dr * math.sin(a))
             for a in np.linspace(0.0, math.tau, 60, endpoint=False) for dr in (-0.15, -0.05, 0.05, 0.15)]
     got = np.array([emap.correction("0", x, y)[:2] for x, y in edge])
     z = (got[:, 0] - np.array([_zone_error(x, y) for x, y in edge])) / np.sqrt(got[:, 1])
-    assert np.sqrt(np.mean(z ** 2)) < 2.0  # the stationary GP: 4.9
+    assert np.sqrt(np.mean(z ** 2)) < 2.0  # the stationary GP: 7.0
 
 
 def test_no_level_step_in_noise_or_in_a_smooth_gradient():
