@@ -17,7 +17,9 @@ per tile when its data change and stored on the tile's grid; a lookup is an inde
 maximum likelihood over its cells: a beacon whose error is the same everywhere (the speed of sound, an antenna
 delay) gets a small prior sigma and its map is that constant, not the lead's noise (thesis-maze seed 1: the
 field of beacons 1-4 along the clients' route varies by 0.003-0.02 m, a 0.3 m prior made the map follow 0.03-0.14
-m of lead noise and NLOS seen 0.4 m away, and the client followed the map).
+m of lead noise and NLOS seen 0.4 m away, and the client followed the map). With `level_steps` (an option, off) a
+channel's mean may also hold a sharp-edged level (`LevelStep`: a beacon's interference zone), kept where it predicts
+the cells better than the map without it.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ CellKey = tuple[int, int]
 TileKey = tuple[int, int]
 RangeTileKey = tuple[str, TileKey]  # (beacon, tile)
 MIN_NOISE_CELLS = 30  # cells holding repeat samples below which a channel's stated noise is taken as is
-MIN_FIT_CELLS = 5  # cells below which a channel's prior is not fitted (nor a level of a step)
+MIN_FIT_CELLS = 5  # cells below which a channel's prior is not fitted (nor either level of a LevelStep)
 
 
 class LevelStep:
@@ -179,7 +181,7 @@ class CellGPMap:
     # fit_prior may add a sharp-edged level to a channel's mean (LevelStep) where it fits better. Off: measured on
     # replays it helps every thesis-maze client (its x1.1 zone) and warehouse-long seed 1, and makes warehouse-long
     # seed 2's client2 worse (0.162 -> 0.190 m, NEES 24 -> 38: a shelf's shadow taken as a level makes the map sure
-    # where its cells are wrong at the client; docs/localization.md, "A beacon's interference zone as a level")
+    # where its cells are wrong at the client; docs/localization.md, "The interference zones' range-error reduction")
     level_steps = False
     prior_lengths: tuple[float, ...] = (0.2, 0.4, 0.6, 1.0, 1.5, 2.5)  # fit_prior's grid (m)
     prior_sigmas: tuple[float, ...] = (0.01, 0.02, 0.04, 0.08, 0.15, 0.3, 0.5)  # fit_prior's grid (channel unit)
@@ -295,7 +297,8 @@ class CellGPMap:
             self.fit_prior()
 
     def _mean(self, beacon: str, pts: np.ndarray) -> np.ndarray:
-        (c, a, b), step = self._prior(beacon)[0], self._prior(beacon)[4]
+        prior = self._prior(beacon)
+        (c, a, b), step = prior[0], prior[4]
         out = self._physical(beacon, pts) + c + a * pts[:, 0] + b * pts[:, 1]
         return out if step is None else out + step.values(pts)
 
