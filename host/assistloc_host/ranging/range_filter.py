@@ -35,6 +35,7 @@ from assistloc_host.ranging.mixture import SelfTuningMixture
 
 HEADING_BIAS = "heading"  # the slot of the heading-bias state (beacon slots are beacon names)
 MAP_RESIDUAL = "map:"  # prefix of the slot of a beacon's map-residual state
+MAP_OFFSET = ("map offset:x", "map offset:y")  # the slots of the map's reference offset (map_offset_sigma)
 # slots of the odometry's systematic errors: distance scale, turn scale, curvature (rad per metre driven)
 ODOMETRY_ERRORS = ("odometry:scale", "odometry:turn", "odometry:curvature")
 # Measured spread of a differential drive's systematic wheel errors (docs/scenarios.md, "wheel systematic": the
@@ -109,18 +110,29 @@ class RangeFilterConfig:
     # position; "sigma", statistical linear regression of the map over the position's covariance (sigma points:
     # the mean over the covariance, its slope, and the residual variance added to R)
     map_spread: str = "cells"
+    # The map's reference offset: a lead whose reference was off by d where it mapped stores e - u.d, so every
+    # beacon's correction there is wrong as if the client stood at p + d: one error shared by all beacons, which
+    # the per-beacon residuals (independent) average away. A 2-D state, an Ornstein-Uhlenbeck process along the
+    # path like the residuals: marginal sigma per axis (m; the lead's reference error, which the map does not yet
+    # carry: measured mixed, off) and the distance (m) over which it decorrelates (the lead's reference error
+    # falls to 1/e over 3.5-4.7 m of its path in thesis-maze and warehouse-long, docs/localization.md); 0: off
+    map_offset_sigma: float = 0.0
+    map_offset_length: float = 4.0
 
     def __post_init__(self) -> None:
         if self.map_gradient not in MAP_GRADIENTS:
             raise ValueError(f"map_gradient must be one of {MAP_GRADIENTS}, got {self.map_gradient!r}")
         if self.map_spread not in MAP_SPREADS:
             raise ValueError(f"map_spread must be one of {MAP_SPREADS}, got {self.map_spread!r}")
+        if not (self.map_offset_sigma >= 0.0 and self.map_offset_length > 0.0):
+            raise ValueError(f"map_offset_sigma must be >= 0 and map_offset_length > 0, got {self.map_offset_sigma!r}"
+                             f" and {self.map_offset_length!r}")
 
 
 class _Hypothesis:
     """One EKF of the bank."""
 
-    __slots__ = ("x", "P", "slot", "mixture", "loglik", "t", "q", "map_at", "odo", "scrub")
+    __slots__ = ("x", "P", "slot", "mixture", "loglik", "t", "q", "map_at", "odo", "scrub", "offset_at")
 
     def __init__(self, pose: np.ndarray, pose_cov: np.ndarray, t: float, mixture: SelfTuningMixture):
         self.x = np.array(pose, float)
@@ -133,6 +145,7 @@ class _Hypothesis:
         self.map_at: dict[str, tuple[float, float, float]] = {}  # map-residual slot -> (x, y, v) of its last update
         self.odo: tuple[int, int, int] | None = None  # slots of the odometry's systematic errors, if modelled
         self.scrub: int | None = None  # slot of the turning scrub, if modelled
+        self.offset_at: tuple[float, float] | None = None  # where the map offset state was last carried to
 
 
 class RangeLocalizer:
@@ -239,7 +252,7 @@ class RangeLocalizer:
             return {}
         h = max(self.bank, key=lambda b: b.loglik)
         return {b: float(h.x[i]) for b, i in h.slot.items()
-                if b != HEADING_BIAS and not b.startswith(MAP_RESIDUAL) and b not in ODOMETRY_ERRORS and b != SCRUB}
+                if b not in (HEADING_BIAS, SCRUB, *MAP_OFFSET, *ODOMETRY_ERRORS) and not b.startswith(MAP_RESIDUAL)}
 
     @property
     def hypotheses(self) -> int:
@@ -330,11 +343,17 @@ class RangeLocalizer:
             ux, uy = ux + gx, uy + gy
         elif mode == "input" and (gx or gy):  # e_b at an uncertain position: its variance g^T P_p g to R
             input_var += gx * gx * P[0, 0] + 2.0 * gx * gy * P[0, 1] + gy * gy * P[1, 1]
+        o = self._map_offset(h) if correction_var > 0.0 and self.config.map_offset_sigma > 0.0 else None
+        x, P = h.x, h.P
         ph = P[:, 0] * ux + P[:, 1] * uy + P[:, j]  # P H^T with H = (ux, uy, 0, .., 1 at j, 1 at m)
         if m is not None:
             nu -= x[m]
             ph += P[:, m]
-        s_state = ph[0] * ux + ph[1] * uy + ph[j] + (ph[m] if m is not None else 0.0) + input_var
+        if o is not None:  # the corrected range as from p + d: H at (d_x, d_y) = (ux, uy), the position's
+            nu -= ux * x[o] + uy * x[o + 1]
+            ph += P[:, o] * ux + P[:, o + 1] * uy
+        s_state = (ph[0] * ux + ph[1] * uy + ph[j] + (ph[m] if m is not None else 0.0) + input_var
+                   + (ph[o] * ux + ph[o + 1] * uy if o is not None else 0.0))
         mix = h.mixture
         sigma2 = mix.sigma ** 2
         var_k = sigma2 + s_state
@@ -372,6 +391,25 @@ class RangeLocalizer:
             h.P[:, k] *= a
             h.P[k, k] += v - a * a * v0
         h.map_at[key] = (float(h.x[0]), float(h.x[1]), v)
+        return k
+
+    def _map_offset(self, h: _Hypothesis) -> int:
+        """The slot of the map offset's x (y the next), carried to the current position: d <- a d + w per axis,
+        a = exp(-s / map_offset_length) over the distance s since, var w = (1 - a^2) sigma^2."""
+        cfg = self.config
+        k = h.slot.get(MAP_OFFSET[0])
+        if k is None:
+            k = self._add_bias(h, MAP_OFFSET[0], cfg.map_offset_sigma, 0.0)
+            self._add_bias(h, MAP_OFFSET[1], cfg.map_offset_sigma, 0.0)  # slot k + 1
+        else:
+            x0, y0 = h.offset_at
+            a = math.exp(-math.hypot(h.x[0] - x0, h.x[1] - y0) / cfg.map_offset_length)
+            for i in (k, k + 1):
+                h.x[i] *= a
+                h.P[i, :] *= a
+                h.P[:, i] *= a
+                h.P[i, i] += (1.0 - a * a) * cfg.map_offset_sigma ** 2
+        h.offset_at = (float(h.x[0]), float(h.x[1]))
         return k
 
     def _add_bias(self, h: _Hypothesis, beacon: str, sigma: float | None = None, rate: float | None = None) -> int:
