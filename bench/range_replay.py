@@ -16,6 +16,10 @@ the code before it, and the assisted variant's figures add the cost of its `corr
 `correction_spread` at the replayed covariance). `--map-gradient` / `--map-spread` replay the assisted filter with the
 map's slope in its range model (`RangeFilterConfig.map_gradient`, `.map_spread`; measured mixed, off by default:
 docs/localization.md, "The range-error map in the measurement model"); `--variants` replays only those range variants.
+`--map-offset SIGMA|measured` replays it with the map's reference offset state (`RangeFilterConfig.map_offset_sigma`,
+measured mixed, off by default; `measured`: the lead's mapped reference error against the truth, per axis RMS, the
+counterfactual of a map that carried its reference's honest covariance; `reference_error` prints it and the path
+length over which it decorrelates).
 
 `budget OUT.pkl [--json J]` is the assisted client's error budget: the replay with one input at a time replaced by
 its truth (the simulator's noise-free range error as the map, the true heading, both) and with a map made of every
@@ -32,7 +36,7 @@ Run: PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py 
          --max-sim-s 2400 [--no-occupancy]
      PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py replay OUT.pkl [--check] [--json J]
          [--no-occupancy] [--detour-blur N] [--map-gradient off|jacobian|input] [--map-spread cells|sigma]
-         [--variants V ...]
+         [--map-offset SIGMA|measured] [--map-offset-length L] [--variants V ...]
      PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py budget OUT.pkl [--json J]
          [--clients C ...] [--variants V ...] [--no-map-error] [--amplitudes A ...]
 """
@@ -166,6 +170,38 @@ def detour_mean(d: dict, scenario, blur: int = BLUR_CELLS) -> DetourMean | None:
     beacons = {str(b.id): (b.x, b.y, b.z) for b in scenario.beacons}
     return DetourMean(OccupancyMap(data, resolution, origin), beacons, d["receiver_offset"][2],
                       d["range_config"].cell, blur=blur, amplitudes=AMPLITUDES)
+
+
+def reference_error(data: dict, scenario) -> dict:
+    """The lead's reference where it mapped (the pings the map took: a recent scan, the check passed) against its
+    true receiver position: RMS per axis, the per-axis sigma of an isotropic 2-D error, the stated sqrt(tr P)
+    median, and the lead path length at which the error's correlation falls to 1/e."""
+    lead = data.get("lead")
+    if lead is None:
+        return {}
+    truth = np.asarray(data["truth"][lead["id"]])
+    yaw_true = np.unwrap(truth[:, 3])
+    offset = scenario.robot(lead["id"]).receiver_offset
+    s = [a for a, r in lead["samples"] if r]
+    xy = np.array([(a[2], a[3]) for a in s])
+    e = xy - np.array([_true_receiver(offset, truth, yaw_true, a[1]) for a in s])
+    stated = [math.sqrt(a[8][0][0] + a[8][1][1]) for a in s if a[8] is not None]
+    path = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    e0 = e - e.mean(axis=0)
+    length = None
+    for step in np.arange(0.25, 40.0, 0.25):
+        j = np.searchsorted(path, path + step)
+        ok = j < len(path)
+        if ok.sum() < 10:
+            break
+        c = np.sum(e0[ok] * e0[j[ok]]) / math.sqrt(np.sum(e0[ok] ** 2) * np.sum(e0[j[ok]] ** 2))
+        if c < math.exp(-1.0):
+            length = float(step)
+            break
+    return {"rms_xy_m": [round(float(v), 4) for v in np.sqrt(np.mean(e ** 2, axis=0))],
+            "sigma_per_axis_m": round(float(np.sqrt(np.mean(e ** 2))), 4),
+            "stated_sqrt_trace_median_m": round(float(np.median(stated)), 4) if stated else None,
+            "decorrelation_path_m": length, "pings": len(s)}
 
 
 def estimator(d: dict, scenario, variant: str, rid: str, occupancy: bool = True,
@@ -577,6 +613,11 @@ def main() -> None:
     r.add_argument("--map-spread", choices=MAP_SPREADS, default=None,
                    help="where the map's slope comes from (RangeFilterConfig.map_spread; default: its default)")
     r.add_argument("--variants", nargs="*", default=None, help=f"which range variants (default: {', '.join(REPLAYED)})")
+    r.add_argument("--map-offset", default=None,
+                   help="the map's reference offset state's sigma per axis (m), or 'measured' (the lead's reference "
+                        "error against the truth; RangeFilterConfig.map_offset_sigma, default off)")
+    r.add_argument("--map-offset-length", type=float, default=None,
+                   help="its decorrelation length along the path (m; default RangeFilterConfig's)")
     r.add_argument("--no-occupancy", action="store_true",
                    help="replay without the captured occupancy map's detour mean (the code before it)")
     for p in (b, r):
@@ -605,6 +646,12 @@ def main() -> None:
             with open(args.json, "w") as fh:
                 json.dump(out, fh, indent=1)
         return
+    reference = reference_error(data, scenario)
+    print("lead reference", reference, flush=True)
+    out["lead_reference"] = reference
+    offset = None
+    if args.map_offset is not None:
+        offset = reference["sigma_per_axis_m"] if args.map_offset == "measured" else float(args.map_offset)
     for rid, d in data["robots"].items():
         if args.clients and rid not in args.clients:
             continue
@@ -612,8 +659,11 @@ def main() -> None:
         out[rid] = {}
         for variant in args.variants or REPLAYED:
             t0 = time.perf_counter()
-            overrides = {k: v for k, v in (("map_gradient", args.map_gradient), ("map_spread", args.map_spread))
+            overrides = {k: v for k, v in (("map_gradient", args.map_gradient), ("map_spread", args.map_spread),
+                                           ("map_offset_length", args.map_offset_length))
                          if v is not None}
+            if offset is not None and E.RANGE_VARIANTS[variant]:
+                overrides["map_offset_sigma"] = offset
             est = estimator(d, scenario, variant, rid, not args.no_occupancy, args.detour_blur, overrides)
             hist = replay(d, est)
             f = figures(d, truth, hist)
