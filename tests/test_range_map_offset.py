@@ -55,8 +55,8 @@ def _run(seed: int, offset_sigma: float) -> tuple[float, float]:
 def test_a_map_off_by_its_leads_reference_shift_is_stated_by_the_offset_state_not_fused_away():
     """Without the offset the four beacons' shared error is averaged as independent: the filter sits near p - d and
     is sure of it (mean NEES 10-13 over four seeds against the 2 of a consistent 2-D estimate). With the offset
-    state at the shift's size its covariance holds the shift (NEES 1.1-2.4), and the beacons' biases and the
-    position no longer trade against it (RMSE 0.079-0.090 -> 0.056-0.080 m)."""
+    state at the shift's size its covariance holds the shift (NEES 0.9-2.2), and the beacons' biases and the
+    position no longer trade against it (RMSE 0.079-0.090 -> 0.052-0.076 m)."""
     sigma = math.hypot(*SHIFT) / math.sqrt(2.0)
     off = [_run(seed, 0.0) for seed in range(4)]
     on = [_run(seed, sigma) for seed in range(4)]

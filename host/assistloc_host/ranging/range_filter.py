@@ -115,9 +115,10 @@ class RangeFilterConfig:
     # the per-beacon residuals (independent) average away. A 2-D state, an Ornstein-Uhlenbeck process along the
     # path like the residuals: marginal sigma per axis (m; the lead's reference error, which the map does not yet
     # carry: measured mixed, off) and the distance (m) over which it decorrelates (the lead's reference error
-    # falls to 1/e over 3.5-4.7 m of its path in thesis-maze and warehouse-long, docs/localization.md); 0: off
+    # falls to 1/e over 3.5-5.75 m of its path, median 4.9, thesis-maze and warehouse-long seeds 1-2,
+    # docs/localization.md); sigma 0: off
     map_offset_sigma: float = 0.0
-    map_offset_length: float = 4.0
+    map_offset_length: float = 5.0
 
     def __post_init__(self) -> None:
         if self.map_gradient not in MAP_GRADIENTS:
