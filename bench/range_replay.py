@@ -16,8 +16,9 @@ the code before it, and the assisted variant's figures add the cost of its `corr
 `correction_spread` at the replayed covariance). `--map-gradient` / `--map-spread` replay the assisted filter with the
 map's slope in its range model (`RangeFilterConfig.map_gradient`, `.map_spread`; measured mixed, off by default:
 docs/localization.md, "The range-error map in the measurement model"); `--variants` replays only those range variants.
-`--map-offset SIGMA|measured` replays it with the map's reference offset state (`RangeFilterConfig.map_offset_sigma`,
-measured mixed, off by default; `measured`: the lead's mapped reference error against the truth, per axis RMS, the
+`--map-offset SIGMA|SX,SY|measured|measured-xy` replays it with the map's reference offset state
+(`RangeFilterConfig.map_offset_sigma`, measured mixed, off by default; `measured`: the lead's mapped reference error
+against the truth, its RMS per axis, the same for x and y, `measured-xy` the RMS along x and along y; the
 counterfactual of a map that carried its reference's honest covariance; `reference_error` prints it and the path
 length over which it decorrelates).
 
@@ -36,7 +37,7 @@ Run: PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py 
          --max-sim-s 2400 [--no-occupancy]
      PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py replay OUT.pkl [--check] [--json J]
          [--no-occupancy] [--detour-blur N] [--map-gradient off|jacobian|input] [--map-spread cells|sigma]
-         [--map-offset SIGMA|measured] [--map-offset-length L] [--variants V ...]
+         [--map-offset SIGMA|SX,SY|measured|measured-xy] [--map-offset-length L] [--variants V ...]
      PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py budget OUT.pkl [--json J]
          [--clients C ...] [--variants V ...] [--no-map-error] [--amplitudes A ...]
 """
@@ -614,8 +615,9 @@ def main() -> None:
                    help="where the map's slope comes from (RangeFilterConfig.map_spread; default: its default)")
     r.add_argument("--variants", nargs="*", default=None, help=f"which range variants (default: {', '.join(REPLAYED)})")
     r.add_argument("--map-offset", default=None,
-                   help="the map's reference offset state's sigma per axis (m), or 'measured' (the lead's reference "
-                        "error against the truth; RangeFilterConfig.map_offset_sigma, default off)")
+                   help="the map's reference offset state's sigma (m; SIGMA or SX,SY along the map's x, y), or "
+                        "'measured' / 'measured-xy' (the lead's reference error against the truth, the same on both "
+                        "axes / per axis; RangeFilterConfig.map_offset_sigma, default off)")
     r.add_argument("--map-offset-length", type=float, default=None,
                    help="its decorrelation length along the path (m; default RangeFilterConfig's)")
     r.add_argument("--no-occupancy", action="store_true",
@@ -650,8 +652,13 @@ def main() -> None:
     print("lead reference", reference, flush=True)
     out["lead_reference"] = reference
     offset = None
-    if args.map_offset is not None:
-        offset = reference["sigma_per_axis_m"] if args.map_offset == "measured" else float(args.map_offset)
+    if args.map_offset == "measured":
+        offset = (reference["sigma_per_axis_m"],) * 2
+    elif args.map_offset == "measured-xy":
+        offset = tuple(reference["rms_xy_m"])
+    elif args.map_offset is not None:
+        sx, _, sy = args.map_offset.partition(",")
+        offset = (float(sx), float(sy or sx))
     for rid, d in data["robots"].items():
         if args.clients and rid not in args.clients:
             continue

@@ -15,7 +15,7 @@ BEACONS = {"1": (0.0, 0.0), "2": (10.0, 0.0), "3": (10.0, 10.0), "4": (0.0, 10.0
 SHIFT = (0.12, -0.06)  # m: where the lead's reference was while it mapped, against where it stood
 
 
-def _run(seed: int, offset_sigma: float) -> tuple[float, float]:
+def _run(seed: int, offset_sigma: tuple[float, float]) -> tuple[float, float]:
     """A client on a 3 m circle for 120 s: odometry (white 2 % noise), a compass (1 deg), a range every 0.2 s in
     turn (0.05 m), each corrected by a map that is right but for its lead's reference shift: e - u.d at the
     filter's position (stated sigma 0.02 m over 1 m). (RMSE, mean position NEES) after the first 20 s."""
@@ -55,10 +55,10 @@ def _run(seed: int, offset_sigma: float) -> tuple[float, float]:
 def test_a_map_off_by_its_leads_reference_shift_is_stated_by_the_offset_state_not_fused_away():
     """Without the offset the four beacons' shared error is averaged as independent: the filter sits near p - d and
     is sure of it (mean NEES 10-13 over four seeds against the 2 of a consistent 2-D estimate). With the offset
-    state at the shift's size its covariance holds the shift (NEES 0.9-2.2), and the beacons' biases and the
-    position no longer trade against it (RMSE 0.079-0.090 -> 0.052-0.076 m)."""
-    sigma = math.hypot(*SHIFT) / math.sqrt(2.0)
-    off = [_run(seed, 0.0) for seed in range(4)]
+    state at the shift's size its covariance holds the shift (NEES 0.7-2.2), and the beacons' biases and the
+    position no longer trade against it (RMSE 0.079-0.090 -> 0.045-0.073 m)."""
+    sigma = (abs(SHIFT[0]), abs(SHIFT[1]))
+    off = [_run(seed, (0.0, 0.0)) for seed in range(4)]
     on = [_run(seed, sigma) for seed in range(4)]
     nees_off, nees_on = np.mean([n for _, n in off]), np.mean([n for _, n in on])
     rmse_off, rmse_on = np.mean([r for r, _ in off]), np.mean([r for r, _ in on])
@@ -69,9 +69,9 @@ def test_a_map_off_by_its_leads_reference_shift_is_stated_by_the_offset_state_no
 
 
 def test_the_offset_decorrelates_along_the_path_and_is_no_beacon_bias():
-    """Its states start at the configured sigma, relax back to it (not beyond) over the path, and are not among the
-    per-beacon range biases the filter reports."""
-    cfg = RangeFilterConfig(stated_sigma=0.05, map_offset_sigma=0.1, map_offset_length=2.0)
+    """Its states start at the configured sigmas (x, y), relax back to them (not beyond) over the path, and are not
+    among the per-beacon range biases the filter reports."""
+    cfg = RangeFilterConfig(stated_sigma=0.05, map_offset_sigma=(0.1, 0.05), map_offset_length=2.0)
     f = RangeLocalizer(cfg)
     f.start_at(0.0, (5.0, 2.0, 0.0), np.diag([1e-4, 1e-4, 1e-4]))
     for k in range(1, 400):
@@ -85,14 +85,14 @@ def test_the_offset_decorrelates_along_the_path_and_is_no_beacon_bias():
     h = f.bank[0]
     i, j = h.slot[MAP_OFFSET[0]], h.slot[MAP_OFFSET[1]]
     assert j == i + 1
-    assert 0.0 < h.P[i, i] <= 0.1 ** 2 + 1e-12 and 0.0 < h.P[j, j] <= 0.1 ** 2 + 1e-12
+    assert 0.0 < h.P[i, i] <= 0.1 ** 2 + 1e-12 and 0.0 < h.P[j, j] <= 0.05 ** 2 + 1e-12
     assert set(f.bias()) == set(BEACONS)
 
 
 def test_the_offset_is_off_by_default_and_bad_settings_are_refused():
     for variant in RANGE_VARIANTS:
-        assert range_config(variant, RangeFilterConfig(), 0.21).map_offset_sigma == 0.0
+        assert range_config(variant, RangeFilterConfig(), 0.21).map_offset_sigma == (0.0, 0.0)
     with pytest.raises(ValueError, match="map_offset"):
-        RangeFilterConfig(map_offset_sigma=-0.1)
+        RangeFilterConfig(map_offset_sigma=(-0.1, 0.1))
     with pytest.raises(ValueError, match="map_offset"):
-        RangeFilterConfig(map_offset_sigma=0.1, map_offset_length=0.0)
+        RangeFilterConfig(map_offset_sigma=(0.1, 0.1), map_offset_length=0.0)

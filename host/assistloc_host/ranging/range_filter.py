@@ -113,11 +113,11 @@ class RangeFilterConfig:
     # The map's reference offset: a lead whose reference was off by d where it mapped stores e - u.d, so every
     # beacon's correction there is wrong as if the client stood at p + d: one error shared by all beacons, which
     # the per-beacon residuals (independent) average away. A 2-D state, an Ornstein-Uhlenbeck process along the
-    # path like the residuals: marginal sigma per axis (m; the lead's reference error, which the map does not yet
-    # carry: measured mixed, off) and the distance (m) over which it decorrelates (the lead's reference error
-    # falls to 1/e over 3.5-5.75 m of its path, median 4.9, thesis-maze and warehouse-long seeds 1-2,
-    # docs/localization.md); sigma 0: off
-    map_offset_sigma: float = 0.0
+    # path like the residuals: marginal sigmas along the map's x and y (m; the lead's reference error, which the
+    # map does not yet carry: measured mixed, off) and the distance (m) over which it decorrelates (the lead's
+    # reference error falls to 1/e over 3.5-5.75 m of its path, median 4.9, thesis-maze and warehouse-long seeds
+    # 1-2, docs/localization.md); sigmas 0: off
+    map_offset_sigma: tuple[float, float] = (0.0, 0.0)
     map_offset_length: float = 5.0
 
     def __post_init__(self) -> None:
@@ -125,7 +125,8 @@ class RangeFilterConfig:
             raise ValueError(f"map_gradient must be one of {MAP_GRADIENTS}, got {self.map_gradient!r}")
         if self.map_spread not in MAP_SPREADS:
             raise ValueError(f"map_spread must be one of {MAP_SPREADS}, got {self.map_spread!r}")
-        if not (self.map_offset_sigma >= 0.0 and self.map_offset_length > 0.0):
+        sx_sy = self.map_offset_sigma
+        if not (len(sx_sy) == 2 and min(sx_sy) >= 0.0 and self.map_offset_length > 0.0):
             raise ValueError(f"map_offset_sigma must be >= 0 and map_offset_length > 0, got {self.map_offset_sigma!r}"
                              f" and {self.map_offset_length!r}")
 
@@ -344,7 +345,7 @@ class RangeLocalizer:
             ux, uy = ux + gx, uy + gy
         elif mode == "input" and (gx or gy):  # e_b at an uncertain position: its variance g^T P_p g to R
             input_var += gx * gx * P[0, 0] + 2.0 * gx * gy * P[0, 1] + gy * gy * P[1, 1]
-        o = self._map_offset(h) if correction_var > 0.0 and self.config.map_offset_sigma > 0.0 else None
+        o = self._map_offset(h) if correction_var > 0.0 and max(self.config.map_offset_sigma) > 0.0 else None
         x, P = h.x, h.P
         ph = P[:, 0] * ux + P[:, 1] * uy + P[:, j]  # P H^T with H = (ux, uy, 0, .., 1 at j, 1 at m)
         if m is not None:
@@ -400,16 +401,16 @@ class RangeLocalizer:
         cfg = self.config
         k = h.slot.get(MAP_OFFSET[0])
         if k is None:
-            k = self._add_bias(h, MAP_OFFSET[0], cfg.map_offset_sigma, 0.0)
-            self._add_bias(h, MAP_OFFSET[1], cfg.map_offset_sigma, 0.0)  # slot k + 1
+            k = self._add_bias(h, MAP_OFFSET[0], cfg.map_offset_sigma[0], 0.0)
+            self._add_bias(h, MAP_OFFSET[1], cfg.map_offset_sigma[1], 0.0)  # slot k + 1
         else:
             x0, y0 = h.offset_at
             a = math.exp(-math.hypot(h.x[0] - x0, h.x[1] - y0) / cfg.map_offset_length)
-            for i in (k, k + 1):
+            for i, sigma in ((k, cfg.map_offset_sigma[0]), (k + 1, cfg.map_offset_sigma[1])):
                 h.x[i] *= a
                 h.P[i, :] *= a
                 h.P[:, i] *= a
-                h.P[i, i] += (1.0 - a * a) * cfg.map_offset_sigma ** 2
+                h.P[i, i] += (1.0 - a * a) * sigma ** 2
         h.offset_at = (float(h.x[0]), float(h.x[1]))
         return k
 
