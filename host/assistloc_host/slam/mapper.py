@@ -14,6 +14,7 @@ from assistloc_host.slam.matcher import (MatcherConfig, ScanMatcher, correlative
                                          mahalanobis2, scan_information, score_overlap)
 from assistloc_host.slam.place_recognition import PlaceRecognition, PlaceRecognitionConfig
 from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
+from assistloc_host.slam.scan_icp import IcpConfig, point_to_line_icp
 from assistloc_host.slam.scan import OdometryBuffer, Scan, scan_points, scan_time
 from assistloc_host.slam.verification import (Verification, lone_closures, standing_rejections, unverified_revisits,
                                               with_lone_closures)
@@ -119,6 +120,13 @@ class SlamConfig:
     # as this many metres of rays: on freiburg-079 0.27 ms a keyframe plus 1.15 us a metre of mapped ray (least
     # squares over 1,241 rebuild shares; docs/slam.md).
     rebuild_keyframe_cost_m: float = 230.0
+    # A second measurement of each keyframe step that goes through no map: the new keyframe's scan aligned to the
+    # previous keyframe's own scan by point-to-line ICP (scan_icp.py), from the odometry since then. Where the match
+    # against the map disagrees with it (chi-square gate, both covariances) while it agrees with the odometry, the
+    # match is the odd one of three and the chain edge takes the ICP's pose: a rebuilt map carries what the graph has
+    # not reconciled between passes, and a match in it can slide by that; two raw scans cannot.
+    keyframe_icp: bool = True
+    icp: IcpConfig = field(default_factory=IcpConfig)
 
 
 @dataclass
@@ -225,6 +233,9 @@ class Slam:
         self.place = PlaceRecognition(cfg.place)  # the third stage (its own counters)
         self._loop_edges: list[int] = []
         self._chain_edges: list[int] = []  # the graph's chain (match) edges
+        self.icp_unpaired = 0  # keyframe steps whose ICP paired too few points (keyframe_icp)
+        self.icp_rejected = 0  # ... whose ICP failed the odometry's gate
+        self.icp_replaced = 0  # ... whose chain edge took the ICP's pose
         self._solutions = 0  # solves applied (the nodes moved)
         self._path_cov: tuple[tuple[int, int, int], np.ndarray] | None = None  # (graph state, path_covariances)
         self._verification: tuple[tuple[int, int, int], Verification] | None = None  # (graph state, verification)
@@ -574,7 +585,10 @@ class Slam:
         if k > 0:
             info = self._chain_information(k - 1)
             self._chain_cov.append(np.linalg.inv(info))
-            self._chain_edges.append(self.graph.add_edge(k - 1, k, relative(self.graph.nodes[k - 1], self.pose), info))
+            z = relative(self.graph.nodes[k - 1], self.pose)
+            if self.config.keyframe_icp:
+                z = self._checked_by_icp(k - 1, z, self._chain_cov[-1])
+            self._chain_edges.append(self.graph.add_edge(k - 1, k, z, info))
             # The odometry since the last keyframe as an edge of its own: a match that slid to a wrongly fitting
             # place is then contested in the graph by what the wheels measured, and a closure's correction can
             # go where the two disagree.
@@ -584,6 +598,27 @@ class Slam:
         self._odom_acc_cov = np.zeros((3, 3))
         self._integrate(self._grid, self.pose, self.keyframes[-1])
         self._scan_refs.append((t, k, np.zeros(3)))
+
+    def _checked_by_icp(self, prev: int, z: np.ndarray, cov: np.ndarray) -> np.ndarray:
+        """The chain edge's pose z (covariance cov in the new keyframe's frame) against the new scan aligned to
+        keyframe prev's scan (point-to-line ICP from the odometry since prev): ICP's pose where z fails the chi-square
+        gate against it while it passes the odometry's (two of three measurements agree), else z. The ICP's
+        Hessian covariance (σ 1-2 mm, 1 mrad on intel) is what decides the vote, not the edge's weight: as an edge of its
+        own it outweighed every closure (docs/slam.md)."""
+        cfg = self.config
+        kf = self.keyframes[-1]
+        res = point_to_line_icp(self.keyframes[prev].points, kf.points, self._odom_acc, cfg.icp)
+        if res is None:
+            self.icp_unpaired += 1
+            return z
+        if mahalanobis2(res.pose - self._odom_acc, self._odom_acc_cov + res.covariance) > cfg.matcher.gate_chi2:
+            self.icp_rejected += 1
+            return z
+        if mahalanobis2(relative(z, res.pose), cov + edge_covariance(res.covariance, res.pose[2])) <= \
+                cfg.matcher.gate_chi2:
+            return z
+        self.icp_replaced += 1
+        return res.pose
 
     def _chain_information(self, prev: int) -> np.ndarray:
         """Information of the edge from keyframe `prev` to the new one: the new keyframe's match covariance against
