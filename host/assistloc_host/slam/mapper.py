@@ -600,22 +600,25 @@ class Slam:
         self._scan_refs.append((t, k, np.zeros(3)))
 
     def _checked_by_icp(self, prev: int, z: np.ndarray, cov: np.ndarray) -> np.ndarray:
-        """The chain edge's pose z (covariance cov in the new keyframe's frame) against the new scan aligned to
-        keyframe prev's scan (point-to-line ICP from the odometry since prev): ICP's pose where z fails the chi-square
-        gate against it while it passes the odometry's (two of three measurements agree), else z. The ICP's
-        Hessian covariance (σ 1-2 mm, 1 mrad on intel) is what decides the vote, not the edge's weight: as an edge of its
-        own it outweighed every closure (docs/slam.md)."""
+        """The chain edge's pose z (keyframe prev's frame; covariance cov in the new keyframe's frame), checked by the
+        new scan aligned to keyframe prev's own scan (point-to-line ICP from the odometry since prev): ICP's pose
+        where the two fail the chi-square gate against each other and the ICP is the nearer to the odometry (both
+        Mahalanobis, the odometry's covariance plus each one's own), i.e. of the three measurements of the step the
+        match is the odd one; else z. The ICP's covariance (its Hessian with the measured residual, σ 1-2 mm and
+        1 mrad on intel) only decides the vote: as an edge of its own it outweighed the closures (docs/slam.md)."""
         cfg = self.config
-        kf = self.keyframes[-1]
-        res = point_to_line_icp(self.keyframes[prev].points, kf.points, self._odom_acc, cfg.icp)
+        odo, odo_cov = self._odom_acc, self._odom_acc_cov
+        res = point_to_line_icp(self.keyframes[prev].points, self.keyframes[-1].points, odo, cfg.icp)
         if res is None:
             self.icp_unpaired += 1
             return z
-        if mahalanobis2(res.pose - self._odom_acc, self._odom_acc_cov + res.covariance) > cfg.matcher.gate_chi2:
+        to_icp = mahalanobis2(res.pose - odo, odo_cov + res.covariance)
+        if to_icp > cfg.matcher.gate_chi2:
             self.icp_rejected += 1
             return z
-        if mahalanobis2(relative(z, res.pose), cov + edge_covariance(res.covariance, res.pose[2])) <= \
-                cfg.matcher.gate_chi2:
+        z_cov = edge_covariance(cov, -z[2])  # back into prev's frame, where the odometry's is
+        if (mahalanobis2(relative(z, res.pose), cov + edge_covariance(res.covariance, res.pose[2])) <= cfg.matcher.gate_chi2
+                or to_icp >= mahalanobis2(z - odo, odo_cov + z_cov)):
             return z
         self.icp_replaced += 1
         return res.pose
