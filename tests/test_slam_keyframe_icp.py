@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 
+from assistloc_host.sim.world import Box, World
 from assistloc_host.slam.geometry import relative, wrap
 from assistloc_host.slam.mapper import Slam, SlamConfig
 from assistloc_host.slam.scan import Scan
@@ -39,6 +40,21 @@ def test_icp_refuses_scans_that_do_not_overlap() -> None:
     a = ring_scan(ROOM, (-2.0, -1.0, 0.0), seed=1)
     b = ring_scan(ROOM, (2.5, 1.6, 2.0), seed=2)
     assert point_to_line_icp(a, b, np.zeros(3)) is None
+
+
+def test_icp_refuses_a_bare_corridor() -> None:
+    """Two walls 2 m apart and 40 m long, scans 0.3 m apart along them: nothing holds the lengthwise position, so no
+    alignment (a Hessian covariance would rest on the few far hits and not be believed); the same pair with an end
+    wall in reach is aligned."""
+    walls = [Box(0.0, 1.0, 40.0, 0.1), Box(0.0, -1.0, 40.0, 0.1)]
+    pa, pb = np.array([0.0, 0.0, 0.0]), np.array([0.3, 0.02, 0.01])
+    bare = World(boxes=walls)
+    a, b = ring_scan(bare, pa, max_range=8.0, seed=1), ring_scan(bare, pb, max_range=8.0, seed=2)
+    assert point_to_line_icp(a, b, relative(pa, pb) + [0.04, 0.0, 0.0]) is None
+    ended = World(boxes=walls + [Box(2.5, 0.0, 0.1, 2.0)])
+    a, b = ring_scan(ended, pa, max_range=8.0, seed=1), ring_scan(ended, pb, max_range=8.0, seed=2)
+    res = point_to_line_icp(a, b, relative(pa, pb) + [0.04, 0.0, 0.0])
+    assert res is not None and math.hypot(*(res.pose[:2] - relative(pa, pb)[:2])) < 0.01
 
 
 def _slid_run(keyframe_icp: bool) -> tuple[Slam, list[np.ndarray]]:

@@ -122,10 +122,10 @@ class SlamConfig:
     rebuild_keyframe_cost_m: float = 230.0
     # A second measurement of each keyframe step that goes through no map: the new keyframe's scan aligned to the
     # previous keyframe's own scan by point-to-line ICP (scan_icp.py), from the odometry since then. Where the match
-    # against the map disagrees with it (chi-square gate, both covariances) while it agrees with the odometry, the
-    # match is the odd one of three and the chain edge takes the ICP's pose: a rebuilt map carries what the graph has
-    # not reconciled between passes, and a match in it can slide by that; two raw scans cannot.
-    keyframe_icp: bool = True
+    # against the map disagrees with it (chi-square gate, both covariances) and it is the nearer to the odometry, the
+    # match is the odd one of three and the chain edge takes the ICP's pose. Off: it helps intel's mean ATE and
+    # relative error and hurts other logs (docs/slam.md, "Chain edges checked by scan-to-keyframe ICP").
+    keyframe_icp: bool = False
     icp: IcpConfig = field(default_factory=IcpConfig)
 
 
