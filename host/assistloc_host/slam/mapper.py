@@ -14,8 +14,8 @@ from assistloc_host.slam.matcher import (MatcherConfig, ScanMatcher, correlative
                                          mahalanobis2, scan_information, score_overlap)
 from assistloc_host.slam.place_recognition import PlaceRecognition, PlaceRecognitionConfig
 from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
-from assistloc_host.slam.scan_icp import IcpConfig, point_to_line_icp
 from assistloc_host.slam.scan import OdometryBuffer, Scan, scan_points, scan_time
+from assistloc_host.slam.scan_icp import IcpConfig, point_to_line_icp
 from assistloc_host.slam.verification import (Verification, lone_closures, standing_rejections, unverified_revisits,
                                               with_lone_closures)
 
@@ -616,9 +616,9 @@ class Slam:
         if to_icp > cfg.matcher.gate_chi2:
             self.icp_rejected += 1
             return z
-        z_cov = edge_covariance(cov, -z[2])  # back into prev's frame, where the odometry's is
-        if (mahalanobis2(relative(z, res.pose), cov + edge_covariance(res.covariance, res.pose[2])) <= cfg.matcher.gate_chi2
-                or to_icp >= mahalanobis2(z - odo, odo_cov + z_cov)):
+        apart = mahalanobis2(relative(z, res.pose), cov + edge_covariance(res.covariance, res.pose[2]))
+        to_match = mahalanobis2(z - odo, odo_cov + edge_covariance(cov, -z[2]))  # cov back into prev's frame
+        if apart <= cfg.matcher.gate_chi2 or to_icp >= to_match:
             return z
         self.icp_replaced += 1
         return res.pose

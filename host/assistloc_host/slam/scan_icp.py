@@ -29,8 +29,6 @@ class IcpConfig:
 class IcpResult:
     pose: np.ndarray  # scan b's pose in scan a's frame
     covariance: np.ndarray  # of `pose`, additive errors in a's frame
-    pairs: int
-    rms: float  # the paired points' weighted rms point-to-line residual (m)
 
 
 def line_normals(pts: np.ndarray, max_gap: float) -> tuple[np.ndarray, np.ndarray]:
@@ -48,10 +46,10 @@ def line_normals(pts: np.ndarray, max_gap: float) -> tuple[np.ndarray, np.ndarra
 
 
 def point_to_line_icp(a: np.ndarray, b: np.ndarray, guess, config: IcpConfig | None = None) -> IcpResult | None:
-    """Pose of scan b (points in beam order, own frame) in scan a's frame, minimising Σ ρ(nᵢᵀ(T(ξ) bⱼ - aᵢ)) over
-    nearest-neighbour pairs (Huber ρ), from `guess`. Covariance: σ̂² H⁻¹, H = Σ wᵢ JᵢᵀJᵢ the point-to-line Gauss-Newton
-    information and σ̂² the measured weighted residual variance; None where too few points pair or the pairs leave a
-    direction nearly unconstrained."""
+    """Pose of scan b (points in beam order, own frame) in scan a's frame, minimising Σ ρ(nᵢᵀ(T(ξ) bⱼ - aᵢ))
+    over nearest-neighbour pairs (Huber ρ), from `guess`. Covariance σ̂² H⁻¹: H = Σ wᵢ JᵢᵀJᵢ, the point-to-line
+    Gauss-Newton information, σ̂² the measured weighted residual variance. None where too few points pair or the
+    pairs leave a direction nearly unconstrained."""
     cfg = config or IcpConfig()
     a = np.asarray(a, float)
     b = np.asarray(b, float)
@@ -96,4 +94,4 @@ def point_to_line_icp(a: np.ndarray, b: np.ndarray, guess, config: IcpConfig | N
         cov = sigma2 * np.linalg.inv(h)
     except np.linalg.LinAlgError:
         return None
-    return IcpResult(xi, 0.5 * (cov + cov.T), int(m.sum()), math.sqrt(sigma2))
+    return IcpResult(xi, 0.5 * (cov + cov.T))
