@@ -282,3 +282,36 @@ def test_right_return_the_marginal_covariance_puts_likely_within_the_largest_win
     open_ring = _hall_return(2.0, False)
     assert open_ring._window_probability(open_ring._marginal_covariances(cur, [0])[0]) < 0.45
     assert not open_ring._try_loop_closure() and open_ring.place.held == 1
+
+
+def test_descriptors_built_together_equal_each_built_alone() -> None:
+    """PlaceRecognition.descriptors (all the keyframes' points in one array pass) equals, bit for bit, each
+    keyframe's descriptor made on its own by the definition: its context keyframes' points carried into its frame
+    one keyframe at a time, then binned; over keyframes at the log's start (fewer context keyframes), headings
+    either side of +-pi and a repeated keyframe."""
+    from types import SimpleNamespace
+
+    from assistloc_host.slam.geometry import transform_points
+    from assistloc_host.slam.place_recognition import PlaceRecognition, PlaceRecognitionConfig
+
+    rng = np.random.default_rng(11)
+    n = 60
+    nodes = np.c_[rng.uniform(-6.0, 6.0, (n, 2)), rng.uniform(-math.pi, math.pi, n)]
+    nodes[5, 2], nodes[6, 2] = math.pi - 1e-9, -math.pi + 1e-9
+    slam = SimpleNamespace(keyframes=[SimpleNamespace(points=ring_scan(HALL, nodes[i], seed=i).astype(np.float32))
+                                      for i in range(n)])
+    cfg = PlaceRecognitionConfig()
+
+    def alone(k: int) -> np.ndarray:
+        parts = [transform_points(relative(nodes[k], nodes[i]), slam.keyframes[i].points[::2].astype(float))
+                 for i in range(max(0, k - cfg.context_keyframes + 1), k + 1)]
+        return polar_descriptor(np.concatenate(parts), cfg.rings, cfg.sectors, cfg.reach)
+
+    place = PlaceRecognition(cfg)
+    ks = [0, 3, 6, 6, 59, *range(20, 40)]
+    got = place.descriptors(slam, ks, nodes)
+    assert got.shape == (len(ks), cfg.rings, cfg.sectors) and got.dtype == np.float32
+    for k, d in zip(ks, got):
+        assert np.array_equal(d, alone(k)), k
+    assert np.array_equal(place.descriptor(slam, 45, nodes), alone(45))
+    assert got.sum() > 0 and not np.array_equal(got[0], got[4])

@@ -47,12 +47,19 @@ class PlaceRecognitionConfig:
 def polar_descriptor(points: np.ndarray, rings: int, sectors: int, reach: float) -> np.ndarray:
     """Occupancy of rings x sectors (ring i: i * reach / rings .. (i + 1) * reach / rings; sector j from -pi by
     2 pi / sectors, counter-clockwise) by points in the descriptor's frame."""
+    return polar_descriptors(points, np.zeros(len(points), np.int64), 1, rings, sectors, reach)[0]
+
+
+def polar_descriptors(points: np.ndarray, owner: np.ndarray, n: int, rings: int, sectors: int, reach: float
+                      ) -> np.ndarray:
+    """polar_descriptor of each of n point sets at once: point p belongs to descriptor owner[p] (n, rings,
+    sectors); per point the same arithmetic, so each equals its own polar_descriptor."""
     r = np.hypot(points[:, 0], points[:, 1])
     keep = (r > 0.0) & (r < reach)
     ri = (r[keep] * (rings / reach)).astype(np.int64)
     si = np.floor((np.arctan2(points[keep, 1], points[keep, 0]) + math.pi) * (sectors / (2 * math.pi)))
-    d = np.zeros((rings, sectors), np.float32)
-    d[np.minimum(ri, rings - 1), si.astype(np.int64) % sectors] = 1.0
+    d = np.zeros((n, rings, sectors), np.float32)
+    d[owner[keep], np.minimum(ri, rings - 1), si.astype(np.int64) % sectors] = 1.0
     return d
 
 
@@ -106,12 +113,32 @@ class PlaceRecognition:
 
     def descriptor(self, slam, k: int, nodes: np.ndarray) -> np.ndarray:
         """Keyframe k's descriptor: its points and those of the context keyframes before it, in its frame."""
-        if k not in self._descs:
-            cfg = self.config
-            parts = [transform_points(relative(nodes[k], nodes[i]), slam.keyframes[i].points[::2].astype(float))
-                     for i in range(max(0, k - cfg.context_keyframes + 1), k + 1)]
-            self._descs[k] = polar_descriptor(np.concatenate(parts), cfg.rings, cfg.sectors, cfg.reach)
-        return self._descs[k]
+        return self.descriptors(slam, [k], nodes)[0]
+
+    def descriptors(self, slam, ks, nodes: np.ndarray) -> np.ndarray:
+        """The descriptors of keyframes ks (n, rings, sectors), those not yet made built together (one array pass
+        for all their points instead of a few small ones per keyframe: an attempt builds up to hundreds)."""
+        cfg = self.config
+        todo = [k for k in dict.fromkeys(int(k) for k in ks) if k not in self._descs]
+        if todo:
+            first = [max(0, k - cfg.context_keyframes + 1) for k in todo]
+            ctx = np.array([i for k, f in zip(todo, first) for i in range(f, k + 1)])
+            sizes = [k + 1 - f for k, f in zip(todo, first)]
+            own = np.repeat(todo, sizes)
+            # each context keyframe's pose in its descriptor's frame, and its points there (transform_points')
+            x, y, th = relative(nodes[own].T, nodes[ctx].T)
+            c, s_ = np.cos(th), np.sin(th)
+            parts = [slam.keyframes[i].points[::2] for i in ctx]
+            counts = np.array([len(p) for p in parts])
+            pts = np.concatenate(parts).astype(float)
+            c, s_, x, y = (np.repeat(a, counts) for a in (c, s_, x, y))
+            world = np.empty_like(pts)
+            world[:, 0] = x + c * pts[:, 0] - s_ * pts[:, 1]
+            world[:, 1] = y + s_ * pts[:, 0] + c * pts[:, 1]
+            owner = np.repeat(np.repeat(np.arange(len(todo)), sizes), counts)
+            self._descs.update(zip(todo, polar_descriptors(world, owner, len(todo), cfg.rings, cfg.sectors,
+                                                           cfg.reach)))
+        return np.stack([self._descs[int(k)] for k in ks])
 
     def attempt(self, slam, cur: int, pts: np.ndarray, nodes: np.ndarray) -> list:
         """Closures (current keyframe, submap's first keyframe, relative pose, covariance) the stage accepts at
@@ -150,7 +177,7 @@ class PlaceRecognition:
         if not ready:
             return []
         ready = np.array(ready)
-        descs = np.stack([self.descriptor(slam, int(k), nodes) for k in ready])
+        descs = self.descriptors(slam, ready, nodes)
         query = self.descriptor(slam, cur, nodes)
         near = np.argsort(np.abs(ring_key(descs) - ring_key(query)).sum(axis=1), kind="stable")[:cfg.retrieved]
         sim, shift = align(query, descs[near])
