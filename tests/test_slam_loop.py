@@ -55,14 +55,20 @@ def _count_solve_steps(slam: Slam) -> None:
 
 
 def _count_prefetched_uses(slam: Slam) -> None:
-    """Record in slam.prefetched_used how many closure attempts found a submap's fields prefetched."""
-    slam.prefetched_used = 0
+    """Record in slam.prefetched_used how many closure attempts found a submap's fields prefetched, and in
+    slam.solved_used how many submap builds took the fields built on the scan a solve ended."""
+    slam.prefetched_used = slam.solved_used = 0
     fields = slam._submap_fields
 
     def counted(s, nodes=None):
         cached = slam._submap_cache.get(s)
         if nodes is None and cached and cached[3] is not None and slam._submap_cached(s, slam.graph.nodes):
             slam.prefetched_used += 1
+        n, k0 = slam.graph.nodes if nodes is None else nodes, s * slam.config.submap_keyframes
+        solved = slam._solved_submaps.get(s)
+        if (not slam._submap_cached(s, n) and solved is not None
+                and np.array_equal(solved[0], np.array(n[k0:k0 + slam.config.submap_keyframes]))):
+            slam.solved_used += 1
         return fields(s, nodes)
 
     slam._submap_fields = counted
@@ -151,14 +157,15 @@ def test_graph_solve_is_spread_over_scans(runs) -> None:
 
 
 def test_prefetched_submaps_leave_the_run_unchanged(runs) -> None:
-    """Submaps prefetched on scans without closure work are used by the attempts, and the run is the same to the
+    """Submaps prefetched on scans without closure work, and those built on the solved nodes on the scan a solve
+    ends (for the first attempt after the map rebuild), are used by the attempts, and the run is the same to the
     last bit as one that builds every submap when an attempt needs it."""
     _, run, out = runs
     plain = Slam(SlamConfig(loop_closure=True))
-    plain._prefetch_submap = lambda: None
+    plain._prefetch_submap = plain._prefetch_solved = lambda: None
     run_slam(plain, run)
     slam = out[True][0]
-    assert slam.prefetched_used >= 1
+    assert slam.prefetched_used >= 1 and slam.solved_used >= 1
     assert slam.loop_closures == plain.loop_closures >= 1
     np.testing.assert_array_equal(slam.trajectory(corrected=True), plain.trajectory(corrected=True))
     np.testing.assert_array_equal(slam.trajectory(corrected=False), plain.trajectory(corrected=False))
@@ -195,6 +202,36 @@ def test_rebuild_shares_are_even_in_cost_and_leave_the_run_unchanged(runs) -> No
     np.testing.assert_array_equal(np.flatnonzero(fixed.share_log), np.flatnonzero(slam.share_log))
     np.testing.assert_array_equal(slam.trajectory(corrected=True), fixed.trajectory(corrected=True))
     np.testing.assert_array_equal(slam.trajectory(corrected=False), fixed.trajectory(corrected=False))
+
+
+def test_rebuild_share_budget_spreads_a_rebuild_over_more_scans(runs) -> None:
+    """With rebuild_share_budget_m, a rebuild whose keyframes (and those mapped meanwhile) cost more than its scans
+    allow takes at least cost / budget scans, each share within the budget but for one keyframe's cost (the split
+    is balanced_runs', whole keyframes), its peak below the one-scan rebuild's; the map is still applied and the
+    loop still closed (the run differs: its maps are applied later)."""
+    _, run, out = runs
+    plain = Slam(SlamConfig(loop_closure=True))
+    _record_rebuild_shares(plain)
+    run_slam(plain, run)
+    totals = [c.sum() + later for c, later, _ in plain.rebuild_shares]
+    budget = 0.4 * min(totals)
+    slam = Slam(SlamConfig(loop_closure=True, rebuild_share_budget_m=budget))
+    _record_rebuild_shares(slam)
+    run_slam(slam, run)
+    assert slam.rebuilds >= 1 and slam.loop_closures >= 1
+    for cost, later, shares in slam.rebuild_shares:
+        assert len(shares) >= min(len(cost), math.ceil((cost.sum() + later) / budget)) >= 3
+        assert min(shares) >= 1 and sum(shares) == len(cost)
+        ends = np.cumsum(cost)[np.cumsum(shares) - 1]
+        share_cost = np.diff(np.r_[0.0, ends])
+        share_cost[-1] += later
+        assert share_cost.max() <= budget + cost.max() + 1e-9
+        assert share_cost.max() < 0.8 * (cost.sum() + later)
+    # the scans that integrate into a rebuilt map: more of them, each with fewer keyframes
+    assert len(np.flatnonzero(slam.share_log)) > len(np.flatnonzero(plain.share_log))
+    assert max(slam.share_log) < max(plain.share_log)
+    pos, _ = trajectory_errors(slam.trajectory(corrected=False), run)
+    assert pos[-1] < 0.05
 
 
 def test_prefetched_submap_is_rebuilt_when_its_nodes_moved(runs) -> None:

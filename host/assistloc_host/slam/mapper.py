@@ -119,6 +119,10 @@ class SlamConfig:
     # as this many metres of rays: on freiburg-079 0.27 ms a keyframe plus 1.15 us a metre of mapped ray (least
     # squares over 1,241 rebuild shares; docs/slam.md).
     rebuild_keyframe_cost_m: float = 230.0
+    # Optional (None: off): a scan's share of a rebuild costs at most about this (in the same metres; 1.15 us each
+    # on freiburg-079, so 60,000 m is about 70 ms): a rebuild whose keyframes cost more than its count of scans
+    # allows takes more scans, so the new map is applied later (results change: docs/slam.md).
+    rebuild_share_budget_m: float | None = None
 
 
 @dataclass
@@ -211,6 +215,9 @@ class Slam:
         self._online: list[tuple[float, np.ndarray]] = []
         # submap -> (graph version, fields, keyframe poses in its frame, the nodes it was built on if prefetched)
         self._submap_cache: dict[int, tuple[int, object, list, np.ndarray | None]] = {}
+        # submap -> (the solved nodes it was built on, fields, keyframe poses): built on the scan a solve ends, for
+        # the first attempt after the map rebuild it brings (_prefetch_solved)
+        self._solved_submaps: dict[int, tuple[np.ndarray, object, list]] = {}
         self._graph_version = 0
         self._last_loop_kf = -10**9
         self.loop_closures = 0  # closures added to the graph
@@ -652,12 +659,41 @@ class Slam:
             return self._submap_cache[s][1]
         k0 = s * self.config.submap_keyframes
         own = np.array(nodes[k0:k0 + self.config.submap_keyframes])
-        grid = OccupancyGrid(self.config.resolution)
-        poses = [relative(own[0], p) for p in own]
-        self._integrate_many(grid, poses, self.keyframes[k0:k0 + len(poses)])
-        fields = grid.likelihood_fields(self.config.levels)
+        solved = self._solved_submaps.pop(s, None)
+        if solved is not None and np.array_equal(solved[0], own):  # built on these very nodes: the same fields
+            fields, poses = solved[1:]
+        else:
+            fields, poses = self._build_submap(s, own)
         self._submap_cache[s] = (self._graph_version, fields, poses, own if prefetch else None)
         return fields
+
+    def _build_submap(self, s: int, own: np.ndarray) -> tuple[list, list]:
+        """Submap s's likelihood fields and its keyframes' poses in its first one's frame, its keyframes at the
+        node poses `own`."""
+        grid = OccupancyGrid(self.config.resolution)
+        poses = [relative(own[0], p) for p in own]
+        k0 = s * self.config.submap_keyframes
+        self._integrate_many(grid, poses, self.keyframes[k0:k0 + len(poses)])
+        return grid.likelihood_fields(self.config.levels), poses
+
+    def _prefetch_solved(self) -> None:
+        """On the scan a solve ends, if its result will bring a map rebuild: build, on the solved nodes, the fields
+        of the submap the first attempt after the rebuild's apply will likely try first (the nearest candidate of
+        where the robot will then be). The apply makes every submap built for the attempts stale, and the attempt
+        right after it would build both its candidates in one scan. Exact: used only by a build on nodes equal to
+        those (the apply copies the solved nodes)."""
+        g, cfg = self.graph, self.config
+        sol = g.solution
+        n0 = len(sol)
+        self._solved_submaps = {}
+        if n0 < 2 or np.hypot(*(sol[:, :2] - np.array(g.nodes[:n0])[:, :2]).T).max() <= cfg.rebuild_tolerance:
+            return  # no rebuild: the submaps built for the attempts stay in use
+        here = compose(sol[-1], relative(g.nodes[n0 - 1], self.pose))
+        radius = self._loop_radius(self._match_points(self.keyframes[-1].points.astype(float)))
+        for s in self._loop_candidates(len(g.nodes) - 1, sol, here, radius)[0][:1]:
+            k0 = int(s) * cfg.submap_keyframes
+            own = np.array(sol[k0:k0 + cfg.submap_keyframes])
+            self._solved_submaps[int(s)] = (own, *self._build_submap(int(s), own))
 
     def _loop_radius(self, pts: np.ndarray) -> float:
         """How far from the estimate a submap's centre may be for the scan (match points `pts`) to see into it."""
@@ -757,13 +793,18 @@ class Slam:
     def _prefetch_submap(self) -> None:
         """Build the fields of one submap the next place recognition will likely try (a nearest candidate not
         cached), on a scan with no closure work, so an attempt finds them cached instead of building two in one
-        scan. Not while a map rebuild takes its share of the scan, nor once a solve has ended (its result moves
-        the nodes). Exact: a prefetched submap is used only if the graph's nodes are the ones it was built on."""
+        scan. Once those are cached, one the next attempt may try and the present one would not: old enough by
+        then (loop_every keyframes on) or within reach after as much motion (loop_every update_distance's). Not
+        while a map rebuild takes its share of the scan, nor once a solve has ended (its result moves the nodes).
+        Exact: a prefetched submap is used only if the graph's nodes are the ones it was built on."""
         if not (self._update is None or self.graph.solving):
             return
+        cfg = self.config
         nodes = np.array(self.graph.nodes)
         radius = self._loop_radius(self._match_points(self.keyframes[-1].points.astype(float)))
-        for s in self._loop_candidates(len(nodes) - 1, nodes, self.pose, radius)[0]:
+        ahead = self._loop_candidates(len(nodes) - 1 + cfg.loop_every, nodes, self.pose,
+                                      radius + cfg.loop_every * cfg.update_distance)[0]
+        for s in np.r_[self._loop_candidates(len(nodes) - 1, nodes, self.pose, radius)[0], ahead]:
             if not self._submap_cached(int(s), nodes):
                 self._submap_fields(int(s), nodes)
                 return
@@ -1008,6 +1049,8 @@ class Slam:
             solve_steps = max(1, cfg.solve_work_per_scan // (len(g.nodes) + len(g.edges)))
         if g.solving:
             g.solve_steps(solve_steps)
+            if not g.solving and cfg.loop_closure:
+                self._prefetch_solved()
             return
         sol = g.solution
         n0 = len(sol)
@@ -1038,13 +1081,17 @@ class Slam:
         """How many of the keyframes `near` (in order) each scan of a map rebuild integrates: as many scans as
         rebuild_keyframes_per_scan a scan makes (so the rebuild ends on the same scan), the keyframes split among
         them so that the costliest scan costs least (ray_length plus rebuild_keyframe_cost_m a keyframe; the last
-        scan also integrates the keyframes mapped since the solve began)."""
+        scan also integrates the keyframes mapped since the solve began); with rebuild_share_budget_m, at least as
+        many scans as the budget needs for their whole cost (at most one a keyframe)."""
         cfg = self.config
         if not len(near):
             return [0]  # nothing to integrate: applied on the first scan
         cost = np.array([self.keyframes[k].ray_length for k in near]) + cfg.rebuild_keyframe_cost_m
         later = sum(kf.ray_length + cfg.rebuild_keyframe_cost_m for kf in self.keyframes[len(self.graph.solution):])
-        return balanced_runs(cost, -(-len(near) // cfg.rebuild_keyframes_per_scan), later)
+        parts = -(-len(near) // cfg.rebuild_keyframes_per_scan)
+        if cfg.rebuild_share_budget_m is not None:
+            parts = min(len(near), max(parts, math.ceil((cost.sum() + later) / cfg.rebuild_share_budget_m)))
+        return balanced_runs(cost, parts, later)
 
     def _apply_solution(self) -> None:
         """The ended solve becomes the graph; the robot's pose moves with the last keyframe; a solve queued by
