@@ -113,7 +113,8 @@ def runs():
                    cfg=drive, every=2)  # 2.75 Hz keeps the file fast
     out = {}
     for lc in (False, True):
-        slam = Slam(SlamConfig(loop_closure=lc))
+        # every submap built ahead for the attempt after a rebuild, however cheap (exact either way)
+        slam = Slam(SlamConfig(loop_closure=lc, solved_prefetch_min_m=0.0))
         _count_solve_steps(slam)
         _count_prefetched_uses(slam)
         run_slam(slam, run)

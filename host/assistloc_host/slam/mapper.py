@@ -123,6 +123,10 @@ class SlamConfig:
     # on freiburg-079, so 60,000 m is about 70 ms): a rebuild whose keyframes cost more than its count of scans
     # allows takes more scans, so the new map is applied later (results change: docs/slam.md).
     rebuild_share_budget_m: float | None = None
+    # A submap is built ahead for the attempt after a rebuild (Slam._prefetch_solved) only if its keyframes cost
+    # more than this (same metres: about 17 ms on freiburg-079): cheaper ones, two in an attempt stay far from
+    # 100 ms, and building one on a light scan would only raise the median scan (intel: +0.85 ms).
+    solved_prefetch_min_m: float = 15000.0
 
 
 @dataclass
@@ -679,9 +683,9 @@ class Slam:
     def _prefetch_solved(self) -> None:
         """On the scan a solve ends, if its result will bring a map rebuild: build, on the solved nodes, the fields
         of the submap the first attempt after the rebuild's apply will likely try first (the nearest candidate of
-        where the robot will then be). The apply makes every submap built for the attempts stale, and the attempt
-        right after it would build both its candidates in one scan. Exact: used only by a build on nodes equal to
-        those (the apply copies the solved nodes)."""
+        where the robot will then be), if it costs more than solved_prefetch_min_m. The apply makes every submap
+        built for the attempts stale, and the attempt right after it would build both its candidates in one scan.
+        Exact: used only by a build on nodes equal to those (the apply copies the solved nodes)."""
         g, cfg = self.graph, self.config
         sol = g.solution
         n0 = len(sol)
@@ -692,8 +696,10 @@ class Slam:
         radius = self._loop_radius(self._match_points(self.keyframes[-1].points.astype(float)))
         for s in self._loop_candidates(len(g.nodes) - 1, sol, here, radius)[0][:1]:
             k0 = int(s) * cfg.submap_keyframes
-            own = np.array(sol[k0:k0 + cfg.submap_keyframes])
-            self._solved_submaps[int(s)] = (own, *self._build_submap(int(s), own))
+            kfs = self.keyframes[k0:k0 + cfg.submap_keyframes]
+            if sum(kf.ray_length + cfg.rebuild_keyframe_cost_m for kf in kfs) > cfg.solved_prefetch_min_m:
+                own = np.array(sol[k0:k0 + cfg.submap_keyframes])
+                self._solved_submaps[int(s)] = (own, *self._build_submap(int(s), own))
 
     def _loop_radius(self, pts: np.ndarray) -> float:
         """How far from the estimate a submap's centre may be for the scan (match points `pts`) to see into it."""
@@ -793,18 +799,14 @@ class Slam:
     def _prefetch_submap(self) -> None:
         """Build the fields of one submap the next place recognition will likely try (a nearest candidate not
         cached), on a scan with no closure work, so an attempt finds them cached instead of building two in one
-        scan. Once those are cached, one the next attempt may try and the present one would not: old enough by
-        then (loop_every keyframes on) or within reach after as much motion (loop_every update_distance's). Not
-        while a map rebuild takes its share of the scan, nor once a solve has ended (its result moves the nodes).
-        Exact: a prefetched submap is used only if the graph's nodes are the ones it was built on."""
+        scan. Not while a map rebuild takes its share of the scan, nor once a solve has ended (its result moves
+        the nodes; _prefetch_solved). Exact: a prefetched submap is used only if the graph's nodes are the ones it
+        was built on."""
         if not (self._update is None or self.graph.solving):
             return
-        cfg = self.config
         nodes = np.array(self.graph.nodes)
         radius = self._loop_radius(self._match_points(self.keyframes[-1].points.astype(float)))
-        ahead = self._loop_candidates(len(nodes) - 1 + cfg.loop_every, nodes, self.pose,
-                                      radius + cfg.loop_every * cfg.update_distance)[0]
-        for s in np.r_[self._loop_candidates(len(nodes) - 1, nodes, self.pose, radius)[0], ahead]:
+        for s in self._loop_candidates(len(nodes) - 1, nodes, self.pose, radius)[0]:
             if not self._submap_cached(int(s), nodes):
                 self._submap_fields(int(s), nodes)
                 return
