@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from assistloc_host.slam.geometry import compose, relative, transform_points, wrap
+from assistloc_host.slam.geometry import compose, relative, wrap
 from assistloc_host.slam.matcher import mahalanobis2
 
 
