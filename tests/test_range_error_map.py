@@ -122,18 +122,24 @@ def test_fitted_prior_falls_back_to_each_beacons_common_error_off_the_path():
     assert emap.lookup("C", 3.0, 6.0)[0] == 0.0  # a beacon the lead never heard: no common error known
 
 
+def _rows(emap: RangeErrorMap, rows: int, spacing: float, per_row: int, seed: int, errors: dict) -> None:
+    """The lead driving `rows` straight rows along x (0-6 m), `spacing` apart: every beacon of errors (name -> the
+    true error at x, y) measured at each point with 0.06 m of white noise, stated honestly."""
+    rng = np.random.default_rng(seed)
+    t = 0.0
+    for row in range(rows):
+        for x in np.linspace(0.0, 6.0, per_row):
+            y = spacing * row
+            for beacon, error in errors.items():
+                emap.add_error(beacon, t, x, y, error(x, y) + rng.normal(0.0, 0.06), 0.06 ** 2)
+            t += 0.1
+
+
 def test_fitted_prior_keeps_a_constant_error_constant_and_a_zone_sharp():
     """Type-II ML per beacon: a beacon whose error is the same everywhere (plus noise) gets a small prior sigma, so
     its map does not follow the lead's noise; a beacon with a +0.4 m zone keeps a large one and maps the zone."""
     emap = RangeErrorMap()
-    rng = np.random.default_rng(5)
-    t = 0.0
-    for row in range(6):
-        for x in np.linspace(0.0, 6.0, 150):
-            y = 0.3 * row
-            emap.add_error("flat", t, x, y, -0.08 + rng.normal(0.0, 0.06), 0.06 ** 2)
-            emap.add_error("zone", t, x, y, 0.4 * (2.0 < x < 4.0) + rng.normal(0.0, 0.06), 0.06 ** 2)
-            t += 0.1
+    _rows(emap, 6, 0.3, 150, 5, {"flat": lambda x, y: -0.08, "zone": lambda x, y: 0.4 * (2.0 < x < 4.0)})
     fitted = emap.fit_prior()
     assert fitted["flat"][1] <= 0.02 < 0.15 <= fitted["zone"][1]
     flat = np.array([emap.lookup("flat", x, 0.75)[0] for x in np.linspace(0.3, 5.7, 30)])
@@ -301,15 +307,8 @@ def test_no_level_step_in_noise_or_in_a_smooth_gradient():
     """Otsu's threshold splits any channel in two; scored on the levels the neighbours predict, a split of noise or
     of a plane predicts nothing and the BIC's charge keeps the map without it."""
     emap = SteppedMap()
-    rng = np.random.default_rng(6)
-    t = 0.0
-    for row in range(8):
-        for x in np.linspace(0.0, 6.0, 200):
-            y = 0.4 * row
-            emap.add_error("flat", t, x, y, -0.08 + rng.normal(0.0, 0.06), 0.06 ** 2)
-            emap.add_error("plane", t, x, y, 0.03 * x - 0.02 * y + rng.normal(0.0, 0.06), 0.06 ** 2)
-            emap.add_error("zone", t, x, y, 0.3 * (2.0 < x < 4.0) + rng.normal(0.0, 0.06), 0.06 ** 2)
-            t += 0.1
+    _rows(emap, 8, 0.4, 200, 6, {"flat": lambda x, y: -0.08, "plane": lambda x, y: 0.03 * x - 0.02 * y,
+                                 "zone": lambda x, y: 0.3 * (2.0 < x < 4.0)})
     emap.fit_prior()
     assert emap.hyper["flat"][4] is None and emap.hyper["plane"][4] is None
     assert emap.hyper["zone"][4] is not None and emap.hyper["zone"][4].delta == pytest.approx(0.3, abs=0.03)
