@@ -10,6 +10,7 @@ import numpy as np
 _GROW_MARGIN_M = 4.0  # grow by at least this much so growth is rare
 _ROOM_MIN_CELLS = 1 << 20  # a grid with room gets it from this size on (below, a growth's copy is a few ms)
 _BATCH_SCANS = 32  # integrate_many samples at most this many scans' rays together (bounded temporaries)
+_CHUNK_SAMPLES = 1 << 15  # free samples formed at once (their temporaries fit in a core's cache)
 # 10⁸ cells: 400 MB of log-odds plus about as much for the likelihood fields; 500 m x 500 m at 5 cm, larger than any
 # building in the public SLAM logs. A pose from a corrupt or diverged input must not make the grid allocate TiB.
 MAX_CELLS = 100_000_000
@@ -281,22 +282,25 @@ class OccupancyGrid:
         # them and the eroded pattern drags the matcher along corridors.
         margin = _free_margin(_incidence(hits, d, length, counts), res, counts)
         n = np.maximum(((length - margin) / step).astype(np.int64), 0)
-        # Sample k of a ray at k * step / length of the way; per sample arrays by repeating per ray values (cheaper
-        # than gathering by ray index), k exact in float.
-        frac = np.arange(n.sum(), dtype=float)
-        frac -= np.repeat((np.cumsum(n) - n).astype(float), n)
-        frac *= step
-        frac /= np.repeat(np.maximum(length, 1e-9), n)
         samples = np.add.reduceat(n, np.cumsum(counts) - counts)  # per scan
-        # Free cells per axis: cell_of's arithmetic on one buffer per axis (this is the bulk of a scan's work).
-        fx, fy = (_free_cells(d[:, a], n, frac, np.repeat(sensors[:, a], samples), self.origin[a], res)
-                  for a in (0, 1))
         fill, fills = _surface_fill(hits, counts, res)
         hit_cells, fill_cells = self.cell_of(hits), self.cell_of(fill)
-        ends = [np.cumsum(samples), np.cumsum(counts), np.cumsum(fills)]
-        for k in range(len(todo)):
-            (s0, s1), (h0, h1), (f0, f1) = ((e[k] - c[k], e[k]) for e, c in zip(ends, (samples, counts, fills)))
-            self._update_cells(fx[s0:s1], fy[s0:s1], np.concatenate([hit_cells[h0:h1], fill_cells[f0:f1]]))
+        ray_end, sample_end, fill_end = np.cumsum(counts), np.cumsum(samples), np.cumsum(fills)
+        k = 0
+        while k < len(todo):
+            # The free samples of the next scans, up to _CHUNK_SAMPLES of them (at least one scan): a long outdoor
+            # scan has 50,000, a rebuild's batch a million, and the per-sample temporaries of a chunk stay in cache.
+            m = max(k + 1, int(np.searchsorted(sample_end, sample_end[k] - samples[k] + _CHUNK_SAMPLES, "right")))
+            r0, r1 = ray_end[k] - counts[k], ray_end[m - 1]
+            fx, fy = _free_cells(d[r0:r1], n[r0:r1], length[r0:r1], sensors[k:m], samples[k:m], self.origin, res, step)
+            s0 = 0
+            for j in range(k, m):
+                s1 = s0 + samples[j]
+                self._update_cells(fx[s0:s1], fy[s0:s1],
+                                   np.concatenate([hit_cells[ray_end[j] - counts[j]:ray_end[j]],
+                                                   fill_cells[fill_end[j] - fills[j]:fill_end[j]]]))
+                s0 = s1
+            k = m
 
     def _update_cells(self, fx: np.ndarray, fy: np.ndarray, hc: np.ndarray) -> None:
         """One scan's update: free cells (fx, fy; overwritten), hit cells hc (N, 2) as (col, row)."""
@@ -362,16 +366,28 @@ class OccupancyGrid:
         return self._fields
 
 
-def _free_cells(d: np.ndarray, n: np.ndarray, frac: np.ndarray, sensor: np.ndarray, origin: float,
-                res: float) -> np.ndarray:
-    """floor((sensor + d[ray] * frac - origin) / res) along one axis, d repeated n times per ray, sensor given per
-    sample, in place in one buffer; the samples lie inside the grid (ensure_contains), so truncation is the floor."""
-    v = np.repeat(d, n)
-    v *= frac
-    v += sensor
-    v -= origin
-    v /= res
-    return v.astype(np.int64)
+def _free_cells(d: np.ndarray, n: np.ndarray, length: np.ndarray, sensors: np.ndarray, samples: np.ndarray,
+                origin: np.ndarray, res: float, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Column and row of the free samples of rays d (sensor to hit, `length` long), n of them at k * step of the way
+    along each ray, the rays of scans `samples` samples each seen from `sensors`: per axis
+    floor((sensor + d * (k * step / length) - origin) / res), in place in one buffer; the samples lie inside the grid
+    (ensure_contains), so truncation is the floor."""
+    # k by repeating per ray values (cheaper than gathering by ray index), exact in float.
+    frac = np.arange(n.sum(), dtype=float)
+    frac -= np.repeat((np.cumsum(n) - n).astype(float), n)
+    frac *= step
+    frac /= np.repeat(np.maximum(length, 1e-9), n)
+    ends = np.cumsum(samples)
+    cells = []
+    for a in (0, 1):
+        v = np.repeat(d[:, a], n)
+        v *= frac
+        for s0, s1, sensor in zip(ends - samples, ends, sensors[:, a]):  # the sensor added per scan, not repeated
+            v[s0:s1] += sensor
+        v -= origin[a]
+        v /= res
+        cells.append(v.astype(np.int64))
+    return cells[0], cells[1]
 
 
 def _add_clamped(logodds: np.ndarray, cells: np.ndarray, width: int, full_width: int, base: int, value: float,
