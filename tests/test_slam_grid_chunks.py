@@ -87,3 +87,15 @@ def test_chunked_integration_equals_the_batch_definition(seed, count, rays, reac
     assert np.array_equal(new.logodds, ref.logodds)
     assert (new.logodds != 0).sum() > 10_000
     assert (new._dirty, new._seen, new._content, new.version) == (ref._dirty, ref._seen, ref._content, ref.version)
+
+
+def test_scans_without_free_samples_among_others():
+    rng = np.random.default_rng(1)
+    near = [(np.array([0.3, 0.2]), np.array([0.3, 0.2]) + rng.uniform(-0.03, 0.03, (50, 2))) for _ in range(3)]
+    scans = [near[0], (np.zeros(2), rng.uniform(-3.0, 3.0, (100, 2))), near[1], near[2]]
+    new, ref = OccupancyGrid(0.05, size_m=2.0), _ReferenceGrid(0.05, size_m=2.0)
+    for g in (new, ref):
+        g.integrate_many(scans)
+        g.integrate_many(near[:1])  # a batch with no free sample at all
+    assert np.array_equal(new.logodds, ref.logodds)
+    assert (new.logodds < 0).sum() > 1000
