@@ -19,10 +19,12 @@ from scipy.spatial import cKDTree
 
 from assistloc_host.slam.carmen import CarmenScan, read_log
 from assistloc_host.slam.geometry import relative, transform_points, wrap
+from assistloc_host.slam.scan_icp import line_normals
 
 GAPS = (1, 2, 5, 10)  # the scan gaps of carmen_bench.py score
 MIN_PAIRS = 100  # matched points a judged pair needs
 MIN_CONSTRAINT = 0.1  # smallest eigenvalue of the translation information per unit weight (1 = a corner)
+NORMAL_GAP = 0.125  # a normal from neighbours in beam order less than twice this apart (no depth jump)
 
 
 def scan_xy(scan: CarmenScan, max_range: float = 15.0) -> np.ndarray:
@@ -33,21 +35,11 @@ def scan_xy(scan: CarmenScan, max_range: float = 15.0) -> np.ndarray:
     return np.column_stack([scan.laser_pose[0] + r[ok] * np.cos(a), scan.laser_pose[1] + r[ok] * np.sin(a)])
 
 
-def _normals(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit normals from each point's neighbours in beam order, and which points have one (no depth jump)."""
-    t = pts[2:] - pts[:-2]
-    length = np.hypot(t[:, 0], t[:, 1])
-    ok = np.zeros(len(pts), bool)
-    ok[1:-1] = (length < 0.25) & (length > 1e-6)
-    n = np.zeros_like(pts)
-    n[1:-1][ok[1:-1]] = np.column_stack([-t[:, 1], t[:, 0]])[ok[1:-1]] / length[ok[1:-1], None]
-    return n, ok
-
-
 def pairwise_icp(a: np.ndarray, b: np.ndarray, guess) -> np.ndarray | None:
     """Pose of scan b in scan a's frame: point-to-line ICP, Σ w (nᵀ(T(ξ)b - a))² with Huber weights (1 cm), from
-    `guess`; None when the pair overlaps too little or leaves a direction unconstrained."""
-    n, ok = _normals(a)
+    `guess`; None when the pair overlaps too little or leaves a direction unconstrained. Its own solver, not
+    slam/scan_icp.py's: the judge also checks the SLAM's optional keyframe ICP, so it must not share its iterations."""
+    n, ok = line_normals(a, NORMAL_GAP)
     if ok.sum() < MIN_PAIRS:
         return None
     a, n = a[ok], n[ok]
