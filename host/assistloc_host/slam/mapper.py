@@ -10,7 +10,7 @@ import numpy as np
 from assistloc_host.slam.geometry import compose, relative, transform_points, wrap
 from assistloc_host.slam.grid import OccupancyGrid, incidence_sin
 from assistloc_host.slam.loop_search import branch_and_bound_search, window_poses
-from assistloc_host.slam.matcher import (MatcherConfig, ScanMatcher, correlative_search, gauss_newton,
+from assistloc_host.slam.matcher import (MatchResult, MatcherConfig, ScanMatcher, correlative_search, gauss_newton,
                                          mahalanobis2, scan_information, score_overlap)
 from assistloc_host.slam.place_recognition import PlaceRecognition, PlaceRecognitionConfig
 from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
@@ -135,6 +135,12 @@ class SlamConfig:
     # more than this (same metres: about 17 ms on freiburg-079): cheaper ones, two in an attempt stay far from
     # 100 ms, and building one on a light scan would only raise the median scan (intel: +0.85 ms).
     solved_prefetch_min_m: float = 15000.0
+    # Optional (None: off): a rebuilt matching map is matched in only where the last keyframe's own scan, matched in
+    # it from the keyframe's solved pose, lands within this of that pose (m); else the graph is not reconciled
+    # around the robot (the map drawn from older passes the solve left off the recent chain) and the scans keep
+    # matching in the map they matched in, carried along by the last keyframe's move, with the keyframes added
+    # since, until a later rebuild passes (docs/slam.md, "The matching map after a rebuild").
+    rebuild_check_offset: float | None = None
 
 
 @dataclass
@@ -254,6 +260,11 @@ class Slam:
         self.fallbacks = 0
         self.rejections = 0  # scans whose match failed the gate against the odometry prediction
         self.rebuilds = 0
+        # The map matched in while a rebuilt one is held back (rebuild_check_offset): (grid, keyframe k's pose in
+        # its frame, k)
+        self._held: tuple[OccupancyGrid, np.ndarray, int] | None = None
+        self.rebuilds_held = 0  # rebuilt maps held back (rebuild_check_offset)
+        self.rebuild_offsets: list[float] = []  # the check's offsets (m), one a rebuild
         self._resolve = False  # closures were added while a solve ran: solve again once it is applied
         self._loop_work = False  # this scan matched submaps for place recognition
         self.odom_yaw_bias = 0.0  # estimated heading bias of the odometry per moving step (rad)
@@ -288,8 +299,7 @@ class Slam:
             self._reference_scan(t)
             self._advance_update()
             return self._result(t, 0.0, False, False, False)
-        res = self.matcher.match(self._grid.likelihood_fields(cfg.levels), self._match_points(pts), guess,
-                                 prior_cov=self.odometry_covariance(inc))
+        res = self._match(self._match_points(pts), guess, self.odometry_covariance(inc))
         self.pose, self.covariance = res.pose, res.covariance
         self._observe(res.pose[:2], res.information)
         if moving and not res.rejected:  # the innovation is the bias left in the prediction, plus noise
@@ -311,6 +321,33 @@ class Slam:
                 self._prefetch_submap()
             self._advance_update()
         return self._result(t, res.score, res.fallback, updated, loop)
+
+    def _match(self, pts: np.ndarray, guess: np.ndarray, prior_cov: np.ndarray) -> MatchResult:
+        """The scan's match from the prediction `guess` (odometry covariance `prior_cov`) in the matching map, or in
+        the held map where one is (its frame tied to keyframe k's node: pose, covariance and information carried
+        back into the map frame)."""
+        if self._held is None:
+            return self.matcher.match(self._grid.likelihood_fields(self.config.levels), pts, guess,
+                                      prior_cov=prior_cov)
+        grid, anchor, k = self._held
+        node = self.graph.nodes[k]
+        res = self.matcher.match(grid.likelihood_fields(self.config.levels), pts,
+                                 compose(anchor, relative(node, guess)), prior_cov=prior_cov)
+        c, s = math.cos(node[2] - anchor[2]), math.sin(node[2] - anchor[2])
+        rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        return MatchResult(compose(node, relative(anchor, res.pose)), rot @ res.covariance @ rot.T, res.score,
+                           res.fallback, res.overlap, res.rejected, rot @ res.information @ rot.T)
+
+    def _rebuilt_agrees(self, grid: OccupancyGrid, k: int) -> bool:
+        """Keyframe k's own scan, matched in the rebuilt `grid` from k's node (no prior), lands within
+        rebuild_check_offset of the node: the graph is reconciled around the robot (offsets in rebuild_offsets)."""
+        cfg = self.config
+        node = self.graph.nodes[k]
+        pts = self._match_points(self.keyframes[k].points.astype(float))
+        res = self.matcher.match(grid.likelihood_fields(cfg.levels), pts, node, use_prior=False)
+        offset = math.hypot(res.pose[0] - node[0], res.pose[1] - node[1])
+        self.rebuild_offsets.append(offset)
+        return offset <= cfg.rebuild_check_offset
 
     def odometry_covariance(self, inc: np.ndarray) -> np.ndarray:
         """Covariance of an odometry increment (dx, dy, dyaw) in the robot frame."""
@@ -608,6 +645,9 @@ class Slam:
         self._odom_acc = np.zeros(3)
         self._odom_acc_cov = np.zeros((3, 3))
         self._integrate(self._grid, self.pose, self.keyframes[-1])
+        if self._held is not None:
+            grid, anchor, j = self._held
+            self._integrate(grid, compose(anchor, relative(self.graph.nodes[j], self.pose)), self.keyframes[-1])
         self._scan_refs.append((t, k, np.zeros(3)))
 
     def _checked_by_icp(self, prev: int, z: np.ndarray, cov: np.ndarray) -> np.ndarray:
@@ -1108,14 +1148,27 @@ class Slam:
         del todo[:keyframes]
         if todo:
             return
+        last = len(g.nodes) - 1
+        # the map matched in until now, as seen from the last keyframe's node before the solve moves it
+        held = self._held_view(last)
         self._apply_solution()
         # mapped while the update ran (a few keyframes), now moved with it
         self._integrate_many(grid, g.nodes[n0:], self.keyframes[n0:])
         near.update(range(n0, len(g.nodes)))
+        if cfg.rebuild_check_offset is not None:
+            self._held = None if self._rebuilt_agrees(grid, last) else held
+            self.rebuilds_held += int(self._held is not None)
         self._grid = grid
         self._pending = [k for k in range(len(g.nodes)) if k not in near]
         self._graph_version += 1
         self.rebuilds += 1
+
+    def _held_view(self, k: int) -> tuple[OccupancyGrid, np.ndarray, int]:
+        """The map matched in now (the held one, else the matching map) and keyframe k's node pose in its frame."""
+        if self._held is None:
+            return self._grid, self.graph.nodes[k].copy(), k
+        grid, anchor, j = self._held
+        return grid, compose(anchor, relative(self.graph.nodes[j], self.graph.nodes[k])), k
 
     def _rebuild_shares(self, near: np.ndarray) -> list[int]:
         """How many of the keyframes `near` (in order) each scan of a map rebuild integrates: as many scans as
