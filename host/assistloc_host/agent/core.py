@@ -122,8 +122,8 @@ class RobotAgent:
         self._last_fix_t = -math.inf
         self._last_scan_t = -math.inf
         # what the SLAM's match covariance (the one its pose is fused with) leaves out of its propagated one (m², map
-        # frame): the drift along a direction its scans do not see, which every fused pose since shares; kept only with
-        # fingerprint.reference_drift (0 otherwise)
+        # frame): the drift along a direction its scans do not see, which every fused pose since shares; in the
+        # reference's covariance only with fingerprint.reference_drift, in the range map's reference statistic always
         self._slam_drift = np.zeros((2, 2))
         self._origin = np.asarray(cfg.initial_pose, float)
         self._odo_acc = np.zeros(3)  # dt, v dt, w dt
@@ -379,21 +379,30 @@ class RobotAgent:
         independent measurement with the match covariance, so its own covariance misses a slide along an aisle
         that every scan shares."""
         at = self.bank.pose(t, REFERENCE_VARIANT[self.fingerprints.config.reference])
-        if self.fingerprints.config.reference != "fused_slam" or not self._slam_drift.any():
+        if not self.fingerprints.config.reference_drift or not self._drift_applies():
             return at
         cov = np.array(at.cov, float)
         cov[:2, :2] += self._slam_drift
         return replace(at, cov=cov)
 
+    def _drift_applies(self) -> bool:
+        """Whether the reference is the SLAM-fused pose and its SLAM has reported a drift."""
+        return self.fingerprints.config.reference == "fused_slam" and bool(self._slam_drift.any())
+
     def _range_sample(self, t: float, beacon_id: int, r: float, var: float) -> tuple:
         """RangeErrorMap.add's arguments for one range of the lead: against its reference pose at t, at the
-        receiver's position (its offset and height included)."""
+        receiver's position (its offset and height included), and the reference's covariance with the SLAM's drift
+        (whether or not the reference's own covariance holds it, `FingerprintConfig.reference_drift`): the error a
+        pass of pings shares, which the map's cells carry for a client's offset state."""
         at = self._reference_pose(t)
         b = self.cfg.beacons[beacon_id]
         ox, oy = self.cfg.receiver_xy
         c, s = math.cos(at.yaw), math.sin(at.yaw)
+        shared = np.array(at.cov[:2, :2], float)
+        if not self.fingerprints.config.reference_drift and self._drift_applies():
+            shared += self._slam_drift
         return (str(beacon_id), t, at.x + c * ox - s * oy, at.y + s * ox + c * oy, b.x, b.y, r, var,
-                at.cov[:2, :2], b.z - self.cfg.receiver_z)
+                at.cov[:2, :2], b.z - self.cfg.receiver_z, shared)
 
     def on_scan(self, t: float, scan) -> None:
         """One lidar revolution (angles, ranges, per-point times) ending at t (lead)."""
@@ -405,7 +414,7 @@ class RobotAgent:
         pose = res.pose
         self.bank.tracks["slam"].add(t, pose[0], pose[1], pose[2])
         self.bank.process(t, "slam", tuple(pose), res.covariance)
-        if res.propagated_covariance is not None and self.fingerprints.config.reference_drift:  # else it stays 0
+        if res.propagated_covariance is not None:  # else it stays 0
             w, v = np.linalg.eigh(res.propagated_covariance[:2, :2] - res.covariance[:2, :2])
             self._slam_drift = (v * np.maximum(w, 0.0)) @ v.T
         self._check_reference(t)

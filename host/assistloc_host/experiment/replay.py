@@ -398,7 +398,8 @@ def _parse(kind: str, d: dict):
         return [base64.b64decode(tile["data"], validate=True) for tile in d["tiles"]]
     if kind in ("range_cells", "magnetic_cells"):
         return [(str(c["beacon"]), (int(c["ix"]), int(c["iy"])),
-                 CellSums(float(c["w"]), float(c["we"]), float(c["we2"]), int(c["n"]), float(c["t"]), int(c["version"])))
+                 CellSums(float(c["w"]), float(c["we"]), float(c["we2"]), int(c["n"]), float(c["t"]), int(c["version"]),
+                          *(float(c.get(k, 0.0)) for k in ("wrxx", "wrxy", "wryy"))))
                 for c in d["cells"]]
     position, q = d["pose"]["position"], d["pose"]["orientation"]
     return float(position["x"]), float(position["y"]), 2.0 * math.atan2(float(q["z"]), float(q["w"]))

@@ -7,7 +7,9 @@ per beacon here; the magnetic map, localization.magnetic_map, maps the field's m
 The lead, whose SLAM-fused pose is the reference, adds one sample per ping. Samples are pooled per grid cell as
 information-weighted sums (sum w, sum w e, sum w e^2, w = 1 / (range variance + u^T Sigma_p u), the lead's pose
 covariance projected on the beacon direction u): a blunder is dropped (|e| above `max_error`) or weighted down
-by a Student-t weight against its cell once the cell holds a few samples. The map is a GP over cells, the
+by a Student-t weight against its cell once the cell holds a few samples; each cell also pools, weighted alike,
+the covariance of the reference the samples were taken against (`CellSums.reference_cov`, `reference_cov`: what
+the lead stated, its SLAM's drift included, for a client's map-offset state). The map is a GP over cells, the
 "kernel on cells with inducing points" of the issue: each cell's pooled error is an observation at its centre
 with the pooled variance plus a within-cell term; the posterior at a cell uses the cells within `support`
 length scales, so the variance is the prior's far from data and shrinks near it. Predictions are recomputed
@@ -152,13 +154,16 @@ class RangeErrorMapConfig(CellMapConfig):
 
 
 class CellSums:
-    """Pooled samples of one cell: sum of weights, of weighted errors, of weighted squared errors; sample count."""
+    """Pooled samples of one cell: sum of weights, of weighted errors, of weighted squared errors; sample count; and
+    the weighted sums of the samples' reference covariance (xx, xy, yy: what the lead stated its position's error
+    was, which a pass of samples shares; 0 in a map that does not carry it, e.g. a store or tile from before)."""
 
-    __slots__ = ("w", "we", "we2", "n", "t", "version")
+    __slots__ = ("w", "we", "we2", "n", "t", "version", "wrxx", "wrxy", "wryy")
 
     def __init__(self, w: float = 0.0, we: float = 0.0, we2: float = 0.0, n: int = 0, t: float = 0.0,
-                 version: int = 0):
+                 version: int = 0, wrxx: float = 0.0, wrxy: float = 0.0, wryy: float = 0.0):
         self.w, self.we, self.we2, self.n, self.t, self.version = w, we, we2, n, t, version
+        self.wrxx, self.wrxy, self.wryy = wrxx, wrxy, wryy
 
     @property
     def mean(self) -> float:
@@ -168,8 +173,17 @@ class CellSums:
     def scatter(self) -> float:
         return max(self.we2 / self.w - self.mean ** 2, 0.0)
 
+    @property
+    def has_reference(self) -> bool:
+        return self.wrxx + self.wryy > 0.0
+
+    @property
+    def reference_cov(self) -> tuple[float, float, float]:
+        """The samples' mean reference covariance (xx, xy, yy), weighted as their errors are."""
+        return self.wrxx / self.w, self.wrxy / self.w, self.wryy / self.w
+
     def as_tuple(self) -> tuple:
-        return (self.w, self.we, self.we2, self.n, self.t, self.version)
+        return (self.w, self.we, self.we2, self.n, self.t, self.version, self.wrxx, self.wrxy, self.wryy)
 
 
 class CellGPMap:
@@ -206,14 +220,22 @@ class CellGPMap:
         self.hyper: dict[str, tuple[tuple[float, float, float], float, float, object, LevelStep | None]] = {}
         self._noise_scales: dict[str, float] = {}  # channel -> noise_scale, until the channel's cells change
         self._uncovered: dict[tuple[str, int, int], tuple[float, float]] = {}  # _prior_lookup's cache
+        self._reference_grids: dict[TileKey, np.ndarray | None] = {}  # reference_cov's, per tile, until cells change
 
     # --- building -----------------------------------------------------------------------------------
-    def add_error(self, beacon: str, t: float, x: float, y: float, e: float, var: float) -> bool:
-        """One sample e (variance var) of a channel at (x, y); False (counted, `last_rejected` says why) for a
-        non-finite value, position or variance, or |e| beyond max_error."""
+    def add_error(self, beacon: str, t: float, x: float, y: float, e: float, var: float,
+                  reference_cov=None) -> bool:
+        """One sample e (variance var) of a channel at (x, y), with the covariance (2x2) of the reference position
+        it was measured against, if any (pooled as `CellSums.reference_cov`); False (counted, `last_rejected` says
+        why) for a non-finite value, position or variance, or |e| beyond max_error."""
         cfg = self.config
         if not (math.isfinite(e) and math.isfinite(var) and var > 0.0 and math.isfinite(x) and math.isfinite(y)):
             return self._reject(f"{beacon}: non-finite sample (value {e}, variance {var}, at {x}, {y})")
+        if reference_cov is not None:
+            rxx, rxy, ryy = float(reference_cov[0][0]), float(reference_cov[0][1]), float(reference_cov[1][1])
+            if not (math.isfinite(rxx) and math.isfinite(rxy) and math.isfinite(ryy) and rxx >= 0.0 and ryy >= 0.0
+                    and rxy * rxy <= rxx * ryy * (1.0 + 1e-9)):
+                return self._reject(f"{beacon}: bad reference covariance {reference_cov!r}")
         if abs(e) > cfg.max_error:
             return self._reject(f"{beacon}: |{e:.3g}| beyond max_error {cfg.max_error}")
         key = (math.floor(x / cfg.cell), math.floor(y / cfg.cell))
@@ -229,6 +251,10 @@ class CellGPMap:
         c.w += w
         c.we += w * e
         c.we2 += w * e * e
+        if reference_cov is not None:
+            c.wrxx += w * rxx
+            c.wrxy += w * rxy
+            c.wryy += w * ryy
         c.n += 1
         c.t = t
         c.version = self.version
@@ -304,6 +330,8 @@ class CellGPMap:
 
     def _touch(self, beacon: str, key: CellKey) -> None:
         self._changed.add((beacon, key))
+        if self._reference_grids:
+            self._reference_grids.clear()
         self._noise_scales.pop(beacon, None)
         n = self.config.tile_cells
         tile = (beacon, (key[0] // n, key[1] // n))
@@ -354,6 +382,49 @@ class CellGPMap:
         self._uncovered.clear()
         if self.prior_mean is not None:
             self.prior_mean.clear_caches()
+
+    def reference_cov(self, x: float, y: float) -> tuple[float, float, float] | None:
+        """The covariance (xx, xy, yy, m^2) of the reference the map's samples near (x, y) were taken against, one
+        for every channel (a ping of every beacon shares the lead's pose): the samples' mean over the cells of all
+        channels that carry it (`CellSums.reference_cov`), each cell weighted by its information and the kernel at
+        the configured length scale, within `support` length scales of (x, y)'s lookup cell; None where no such
+        cell is."""
+        cfg = self.config
+        ix, iy = math.floor(x / cfg.cell), math.floor(y / cfg.cell)
+        n = cfg.tile_cells
+        tile = (ix // n, iy // n)
+        if tile not in self._reference_grids:
+            self._reference_grids[tile] = self._reference_grid(tile)
+        g = self._reference_grids[tile]
+        if g is None:
+            return None
+        row = g[(ix % n) * n + iy % n]
+        return None if row[0] <= 0.0 else (float(row[1]), float(row[2]), float(row[3]))
+
+    def _reference_grid(self, tile: TileKey) -> np.ndarray | None:
+        """Per lookup cell of a tile (n^2 x 4): the kernel's weight of the cells carrying a reference covariance, and
+        their weighted mean covariance (xx, xy, yy); None without such cells within reach."""
+        cfg = self.config
+        n = cfg.tile_cells
+        tx, ty = tile
+        reach = math.ceil(cfg.support * cfg.length_scale / cfg.cell)
+        rows = [(k[0], k[1], c.w, c.wrxx, c.wrxy, c.wryy) for cells in self.cells.values() for k, c in cells.items()
+                if c.has_reference and tx * n - reach <= k[0] < (tx + 1) * n + reach
+                and ty * n - reach <= k[1] < (ty + 1) * n + reach]
+        if not rows:
+            return None
+        a = np.array(rows, float)
+        data = (a[:, :2] + 0.5) * cfg.cell
+        ii, jj = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+        query = np.column_stack([((tx * n + ii.ravel()) + 0.5) * cfg.cell, ((ty * n + jj.ravel()) + 0.5) * cfg.cell])
+        d2 = np.sum((query[:, None, :] - data[None, :, :]) ** 2, axis=-1)
+        k = np.exp(-0.5 * d2 / cfg.length_scale ** 2) * (d2 <= (cfg.support * cfg.length_scale) ** 2)
+        den = k @ a[:, 2]
+        out = np.zeros((n * n, 4))
+        ok = den > 1e-300
+        out[ok, 0] = den[ok]
+        out[ok, 1:] = (k[ok] @ a[:, 3:]) / den[ok, None]
+        return out
 
     def covers(self, beacon: str, x: float, y: float) -> bool:
         """Whether a cell of the channel lies within the prediction's reach of (x, y)'s tile (`support` length
@@ -612,10 +683,13 @@ class RangeErrorMap(CellGPMap):
     config_class = RangeErrorMapConfig
 
     def add(self, beacon: str, t: float, x: float, y: float, bx: float, by: float, measured: float,
-            range_var: float, pose_cov: np.ndarray | None = None, dz: float = 0.0) -> bool:
+            range_var: float, pose_cov: np.ndarray | None = None, dz: float = 0.0,
+            reference_cov: np.ndarray | None = None) -> bool:
         """One ping heard at the lead's pose (x, y) with covariance `pose_cov` (2x2); dz is the beacon's height
-        above the receiver. Returns False for a blunder, or for a pose too unsure along the range
-        (`RangeErrorMapConfig.max_pose_share`)."""
+        above the receiver; `reference_cov` (2x2) the covariance of the reference's error that the ping shares with
+        the others of its pass (the lead's SLAM drift beside its stated covariance), pooled in the cell for a client
+        to carry as the map's offset (`reference_cov`; None: `pose_cov`). Returns False for a blunder, or for a pose
+        too unsure along the range (`RangeErrorMapConfig.max_pose_share`)."""
         dx, dy = x - bx, y - by
         geometric = math.sqrt(dx * dx + dy * dy + dz * dz)
         var = range_var
@@ -626,7 +700,8 @@ class RangeErrorMap(CellGPMap):
                 return self._reject(f"{beacon}: pose sigma {math.sqrt(pose_var):.3g} m along the range beyond "
                                     f"{math.sqrt(self.config.max_pose_share * range_var):.3g} m")
             var += pose_var
-        return self.add_error(beacon, t, x, y, measured - geometric, var)
+        return self.add_error(beacon, t, x, y, measured - geometric, var,
+                              pose_cov if reference_cov is None else reference_cov)
 
     def correction(self, beacon: str, x: float, y: float) -> tuple[float, float, float]:
         """What a range filter applies to beacon's range at (x, y): (mean, variance, decorrelation length). A beacon

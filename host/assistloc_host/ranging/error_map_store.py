@@ -1,7 +1,8 @@
 """SQLite (WAL) persistence of a cell-GP map (the range-error map, the magnetic map), as `fingerprint.store` does it
 for the fix map: one row per (channel, cell) with its pooled sums, each stamped with the map version of its last
 change; committed at least once a commit period, so a killed writer loses at most one period. The file names the
-map's kind; another kind's file is refused."""
+map's kind; another kind's file is refused. A file from before the cells' reference covariance
+(`CellSums.wrxx` ..) gets its three columns when opened, 0 in the cells it holds."""
 
 from __future__ import annotations
 
@@ -14,7 +15,8 @@ from assistloc_host.ranging.error_map import CellGPMap, CellKey, CellMapConfig, 
 
 SCHEMA_VERSION = 1
 _CONFIG_KEYS = tuple(f.name for f in fields(CellMapConfig))
-_COLUMNS = "w, we, we2, n, t, version"
+_COLUMNS = "w, we, we2, n, t, version, wrxx, wrxy, wryy"
+_REFERENCE_COLUMNS = ("wrxx", "wrxy", "wryy")  # added after schema 1's first files: added to a file without them
 
 
 class ErrorMapStoreError(RuntimeError):
@@ -38,9 +40,14 @@ class ErrorMapStore:
         self._db.execute("CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
         self._db.execute("CREATE TABLE IF NOT EXISTS range_cells (beacon TEXT NOT NULL, ix INTEGER NOT NULL, "
                          "iy INTEGER NOT NULL, w REAL, we REAL, we2 REAL, n INTEGER, t REAL, version INTEGER, "
+                         "wrxx REAL NOT NULL DEFAULT 0, wrxy REAL NOT NULL DEFAULT 0, wryy REAL NOT NULL DEFAULT 0, "
                          "PRIMARY KEY (beacon, ix, iy)) WITHOUT ROWID")
         self._db.execute("CREATE INDEX IF NOT EXISTS range_cells_version ON range_cells (version)")
         self.config = self._check_config(config)
+        have = {row[1] for row in self._db.execute("PRAGMA table_info(range_cells)")}
+        for column in _REFERENCE_COLUMNS:
+            if column not in have:
+                self._db.execute(f"ALTER TABLE range_cells ADD COLUMN {column} REAL NOT NULL DEFAULT 0")
         self._last_commit = float("-inf")
 
     def _check_config(self, config: CellMapConfig | None) -> CellMapConfig:
@@ -87,7 +94,7 @@ class ErrorMapStore:
             self._db.execute("BEGIN IMMEDIATE")
             try:
                 self._db.executemany(f"INSERT OR REPLACE INTO range_cells (beacon, ix, iy, {_COLUMNS}) "
-                                     "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                                     "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                                      [(b, k[0], k[1], *c.as_tuple()) for b, k, c in changed])
                 self._db.execute("UPDATE meta SET value = ? WHERE key = 'version'", (str(emap.version),))
                 self._db.execute("COMMIT")

@@ -169,7 +169,10 @@ SCHEMAS: dict[str, dict] = {
                 "beacon": {"type": "string"}, "ix": {"type": "integer"}, "iy": {"type": "integer"},
                 "w": {"type": "number", "minimum": 0}, "we": {"type": "number"}, "we2": {"type": "number"},
                 "n": {"type": "integer", "minimum": 0}, "t": {"type": "number"},
-                "version": {"type": "integer", "minimum": 0}},
+                "version": {"type": "integer", "minimum": 0},
+                # the reference covariance's sums (CellSums.wrxx ..): absent in recordings from before them
+                "wrxx": {"type": "number", "minimum": 0}, "wrxy": {"type": "number"},
+                "wryy": {"type": "number", "minimum": 0}},
                 "required": ["beacon", "ix", "iy", "w", "we", "we2", "n", "t", "version"]}}, **_REPLAY},
         "required": ["timestamp", "source", "cells"]},
     "assistloc.OccupancyMessage": {
@@ -275,7 +278,8 @@ def range_error_cells(t: float, source: str, cells) -> dict:
     """assistloc.RangeErrorCells from (beacon, cell key, CellSums) tuples."""
     return {"timestamp": stamp(t), "source": source, "cells": [
         {"beacon": b, "ix": int(k[0]), "iy": int(k[1]), "w": float(c.w), "we": float(c.we), "we2": float(c.we2),
-         "n": int(c.n), "t": float(c.t), "version": int(c.version)} for b, k, c in cells]}
+         "n": int(c.n), "t": float(c.t), "version": int(c.version), "wrxx": float(c.wrxx), "wrxy": float(c.wrxy),
+         "wryy": float(c.wryy)} for b, k, c in cells]}
 
 
 def occupancy_message(t: float, version: int, payload: bytes) -> dict:
