@@ -16,11 +16,13 @@ the code before it, and the assisted variant's figures add the cost of its `corr
 `correction_spread` at the replayed covariance). `--map-gradient` / `--map-spread` replay the assisted filter with the
 map's slope in its range model (`RangeFilterConfig.map_gradient`, `.map_spread`; measured mixed, off by default:
 docs/localization.md, "The range-error map in the measurement model"); `--variants` replays only those range variants.
-`--map-offset SIGMA|SX,SY|measured|measured-xy` replays it with the map's reference offset state
+`--map-offset SIGMA|SX,SY|measured|measured-xy|map` replays it with the map's reference offset state
 (`RangeFilterConfig.map_offset_sigma`, measured mixed, off by default; `measured`: the lead's mapped reference error
 against the truth, its RMS per axis, the same for x and y, `measured-xy` the RMS along x and along y; the
-counterfactual of a map that carried its reference's honest covariance; `reference_error` prints it and the path
-length over which it decorrelates).
+counterfactual of a map that carried its reference's honest covariance; `reference_error` prints it, the path
+length over which it decorrelates and, in a capture of a lead that gives it, the shared covariance it stated; `map`:
+the variances the captured cells carry, `RangeFilterConfig.map_offset_from_map`, a capture of a lead whose cells
+carry them).
 
 `zone OUT.pkl [--json J]` is what limits the interference zones' range-error reduction (`zone_budget`): the floor
 an exact map leaves, the cost of looking it up at the estimate, the map's error per beacon at a zone's edge and
@@ -192,6 +194,7 @@ def reference_error(data: dict, scenario) -> dict:
     xy = np.array([(a[2], a[3]) for a in s])
     e = xy - np.array([_true_receiver(offset, truth, yaw_true, a[1]) for a in s])
     stated = [math.sqrt(a[8][0][0] + a[8][1][1]) for a in s if a[8] is not None]
+    shared = np.array([(a[10][0][0], a[10][1][1]) for a in s if len(a) > 10])  # the drift with the stated
     path = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
     e0 = e - e.mean(axis=0)
     length = None
@@ -207,7 +210,9 @@ def reference_error(data: dict, scenario) -> dict:
     return {"rms_xy_m": [round(float(v), 4) for v in np.sqrt(np.mean(e ** 2, axis=0))],
             "sigma_per_axis_m": round(float(np.sqrt(np.mean(e ** 2))), 4),
             "stated_sqrt_trace_median_m": round(float(np.median(stated)), 4) if stated else None,
-            "decorrelation_path_m": length, "pings": len(s)}
+            "decorrelation_path_m": length, "pings": len(s),
+            "shared_stated_rms_xy_m": [round(float(v), 4) for v in np.sqrt(np.mean(shared, axis=0))] if len(shared)
+            else None}
 
 
 def estimator(d: dict, scenario, variant: str, rid: str, occupancy: bool = True,
@@ -702,7 +707,8 @@ def main() -> None:
     r.add_argument("--map-offset", default=None,
                    help="the map's reference offset state's sigma (m; SIGMA or SX,SY along the map's x, y), or "
                         "'measured' / 'measured-xy' (the lead's reference error against the truth, the same on both "
-                        "axes / per axis; RangeFilterConfig.map_offset_sigma, default off)")
+                        "axes / per axis; RangeFilterConfig.map_offset_sigma, default off), or 'map' (the reference "
+                        "covariance the captured cells carry; RangeFilterConfig.map_offset_from_map)")
     r.add_argument("--map-offset-length", type=float, default=None,
                    help="its decorrelation length along the path (m; default RangeFilterConfig's)")
     r.add_argument("--no-occupancy", action="store_true",
@@ -755,7 +761,7 @@ def main() -> None:
         offset = (reference["sigma_per_axis_m"],) * 2
     elif args.map_offset == "measured-xy":
         offset = tuple(reference["rms_xy_m"])
-    elif args.map_offset is not None:
+    elif args.map_offset is not None and args.map_offset != "map":
         sx, _, sy = args.map_offset.partition(",")
         offset = (float(sx), float(sy or sx))
     for rid, d in data["robots"].items():
@@ -770,6 +776,8 @@ def main() -> None:
                          if v is not None}
             if offset is not None and E.RANGE_VARIANTS[variant]:
                 overrides["map_offset_sigma"] = offset
+            if args.map_offset == "map" and E.RANGE_VARIANTS[variant]:
+                overrides["map_offset_from_map"] = True
             est = estimator(d, scenario, variant, rid, not args.no_occupancy, args.detour_blur, overrides)
             hist = replay(d, est)
             f = figures(d, truth, hist)

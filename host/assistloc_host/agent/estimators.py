@@ -45,6 +45,10 @@ RANGE_ODOMETRY_STATES = ("odom_mag_ranges_assisted", "odom_mag_ranges_wheel_erro
 # all four warehouse-long clients of seeds 1-2, worse by 0.6-0.9 mm on thesis-maze `client` of seeds 1-2; mixed, so
 # off by default.
 ASSISTED_MAP_GRADIENT = ("off", "cells")
+# Whether the assisted variant carries the map's reference offset with the variances the map's cells carry
+# (RangeFilterConfig.map_offset_from_map). Measured on replays and end to end (docs/localization.md, "The map's
+# reference covariance per cell"): mixed, so off.
+ASSISTED_MAP_OFFSET = False
 
 
 def range_config(variant: str, base: RangeFilterConfig, wheel_base: float) -> RangeFilterConfig:
@@ -52,7 +56,8 @@ def range_config(variant: str, base: RangeFilterConfig, wheel_base: float) -> Ra
     if variant in RANGE_BIAS_DRIFT_S:
         base = replace(base, bias_drift_time=RANGE_BIAS_DRIFT_S[variant])
     if RANGE_VARIANTS[variant]:
-        base = replace(base, map_gradient=ASSISTED_MAP_GRADIENT[0], map_spread=ASSISTED_MAP_GRADIENT[1])
+        base = replace(base, map_gradient=ASSISTED_MAP_GRADIENT[0], map_spread=ASSISTED_MAP_GRADIENT[1],
+                       map_offset_from_map=ASSISTED_MAP_OFFSET)
     if variant in RANGE_ODOMETRY_STATES:
         base = replace(base, odometry_error_sigmas=odometry_error_sigmas(wheel_base),
                        turn_scrub=turn_scrub(wheel_base), wheel_base=wheel_base)
@@ -238,11 +243,16 @@ class RangeEstimator:
                 corr, corr_var, length = self.error_map.correction(str(beacon_id), x + rx, y + ry)
                 if corr_var > 0.0 and cfg.map_gradient != "off":
                     grad = self.error_map.correction_gradient(str(beacon_id), x + rx, y + ry)
+        offset_var = (0.0, 0.0)
+        if corr_var > 0.0 and cfg.map_offset_from_map:
+            ref = self.error_map.reference_cov(x + rx, y + ry)
+            if ref is not None:
+                offset_var = (ref[0], ref[2])
         self.ranges.append((t, beacon_id, r, corr, corr_var))
         # the filter's position is base_link's: a beacon moved by -offset is at the same range from it (and the
         # correction's gradient in the receiver's position is the one in base_link's at a fixed heading)
         self.filter.range(t, str(beacon_id), b.x - rx, b.y - ry, r, var, corr, corr_var, b.z - self.receiver_z,
-                          length, grad, spread)
+                          length, grad, spread, offset_var)
 
     def pose_at(self, t: float) -> PoseEstimate:
         (x, y, yaw), P = self.filter.pose()

@@ -113,12 +113,17 @@ class RangeFilterConfig:
     # The map's reference offset: a lead whose reference was off by d where it mapped stores e - u.d, so every
     # beacon's correction there is wrong as if the client stood at p + d: one error shared by all beacons, which
     # the per-beacon residuals (independent) average away. A 2-D state, an Ornstein-Uhlenbeck process along the
-    # path like the residuals: marginal sigmas along the map's x and y (m; the lead's reference error, which the
-    # map does not yet carry: measured mixed, off) and the distance (m) over which it decorrelates (the lead's
-    # reference error falls to 1/e over 3.5-5.75 m of its path, median 4.9, thesis-maze and warehouse-long seeds
-    # 1-2, docs/localization.md); sigmas 0: off
+    # path like the residuals: marginal sigmas along the map's x and y (m; the lead's reference error, a constant:
+    # measured mixed, off; `map_offset_from_map` takes them from the map) and the distance (m) over which it
+    # decorrelates (the lead's reference error falls to 1/e over 3.5-5.75 m of its path, median 4.9, thesis-maze
+    # and warehouse-long seeds 1-2, docs/localization.md); sigmas 0: off
     map_offset_sigma: tuple[float, float] = (0.0, 0.0)
     map_offset_length: float = 5.0
+    # The offset's marginal variances from the map instead: the reference covariance its cells carry where the
+    # range is corrected (`CellGPMap.reference_cov`, the lead's stated covariance with its SLAM's drift; its xx and
+    # yy, given with each range, `range(offset_var=)`), varying along the path as a map residual's does; the
+    # constant sigmas are then unused. Measured mixed (docs/localization.md), off
+    map_offset_from_map: bool = False
 
     def __post_init__(self) -> None:
         if self.map_gradient not in MAP_GRADIENTS:
@@ -147,7 +152,8 @@ class _Hypothesis:
         self.map_at: dict[str, tuple[float, float, float]] = {}  # map-residual slot -> (x, y, v) of its last update
         self.odo: tuple[int, int, int] | None = None  # slots of the odometry's systematic errors, if modelled
         self.scrub: int | None = None  # slot of the turning scrub, if modelled
-        self.offset_at: tuple[float, float] | None = None  # where the map offset state was last carried to
+        # where the map offset state was last carried to, and its marginal variances (x, y) there
+        self.offset_at: tuple[float, float, float, float] | None = None
 
 
 class RangeLocalizer:
@@ -181,22 +187,23 @@ class RangeLocalizer:
     def range(self, t: float, beacon: str, bx: float, by: float, r: float, var: float,
               correction: float = 0.0, correction_var: float = 0.0, dz: float = 0.0,
               correction_length: float = math.inf, correction_grad: tuple[float, float] = (0.0, 0.0),
-              correction_spread: float = 0.0) -> None:
+              correction_spread: float = 0.0, offset_var: tuple[float, float] = (0.0, 0.0)) -> None:
         """One range r (3-D: dz is the beacon's height above the receiver) with its noise variance; a map's
         correction with its variance, the distance over which its error decorrelates (correction_var 0: no map),
-        its gradient in the position (used as `RangeFilterConfig.map_gradient` says) and the variance of it a linear
-        model leaves over the position's uncertainty (white, added to R)."""
+        its gradient in the position (used as `RangeFilterConfig.map_gradient` says), the variance of it a linear
+        model leaves over the position's uncertainty (white, added to R) and the variances (x, y) of the reference
+        the map was measured against there (the offset state's, with `RangeFilterConfig.map_offset_from_map`)."""
         if not self.bank:
             self._start_before(t)
         if not self.bank:
             self._pending.append(("range", t, beacon, bx, by, r, var, correction, correction_var, dz,
-                                  correction_length, correction_grad, correction_spread))
+                                  correction_length, correction_grad, correction_spread, offset_var))
             return
         for h in self.bank:
             if t > h.t:
                 self._predict(h, t, self._vel, self._vel_var)
             self._update(h, beacon, bx, by, r, var, correction, correction_var, dz, correction_length,
-                         correction_grad, correction_spread)
+                         correction_grad, correction_spread, offset_var)
         self.ranges_used += 1
         self._prune()
 
@@ -326,7 +333,7 @@ class RangeLocalizer:
     def _update(self, h: _Hypothesis, beacon: str, bx: float, by: float, r: float, var: float,
                 correction: float, correction_var: float, dz: float = 0.0,
                 correction_length: float = math.inf, correction_grad: tuple[float, float] = (0.0, 0.0),
-                correction_spread: float = 0.0) -> None:
+                correction_spread: float = 0.0, offset_var: tuple[float, float] = (0.0, 0.0)) -> None:
         j = h.slot.get(beacon)
         if j is None:
             j = self._add_bias(h, beacon)
@@ -345,7 +352,9 @@ class RangeLocalizer:
             ux, uy = ux + gx, uy + gy
         elif mode == "input" and (gx or gy):  # e_b at an uncertain position: its variance g^T P_p g to R
             input_var += gx * gx * P[0, 0] + 2.0 * gx * gy * P[0, 1] + gy * gy * P[1, 1]
-        o = self._map_offset(h) if correction_var > 0.0 and max(self.config.map_offset_sigma) > 0.0 else None
+        cfg = self.config
+        offset = offset_var if cfg.map_offset_from_map else (cfg.map_offset_sigma[0] ** 2, cfg.map_offset_sigma[1] ** 2)
+        o = self._map_offset(h, offset) if correction_var > 0.0 and max(offset) > 0.0 else None
         x, P = h.x, h.P
         ph = P[:, 0] * ux + P[:, 1] * uy + P[:, j]  # P H^T with H = (ux, uy, 0, .., 1 at j, 1 at m)
         if m is not None:
@@ -395,23 +404,25 @@ class RangeLocalizer:
         h.map_at[key] = (float(h.x[0]), float(h.x[1]), v)
         return k
 
-    def _map_offset(self, h: _Hypothesis) -> int:
-        """The slot of the map offset's x (y the next), carried to the current position: d <- a d + w per axis,
-        a = exp(-s / map_offset_length) over the distance s since, var w = (1 - a^2) sigma^2."""
-        cfg = self.config
+    def _map_offset(self, h: _Hypothesis, v: tuple[float, float]) -> int:
+        """The slot of the map offset's x (y the next), carried to the current position with marginal variances v
+        (x, y) here: per axis, as a map residual (the module's OU process), d <- a d + w, a = rho min(1, sqrt(v /
+        v_0)), rho = exp(-s / map_offset_length) over the distance s since, var w = v - a^2 v_0 (with constant
+        variances, (1 - rho^2) v)."""
         k = h.slot.get(MAP_OFFSET[0])
         if k is None:
-            k = self._add_bias(h, MAP_OFFSET[0], cfg.map_offset_sigma[0], 0.0)
-            self._add_bias(h, MAP_OFFSET[1], cfg.map_offset_sigma[1], 0.0)  # slot k + 1
+            k = self._add_bias(h, MAP_OFFSET[0], math.sqrt(v[0]), 0.0)
+            self._add_bias(h, MAP_OFFSET[1], math.sqrt(v[1]), 0.0)  # slot k + 1
         else:
-            x0, y0 = h.offset_at
-            a = math.exp(-math.hypot(h.x[0] - x0, h.x[1] - y0) / cfg.map_offset_length)
-            for i, sigma in ((k, cfg.map_offset_sigma[0]), (k + 1, cfg.map_offset_sigma[1])):
+            x0, y0, vx0, vy0 = h.offset_at
+            rho = math.exp(-math.hypot(h.x[0] - x0, h.x[1] - y0) / self.config.map_offset_length)
+            for i, var, var0 in ((k, v[0], vx0), (k + 1, v[1], vy0)):
+                a = rho if var >= var0 else rho * math.sqrt(var / var0)
                 h.x[i] *= a
                 h.P[i, :] *= a
                 h.P[:, i] *= a
-                h.P[i, i] += (1.0 - a * a) * sigma ** 2
-        h.offset_at = (float(h.x[0]), float(h.x[1]))
+                h.P[i, i] += (var - var0) + (1.0 - a * a) * var0
+        h.offset_at = (float(h.x[0]), float(h.x[1]), v[0], v[1])
         return k
 
     def _add_bias(self, h: _Hypothesis, beacon: str, sigma: float | None = None, rate: float | None = None) -> int:
