@@ -20,7 +20,9 @@ docs/localization.md, "The range-error map in the measurement model"); `--varian
 (`RangeFilterConfig.map_offset_sigma`, measured mixed, off by default; `measured`: the lead's mapped reference error
 against the truth, its RMS per axis, the same for x and y, `measured-xy` the RMS along x and along y; the
 counterfactual of a map that carried its reference's honest covariance; `reference_error` prints it and the path
-length over which it decorrelates).
+length over which it decorrelates). `--flight-time` (replay, budget) models the assisted filter's ranges from where
+the receiver was when the ping left, its flight r / c before the range's time stamp (`RangeEstimator`'s sound_speed;
+measured mixed, off by default: docs/localization.md, "The assisted filter's floor with exact inputs").
 
 `zone OUT.pkl [--json J]` is what limits the interference zones' range-error reduction (`zone_budget`): the floor
 an exact map leaves, the cost of looking it up at the estimate, the map's error per beacon at a zone's edge and
@@ -42,9 +44,9 @@ Run: PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py 
          --max-sim-s 2400 [--no-occupancy]
      PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py replay OUT.pkl [--check] [--json J]
          [--no-occupancy] [--detour-blur N] [--map-gradient off|jacobian|input] [--map-spread cells|sigma]
-         [--map-offset SIGMA|SX,SY|measured|measured-xy] [--map-offset-length L] [--variants V ...]
+         [--map-offset SIGMA|SX,SY|measured|measured-xy] [--map-offset-length L] [--variants V ...] [--flight-time]
      PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py budget OUT.pkl [--json J]
-         [--clients C ...] [--variants V ...] [--no-map-error] [--amplitudes A ...]
+         [--clients C ...] [--variants V ...] [--no-map-error] [--amplitudes A ...] [--flight-time]
 """
 
 from __future__ import annotations
@@ -211,10 +213,12 @@ def reference_error(data: dict, scenario) -> dict:
 
 
 def estimator(d: dict, scenario, variant: str, rid: str, occupancy: bool = True,
-              blur: int = BLUR_CELLS, overrides: dict | None = None) -> E.RangeEstimator:
+              blur: int = BLUR_CELLS, overrides: dict | None = None, flight_time: bool = False) -> E.RangeEstimator:
     """A fresh range variant of client `rid`, configured as its agent configures it (`range_config`); with the
     captured occupancy map's detour mean unless `occupancy` is False (the code before it); `overrides`: fields of
-    the filter's `RangeFilterConfig` set otherwise (the map's gradient, `--map-gradient`, `--map-spread`)."""
+    the filter's `RangeFilterConfig` set otherwise (the map's gradient, `--map-gradient`, `--map-spread`);
+    `flight_time`: an assisted variant's ranges from where the receiver was when the ping left (`--flight-time`,
+    `RangeEstimator`'s sound_speed, as the agent does for estimators.RANGE_FLIGHT_TIME)."""
     assisted = E.RANGE_VARIANTS[variant]
     beacons = BeaconTable(Beacon(b.id, b.x, b.y, b.z) for b in scenario.beacons)
     rmap = _rebuild(RangeErrorMap, d["range_config"], d["range_cells"]) if assisted else None
@@ -225,8 +229,9 @@ def estimator(d: dict, scenario, variant: str, rid: str, occupancy: bool = True,
                             scenario.robot(rid).drive.wheel_base)
     if overrides:
         config = dataclasses.replace(config, **overrides)
+    flight = variant in E.RANGE_FLIGHT_TIME or (flight_time and assisted)
     est = E.RangeEstimator(beacons, d["receiver_offset"][2], tuple(d["receiver_offset"][:2]), config,
-                           d["heading_var"], rmap, mmap)
+                           d["heading_var"], rmap, mmap, sound_speed=_speed(d) if flight else None)
     est.heading_reference = d["mag_reference"]
     return est
 
@@ -418,11 +423,12 @@ BUDGET_VARIANTS = ("as run", "no map (odom_mag_ranges)", "true heading", "exact 
 PART_VARIANTS = ("exact in line of sight only", "exact in shelf shadow only")  # + "exact for beacon B only"
 
 
-def budget(data: dict, scenario, rid: str, sigma: float = 0.01, names=BUDGET_VARIANTS) -> dict:
+def budget(data: dict, scenario, rid: str, sigma: float = 0.01, names=BUDGET_VARIANTS,
+           flight_time: bool = False) -> dict:
     """The assisted filter with one input at a time replaced by its truth: the exact range error as the map
     (σ `sigma`), the true heading (σ 1°) instead of the magnetic map's, both, and a map of every lead ping; with
     `names` from PART_VARIANTS (or "exact for beacon B only"), the exact error in a part of the map, the lead's
-    elsewhere."""
+    elsewhere; `flight_time` as `estimator`'s."""
     d = data["robots"][rid]
     truth = np.asarray(data["truth"][rid])
     yaw_true = np.unwrap(truth[:, 3])
@@ -442,7 +448,7 @@ def budget(data: dict, scenario, rid: str, sigma: float = 0.01, names=BUDGET_VAR
         variants[f"exact for beacon {b.id} only"] = {"part": lambda ex, only=str(b.id): lambda bb, x, y: bb == only}
     for name in names:
         v = variants[name]
-        est = estimator(d, scenario, v.get("variant", "odom_mag_ranges_assisted"), rid)
+        est = estimator(d, scenario, v.get("variant", "odom_mag_ranges_assisted"), rid, flight_time=flight_time)
         exact = None
         if v.get("exact") or "part" in v:
             exact = ExactRangeError(scenario, d["receiver_offset"][2], speed, sigma)
@@ -707,6 +713,10 @@ def main() -> None:
                    help="its decorrelation length along the path (m; default RangeFilterConfig's)")
     r.add_argument("--no-occupancy", action="store_true",
                    help="replay without the captured occupancy map's detour mean (the code before it)")
+    for p in (b, r):
+        p.add_argument("--flight-time", action="store_true",
+                       help="the assisted filter's ranges from where the receiver was when the ping left "
+                            "(RangeEstimator's sound_speed; measured mixed, off by default)")
     for p in (b, r, z):
         p.add_argument("--level-steps", action="store_true",
                        help="fit the range maps with a sharp-edged level where it fits better (RangeErrorMap.level_steps;"
@@ -740,7 +750,7 @@ def main() -> None:
         for rid in data["robots"]:
             if not args.clients or rid in args.clients:
                 names = BUDGET_VARIANTS if args.variants is None else [v for v in args.variants if v != "none"]
-                out[rid] = budget(data, scenario, rid, names=names)
+                out[rid] = budget(data, scenario, rid, names=names, flight_time=args.flight_time)
                 if not args.no_map_error:
                     out[rid]["map_error_at_client"] = map_error(data, scenario, rid)
         if args.json:
@@ -770,7 +780,8 @@ def main() -> None:
                          if v is not None}
             if offset is not None and E.RANGE_VARIANTS[variant]:
                 overrides["map_offset_sigma"] = offset
-            est = estimator(d, scenario, variant, rid, not args.no_occupancy, args.detour_blur, overrides)
+            est = estimator(d, scenario, variant, rid, not args.no_occupancy, args.detour_blur, overrides,
+                            args.flight_time)
             hist = replay(d, est)
             f = figures(d, truth, hist)
             if est.error_map is not None:

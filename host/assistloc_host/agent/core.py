@@ -15,8 +15,8 @@ import numpy as np
 
 from assistloc_host.agent.config import AgentConfig
 from assistloc_host.agent.estimators import (CHECK_VARIANTS, DRIVE_TRACK_ROWS, DRIVE_VARIANT, PATCH_PRIOR_VARIANT,
-                                             RANGE_VARIANTS, REFERENCE_VARIANT, EstimatorBank, RangeEstimator, Track,
-                                             range_config, role_variants)
+                                             RANGE_FLIGHT_TIME, RANGE_VARIANTS, REFERENCE_VARIANT, EstimatorBank,
+                                             RangeEstimator, Track, range_config, role_variants)
 from assistloc_host.agent.reference import ReferenceCheck
 from assistloc_host.fingerprint.map import FingerprintMap
 from assistloc_host.localization.magnetic_map import MagneticMap
@@ -154,7 +154,8 @@ class RobotAgent:
             config = range_config(variant, ranging, cfg.odometry.wheel_base)
             est = RangeEstimator(cfg.beacons, cfg.receiver_z, cfg.receiver_xy, config, heading_var,
                                  self.range_map if assisted else None, self.magnetic_map if assisted else None,
-                                 diagnostics=cfg.estimators == "compare")
+                                 diagnostics=cfg.estimators == "compare",
+                                 sound_speed=self.window.speed_of_sound if variant in RANGE_FLIGHT_TIME else None)
             est.heading_reference = self.mag_reference
             return est
         return EstimatorBank(role_variants(cfg.role, cfg.estimators, cfg.fingerprint.reference), fusion, make,

@@ -45,6 +45,11 @@ RANGE_ODOMETRY_STATES = ("odom_mag_ranges_assisted", "odom_mag_ranges_wheel_erro
 # all four warehouse-long clients of seeds 1-2, worse by 0.6-0.9 mm on thesis-maze `client` of seeds 1-2; mixed, so
 # off by default.
 ASSISTED_MAP_GRADIENT = ("off", "cells")
+# Range variants whose ranges are modelled from where the receiver was when the ping left (`RangeEstimator`'s
+# sound_speed: the flight time r / c before the range's time stamp). Replayed on the assisted variant
+# (docs/localization.md, "The assisted filter's floor with exact inputs"): within +-0.7 mm on thesis-maze seeds 1-2,
+# warehouse-long seed 1 client2 3 mm worse as run; mixed, so none by default.
+RANGE_FLIGHT_TIME: tuple[str, ...] = ()
 
 
 def range_config(variant: str, base: RangeFilterConfig, wheel_base: float) -> RangeFilterConfig:
@@ -147,9 +152,12 @@ class RangeEstimator:
 
     def __init__(self, beacons: BeaconTable, receiver_z: float, receiver_xy: tuple[float, float],
                  config: RangeFilterConfig, heading_var: float, error_map: RangeErrorMap | None = None,
-                 magnetic_map: MagneticMap | None = None, diagnostics: bool = True) -> None:
+                 magnetic_map: MagneticMap | None = None, diagnostics: bool = True,
+                 sound_speed: float | None = None) -> None:
         """`diagnostics`: keep every heading, mapped field, range and recorded pose for the report. A deployed
-        robot (`estimators = "drive"`) runs for days and keeps none: they grow by about 50 rows a second."""
+        robot (`estimators = "drive"`) runs for days and keeps none: they grow by about 50 rows a second.
+        `sound_speed` (m/s, the receiver's conversion): a range is modelled from where the receiver was when the
+        ping left, its flight time r / sound_speed before the range's time (None: where it is at that time)."""
         self.beacons = beacons
         self.receiver_z = receiver_z
         self.receiver_xy = receiver_xy
@@ -166,6 +174,7 @@ class RangeEstimator:
         self.history: list[tuple[float, ...]] = log()  # (t, x, y, yaw, Pxx, Pxy, Pyy) at every record
         self.ranges: list[tuple[float, int, float, float, float]] = log()  # (t, beacon, range, correction, its var)
         self.twist = (0.0, 0.0)  # the last odometry twist (v, w): velocity is an input here, not a state
+        self.sound_speed = sound_speed
 
     @property
     def started(self) -> bool:
@@ -225,6 +234,9 @@ class RangeEstimator:
             return
         (x, y, yaw), _ = now
         ox, oy = self.receiver_xy
+        back = (0.0, 0.0)
+        if self.sound_speed:  # where base_link was when the ping left: the twist held back over the flight
+            x, y, yaw, back = _flight_start(x, y, yaw, self.twist, r / self.sound_speed)
         c, s = math.cos(yaw), math.sin(yaw)
         rx, ry = c * ox - s * oy, s * ox + c * oy  # receiver offset in the map frame
         corr, corr_var, length, grad, spread = 0.0, 0.0, math.inf, (0.0, 0.0), 0.0
@@ -239,10 +251,11 @@ class RangeEstimator:
                 if corr_var > 0.0 and cfg.map_gradient != "off":
                     grad = self.error_map.correction_gradient(str(beacon_id), x + rx, y + ry)
         self.ranges.append((t, beacon_id, r, corr, corr_var))
-        # the filter's position is base_link's: a beacon moved by -offset is at the same range from it (and the
-        # correction's gradient in the receiver's position is the one in base_link's at a fixed heading)
-        self.filter.range(t, str(beacon_id), b.x - rx, b.y - ry, r, var, corr, corr_var, b.z - self.receiver_z,
-                          length, grad, spread)
+        # the filter's position is base_link's at t: a beacon moved by -offset (and by base_link's displacement over
+        # the flight) is at the same range from it (and the correction's gradient in the receiver's position is the
+        # one in base_link's at a fixed heading)
+        self.filter.range(t, str(beacon_id), b.x - rx + back[0], b.y - ry + back[1], r, var, corr, corr_var,
+                          b.z - self.receiver_z, length, grad, spread)
 
     def pose_at(self, t: float) -> PoseEstimate:
         (x, y, yaw), P = self.filter.pose()
@@ -250,6 +263,16 @@ class RangeEstimator:
         cov[:3, :3] = P
         cov[3, 3] = cov[4, 4] = 1.0
         return PoseEstimate(t, float(x), float(y), float(yaw), *self.twist, cov)
+
+
+def _flight_start(x: float, y: float, yaw: float, twist: tuple[float, float],
+                  tau: float) -> tuple[float, float, float, tuple[float, float]]:
+    """The pose tau seconds before (x, y, yaw) at a constant twist (v, w) (midpoint rule, as the odometry's
+    prediction), and the displacement (dx, dy) from it to (x, y)."""
+    v, w = twist
+    mid = yaw - 0.5 * w * tau
+    dx, dy = v * tau * math.cos(mid), v * tau * math.sin(mid)
+    return x - dx, y - dy, yaw - w * tau, (dx, dy)
 
 
 class EstimatorBank:
