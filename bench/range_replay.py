@@ -22,7 +22,9 @@ against the truth, its RMS per axis, the same for x and y, `measured-xy` the RMS
 counterfactual of a map that carried its reference's honest covariance; `reference_error` prints it and the path
 length over which it decorrelates). `--flight-time` (replay, budget) models the assisted filter's ranges from where
 the receiver was when the ping left, its flight r / c before the range's time stamp (`RangeEstimator`'s sound_speed;
-measured mixed, off by default: docs/localization.md, "The assisted filter's floor with exact inputs").
+measured mixed, off by default: docs/localization.md, "The assisted filter's floor with exact inputs"); `--filter
+FIELD=VALUE ...` (replay, budget) sets numeric fields of the assisted filter's `RangeFilterConfig` (the bias states'
+`bias_prior_sigmas`, `bias_drift_time`, ...).
 
 `zone OUT.pkl [--json J]` is what limits the interference zones' range-error reduction (`zone_budget`): the floor
 an exact map leaves, the cost of looking it up at the estimate, the map's error per beacon at a zone's edge and
@@ -45,8 +47,10 @@ Run: PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py 
      PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py replay OUT.pkl [--check] [--json J]
          [--no-occupancy] [--detour-blur N] [--map-gradient off|jacobian|input] [--map-spread cells|sigma]
          [--map-offset SIGMA|SX,SY|measured|measured-xy] [--map-offset-length L] [--variants V ...] [--flight-time]
+         [--filter FIELD=VALUE ...]
      PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py budget OUT.pkl [--json J]
          [--clients C ...] [--variants V ...] [--no-map-error] [--amplitudes A ...] [--flight-time]
+         [--filter FIELD=VALUE ...]
 """
 
 from __future__ import annotations
@@ -424,11 +428,12 @@ PART_VARIANTS = ("exact in line of sight only", "exact in shelf shadow only")  #
 
 
 def budget(data: dict, scenario, rid: str, sigma: float = 0.01, names=BUDGET_VARIANTS,
-           flight_time: bool = False) -> dict:
+           flight_time: bool = False, overrides: dict | None = None) -> dict:
     """The assisted filter with one input at a time replaced by its truth: the exact range error as the map
     (σ `sigma`), the true heading (σ 1°) instead of the magnetic map's, both, and a map of every lead ping; with
     `names` from PART_VARIANTS (or "exact for beacon B only"), the exact error in a part of the map, the lead's
-    elsewhere; `flight_time` as `estimator`'s."""
+    elsewhere; `flight_time` as `estimator`'s, `overrides` (`--filter`) fields of the assisted filter's
+    `RangeFilterConfig`."""
     d = data["robots"][rid]
     truth = np.asarray(data["truth"][rid])
     yaw_true = np.unwrap(truth[:, 3])
@@ -448,7 +453,9 @@ def budget(data: dict, scenario, rid: str, sigma: float = 0.01, names=BUDGET_VAR
         variants[f"exact for beacon {b.id} only"] = {"part": lambda ex, only=str(b.id): lambda bb, x, y: bb == only}
     for name in names:
         v = variants[name]
-        est = estimator(d, scenario, v.get("variant", "odom_mag_ranges_assisted"), rid, flight_time=flight_time)
+        variant = v.get("variant", "odom_mag_ranges_assisted")
+        est = estimator(d, scenario, variant, rid, overrides=overrides if E.RANGE_VARIANTS[variant] else None,
+                        flight_time=flight_time)
         exact = None
         if v.get("exact") or "part" in v:
             exact = ExactRangeError(scenario, d["receiver_offset"][2], speed, sigma)
@@ -670,6 +677,24 @@ def _nearest_cell(m, bid: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarra
     return out
 
 
+NUMERIC_FIELDS = {f.name: {"float": float, "int": int}[f.type] for f in dataclasses.fields(RangeFilterConfig)
+                  if f.type in ("float", "int")}
+
+
+def filter_field(text: str) -> tuple[str, float]:
+    """`--filter FIELD=VALUE`: a numeric field of RangeFilterConfig and its value."""
+    name, _, value = text.partition("=")
+    kind = NUMERIC_FIELDS.get(name)
+    if kind is None:
+        raise argparse.ArgumentTypeError(f"{name!r} is not a numeric RangeFilterConfig field "
+                                         f"({', '.join(NUMERIC_FIELDS)})")
+    try:
+        return name, kind(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{name}: {value!r} is not a{'n integer' if kind is int else ' number'}") \
+            from None
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -717,6 +742,9 @@ def main() -> None:
         p.add_argument("--flight-time", action="store_true",
                        help="the assisted filter's ranges from where the receiver was when the ping left "
                             "(RangeEstimator's sound_speed; measured mixed, off by default)")
+        p.add_argument("--filter", nargs="*", type=filter_field, default=[], metavar="FIELD=VALUE",
+                       help="numeric fields of the assisted filter's RangeFilterConfig set otherwise, e.g. "
+                            "bias_prior_sigmas=0.01 bias_drift_time=1e9")
     for p in (b, r, z):
         p.add_argument("--level-steps", action="store_true",
                        help="fit the range maps with a sharp-edged level where it fits better (RangeErrorMap.level_steps;"
@@ -725,6 +753,8 @@ def main() -> None:
                        help="the detour mean's amplitudes the fit chooses from (default: ranging.detour_mean's, 1 "
                             "only, a solid obstacle)")
     args = ap.parse_args()
+    if hasattr(args, "filter"):
+        args.filter = dict(args.filter)
     if getattr(args, "amplitudes", None):
         global AMPLITUDES
         AMPLITUDES = tuple(args.amplitudes)
@@ -750,7 +780,8 @@ def main() -> None:
         for rid in data["robots"]:
             if not args.clients or rid in args.clients:
                 names = BUDGET_VARIANTS if args.variants is None else [v for v in args.variants if v != "none"]
-                out[rid] = budget(data, scenario, rid, names=names, flight_time=args.flight_time)
+                out[rid] = budget(data, scenario, rid, names=names, flight_time=args.flight_time,
+                                  overrides=args.filter)
                 if not args.no_map_error:
                     out[rid]["map_error_at_client"] = map_error(data, scenario, rid)
         if args.json:
@@ -780,6 +811,8 @@ def main() -> None:
                          if v is not None}
             if offset is not None and E.RANGE_VARIANTS[variant]:
                 overrides["map_offset_sigma"] = offset
+            if E.RANGE_VARIANTS[variant]:
+                overrides.update(args.filter)
             est = estimator(d, scenario, variant, rid, not args.no_occupancy, args.detour_blur, overrides,
                             args.flight_time)
             hist = replay(d, est)

@@ -47,8 +47,9 @@ RANGE_ODOMETRY_STATES = ("odom_mag_ranges_assisted", "odom_mag_ranges_wheel_erro
 ASSISTED_MAP_GRADIENT = ("off", "cells")
 # Range variants whose ranges are modelled from where the receiver was when the ping left (`RangeEstimator`'s
 # sound_speed: the flight time r / c before the range's time stamp). Replayed on the assisted variant
-# (docs/localization.md, "The assisted filter's floor with exact inputs"): within +-0.7 mm on thesis-maze seeds 1-2,
-# warehouse-long seed 1 client2 3 mm worse as run; mixed, so none by default.
+# (docs/localization.md, "The assisted filter's floor with exact inputs"): warehouse-long seeds 1-2 better on 9 of the
+# 12 replays (as run and with exact inputs, 0.1-0.9 mm), worse as run on seed 1 (client 0.0878 -> 0.0880, client2
+# 0.1160 -> 0.1189 m); thesis-maze seeds 1-2 within -0.8..+0.9 mm; mixed, so none by default.
 RANGE_FLIGHT_TIME: tuple[str, ...] = ()
 
 
