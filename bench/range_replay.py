@@ -22,7 +22,8 @@ against the truth, its RMS per axis, the same for x and y, `measured-xy` the RMS
 counterfactual of a map that carried its reference's honest covariance; `reference_error` prints it, the path
 length over which it decorrelates and, in a capture of a lead that gives it, the shared covariance it stated; `map`:
 the variances the captured cells carry, `RangeFilterConfig.map_offset_from_map`, a capture of a lead whose cells
-carry them).
+carry them). `--filter FIELD=VALUE ...` (replay, budget) sets numeric fields of the assisted filter's
+`RangeFilterConfig` (the bias states' `bias_prior_sigmas`, `bias_drift_time`, ...).
 
 `zone OUT.pkl [--json J]` is what limits the interference zones' range-error reduction (`zone_budget`): the floor
 an exact map leaves, the cost of looking it up at the estimate, the map's error per beacon at a zone's edge and
@@ -45,8 +46,10 @@ Run: PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py 
      PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py replay OUT.pkl [--check] [--json J]
          [--no-occupancy] [--detour-blur N] [--map-gradient off|jacobian|input] [--map-spread cells|sigma]
          [--map-offset SIGMA|SX,SY|measured|measured-xy] [--map-offset-length L] [--variants V ...]
+         [--filter FIELD=VALUE ...]
      PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py budget OUT.pkl [--json J]
          [--clients C ...] [--variants V ...] [--no-map-error] [--amplitudes A ...]
+         [--filter FIELD=VALUE ...]
 """
 
 from __future__ import annotations
@@ -219,7 +222,7 @@ def estimator(d: dict, scenario, variant: str, rid: str, occupancy: bool = True,
               blur: int = BLUR_CELLS, overrides: dict | None = None) -> E.RangeEstimator:
     """A fresh range variant of client `rid`, configured as its agent configures it (`range_config`); with the
     captured occupancy map's detour mean unless `occupancy` is False (the code before it); `overrides`: fields of
-    the filter's `RangeFilterConfig` set otherwise (the map's gradient, `--map-gradient`, `--map-spread`)."""
+    the filter's `RangeFilterConfig` set otherwise (the map's gradient, `--map-gradient`, `--map-spread`, `--filter`)."""
     assisted = E.RANGE_VARIANTS[variant]
     beacons = BeaconTable(Beacon(b.id, b.x, b.y, b.z) for b in scenario.beacons)
     rmap = _rebuild(RangeErrorMap, d["range_config"], d["range_cells"]) if assisted else None
@@ -423,11 +426,13 @@ BUDGET_VARIANTS = ("as run", "no map (odom_mag_ranges)", "true heading", "exact 
 PART_VARIANTS = ("exact in line of sight only", "exact in shelf shadow only")  # + "exact for beacon B only"
 
 
-def budget(data: dict, scenario, rid: str, sigma: float = 0.01, names=BUDGET_VARIANTS) -> dict:
+def budget(data: dict, scenario, rid: str, sigma: float = 0.01, names=BUDGET_VARIANTS,
+           overrides: dict | None = None) -> dict:
     """The assisted filter with one input at a time replaced by its truth: the exact range error as the map
     (σ `sigma`), the true heading (σ 1°) instead of the magnetic map's, both, and a map of every lead ping; with
     `names` from PART_VARIANTS (or "exact for beacon B only"), the exact error in a part of the map, the lead's
-    elsewhere."""
+    elsewhere; `overrides` (`--filter`) fields of the assisted filter's
+    `RangeFilterConfig`."""
     d = data["robots"][rid]
     truth = np.asarray(data["truth"][rid])
     yaw_true = np.unwrap(truth[:, 3])
@@ -447,7 +452,8 @@ def budget(data: dict, scenario, rid: str, sigma: float = 0.01, names=BUDGET_VAR
         variants[f"exact for beacon {b.id} only"] = {"part": lambda ex, only=str(b.id): lambda bb, x, y: bb == only}
     for name in names:
         v = variants[name]
-        est = estimator(d, scenario, v.get("variant", "odom_mag_ranges_assisted"), rid)
+        variant = v.get("variant", "odom_mag_ranges_assisted")
+        est = estimator(d, scenario, variant, rid, overrides=overrides if E.RANGE_VARIANTS[variant] else None)
         exact = None
         if v.get("exact") or "part" in v:
             exact = ExactRangeError(scenario, d["receiver_offset"][2], speed, sigma)
@@ -669,6 +675,24 @@ def _nearest_cell(m, bid: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarra
     return out
 
 
+NUMERIC_FIELDS = {f.name: {"float": float, "int": int}[f.type] for f in dataclasses.fields(RangeFilterConfig)
+                  if f.type in ("float", "int")}
+
+
+def filter_field(text: str) -> tuple[str, float]:
+    """`--filter FIELD=VALUE`: a numeric field of RangeFilterConfig and its value."""
+    name, _, value = text.partition("=")
+    kind = NUMERIC_FIELDS.get(name)
+    if kind is None:
+        raise argparse.ArgumentTypeError(f"{name!r} is not a numeric RangeFilterConfig field "
+                                         f"({', '.join(NUMERIC_FIELDS)})")
+    try:
+        return name, kind(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{name}: {value!r} is not a{'n integer' if kind is int else ' number'}") \
+            from None
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -713,6 +737,10 @@ def main() -> None:
                    help="its decorrelation length along the path (m; default RangeFilterConfig's)")
     r.add_argument("--no-occupancy", action="store_true",
                    help="replay without the captured occupancy map's detour mean (the code before it)")
+    for p in (b, r):
+        p.add_argument("--filter", nargs="*", type=filter_field, default=[], metavar="FIELD=VALUE",
+                       help="numeric fields of the assisted filter's RangeFilterConfig set otherwise, e.g. "
+                            "bias_prior_sigmas=0.01 bias_drift_time=1e9")
     for p in (b, r, z):
         p.add_argument("--level-steps", action="store_true",
                        help="fit the range maps with a sharp-edged level where it fits better (RangeErrorMap.level_steps;"
@@ -721,6 +749,8 @@ def main() -> None:
                        help="the detour mean's amplitudes the fit chooses from (default: ranging.detour_mean's, 1 "
                             "only, a solid obstacle)")
     args = ap.parse_args()
+    if hasattr(args, "filter"):
+        args.filter = dict(args.filter)
     if getattr(args, "amplitudes", None):
         global AMPLITUDES
         AMPLITUDES = tuple(args.amplitudes)
@@ -746,7 +776,7 @@ def main() -> None:
         for rid in data["robots"]:
             if not args.clients or rid in args.clients:
                 names = BUDGET_VARIANTS if args.variants is None else [v for v in args.variants if v != "none"]
-                out[rid] = budget(data, scenario, rid, names=names)
+                out[rid] = budget(data, scenario, rid, names=names, overrides=args.filter)
                 if not args.no_map_error:
                     out[rid]["map_error_at_client"] = map_error(data, scenario, rid)
         if args.json:
@@ -778,6 +808,8 @@ def main() -> None:
                 overrides["map_offset_sigma"] = offset
             if args.map_offset == "map" and E.RANGE_VARIANTS[variant]:
                 overrides["map_offset_from_map"] = True
+            if E.RANGE_VARIANTS[variant]:
+                overrides.update(args.filter)
             est = estimator(d, scenario, variant, rid, not args.no_occupancy, args.detour_blur, overrides)
             hist = replay(d, est)
             f = figures(d, truth, hist)
