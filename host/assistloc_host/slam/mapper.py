@@ -65,6 +65,13 @@ class SlamConfig:
     odom_rot_frac: float = 0.05
     odom_sigma_xy: float = 0.01
     odom_sigma_yaw: float = 0.01
+    # Optional (None: off, the floor above on both axes): the floor along the step's own direction. A heading error
+    # moves a step sideways, not along itself, so along it the floor is the noise's 2 mm. The isotropic 1 cm, taken
+    # at every scan (5.5 Hz, 4.5 cm steps at 0.25 m/s), lets a match wander 1 cm a scan along a direction its scan
+    # barely sees: a random walk of 0.16 m over a 12 m warehouse aisle with exact odometry (docs/localization.md,
+    # "The lead's reference along the aisles: the SLAM's random walk"). Measured mixed (better in 8 of 10 warehouse
+    # runs, worse in one of five maze runs), so not the default.
+    odom_sigma_along: float | None = None
     # Odometry heading bias per moving step (a wheel base or wheel size error: the same each step at a steady speed),
     # estimated online as the running mean of the matches' yaw innovations over about this many moving steps and
     # taken out of the prediction: with the tight prior above a bias left in would pull every match towards it.
@@ -318,7 +325,13 @@ class Slam:
         d = math.hypot(inc[0], inc[1])
         sxy = cfg.odom_sigma_xy + cfg.odom_trans_frac * d
         syaw = cfg.odom_sigma_yaw + cfg.odom_rot_frac * abs(inc[2])
-        return np.diag([sxy ** 2, sxy ** 2, syaw ** 2])
+        cov = np.diag([sxy ** 2, sxy ** 2, syaw ** 2])
+        if cfg.odom_sigma_along is not None and d > 0.0:  # along the step (c, s), then across it
+            along = cfg.odom_sigma_along + cfg.odom_trans_frac * d
+            c, s = inc[0] / d, inc[1] / d
+            rot = np.array([[c, -s], [s, c]])
+            cov[:2, :2] = rot @ np.diag([along ** 2, sxy ** 2]) @ rot.T
+        return cov
 
     def _propagate(self, yaw: float, u: np.ndarray, q: np.ndarray) -> None:
         """EKF prediction of the propagated covariance: P <- J P Jᵀ + R q Rᵀ for pose ⊕ u (q: robot frame)."""

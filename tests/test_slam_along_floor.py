@@ -1,0 +1,87 @@
+"""The odometry prior's floor along the step (`SlamConfig.odom_sigma_along`, off by default): a heading error moves a
+step sideways, not along itself, so along it the floor is the noise's. With main's isotropic 1 cm a scan, a match
+wanders along a bare corridor, where its scans see only the two side walls, even with exact odometry: the warehouse
+lead's reference slid 0.15-0.26 m along its aisles that way (docs/localization.md, "The lead's reference along the
+aisles: the SLAM's random walk")."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from assistloc_host.slam.geometry import compose
+from assistloc_host.slam.mapper import Slam, SlamConfig
+from assistloc_host.slam.matcher import MatcherConfig, mahalanobis2
+from assistloc_host.slam.scan import Scan
+from test_slam_propagated_covariance import ANGLES, CORRIDOR
+
+ALONG = 0.002  # the bench odometry's translation noise floor (tests/test_slam_core.py, carmen_bench.py)
+
+
+def test_the_along_floor_narrows_the_steps_own_direction_only() -> None:
+    cfg = SlamConfig(odom_sigma_along=ALONG)
+    d, heading = 0.2, 0.6
+    step = np.array([d * math.cos(heading), d * math.sin(heading), 0.05])
+    cov = Slam(cfg).odometry_covariance(step)
+    along = np.array([math.cos(heading), math.sin(heading)])
+    across = np.array([-math.sin(heading), math.cos(heading)])
+    share = cfg.odom_trans_frac * d
+    assert math.isclose(math.sqrt(along @ cov[:2, :2] @ along), ALONG + share, rel_tol=1e-9)
+    assert math.isclose(math.sqrt(across @ cov[:2, :2] @ across), cfg.odom_sigma_xy + share, rel_tol=1e-9)
+    assert abs(along @ cov[:2, :2] @ across) < 1e-15
+    main = Slam(SlamConfig()).odometry_covariance(step)
+    assert math.isclose(cov[2, 2], main[2, 2]) and np.all(cov[:2, 2] == 0.0)
+    # off (main's): the same floor on both axes; standing still, the same either way
+    np.testing.assert_array_equal(main[:2, :2], (cfg.odom_sigma_xy + share) ** 2 * np.eye(2))
+    still = np.array([0.0, 0.0, 0.3])
+    np.testing.assert_array_equal(Slam(cfg).odometry_covariance(still), Slam().odometry_covariance(still))
+
+
+def test_with_the_along_floor_every_degraded_odometry_increment_still_passes_the_gate() -> None:
+    """The increments of tests/test_slam_core.py's gate test (the bench degradation: x 1.02 and 1 % + 2 mm noise on
+    the translation, +0.3 deg bias and 0.005 rad + 2 % noise on the turn) against the narrower prior."""
+    slam = Slam(SlamConfig(odom_sigma_along=ALONG))
+    rng = np.random.default_rng(0)
+    chi2 = []
+    for _ in range(3000):
+        d, dth, heading = rng.uniform(0.05, 1.2), rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3)
+        true = np.array([d * math.cos(heading), d * math.sin(heading), dth])
+        noise = rng.normal(0.0, [0.01 * d + 0.002, 0.01 * d + 0.002, 0.005 + 0.02 * abs(dth)])
+        odom = np.array([1.02 * true[0], 1.02 * true[1], 1.02 * dth + math.radians(0.3)]) + noise
+        chi2.append(mahalanobis2(odom - true, slam.odometry_covariance(odom)))
+    assert max(chi2) <= MatcherConfig().gate_chi2
+
+
+def _slide(along: float | None, seed: int = 2) -> np.ndarray:
+    """Along-corridor error of the online pose, driving y = 0 from x = -8 to 12 m, 5 cm a scan, exact odometry."""
+    xs = np.arange(-8.0, 12.0, 0.05)
+    rng = np.random.default_rng(seed)
+    slam = Slam(SlamConfig(loop_closure=False, odom_sigma_along=along))
+    odom = np.array([xs[0], 0.0, 0.0])
+    err = []
+    for k, x in enumerate(xs):
+        if k:
+            odom = compose(odom, np.array([x - xs[k - 1], 0.0, 0.0]))
+        r = CORRIDOR.raycast(x, 0.0, ANGLES, 12.0) + 0.005 * rng.standard_normal(len(ANGLES))
+        err.append(slam.process(0.2 * k, Scan(ANGLES, np.where(np.isfinite(r), r, 0.0)), odom).pose[0] - x)
+    return np.array(err)
+
+
+def test_along_a_bare_corridor_with_exact_odometry_the_along_floor_keeps_the_pose_from_sliding() -> None:
+    # main's isotropic floor: the match wanders 1 cm a scan along the walls, 0.74 m over the 20 m (measured)
+    assert np.abs(_slide(None)[-20:]).min() > 0.3
+    # along the step the prior is 2 mm + 5 %: within 0.061 m all the way (measured; seeds 1-4: 0.025-0.062 m)
+    assert np.abs(_slide(ALONG)).max() < 0.1
+
+
+def test_the_lead_takes_the_along_floor_from_its_slam_section_and_refuses_a_bad_one() -> None:
+    from assistloc_host.agent.config import ConfigError, parse_agent_config
+
+    base = {"robot_id": "lead", "role": "lead", "beacons": [{"id": 1, "x": 0.0, "y": 0.0, "z": 2.0}]}
+    assert parse_agent_config(base).slam.odom_sigma_along is None  # off by default: main's prior
+    assert parse_agent_config({**base, "slam": {"odom_sigma_along": ALONG}}).slam.odom_sigma_along == ALONG
+    for bad, words in ((-0.002, "must be > 0"), ("2 mm", "must be a number")):
+        with pytest.raises(ConfigError, match=f"odom_sigma_along {words}"):
+            parse_agent_config({**base, "slam": {"odom_sigma_along": bad}})
