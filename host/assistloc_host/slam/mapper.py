@@ -70,7 +70,7 @@ class SlamConfig:
     # at every scan (5.5 Hz, 4.5 cm steps at 0.25 m/s), lets a match wander 1 cm a scan along a direction its scan
     # barely sees: a random walk of 0.16 m over a 12 m warehouse aisle with exact odometry (docs/localization.md,
     # "The lead's reference along the aisles: the SLAM's random walk"). Measured mixed (the warehouse lead's reference
-    # 0.146 -> 0.060 m on seed 2; freiburg-079 0.069 -> 0.097 m, the maze bench's seed 3 0.020 -> 0.039 m): off.
+    # 0.146 -> 0.060 m on seed 2; freiburg-079 0.059 -> 0.097 m, the maze bench's seed 3 0.020 -> 0.039 m): off.
     odom_sigma_along: float | None = None
     # Odometry heading bias per moving step (a wheel base or wheel size error: the same each step at a steady speed),
     # estimated online as the running mean of the matches' yaw innovations over about this many moving steps and
