@@ -37,10 +37,12 @@ class OccupancyGrid:
     """
 
     def __init__(self, resolution: float = 0.05, size_m: float = 10.0, center: tuple[float, float] = (0.0, 0.0),
-                 p_free: float = 0.4, p_occ: float = 0.9, clamp: float = 3.5, room: bool = False) -> None:
+                 p_free: float = 0.4, p_occ: float = 0.9, clamp: float = 3.5, room: bool = False,
+                 surface_max_gap: float = 0.25) -> None:
         if resolution <= 0:
             raise ValueError(f"resolution must be > 0, got {resolution}")
         self.resolution = float(resolution)
+        self.surface_max_gap = surface_max_gap  # consecutive hits closer than this are joined (_surface_fill)
         n = int(math.ceil(size_m / resolution))
         self.origin = np.array([center[0] - n * resolution / 2, center[1] - n * resolution / 2])
         self.logodds = np.zeros((n, n), dtype=np.float32)
@@ -67,7 +69,7 @@ class OccupancyGrid:
 
     def empty_like(self) -> "OccupancyGrid":
         """An unobserved grid over the same cells (a rebuild that need not grow step by step)."""
-        g = OccupancyGrid(self.resolution, size_m=self.resolution, room=self.room)
+        g = OccupancyGrid(self.resolution, size_m=self.resolution, room=self.room, surface_max_gap=self.surface_max_gap)
         g._grown = self._grown  # the map grows on where it grew
         g.logodds = g._roomy("logodds", self.shape, self.logodds.dtype)  # with room: its first growths move a view
         g.origin = self.origin.copy()
@@ -283,7 +285,7 @@ class OccupancyGrid:
         margin = _free_margin(_incidence(hits, d, length, counts), res, counts)
         n = np.maximum(((length - margin) / step).astype(np.int64), 0)
         samples = np.add.reduceat(n, np.cumsum(counts) - counts)  # per scan
-        fill, fills = _surface_fill(hits, counts, res)
+        fill, fills = _surface_fill(hits, counts, res, self.surface_max_gap)
         hit_cells, fill_cells = self.cell_of(hits), self.cell_of(fill)
         ray_end, sample_end, fill_end = np.cumsum(counts), np.cumsum(samples), np.cumsum(fills)
         k = 0

@@ -49,6 +49,13 @@ class SlamConfig:
     # cells; beyond a cell it would mark a cell next to the wall's own. map_max_range caps it where a sensor's noise
     # model does not hold (the A1: see docs/slam.md, "Far points from the noise model").
     map_max_sigma_cells: float = 1.0
+    # Consecutive hits of a scan closer than this lie on one surface and are joined in the map (grid._surface_fill).
+    # A far wall seen at grazing incidence is a row of dots farther apart (an A1 at 1 deg steps, a wall 1.25 m to the
+    # side: 0.35 m apart at 5 m), and a scan matched to the previous keyframe's dots is pulled back to where that
+    # keyframe saw them: along a bare corridor with exact odometry the pose lags 0.41-0.77 m over 20 m; joined to
+    # 0.5 m, 0.01-0.03 m (docs/localization.md, "The lead's reference along the aisles"). Measured mixed at 0.5 m, so
+    # 0.25 m stays.
+    surface_max_gap: float = 0.25
     rebuild_radius: float = 5.0  # a rebuilt matching map takes the keyframes within this distance of the robot (m)
     update_distance: float = 0.2  # map update + keyframe after this much motion (m)
     update_yaw: float = 0.15  # (rad)
@@ -214,7 +221,8 @@ class Slam:
 
     def __init__(self, config: SlamConfig | None = None) -> None:
         self.config = cfg = config or SlamConfig()
-        self._grid = OccupancyGrid(cfg.resolution, room=True)  # grows to the building: growths move views
+        self._grid = OccupancyGrid(cfg.resolution, room=True, surface_max_gap=cfg.surface_max_gap)  # grows to the
+        # building: growths move views
         self._pending: list[int] = []  # keyframes not yet in the rebuilt grid, in time order
         # A closure's pose-graph update under way: None, [] while solving, then [new grid, keyframes to go, its set]
         self._update: list | None = None
@@ -725,7 +733,7 @@ class Slam:
     def _build_submap(self, s: int, own: np.ndarray) -> tuple[list, list]:
         """Submap s's likelihood fields and its keyframes' poses in its first one's frame, its keyframes at the
         node poses `own`."""
-        grid = OccupancyGrid(self.config.resolution)
+        grid = OccupancyGrid(self.config.resolution, surface_max_gap=self.config.surface_max_gap)
         poses = [relative(own[0], p) for p in own]
         k0 = s * self.config.submap_keyframes
         self._integrate_many(grid, poses, self.keyframes[k0:k0 + len(poses)])
@@ -1208,7 +1216,7 @@ class Slam:
             return False
         base = g.nodes[k]
         poses = [relative(base, g.nodes[m]) for m in near]
-        grid = OccupancyGrid(cfg.resolution)
+        grid = OccupancyGrid(cfg.resolution, surface_max_gap=cfg.surface_max_gap)
         self._integrate_many(grid, poses, [self.keyframes[m] for m in near])
         fields = grid.likelihood_fields(cfg.levels)
         pts = self._match_points(self.keyframes[j].points.astype(float))

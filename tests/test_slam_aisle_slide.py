@@ -1,8 +1,12 @@
-"""The odometry prior's floor along the step (`SlamConfig.odom_sigma_along`, off by default): a heading error moves a
-step sideways, not along itself, so along it the floor is the noise's. With main's isotropic 1 cm a scan, a match
-wanders along a bare corridor, where its scans see only the two side walls, even with exact odometry: the warehouse
-lead's reference slid 0.15-0.26 m along its aisles that way (docs/localization.md, "The lead's reference along the
-aisles: the SLAM's random walk")."""
+"""Two options against the SLAM's slide along a bare corridor, where its scans see only the two side walls; the
+warehouse lead's reference slid 0.15-0.26 m along its aisles (docs/localization.md, "The lead's reference along the
+aisles: the SLAM's random walk"). Both are off by default (measured mixed), and each test fails on main's behaviour:
+- `SlamConfig.odom_sigma_along`: the odometry prior's floor along the step. A heading error moves a step sideways,
+  not along itself, so along it the floor is the noise's; main's isotropic 1 cm a scan lets a match wander.
+- `SlamConfig.surface_max_gap`: hits closer than this are joined in the map. A far wall at grazing incidence is a
+  row of dots farther apart than main's 0.25 m, and a scan matched to the previous keyframe's dots is pulled back to
+  where that keyframe saw them.
+"""
 
 from __future__ import annotations
 
@@ -12,6 +16,7 @@ import numpy as np
 import pytest
 
 from assistloc_host.slam.geometry import compose
+from assistloc_host.slam.grid import OccupancyGrid
 from assistloc_host.slam.mapper import Slam, SlamConfig
 from assistloc_host.slam.matcher import MatcherConfig, mahalanobis2
 from assistloc_host.slam.scan import Scan
@@ -54,11 +59,11 @@ def test_with_the_along_floor_every_degraded_odometry_increment_still_passes_the
     assert max(chi2) <= MatcherConfig().gate_chi2
 
 
-def _slide(along: float | None, seed: int = 2) -> np.ndarray:
+def _slide(seed: int = 2, **options) -> np.ndarray:
     """Along-corridor error of the online pose, driving y = 0 from x = -8 to 12 m, 5 cm a scan, exact odometry."""
     xs = np.arange(-8.0, 12.0, 0.05)
     rng = np.random.default_rng(seed)
-    slam = Slam(SlamConfig(loop_closure=False, odom_sigma_along=along))
+    slam = Slam(SlamConfig(loop_closure=False, **options))
     odom = np.array([xs[0], 0.0, 0.0])
     err = []
     for k, x in enumerate(xs):
@@ -71,9 +76,9 @@ def _slide(along: float | None, seed: int = 2) -> np.ndarray:
 
 def test_along_a_bare_corridor_with_exact_odometry_the_along_floor_keeps_the_pose_from_sliding() -> None:
     # main's isotropic floor: the match wanders 1 cm a scan along the walls, 0.74 m over the 20 m (measured)
-    assert np.abs(_slide(None)[-20:]).min() > 0.3
+    assert np.abs(_slide()[-20:]).min() > 0.3
     # along the step the prior is 2 mm + 5 %: within 0.061 m all the way (measured; seeds 1-4: 0.025-0.062 m)
-    assert np.abs(_slide(ALONG)).max() < 0.1
+    assert np.abs(_slide(odom_sigma_along=ALONG)).max() < 0.1
 
 
 def test_the_lead_takes_the_along_floor_from_its_slam_section_and_refuses_a_bad_one() -> None:
@@ -85,3 +90,26 @@ def test_the_lead_takes_the_along_floor_from_its_slam_section_and_refuses_a_bad_
     for bad, words in ((-0.002, "must be > 0"), ("2 mm", "must be a number")):
         with pytest.raises(ConfigError, match=f"odom_sigma_along {words}"):
             parse_agent_config({**base, "slam": {"odom_sigma_along": bad}})
+
+
+def test_a_far_wall_at_grazing_incidence_is_a_row_of_dots_unless_its_hits_are_joined() -> None:
+    """A wall along y = 1.25 m seen from the origin at 1 deg steps between 4 and 6 m: hits 0.27-0.47 m apart."""
+    angles = np.radians(np.arange(12.0, 18.0, 1.0))
+    hits = np.column_stack([1.25 / np.tan(angles), np.full(len(angles), 1.25)])
+    cells = {}
+    for gap in (0.25, 1.0):
+        grid = OccupancyGrid(0.05, size_m=16.0, surface_max_gap=gap)
+        grid.integrate((0.0, 0.0), hits)
+        assert grid.empty_like().surface_max_gap == gap  # a rebuilt map joins as its grid did
+        row = grid.occupied()[grid.cell_of(hits[:1])[0, 1]]
+        cells[gap] = int(row.sum())
+    assert cells[0.25] <= len(hits) + 2  # a cell or two per hit: dots
+    span = hits[0, 0] - hits[-1, 0]
+    assert cells[1.0] >= 0.9 * span / 0.05  # the whole 2 m between them
+
+
+def test_along_a_bare_corridor_with_exact_odometry_joined_far_hits_keep_the_pose_from_lagging() -> None:
+    # main's 0.25 m: every slide ends behind the truth, 0.74 m here (measured; seeds 1-4: 0.41-0.77 m)
+    assert _slide()[-1] < -0.3
+    # joined to 0.5 m, with main's odometry prior: 0.034 m (seeds 1-4: 0.010-0.034 m)
+    assert np.abs(_slide(surface_max_gap=0.5)).max() < 0.1
