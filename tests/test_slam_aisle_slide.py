@@ -81,15 +81,17 @@ def test_along_a_bare_corridor_with_exact_odometry_the_along_floor_keeps_the_pos
     assert np.abs(_slide(odom_sigma_along=ALONG)).max() < 0.1
 
 
-def test_the_lead_takes_the_along_floor_from_its_slam_section_and_refuses_a_bad_one() -> None:
+def test_the_lead_takes_both_options_from_its_slam_section_and_refuses_bad_ones() -> None:
     from assistloc_host.agent.config import ConfigError, parse_agent_config
 
     base = {"robot_id": "lead", "role": "lead", "beacons": [{"id": 1, "x": 0.0, "y": 0.0, "z": 2.0}]}
-    assert parse_agent_config(base).slam.odom_sigma_along is None  # off by default: main's prior
-    assert parse_agent_config({**base, "slam": {"odom_sigma_along": ALONG}}).slam.odom_sigma_along == ALONG
-    for bad, words in ((-0.002, "must be > 0"), ("2 mm", "must be a number")):
-        with pytest.raises(ConfigError, match=f"odom_sigma_along {words}"):
-            parse_agent_config({**base, "slam": {"odom_sigma_along": bad}})
+    default = parse_agent_config(base).slam
+    assert default.odom_sigma_along is None and default.surface_max_gap == 0.25  # off by default: main's
+    for key, value in (("odom_sigma_along", ALONG), ("surface_max_gap", 0.5)):
+        assert getattr(parse_agent_config({**base, "slam": {key: value}}).slam, key) == value
+        for bad, words in ((-0.002, "must be > 0"), ("2 mm", "must be a number")):
+            with pytest.raises(ConfigError, match=f"{key} {words}"):
+                parse_agent_config({**base, "slam": {key: bad}})
 
 
 def test_a_far_wall_at_grazing_incidence_is_a_row_of_dots_unless_its_hits_are_joined() -> None:
