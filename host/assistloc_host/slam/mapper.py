@@ -74,10 +74,11 @@ class SlamConfig:
     odom_sigma_yaw: float = 0.01
     # Optional (None: off, the floor above on both axes): the floor along the step's own direction. A heading error
     # moves a step sideways, not along itself, so along it the floor is the noise's 2 mm. The isotropic 1 cm, taken
-    # at every scan (5.5 Hz, 4.5 cm steps at 0.25 m/s), lets a match wander 1 cm a scan along a direction its scan
-    # barely sees: a random walk of 0.16 m over a 12 m warehouse aisle with exact odometry (docs/localization.md,
-    # "The lead's reference along the aisles: the SLAM's random walk"). Measured mixed (the warehouse lead's reference
-    # 0.146 -> 0.060 m on seed 2; freiburg-079 0.059 -> 0.097 m, the maze bench's seed 3 0.020 -> 0.039 m): off.
+    # at every scan (5.5 Hz, 4.5 cm steps at 0.25 m/s), lets a match move 1 cm a scan along a direction its scan
+    # barely sees (and follow the pull of surface_max_gap's dots): along a bare 20 m corridor with exact odometry the
+    # pose slides 0.41-0.77 m, with this at 2 mm 0.025-0.062 m (docs/localization.md, "The lead's reference along
+    # the aisles"). Measured mixed (the warehouse lead's reference 0.146 -> 0.060 m on seed 2; freiburg-079
+    # 0.059 -> 0.097 m, the maze bench's seed 3 0.020 -> 0.039 m): off.
     odom_sigma_along: float | None = None
     # Odometry heading bias per moving step (a wheel base or wheel size error: the same each step at a steady speed),
     # estimated online as the running mean of the matches' yaw innovations over about this many moving steps and
@@ -221,8 +222,8 @@ class Slam:
 
     def __init__(self, config: SlamConfig | None = None) -> None:
         self.config = cfg = config or SlamConfig()
-        self._grid = OccupancyGrid(cfg.resolution, room=True, surface_max_gap=cfg.surface_max_gap)  # grows to the
-        # building: growths move views
+        # grows to the building: growths move views
+        self._grid = OccupancyGrid(cfg.resolution, room=True, surface_max_gap=cfg.surface_max_gap)
         self._pending: list[int] = []  # keyframes not yet in the rebuilt grid, in time order
         # A closure's pose-graph update under way: None, [] while solving, then [new grid, keyframes to go, its set]
         self._update: list | None = None
