@@ -49,6 +49,13 @@ class SlamConfig:
     # cells; beyond a cell it would mark a cell next to the wall's own. map_max_range caps it where a sensor's noise
     # model does not hold (the A1: see docs/slam.md, "Far points from the noise model").
     map_max_sigma_cells: float = 1.0
+    # Consecutive hits of a scan closer than this lie on one surface and are joined in the map (grid._surface_fill).
+    # A far wall seen at grazing incidence is a row of dots farther apart (an A1 at 1 deg steps, a wall 1.25 m to the
+    # side: 0.35 m apart at 5 m), and a scan matched to the previous keyframe's dots is pulled back to where that
+    # keyframe saw them: along a bare corridor with exact odometry the pose lags 0.41-0.77 m over 20 m; joined to
+    # 0.5 m, 0.01-0.03 m (docs/localization.md, "The lead's reference along the aisles"). Measured mixed at 0.5 m, so
+    # 0.25 m stays.
+    surface_max_gap: float = 0.25
     rebuild_radius: float = 5.0  # a rebuilt matching map takes the keyframes within this distance of the robot (m)
     update_distance: float = 0.2  # map update + keyframe after this much motion (m)
     update_yaw: float = 0.15  # (rad)
@@ -65,6 +72,14 @@ class SlamConfig:
     odom_rot_frac: float = 0.05
     odom_sigma_xy: float = 0.01
     odom_sigma_yaw: float = 0.01
+    # Optional (None: off, the floor above on both axes): the floor along the step's own direction. A heading error
+    # moves a step sideways, not along itself, so along it the floor is the noise's 2 mm. The isotropic 1 cm, taken
+    # at every scan (5.5 Hz, 4.5 cm steps at 0.25 m/s), lets a match move 1 cm a scan along a direction its scan
+    # barely sees (and follow the pull of surface_max_gap's dots): along a bare 20 m corridor with exact odometry the
+    # pose slides 0.41-0.77 m, with this at 2 mm 0.025-0.062 m (docs/localization.md, "The lead's reference along
+    # the aisles"). Measured mixed (the warehouse lead's reference 0.146 -> 0.060 m on seed 2; freiburg-079
+    # 0.059 -> 0.097 m, the maze bench's seed 3 0.020 -> 0.039 m): off.
+    odom_sigma_along: float | None = None
     # Odometry heading bias per moving step (a wheel base or wheel size error: the same each step at a steady speed),
     # estimated online as the running mean of the matches' yaw innovations over about this many moving steps and
     # taken out of the prediction: with the tight prior above a bias left in would pull every match towards it.
@@ -213,7 +228,8 @@ class Slam:
 
     def __init__(self, config: SlamConfig | None = None) -> None:
         self.config = cfg = config or SlamConfig()
-        self._grid = OccupancyGrid(cfg.resolution, room=True)  # grows to the building: growths move views
+        # grows to the building: growths move views
+        self._grid = OccupancyGrid(cfg.resolution, room=True, surface_max_gap=cfg.surface_max_gap)
         self._pending: list[int] = []  # keyframes not yet in the rebuilt grid, in time order
         # A closure's pose-graph update under way: None, [] while solving, then [new grid, keyframes to go, its set]
         self._update: list | None = None
@@ -355,7 +371,13 @@ class Slam:
         d = math.hypot(inc[0], inc[1])
         sxy = cfg.odom_sigma_xy + cfg.odom_trans_frac * d
         syaw = cfg.odom_sigma_yaw + cfg.odom_rot_frac * abs(inc[2])
-        return np.diag([sxy ** 2, sxy ** 2, syaw ** 2])
+        cov = np.diag([sxy ** 2, sxy ** 2, syaw ** 2])
+        if cfg.odom_sigma_along is not None and d > 0.0:  # along the step (c, s), then across it
+            along = cfg.odom_sigma_along + cfg.odom_trans_frac * d
+            c, s = inc[0] / d, inc[1] / d
+            rot = np.array([[c, -s], [s, c]])
+            cov[:2, :2] = rot @ np.diag([along ** 2, sxy ** 2]) @ rot.T
+        return cov
 
     def _propagate(self, yaw: float, u: np.ndarray, q: np.ndarray) -> None:
         """EKF prediction of the propagated covariance: P <- J P Jᵀ + R q Rᵀ for pose ⊕ u (q: robot frame)."""
@@ -752,7 +774,7 @@ class Slam:
     def _build_submap(self, s: int, own: np.ndarray) -> tuple[list, list]:
         """Submap s's likelihood fields and its keyframes' poses in its first one's frame, its keyframes at the
         node poses `own`."""
-        grid = OccupancyGrid(self.config.resolution)
+        grid = OccupancyGrid(self.config.resolution, surface_max_gap=self.config.surface_max_gap)
         poses = [relative(own[0], p) for p in own]
         k0 = s * self.config.submap_keyframes
         self._integrate_many(grid, poses, self.keyframes[k0:k0 + len(poses)])
@@ -1248,7 +1270,7 @@ class Slam:
             return False
         base = g.nodes[k]
         poses = [relative(base, g.nodes[m]) for m in near]
-        grid = OccupancyGrid(cfg.resolution)
+        grid = OccupancyGrid(cfg.resolution, surface_max_gap=cfg.surface_max_gap)
         self._integrate_many(grid, poses, [self.keyframes[m] for m in near])
         fields = grid.likelihood_fields(cfg.levels)
         pts = self._match_points(self.keyframes[j].points.astype(float))
