@@ -375,7 +375,8 @@ class Slam:
         matched is the robot's own, so a match tells the pose relative to that map, not to the world: in an observed
         direction the covariance becomes the match's (the EKF update P (1 + I_o P)⁻¹, I_o the information on the
         observed directions) plus the map's, taken as that of the best-known keyframe within matching reach (its
-        propagated covariance when it was inserted) on those directions. An unobserved direction (along a bare
+        propagated covariance when it was inserted, no direction below the grid's cell quantization) on those
+        directions. An unobserved direction (along a bare
         corridor, an aisle between racking rows) keeps the odometry's accumulated uncertainty, and a map made while
         sliding there does not make the slide certain when its end wall comes into view; back among keyframes
         made while the pose was well known, it is that again.
@@ -391,8 +392,13 @@ class Slam:
         p = p @ np.linalg.inv(np.eye(3) + proj @ information @ proj @ p)
         kf_xy, trace = self._keyframe_positions()
         near = np.flatnonzero(np.hypot(*(kf_xy - xy).T) <= cfg.match_max_range)
-        if len(near):
-            p = p + proj @ self._kf_propagated[int(near[np.argmin(trace[near])])] @ proj
+        m = self._kf_propagated[int(near[np.argmin(trace[near])])].copy() if len(near) else np.zeros((3, 3))
+        # The grid places each wall on its cell lattice, so the map is no surer than a cell's quantization in any
+        # direction (uniform over a cell: resolution² / 12), whatever the keyframe stated: a floor, not a term
+        # added per keyframe, so it does not grow from keyframe to keyframe.
+        w, v = np.linalg.eigh(m[:2, :2])
+        m[:2, :2] = (v * np.maximum(w, cfg.resolution ** 2 / 12.0)) @ v.T
+        p = p + proj @ m @ proj
         self.propagated_covariance = 0.5 * (p + p.T)
 
     def _keyframe_positions(self) -> tuple[np.ndarray, np.ndarray]:
