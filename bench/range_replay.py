@@ -22,8 +22,9 @@ against the truth, its RMS per axis, the same for x and y, `measured-xy` the RMS
 counterfactual of a map that carried its reference's honest covariance; `reference_error` prints it, the path
 length over which it decorrelates and, in a capture of a lead that gives it, the shared covariance it stated; `map`:
 the variances the captured cells carry, `RangeFilterConfig.map_offset_from_map`, a capture of a lead whose cells
-carry them). `--filter FIELD=VALUE ...` (replay, budget) sets numeric fields of the assisted filter's
-`RangeFilterConfig` (the bias states' `bias_prior_sigmas`, `bias_drift_time`, ...).
+carry them). `--filter FIELD=VALUE ...` (replay, budget) sets numeric and flag fields of the assisted filter's
+`RangeFilterConfig` (the bias states' `bias_prior_sigmas`, `bias_drift_time`, `heading_bias_from_start=1`, ...).
+`budget --variants` also takes EXACT_VARIANTS: the true heading with the filter's heading-bias state held at 0.
 
 `zone OUT.pkl [--json J]` is what limits the interference zones' range-error reduction (`zone_budget`): the floor
 an exact map leaves, the cost of looking it up at the estimate, the map's error per beacon at a zone's edge and
@@ -424,6 +425,12 @@ def _true_receiver(offset, truth: np.ndarray, yaw_true: np.ndarray, t: float) ->
 BUDGET_VARIANTS = ("as run", "no map (odom_mag_ranges)", "true heading", "exact range error",
                    "exact range error + true heading", "every lead ping, SLAM-fused pose", "every lead ping, true pose")
 PART_VARIANTS = ("exact in line of sight only", "exact in shelf shadow only")  # + "exact for beacon B only"
+# The true heading as the filter should take it: "true heading" keeps the heading-bias state (a random walk from
+# RangeFilterConfig.heading_bias_sigma, 0.2 rad), which reads the first true headings after the magnetometer's
+# calibration spin as a compass bias and leaves the yaw the spin's odometry gave (thesis-maze seed 2 `client`: 4.4 deg
+# off, docs/localization.md "What holds the exact-input client off"); with "unbiased" the state is held at 0.
+UNBIASED_HEADING = {"heading_bias_sigma": 0.0, "heading_bias_rate": 0.0}
+EXACT_VARIANTS = ("true heading, no heading bias", "exact range error + true heading, no heading bias")
 
 
 def budget(data: dict, scenario, rid: str, sigma: float = 0.01, names=BUDGET_VARIANTS,
@@ -431,7 +438,7 @@ def budget(data: dict, scenario, rid: str, sigma: float = 0.01, names=BUDGET_VAR
     """The assisted filter with one input at a time replaced by its truth: the exact range error as the map
     (σ `sigma`), the true heading (σ 1°) instead of the magnetic map's, both, and a map of every lead ping; with
     `names` from PART_VARIANTS (or "exact for beacon B only"), the exact error in a part of the map, the lead's
-    elsewhere; `overrides` (`--filter`) fields of the assisted filter's
+    elsewhere, or from EXACT_VARIANTS, the true heading with the filter's heading-bias state held at 0; `overrides` (`--filter`) fields of the assisted filter's
     `RangeFilterConfig`."""
     d = data["robots"][rid]
     truth = np.asarray(data["truth"][rid])
@@ -441,6 +448,9 @@ def budget(data: dict, scenario, rid: str, sigma: float = 0.01, names=BUDGET_VAR
     variants = {"as run": {}, "no map (odom_mag_ranges)": {"variant": "odom_mag_ranges"},
                 "true heading": {"heading": True}, "exact range error": {"exact": True},
                 "exact range error + true heading": {"exact": True, "heading": True},
+                "true heading, no heading bias": {"heading": True, "unbiased": True},
+                "exact range error + true heading, no heading bias": {"exact": True, "heading": True,
+                                                                      "unbiased": True},
                 "every lead ping, SLAM-fused pose": {"lead": False},
                 "every lead ping, true pose": {"lead": True},
                 "every lead ping, SLAM-fused pose, its measured error covariance": {"lead": False, "honest": True},
@@ -453,7 +463,10 @@ def budget(data: dict, scenario, rid: str, sigma: float = 0.01, names=BUDGET_VAR
     for name in names:
         v = variants[name]
         variant = v.get("variant", "odom_mag_ranges_assisted")
-        est = estimator(d, scenario, variant, rid, overrides=overrides if E.RANGE_VARIANTS[variant] else None)
+        over = overrides if E.RANGE_VARIANTS[variant] else None
+        if v.get("unbiased"):
+            over = {**(over or {}), **UNBIASED_HEADING}
+        est = estimator(d, scenario, variant, rid, overrides=over)
         exact = None
         if v.get("exact") or "part" in v:
             exact = ExactRangeError(scenario, d["receiver_offset"][2], speed, sigma)
@@ -675,12 +688,18 @@ def _nearest_cell(m, bid: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarra
     return out
 
 
-NUMERIC_FIELDS = {f.name: {"float": float, "int": int}[f.type] for f in dataclasses.fields(RangeFilterConfig)
-                  if f.type in ("float", "int")}
+def _flag(text: str) -> bool:
+    if text.lower() not in ("0", "1", "true", "false"):
+        raise ValueError(text)
+    return text.lower() in ("1", "true")
+
+
+NUMERIC_FIELDS = {f.name: {"float": float, "int": int, "bool": _flag}[f.type] for f in dataclasses.fields(RangeFilterConfig)
+                  if f.type in ("float", "int", "bool")}
 
 
 def filter_field(text: str) -> tuple[str, float]:
-    """`--filter FIELD=VALUE`: a numeric field of RangeFilterConfig and its value."""
+    """`--filter FIELD=VALUE`: a numeric or flag field of RangeFilterConfig and its value."""
     name, _, value = text.partition("=")
     kind = NUMERIC_FIELDS.get(name)
     if kind is None:
@@ -689,8 +708,8 @@ def filter_field(text: str) -> tuple[str, float]:
     try:
         return name, kind(value)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{name}: {value!r} is not a{'n integer' if kind is int else ' number'}") \
-            from None
+        what = {int: "n integer", _flag: " flag (0, 1, true, false)"}.get(kind, " number")
+        raise argparse.ArgumentTypeError(f"{name}: {value!r} is not a{what}") from None
 
 
 def main() -> None:
