@@ -49,6 +49,10 @@ ASSISTED_MAP_GRADIENT = ("off", "cells")
 # (RangeFilterConfig.map_offset_from_map). Measured on replays and end to end (docs/localization.md, "The map's
 # reference covariance per cell"): mixed, so off.
 ASSISTED_MAP_OFFSET = False
+# Whether the assisted variant takes a heading's bias at the start spot as the start yaw's error
+# (RangeFilterConfig.heading_bias_from_start). Measured on replays (docs/localization.md, "What holds the
+# exact-input client off"): mixed, so off.
+ASSISTED_HEADING_FROM_START = False
 
 
 def range_config(variant: str, base: RangeFilterConfig, wheel_base: float) -> RangeFilterConfig:
@@ -57,7 +61,7 @@ def range_config(variant: str, base: RangeFilterConfig, wheel_base: float) -> Ra
         base = replace(base, bias_drift_time=RANGE_BIAS_DRIFT_S[variant])
     if RANGE_VARIANTS[variant]:
         base = replace(base, map_gradient=ASSISTED_MAP_GRADIENT[0], map_spread=ASSISTED_MAP_GRADIENT[1],
-                       map_offset_from_map=ASSISTED_MAP_OFFSET)
+                       map_offset_from_map=ASSISTED_MAP_OFFSET, heading_bias_from_start=ASSISTED_HEADING_FROM_START)
     if variant in RANGE_ODOMETRY_STATES:
         base = replace(base, odometry_error_sigmas=odometry_error_sigmas(wheel_base),
                        turn_scrub=turn_scrub(wheel_base), wheel_base=wheel_base)

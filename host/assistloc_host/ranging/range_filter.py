@@ -87,6 +87,15 @@ class RangeFilterConfig:
     # rack or a rebar floor is common indoors; it changes over metres, i.e. seconds at robot speed)
     heading_bias_sigma: float = 0.2  # rad
     heading_bias_rate: float = 0.02 ** 2  # rad^2/s
+    # The headings' reference is the start pose: the magnetometer's calibration spin turns in place on the start spot
+    # and takes the start yaw as its reference, and the magnetic map's heading is referred to the field there
+    # (RangeEstimator.heading_reference). On that spot a heading's bias is the start yaw's own error, not a free
+    # heading_bias_sigma: without that the first headings after the spin are read as a compass bias and the yaw
+    # keeps the spin's odometry error (thesis-maze seed 2 `client`, true heading: 4.4 deg off after a 16 s, 8.2 rad
+    # spin, 0.05 m off in y 5 s later). With this, `start_at` adds the heading-bias state with the bias's error the
+    # negative of the yaw's (variance the start yaw's), still until the first heading (the spin stands on the
+    # reference spot), then walking at heading_bias_rate. Measured mixed (docs/localization.md), off
+    heading_bias_from_start: bool = False
     # Prior sigmas of the odometry's systematic errors (distance scale, turn scale, curvature in rad/m), constant
     # states of the filter (`odometry_error_sigmas(wheel_base)`: wheel radii and base as measured); 0: not
     # modelled. The odometry's own covariance is white: a wheel 1 % large makes every metre 1 cm long, an error
@@ -223,6 +232,8 @@ class RangeLocalizer:
             j = h.slot.get(HEADING_BIAS)
             if j is None:
                 j = self._add_bias(h, HEADING_BIAS, cfg.heading_bias_sigma, cfg.heading_bias_rate)
+            elif not h.q[j]:  # held on the reference spot since start_at (heading_bias_from_start): walks from now
+                h.q[j] = cfg.heading_bias_rate
             m = (self._map_residual(h, HEADING_BIAS, correction_var, correction_length) if correction_var > 0.0
                  else None)
             d = yaw - h.x[2] - h.x[j]
@@ -245,8 +256,12 @@ class RangeLocalizer:
     def start_at(self, t: float, pose, cov) -> None:
         """Start from a known pose (x, y, yaw) with its 3x3 covariance, instead of from the first ranges."""
         base = SelfTuningMixture(self.config.stated_sigma, memory=self.config.mixture_memory)
-        self.bank = [self._with_odometry_errors(_Hypothesis(np.asarray(pose, float), np.asarray(cov, float), t,
-                                                            base))]
+        h = self._with_odometry_errors(_Hypothesis(np.asarray(pose, float), np.asarray(cov, float), t, base))
+        if self.config.heading_bias_from_start:  # a heading's bias is the start yaw's error: e_bias = -e_yaw
+            j = self._add_bias(h, HEADING_BIAS, 0.0, 0.0)
+            h.P[j, j] = h.P[2, 2]
+            h.P[j, 2] = h.P[2, j] = -h.P[2, 2]
+        self.bank = [h]
         self._pending = []
 
     # --- outputs ------------------------------------------------------------------------------------
