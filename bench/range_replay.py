@@ -101,9 +101,24 @@ def _sampling(original):
         original(self, t, beacon_id, time_us)
         if self.role == "lead" and self.ready and len(log) > n and log[-1][0] == "range":
             ts, b, r, var = log[-1][1]
+            at, cov, shared = self._range_reference(ts)
             self.__dict__.setdefault("_samples", []).append(
-                (self._range_sample(ts, b, r, var), ts - self._last_scan_t <= REFERENCE_SCAN_AGE_S))
+                (self._sample_at((at.x, at.y, at.yaw), ts, b, r, var, cov, shared),
+                 ts - self._last_scan_t <= REFERENCE_SCAN_AGE_S))
+            self.__dict__.setdefault("_sample_refs", []).append(
+                (self.slam.scans_processed - 1, (at.x, at.y, at.yaw), ts, b, r, var, cov, shared))
     return on_range
+
+
+def _lead_samples(agent) -> list:
+    """The lead's captured pings; with `FingerprintConfig.reference_optimised`, re-placed as its map's were
+    (`RobotAgent.place_on_optimised_trajectory`), so that the lead's reference is the one the map was built on."""
+    samples = agent.__dict__.get("_samples", [])
+    refs = agent.__dict__.get("_sample_refs", [])
+    if not samples or not agent.cfg.fingerprint.reference_optimised:
+        return samples
+    moved = agent.optimised_poses([p[0] for p in refs], [p[1] for p in refs])
+    return [(agent._sample_at(tuple(pose), *ref[2:]), recent) for (_, recent), ref, pose in zip(samples, refs, moved)]
 
 
 def _cells(emap: CellGPMap) -> dict:
@@ -151,7 +166,7 @@ def capture(scenario_name: str, seed: int, out: str, max_sim_s: float | None, oc
         lead = next((r for r in res.robots.values() if r.cfg.role == "lead"), None)
         data["lead_occupancy"] = _occupancy(lead.agent.occupancy_map()) if lead is not None else None
         if lead is not None:  # (RangeErrorMap.add arguments, a scan at most REFERENCE_SCAN_AGE_S old) per ping
-            data["lead"] = {"id": lead.cfg.id, "t_end": lead.t_end, "samples": lead.agent.__dict__.get("_samples", [])}
+            data["lead"] = {"id": lead.cfg.id, "t_end": lead.t_end, "samples": _lead_samples(lead.agent)}
     with open(out, "wb") as fh:
         pickle.dump(data, fh)
     print(f"captured {out}: wall {time.time() - t0:.0f} s, sim {res.sim_s:.0f} s, notes {res.notes}")

@@ -58,6 +58,7 @@ ODOM_FRESH_S = 0.2
 # revolutions at 5.5 Hz); parked with its lidar stopped, its pose drifted to 0.13 m RMS (thesis-maze seed 1,
 # 0.019 m while mapping), and every ping then measured that drift into the map
 REFERENCE_SCAN_AGE_S = 1.0
+UNMOVED = 1e-9  # m, rad: a scan's optimised pose this close to its online one did not move (optimised_poses)
 PRIOR_WIDEN = np.eye(2) * 0.1**2  # m^2 added to the filter covariance handed to the GoT solver
 
 STARTING, CALIBRATING, READY = "starting", "calibrating", "ready"
@@ -138,6 +139,12 @@ class RobotAgent:
         self.drive = DiffDrive(0.5 * (cfg.odometry.wheel_radius_left + cfg.odometry.wheel_radius_right),
                                cfg.odometry.wheel_base)
         self.references = Track(self._track_rows)  # lead: the reference position of every fix it fingerprinted
+        # lead, fingerprint.reference_optimised: every ping its range map took, in order, as (the SLAM scan its
+        # reference was last fused with, the reference pose, the rest of `_sample_at`'s arguments), to re-place on
+        # the optimised trajectory; None where it cannot (no SLAM, the option off, or a map loaded with cells from
+        # before, which a rebuild from this run's pings would drop)
+        self._mapped_pings: list[tuple] | None = (
+            [] if self.slam is not None and cfg.fingerprint.reference_optimised and not self.range_map.cells else None)
         self.battery_v: float | None = None
         self.last_status: dict | None = None
 
@@ -370,8 +377,13 @@ class RobotAgent:
         self.bank.range(t, beacon_id, r, var)
         if self.role != "lead" or not self.ready:
             return
-        if self._reference_trusted(t):
-            self.range_map.add(*self._range_sample(t, beacon_id, r, var))
+        if not self._reference_trusted(t):
+            return
+        at, cov, shared = self._range_reference(t)
+        if self._mapped_pings is not None:
+            self._mapped_pings.append((self.slam.scans_processed - 1, (at.x, at.y, at.yaw), t, beacon_id, r, var, cov,
+                                       shared))
+        self.range_map.add(*self._sample_at((at.x, at.y, at.yaw), t, beacon_id, r, var, cov, shared))
 
     def _reference_pose(self, t: float):
         """The lead's reference pose at t, with the SLAM-fused reference's covariance widened by the SLAM's drift
@@ -390,19 +402,63 @@ class RobotAgent:
         return self.fingerprints.config.reference == "fused_slam" and bool(self._slam_drift.any())
 
     def _range_sample(self, t: float, beacon_id: int, r: float, var: float) -> tuple:
-        """RangeErrorMap.add's arguments for one range of the lead: against its reference pose at t, at the
-        receiver's position (its offset and height included), and the reference's covariance with the SLAM's drift
-        (whether or not the reference's own covariance holds it, `FingerprintConfig.reference_drift`): the error a
-        pass of pings shares, which the map's cells carry for a client's offset state."""
+        """RangeErrorMap.add's arguments for one range of the lead, against its reference pose at t."""
+        at, cov, shared = self._range_reference(t)
+        return self._sample_at((at.x, at.y, at.yaw), t, beacon_id, r, var, cov, shared)
+
+    def _range_reference(self, t: float):
+        """The reference pose at t, its position covariance, and that covariance with the SLAM's drift (whether or
+        not the reference's own covariance holds it, `FingerprintConfig.reference_drift`): the error a pass of
+        pings shares, which the map's cells carry for a client's offset state."""
         at = self._reference_pose(t)
-        b = self.cfg.beacons[beacon_id]
-        ox, oy = self.cfg.receiver_xy
-        c, s = math.cos(at.yaw), math.sin(at.yaw)
         shared = np.array(at.cov[:2, :2], float)
         if not self.fingerprints.config.reference_drift and self._drift_applies():
             shared += self._slam_drift
-        return (str(beacon_id), t, at.x + c * ox - s * oy, at.y + s * ox + c * oy, b.x, b.y, r, var,
-                at.cov[:2, :2], b.z - self.cfg.receiver_z, shared)
+        return at, at.cov[:2, :2], shared
+
+    def _sample_at(self, pose, t: float, beacon_id: int, r: float, var: float, cov, shared) -> tuple:
+        """RangeErrorMap.add's arguments for a range taken at the reference pose (x, y, yaw): at the receiver's
+        position (its offset and height included)."""
+        x, y, yaw = pose
+        b = self.cfg.beacons[beacon_id]
+        ox, oy = self.cfg.receiver_xy
+        c, s = math.cos(yaw), math.sin(yaw)
+        return (str(beacon_id), t, x + c * ox - s * oy, y + s * ox + c * oy, b.x, b.y, r, var, cov,
+                b.z - self.cfg.receiver_z, shared)
+
+    def optimised_poses(self, scans, poses) -> np.ndarray:
+        """Poses (n x 3, map frame) referenced to the SLAM's scans (indices into its trajectory) moved as their scan
+        moved from its online pose to its pose on the optimised graph (a solve under way completed first):
+        p' = T_opt ∘ T_online⁻¹ ∘ p. A pose whose scan moved by less than UNMOVED (the rounding of re-expressing a
+        scan on its keyframe's node: the graph did not move it) stays as it was, to the bit."""
+        scans = np.asarray(scans, int)
+        poses = np.asarray(poses, float).reshape(-1, 3)
+        online = self.slam.trajectory(corrected=False)[scans, 1:]
+        opt = self.slam.trajectory(corrected=True)[scans, 1:]
+        dx, dy = poses[:, 0] - online[:, 0], poses[:, 1] - online[:, 1]
+        c, s = np.cos(online[:, 2]), np.sin(online[:, 2])
+        rx, ry = c * dx + s * dy, -s * dx + c * dy  # the pose in its scan's frame
+        c, s = np.cos(opt[:, 2]), np.sin(opt[:, 2])
+        moved = np.column_stack([opt[:, 0] + c * rx - s * ry, opt[:, 1] + s * rx + c * ry,
+                                 poses[:, 2] + (opt[:, 2] - online[:, 2])])
+        same = np.all(np.abs(opt - online) <= UNMOVED, axis=1)
+        moved[same] = poses[same]
+        return moved
+
+    def place_on_optimised_trajectory(self) -> int:
+        """Lead, `FingerprintConfig.reference_optimised`: rebuild the range map's cells from every ping it took, in
+        the order it took them, each at its reference moved with its scan onto the SLAM's optimised graph
+        (`optimised_poses`). The same pings, the same weights, covariances and pose rule: only the places move.
+        Returns the pings re-added (0: nothing to re-place)."""
+        pings = self._mapped_pings
+        if not pings:
+            return 0
+        moved = self.optimised_poses([p[0] for p in pings], [p[1] for p in pings])
+        emap = self.range_map
+        emap.clear_cells()
+        for (_, _, *rest), pose in zip(pings, moved):
+            emap.add(*self._sample_at(tuple(pose), *rest))
+        return len(pings)
 
     def on_scan(self, t: float, scan) -> None:
         """One lidar revolution (angles, ranges, per-point times) ending at t (lead)."""

@@ -256,6 +256,11 @@ class LockstepExperiment:
         fingerprint tiles go; waits (wall clock) until every replica holds every tile."""
         from assistloc_host.fleet.range_sharing import MagneticReplica, MagneticTiles, RangeErrorReplica, RangeTiles
 
+        t0 = time.perf_counter()
+        placed = lead.agent.place_on_optimised_trajectory()  # FingerprintConfig.reference_optimised; else 0
+        if placed:
+            self._say(f"range-error map rebuilt from {placed} pings on the optimised trajectory "
+                      f"({time.perf_counter() - t0:.2f} s)")
         self._share_cell_map(lead, "range", "range-error map", self.range_stores, RangeTiles, RangeErrorReplica,
                              lambda agent: agent.range_map, "range_cells")
         self._share_cell_map(lead, "magnetic", "magnetic map", self.magnetic_stores, MagneticTiles,

@@ -36,6 +36,11 @@ class FingerprintConfig:
     # (RangeErrorMapConfig.max_pose_share = 1). warehouse-long better on 4 of 4 clients in RMSE, thesis-maze seed 1
     # client2 0.0304 -> 0.0319 m (docs/localization.md): mixed, so off by default.
     reference_drift: bool = False
+    # The lead's range-map pings re-placed, when it shares the map, at its reference moved by the correction its SLAM's
+    # optimised (loop-closed) graph gives the scan each ping was referenced to, and the map's cells rebuilt from them
+    # (RobotAgent.place_on_optimised_trajectory): the online pose's slide along an aisle, which the closures later
+    # take out of the graph, then leaves the map too.
+    reference_optimised: bool = False
     key_by: str = "reference"      # cells keyed by the reference pose (looked up at a prior) or by the GoT fix
     kernel_sigma: float = 0.2      # interpolation kernel standard deviation
     kernel_radius: float = 0.6     # kernel truncation: no correction further than this from any visited cell

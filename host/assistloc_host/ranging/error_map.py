@@ -272,6 +272,18 @@ class CellGPMap:
         self.version = max(self.version, sums.version)
         self._touch(beacon, key)
 
+    def clear_cells(self) -> None:
+        """Forget every cell and what was computed from them, for a rebuild from the samples (the lead's, re-placed
+        on its optimised trajectory: `RobotAgent.place_on_optimised_trajectory`). The fitted prior stays; the version
+        goes on counting, so a rebuilt cell is newer than any before it. A store or replica already holding the old
+        cells keeps those the rebuild leaves empty (neither deletes cells)."""
+        self.cells.clear()
+        for cache in (self._grids, self._dirty, self._changed, self._tiles, self._tile_versions, self._noise_scales,
+                      self._uncovered, self._reference_grids):
+            cache.clear()
+        self.rejected = 0
+        self.last_rejected = ""
+
     def take_changed(self) -> list[tuple[str, CellKey, CellSums]]:
         out = [(b, k, self.cells[b][k]) for b, k in self._changed]
         self._changed.clear()

@@ -592,6 +592,11 @@ class Slam:
         return np.array(shares), n_bad / max(1, n_hits)
 
     # ---------------------------------------------------------------- output
+    @property
+    def scans_processed(self) -> int:
+        """Scans processed so far: the rows of `trajectory`, in their order."""
+        return len(self._online)
+
     def trajectory(self, corrected: bool = True) -> np.ndarray:
         """(t, x, y, yaw) per processed scan; corrected re-expresses each scan on its keyframe's optimised pose."""
         self.finish()
