@@ -7,10 +7,14 @@ import dataclasses
 import math
 
 import numpy as np
+import pytest
 
+from assistloc_host.agent.config import BrokerConfig
 from assistloc_host.agent.core import RobotAgent
+from assistloc_host.agent.shell import AgentShell
 from assistloc_host.ranging.error_map import RangeErrorMap
 from assistloc_host.sim.lidar_model import RPLidarA1Model
+from fleet_fixtures import free_port
 from test_agent_core import BEACONS, _ready, mag_raw
 from test_agent_reference import ROOM
 
@@ -105,3 +109,12 @@ def test_off_by_default_the_map_keeps_the_online_places():
         node[0] -= SLIDE
     assert agent.place_on_optimised_trajectory() == 0
     assert _cells(agent.range_map) == before
+
+
+@pytest.mark.broker
+def test_a_deployed_lead_refuses_the_option_it_cannot_carry_out(tmp_path):
+    agent, _ = _lead()
+    cfg = dataclasses.replace(agent.cfg, device=str(tmp_path / "no-board"), fingerprint_db=str(tmp_path / "f.sqlite"),
+                              broker=BrokerConfig(url=f"embedded://127.0.0.1:{free_port()}"))
+    with pytest.raises(ValueError, match="reference_optimised"):
+        AgentShell(cfg)

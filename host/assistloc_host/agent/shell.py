@@ -75,6 +75,10 @@ class AgentShell:
         self.occupancy_replica: OccupancyReplica | None = None  # client: the lead's map it plans on
         self._next_occupancy = 0.0
         if cfg.role == "lead":
+            if cfg.fingerprint.reference_optimised:
+                # its store and replicas would keep the cells a rebuild empties, and its pings would pile up unused
+                raise ValueError("fingerprint.reference_optimised: a deployed lead does not re-place its range map's "
+                                 "pings yet (lockstep experiment only; docs/localization.md)")
             store, range_store = FingerprintStore(db, cfg.fingerprint), ErrorMapStore(range_db)
             magnetic_store = ErrorMapStore(magnetic_db, kind=MagneticMap)
             self._closers += [store.close, range_store.close, magnetic_store.close]

@@ -39,7 +39,9 @@ class FingerprintConfig:
     # The lead's range-map pings re-placed, when it shares the map, at its reference moved by the correction its SLAM's
     # optimised (loop-closed) graph gives the scan each ping was referenced to, and the map's cells rebuilt from them
     # (RobotAgent.place_on_optimised_trajectory): the online pose's slide along an aisle, which the closures later
-    # take out of the graph, then leaves the map too.
+    # take out of the graph, then leaves the map too. The lead's reference 0.146 -> 0.086 m on warehouse-long seed 2 but
+    # 0.051 -> 0.056 m on seed 1; tm2 `client` 0.0310 -> 0.0331 m, wl1 `client` 0.0878 -> 0.0893 m
+    # (docs/localization.md): mixed, so off by default.
     reference_optimised: bool = False
     key_by: str = "reference"      # cells keyed by the reference pose (looked up at a prior) or by the GoT fix
     kernel_sigma: float = 0.2      # interpolation kernel standard deviation
