@@ -105,6 +105,33 @@ ROOM = World([Box(0.5, -3.5, 9.0, 0.2, 0.0, "wall"), Box(0.5, 4.5, 9.0, 0.2, 0.0
               Box(1.5, 2.5, 0.6, 0.6, 0.0, "box"), Box(-1.0, -1.5, 0.8, 0.4, 0.0, "box")])
 
 
+def drive_lead(agent, wheels, lidar: RPLidarA1Model, steps: int, receiver, sound_speed: float):
+    """Drive `agent` towards its goals in 10 ms steps (k, t yielded after each): the wheels' odometry, the compass at
+    75 Hz, the controller at 20 Hz, a GoT range every 80 ms from the next of the four beacons, heard at
+    `receiver()` (x, y) at the receiver's height and converted at `sound_speed`, and a lidar scan at each
+    revolution's end from the wheels' true pose."""
+    cmd = agent.control(0.0)
+    next_scan = 0.0
+    for k in range(1, steps + 1):
+        t = k / 100
+        counts = wheels.step(cmd.left, cmd.right, 0.01)
+        agent.on_odometry(t, *counts)
+        if k % 4:
+            agent.on_magnetometer(t, *mag_raw(wheels.yaw), 0)
+        if k % 5 == 0:
+            cmd = agent.control(t)
+        if k % 8 == 0:
+            b = BEACONS[1 + (k // 8) % 4]
+            r = math.dist((*receiver(), agent.cfg.receiver_z), (b.x, b.y, b.z))
+            agent.on_got(t, [(b.id, 100, r / sound_speed * 1e6)])
+        if t >= next_scan:
+            pose = (wheels.x, wheels.y, wheels.yaw)
+            rev = lidar.revolution(t, lambda ts: tuple(np.full(len(ts), v) for v in pose))
+            agent.on_scan(rev.end_time, rev)
+            next_scan = rev.end_time
+        yield k, t
+
+
 def test_a_lead_whose_slam_jumps_maps_no_ping_during_the_disagreement():
     agent, wheels = _ready(role="lead", pose=(0.0, 0.0, 0.0))
     lidar = RPLidarA1Model(ROOM, np.random.default_rng(3))
@@ -120,26 +147,9 @@ def test_a_lead_whose_slam_jumps_maps_no_ping_during_the_disagreement():
     agent.slam.process = process
     agent.set_goals([(2.0, 0.0), (2.0, 1.0)])
     samples = lambda: sum(c.n for cells in agent.range_map.cells.values() for c in cells.values())  # noqa: E731
-    cmd = agent.control(0.0)
-    next_scan, marks = 0.0, {}
+    marks = {}
     last = off_steps = mapped_while_off = mapped_far = 0
-    for k in range(1, 2601):
-        t = k / 100
-        counts = wheels.step(cmd.left, cmd.right, 0.01)
-        agent.on_odometry(t, *counts)
-        if k % 4:
-            agent.on_magnetometer(t, *mag_raw(wheels.yaw), 0)
-        if k % 5 == 0:
-            cmd = agent.control(t)
-        if k % 8 == 0:
-            b = BEACONS[1 + (k // 8) % 4]
-            r = math.dist((wheels.x, wheels.y, agent.cfg.receiver_z), (b.x, b.y, b.z))
-            agent.on_got(t, [(b.id, 100, r / 343.0 * 1e6)])
-        if t >= next_scan:
-            pose = (wheels.x, wheels.y, wheels.yaw)
-            rev = lidar.revolution(t, lambda ts: tuple(np.full(len(ts), v) for v in pose))
-            agent.on_scan(rev.end_time, rev)
-            next_scan = rev.end_time
+    for k, t in drive_lead(agent, wheels, lidar, 2600, lambda: (wheels.x, wheels.y), 343.0):
         if k == 1200:
             marks["before"] = samples()
             jump[0] = t

@@ -15,17 +15,13 @@ BEACONS = {"1": (0.0, 0.0), "2": (10.0, 0.0), "3": (10.0, 10.0), "4": (0.0, 10.0
 SHIFT = (0.12, -0.06)  # m: where the lead's reference was while it mapped, against where it stood
 
 
-def _run(seed: int, offset_sigma: tuple[float, float]) -> tuple[float, float]:
-    """A client on a 3 m circle for 120 s: odometry (white 2 % noise), a compass (1 deg), a range every 0.2 s in
-    turn (0.05 m), each corrected by a map that is right but for its lead's reference shift: e - u.d at the
-    filter's position (stated sigma 0.02 m over 1 m). (RMSE, mean position NEES) after the first 20 s."""
-    rng = np.random.default_rng(seed)
-    cfg = RangeFilterConfig(stated_sigma=0.05, map_offset_sigma=offset_sigma)
-    f = RangeLocalizer(cfg)
-    x, y, yaw = 5.0, 2.0, 0.0
-    f.start_at(0.0, (x, y, yaw), np.diag([1e-4, 1e-4, 1e-4]))
+def circle_drive(f: RangeLocalizer, rng: np.random.Generator, start: tuple[float, float, float]):
+    """Drive a 3 m circle from `start` for 120 s in 0.1 s steps, feeding `f` the odometry (white 2 % noise, started
+    at `start`) and a compass (1 deg); yields (t, x, y, ping) after each step, the true position and, every 0.2 s
+    in turn, (beacon, bx, by, its range with 0.05 m noise) for the caller to correct and feed (else None)."""
+    x, y, yaw = start
+    f.start_at(0.0, start, np.diag([1e-4, 1e-4, 1e-4]))
     v, w, dt = 0.3, 0.1, 0.1
-    err2, nees = [], []
     names = sorted(BEACONS)
     for k in range(1, 1201):
         t = k * dt
@@ -36,10 +32,25 @@ def _run(seed: int, offset_sigma: tuple[float, float]) -> tuple[float, float]:
         f.odometry(t, (vm, 0.0, wm), ((0.02 * v) ** 2 / dt, 1e-6, 0.002 ** 2 / dt))
         f.heading(t, math.remainder(yaw + math.radians(1.0) * rng.standard_normal(), math.tau),
                   math.radians(1.0) ** 2)
+        ping = None
         if k % 2 == 0:
             b = names[(k // 2) % len(names)]
             bx, by = BEACONS[b]
-            r = math.hypot(x - bx, y - by) + 0.05 * rng.standard_normal()
+            ping = (b, bx, by, math.hypot(x - bx, y - by) + 0.05 * rng.standard_normal())
+        yield t, x, y, ping
+
+
+def _run(seed: int, offset_sigma: tuple[float, float]) -> tuple[float, float]:
+    """A client on a 3 m circle for 120 s: odometry (white 2 % noise), a compass (1 deg), a range every 0.2 s in
+    turn (0.05 m), each corrected by a map that is right but for its lead's reference shift: e - u.d at the
+    filter's position (stated sigma 0.02 m over 1 m). (RMSE, mean position NEES) after the first 20 s."""
+    rng = np.random.default_rng(seed)
+    cfg = RangeFilterConfig(stated_sigma=0.05, map_offset_sigma=offset_sigma)
+    f = RangeLocalizer(cfg)
+    err2, nees = [], []
+    for t, x, y, ping in circle_drive(f, rng, (5.0, 2.0, 0.0)):
+        if ping is not None:
+            b, bx, by, r = ping
             (px, py, _), _ = f.pose()
             d = math.hypot(px - bx, py - by)
             corr = -((px - bx) * SHIFT[0] + (py - by) * SHIFT[1]) / d  # e - u.d with e = 0

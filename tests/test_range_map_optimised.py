@@ -15,8 +15,8 @@ from assistloc_host.agent.shell import AgentShell
 from assistloc_host.ranging.error_map import RangeErrorMap
 from assistloc_host.sim.lidar_model import RPLidarA1Model
 from fleet_fixtures import free_port
-from test_agent_core import BEACONS, _ready, mag_raw
-from test_agent_reference import ROOM
+from test_agent_core import _ready
+from test_agent_reference import ROOM, drive_lead
 
 SLIDE = 0.2  # m: how far ahead along x the lead's online pose is of where it truly is
 
@@ -36,28 +36,13 @@ def _drive(agent: RobotAgent, wheels, slide: float, seconds: float = 16.0) -> No
     agent.reference_check = None
     lidar = RPLidarA1Model(ROOM, np.random.default_rng(3))
     agent.set_goals([(2.5, 0.0)])
-    cmd = agent.control(0.0)
-    next_scan = 0.0
-    for k in range(1, int(seconds * 100) + 1):
-        t = k / 100
-        counts = wheels.step(cmd.left, cmd.right, 0.01)
-        agent.on_odometry(t, *counts)
-        if k % 4:
-            agent.on_magnetometer(t, *mag_raw(wheels.yaw), 0)
-        if k % 5 == 0:
-            cmd = agent.control(t)
-        if k % 8 == 0:
-            b = BEACONS[1 + (k // 8) % 4]
-            ox, oy = agent.cfg.receiver_xy
-            c, s = math.cos(wheels.yaw), math.sin(wheels.yaw)
-            rx, ry = wheels.x - slide + c * ox - s * oy, wheels.y + s * ox + c * oy
-            r = math.dist((rx, ry, agent.cfg.receiver_z), (b.x, b.y, b.z))
-            agent.on_got(t, [(b.id, 100, r / agent.window.speed_of_sound * 1e6)])
-        if t >= next_scan:
-            pose = (wheels.x, wheels.y, wheels.yaw)
-            rev = lidar.revolution(t, lambda ts: tuple(np.full(len(ts), v) for v in pose))
-            agent.on_scan(rev.end_time, rev)
-            next_scan = rev.end_time
+    ox, oy = agent.cfg.receiver_xy
+
+    def receiver() -> tuple[float, float]:
+        c, s = math.cos(wheels.yaw), math.sin(wheels.yaw)
+        return wheels.x - slide + c * ox - s * oy, wheels.y + s * ox + c * oy
+    for _ in drive_lead(agent, wheels, lidar, int(seconds * 100), receiver, agent.window.speed_of_sound):
+        pass
 
 
 def _cells(emap: RangeErrorMap) -> dict:

@@ -19,8 +19,7 @@ from assistloc_host.ranging.error_map import CellSums, RangeErrorMap
 from assistloc_host.ranging.error_map_store import ErrorMapStore
 from assistloc_host.ranging.error_tiles import RangeTileFormatError, decode_range_tile, encode_range_tile
 from assistloc_host.ranging.range_filter import RangeFilterConfig, RangeLocalizer
-
-BEACONS = {"1": (0.0, 0.0), "2": (10.0, 0.0), "3": (10.0, 10.0), "4": (0.0, 10.0)}
+from test_range_map_offset import BEACONS, circle_drive
 
 
 def test_a_cell_pools_its_samples_reference_covariance_as_it_pools_their_errors():
@@ -150,24 +149,10 @@ def _client(seed: int, offset: str) -> tuple[float, float, float]:
     sigma = (slide[0], sure) if offset == "constant" else (0.0, 0.0)
     f = RangeLocalizer(RangeFilterConfig(stated_sigma=0.05, map_offset_sigma=sigma,
                                          map_offset_from_map=offset == "map"))
-    x, y, yaw = 8.0, 5.0, math.pi / 2
-    f.start_at(0.0, (x, y, yaw), np.diag([1e-4, 1e-4, 1e-4]))
-    v, w, dt = 0.3, 0.1, 0.1
     right, left, nees = [], [], []
-    names = sorted(BEACONS)
-    for k in range(1, 1201):
-        t = k * dt
-        x += v * math.cos(yaw + 0.5 * w * dt) * dt
-        y += v * math.sin(yaw + 0.5 * w * dt) * dt
-        yaw += w * dt
-        vm, wm = v * (1 + 0.02 * rng.standard_normal()), w + 0.002 * rng.standard_normal()
-        f.odometry(t, (vm, 0.0, wm), ((0.02 * v) ** 2 / dt, 1e-6, 0.002 ** 2 / dt))
-        f.heading(t, math.remainder(yaw + math.radians(1.0) * rng.standard_normal(), math.tau),
-                  math.radians(1.0) ** 2)
-        if k % 2 == 0:
-            b = names[(k // 2) % len(names)]
-            bx, by = BEACONS[b]
-            r = math.hypot(x - bx, y - by) + 0.05 * rng.standard_normal()
+    for t, x, y, ping in circle_drive(f, rng, (8.0, 5.0, math.pi / 2)):
+        if ping is not None:
+            b, bx, by, r = ping
             (px, py, _), _ = f.pose()
             d = math.hypot(px - bx, py - by)
             corr = -(px - bx) * slide[0] / d if px > 5.0 else 0.0  # e - u.d, e = 0, d the slide where it was

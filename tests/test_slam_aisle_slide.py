@@ -18,8 +18,9 @@ import pytest
 from assistloc_host.slam.geometry import compose
 from assistloc_host.slam.grid import OccupancyGrid
 from assistloc_host.slam.mapper import Slam, SlamConfig
-from assistloc_host.slam.matcher import MatcherConfig, mahalanobis2
+from assistloc_host.slam.matcher import MatcherConfig
 from assistloc_host.slam.scan import Scan
+from test_slam_core import degraded_odometry_chi2
 from test_slam_propagated_covariance import ANGLES, CORRIDOR
 
 ALONG = 0.002  # the bench odometry's translation noise floor (tests/test_slam_core.py, carmen_bench.py)
@@ -47,15 +48,7 @@ def test_the_along_floor_narrows_the_steps_own_direction_only() -> None:
 def test_with_the_along_floor_every_degraded_odometry_increment_still_passes_the_gate() -> None:
     """The increments of tests/test_slam_core.py's gate test (the bench degradation: x 1.02 and 1 % + 2 mm noise on
     the translation, +0.3 deg bias and 0.005 rad + 2 % noise on the turn) against the narrower prior."""
-    slam = Slam(SlamConfig(odom_sigma_along=ALONG))
-    rng = np.random.default_rng(0)
-    chi2 = []
-    for _ in range(3000):
-        d, dth, heading = rng.uniform(0.05, 1.2), rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3)
-        true = np.array([d * math.cos(heading), d * math.sin(heading), dth])
-        noise = rng.normal(0.0, [0.01 * d + 0.002, 0.01 * d + 0.002, 0.005 + 0.02 * abs(dth)])
-        odom = np.array([1.02 * true[0], 1.02 * true[1], 1.02 * dth + math.radians(0.3)]) + noise
-        chi2.append(mahalanobis2(odom - true, slam.odometry_covariance(odom)))
+    chi2 = degraded_odometry_chi2(Slam(SlamConfig(odom_sigma_along=ALONG)))
     assert max(chi2) <= MatcherConfig().gate_chi2
 
 

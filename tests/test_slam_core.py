@@ -555,6 +555,21 @@ def test_score_counts_known_space_only_and_overlap_is_separate() -> None:
     assert sc2 == pytest.approx(sc) and ov2 == pytest.approx(ov / 2)
 
 
+def degraded_odometry_chi2(slam: Slam, n: int = 3000) -> np.ndarray:
+    """Chi-square of n odometry increments drifted as the bench degrades them (carmen_bench.py: x 1.02 and 1 % + 2 mm
+    noise on the translation, x 1.02, +0.3 deg bias and 0.005 rad + 2 % noise on the turn) against
+    `slam.odometry_covariance`."""
+    rng = np.random.default_rng(0)
+    chi2 = []
+    for _ in range(n):
+        d, dth, heading = rng.uniform(0.05, 1.2), rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3)
+        true = np.array([d * math.cos(heading), d * math.sin(heading), dth])
+        noise = rng.normal(0.0, [0.01 * d + 0.002, 0.01 * d + 0.002, 0.005 + 0.02 * abs(dth)])
+        odom = np.array([1.02 * true[0], 1.02 * true[1], 1.02 * dth + math.radians(0.3)]) + noise
+        chi2.append(mahalanobis2(odom - true, slam.odometry_covariance(odom)))
+    return np.array(chi2)
+
+
 def test_odometry_covariance_fits_the_odometrys_real_error() -> None:
     """The gate and the matcher's prior use the odometry increment's covariance. Against increments drifted as the
     bench degrades them (carmen_bench.py: x 1.02 and 1 % + 2 mm noise on the translation, x 1.02, +0.3 deg bias and
@@ -562,15 +577,7 @@ def test_odometry_covariance_fits_the_odometrys_real_error() -> None:
     0.2 m slide looks like odometry error: the mean chi-square stays above 0.3 (3 would be exact; the 5 cm / 0.05 rad
     floor this replaced gave 0.08), and a 0.2 m error on a 0.67 m step (intel's) is beyond 3 sigma."""
     slam = Slam()
-    rng = np.random.default_rng(0)
-    chi2 = []
-    for _ in range(3000):
-        d, dth, heading = rng.uniform(0.05, 1.2), rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3)
-        true = np.array([d * math.cos(heading), d * math.sin(heading), dth])
-        noise = rng.normal(0.0, [0.01 * d + 0.002, 0.01 * d + 0.002, 0.005 + 0.02 * abs(dth)])
-        odom = np.array([1.02 * true[0], 1.02 * true[1], 1.02 * dth + math.radians(0.3)]) + noise
-        chi2.append(mahalanobis2(odom - true, slam.odometry_covariance(odom)))
-    chi2 = np.array(chi2)
+    chi2 = degraded_odometry_chi2(slam)
     assert np.all(chi2 <= MatcherConfig().gate_chi2)
     assert chi2.mean() > 0.3
     step = np.array([0.67, 0.0, 0.0])
