@@ -236,30 +236,40 @@ def estimator(d: dict, scenario, variant: str, rid: str, occupancy: bool = True,
     est = E.RangeEstimator(beacons, d["receiver_offset"][2], tuple(d["receiver_offset"][:2]), config,
                            d["heading_var"], rmap, mmap)
     est.heading_reference = d["mag_reference"]
+    if variant in E.TWIN and config.twin_gate > 0.0:  # its twin, replayed beside it (`replay`)
+        est.twin = estimator(d, scenario, E.TWIN[variant], rid, occupancy, blur)
     return est
 
 
 def replay(d: dict, est: E.RangeEstimator, hooks: dict | None = None) -> np.ndarray:
     """The captured inputs through `est`, as EstimatorBank feeds them; its history (t, x, y, yaw, Pxx, Pxy, Pyy).
-    `hooks`: input name -> callable for inputs of other names (the budget's)."""
-    init, icov = np.asarray(d["initial_state"]), np.asarray(d["initial_cov"])
+    `hooks`: input name -> callable for inputs of other names (the budget's). An estimator with a twin
+    (`RangeFilterConfig.twin_gate`) has each input after its twin (as EstimatorBank feeds them)."""
     for name, a in d["inputs"]:
         if hooks and name in hooks:
             hooks[name](*a)
-        elif name == "range_odometry":
-            if not est.started:
-                est.start(a[0], init[:3], np.diag(icov[:3]))
-            est.odometry(*a[1:])
-        elif name == "range_heading":
-            est.heading(*a)
-        elif name == "range_field":
-            est.field(*a)
-        elif name == "range":
-            est.range(*a)
-        elif name == "record" and est.started:
-            p = est.pose_at(a[0])
-            est.history.append((a[0], p.x, p.y, p.yaw, p.cov[0, 0], p.cov[0, 1], p.cov[1, 1]))
+            continue
+        if est.twin is not None:
+            _feed(d, est.twin, name, a)
+        _feed(d, est, name, a)
     return np.asarray(est.history, float).reshape(-1, 7)
+
+
+def _feed(d: dict, est: E.RangeEstimator, name: str, a: tuple) -> None:
+    """One captured input to `est`."""
+    if name == "range_odometry":
+        if not est.started:
+            est.start(a[0], np.asarray(d["initial_state"])[:3], np.diag(np.asarray(d["initial_cov"])[:3]))
+        est.odometry(*a[1:])
+    elif name == "range_heading":
+        est.heading(*a)
+    elif name == "range_field":
+        est.field(*a)
+    elif name == "range":
+        est.range(*a)
+    elif name == "record" and est.started:
+        p = est.pose_at(a[0])
+        est.history.append((a[0], p.x, p.y, p.yaw, p.cov[0, 0], p.cov[0, 1], p.cov[1, 1]))
 
 
 def correction_cost(est: E.RangeEstimator, hist: np.ndarray) -> dict:

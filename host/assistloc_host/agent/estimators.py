@@ -49,6 +49,12 @@ ASSISTED_MAP_GRADIENT = ("off", "cells")
 # (RangeFilterConfig.map_offset_from_map). Measured on replays and end to end (docs/localization.md, "The map's
 # reference covariance per cell"): mixed, so off.
 ASSISTED_MAP_OFFSET = False
+# The assisted variant's map refused while it disagrees with its twin (RangeFilterConfig.twin_gate, twin_gate_time):
+# the unassisted filter with the same states, run beside it (TWIN). Measured on replays (docs/localization.md,
+# "thesis-maze seeds 3-5"): at 2, thesis-maze seeds 1-5 better or equal on all ten clients (seed 3 `client` 0.059 ->
+# 0.047 m), warehouse-long seeds 1-2 worse on all four (0.088 -> 0.181 m: there the twin is the unreliable one); off.
+ASSISTED_TWIN_GATE = (0.0, 10.0)
+TWIN = {"odom_mag_ranges_assisted": "odom_mag_ranges_wheel_errors"}
 
 
 def range_config(variant: str, base: RangeFilterConfig, wheel_base: float) -> RangeFilterConfig:
@@ -57,7 +63,8 @@ def range_config(variant: str, base: RangeFilterConfig, wheel_base: float) -> Ra
         base = replace(base, bias_drift_time=RANGE_BIAS_DRIFT_S[variant])
     if RANGE_VARIANTS[variant]:
         base = replace(base, map_gradient=ASSISTED_MAP_GRADIENT[0], map_spread=ASSISTED_MAP_GRADIENT[1],
-                       map_offset_from_map=ASSISTED_MAP_OFFSET)
+                       map_offset_from_map=ASSISTED_MAP_OFFSET, twin_gate=ASSISTED_TWIN_GATE[0],
+                       twin_gate_time=ASSISTED_TWIN_GATE[1])
     if variant in RANGE_ODOMETRY_STATES:
         base = replace(base, odometry_error_sigmas=odometry_error_sigmas(wheel_base),
                        turn_scrub=turn_scrub(wheel_base), wheel_base=wheel_base)
@@ -171,6 +178,11 @@ class RangeEstimator:
         self.history: list[tuple[float, ...]] = log()  # (t, x, y, yaw, Pxx, Pxy, Pyy) at every record
         self.ranges: list[tuple[float, int, float, float, float]] = log()  # (t, beacon, range, correction, its var)
         self.twist = (0.0, 0.0)  # the last odometry twist (v, w): velocity is an input here, not a state
+        # the unassisted filter run beside this one, fed first (RangeFilterConfig.twin_gate); the averaged
+        # disagreement (t, mean squared Mahalanobis distance) and the ranges that went in uncorrected for it
+        self.twin: RangeEstimator | None = None
+        self._disagreement: tuple[float, float] | None = None
+        self.refused = 0
 
     @property
     def started(self) -> bool:
@@ -234,7 +246,10 @@ class RangeEstimator:
         rx, ry = c * ox - s * oy, s * ox + c * oy  # receiver offset in the map frame
         corr, corr_var, length, grad, spread = 0.0, 0.0, math.inf, (0.0, 0.0), 0.0
         cfg = self.filter.config
-        if self.error_map is not None:
+        refused = self.twin is not None and cfg.twin_gate > 0.0 and self._disagrees(t, now)
+        if refused and self.error_map is not None:
+            self.refused += 1
+        if self.error_map is not None and not refused:
             if cfg.map_gradient != "off" and cfg.map_spread == "sigma":
                 got = self.error_map.correction_spread(str(beacon_id), x + rx, y + ry, now[1][:2, :2])
                 if got is not None:
@@ -253,6 +268,23 @@ class RangeEstimator:
         # correction's gradient in the receiver's position is the one in base_link's at a fixed heading)
         self.filter.range(t, str(beacon_id), b.x - rx, b.y - ry, r, var, corr, corr_var, b.z - self.receiver_z,
                           length, grad, spread, offset_var)
+
+    def _disagrees(self, t: float, now: tuple[np.ndarray, np.ndarray]) -> bool:
+        """Whether this position and the twin's disagree: d^T (P + P_twin)^-1 d of their difference d (the sum of
+        covariances: they share every input, so the loose side), its exponential mean over twin_gate_time seconds,
+        beyond twin_gate."""
+        other = self.twin.filter.pose()
+        if other is None:
+            return False
+        d = now[0][:2] - other[0][:2]
+        d2 = float(d @ np.linalg.solve(now[1][:2, :2] + other[1][:2, :2], d))
+        cfg = self.filter.config
+        if self._disagreement is not None:
+            t0, mean = self._disagreement
+            w = math.exp(-max(t - t0, 0.0) / cfg.twin_gate_time)
+            d2 = w * mean + (1.0 - w) * d2
+        self._disagreement = (t, d2)
+        return d2 > cfg.twin_gate
 
     def pose_at(self, t: float) -> PoseEstimate:
         (x, y, yaw), P = self.filter.pose()
@@ -283,6 +315,11 @@ class EstimatorBank:
                 if ranging is None:
                     raise ValueError(f"estimator variant {v!r} needs the GoT beacons (no ranging factory given)")
                 self.ranging[v] = ranging(v)
+        for v, twin in TWIN.items():  # a gated variant gets its twin, and its inputs after the twin's
+            est = self.ranging.get(v)
+            if est is not None and twin in self.ranging and est.filter.config.twin_gate > 0.0:
+                est.twin = self.ranging[twin]
+                self.ranging[v] = self.ranging.pop(v)
         self.tracks: dict[str, Track] = {v: Track(track_rows) for v in variants}
 
     def process(self, t: float, sensor: str, z, R=None) -> dict[str, str]:

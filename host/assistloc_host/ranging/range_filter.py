@@ -124,12 +124,22 @@ class RangeFilterConfig:
     # yy, given with each range, `range(offset_var=)`), varying along the path as a map residual's does; the
     # constant sigmas are then unused. Measured mixed (docs/localization.md), off
     map_offset_from_map: bool = False
+    # The map refused where it disagrees with the unassisted twin (the same filter without maps, run beside it:
+    # `agent.estimators.RangeEstimator.twin`): while the squared Mahalanobis distance of the two positions under the
+    # sum of their covariances, averaged over `twin_gate_time` s, exceeds `twin_gate`, ranges go in uncorrected. A map
+    # wrong but sure (the lead's reference off beyond what it states) pulls the assisted estimate where no range
+    # can show it. Measured mixed (docs/localization.md, "thesis-maze seeds 3-5"); 0: off
+    twin_gate: float = 0.0
+    twin_gate_time: float = 10.0
 
     def __post_init__(self) -> None:
         if self.map_gradient not in MAP_GRADIENTS:
             raise ValueError(f"map_gradient must be one of {MAP_GRADIENTS}, got {self.map_gradient!r}")
         if self.map_spread not in MAP_SPREADS:
             raise ValueError(f"map_spread must be one of {MAP_SPREADS}, got {self.map_spread!r}")
+        if not (self.twin_gate >= 0.0 and self.twin_gate_time > 0.0):
+            raise ValueError(f"twin_gate must be >= 0 and twin_gate_time > 0, got {self.twin_gate!r}, "
+                             f"{self.twin_gate_time!r}")
         sx_sy = self.map_offset_sigma
         if not (len(sx_sy) == 2 and min(sx_sy) >= 0.0 and self.map_offset_length > 0.0):
             raise ValueError(f"map_offset_sigma must be >= 0 and map_offset_length > 0, got {self.map_offset_sigma!r}"
