@@ -124,11 +124,11 @@ def test_the_leads_range_sample_carries_its_slam_drift_whether_or_not_its_refere
         agent, _ = _ready(role="lead")
         agent.fingerprints.config = replace(agent.fingerprints.config, reference_drift=widened)
         assert agent.fingerprints.config.reference == FingerprintConfig().reference == "fused_slam"
-        stated = np.array(agent._range_sample(1.0, 1, 4.0, 0.05 ** 2)[8])
+        stated = np.array(agent._range_reference(1.0)[1])
         agent._slam_drift = drift
-        sample = agent._range_sample(1.0, 1, 4.0, 0.05 ** 2)
-        assert np.allclose(sample[8], stated + drift if widened else stated)
-        assert np.allclose(sample[10], stated + drift)
+        _, cov, shared = agent._range_reference(1.0)
+        assert np.allclose(cov, stated + drift if widened else stated)
+        assert np.allclose(shared, stated + drift)
 
 
 def _client(seed: int, offset: str) -> tuple[float, float, float]:

@@ -401,11 +401,6 @@ class RobotAgent:
         """Whether the reference is the SLAM-fused pose and its SLAM has reported a drift."""
         return self.fingerprints.config.reference == "fused_slam" and bool(self._slam_drift.any())
 
-    def _range_sample(self, t: float, beacon_id: int, r: float, var: float) -> tuple:
-        """RangeErrorMap.add's arguments for one range of the lead, against its reference pose at t."""
-        at, cov, shared = self._range_reference(t)
-        return self._sample_at((at.x, at.y, at.yaw), t, beacon_id, r, var, cov, shared)
-
     def _range_reference(self, t: float):
         """The reference pose at t, its position covariance, and that covariance with the SLAM's drift (whether or
         not the reference's own covariance holds it, `FingerprintConfig.reference_drift`): the error a pass of
