@@ -28,6 +28,7 @@ import numpy as np
 
 from assistloc_host.commands.slam import run_log
 from assistloc_host.slam.carmen import check_stamps
+from assistloc_host.slam.evaluation import map_error
 from slam_judge import judge
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -76,6 +77,7 @@ def bench_log(gz: Path, work: Path, seed: int, with_judge: bool = False, refine_
     write_csv(traj, traj_rows)
     write_csv(odo, odo_rows)
     s, o = score(ref, traj), score(ref, odo)
+    truth = map_error(np.loadtxt(ref, delimiter=",", skiprows=1, ndmin=2), traj_rows)
     slam.finish()
     c0 = time.process_time()
     verified = slam.verification().verified  # the graph vouches for every place a revisit may be (once, cached)
@@ -104,6 +106,7 @@ def bench_log(gz: Path, work: Path, seed: int, with_judge: bool = False, refine_
         "consistency_detail": slam.consistency_statistics(),
         "verified": verified,  # its reason and worst pair: consistency_detail["verification"]
         "verification_cpu_s": round(verification_cpu, 3),
+        "map_error": truth,  # the worst local and revisit relative pose error against the reference (the truth)
         **extra,
     }
 

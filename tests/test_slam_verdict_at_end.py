@@ -1,7 +1,7 @@
 """A closure that alone vouches for a place (slam/verification.py, lone_closures; Slam.verification): a long loop
 closed once by a look-alike leaves every pair certain and no closure that disagrees, so neither the consistency flag
 nor the pairs' verdict sees it; the verdict re-matches such a closure in the largest window at the end. And the
-consistency flag's rejected matches re-tested against the final graph (standing_rejections: reported)."""
+consistency flag's rejected matches re-tested against the final graph (standing_rejections: counted)."""
 
 from __future__ import annotations
 
@@ -104,8 +104,9 @@ def test_a_closure_whose_others_reach_is_within_the_largest_window_is_not_re_mat
 def test_rejected_matches_are_re_tested_against_the_final_graph() -> None:
     """Four closures on a straight chain and two matches rejected during the run (as orebro seed 7's keyframe 168,
     matched in two submaps 0.6 m apart: both dropped). The final graph agrees with the right one and not with the one
-    0.6 m off: one of the two still disagrees (reported; the flag still counts both: more than one in four of six,
-    inconsistent, as main). Both 0.6 m off: both still disagree."""
+    0.6 m off: one of the two still disagrees, and the flag counts that one: one in six, consistent (main counted
+    both: more than one in four, inconsistent; docs/slam.md, "The verdict against the truth"). Both 0.6 m off: both
+    still disagree, two in six, inconsistent."""
     info = np.diag([1e4, 1e4, 1e5])
     cov = np.linalg.inv(info)
 
@@ -125,7 +126,10 @@ def test_rejected_matches_are_re_tested_against_the_final_graph() -> None:
     one = slam_with([right, off])
     st = one.consistency_statistics()
     assert st["closures_rejected"] == 2 and st["closures_rejected_standing"] == 1
+    assert st["disagreeing_rejected"] == [[0, 36]]
     consistent, message = one.consistency()
-    assert not consistent and "1 of them still disagreeing with the final graph" in message
+    assert consistent and "1 of them still disagreeing with the final graph" in message
+    assert message.startswith("1 of 6 loop closures disagree with the rest of the final graph: 0 -> 36 (rejected)")
     both = slam_with([off, off + [0.0, 0.05, 0.0]])
     assert both.consistency_statistics()["closures_rejected_standing"] == 2
+    assert not both.consistency()[0]

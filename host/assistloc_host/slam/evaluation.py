@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import binary_dilation
+from scipy.ndimage import binary_dilation, grey_erosion
 
 from assistloc_host.sim.lidar_model import LidarRevolution, RPLidarA1Model
 from assistloc_host.sim.world import World
@@ -174,3 +174,64 @@ def map_iou(grid: OccupancyGrid, world: World, run: Run, tolerance_cells: int = 
     matched = np.count_nonzero(truth & occ_d)
     extra = np.count_nonzero(occ & ~truth_d)
     return matched / max(1, np.count_nonzero(truth) + extra)
+
+
+def map_error(ref: np.ndarray, est: np.ndarray, reach: float = 5.0, revisit_radius: float = 3.0,
+              segment: float = 10.0, spacing: float = 0.5, support: int = 5, tol: float = 0.05) -> dict:
+    """How wrong a map is, from the reference alone (not from the SLAM's own verdict): the relative pose error of
+    two poses of the run as the offset of a point `reach` m from the second, |dt| + reach * 2 sin(|dθ|/2) (dt, dθ:
+    the estimate's pose of j in i's frame minus the reference's; no alignment), for poses every `spacing` m of the
+    reference path. Two families of pairs: "local", at most `segment` m apart along the path (a stretch bent or
+    stretched), and "revisit", farther apart along the path yet within `revisit_radius` m of each other in the
+    reference (one place mapped twice, apart). Per family the worst offset that holds over `support` consecutive
+    poses of both ends (a grey erosion of the pair matrix: one pose's glitch, in the reference or the estimate, is
+    not a map error; a place mapped twice is, for every pose near it), its pair, and the raw worst. ref and est are
+    (t, x, y, yaw) rows, matched by time within tol as the scorer (carmen_bench.py) matches them."""
+    ref, est = np.asarray(ref, float).reshape(-1, 4), np.asarray(est, float).reshape(-1, 4)
+    if not len(ref) or not len(est):
+        raise ValueError(f"map_error needs poses: {len(ref)} reference rows, {len(est)} estimated")
+    order = np.argsort(est[:, 0])
+    et = est[order, 0]
+    hi = np.clip(np.searchsorted(et, ref[:, 0]), 0, len(et) - 1)
+    lo = np.maximum(hi - 1, 0)
+    k = np.where(np.abs(et[lo] - ref[:, 0]) <= np.abs(et[hi] - ref[:, 0]), lo, hi)  # the nearest stamp
+    ok = np.abs(et[k] - ref[:, 0]) <= tol
+    if not ok.any():
+        raise ValueError(f"map_error: no estimated pose within {tol} s of a reference pose")
+    r, e, t = ref[ok, 1:], est[order[k[ok]], 1:], ref[ok, 0]
+    path = np.r_[0.0, np.cumsum(np.hypot(*np.diff(r[:, :2], axis=0).T))]
+    keep = np.r_[0, np.flatnonzero(np.diff(np.floor(path / spacing)) > 0) + 1]
+    r, e, path, t = r[keep], e[keep], path[keep], t[keep]
+    n = len(r)
+    off = np.empty((n, n), np.float32)
+    for a in range(0, n, 256):  # rows in blocks: n² pairs, a few thousand poses
+        dr, de = _relative(r[a:a + 256, None], r[None]), _relative(e[a:a + 256, None], e[None])
+        off[a:a + 256] = np.hypot(de[..., 0] - dr[..., 0], de[..., 1] - dr[..., 1]) \
+            + reach * 2.0 * np.abs(np.sin(wrap(de[..., 2] - dr[..., 2]) / 2.0))
+    sep = np.abs(path[None, :] - path[:, None])
+    near = np.hypot(r[None, :, 0] - r[:, None, 0], r[None, :, 1] - r[:, None, 1]) <= revisit_radius
+    upper = np.triu(np.ones((n, n), bool), 1)
+    out: dict = {"poses": n, "reach_m": reach}
+    for name, sel in (("local", upper & (sep <= segment)), ("revisit", upper & (sep > segment) & near)):
+        if not sel.any():
+            out[name] = None
+            continue
+        held = grey_erosion(np.where(sel, off, np.inf), size=(support, support), mode="nearest")
+        held = np.where(sel & np.isfinite(held), held, -1.0)
+        i, j = np.unravel_index(int(np.argmax(held)), held.shape)
+        de, dr = _relative(e[i:i + 1], e[j:j + 1])[0], _relative(r[i:i + 1], r[j:j + 1])[0]
+        out[name] = {"pairs": int(sel.sum()), "worst_m": round(float(held[i, j]), 3),
+                     "worst_pair_m": round(float(off[i, j]), 3),
+                     "worst_pair_dt_m": round(float(np.hypot(*(de[:2] - dr[:2]))), 3),
+                     "worst_pair_dyaw_deg": round(float(np.degrees(abs(wrap(de[2] - dr[2])))), 2),
+                     "worst_t": [round(float(t[i]), 3), round(float(t[j]), 3)],
+                     "worst_ref_xy": [round(float(v), 2) for v in (*r[i, :2], *r[j, :2])],
+                     "raw_worst_m": round(float(off[sel].max()), 3)}
+    return out
+
+
+def _relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """b's pose in a's frame (x, y, yaw), broadcast over leading axes of the (..., 3) arrays."""
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    return np.stack([c * dx + s * dy, -s * dx + c * dy, wrap(b[..., 2] - a[..., 2])], axis=-1)
