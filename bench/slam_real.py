@@ -7,7 +7,9 @@ Per log: `../shared/tools/carmen_bench.py degrade` (seed 7) writes the degraded 
 goes through the same path as `assistloc slam --carmen` (run_log), and `carmen_bench.py score` scores the corrected
 trajectory (by timestamp; a log whose stamps cannot order its scans, `carmen.check_stamps`, by scan order: the t
 of the reference, the trajectory and the odometry rewritten to the scan index first, "scored_by": "scan_index").
-Also scored: the degraded odometry itself (the floor any SLAM must beat). Milliseconds per scan are wall
+Also scored: the degraded odometry itself (the floor any SLAM must beat), and how wrong the map is
+against the reference, independent of the SLAM's own verdict (map_error: the worst relative pose error of a 10 m
+stretch and of a revisit, evaluation.map_error). Milliseconds per scan are wall
 time of Slam.process on this machine (inflated when other work shares the CPU) and, as cpu_ms_*, the process's CPU
 time for it (the fairer figure on a shared machine). With --judge, the reference's and the SLAM's relative poses are
 also compared with pairwise ICP of the raw scans (bench/slam_judge.py: how much of the error is the reference's).

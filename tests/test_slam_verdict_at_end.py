@@ -129,7 +129,7 @@ def test_rejected_matches_are_re_tested_against_the_final_graph() -> None:
     assert st["disagreeing_rejected"] == [[0, 36]]
     consistent, message = one.consistency()
     assert consistent and "1 of them still disagreeing with the final graph" in message
-    assert message.startswith("1 of 6 loop closures disagree with the rest of the final graph: 0 -> 36 (rejected)")
+    assert message.startswith("1 of 6 loop closures disagree with the final graph: 0 -> 36 (rejected)")
     both = slam_with([off, off + [0.0, 0.05, 0.0]])
     assert both.consistency_statistics()["closures_rejected_standing"] == 2
     assert not both.consistency()[0]

@@ -16,8 +16,8 @@ from assistloc_host.slam.place_recognition import PlaceRecognition, PlaceRecogni
 from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
 from assistloc_host.slam.scan import OdometryBuffer, Scan, scan_points, scan_time
 from assistloc_host.slam.scan_icp import IcpConfig, point_to_line_icp
-from assistloc_host.slam.verification import (Verification, disagreeing_closures, lone_closures, standing_rejections,
-                                              unverified_revisits, with_lone_closures)
+from assistloc_host.slam.verification import (Verification, lone_closures, standing_rejections, unverified_revisits,
+                                              with_lone_closures)
 
 
 CHI2_3_999 = 16.266  # the chi-square distribution's 99.9 % quantile at 3 degrees of freedom (x, y, yaw)
@@ -469,24 +469,22 @@ class Slam:
 
     def consistency(self) -> tuple[bool, str]:
         """(consistent, message): the graph is inconsistent when its verified closures disagree: more than one in
-        four of them (those in the graph and the matches rejected during the run) are ones the rest of the final
-        graph disagrees with: the leave-one-out innovation against the others' covariance plus the closure's, above
-        the chi2(3) 99.9 % quantile (verification.disagreeing_closures; a rejected match, never in the graph,
-        verification.standing_rejections). Not the residual at the final nodes against the closure's covariance
-        alone (main until issue 13's truth table; still reported as closure_chi2_over): the rest of the graph is
-        uncertain too, so a right closure the back end switched off ends beyond its own quantile far more often
-        than one in 1,000, and a rejection is counted only if the final graph still disagrees with it, not against
-        the drifted estimate it was rejected at (docs/slam.md, "The verdict against the truth"). Not the DCS scale:
-        it falls below one half from chi-square 3 (phi = 1), which a right closure with a right covariance exceeds
-        39 % of the time (docs/slam.md, "More Radish logs"). The message names the closures that disagree and gives
-        the other statistics of consistency_statistics()."""
+        four of them (those in the graph and the matches rejected during the run) end with a residual its covariance
+        makes improbable (chi-square above the chi2(3) 99.9 % quantile at the final nodes) or, rejected, are ones the
+        final graph still disagrees with (verification.standing_rejections). Not every rejection: a match is
+        rejected against the drifted estimate of its moment, and both of two that contradict each other are, the
+        right one too (main until issue 13's truth table counted them all: csail and orebro seed 7, right maps,
+        flagged; docs/slam.md, "The verdict against the truth"). Not the DCS scale: it falls below one half from
+        chi-square 3 (phi = 1), which a right closure with a right covariance exceeds 39 % of the time, so it
+        switched off closures of good maps (docs/slam.md, "More Radish logs"). The message names the closures that
+        disagree and gives the other statistics of consistency_statistics()."""
         st = self.consistency_statistics()
-        disagreeing = st["closures_disagreeing"] + st["closures_rejected_standing"]
+        disagreeing = st["closure_chi2_over"] + st["closures_rejected_standing"]
         total = st["closures_added"] + st["closures_rejected"]
         named = ", ".join(([f"{i} -> {j}" for i, j in st["disagreeing"]]
                            + [f"{i} -> {j} (rejected)" for i, j in st["disagreeing_rejected"]])[:12])
-        msg = (f"{disagreeing} of {total} loop closures disagree with the rest of the final graph"
-               f"{': ' + named if named else ''}; "
+        msg = (f"{disagreeing} of {total} loop closures disagree with the final graph{': ' + named if named else ''}"
+               f"{', ...' if disagreeing > 12 else ''}; "
                f"{st['closures_kept']} loop closures kept, {st['closures_off']} switched off by the robust back end, "
                f"{st['closures_rejected']} rejected by the chain gate or as contradicting each other "
                f"({st['closures_rejected_standing']} of them still disagreeing with the final graph), "
@@ -515,15 +513,14 @@ class Slam:
         chain = ~loop
         r_loop, r_chain = self.graph.redundancy([loop, chain])
         shares, free_hits = self._hits_in_free_space()
-        disagreeing = disagreeing_closures(self.graph, self._loop_edges, CHI2_3_999)
         standing = standing_rejections(self.graph, self._rejected_matches, self.config.matcher.gate_chi2)
         limit = 0.1  # a keyframe with more than a tenth of its hits in free space: reported, not judged
         return {
             "closures_added": added, "closures_kept": self.loop_closures_accepted,
             "closures_off": added - self.loop_closures_accepted, "closures_rejected": self.loop_rejected,
             "closures_rejected_standing": len(standing),
-            "closures_disagreeing": len(disagreeing),
-            "disagreeing": [[int(k) for k in self.graph.edges[e][:2]] for e in disagreeing],
+            "disagreeing": [[int(k) for k in self.graph.edges[e][:2]] for e in self._loop_edges
+                            if chi2[e] > CHI2_3_999],
             "disagreeing_rejected": [[int(self._rejected_matches[n][1]), int(self._rejected_matches[n][0])]
                                      for n in standing],
             "closures_wide": self.loop_closures_wide, "closures_wide_rejected": self.loop_rejected_wide,

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from assistloc_host.slam.geometry import compose, relative, wrap
+from assistloc_host.slam.geometry import compose, wrap
 from assistloc_host.slam.matcher import mahalanobis2
 from assistloc_host.slam.pose_graph import PoseGraph
 
@@ -108,38 +108,13 @@ def lone_closures(graph: PoseGraph, edges: list[int], window_xy: float, window_y
     return [int(e) for e, f in zip(edges, far) if f]
 
 
-def disagreeing_closures(graph: PoseGraph, edges: list[int], chi2: float) -> list[int]:
-    """The closures (edges) that every other edge of the final graph disagrees with: the leave-one-out innovation
-    nu = z - h(x without the edge) against S = C_o + Omega^-1 (C_o: PoseGraph.others_covariances, the relative pose
-    as the other edges put it; Omega the closure's stated information), nu' S^-1 nu above chi2. At a solution that
-    weighted the edge W = s^2 Omega (DCS), its residual r at the final nodes is W^-1 S_w^-1 nu with S_w = C_o + W^-1
-    (linearised), so nu = r + C_o W r: for a closure switched off (s ~ 0) nu is its residual, for one kept it is
-    larger than its residual by what the graph gave way to it. Unlike r' Omega r at the final nodes (which holds the
-    residual to the closure's covariance alone), a right closure passes with probability 1 - p however certain or
-    uncertain the rest of the graph is about its ends."""
-    edges = [int(e) for e in edges]
-    if not edges:
-        return []
-    cov_o = graph.others_covariances(np.asarray(edges, int))
-    nodes = np.array(graph.nodes)
-    out = []
-    for e, c_o in zip(edges, cov_o):
-        i, j, z, om = graph.edges[e][:4]
-        r = relative(z, relative(nodes[i], nodes[j]))  # the edge's error t2v(Z^-1 X_i^-1 X_j), as PoseGraph's
-        r[2] = wrap(r[2])
-        nu = r + c_o @ (graph.scales[e] ** 2 * om) @ r
-        if mahalanobis2(nu, c_o + np.linalg.inv(om)) > chi2:
-            out.append(e)
-    return out
-
-
 def standing_rejections(graph: PoseGraph, rejected: list[tuple[int, int, np.ndarray, np.ndarray]],
                         chi2: float) -> list[int]:
     """Which of the `rejected` matches (keyframe j, keyframe a, j's pose in a's frame, its covariance) the final
     graph still disagrees with (their indices): j's pose they imply against its final one, Mahalanobis under the
     final relative covariance of j given a (PoseGraph.relative_covariances) plus the match's (map frame), above
-    chi2: the innovation test of disagreeing_closures for a match never in the graph. A match rejected against a
-    drifted estimate that the solved graph now agrees with is no disagreement of the graph."""
+    chi2 (the match's leave-one-out innovation: it was never in the graph). A match rejected against a drifted
+    estimate that the solved graph now agrees with is no disagreement of the graph."""
     if not rejected:
         return []
     keys = np.unique([k for j, a, _, _ in rejected for k in (a, j)])
