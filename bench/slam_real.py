@@ -7,7 +7,9 @@ Per log: `../shared/tools/carmen_bench.py degrade` (seed 7) writes the degraded 
 goes through the same path as `assistloc slam --carmen` (run_log), and `carmen_bench.py score` scores the corrected
 trajectory (by timestamp; a log whose stamps cannot order its scans, `carmen.check_stamps`, by scan order: the t
 of the reference, the trajectory and the odometry rewritten to the scan index first, "scored_by": "scan_index").
-Also scored: the degraded odometry itself (the floor any SLAM must beat). Milliseconds per scan are wall
+Also scored: the degraded odometry itself (the floor any SLAM must beat), and how wrong the map is
+against the reference, independent of the SLAM's own verdict (map_error: the worst relative pose error of a 10 m
+stretch and of a revisit, evaluation.map_error). Milliseconds per scan are wall
 time of Slam.process on this machine (inflated when other work shares the CPU) and, as cpu_ms_*, the process's CPU
 time for it (the fairer figure on a shared machine). With --judge, the reference's and the SLAM's relative poses are
 also compared with pairwise ICP of the raw scans (bench/slam_judge.py: how much of the error is the reference's).
@@ -28,6 +30,7 @@ import numpy as np
 
 from assistloc_host.commands.slam import run_log
 from assistloc_host.slam.carmen import check_stamps
+from assistloc_host.slam.evaluation import map_error
 from slam_judge import judge
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -76,6 +79,7 @@ def bench_log(gz: Path, work: Path, seed: int, with_judge: bool = False, refine_
     write_csv(traj, traj_rows)
     write_csv(odo, odo_rows)
     s, o = score(ref, traj), score(ref, odo)
+    truth = map_error(np.loadtxt(ref, delimiter=",", skiprows=1, ndmin=2), traj_rows)
     slam.finish()
     c0 = time.process_time()
     verified = slam.verification().verified  # the graph vouches for every place a revisit may be (once, cached)
@@ -104,6 +108,7 @@ def bench_log(gz: Path, work: Path, seed: int, with_judge: bool = False, refine_
         "consistency_detail": slam.consistency_statistics(),
         "verified": verified,  # its reason and worst pair: consistency_detail["verification"]
         "verification_cpu_s": round(verification_cpu, 3),
+        "map_error": truth,  # the worst local and revisit relative pose error against the reference (the truth)
         **extra,
     }
 

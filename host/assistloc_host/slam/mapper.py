@@ -257,7 +257,7 @@ class Slam:
         self.loop_closures = 0  # closures added to the graph
         self.loop_rejected = 0  # verified matches that failed the chain gate or contradicted another one
         # ... each as (keyframe, submap's first keyframe, the keyframe's pose in its frame, covariance), re-tested
-        # against the final graph (verification.standing_rejections)
+        # against the final graph (verification.standing_rejections): those it still disagrees with disagree
         self._rejected_matches: list[tuple[int, int, np.ndarray, np.ndarray]] = []
         self.loop_closures_wide = 0  # closures (attempts) the second stage found, beyond the fixed search
         self.loop_rejected_wide = 0  # the second stage's verified matches that failed a gate or contradicted
@@ -469,17 +469,23 @@ class Slam:
 
     def consistency(self) -> tuple[bool, str]:
         """(consistent, message): the graph is inconsistent when its verified closures disagree: more than one in
-        four of them failed the chain gate, contradicted another one, or ends with a residual its covariance makes
-        improbable (chi-square above the chi2(3) 99.9 % quantile at the final nodes). How many of the rejected the
-        final graph still disagrees with is reported, not judged (verification.standing_rejections; docs/slam.md,
-        "A closure that alone vouches for a place"). Not the DCS scale: it falls
-        below one half from chi-square 3 (phi = 1), which a right closure with a right covariance exceeds 39 % of
-        the time, so it switched off closures of good maps (docs/slam.md, "More Radish logs").
-        The message also gives the other statistics of consistency_statistics()."""
+        four of them (those in the graph and the matches rejected during the run) end with a residual its covariance
+        makes improbable (chi-square above the chi2(3) 99.9 % quantile at the final nodes) or, rejected, are ones the
+        final graph still disagrees with (verification.standing_rejections). Not every rejection: a match is
+        rejected against the drifted estimate of its moment, and both of two that contradict each other are, the
+        right one too (main until issue 13's truth table counted them all: csail and orebro seed 7, right maps,
+        flagged; docs/slam.md, "The verdict against the truth"). Not the DCS scale: it falls below one half from
+        chi-square 3 (phi = 1), which a right closure with a right covariance exceeds 39 % of the time, so it
+        switched off closures of good maps (docs/slam.md, "More Radish logs"). The message names the closures that
+        disagree and gives the other statistics of consistency_statistics()."""
         st = self.consistency_statistics()
-        disagreements = st["closure_chi2_over"] + st["closures_rejected"]
+        disagreeing = st["closure_chi2_over"] + st["closures_rejected_standing"]
         total = st["closures_added"] + st["closures_rejected"]
-        msg = (f"{st['closures_kept']} loop closures kept, {st['closures_off']} switched off by the robust back end, "
+        named = ", ".join(([f"{i} -> {j}" for i, j in st["disagreeing"]]
+                           + [f"{i} -> {j} (rejected)" for i, j in st["disagreeing_rejected"]])[:12])
+        msg = (f"{disagreeing} of {total} loop closures disagree with the final graph{': ' + named if named else ''}"
+               f"{', ...' if disagreeing > 12 else ''}; "
+               f"{st['closures_kept']} loop closures kept, {st['closures_off']} switched off by the robust back end, "
                f"{st['closures_rejected']} rejected by the chain gate or as contradicting each other "
                f"({st['closures_rejected_standing']} of them still disagreeing with the final graph), "
                f"{st['closure_chi2_over']} of {st['closures_added']} with a residual chi2 above its 99.9 % quantile; "
@@ -487,7 +493,7 @@ class Slam:
                f"{st['chain_chi2_per_redundancy']} (closures {st['closure_chi2_per_redundancy']}); "
                f"mapped hits in free space {st['free_hits']} "
                f"(keyframes with more than {st['free_hits_kf_limit']:.0%} of theirs: {st['free_hit_keyframes']})")
-        return total == 0 or disagreements * 4 <= total, msg
+        return total == 0 or disagreeing * 4 <= total, msg
 
     def consistency_statistics(self) -> dict:
         """Statistics of the optimised graph and map that a wrong map violates (docs/slam.md, "More Radish logs"):
@@ -507,12 +513,16 @@ class Slam:
         chain = ~loop
         r_loop, r_chain = self.graph.redundancy([loop, chain])
         shares, free_hits = self._hits_in_free_space()
+        standing = standing_rejections(self.graph, self._rejected_matches, self.config.matcher.gate_chi2)
         limit = 0.1  # a keyframe with more than a tenth of its hits in free space: reported, not judged
         return {
             "closures_added": added, "closures_kept": self.loop_closures_accepted,
             "closures_off": added - self.loop_closures_accepted, "closures_rejected": self.loop_rejected,
-            "closures_rejected_standing": standing_rejections(self.graph, self._rejected_matches,
-                                                              self.config.matcher.gate_chi2),
+            "closures_rejected_standing": len(standing),
+            "disagreeing": [[int(k) for k in self.graph.edges[e][:2]] for e in self._loop_edges
+                            if chi2[e] > CHI2_3_999],
+            "disagreeing_rejected": [[int(self._rejected_matches[n][1]), int(self._rejected_matches[n][0])]
+                                     for n in standing],
             "closures_wide": self.loop_closures_wide, "closures_wide_rejected": self.loop_rejected_wide,
             "closures_global": self.place.closures, "recognitions_global": self.place.recognitions,
             "closures_unvouched": self.loop_unvouched, "closures_held": self.place.held,

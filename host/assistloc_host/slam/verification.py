@@ -109,26 +109,28 @@ def lone_closures(graph: PoseGraph, edges: list[int], window_xy: float, window_y
 
 
 def standing_rejections(graph: PoseGraph, rejected: list[tuple[int, int, np.ndarray, np.ndarray]],
-                        chi2: float) -> int:
-    """How many of the `rejected` matches (keyframe j, keyframe a, j's pose in a's frame, its covariance) the final
-    graph still disagrees with: j's pose they imply against its final one, Mahalanobis under the final relative
-    covariance of j given a (PoseGraph.relative_covariances) plus the match's (map frame), above chi2. A match
-    rejected against a drifted estimate that the solved graph now agrees with is no disagreement of the graph."""
+                        chi2: float) -> list[int]:
+    """Which of the `rejected` matches (keyframe j, keyframe a, j's pose in a's frame, its covariance) the final
+    graph still disagrees with (their indices): j's pose they imply against its final one, Mahalanobis under the
+    final relative covariance of j given a (PoseGraph.relative_covariances) plus the match's (map frame), above
+    chi2 (the match's leave-one-out innovation: it was never in the graph). A match rejected against a drifted
+    estimate that the solved graph now agrees with is no disagreement of the graph."""
     if not rejected:
-        return 0
+        return []
     keys = np.unique([k for j, a, _, _ in rejected for k in (a, j)])
     at = {int(k): n for n, k in enumerate(keys)}
     cov = graph.relative_covariances(keys)
     nodes = np.array(graph.nodes)
-    count = 0
-    for j, a, rel, match_cov in rejected:
+    out = []
+    for n, (j, a, rel, match_cov) in enumerate(rejected):
         c, s = np.cos(nodes[a, 2]), np.sin(nodes[a, 2])
         rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         d = compose(nodes[a], rel) - nodes[j]
         d[2] = wrap(d[2])
         gate = cov[at[int(a)], at[int(j)]] + rot @ match_cov @ rot.T
-        count += int(not np.all(np.isfinite(gate)) or mahalanobis2(d, gate) > chi2)
-    return count
+        if not np.all(np.isfinite(gate)) or mahalanobis2(d, gate) > chi2:
+            out.append(n)
+    return out
 
 
 def _largest_eig2(c: np.ndarray) -> np.ndarray:
