@@ -38,11 +38,16 @@ class OccupancyGrid:
 
     def __init__(self, resolution: float = 0.05, size_m: float = 10.0, center: tuple[float, float] = (0.0, 0.0),
                  p_free: float = 0.4, p_occ: float = 0.9, clamp: float = 3.5, room: bool = False,
-                 surface_max_gap: float = 0.25) -> None:
+                 surface_max_gap: float = 0.25, surface_follow_gap: float | None = None,
+                 range_sigma: tuple[float, float] = (0.002, 0.005)) -> None:
         if resolution <= 0:
             raise ValueError(f"resolution must be > 0, got {resolution}")
         self.resolution = float(resolution)
         self.surface_max_gap = surface_max_gap  # consecutive hits closer than this are joined (_surface_fill)
+        # ... and, if set, farther ones up to this on one continuous surface (_on_one_surface), judged against the
+        # sensor's range noise range_sigma = (const, rel): sigma = const + rel * r
+        self.surface_follow_gap = surface_follow_gap
+        self.range_sigma = range_sigma
         n = int(math.ceil(size_m / resolution))
         self.origin = np.array([center[0] - n * resolution / 2, center[1] - n * resolution / 2])
         self.logodds = np.zeros((n, n), dtype=np.float32)
@@ -69,7 +74,8 @@ class OccupancyGrid:
 
     def empty_like(self) -> "OccupancyGrid":
         """An unobserved grid over the same cells (a rebuild that need not grow step by step)."""
-        g = OccupancyGrid(self.resolution, size_m=self.resolution, room=self.room, surface_max_gap=self.surface_max_gap)
+        g = OccupancyGrid(self.resolution, size_m=self.resolution, room=self.room, surface_max_gap=self.surface_max_gap,
+                          surface_follow_gap=self.surface_follow_gap, range_sigma=self.range_sigma)
         g._grown = self._grown  # the map grows on where it grew
         g.logodds = g._roomy("logodds", self.shape, self.logodds.dtype)  # with room: its first growths move a view
         g.origin = self.origin.copy()
@@ -285,7 +291,9 @@ class OccupancyGrid:
         margin = _free_margin(_incidence(hits, d, length, counts), res, counts)
         n = np.maximum(((length - margin) / step).astype(np.int64), 0)
         samples = np.add.reduceat(n, np.cumsum(counts) - counts)  # per scan
-        fill, fills = _surface_fill(hits, counts, res, self.surface_max_gap)
+        also = None if self.surface_follow_gap is None else _on_one_surface(
+            hits, d, length, counts, self.surface_follow_gap, self.range_sigma)
+        fill, fills = _surface_fill(hits, counts, res, self.surface_max_gap, also)
         hit_cells, fill_cells = self.cell_of(hits), self.cell_of(fill)
         ray_end, sample_end, fill_end = np.cumsum(counts), np.cumsum(samples), np.cumsum(fills)
         k = 0
@@ -510,17 +518,19 @@ def _stamp(field: np.ndarray, i: np.ndarray, j: np.ndarray, factor: int) -> None
         flat[ti[ok] * stride + tj[ok]] = value
 
 
-def _surface_fill(hits: np.ndarray, counts: np.ndarray, res: float, max_gap: float = 0.25
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def _surface_fill(hits: np.ndarray, counts: np.ndarray, res: float, max_gap: float = 0.25,
+                  also: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Samples on the segment from each hit to the next of its scan (scans of `counts` hits laid end to end) where
-    the two are closer than max_gap, and how many fall in each scan.
+    the two are closer than max_gap, or where `also` (per consecutive pair, _on_one_surface) says so, and how many
+    fall in each scan.
 
     Consecutive returns that close together lie on one surface; filling the gap keeps a wall seen at a shallow angle
     continuous in the map instead of a row of dots the matcher would lock onto.
     """
     seg = hits[1:] - hits[:-1]
     gap = np.hypot(seg[:, 0], seg[:, 1])
-    use = (gap < max_gap) & (gap > res * 0.5)
+    near = gap < max_gap
+    use = (near if also is None else near | also) & (gap > res * 0.5)
     use[np.cumsum(counts)[:-1] - 1] = False  # nothing joins one scan's last hit to the next scan's first
     n = np.ceil(gap[use] / (res * 0.5)).astype(np.int64)
     frac = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) / np.repeat(n, n)
@@ -529,6 +539,44 @@ def _surface_fill(hits: np.ndarray, counts: np.ndarray, res: float, max_gap: flo
     fill += np.repeat(hits[:-1][use], n, axis=0)  # start + seg * frac
     scan = np.repeat(np.arange(len(counts)), counts)[:-1][use]
     return fill, np.bincount(scan, n, len(counts)).astype(np.int64)
+
+
+def _on_one_surface(hits: np.ndarray, d: np.ndarray, length: np.ndarray, counts: np.ndarray, max_gap: float,
+                    range_sigma: tuple[float, float]) -> np.ndarray:
+    """Per consecutive pair (i, i+1) of a scan (scans of `counts` hits laid end to end; d the beams, of the given
+    length): the two lie on one continuous surface, at most max_gap apart.
+
+    That is: hits i-1 .. i+2 are four consecutive beams (each step at most 1.5 times the scan's median step, so no
+    beam between them went elsewhere or returned nothing), and i-1 and i+2 lie on the line through i and i+1 within
+    the range noise. A range error moves a hit along its beam, sigma(r) sin(g) off the surface (g between beam and
+    surface); off the line through two such hits and extrapolated one gap, sqrt(6) times that; the bound is 3 of
+    those. The gap is then the one beam step's r dtheta / sin(g) at that range and incidence. At an occluding edge
+    (the far hit behind a near one) and at the ends of an opening the four are not on one line. No floor: seen
+    almost along the beams (sin g of 0.01-0.04), any four hits of a range jump lie within a cm of such a line.
+    """
+    out = np.zeros(max(len(hits) - 1, 0), bool)
+    if len(hits) < 4:
+        return out
+    step = np.abs(np.arctan2(d[:-1, 0] * d[1:, 1] - d[:-1, 1] * d[1:, 0], np.einsum("ij,ij->i", d[:-1], d[1:])))
+    ends = np.cumsum(counts)
+    one = np.zeros(len(step), bool)  # pair k = (k, k+1): one beam step of its scan
+    for a, b in zip(ends - counts, ends):  # a scan's pairs are a .. b-2
+        if b - a >= 2:
+            one[a:b - 1] = step[a:b - 1] <= 1.5 * np.median(step[a:b - 1])
+    k = np.arange(1, len(hits) - 2)
+    k = k[one[k - 1] & one[k] & one[k + 1]]  # pairs across scans are not one (cleared above, never set)
+    seg = hits[k + 1] - hits[k]
+    gap = np.hypot(seg[:, 0], seg[:, 1])
+    keep = (gap <= max_gap) & (gap > 0)
+    k, seg, gap = k[keep], seg[keep], gap[keep]
+    normal = np.column_stack([-seg[:, 1], seg[:, 0]]) / gap[:, None]
+    off_prev = np.einsum("ij,ij->i", hits[k - 1] - hits[k], normal)
+    off_next = np.einsum("ij,ij->i", hits[k + 2] - hits[k], normal)
+    sin_g = np.abs(np.einsum("ij,ij->i", d[k], normal)) / np.maximum(length[k], 1e-12)
+    r = np.max([length[k - 1], length[k], length[k + 1], length[k + 2]], axis=0)
+    tol = 3.0 * math.sqrt(6.0) * (range_sigma[0] + range_sigma[1] * r) * sin_g
+    out[k[(np.abs(off_prev) <= tol) & (np.abs(off_next) <= tol)]] = True
+    return out
 
 
 def incidence_sin(endpoints: np.ndarray, d: np.ndarray, length: np.ndarray) -> np.ndarray:

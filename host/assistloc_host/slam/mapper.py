@@ -56,6 +56,14 @@ class SlamConfig:
     # 0.5 m, 0.01-0.03 m (docs/localization.md, "The lead's reference along the aisles"). Measured mixed at 0.5 m, so
     # 0.25 m stays.
     surface_max_gap: float = 0.25
+    # Optional (None: off, main's): hits farther apart than that are joined too, up to this, where they lie on one
+    # continuous surface: four consecutive beams on one line within the range noise (grid._on_one_surface), so the
+    # gap is one beam step's at that range and incidence; not across an occluding edge or an opening the beams saw
+    # through (on the simulated lead routes 0-0.3 % of its joins leave the walls, a fixed 0.5 m join's 2-19 %).
+    # Measured at 0.5 m: the warehouse bench 0.056 / 0.037 / 0.075 -> 0.033 / 0.032 / 0.035 m, but most Radish logs
+    # worse (freiburg-079 0.059 -> 0.082 m) and thesis-maze seed 2's client 0.031 -> 0.044 m (docs/slam.md, "Far
+    # surfaces joined by continuity"): off.
+    surface_follow_gap: float | None = None
     rebuild_radius: float = 5.0  # a rebuilt matching map takes the keyframes within this distance of the robot (m)
     update_distance: float = 0.2  # map update + keyframe after this much motion (m)
     update_yaw: float = 0.15  # (rad)
@@ -172,6 +180,12 @@ class SlamResult:
     propagated_covariance: np.ndarray | None = None
 
 
+def _surface_follow(cfg: SlamConfig) -> dict:
+    """The grid's arguments for SlamConfig.surface_follow_gap: the bound and the sensor's range noise."""
+    return {"surface_follow_gap": cfg.surface_follow_gap,
+            "range_sigma": (cfg.range_sigma_const, cfg.range_sigma_rel)}
+
+
 @dataclass
 class Keyframe:
     t: float
@@ -229,7 +243,8 @@ class Slam:
     def __init__(self, config: SlamConfig | None = None) -> None:
         self.config = cfg = config or SlamConfig()
         # grows to the building: growths move views
-        self._grid = OccupancyGrid(cfg.resolution, room=True, surface_max_gap=cfg.surface_max_gap)
+        self._grid = OccupancyGrid(cfg.resolution, room=True, surface_max_gap=cfg.surface_max_gap,
+                                   **_surface_follow(cfg))
         self._pending: list[int] = []  # keyframes not yet in the rebuilt grid, in time order
         # A closure's pose-graph update under way: None, [] while solving, then [new grid, keyframes to go, its set]
         self._update: list | None = None
@@ -785,7 +800,8 @@ class Slam:
     def _build_submap(self, s: int, own: np.ndarray) -> tuple[list, list]:
         """Submap s's likelihood fields and its keyframes' poses in its first one's frame, its keyframes at the
         node poses `own`."""
-        grid = OccupancyGrid(self.config.resolution, surface_max_gap=self.config.surface_max_gap)
+        grid = OccupancyGrid(self.config.resolution, surface_max_gap=self.config.surface_max_gap,
+                             **_surface_follow(self.config))
         poses = [relative(own[0], p) for p in own]
         k0 = s * self.config.submap_keyframes
         self._integrate_many(grid, poses, self.keyframes[k0:k0 + len(poses)])
@@ -1281,7 +1297,7 @@ class Slam:
             return False
         base = g.nodes[k]
         poses = [relative(base, g.nodes[m]) for m in near]
-        grid = OccupancyGrid(cfg.resolution, surface_max_gap=cfg.surface_max_gap)
+        grid = OccupancyGrid(cfg.resolution, surface_max_gap=cfg.surface_max_gap, **_surface_follow(cfg))
         self._integrate_many(grid, poses, [self.keyframes[m] for m in near])
         fields = grid.likelihood_fields(cfg.levels)
         pts = self._match_points(self.keyframes[j].points.astype(float))
