@@ -25,6 +25,9 @@ the variances the captured cells carry, `RangeFilterConfig.map_offset_from_map`,
 carry them). `--filter FIELD=VALUE ...` (replay, budget) sets numeric and flag fields of the assisted filter's
 `RangeFilterConfig` (the bias states' `bias_prior_sigmas`, `bias_drift_time`, `heading_bias_from_start=1`, ...).
 `budget --variants` also takes EXACT_VARIANTS: the true heading with the filter's heading-bias state held at 0.
+`--fine-magnetic-lengths` (replay, budget) fits the magnetic map's length scale on a finer grid
+(`localization.magnetic_map.FINE_PRIOR_LENGTHS`; measured mixed, off by default); the magnetic heading's options of the
+assisted filter are `--filter heading_bias_from_map=1 heading_map_spread=1`.
 
 `zone OUT.pkl [--json J]` is what limits the interference zones' range-error reduction (`zone_budget`): the floor
 an exact map leaves, the cost of looking it up at the estimate, the map's error per beacon at a zone's edge and
@@ -69,7 +72,7 @@ import numpy as np  # noqa: E402
 
 from assistloc_host.agent import estimators as E  # noqa: E402
 from assistloc_host.localization import Beacon, BeaconTable  # noqa: E402
-from assistloc_host.localization.magnetic_map import MagneticMap  # noqa: E402
+from assistloc_host.localization.magnetic_map import FINE_PRIOR_LENGTHS, MagneticMap  # noqa: E402
 from assistloc_host.nav.occupancy import OccupancyMap  # noqa: E402
 from assistloc_host.ranging.detour_mean import AMPLITUDES as DETOUR_AMPLITUDES  # noqa: E402
 from assistloc_host.ranging.detour_mean import BLUR_CELLS, DetourMean  # noqa: E402
@@ -785,6 +788,9 @@ def main() -> None:
         p.add_argument("--filter", nargs="*", type=filter_field, default=[], metavar="FIELD=VALUE",
                        help="numeric fields of the assisted filter's RangeFilterConfig set otherwise, e.g. "
                             "bias_prior_sigmas=0.01 bias_drift_time=1e9")
+        p.add_argument("--fine-magnetic-lengths", action="store_true",
+                       help="fit the magnetic map's length scale on localization.magnetic_map.FINE_PRIOR_LENGTHS "
+                            "(measured mixed, off by default)")
     for p in (b, r, z):
         p.add_argument("--level-steps", action="store_true",
                        help="fit the range maps with a sharp-edged level where it fits better (RangeErrorMap.level_steps;"
@@ -798,6 +804,8 @@ def main() -> None:
     if getattr(args, "amplitudes", None):
         global AMPLITUDES
         AMPLITUDES = tuple(args.amplitudes)
+    if getattr(args, "fine_magnetic_lengths", False):
+        MagneticMap.prior_lengths = FINE_PRIOR_LENGTHS
     if getattr(args, "level_steps", False):
         RangeErrorMap.level_steps = True
     if args.cmd == "capture":

@@ -53,6 +53,12 @@ ASSISTED_MAP_OFFSET = False
 # (RangeFilterConfig.heading_bias_from_start). Measured on replays (docs/localization.md, "What holds the
 # exact-input client off"): mixed, so off.
 ASSISTED_HEADING_FROM_START = False
+# The assisted variant's mapped heading: its bias state's prior the map's variance at the calibration spot
+# (RangeFilterConfig.heading_bias_from_map), and the position's uncertainty through the map's slope in its variance
+# (.heading_map_spread). Measured on replays and end to end (docs/localization.md, "The magnetic map's heading as
+# the client takes it"): mixed, so off.
+ASSISTED_HEADING_FROM_MAP = False
+ASSISTED_HEADING_SPREAD = False
 # The assisted variant's map refused while it disagrees with its twin (RangeFilterConfig.twin_gate, twin_gate_time):
 # the unassisted filter with the same states, run beside it (TWIN). Measured on replays (docs/localization.md,
 # "thesis-maze seeds 3-5"): at 2, thesis-maze seeds 1-5 better or equal on all ten clients (seed 3 `client` 0.059 ->
@@ -68,6 +74,7 @@ def range_config(variant: str, base: RangeFilterConfig, wheel_base: float) -> Ra
     if RANGE_VARIANTS[variant]:
         base = replace(base, map_gradient=ASSISTED_MAP_GRADIENT[0], map_spread=ASSISTED_MAP_GRADIENT[1],
                        map_offset_from_map=ASSISTED_MAP_OFFSET, heading_bias_from_start=ASSISTED_HEADING_FROM_START,
+                       heading_bias_from_map=ASSISTED_HEADING_FROM_MAP, heading_map_spread=ASSISTED_HEADING_SPREAD,
                        twin_gate=ASSISTED_TWIN_GATE[0], twin_gate_time=ASSISTED_TWIN_GATE[1])
     if variant in RANGE_ODOMETRY_STATES:
         base = replace(base, odometry_error_sigmas=odometry_error_sigmas(wheel_base),
@@ -178,7 +185,7 @@ class RangeEstimator:
         # (t, yaw, variance, b_x, b_y) of every heading the magnetic map gave, with the field it came from
         self.mapped: list[tuple[float, float, float, float, float]] = log()
         self.heading_reference: tuple[float, float, float] | None = None
-        self._offset: tuple[int, float] | None = None  # (map version, offset) of the reference
+        self._offset: tuple[int, float, float] | None = None  # (map version, offset, its variance)
         self.history: list[tuple[float, ...]] = log()  # (t, x, y, yaw, Pxx, Pxy, Pyy) at every record
         self.ranges: list[tuple[float, int, float, float, float]] = log()  # (t, beacon, range, correction, its var)
         self.twist = (0.0, 0.0)  # the last odometry twist (v, w): velocity is an input here, not a state
@@ -217,27 +224,38 @@ class RangeEstimator:
         now = self.filter.pose() if self._mapped() else None
         if now is None:
             return
-        (x, y, _), _ = now
+        (x, y, _), cov = now
         m = self.magnetic_map
         h = m.heading_parts(x, y, bx, by, field_var)
         if h is not None:
-            yaw, map_var, sensor_var = math.remainder(h[0] - self._reference_offset(), math.tau), h[1], h[2]
+            offset, offset_var = self._reference_offset()
+            yaw, map_var, sensor_var = math.remainder(h[0] - offset, math.tau), h[1], h[2]
+            if self.filter.config.heading_map_spread:
+                # the position's uncertainty through the map's slope (white: the range map's "input" rule)
+                g = m.angle_gradient(x, y)
+                sensor_var += g[0] * g[0] * cov[0, 0] + 2.0 * g[0] * g[1] * cov[0, 1] + g[1] * g[1] * cov[1, 1]
             self.headings.append((t, yaw, map_var + sensor_var))
             self.mapped.append((t, yaw, map_var + sensor_var, bx, by))
             # the map's error is the place's: a state along the path, as for the range map's residual
             self.filter.heading(t, yaw, sensor_var, correction_var=map_var,
-                                correction_length=m.residual_length_heading())
+                                correction_length=m.residual_length_heading(),
+                                bias_var=offset_var if self.heading_reference is not None else None)
 
-    def _reference_offset(self) -> float:
+    def _reference_offset(self) -> tuple[float, float]:
         """angle(F(reference spot)) - the north the calibration assumed there: what the calibration's mounting
-        yaw holds beyond the mounting (0 without a reference; the heading-bias state then takes it)."""
+        yaw holds beyond the mounting (0 without a reference; the heading-bias state then takes it), and the
+        map's variance of that angle there. A new map version moves it: the heading-bias state is told by how much
+        its reference's error may have changed (`RangeLocalizer.heading_reference_moved`)."""
         m = self.magnetic_map
         if self.heading_reference is None:
-            return 0.0
+            return 0.0, 0.0
         if self._offset is None or self._offset[0] != m.version:
             x0, y0, north = self.heading_reference
-            self._offset = (m.version, m.angle(x0, y0)[0] - north)
-        return self._offset[1]
+            a, v = m.angle(x0, y0)
+            if self._offset is not None:
+                self.filter.heading_reference_moved(v)
+            self._offset = (m.version, a - north, v)
+        return self._offset[1], self._offset[2]
 
     def range(self, t: float, beacon_id: int, r: float, var: float) -> None:
         b = self.beacons.get(beacon_id)

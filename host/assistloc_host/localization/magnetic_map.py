@@ -20,6 +20,12 @@ from dataclasses import dataclass
 from assistloc_host.ranging.error_map import CellGPMap, CellMapConfig
 
 COMPONENTS = ("x", "y")  # map-frame field components, the map's channels
+# A finer length-scale grid for `fit_prior` than the range map's (CellGPMap.prior_lengths: 1.0, 1.5, 2.5 m steps
+# by 1.5-1.7 where the building anomaly's correlation length is, 1.9 m measured, docs/scenarios.md): the GP's
+# extrapolation off the lead's path follows the length scale, and at a client's calibration spot 1-1.5 m off it the
+# map's angle erred 6.9 deg RMS with the coarse grid, 4.5 deg with this one (14 replayed clients,
+# docs/localization.md). Measured mixed on the clients' position, so not the default: `MagneticMap.prior_lengths`
+FINE_PRIOR_LENGTHS = (0.2, 0.4, 0.6, 0.8, 1.0, 1.25, 1.5, 1.75, 2.0, 2.5, 3.0, 4.0)
 
 
 @dataclass(frozen=True)
@@ -103,6 +109,16 @@ class MagneticMap(CellGPMap):
         if not f2 > 0.0:
             return None
         return math.atan2(fy, fx), (vx * fy * fy + vy * fx * fx) / (f2 * f2)
+
+    def angle_gradient(self, x: float, y: float) -> tuple[float, float]:
+        """Gradient of the mapped field's angle at (x, y) (rad/m), central differences one cell each way; (0, 0)
+        before `fit_prior`."""
+        h = self.config.cell
+        a = [self.angle(x + dx, y + dy) for dx, dy in ((h, 0.0), (-h, 0.0), (0.0, h), (0.0, -h))]
+        if any(v is None for v in a):
+            return 0.0, 0.0
+        return (math.remainder(a[0][0] - a[1][0], math.tau) / (2.0 * h),
+                math.remainder(a[2][0] - a[3][0], math.tau) / (2.0 * h))
 
     def heading(self, x: float, y: float, bx: float, by: float, field_var: float) -> tuple[float, float] | None:
         """Yaw (rad, wrapped) and variance of a magnetometer at (x, y) measuring the calibrated body-frame field

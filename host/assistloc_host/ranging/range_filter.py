@@ -96,6 +96,17 @@ class RangeFilterConfig:
     # negative of the yaw's (variance the start yaw's), still until the first heading (the spin stands on the
     # reference spot), then walking at heading_bias_rate. Measured mixed (docs/localization.md), off
     heading_bias_from_start: bool = False
+    # A heading from the magnetic map is referred to the mapped field at the calibration spot (RangeEstimator's
+    # reference bracket), so its constant bias is the map's error there (measured: 0.4-13 deg, the client's own
+    # calibration 0.2 deg at most), whose variance the map states there (`heading(bias_var=)`). With this, the
+    # heading-bias state of such a heading starts from that variance instead of heading_bias_sigma, and walks at
+    # heading_bias_rate as before: held constant it was worse on 8-10 of 14 replayed clients (the map's error along
+    # a route off the lead's path is slower than its OU state; docs/localization.md). Measured mixed, off
+    heading_bias_from_map: bool = False
+    # A magnetic map heading looked up at the filter's position: the position's uncertainty through the map's slope,
+    # g^T P g with g the gradient of the mapped field's angle (`MagneticMap.angle_gradient`), added to the heading's
+    # white variance, as the range map's "input" rule (map_gradient) does for a range. Off
+    heading_map_spread: bool = False
     # Prior sigmas of the odometry's systematic errors (distance scale, turn scale, curvature in rad/m), constant
     # states of the filter (`odometry_error_sigmas(wheel_base)`: wheel radii and base as measured); 0: not
     # modelled. The odometry's own covariance is white: a wheel 1 % large makes every metre 1 cm long, an error
@@ -158,7 +169,8 @@ class RangeFilterConfig:
 class _Hypothesis:
     """One EKF of the bank."""
 
-    __slots__ = ("x", "P", "slot", "mixture", "loglik", "t", "q", "map_at", "odo", "scrub", "offset_at")
+    __slots__ = ("x", "P", "slot", "mixture", "loglik", "t", "q", "map_at", "odo", "scrub", "offset_at",
+                 "heading_held")
 
     def __init__(self, pose: np.ndarray, pose_cov: np.ndarray, t: float, mixture: SelfTuningMixture):
         self.x = np.array(pose, float)
@@ -173,6 +185,7 @@ class _Hypothesis:
         self.scrub: int | None = None  # slot of the turning scrub, if modelled
         # where the map offset state was last carried to, and its marginal variances (x, y) there
         self.offset_at: tuple[float, float, float, float] | None = None
+        self.heading_held = False  # the heading-bias state held on the start spot until the first heading
 
 
 class RangeLocalizer:
@@ -227,23 +240,29 @@ class RangeLocalizer:
         self._prune()
 
     def heading(self, t: float, yaw: float, var: float, gate: float = 5.0, correction_var: float = 0.0,
-                correction_length: float = math.inf) -> bool:
+                correction_length: float = math.inf, bias_var: float | None = None) -> bool:
         """A heading measurement (a calibrated magnetometer), a plain Kalman update on the yaw; refused (False)
         beyond `gate` sigmas, as a disturbed field is no heading. Ignored before the first fix. A heading from a
         map (the magnetic map) carries the map's error as a state of its own (correction_var, decorrelating over
-        correction_length of path, as a range map's residual), not as white noise in var."""
+        correction_length of path, as a range map's residual), not as white noise in var; bias_var: the variance
+        of its reference's error, the heading-bias state's prior (`RangeFilterConfig.heading_bias_from_map`)."""
         if not self.bank:
             return False
         used = False
         cfg = self.config
+        from_map = cfg.heading_bias_from_map and bias_var is not None
         for h in self.bank:
             if t > h.t:
                 self._predict(h, t, self._vel, self._vel_var)
             j = h.slot.get(HEADING_BIAS)
             if j is None:
-                j = self._add_bias(h, HEADING_BIAS, cfg.heading_bias_sigma, cfg.heading_bias_rate)
-            elif not h.q[j]:  # held on the reference spot since start_at (heading_bias_from_start): walks from now
+                j = self._add_bias(h, HEADING_BIAS, math.sqrt(bias_var) if from_map else cfg.heading_bias_sigma,
+                                   cfg.heading_bias_rate)
+            elif h.heading_held:  # held on the reference spot since start_at (heading_bias_from_start): walks from now
+                h.heading_held = False
                 h.q[j] = cfg.heading_bias_rate
+                if from_map:  # the start yaw's part was added there, the reference's comes now
+                    h.P[j, j] += bias_var
             m = (self._map_residual(h, HEADING_BIAS, correction_var, correction_length) if correction_var > 0.0
                  else None)
             d = yaw - h.x[2] - h.x[j]
@@ -263,6 +282,16 @@ class RangeLocalizer:
             used = True
         return used
 
+    def heading_reference_moved(self, var: float) -> None:
+        """The mapped headings' reference was looked up again (a new map version): its error may have changed, by
+        up to the new variance var; with `heading_bias_from_map` the heading-bias state is widened by it."""
+        if not self.config.heading_bias_from_map:
+            return
+        for h in self.bank:
+            j = h.slot.get(HEADING_BIAS)
+            if j is not None and not h.heading_held:
+                h.P[j, j] += var
+
     def start_at(self, t: float, pose, cov) -> None:
         """Start from a known pose (x, y, yaw) with its 3x3 covariance, instead of from the first ranges."""
         base = SelfTuningMixture(self.config.stated_sigma, memory=self.config.mixture_memory)
@@ -271,6 +300,7 @@ class RangeLocalizer:
             j = self._add_bias(h, HEADING_BIAS, 0.0, 0.0)
             h.P[j, j] = h.P[2, 2]
             h.P[j, 2] = h.P[2, j] = -h.P[2, 2]
+            h.heading_held = True
         self.bank = [h]
         self._pending = []
 
