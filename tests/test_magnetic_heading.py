@@ -59,6 +59,21 @@ def test_the_filter_takes_the_given_reference_variance_as_the_bias_prior_and_wal
         assert h.P[j, j] == pytest.approx(expected + 100.0 * cfg.heading_bias_rate, rel=1e-6)
 
 
+def test_with_the_start_yaw_as_the_reference_the_maps_part_is_added_at_the_first_heading():
+    """heading_bias_from_start holds the bias at the start yaw's error until the first heading; with the map's
+    prior too, the first heading adds the reference's variance and starts the walk."""
+    var0, p0 = math.radians(2.0) ** 2, math.radians(3.0) ** 2
+    f = RangeLocalizer(RangeFilterConfig(heading_bias_from_start=True, heading_bias_from_map=True))
+    f.start_at(0.0, (0.0, 0.0, 0.0), np.diag([1e-4, 1e-4, p0]))
+    h = f.bank[0]
+    j = h.slot[HEADING_BIAS]
+    f.heading(0.0, 0.0, 1e12, bias_var=var0)
+    assert h.P[j, j] == pytest.approx(p0 + var0, rel=1e-6)
+    assert h.q[j] == RangeFilterConfig().heading_bias_rate
+    f.heading(1.0, 0.0, 1e12, bias_var=var0)  # once only
+    assert h.P[j, j] == pytest.approx(p0 + var0 + RangeFilterConfig().heading_bias_rate, rel=1e-6)
+
+
 def test_the_bias_prior_is_the_maps_variance_at_the_calibration_spot(surveyed):
     """A client calibrated on the lead's data gets a tight bias prior, one calibrated 2 m off it the map's wide
     extrapolation there; main gives both 0.2 rad."""

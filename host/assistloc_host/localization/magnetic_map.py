@@ -22,7 +22,7 @@ from assistloc_host.ranging.error_map import CellGPMap, CellMapConfig
 COMPONENTS = ("x", "y")  # map-frame field components, the map's channels
 # A finer length-scale grid for `fit_prior` than the range map's (CellGPMap.prior_lengths: 1.0, 1.5, 2.5 m steps
 # by 1.5-1.7 where the building anomaly's correlation length is, 1.9 m measured, docs/scenarios.md): the GP's
-# extrapolation off the lead's path follows the length scale, and at a client's calibration spot 1-1.5 m off it the
+# extrapolation off the lead's path follows the length scale, and at a client's calibration spot 0.1-1.5 m off it the
 # map's angle erred 6.9 deg RMS with the coarse grid, 4.5 deg with this one (14 replayed clients,
 # docs/localization.md). Measured mixed on the clients' position, so not the default: `MagneticMap.prior_lengths`
 FINE_PRIOR_LENGTHS = (0.2, 0.4, 0.6, 0.8, 1.0, 1.25, 1.5, 1.75, 2.0, 2.5, 3.0, 4.0)
