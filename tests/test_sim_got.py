@@ -161,3 +161,36 @@ def test_tall_obstacle_lengthens_the_path_only_when_it_blocks():
     clear = _pings(GotReceiver(p, (beacon,), 1, np.random.default_rng(1), obstacles), (6.0, 3.5, 0.2), 1).pings[0]
     assert behind.range > behind.true_range + 0.05
     assert clear.range == pytest.approx(clear.true_range, abs=0.001)
+
+
+def test_range_is_to_where_the_receiver_hears_the_ping():
+    """A moving receiver's range is the sound's path to its position at reception, not at emission: driving away
+    at 0.5 m/s it hears the ping 0.5 m/s x the flight farther out, and the ground truth records that position."""
+    p = GotParams(sigma=0.0, dropout=0.0, multipath_rate=0.0, temperature_drift=0.0, temperature_swing=0.0)
+    beacon = Beacon(0, 0.0, 0.0, 3.0)
+    rec = GotReceiver(p, (beacon,), 1, np.random.default_rng(0))
+    rec.ping(4.0, 0.0, 0.2, 0.5, 0.0)
+    ping = rec.pings[0]
+    at_emission = math.dist((4.0, 0.0, 0.2), (0.0, 0.0, 3.0))
+    flight = ping.true_range / p.speed_of_sound
+    assert ping.x == pytest.approx(4.0 + 0.5 * flight, abs=1e-12) and ping.y == 0.0
+    assert ping.true_range == pytest.approx(math.dist((ping.x, 0.0, 0.2), (0.0, 0.0, 3.0)), abs=1e-12)
+    assert ping.true_range - at_emission == pytest.approx(0.5 * flight * 4.0 / at_emission, rel=1e-3)  # ~6 mm
+    assert ping.range == pytest.approx(ping.true_range, abs=p.speed_of_sound * 1e-6)  # the µs the frame counts in
+    still = GotReceiver(p, (beacon,), 1, np.random.default_rng(0))
+    still.ping(4.0, 0.0, 0.2)
+    assert still.pings[0].true_range == pytest.approx(at_emission, abs=1e-12)
+
+
+def test_receiver_velocity_is_the_twist_at_its_offset():
+    """Turning in place, a receiver mounted ahead of the axle moves sideways at w x offset; driving, at v."""
+    sc = load_scenario("empty")
+    cfg = dataclasses.replace(sc.robots[0], receiver_offset=(0.1, 0.0, 0.2))
+    robot = SimRobot(cfg, sc.world, sc.beacons, sc.got, sc.tall_obstacles(0.2), np.random.SeedSequence(7), 0.004)
+    b = robot.body
+    b.yaw, b.v, b.w = math.pi / 2, 0.0, 1.0
+    vx, vy = robot.receiver_velocity()
+    assert (vx, vy) == (pytest.approx(-0.1), pytest.approx(0.0, abs=1e-12))
+    b.v, b.w = 0.3, 0.0
+    vx, vy = robot.receiver_velocity()
+    assert (vx, vy) == (pytest.approx(0.0, abs=1e-12), pytest.approx(0.3))

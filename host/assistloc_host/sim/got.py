@@ -318,6 +318,14 @@ def air_speed(p: "GotParams", t: float) -> float:
     return p.speed_of_sound + SOUND_PER_DEGREE * dT
 
 
+def reception_delay(d: np.ndarray, vx: float, vy: float, c: float) -> float:
+    """Flight time (s) of sound from a fixed source to a receiver that starts at offset -d from it and moves at
+    (vx, vy): the positive root of |d - v tau| = c tau, i.e. (c^2 - |v|^2) tau^2 + 2 (d.v) tau - |d|^2 = 0."""
+    dv = float(d[0] * vx + d[1] * vy)
+    a = c * c - (vx * vx + vy * vy)
+    return (math.sqrt(dv * dv + a * float(d @ d)) - dv) / a
+
+
 class GotReceiver:
     """Produces the receiver's UART bytes over time for a receiver whose true position the caller supplies."""
 
@@ -341,15 +349,20 @@ class GotReceiver:
     def poll_due(self, t: float) -> bool:
         return self.next_poll <= t
 
-    def ping(self, rx: float, ry: float, rz: float) -> None:
-        """Run the ping cycle scheduled at next_poll with the receiver at (rx, ry, rz)."""
+    def ping(self, rx: float, ry: float, rz: float, vx: float = 0.0, vy: float = 0.0) -> None:
+        """Run the ping cycle scheduled at next_poll with the receiver at (rx, ry, rz) then, moving at (vx, vy) m/s.
+        The range is the sound's path to where the receiver hears it, so the receiver's position at reception
+        (the flight's 10-40 ms at up to 0.5 m/s: up to 2 cm along the track) is what it and the ground truth use."""
         p = self.p
         t = self.next_poll
         beacon = self.beacons[self._cycle % len(self.beacons)]
         self._cycle += 1
         self.next_poll = t + p.poll_interval
-        r = np.array([rx, ry, rz])
         bpos = np.array([beacon.x, beacon.y, beacon.z])
+        c = air_speed(p, t)
+        flight = reception_delay(bpos - np.array([rx, ry, rz]), vx, vy, c)
+        r = np.array([rx + vx * flight, ry + vy * flight, rz])
+        rx, ry = float(r[0]), float(r[1])
         true_d = float(np.linalg.norm(bpos - r))
         d = self.detected_path(r, bpos, true_d + self.path_excess(r, bpos))
         for zone in beacon.zones:
@@ -362,14 +375,13 @@ class GotReceiver:
             d += jump
         d += p.sigma * noise
         heard = p.range_gate[0] <= d <= p.range_gate[1] and u_drop >= p.dropout  # nan (faded) compares false
-        c = air_speed(p, t)
         time_us = round(d / c * 1e6) if heard else 0
         heard = heard and 0 < time_us <= 0xFFFF
         self.pings.append(Ping(t, beacon.id, rx, ry, rz, true_d, time_us * c * 1e-6 if heard else math.nan))
         if heard:
             rssi = max(1, min(255, int(220 - 12 * d)))
             frame = encode_distances(self.receiver_id, p.level, p.quiet_time, [(rssi, beacon.id, time_us)])
-            self._pending.append((t + true_d / p.speed_of_sound + p.latency, frame))
+            self._pending.append((t + flight + p.latency, frame))
 
     def path_excess(self, r: np.ndarray, bpos: np.ndarray) -> float:
         """Extra path of the first arrival over the straight line: 0 in line of sight, else the shorter of the

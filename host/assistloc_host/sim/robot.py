@@ -99,6 +99,14 @@ class SimRobot:
         c, s = math.cos(b.yaw), math.sin(b.yaw)
         return b.x + c * ox - s * oy, b.y + s * ox + c * oy, oz
 
+    def receiver_velocity(self) -> tuple[float, float]:
+        """The receiver's velocity (m/s, map frame): the body's twist at the receiver's offset, v + w x offset."""
+        ox, oy, _ = self.cfg.receiver_offset
+        b = self.body
+        c, s = math.cos(b.yaw), math.sin(b.yaw)
+        wx, wy = c * ox - s * oy, s * ox + c * oy
+        return b.v * c - b.w * wy, b.v * s + b.w * wx
+
     def pose_at(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """True pose at the given times: interpolated from the history, extrapolated with the current body twist
         past the present (a lidar revolution is measured as a whole when it starts). Robots with a lidar only."""
@@ -131,7 +139,7 @@ class SimRobot:
         if self._hist is not None:
             self._hist.append(self.t, b.x, b.y, b.yaw)
         if self.got is not None and self.got.poll_due(self.t):
-            self.got.ping(*self.receiver_position())
+            self.got.ping(*self.receiver_position(), *self.receiver_velocity())
 
 
 class _PoseHistory:
