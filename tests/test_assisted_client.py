@@ -83,10 +83,11 @@ def test_lead_records_range_errors_only_against_a_live_reference(reference, reco
 @pytest.mark.emulator
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="known miss (docs/localization.md, thesis-maze's error budget): seed 1 "
-                   "assisted 0.0315 / 0.0304 m against 0.0402 / 0.0461 m for the best unassisted (ratio 0.78 / "
-                   "0.66); with the simulator's exact range error as its map and the true heading the filter "
-                   "reaches only 0.0215 / 0.0212 m (ratio 0.53 / 0.46), and 67-72 % of the zone range error is "
-                   "removed even with the exact map, so the ratio and zone targets are out of this filter's reach")
+                   "assisted 0.0328 / 0.0210 m against 0.0389 / 0.0323 m for the best unassisted (ratio 0.84 / "
+                   "0.65); before the simulator's GoT range went to the receiver at reception, with its exact "
+                   "range error as the map and the true heading the filter reached only 0.0215 / 0.0212 m (ratio "
+                   "0.53 / 0.46), and 67-72 % of the zone range error is removed even with the exact map, so the "
+                   "ratio and zone targets are out of this filter's reach")
 def test_assisted_client_beats_its_best_unassisted_estimator_in_thesis_maze(tmp_path):
     scenario = load_scenario("thesis-maze")
     with LockstepExperiment(scenario, tmp_path, seed=1) as exp:
