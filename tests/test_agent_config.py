@@ -115,6 +115,9 @@ def test_missing_and_broken_files_are_reported(tmp_path):
     (("{ id = 3, x = 2.0, y = 0.0, z = 5.0 }", "{ id = 3, x = nan, y = 0.0, z = 5.0 }"), "beacon 3: coordinate x"),
     (("[broker]", "[slam]\nresolution = nan\n[broker]"), r"\[slam\]: resolution must be a finite"),
     (("[broker]", "[slam]\n[slam.matcher]\nno_such_key = 1\n[broker]"), "no_such_key"),
+    (("[broker]", "[slam]\nsurface_follow_gap = -1.0\n[broker]"), r"\[slam\]: surface_follow_gap must be > 0"),
+    (("[broker]", "[slam]\nrebuild_check_offset = 0.0\n[broker]"), r"\[slam\]: rebuild_check_offset must be > 0"),
+    (("[broker]", "[slam]\nrebuild_share_budget_m = -2.0\n[broker]"), "rebuild_share_budget_m must be > 0"),
 ])
 def test_wrong_types_non_finite_and_out_of_range_values_are_named(tmp_path, change, words):
     """Issue 15: 15.7k wrong-type or out-of-range values were accepted (NaN crashed later, deep inside)."""

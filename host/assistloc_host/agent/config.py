@@ -109,7 +109,8 @@ RANGES: dict[str, dict[str, Range]] = {
              "map_max_range": _P, "match_max_range": _P, "match_min_points": _NN, "update_distance": _NN,
              "update_yaw": _NN, "max_match_points": (1.0, None, False), "submap_keyframes": (1.0, None, False),
              "loop_every": (1.0, None, False), "loop_min_gap": _NN, "loop_radius": _NN, "odom_sigma_along": _P,
-             "surface_max_gap": _P},
+             "surface_max_gap": _P, "surface_follow_gap": _P, "rebuild_check_offset": _P,
+             "rebuild_share_budget_m": _P},
 }
 LENGTHS = {"": {"initial_pose": 3, "initial_sigma": 3, "range_gate": 2}}
 SECTIONS = {"fingerprint": FingerprintConfig, "nav": NavConfig, "broker": BrokerConfig, "slam": SlamConfig}
