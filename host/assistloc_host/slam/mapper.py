@@ -14,12 +14,18 @@ from assistloc_host.slam.matcher import (MatchResult, MatcherConfig, ScanMatcher
                                          mahalanobis2, scan_information, score_overlap)
 from assistloc_host.slam.place_recognition import PlaceRecognition, PlaceRecognitionConfig
 from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
-from assistloc_host.slam.scan import OdometryBuffer, Scan, scan_points, scan_time
+from assistloc_host.slam.scan import OdometryBuffer, Scan, scan_points, scan_time, surface_normals
 from assistloc_host.slam.scan_icp import IcpConfig, point_to_line_icp
 from assistloc_host.slam.verification import (Verification, lone_closures, standing_rejections, unverified_revisits,
                                               with_lone_closures)
 
 
+# A far wall seen at grazing incidence: an A1's hits 0.27-0.47 m apart between 4 and 6 m on a wall 1.25 m off
+# (tests/test_slam_aisle_slide.py); a line fit spans them.
+NORMAL_MAX_GAP = 0.5
+# A line fit's rms residual from range noise alone is below one range sigma (five points, noise along the beams); a
+# corner or clutter in the five leaves more.
+NORMAL_TOLERANCE = 2.0
 CHI2_3_999 = 16.266  # the chi-square distribution's 99.9 % quantile at 3 degrees of freedom (x, y, yaw)
 
 
@@ -164,6 +170,12 @@ class SlamConfig:
     # matching in the map they matched in, carried along by the last keyframe's move, with the keyframes added
     # since, until a later rebuild passes (docs/slam.md, "The matching map after a rebuild").
     rebuild_check_offset: float | None = None
+    # Each scan point's map gradient taken across its own surface only (n nᵀ∇M, matcher.gauss_newton), where the scan's
+    # neighbours in beam order give it a line (scan.surface_normals: steps up to NORMAL_MAX_GAP, rms off the line
+    # within NORMAL_TOLERANCE range sigmas): a far wall mapped as a row of dots then holds the pose across itself but
+    # no longer pulls it along to the last keyframe's dots. The scan-to-map match and its information only; loop
+    # closures match as before (docs/slam.md, "The map's gradient across each point's surface").
+    normal_gradient: bool = False
 
 
 @dataclass
@@ -330,7 +342,9 @@ class Slam:
             self._reference_scan(t)
             self._advance_update()
             return self._result(t, 0.0, False, False, False)
-        res = self._match(self._match_points(pts), guess, self.odometry_covariance(inc))
+        use = self._match_index(pts)
+        normals = self._surface_normals(pts)[use] if cfg.normal_gradient else None
+        res = self._match(pts[use], guess, self.odometry_covariance(inc), normals)
         self.pose, self.covariance = res.pose, res.covariance
         self._observe(res.pose[:2], res.information)
         if moving and not res.rejected:  # the innovation is the bias left in the prediction, plus noise
@@ -353,17 +367,18 @@ class Slam:
             self._advance_update()
         return self._result(t, res.score, res.fallback, updated, loop)
 
-    def _match(self, pts: np.ndarray, guess: np.ndarray, prior_cov: np.ndarray) -> MatchResult:
-        """The scan's match from the prediction `guess` (odometry covariance `prior_cov`) in the matching map, or in
-        the held map where one is (its frame tied to keyframe k's node: pose, covariance and information carried
-        back into the map frame)."""
+    def _match(self, pts: np.ndarray, guess: np.ndarray, prior_cov: np.ndarray,
+               normals: np.ndarray | None = None) -> MatchResult:
+        """The scan's match from the prediction `guess` (odometry covariance `prior_cov`; the points' surface
+        `normals` where normal_gradient is on) in the matching map, or in the held map where one is (its frame tied
+        to keyframe k's node: pose, covariance and information carried back into the map frame)."""
         if self._held is None:
             return self.matcher.match(self._grid.likelihood_fields(self.config.levels), pts, guess,
-                                      prior_cov=prior_cov)
+                                      prior_cov=prior_cov, normals=normals)
         grid, anchor, k = self._held
         node = self.graph.nodes[k]
         res = self.matcher.match(grid.likelihood_fields(self.config.levels), pts,
-                                 compose(anchor, relative(node, guess)), prior_cov=prior_cov)
+                                 compose(anchor, relative(node, guess)), prior_cov=prior_cov, normals=normals)
         c, s = math.cos(node[2] - anchor[2]), math.sin(node[2] - anchor[2])
         rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         return MatchResult(compose(node, relative(anchor, res.pose)), rot @ res.covariance @ rot.T, res.score,
@@ -644,12 +659,23 @@ class Slam:
                           self.propagated_covariance.copy())
 
     def _match_points(self, pts: np.ndarray) -> np.ndarray:
+        return pts[self._match_index(pts)]
+
+    def _match_index(self, pts: np.ndarray) -> np.ndarray:
+        """Which of a scan's points are matched (in beam order): those within match_max_range, or the nearest
+        match_min_points, strided down to max_match_points."""
         cfg = self.config
         r = np.hypot(*(pts - np.asarray(cfg.laser_pose[:2])).T)
-        near = pts[r <= cfg.match_max_range]
+        near = np.flatnonzero(r <= cfg.match_max_range)
         if len(near) < cfg.match_min_points:
-            near = pts[np.sort(np.argsort(r, kind="stable")[:cfg.match_min_points])]
+            near = np.sort(np.argsort(r, kind="stable")[:cfg.match_min_points])
         return near[::max(1, int(math.ceil(len(near) / cfg.max_match_points)))]
+
+    def _surface_normals(self, pts: np.ndarray) -> np.ndarray:
+        """The scan's surface normals in the base frame (scan.surface_normals), the fit's tolerance from the range
+        noise at each point's range."""
+        r = np.hypot(*(pts - np.asarray(self.config.laser_pose[:2])).T)
+        return surface_normals(pts, NORMAL_MAX_GAP, NORMAL_TOLERANCE * self.range_sigma(r))
 
     def range_sigma(self, r: np.ndarray) -> np.ndarray:
         """The sensor's range noise (1 sigma, m) at ranges r."""

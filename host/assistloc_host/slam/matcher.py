@@ -50,11 +50,25 @@ def prior_information(cfg: MatcherConfig) -> np.ndarray:
     return np.diag([cfg.prior_sigma_xy ** -2, cfg.prior_sigma_xy ** -2, cfg.prior_sigma_yaw ** -2])
 
 
+def _along_normals(jac: np.ndarray, normals: np.ndarray, c: float, s: float) -> None:
+    """The field's gradient (jac's first two columns, in place) replaced by its part along each point's surface
+    normal (n nᵀ∇M, n turned into the map frame by the pose's yaw c, s) where the point has one (a non-zero row)."""
+    nx = c * normals[:, 0] - s * normals[:, 1]
+    ny = s * normals[:, 0] + c * normals[:, 1]
+    across = nx * jac[:, 0] + ny * jac[:, 1]
+    has = normals[:, 0] != 0.0
+    has |= normals[:, 1] != 0.0
+    jac[has, 0] = across[has] * nx[has]
+    jac[has, 1] = across[has] * ny[has]
+
+
 def gauss_newton(fields: list[LikelihoodField], pts: np.ndarray, guess: np.ndarray, cfg: MatcherConfig,
-                 prior: np.ndarray | None = None, prior_info: np.ndarray | None = None
-                 ) -> tuple[np.ndarray, np.ndarray]:
+                 prior: np.ndarray | None = None, prior_info: np.ndarray | None = None,
+                 normals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Minimise Σ(1 - M(T(ξ)p))² + (ξ - prior)ᵀΩ(ξ - prior), coarse level to fine; returns pose and the
-    information matrix H."""
+    information matrix H. With `normals` (per point, its surface's unit normal in the scan frame, zeros where it has
+    none) a point's gradient is taken across its surface only, as in point-to-line ICP: a wall mapped as a row of
+    dots then pulls the scan onto its line, not along it to the dots."""
     xi = np.array(guess, float)
     w_scan = 1.0 / cfg.residual_sigma ** 2
     p_info = prior_information(cfg) if prior_info is None else prior_info
@@ -69,6 +83,8 @@ def gauss_newton(fields: list[LikelihoodField], pts: np.ndarray, guess: np.ndarr
             wx = xi[0] + c * px - s * py
             wy = xi[1] + s * px + c * py
             m, seen = field.sample_observed(wx, wy, jac[:, 0], jac[:, 1])
+            if normals is not None:
+                _along_normals(jac, normals, c, s)
             np.add(jac[:, 0] * (-s * px - c * py), jac[:, 1] * (c * px - s * py), out=jac[:, 2])
             r = 1.0 - m
             used = jac
@@ -92,12 +108,15 @@ def gauss_newton(fields: list[LikelihoodField], pts: np.ndarray, guess: np.ndarr
     return xi, h
 
 
-def scan_information(field: LikelihoodField, pts: np.ndarray, pose, cfg: MatcherConfig) -> np.ndarray:
-    """Gauss-Newton information JᵀJ/σ² of the scan at pose on one field (no prior)."""
+def scan_information(field: LikelihoodField, pts: np.ndarray, pose, cfg: MatcherConfig,
+                     normals: np.ndarray | None = None) -> np.ndarray:
+    """Gauss-Newton information JᵀJ/σ² of the scan at pose on one field (no prior); `normals` as gauss_newton's."""
     c, s = math.cos(pose[2]), math.sin(pose[2])
     wxy = transform_points(pose, pts)
     jac = np.empty((len(pts), 3))
     _, seen = field.sample_observed(wxy[:, 0], wxy[:, 1], jac[:, 0], jac[:, 1])
+    if normals is not None:
+        _along_normals(jac, normals, c, s)
     np.add(jac[:, 0] * (-s * pts[:, 0] - c * pts[:, 1]), jac[:, 1] * (c * pts[:, 0] - s * pts[:, 1]), out=jac[:, 2])
     jac = jac[seen]
     return (jac.T @ jac) / cfg.residual_sigma ** 2
@@ -202,7 +221,10 @@ class ScanMatcher:
         self.config = config or MatcherConfig()
 
     def match(self, fields: list[LikelihoodField], pts: np.ndarray, guess, use_prior: bool = True,
-              force_search: bool = False, prior_cov: np.ndarray | None = None) -> MatchResult:
+              force_search: bool = False, prior_cov: np.ndarray | None = None,
+              normals: np.ndarray | None = None) -> MatchResult:
+        """`normals`: the points' surface normals (gauss_newton's), for the Gauss-Newton steps and the information;
+        the correlative search takes the points alone."""
         cfg = self.config
         guess = np.asarray(guess, float)
         p_info = None
@@ -213,11 +235,11 @@ class ScanMatcher:
         cov_field = fields[min(1, len(fields) - 1)]
 
         def candidate(seed: np.ndarray, levels: list[LikelihoodField]):
-            pose, _ = gauss_newton(levels, pts, seed, cfg, prior, p_info)
+            pose, _ = gauss_newton(levels, pts, seed, cfg, prior, p_info, normals)
             sc, ov = score_overlap(fields[0], pts, pose)
             # Covariance from the next coarser field: on the finest one the cell pattern of a wall fakes
             # information along it, which would make a bare corridor look as well constrained lengthwise as across.
-            info = scan_information(cov_field, pts, pose, cfg)
+            info = scan_information(cov_field, pts, pose, cfg, normals)
             ok = prior_cov is None or mahalanobis2(pose - guess, prior_cov + _inverse(info)) <= cfg.gate_chi2
             return pose, sc, ov, info, ok
 

@@ -98,3 +98,24 @@ def _compose_many(a: np.ndarray, bs: np.ndarray) -> np.ndarray:
     c, s = np.cos(a[2]), np.sin(a[2])
     return np.column_stack([a[0] + c * bs[:, 0] - s * bs[:, 1], a[1] + s * bs[:, 0] + c * bs[:, 1],
                             wrap(a[2] + bs[:, 2])])
+
+
+def surface_normals(pts: np.ndarray, max_gap: float, tolerance: np.ndarray) -> np.ndarray:
+    """Unit normals of the surface each point lies on, from a total-least-squares line through it and its two
+    neighbours either side in beam order (the smaller principal axis of the five); rows of zeros where there is no
+    line: a step between them over max_gap (a depth jump), or their rms distance from the line over the point's
+    `tolerance` (a corner, clutter), or fewer than five points."""
+    out = np.zeros_like(pts, dtype=float)
+    if len(pts) < 5:
+        return out
+    win = np.stack([pts[k:len(pts) - 4 + k] for k in range(5)])  # (5, N-4, 2): point i+2 and its neighbours
+    d = win - win.mean(axis=0)
+    sxx, syy = np.mean(d[..., 0] ** 2, axis=0), np.mean(d[..., 1] ** 2, axis=0)
+    sxy = np.mean(d[..., 0] * d[..., 1], axis=0)
+    half, mid = 0.5 * (sxx - syy), 0.5 * (sxx + syy)
+    lam_min = mid - np.hypot(half, sxy)
+    step = np.hypot(*np.diff(win, axis=0).transpose(2, 0, 1)).max(axis=0)
+    ok = (step <= max_gap) & (mid > 0.0) & (np.sqrt(np.maximum(lam_min, 0.0)) <= tolerance[2:-2])
+    phi = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # the line's direction (the larger principal axis)
+    out[2:-2][ok] = np.column_stack([-np.sin(phi[ok]), np.cos(phi[ok])])
+    return out
