@@ -10,7 +10,7 @@ from assistloc_host.sim.scenario import ScenarioError, load_scenario
 THESIS_CLIENT = [(0, 0), (0, 3), (2, 3), (4, 4), (6, 3), (6, -2), (4.5, -3)]
 
 
-@pytest.mark.parametrize("name", ["thesis-maze", "aau-lab", "warehouse-long", "empty"])
+@pytest.mark.parametrize("name", ["thesis-maze", "aau-lab", "warehouse-long", "warehouse-small", "empty"])
 def test_builtin_routes_are_collision_free(name):
     sc = load_scenario(name)
     for r in sc.robots:
@@ -46,6 +46,45 @@ def test_aau_lab_has_the_five_lab_beacons_and_a_five_lap_square():
     route = sc.robot("lead").route.waypoints
     assert len(route) == 20 and route[:4] == route[16:]
     assert len(sc.tall_obstacles(0.2).edges) > 4  # the shelf, column and cabinet block the ultrasound
+
+
+def _off_path(p, path):
+    """Distance from point p to the polyline `path`."""
+    best = math.inf
+    for (x0, y0), (x1, y1) in zip(path, path[1:]):
+        dx, dy = x1 - x0, y1 - y0
+        u = min(1.0, max(0.0, ((p[0] - x0) * dx + (p[1] - y0) * dy) / (dx * dx + dy * dy)))
+        best = min(best, math.hypot(p[0] - x0 - u * dx, p[1] - y0 - u * dy))
+    return best
+
+
+def test_warehouse_small_is_the_held_back_worlds_kind():
+    """issue 12's held-back world: 16 x 10 m, shelf rows, six beacons at uneven heights, a bias zone on one
+    beacon and a x1.08 zone on another, steel at a rack; clients up to ~0.5 m off the lead's path."""
+    sc = load_scenario("warehouse-small")
+    walls = [p for s in sc.world.segments for p in ((s.x0, s.y0), (s.x1, s.y1))]
+    assert (min(x for x, _ in walls), max(x for x, _ in walls), min(y for _, y in walls), max(y for _, y in walls)) \
+        == (0.0, 16.0, 0.0, 10.0)
+    assert len(sc.beacons) == 6 and len({b.z for b in sc.beacons}) == 3
+    zoned = {b.id: b.zones for b in sc.beacons if b.zones}
+    assert len(zoned) == 2
+    (bias,), (scale,) = zoned[201], zoned[205]
+    assert (bias.bias, bias.scale) == (0.23, 1.0) and (scale.bias, scale.scale) == (0.0, 1.08)
+    rack = max(sc.building.dipoles, key=lambda d: math.hypot(*d.moment))  # the heavy rack's induced dipole
+    assert rack.position[:2] == (8.0, 9.5) and math.hypot(*rack.moment) > 5 * math.hypot(*sc.building.dipoles[0].moment)
+    lead = sc.robot("lead")
+    lead_path = [lead.start[:2]] + list(lead.route.waypoints)
+    for rid in ("client", "client2"):
+        r = sc.robot(rid)
+        pts = [r.start[:2]] + list(r.route.waypoints)
+        off = []  # along each leg every 0.1 m
+        for (x0, y0), (x1, y1) in zip(pts, pts[1:]):
+            n = max(1, int(math.dist((x0, y0), (x1, y1)) / 0.1))
+            off += [_off_path((x0 + (x1 - x0) * k / n, y0 + (y1 - y0) * k / n), lead_path) for k in range(n + 1)]
+        assert 0.45 <= max(off) <= 0.51, rid  # leaves the lead's path by up to 0.5 m ...
+        assert min(off) < 0.05, rid  # ... and meets it in places
+        # each client's loop crosses one of the zones
+        assert any(z.area.contains(x, y) for z in (bias, scale) for x, y in pts), rid
 
 
 def write(tmp_path, text, name="s.toml"):

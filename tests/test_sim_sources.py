@@ -264,7 +264,7 @@ def test_far_from_walls_and_with_the_receiver_model_off_every_ping_is_heard_with
 
 
 def test_every_source_is_on_in_every_builtin_and_all_can_be_switched_off():
-    for name in ("thesis-maze", "aau-lab", "empty", "warehouse-long"):
+    for name in ("thesis-maze", "aau-lab", "empty", "warehouse-long", "warehouse-small"):
         on = load_scenario(name)
         assert all(on.sources.values()), name
         off = load_scenario(name, sources_off=set(SOURCES))
