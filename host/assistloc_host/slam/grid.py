@@ -39,7 +39,7 @@ class OccupancyGrid:
     def __init__(self, resolution: float = 0.05, size_m: float = 10.0, center: tuple[float, float] = (0.0, 0.0),
                  p_free: float = 0.4, p_occ: float = 0.9, clamp: float = 3.5, room: bool = False,
                  surface_max_gap: float = 0.25, surface_follow_gap: float | None = None,
-                 range_sigma: tuple[float, float] = (0.002, 0.005)) -> None:
+                 range_sigma: tuple[float, float] = (0.002, 0.005), subcell: bool = False) -> None:
         if resolution <= 0:
             raise ValueError(f"resolution must be > 0, got {resolution}")
         self.resolution = float(resolution)
@@ -51,6 +51,10 @@ class OccupancyGrid:
         n = int(math.ceil(size_m / resolution))
         self.origin = np.array([center[0] - n * resolution / 2, center[1] - n * resolution / 2])
         self.logodds = np.zeros((n, n), dtype=np.float32)
+        # With `subcell`, where in its cell each cell's surface lies: per cell the sums of its hits' offsets from the
+        # cell's lower-left corner (in cells) and their count (_SUMS), restarted when the cell turns free; the fields
+        # then measure d to that mean point instead of the cell's centre (_stamp_surface).
+        self.sums: list[np.ndarray] | None = [np.zeros((n, n), np.float32) for _ in _SUMS] if subcell else None
         self.l_free = _logit(p_free)
         self.l_occ = _logit(p_occ)
         self.clamp = clamp
@@ -75,9 +79,12 @@ class OccupancyGrid:
     def empty_like(self) -> "OccupancyGrid":
         """An unobserved grid over the same cells (a rebuild that need not grow step by step)."""
         g = OccupancyGrid(self.resolution, size_m=self.resolution, room=self.room, surface_max_gap=self.surface_max_gap,
-                          surface_follow_gap=self.surface_follow_gap, range_sigma=self.range_sigma)
+                          surface_follow_gap=self.surface_follow_gap, range_sigma=self.range_sigma,
+                          subcell=self.sums is not None)
         g._grown = self._grown  # the map grows on where it grew
         g.logodds = g._roomy("logodds", self.shape, self.logodds.dtype)  # with room: its first growths move a view
+        if g.sums is not None:
+            g.sums = [g._roomy(key, self.shape, np.float32) for key in _SUMS]
         g.origin = self.origin.copy()
         g.l_free, g.l_occ, g.clamp = self.l_free, self.l_occ, self.clamp
         return g
@@ -136,6 +143,8 @@ class OccupancyGrid:
         shape = (rows + bottom + top, cols + left + right)
         self._grown = tuple(a or n > 0 for a, n in zip(self._grown, (bottom, left, top, right)))
         self.logodds = self._moved("logodds", self.logodds, shape, bottom, left, self._content)
+        if self.sums is not None:  # offsets from their own cell's corner: a growth by whole cells keeps them
+            self.sums = [self._moved(key, a, shape, bottom, left, self._content) for key, a in zip(_SUMS, self.sums)]
         self.origin = self.origin - np.array([left * res, bottom * res])
         self.version += 1
         self._grow_fields(bottom, left, rows, cols)
@@ -219,16 +228,21 @@ class OccupancyGrid:
             f = 1 << k
             own = (-(-shape[0] // f), -(-shape[1] // f))
             moved = self._view_moved(k, fld.field, own, bottom // f, left // f)
-            if moved is None or bottom % f or left % f:
+            # a level with surface vectors is stamped anew too (its vectors are not kept in a buffer with room)
+            if moved is None or bottom % f or left % f or fld.vectors is not None:
                 if moved is None:
                     moved = self._roomy(k, own, fld.field.dtype)
                 elif old is not None:  # the same buffer, about where the content was (its pages already mapped)
                     r0, c0, r1, c1 = _reach_box(old, f, fld.field.shape)
                     fld.field[r0:r1, c0:c1] = 0.0
-                new = self._fields[k] = LikelihoodField(moved, fld.cell, self.origin, known, f)
+                vectors = None if fld.vectors is None else np.zeros(own, np.complex64)
+                new = self._fields[k] = LikelihoodField(moved, fld.cell, self.origin, known, f, vectors)
                 if self._content is not None:
                     occupied = self._occupied_cells() if occupied is None else occupied
-                    _stamp(new.field, *occupied, f)
+                    if vectors is None:
+                        _stamp(new.field, *occupied, f)
+                    else:
+                        _stamp_surface(new.field, vectors, *occupied, *_surface_points(self.sums, *occupied), f)
                 continue
             new = self._fields[k] = LikelihoodField(moved, fld.cell, self.origin, known, f)
             if old is None:
@@ -295,6 +309,8 @@ class OccupancyGrid:
             hits, d, length, counts, self.surface_follow_gap, self.range_sigma)
         fill, fills = _surface_fill(hits, counts, res, self.surface_max_gap, also)
         hit_cells, fill_cells = self.cell_of(hits), self.cell_of(fill)
+        if self.sums is not None:  # where in its cell each hit and fill sample lies (cells)
+            hit_at = np.concatenate([(hits - self.origin) / res - hit_cells, (fill - self.origin) / res - fill_cells])
         ray_end, sample_end, fill_end = np.cumsum(counts), np.cumsum(samples), np.cumsum(fills)
         k = 0
         while k < len(todo):
@@ -306,14 +322,18 @@ class OccupancyGrid:
             s0 = 0
             for j in range(k, m):
                 s1 = s0 + samples[j]
+                within = None if self.sums is None else np.concatenate(
+                    [hit_at[ray_end[j] - counts[j]:ray_end[j]],
+                     hit_at[len(hits) + fill_end[j] - fills[j]:len(hits) + fill_end[j]]])
                 self._update_cells(fx[s0:s1], fy[s0:s1],
                                    np.concatenate([hit_cells[ray_end[j] - counts[j]:ray_end[j]],
-                                                   fill_cells[fill_end[j] - fills[j]:fill_end[j]]]))
+                                                   fill_cells[fill_end[j] - fills[j]:fill_end[j]]]), within)
                 s0 = s1
             k = m
 
-    def _update_cells(self, fx: np.ndarray, fy: np.ndarray, hc: np.ndarray) -> None:
-        """One scan's update: free cells (fx, fy; overwritten), hit cells hc (N, 2) as (col, row)."""
+    def _update_cells(self, fx: np.ndarray, fy: np.ndarray, hc: np.ndarray, within: np.ndarray | None = None) -> None:
+        """One scan's update: free cells (fx, fy; overwritten), hit cells hc (N, 2) as (col, row), the hits' offsets
+        in their cells `within` (N, 2; with sums)."""
         # Work in the scan's window only; each cell gets at most one update per scan and a hit wins over a pass.
         (hc0, hr0), (hc1, hr1) = hc.min(axis=0), hc.max(axis=0)
         c0, r0 = fx.min(initial=hc0), fy.min(initial=hr0)
@@ -335,6 +355,8 @@ class OccupancyGrid:
         flipped = [_add_clamped(flat, np.flatnonzero(mask), width, full_width,
                                 r0 * full_width + c0, value, self.clamp)
                    for mask, value in ((free, self.l_free), (hit, self.l_occ))]
+        if within is not None:
+            self._add_sums(hc, within, flipped[0], r0, c0, width)
         self.version += 1
         self._seen = _union(self._seen, (r0, c0, r1, c1))
         self._content = _union(self._content, (r0, c0, r1, c1))
@@ -346,6 +368,25 @@ class OccupancyGrid:
             self._dirty = _union(self._dirty, (r0 + rows.min(), c0 + cols.min(), r0 + rows.max() + 1,
                                                c0 + cols.max() + 1))
 
+    def _add_sums(self, hc: np.ndarray, within: np.ndarray, freed: np.ndarray, r0: int, c0: int, width: int) -> None:
+        """Add the hits (cells hc as (col, row), offsets `within`) to their cells' sums; restart the sums of the cells
+        `freed` (window indices, the window's corner (r0, c0), `width` wide): what a cell held before it was seen
+        through was another surface (an obstacle that moved away)."""
+        fr, fc = np.divmod(freed, width)
+        at = (hc[:, 1] - r0) * width + (hc[:, 0] - c0)  # window indices; summed per cell (np.add.at: 3x slower)
+        order = np.argsort(at, kind="stable")
+        at = at[order]
+        first = np.flatnonzero(np.r_[True, at[1:] != at[:-1]])
+        cells = at[first]
+        adds = (np.add.reduceat(within[order, 0], first), np.add.reduceat(within[order, 1], first),
+                np.diff(np.r_[first, len(at)]))
+        freed_rc, cells_rc = (fr + r0, fc + c0), np.divmod(cells, width)
+        cells_rc = (cells_rc[0] + r0, cells_rc[1] + c0)
+        for a, add in zip(self.sums, adds):
+            flat, stride = _flat(a)
+            flat[freed_rc[0] * stride + freed_rc[1]] = 0.0
+            flat[cells_rc[0] * stride + cells_rc[1]] += add
+
     def likelihood_fields(self, levels: int = 3) -> list["LikelihoodField"]:
         """Matching maps, finest first: level k has cells 2^k times larger (max-pooled occupancy).
 
@@ -356,14 +397,26 @@ class OccupancyGrid:
         if self._fields is None and self._dirty != "all":  # blank so far: a fresh grid being rebuilt near the robot
             self._known = self._roomy("known", self.shape, bool)
             rows, cols = self.shape
-            self._fields = [LikelihoodField(self._roomy(k, (-(-rows // (1 << k)), -(-cols // (1 << k))), float),
-                                            self.resolution * (1 << k), self.origin, self._known, 1 << k)
+            own = [(-(-rows // (1 << k)), -(-cols // (1 << k))) for k in range(levels)]
+            self._fields = [LikelihoodField(self._roomy(k, own[k], float), self.resolution * (1 << k), self.origin,
+                                            self._known, 1 << k, None if self.sums is None else np.zeros(own[k], np.complex64))
                             for k in range(levels)]
         if self._fields is None or len(self._fields) != levels or self._dirty == "all":
             self._known = self.known()
             occ = self.occupied()
-            self._fields = [LikelihoodField.from_occupied(occ, self.resolution * (1 << k), self.origin, 1 << k,
-                                                          known=self._known) for k in range(levels)]
+            if self.sums is None:
+                self._fields = [LikelihoodField.from_occupied(occ, self.resolution * (1 << k), self.origin, 1 << k,
+                                                              known=self._known) for k in range(levels)]
+            else:
+                i, j = np.divmod(np.flatnonzero(occ), occ.shape[1])
+                at = _surface_points(self.sums, i, j)
+                self._fields = []
+                for k in range(levels):
+                    own = (-(-occ.shape[0] // (1 << k)), -(-occ.shape[1] // (1 << k)))
+                    fld = LikelihoodField(np.zeros(own), self.resolution * (1 << k), self.origin, self._known,
+                                          1 << k, np.zeros(own, np.complex64))
+                    _stamp_surface(fld.field, fld.vectors, i, j, *at, 1 << k)
+                    self._fields.append(fld)
         else:
             if self._seen is not None:
                 r0, c0, r1, c1 = self._seen
@@ -371,7 +424,7 @@ class OccupancyGrid:
             if self._dirty is not None:
                 r0, c0, r1, c1 = self._dirty
                 for k, fld in enumerate(self._fields):
-                    fld.refresh(self.logodds, r0, c0, r1, c1, 1 << k)
+                    fld.refresh(self.logodds, r0, c0, r1, c1, 1 << k, self.sums)
         self._dirty = self._seen = None
         return self._fields
 
@@ -518,6 +571,67 @@ def _stamp(field: np.ndarray, i: np.ndarray, j: np.ndarray, factor: int) -> None
         flat[ti[ok] * stride + tj[ok]] = value
 
 
+_SUMS = ("sum_x", "sum_y", "hits")  # OccupancyGrid.sums: the keys of their buffers (_roomy)
+
+
+def _surface_points(sums: list[np.ndarray], i: np.ndarray, j: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Of the cells (rows i, columns j): the mean offset (x, y) of their hits from the cell's lower-left corner, in
+    cells, and the hits' count, from the grid's sums (a cell without hits, say from a loaded map: its centre, 1)."""
+    sx, sy, n = ((lambda flat, stride: flat[i * stride + j].astype(float))(*_flat(a)) for a in sums)
+    none = n == 0.0
+    n[none] = 1.0
+    sx[none] = sy[none] = 0.5 * n[none]
+    return sx / n, sy / n, n
+
+
+_TENT = np.r_[np.exp(-0.5 * np.arange(4.0) ** 2), 0.0, 0.0]  # at whole cells; 0 from the reach on
+
+
+def _tent(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The bilinear field's profile across a surface through its nodes: exp(-k²/2) at whole cells k of the distance
+    d (in cells), linear in between, 0 from 4 cells on; and its slope dM/dd."""
+    d = np.minimum(d, 4.5)
+    k = d.astype(np.int64)
+    t = _TENT
+    slope = t[k + 1] - t[k]
+    return t[k] + slope * (d - k), slope
+
+
+def _stamp_surface(field: np.ndarray, vectors: np.ndarray, i: np.ndarray, j: np.ndarray, ox: np.ndarray,
+                   oy: np.ndarray, n: np.ndarray, factor: int) -> None:
+    """_stamp with d the distance to the cells' surface points: the fine cells (i, j) whose hits lie at (ox, oy)
+    from their lower-left corners (in fine cells; n of them) pool into the level's cells (`factor` fine cells wide)
+    as the count-weighted mean; each of those writes M(d) (_tent) over its disk into `field` (zeros) where no
+    nearer point does, and into `vectors` the offset from the node (cell centre) to the point, x + iy in the level's
+    cells (sampled by LikelihoodField._surface_value)."""
+    if len(i) == 0:
+        return
+    rows, cols = field.shape
+    at = (i // factor) * cols + j // factor
+    order = np.argsort(at, kind="stable")
+    at, w = at[order], n[order]
+    first = np.flatnonzero(np.r_[True, at[1:] != at[:-1]])
+    wsum = np.add.reduceat(w, first) * factor
+    # the pooled point from its level cell's centre, in level cells; then the offset from each node of its disk
+    px = np.add.reduceat(w * (j[order] % factor + ox[order]), first) / wsum - 0.5
+    py = np.add.reduceat(w * (i[order] % factor + oy[order]), first) / wsum - 0.5
+    oi, oj = np.divmod(at[first], cols)
+    di, dj = _DISK[0], _DISK[1]
+    ti, tj = (oi[:, None] + di).ravel(), (oj[:, None] + dj).ravel()
+    v = ((px[:, None] - dj) + 1j * (py[:, None] - di)).ravel()
+    ok = (ti >= 0) & (tj >= 0) & (ti < rows) & (tj < cols)
+    if not ok.all():
+        ti, tj, v = ti[ok], tj[ok], v[ok]
+    value = _tent(np.abs(v))[0]
+    flat, stride = _flat(field)
+    t = ti * stride + tj
+    np.maximum.at(flat, t, value)  # where disks overlap, the nearest point's
+    nearest = value == flat[t]
+    flat, stride = _flat(vectors)
+    flat[ti[nearest] * stride + tj[nearest]] = v[nearest]
+
+
 def _surface_fill(hits: np.ndarray, counts: np.ndarray, res: float, max_gap: float = 0.25,
                   also: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Samples on the segment from each hit to the next of its scan (scans of `counts` hits laid end to end) where
@@ -624,7 +738,7 @@ class LikelihoodField:
     """
 
     def __init__(self, field: np.ndarray, cell: float, origin, known: np.ndarray | None = None,
-                 factor: int = 1) -> None:
+                 factor: int = 1, vectors: np.ndarray | None = None) -> None:
         # sample() reads it by flat index: its rows must be contiguous (a view into a grown grid's buffer is)
         self.field = field if field.strides[1] == field.itemsize else np.ascontiguousarray(field)
         self._flat_field = _flat(self.field)
@@ -633,6 +747,10 @@ class LikelihoodField:
         self.known = known
         self._flat_known = None if known is None else _flat(known)
         self.known_cell = cell / factor
+        # Optional: per node the offset to its nearest surface point, x + iy in cells (_stamp_surface); with them the
+        # field is sampled from the interpolated offset (_surface_value), so a wall between nodes is found where it is.
+        self.vectors = vectors
+        self._flat_vectors = None if vectors is None else _flat(vectors)
 
     @classmethod
     def from_occupied(cls, occ: np.ndarray, cell: float, origin, factor: int = 1, known: np.ndarray | None = None):
@@ -641,8 +759,10 @@ class LikelihoodField:
             occ = _pool(occ, factor)
         return cls(_field_of(occ, cell), cell, origin, known, fine_factor)
 
-    def refresh(self, logodds: np.ndarray, r0: int, c0: int, r1: int, c1: int, factor: int) -> None:
-        """Recompute the field over the fine-cell box [r0:r1, c0:c1) and as far around it as the field reaches."""
+    def refresh(self, logodds: np.ndarray, r0: int, c0: int, r1: int, c1: int, factor: int,
+                sums: list[np.ndarray] | None = None) -> None:
+        """Recompute the field over the fine-cell box [r0:r1, c0:c1) and as far around it as the field reaches (with
+        vectors, from the grid's surface sums)."""
         reach = _REACH_SIGMAS + 1  # in own cells (sigma = one cell)
         rows, cols = self.field.shape
         a0, b0 = max(r0 // factor - reach, 0), max(c0 // factor - reach, 0)
@@ -650,6 +770,13 @@ class LikelihoodField:
         e0, f0 = max(a0 - reach, 0), max(b0 - reach, 0)
         e1, f1 = min(a1 + reach, rows), min(b1 + reach, cols)
         occ = logodds[e0 * factor:e1 * factor, f0 * factor:f1 * factor] > 0.0
+        if self.vectors is not None:
+            i, j = np.divmod(np.flatnonzero(occ), occ.shape[1])
+            ctx, vectors = np.zeros((e1 - e0, f1 - f0)), np.zeros((e1 - e0, f1 - f0), np.complex64)
+            _stamp_surface(ctx, vectors, i, j, *_surface_points(sums, i + e0 * factor, j + f0 * factor), factor)
+            self.field[a0:a1, b0:b1] = ctx[a0 - e0:a1 - e0, b0 - f0:b1 - f0]
+            self.vectors[a0:a1, b0:b1] = vectors[a0 - e0:a1 - e0, b0 - f0:b1 - f0]
+            return
         if factor > 1:
             occ = _pool(occ, factor)
         ctx = _field_of(occ, self.cell)
@@ -702,6 +829,10 @@ class LikelihoodField:
         at = i * stride + j  # flat index of the lower-left neighbour
         if not inside:
             at[~ok] = 0
+        if self.vectors is not None:
+            vi = i * self._flat_vectors[1] + j
+            if not inside:
+                vi[~ok] = 0
         m00, m01 = f[at], f[at + 1]
         at += stride
         m10, m11 = f[at], f[at + 1]
@@ -709,8 +840,30 @@ class LikelihoodField:
         val = gv * (gu * m00 + fu * m01) + fv * (gu * m10 + fu * m11)
         np.divide(gv * (m01 - m00) + fv * (m11 - m10), self.cell, out=gx)
         np.divide(gu * (m10 - m00) + fu * (m11 - m01), self.cell, out=gy)
+        if self.vectors is not None:
+            val = self._surface_value(vi, fu, fv, gu, gv, (m00 > 0) & (m01 > 0) & (m10 > 0) & (m11 > 0), val, gx, gy)
         if inside:
             return val
         gx[~ok] = 0.0
         gy[~ok] = 0.0
         return np.where(ok, val, 0.0)
+
+    def _surface_value(self, at: np.ndarray, fu: np.ndarray, fv: np.ndarray, gu: np.ndarray, gv: np.ndarray,
+                       near: np.ndarray, val: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+        """Where all four nodes around a point have a surface in reach (`near`): exp(-|v|²/2) of the bilinear v of
+        their offsets to it, and its gradient (into gx, gy); elsewhere (the field's fringe, under 0.14) val and the
+        gradient as they are. Interpolating the offset, not the value, is exact for a straight surface: the
+        offsets' bilinear blend is that from the point to its foot on the line, so M peaks on the surface itself,
+        not on the node nearest it (where the bilinear value would). M(d) is the tent through exp(-k²/2) at whole
+        cells k (_tent): across a surface through nodes, the bilinear field's own profile, so the scan information
+        (the slopes) is what it was; exp(-d²/2) itself is flat at its peak, where the information would vanish."""
+        flat, stride = self._flat_vectors
+        v00, v01, v10, v11 = flat[at], flat[at + 1], flat[at + stride], flat[at + stride + 1]
+        a = gv * (gu * v00 + fu * v01) + fv * (gu * v10 + fu * v11)
+        d = np.abs(a)
+        m, slope = _tent(d)
+        slope /= np.maximum(d, 1e-9) * self.cell  # dM/dd, and d(d)/du = Re(conj(a) da/du) / d
+        a = a.conj()
+        np.copyto(gx, slope * (a * (gv * (v01 - v00) + fv * (v11 - v10))).real, where=near)
+        np.copyto(gy, slope * (a * (gu * (v10 - v00) + fu * (v11 - v01))).real, where=near)
+        return np.where(near, m, val)

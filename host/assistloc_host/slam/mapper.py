@@ -64,6 +64,11 @@ class SlamConfig:
     # worse (freiburg-079 0.059 -> 0.082 m) and thesis-maze seed 2's client 0.031 -> 0.044 m (docs/slam.md, "Far
     # surfaces joined by continuity"): off.
     surface_follow_gap: float | None = None
+    # Each occupied cell keeps the mean position of its hits, and the matching fields measure the distance to that
+    # point instead of the cell's centre, sampled by interpolating the offset to it (grid._stamp_surface,
+    # LikelihoodField._surface_value): a wall is placed where it is, not on the 5 cm lattice (docs/slam.md,
+    # "Surfaces placed within their cell").
+    subcell_surfaces: bool = False
     rebuild_radius: float = 5.0  # a rebuilt matching map takes the keyframes within this distance of the robot (m)
     update_distance: float = 0.2  # map update + keyframe after this much motion (m)
     update_yaw: float = 0.15  # (rad)
@@ -181,9 +186,10 @@ class SlamResult:
 
 
 def _surface_follow(cfg: SlamConfig) -> dict:
-    """The grid's arguments for SlamConfig.surface_follow_gap: the bound and the sensor's range noise."""
+    """The grid's arguments for SlamConfig.surface_follow_gap (the bound and the sensor's range noise) and
+    SlamConfig.subcell_surfaces."""
     return {"surface_follow_gap": cfg.surface_follow_gap,
-            "range_sigma": (cfg.range_sigma_const, cfg.range_sigma_rel)}
+            "range_sigma": (cfg.range_sigma_const, cfg.range_sigma_rel), "subcell": cfg.subcell_surfaces}
 
 
 @dataclass
