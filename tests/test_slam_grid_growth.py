@@ -16,18 +16,25 @@ from test_slam_hot_path import scan_hits
 
 
 def assert_fields_made_anew(g: OccupancyGrid, what: str) -> None:
-    fresh = OccupancyGrid.from_logodds(g.logodds, g.resolution, g.origin).likelihood_fields()
-    for k, (a, b) in enumerate(zip(g.likelihood_fields(), fresh, strict=True)):
+    fresh = OccupancyGrid.from_logodds(g.logodds, g.resolution, g.origin)
+    if g.sums is not None:  # subcell_surfaces: the fields from the cells' surface points
+        fresh.sums = [np.array(a) for a in g.sums]
+    for k, (a, b) in enumerate(zip(g.likelihood_fields(), fresh.likelihood_fields(), strict=True)):
         assert np.array_equal(a.field, b.field), f"{what}: level {k}"
+        assert (a.vectors is None) == (g.sums is None) and (a.vectors is None or np.array_equal(a.vectors, b.vectors))
         assert np.array_equal(a.known, b.known) and np.array_equal(a.origin, b.origin), what
 
 
-def test_growth_of_a_large_grid_carries_its_fields_without_recomputing_them(monkeypatch) -> None:
+@pytest.mark.parametrize("subcell, room", [(False, False), (True, False), (True, True)])
+def test_growth_of_a_large_grid_carries_its_fields_without_recomputing_them(monkeypatch, subcell: bool,
+                                                                          room: bool) -> None:
     """A 60 m grid, blank but for a room in the middle and a wall half a metre from the side about to grow (its
     field reaches into the new margin): grown on every side by pads that are and are not multiples of the coarse
     levels' blocks, with a scan pending, every level equals its computation from scratch on the grown log-odds (a
-    misaligned level or a stale border breaks it) and the growth computed no level's field from the occupancy."""
-    g = OccupancyGrid(0.05, size_m=2.0)
+    misaligned level or a stale border breaks it) and the growth computed no level's field from the occupancy. With
+    subcell surfaces, the sums move with the cells and the levels' vectors too (with room: as views, the aligned levels
+    refreshed along the old border only)."""
+    g = OccupancyGrid(0.05, size_m=2.0, subcell=subcell, room=room)
     g.ensure_contains(-30.0, -30.0, 30.0, 30.0)
     g = g.empty_like()
     for k, pose in enumerate([(0.0, 0.0, 0.0), (-1.0, 0.5, 0.3)]):

@@ -96,3 +96,18 @@ def test_the_sums_survive_growth_and_rebuild_and_the_fields_match_a_fresh_comput
         for a, b in zip(grid.likelihood_fields(), fresh.likelihood_fields(), strict=True):
             assert np.array_equal(a.field, b.field)
             assert np.array_equal(a.vectors, b.vectors)
+
+
+def test_a_hit_that_moves_an_occupied_cells_point_refreshes_the_field() -> None:
+    """More hits in cells already occupied (no cell flips) move their surface points: the kept fields follow, equal
+    to those computed from scratch."""
+    g = OccupancyGrid(RES, size_m=6.0, subcell=True)
+    wall = np.column_stack([np.full(40, 2.011), np.linspace(-1.0, 1.0, 40)])
+    g.integrate((0.0, 0.0), wall)
+    before = g.likelihood_fields()[0].field.copy()
+    g.integrate((0.0, 0.0), wall + [0.03, 0.0])  # 41 mm: the same cells, still occupied
+    fresh = OccupancyGrid.from_logodds(g.logodds, RES, g.origin)
+    fresh.sums = [np.array(a) for a in g.sums]
+    for a, b in zip(g.likelihood_fields(), fresh.likelihood_fields(), strict=True):
+        assert np.array_equal(a.field, b.field) and np.array_equal(a.vectors, b.vectors)
+    assert not np.array_equal(before, g.likelihood_fields()[0].field)

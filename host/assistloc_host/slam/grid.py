@@ -71,9 +71,9 @@ class OccupancyGrid:
         # outside it (the fields beyond their reach around it): a growth copies that box, not the grid.
         self._content: tuple[int, int, int, int] | None = None
         self.room = room
-        # What a growth left: per array ("logodds", "known", field level k), (the array, its buffer, its first row
-        # and column in it); the buffer is zero outside the array.
-        self._room: dict[str | int, tuple[np.ndarray, np.ndarray, int, int]] = {}
+        # What a growth left: per array ("logodds", "known", the sums, field level k, level k's ("vectors", k)),
+        # (the array, its buffer, its first row and column in it); the buffer is zero outside the array.
+        self._room: dict[str | int | tuple[str, int], tuple[np.ndarray, np.ndarray, int, int]] = {}
         self._grown = (False, False, False, False)  # the sides (bottom, left, top, right) the map has grown on
 
     def empty_like(self) -> "OccupancyGrid":
@@ -163,7 +163,7 @@ class OccupancyGrid:
             out[r0 + dr:r1 + dr, c0 + dc:c1 + dc] = a[r0:r1, c0:c1]
         return out
 
-    def _view_moved(self, key: str | int, a: np.ndarray, shape: tuple[int, int], dr: int, dc: int
+    def _view_moved(self, key: str | int | tuple[str, int], a: np.ndarray, shape: tuple[int, int], dr: int, dc: int
                     ) -> np.ndarray | None:
         """_moved's view of the buffer a growth left for a, if a is that view and the buffer holds the new extent."""
         room = self._room.get(key)
@@ -177,12 +177,13 @@ class OccupancyGrid:
         self._room[key] = (out, buf, r, c)
         return out
 
-    def _roomy(self, key: str | int, shape: tuple[int, int], dtype) -> np.ndarray:
+    def _roomy(self, key: str | int | tuple[str, int], shape: tuple[int, int], dtype) -> np.ndarray:
         """Zeros of `shape`, on a grid with room a view into a new buffer with room on each side (`_room`): the
         buffer holds MAX_CELLS (the most a grid may have; counted in fine cells, level k's are 4^k), its room on a
         side the map has grown on four times that on another (it grows on where it grew; a rebuilt grid's, the sides
         of the grid it replaces)."""
-        cells = shape[0] * shape[1] * (1 << 2 * key if isinstance(key, int) else 1)
+        level = key if isinstance(key, int) else key[1] if isinstance(key, tuple) else 0  # ("vectors", k): level k's
+        cells = shape[0] * shape[1] * (1 << 2 * level)
         share = np.zeros(4)
         if self.room and cells >= _ROOM_MIN_CELLS:
             # (1 + x (w_b + w_t)) (1 + x (w_l + w_r)) = MAX_CELLS / cells, for x
@@ -228,14 +229,19 @@ class OccupancyGrid:
             f = 1 << k
             own = (-(-shape[0] // f), -(-shape[1] // f))
             moved = self._view_moved(k, fld.field, own, bottom // f, left // f)
-            # a level with surface vectors is stamped anew too (its vectors are not kept in a buffer with room)
-            if moved is None or bottom % f or left % f or fld.vectors is not None:
+            vectors = None if fld.vectors is None else self._view_moved(("vectors", k), fld.vectors, own,
+                                                                        bottom // f, left // f)
+            if moved is None or bottom % f or left % f or (fld.vectors is not None and vectors is None):
                 if moved is None:
                     moved = self._roomy(k, own, fld.field.dtype)
                 elif old is not None:  # the same buffer, about where the content was (its pages already mapped)
                     r0, c0, r1, c1 = _reach_box(old, f, fld.field.shape)
                     fld.field[r0:r1, c0:c1] = 0.0
-                vectors = None if fld.vectors is None else np.zeros(own, np.complex64)
+                if fld.vectors is not None and vectors is None:
+                    vectors = self._roomy(("vectors", k), own, np.complex64)
+                elif vectors is not None and old is not None:
+                    r0, c0, r1, c1 = _reach_box(old, f, fld.vectors.shape)
+                    fld.vectors[r0:r1, c0:c1] = 0.0
                 new = self._fields[k] = LikelihoodField(moved, fld.cell, self.origin, known, f, vectors)
                 if self._content is not None:
                     occupied = self._occupied_cells() if occupied is None else occupied
@@ -244,14 +250,14 @@ class OccupancyGrid:
                     else:
                         _stamp_surface(new.field, vectors, *occupied, *_surface_points(self.sums, *occupied), f)
                 continue
-            new = self._fields[k] = LikelihoodField(moved, fld.cell, self.origin, known, f)
+            new = self._fields[k] = LikelihoodField(moved, fld.cell, self.origin, known, f, vectors)
             if old is None:
                 continue
             (r0, c0, r1, c1), b1, a1 = self._content, bottom + rows, left + cols
             for box in ((bottom, c0, bottom + 1, c1), (b1 - 1, c0, b1, c1), (r0, left, r1, left + 1),
                         (r0, a1 - 1, r1, a1)):  # the old border where the box meets it
                 if box[0] < box[2] and box[1] < box[3]:
-                    new.refresh(self.logodds, *box, f)
+                    new.refresh(self.logodds, *box, f, self.sums)
 
     def _occupied_cells(self) -> tuple[np.ndarray, np.ndarray]:
         """Rows and columns of the occupied cells (all in the content box)."""
@@ -363,6 +369,8 @@ class OccupancyGrid:
         if self._dirty == "all":  # the fields are recomputed in full anyway
             return
         cells = np.concatenate(flipped)
+        if within is not None:  # a hit moves its cell's surface point, occupied or not: the fields change there too
+            cells = np.concatenate([cells, hit_cells])
         if len(cells):
             rows, cols = np.divmod(cells, width)
             self._dirty = _union(self._dirty, (r0 + rows.min(), c0 + cols.min(), r0 + rows.max() + 1,
@@ -399,7 +407,9 @@ class OccupancyGrid:
             rows, cols = self.shape
             own = [(-(-rows // (1 << k)), -(-cols // (1 << k))) for k in range(levels)]
             self._fields = [LikelihoodField(self._roomy(k, own[k], float), self.resolution * (1 << k), self.origin,
-                                            self._known, 1 << k, None if self.sums is None else np.zeros(own[k], np.complex64))
+                                            self._known, 1 << k,
+                                            None if self.sums is None else self._roomy(("vectors", k), own[k],
+                                                                                       np.complex64))
                             for k in range(levels)]
         if self._fields is None or len(self._fields) != levels or self._dirty == "all":
             self._known = self.known()
@@ -627,7 +637,7 @@ def _stamp_surface(field: np.ndarray, vectors: np.ndarray, i: np.ndarray, j: np.
     flat, stride = _flat(field)
     t = ti * stride + tj
     np.maximum.at(flat, t, value)  # where disks overlap, the nearest point's
-    nearest = value == flat[t]
+    nearest = (value == flat[t]) & (value > 0.0)
     flat, stride = _flat(vectors)
     flat[ti[nearest] * stride + tj[nearest]] = v[nearest]
 
