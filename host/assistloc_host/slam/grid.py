@@ -588,11 +588,17 @@ def _surface_points(sums: list[np.ndarray], i: np.ndarray, j: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Of the cells (rows i, columns j): the mean offset (x, y) of their hits from the cell's lower-left corner, in
     cells, and the hits' count, from the grid's sums (a cell without hits, say from a loaded map: its centre, 1)."""
-    sx, sy, n = ((lambda flat, stride: flat[i * stride + j].astype(float))(*_flat(a)) for a in sums)
+    sx, sy, n = (_at(a, i, j).astype(float) for a in sums)
     none = n == 0.0
     n[none] = 1.0
     sx[none] = sy[none] = 0.5 * n[none]
     return sx / n, sy / n, n
+
+
+def _at(a: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """a[i, j] of a 2-D array with contiguous rows, by flat index (a view into a grown grid's buffer included)."""
+    flat, stride = _flat(a)
+    return flat[i * stride + j]
 
 
 _TENT = np.r_[np.exp(-0.5 * np.arange(4.0) ** 2), 0.0, 0.0]  # at whole cells; 0 from the reach on
