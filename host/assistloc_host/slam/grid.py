@@ -39,7 +39,7 @@ class OccupancyGrid:
     def __init__(self, resolution: float = 0.05, size_m: float = 10.0, center: tuple[float, float] = (0.0, 0.0),
                  p_free: float = 0.4, p_occ: float = 0.9, clamp: float = 3.5, room: bool = False,
                  surface_max_gap: float = 0.25, surface_follow_gap: float | None = None,
-                 range_sigma: tuple[float, float] = (0.002, 0.005)) -> None:
+                 range_sigma: tuple[float, float] = (0.002, 0.005), subcell: bool = False) -> None:
         if resolution <= 0:
             raise ValueError(f"resolution must be > 0, got {resolution}")
         self.resolution = float(resolution)
@@ -51,6 +51,10 @@ class OccupancyGrid:
         n = int(math.ceil(size_m / resolution))
         self.origin = np.array([center[0] - n * resolution / 2, center[1] - n * resolution / 2])
         self.logodds = np.zeros((n, n), dtype=np.float32)
+        # With `subcell`, where in its cell each cell's surface lies: per cell the sums of its hits' offsets from the
+        # cell's lower-left corner (in cells) and their count (_SUMS), restarted when the cell turns free; the fields
+        # then measure d to that mean point instead of the cell's centre (_stamp_surface).
+        self.sums: list[np.ndarray] | None = [np.zeros((n, n), np.float32) for _ in _SUMS] if subcell else None
         self.l_free = _logit(p_free)
         self.l_occ = _logit(p_occ)
         self.clamp = clamp
@@ -67,17 +71,20 @@ class OccupancyGrid:
         # outside it (the fields beyond their reach around it): a growth copies that box, not the grid.
         self._content: tuple[int, int, int, int] | None = None
         self.room = room
-        # What a growth left: per array ("logodds", "known", field level k), (the array, its buffer, its first row
-        # and column in it); the buffer is zero outside the array.
-        self._room: dict[str | int, tuple[np.ndarray, np.ndarray, int, int]] = {}
+        # What a growth left: per array ("logodds", "known", the sums, field level k, level k's ("vectors", k)),
+        # (the array, its buffer, its first row and column in it); the buffer is zero outside the array.
+        self._room: dict[str | int | tuple[str, int], tuple[np.ndarray, np.ndarray, int, int]] = {}
         self._grown = (False, False, False, False)  # the sides (bottom, left, top, right) the map has grown on
 
     def empty_like(self) -> "OccupancyGrid":
         """An unobserved grid over the same cells (a rebuild that need not grow step by step)."""
         g = OccupancyGrid(self.resolution, size_m=self.resolution, room=self.room, surface_max_gap=self.surface_max_gap,
-                          surface_follow_gap=self.surface_follow_gap, range_sigma=self.range_sigma)
+                          surface_follow_gap=self.surface_follow_gap, range_sigma=self.range_sigma,
+                          subcell=self.sums is not None)
         g._grown = self._grown  # the map grows on where it grew
         g.logodds = g._roomy("logodds", self.shape, self.logodds.dtype)  # with room: its first growths move a view
+        if g.sums is not None:
+            g.sums = [g._roomy(key, self.shape, np.float32) for key in _SUMS]
         g.origin = self.origin.copy()
         g.l_free, g.l_occ, g.clamp = self.l_free, self.l_occ, self.clamp
         return g
@@ -136,6 +143,8 @@ class OccupancyGrid:
         shape = (rows + bottom + top, cols + left + right)
         self._grown = tuple(a or n > 0 for a, n in zip(self._grown, (bottom, left, top, right)))
         self.logodds = self._moved("logodds", self.logodds, shape, bottom, left, self._content)
+        if self.sums is not None:  # offsets from their own cell's corner: a growth by whole cells keeps them
+            self.sums = [self._moved(key, a, shape, bottom, left, self._content) for key, a in zip(_SUMS, self.sums)]
         self.origin = self.origin - np.array([left * res, bottom * res])
         self.version += 1
         self._grow_fields(bottom, left, rows, cols)
@@ -154,7 +163,7 @@ class OccupancyGrid:
             out[r0 + dr:r1 + dr, c0 + dc:c1 + dc] = a[r0:r1, c0:c1]
         return out
 
-    def _view_moved(self, key: str | int, a: np.ndarray, shape: tuple[int, int], dr: int, dc: int
+    def _view_moved(self, key: str | int | tuple[str, int], a: np.ndarray, shape: tuple[int, int], dr: int, dc: int
                     ) -> np.ndarray | None:
         """_moved's view of the buffer a growth left for a, if a is that view and the buffer holds the new extent."""
         room = self._room.get(key)
@@ -168,12 +177,13 @@ class OccupancyGrid:
         self._room[key] = (out, buf, r, c)
         return out
 
-    def _roomy(self, key: str | int, shape: tuple[int, int], dtype) -> np.ndarray:
+    def _roomy(self, key: str | int | tuple[str, int], shape: tuple[int, int], dtype) -> np.ndarray:
         """Zeros of `shape`, on a grid with room a view into a new buffer with room on each side (`_room`): the
         buffer holds MAX_CELLS (the most a grid may have; counted in fine cells, level k's are 4^k), its room on a
         side the map has grown on four times that on another (it grows on where it grew; a rebuilt grid's, the sides
         of the grid it replaces)."""
-        cells = shape[0] * shape[1] * (1 << 2 * key if isinstance(key, int) else 1)
+        level = key if isinstance(key, int) else key[1] if isinstance(key, tuple) else 0  # ("vectors", k): level k's
+        cells = shape[0] * shape[1] * (1 << 2 * level)
         share = np.zeros(4)
         if self.room and cells >= _ROOM_MIN_CELLS:
             # (1 + x (w_b + w_t)) (1 + x (w_l + w_r)) = MAX_CELLS / cells, for x
@@ -219,25 +229,35 @@ class OccupancyGrid:
             f = 1 << k
             own = (-(-shape[0] // f), -(-shape[1] // f))
             moved = self._view_moved(k, fld.field, own, bottom // f, left // f)
-            if moved is None or bottom % f or left % f:
+            vectors = None if fld.vectors is None else self._view_moved(("vectors", k), fld.vectors, own,
+                                                                        bottom // f, left // f)
+            if moved is None or bottom % f or left % f or (fld.vectors is not None and vectors is None):
                 if moved is None:
                     moved = self._roomy(k, own, fld.field.dtype)
                 elif old is not None:  # the same buffer, about where the content was (its pages already mapped)
                     r0, c0, r1, c1 = _reach_box(old, f, fld.field.shape)
                     fld.field[r0:r1, c0:c1] = 0.0
-                new = self._fields[k] = LikelihoodField(moved, fld.cell, self.origin, known, f)
+                if fld.vectors is not None and vectors is None:
+                    vectors = self._roomy(("vectors", k), own, np.complex64)
+                elif vectors is not None and old is not None:
+                    r0, c0, r1, c1 = _reach_box(old, f, fld.vectors.shape)
+                    fld.vectors[r0:r1, c0:c1] = 0.0
+                new = self._fields[k] = LikelihoodField(moved, fld.cell, self.origin, known, f, vectors)
                 if self._content is not None:
                     occupied = self._occupied_cells() if occupied is None else occupied
-                    _stamp(new.field, *occupied, f)
+                    if vectors is None:
+                        _stamp(new.field, *occupied, f)
+                    else:
+                        _stamp_surface(new.field, vectors, *occupied, *_surface_points(self.sums, *occupied), f)
                 continue
-            new = self._fields[k] = LikelihoodField(moved, fld.cell, self.origin, known, f)
+            new = self._fields[k] = LikelihoodField(moved, fld.cell, self.origin, known, f, vectors)
             if old is None:
                 continue
             (r0, c0, r1, c1), b1, a1 = self._content, bottom + rows, left + cols
             for box in ((bottom, c0, bottom + 1, c1), (b1 - 1, c0, b1, c1), (r0, left, r1, left + 1),
                         (r0, a1 - 1, r1, a1)):  # the old border where the box meets it
                 if box[0] < box[2] and box[1] < box[3]:
-                    new.refresh(self.logodds, *box, f)
+                    new.refresh(self.logodds, *box, f, self.sums)
 
     def _occupied_cells(self) -> tuple[np.ndarray, np.ndarray]:
         """Rows and columns of the occupied cells (all in the content box)."""
@@ -295,6 +315,8 @@ class OccupancyGrid:
             hits, d, length, counts, self.surface_follow_gap, self.range_sigma)
         fill, fills = _surface_fill(hits, counts, res, self.surface_max_gap, also)
         hit_cells, fill_cells = self.cell_of(hits), self.cell_of(fill)
+        if self.sums is not None:  # where in its cell each hit and fill sample lies (cells)
+            hit_at = np.concatenate([(hits - self.origin) / res - hit_cells, (fill - self.origin) / res - fill_cells])
         ray_end, sample_end, fill_end = np.cumsum(counts), np.cumsum(samples), np.cumsum(fills)
         k = 0
         while k < len(todo):
@@ -306,14 +328,18 @@ class OccupancyGrid:
             s0 = 0
             for j in range(k, m):
                 s1 = s0 + samples[j]
+                within = None if self.sums is None else np.concatenate(
+                    [hit_at[ray_end[j] - counts[j]:ray_end[j]],
+                     hit_at[len(hits) + fill_end[j] - fills[j]:len(hits) + fill_end[j]]])
                 self._update_cells(fx[s0:s1], fy[s0:s1],
                                    np.concatenate([hit_cells[ray_end[j] - counts[j]:ray_end[j]],
-                                                   fill_cells[fill_end[j] - fills[j]:fill_end[j]]]))
+                                                   fill_cells[fill_end[j] - fills[j]:fill_end[j]]]), within)
                 s0 = s1
             k = m
 
-    def _update_cells(self, fx: np.ndarray, fy: np.ndarray, hc: np.ndarray) -> None:
-        """One scan's update: free cells (fx, fy; overwritten), hit cells hc (N, 2) as (col, row)."""
+    def _update_cells(self, fx: np.ndarray, fy: np.ndarray, hc: np.ndarray, within: np.ndarray | None = None) -> None:
+        """One scan's update: free cells (fx, fy; overwritten), hit cells hc (N, 2) as (col, row), the hits' offsets
+        in their cells `within` (N, 2; with sums)."""
         # Work in the scan's window only; each cell gets at most one update per scan and a hit wins over a pass.
         (hc0, hr0), (hc1, hr1) = hc.min(axis=0), hc.max(axis=0)
         c0, r0 = fx.min(initial=hc0), fy.min(initial=hr0)
@@ -335,16 +361,39 @@ class OccupancyGrid:
         flipped = [_add_clamped(flat, np.flatnonzero(mask), width, full_width,
                                 r0 * full_width + c0, value, self.clamp)
                    for mask, value in ((free, self.l_free), (hit, self.l_occ))]
+        if within is not None:
+            self._add_sums(hc, within, flipped[0], r0, c0, width)
         self.version += 1
         self._seen = _union(self._seen, (r0, c0, r1, c1))
         self._content = _union(self._content, (r0, c0, r1, c1))
         if self._dirty == "all":  # the fields are recomputed in full anyway
             return
         cells = np.concatenate(flipped)
+        if within is not None:  # a hit moves its cell's surface point, occupied or not: the fields change there too
+            cells = np.concatenate([cells, hit_cells])
         if len(cells):
             rows, cols = np.divmod(cells, width)
             self._dirty = _union(self._dirty, (r0 + rows.min(), c0 + cols.min(), r0 + rows.max() + 1,
                                                c0 + cols.max() + 1))
+
+    def _add_sums(self, hc: np.ndarray, within: np.ndarray, freed: np.ndarray, r0: int, c0: int, width: int) -> None:
+        """Add the hits (cells hc as (col, row), offsets `within`) to their cells' sums; restart the sums of the cells
+        `freed` (window indices, the window's corner (r0, c0), `width` wide): what a cell held before it was seen
+        through was another surface (an obstacle that moved away)."""
+        fr, fc = np.divmod(freed, width)
+        at = (hc[:, 1] - r0) * width + (hc[:, 0] - c0)  # window indices; summed per cell (np.add.at: 3x slower)
+        order = np.argsort(at, kind="stable")
+        at = at[order]
+        first = np.flatnonzero(np.r_[True, at[1:] != at[:-1]])
+        cells = at[first]
+        adds = (np.add.reduceat(within[order, 0], first), np.add.reduceat(within[order, 1], first),
+                np.diff(np.r_[first, len(at)]))
+        freed_rc, cells_rc = (fr + r0, fc + c0), np.divmod(cells, width)
+        cells_rc = (cells_rc[0] + r0, cells_rc[1] + c0)
+        for a, add in zip(self.sums, adds):
+            flat, stride = _flat(a)
+            flat[freed_rc[0] * stride + freed_rc[1]] = 0.0
+            flat[cells_rc[0] * stride + cells_rc[1]] += add
 
     def likelihood_fields(self, levels: int = 3) -> list["LikelihoodField"]:
         """Matching maps, finest first: level k has cells 2^k times larger (max-pooled occupancy).
@@ -356,14 +405,28 @@ class OccupancyGrid:
         if self._fields is None and self._dirty != "all":  # blank so far: a fresh grid being rebuilt near the robot
             self._known = self._roomy("known", self.shape, bool)
             rows, cols = self.shape
-            self._fields = [LikelihoodField(self._roomy(k, (-(-rows // (1 << k)), -(-cols // (1 << k))), float),
-                                            self.resolution * (1 << k), self.origin, self._known, 1 << k)
+            own = [(-(-rows // (1 << k)), -(-cols // (1 << k))) for k in range(levels)]
+            self._fields = [LikelihoodField(self._roomy(k, own[k], float), self.resolution * (1 << k), self.origin,
+                                            self._known, 1 << k,
+                                            None if self.sums is None else self._roomy(("vectors", k), own[k],
+                                                                                       np.complex64))
                             for k in range(levels)]
         if self._fields is None or len(self._fields) != levels or self._dirty == "all":
             self._known = self.known()
             occ = self.occupied()
-            self._fields = [LikelihoodField.from_occupied(occ, self.resolution * (1 << k), self.origin, 1 << k,
-                                                          known=self._known) for k in range(levels)]
+            if self.sums is None:
+                self._fields = [LikelihoodField.from_occupied(occ, self.resolution * (1 << k), self.origin, 1 << k,
+                                                              known=self._known) for k in range(levels)]
+            else:
+                i, j = np.divmod(np.flatnonzero(occ), occ.shape[1])
+                at = _surface_points(self.sums, i, j)
+                self._fields = []
+                for k in range(levels):
+                    own = (-(-occ.shape[0] // (1 << k)), -(-occ.shape[1] // (1 << k)))
+                    fld = LikelihoodField(np.zeros(own), self.resolution * (1 << k), self.origin, self._known,
+                                          1 << k, np.zeros(own, np.complex64))
+                    _stamp_surface(fld.field, fld.vectors, i, j, *at, 1 << k)
+                    self._fields.append(fld)
         else:
             if self._seen is not None:
                 r0, c0, r1, c1 = self._seen
@@ -371,7 +434,7 @@ class OccupancyGrid:
             if self._dirty is not None:
                 r0, c0, r1, c1 = self._dirty
                 for k, fld in enumerate(self._fields):
-                    fld.refresh(self.logodds, r0, c0, r1, c1, 1 << k)
+                    fld.refresh(self.logodds, r0, c0, r1, c1, 1 << k, self.sums)
         self._dirty = self._seen = None
         return self._fields
 
@@ -518,6 +581,73 @@ def _stamp(field: np.ndarray, i: np.ndarray, j: np.ndarray, factor: int) -> None
         flat[ti[ok] * stride + tj[ok]] = value
 
 
+_SUMS = ("sum_x", "sum_y", "hits")  # OccupancyGrid.sums: the keys of their buffers (_roomy)
+
+
+def _surface_points(sums: list[np.ndarray], i: np.ndarray, j: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Of the cells (rows i, columns j): the mean offset (x, y) of their hits from the cell's lower-left corner, in
+    cells, and the hits' count, from the grid's sums (a cell without hits, say from a loaded map: its centre, 1)."""
+    sx, sy, n = (_at(a, i, j).astype(float) for a in sums)
+    none = n == 0.0
+    n[none] = 1.0
+    sx[none] = sy[none] = 0.5 * n[none]
+    return sx / n, sy / n, n
+
+
+def _at(a: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """a[i, j] of a 2-D array with contiguous rows, by flat index (a view into a grown grid's buffer included)."""
+    flat, stride = _flat(a)
+    return flat[i * stride + j]
+
+
+_TENT = np.r_[np.exp(-0.5 * np.arange(4.0) ** 2), 0.0, 0.0]  # at whole cells; 0 from the reach on
+
+
+def _tent(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The bilinear field's profile across a surface through its nodes: exp(-k²/2) at whole cells k of the distance
+    d (in cells), linear in between, 0 from 4 cells on; and its slope dM/dd."""
+    d = np.minimum(d, 4.5)
+    k = d.astype(np.int64)
+    t = _TENT
+    slope = t[k + 1] - t[k]
+    return t[k] + slope * (d - k), slope
+
+
+def _stamp_surface(field: np.ndarray, vectors: np.ndarray, i: np.ndarray, j: np.ndarray, ox: np.ndarray,
+                   oy: np.ndarray, n: np.ndarray, factor: int) -> None:
+    """_stamp with d the distance to the cells' surface points: the fine cells (i, j) whose hits lie at (ox, oy)
+    from their lower-left corners (in fine cells; n of them) pool into the level's cells (`factor` fine cells wide)
+    as the count-weighted mean; each of those writes M(d) (_tent) over its disk into `field` (zeros) where no
+    nearer point does, and into `vectors` the offset from the node (cell centre) to the point, x + iy in the level's
+    cells (sampled by LikelihoodField._surface_value)."""
+    if len(i) == 0:
+        return
+    rows, cols = field.shape
+    at = (i // factor) * cols + j // factor
+    order = np.argsort(at, kind="stable")
+    at, w = at[order], n[order]
+    first = np.flatnonzero(np.r_[True, at[1:] != at[:-1]])
+    wsum = np.add.reduceat(w, first) * factor
+    # the pooled point from its level cell's centre, in level cells; then the offset from each node of its disk
+    px = np.add.reduceat(w * (j[order] % factor + ox[order]), first) / wsum - 0.5
+    py = np.add.reduceat(w * (i[order] % factor + oy[order]), first) / wsum - 0.5
+    oi, oj = np.divmod(at[first], cols)
+    di, dj = _DISK[0], _DISK[1]
+    ti, tj = (oi[:, None] + di).ravel(), (oj[:, None] + dj).ravel()
+    v = ((px[:, None] - dj) + 1j * (py[:, None] - di)).ravel()
+    ok = (ti >= 0) & (tj >= 0) & (ti < rows) & (tj < cols)
+    if not ok.all():
+        ti, tj, v = ti[ok], tj[ok], v[ok]
+    value = _tent(np.abs(v))[0]
+    flat, stride = _flat(field)
+    t = ti * stride + tj
+    np.maximum.at(flat, t, value)  # where disks overlap, the nearest point's
+    nearest = (value == flat[t]) & (value > 0.0)
+    flat, stride = _flat(vectors)
+    flat[ti[nearest] * stride + tj[nearest]] = v[nearest]
+
+
 def _surface_fill(hits: np.ndarray, counts: np.ndarray, res: float, max_gap: float = 0.25,
                   also: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Samples on the segment from each hit to the next of its scan (scans of `counts` hits laid end to end) where
@@ -624,7 +754,7 @@ class LikelihoodField:
     """
 
     def __init__(self, field: np.ndarray, cell: float, origin, known: np.ndarray | None = None,
-                 factor: int = 1) -> None:
+                 factor: int = 1, vectors: np.ndarray | None = None) -> None:
         # sample() reads it by flat index: its rows must be contiguous (a view into a grown grid's buffer is)
         self.field = field if field.strides[1] == field.itemsize else np.ascontiguousarray(field)
         self._flat_field = _flat(self.field)
@@ -633,6 +763,10 @@ class LikelihoodField:
         self.known = known
         self._flat_known = None if known is None else _flat(known)
         self.known_cell = cell / factor
+        # Optional: per node the offset to its nearest surface point, x + iy in cells (_stamp_surface); with them the
+        # field is sampled from the interpolated offset (_surface_value), so a wall between nodes is found where it is.
+        self.vectors = vectors
+        self._flat_vectors = None if vectors is None else _flat(vectors)
 
     @classmethod
     def from_occupied(cls, occ: np.ndarray, cell: float, origin, factor: int = 1, known: np.ndarray | None = None):
@@ -641,8 +775,10 @@ class LikelihoodField:
             occ = _pool(occ, factor)
         return cls(_field_of(occ, cell), cell, origin, known, fine_factor)
 
-    def refresh(self, logodds: np.ndarray, r0: int, c0: int, r1: int, c1: int, factor: int) -> None:
-        """Recompute the field over the fine-cell box [r0:r1, c0:c1) and as far around it as the field reaches."""
+    def refresh(self, logodds: np.ndarray, r0: int, c0: int, r1: int, c1: int, factor: int,
+                sums: list[np.ndarray] | None = None) -> None:
+        """Recompute the field over the fine-cell box [r0:r1, c0:c1) and as far around it as the field reaches (with
+        vectors, from the grid's surface sums)."""
         reach = _REACH_SIGMAS + 1  # in own cells (sigma = one cell)
         rows, cols = self.field.shape
         a0, b0 = max(r0 // factor - reach, 0), max(c0 // factor - reach, 0)
@@ -650,6 +786,13 @@ class LikelihoodField:
         e0, f0 = max(a0 - reach, 0), max(b0 - reach, 0)
         e1, f1 = min(a1 + reach, rows), min(b1 + reach, cols)
         occ = logodds[e0 * factor:e1 * factor, f0 * factor:f1 * factor] > 0.0
+        if self.vectors is not None:
+            i, j = np.divmod(np.flatnonzero(occ), occ.shape[1])
+            ctx, vectors = np.zeros((e1 - e0, f1 - f0)), np.zeros((e1 - e0, f1 - f0), np.complex64)
+            _stamp_surface(ctx, vectors, i, j, *_surface_points(sums, i + e0 * factor, j + f0 * factor), factor)
+            self.field[a0:a1, b0:b1] = ctx[a0 - e0:a1 - e0, b0 - f0:b1 - f0]
+            self.vectors[a0:a1, b0:b1] = vectors[a0 - e0:a1 - e0, b0 - f0:b1 - f0]
+            return
         if factor > 1:
             occ = _pool(occ, factor)
         ctx = _field_of(occ, self.cell)
@@ -702,6 +845,10 @@ class LikelihoodField:
         at = i * stride + j  # flat index of the lower-left neighbour
         if not inside:
             at[~ok] = 0
+        if self.vectors is not None:
+            vi = i * self._flat_vectors[1] + j
+            if not inside:
+                vi[~ok] = 0
         m00, m01 = f[at], f[at + 1]
         at += stride
         m10, m11 = f[at], f[at + 1]
@@ -709,8 +856,30 @@ class LikelihoodField:
         val = gv * (gu * m00 + fu * m01) + fv * (gu * m10 + fu * m11)
         np.divide(gv * (m01 - m00) + fv * (m11 - m10), self.cell, out=gx)
         np.divide(gu * (m10 - m00) + fu * (m11 - m01), self.cell, out=gy)
+        if self.vectors is not None:
+            val = self._surface_value(vi, fu, fv, gu, gv, (m00 > 0) & (m01 > 0) & (m10 > 0) & (m11 > 0), val, gx, gy)
         if inside:
             return val
         gx[~ok] = 0.0
         gy[~ok] = 0.0
         return np.where(ok, val, 0.0)
+
+    def _surface_value(self, at: np.ndarray, fu: np.ndarray, fv: np.ndarray, gu: np.ndarray, gv: np.ndarray,
+                       near: np.ndarray, val: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+        """Where all four nodes around a point have a surface in reach (`near`): exp(-|v|²/2) of the bilinear v of
+        their offsets to it, and its gradient (into gx, gy); elsewhere (the field's fringe, under 0.14) val and the
+        gradient as they are. Interpolating the offset, not the value, is exact for a straight surface: the
+        offsets' bilinear blend is that from the point to its foot on the line, so M peaks on the surface itself,
+        not on the node nearest it (where the bilinear value would). M(d) is the tent through exp(-k²/2) at whole
+        cells k (_tent): across a surface through nodes, the bilinear field's own profile, so the scan information
+        (the slopes) is what it was; exp(-d²/2) itself is flat at its peak, where the information would vanish."""
+        flat, stride = self._flat_vectors
+        v00, v01, v10, v11 = flat[at], flat[at + 1], flat[at + stride], flat[at + stride + 1]
+        a = gv * (gu * v00 + fu * v01) + fv * (gu * v10 + fu * v11)
+        d = np.abs(a)
+        m, slope = _tent(d)
+        slope /= np.maximum(d, 1e-9) * self.cell  # dM/dd, and d(d)/du = Re(conj(a) da/du) / d
+        a = a.conj()
+        np.copyto(gx, slope * (a * (gv * (v01 - v00) + fv * (v11 - v10))).real, where=near)
+        np.copyto(gy, slope * (a * (gu * (v10 - v00) + fu * (v11 - v01))).real, where=near)
+        return np.where(near, m, val)
