@@ -43,7 +43,9 @@ exact error only behind an obstacle or in line of sight, or for one beacon (`PAR
 JSON adds `map_error_at_client` (`map_error`): each map's correction at the client's true receiver position against
 the exact error, per beacon, line of sight or shadow, distance to the lead's cells and 1 m square, with z = error over
 the stated sigma. `--amplitudes 0.25 0.5 0.75 1 1.25` replays the detour mean with its amplitude fitted
-(ranging.detour_mean.OPEN_AMPLITUDES; measured, not the default).
+(ranging.detour_mean.OPEN_AMPLITUDES; measured, not the default). `--per-obstacle` (replay, budget, zone) rebuilds the
+detour mean with each obstacle crossed passed on its own and the excesses added up (`FingerprintConfig.detour_per_obstacle`;
+off by default).
 
 Run: PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py capture warehouse-long 1 OUT.pkl \
          --max-sim-s 2400 [--no-occupancy]
@@ -190,6 +192,7 @@ def _rebuild(kind: type[CellGPMap], config, cells: dict) -> CellGPMap:
 
 
 AMPLITUDES = tuple(DETOUR_AMPLITUDES)  # the default solid obstacle; `--amplitudes ...` fits a share of its detour
+PER_OBSTACLE = False  # `--per-obstacle`: FingerprintConfig.detour_per_obstacle, the detours of the obstacles added up
 
 
 def detour_mean(d: dict, scenario, blur: int = BLUR_CELLS) -> DetourMean | None:
@@ -199,7 +202,7 @@ def detour_mean(d: dict, scenario, blur: int = BLUR_CELLS) -> DetourMean | None:
     data, resolution, origin = d["occupancy"]
     beacons = {str(b.id): (b.x, b.y, b.z) for b in scenario.beacons}
     return DetourMean(OccupancyMap(data, resolution, origin), beacons, d["receiver_offset"][2],
-                      d["range_config"].cell, blur=blur, amplitudes=AMPLITUDES)
+                      d["range_config"].cell, blur=blur, amplitudes=AMPLITUDES, per_obstacle=PER_OBSTACLE)
 
 
 def reference_error(data: dict, scenario) -> dict:
@@ -798,12 +801,18 @@ def main() -> None:
         p.add_argument("--amplitudes", nargs="*", type=float, default=None,
                        help="the detour mean's amplitudes the fit chooses from (default: ranging.detour_mean's, 1 "
                             "only, a solid obstacle)")
+        p.add_argument("--per-obstacle", action="store_true",
+                       help="the detour mean per obstacle crossed, added up (FingerprintConfig.detour_per_obstacle, "
+                            "DetourMean's per_obstacle; off by default)")
     args = ap.parse_args()
     if hasattr(args, "filter"):
         args.filter = dict(args.filter)
     if getattr(args, "amplitudes", None):
         global AMPLITUDES
         AMPLITUDES = tuple(args.amplitudes)
+    if getattr(args, "per_obstacle", False):
+        global PER_OBSTACLE
+        PER_OBSTACLE = True
     if getattr(args, "fine_magnetic_lengths", False):
         MagneticMap.prior_lengths = FINE_PRIOR_LENGTHS
     if getattr(args, "level_steps", False):

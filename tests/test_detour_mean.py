@@ -194,6 +194,41 @@ def test_the_mean_is_averaged_over_a_cell_each_side_and_its_spread_is_its_varian
     assert not m.values("1", pts, None).any() and not m.variances("1", pts, 0.0).any()  # the null: nothing
 
 
+ROW_END = (3.5, 2.0, 4.0, 3.5)  # a shelf row whose south end the ray y = 2.1 clips by 0.1 m
+ROW = (6.0, 0.5, 6.5, 3.5)  # the next row, crossed in its middle
+
+
+def test_per_obstacle_the_detours_of_a_clipped_row_end_and_the_next_row_add_up():
+    """A ray that clips one row's end and then crosses the next: per obstacle, round the end's corner (a few cm) plus
+    over the next row; the one path for both goes over both tops or round the hull of both rows, far longer."""
+    h = 2.5  # blocks the ray at both rows
+    alone = [DetourMean(grid(box), {"1": BEACON}, RECEIVER_Z).excess("1", 2.05, 2.05, h) for box in (ROW_END, ROW)]
+    assert 0.0 < alone[0] < 0.01 and alone[1] > 0.05  # the corner's few mm; over the row's top
+    both = grid(ROW_END, ROW)
+    added = DetourMean(both, {"1": BEACON}, RECEIVER_Z, per_obstacle=True)
+    assert added.excess("1", 2.05, 2.05, h) == pytest.approx(sum(alone), abs=1e-12)
+    assert len(added.geometry("1", 2.05, 2.05)) == 2  # one geometry per row, the clipped end first
+    assert added.geometry("1", 2.05, 2.05)[0][3] < added.geometry("1", 2.05, 2.05)[1][3]
+    one_path = DetourMean(both, {"1": BEACON}, RECEIVER_Z).excess("1", 2.05, 2.05, h)
+    assert one_path > sum(alone) + 0.2
+    # the mean the fit sees (blurred over the cells around) is the sum too, the cells' own sums averaged
+    pts = np.array([[2.1, 2.1], [2.5, 1.9]])
+    sums = sum(DetourMean(grid(box), {"1": BEACON}, RECEIVER_Z).values("1", pts, h) for box in (ROW_END, ROW))
+    assert np.abs(added.values("1", pts, h) - sums).max() < 1e-12
+
+
+@pytest.mark.parametrize("box", [WALL, PILLAR, (4.0, 1.0, 6.0, 1.5)])
+def test_per_obstacle_leaves_a_single_obstacle_unchanged(box):
+    occ = grid(box)
+    pts = np.array([[(ix + 0.5) * 0.2, (iy + 0.5) * 0.2] for ix in range(50) for iy in range(20)])
+    one, per = DetourMean(occ, BEACONS, RECEIVER_Z), DetourMean(occ, BEACONS, RECEIVER_Z, per_obstacle=True)
+    for b in BEACONS:
+        for h in (1.0, 2.5, 5.0):
+            assert np.array_equal(per.values(b, pts, h), one.values(b, pts, h))
+            assert np.array_equal(per.variances(b, pts, h), one.variances(b, pts, h))
+    assert np.count_nonzero(one.values("1", pts, 2.5)) > 20
+
+
 # --- the vectorised computation against a straightforward one ------------------------------------------------------
 SHELF = (4.0, 1.0, 6.0, 1.5)  # a shelf row, 2 m long, 0.5 m deep
 BEACONS = {"1": BEACON, "2": (1.0, 3.5, 2.8), "3": (5.0, 0.3, 4.0)}
@@ -340,27 +375,29 @@ def test_the_fitted_prior_and_every_correction_equal_those_of_the_cell_by_cell_m
     assert np.count_nonzero(got[:, 0] > 0.05) > 50
 
 
-def test_a_new_map_version_takes_over_the_paths_it_left_unchanged_and_recomputes_the_others(monkeypatch):
+@pytest.mark.parametrize("per_obstacle", [False, True])
+def test_a_new_map_version_takes_over_the_paths_it_left_unchanged_and_recomputes_the_others(monkeypatch,
+                                                                                             per_obstacle):
     old = grid(SHELF, PILLAR)
     # the pillar grows northward, away from where most segments cross it: their samples are the same, yet the path
     # round its hull is longer; and a pallet appears near the east wall; the shelf stays as it was
     new = grid(SHELF, (4.8, 1.8, 5.2, 2.9), (9.0, 3.0, 9.2, 3.2))
     pts = np.array([[(ix + 0.5) * 0.2, (iy + 0.5) * 0.2] for ix in range(50) for iy in range(20)])
-    first = DetourMean(old, BEACONS, RECEIVER_Z)
+    first = DetourMean(old, BEACONS, RECEIVER_Z, per_obstacle=per_obstacle)
     for b in BEACONS:
         first.values(b, pts, 5.0)
     calls = []
     around = DetourMean._around
     monkeypatch.setattr(DetourMean, "_around", lambda self, *a: calls.append(a) or around(self, *a))
-    same = DetourMean(old, BEACONS, RECEIVER_Z, previous=first)
+    same = DetourMean(old, BEACONS, RECEIVER_Z, previous=first, per_obstacle=per_obstacle)
     for b in BEACONS:
         assert np.array_equal(same.values(b, pts, 5.0), first.values(b, pts, 5.0))
     assert not calls  # nothing changed: no path around recomputed
-    taken = DetourMean(new, BEACONS, RECEIVER_Z, previous=same)
+    taken = DetourMean(new, BEACONS, RECEIVER_Z, previous=same, per_obstacle=per_obstacle)
     calls.clear()
     got = [(taken.values(b, pts, h), taken.variances(b, pts, h)) for b in BEACONS for h in (1.0, 2.5, 5.0)]
     recomputed = len(calls)
-    fresh = DetourMean(new, BEACONS, RECEIVER_Z)
+    fresh = DetourMean(new, BEACONS, RECEIVER_Z, per_obstacle=per_obstacle)
     calls.clear()
     want = [(fresh.values(b, pts, h), fresh.variances(b, pts, h)) for b in BEACONS for h in (1.0, 2.5, 5.0)]
     assert np.abs(np.array(got) - np.array(want)).max() < 1e-12

@@ -10,6 +10,7 @@ import pytest
 
 from assistloc_host.agent.config import AgentConfig
 from assistloc_host.agent.core import RobotAgent
+from assistloc_host.fingerprint.map import FingerprintConfig
 from assistloc_host.fleet import ReplicaSubscriber, TilePublisher
 from assistloc_host.fleet.mqtt import make_client
 from assistloc_host.fleet.occupancy_sharing import OccupancyChannel, OccupancyReplica, SharedOccupancy
@@ -223,6 +224,16 @@ def test_only_clients_plan_on_the_shared_map():
     client = RobotAgent(AgentConfig(robot_id="c", role="client", beacons=beacons))
     client.use_map(hall(BOX))
     assert client.navigator.costmap is not None
+
+
+def test_the_fingerprint_switch_makes_the_clients_detour_mean_per_obstacle():
+    beacons = BeaconTable([Beacon(1, 0.0, 0.0, 2.5), Beacon(2, 6.0, 0.0, 2.5), Beacon(3, 3.0, 4.0, 2.5)])
+    for on in (False, True):
+        client = RobotAgent(AgentConfig(robot_id="c", role="client", beacons=beacons,
+                                        fingerprint=FingerprintConfig(detour_per_obstacle=on)))
+        client.use_map(hall(BOX))
+        client.use_map(hall(BOX, Circle(1.0, 1.0, 0.2)))  # a new version, built on the one before
+        assert client.range_map.prior_mean.per_obstacle is on
 
 
 def test_plans_keep_the_preferred_margin_on_each_leg_where_the_map_leaves_room():

@@ -567,7 +567,8 @@ class RobotAgent:
         beacons = {str(k): (b.x, b.y, b.z) for k, b in self.cfg.beacons.items()}
         previous = self.range_map.prior_mean  # its paths are taken over where this version left them unchanged
         detour = DetourMean(occupancy, beacons, self.cfg.receiver_z, self.range_map.config.cell,
-                            previous=previous if isinstance(previous, DetourMean) else None)
+                            previous=previous if isinstance(previous, DetourMean) else None,
+                            per_obstacle=self.cfg.fingerprint.detour_per_obstacle)
         self.range_map.use_physical_mean(detour, refit=refit)
 
     def pose(self, t: float):

@@ -43,6 +43,10 @@ class FingerprintConfig:
     # 0.051 -> 0.056 m on seed 1; tm2 `client` 0.0310 -> 0.0331 m, wl1 `client` 0.0878 -> 0.0893 m
     # (docs/localization.md): mixed, so off by default.
     reference_optimised: bool = False
+    # The range map's physical mean (ranging.detour_mean.DetourMean, built by a client's `RobotAgent.use_map` from
+    # the lead's occupancy map) passes each obstacle a blocked ray crosses on its own and adds the excesses up
+    # (`per_obstacle`), not one path over or around all of them together. Off: see docs/localization.md.
+    detour_per_obstacle: bool = False
     key_by: str = "reference"      # cells keyed by the reference pose (looked up at a prior) or by the GoT fix
     kernel_sigma: float = 0.2      # interpolation kernel standard deviation
     kernel_radius: float = 0.6     # kernel truncation: no correction further than this from any visited cell

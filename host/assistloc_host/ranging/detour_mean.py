@@ -18,6 +18,12 @@ distance from p along the segment p->b projected on the floor:
   (connected occupied cells), either way round, lifted to 3-D as sqrt(L^2 + (z_b - z_r)^2) (the path climbs evenly
   along the unrolled side of a vertical obstacle); none when p or b lies inside that hull;
 - the mean is min(over, around) - |p b| when blocked, else 0.
+`per_obstacle` (off by default) passes each obstacle the segment crosses on its own, as the simulator does
+(`sim/got.py: nlos_detour`): per obstacle (connected occupied cells) its own s_1, s_2, the test whether it blocks,
+over its top and around its own hull, the shorter of the two, and the excesses of the obstacles added up. The one
+path over the first and last crossings, or around the hull of all of them together, takes a ray that clips one shelf
+row's end and then crosses the next row round both rows at once (warehouse-small: +0.81 m where the simulator has
++0.03 m, docs/localization.md).
 Cells off the occupancy grid and unknown cells block nothing. Per (beacon, lookup cell) the geometry is computed once
 at the cell's centre (the GP's own grid), so the mean is piecewise constant like the map's lookups. The geometry does
 not depend on H: the excess for every candidate height is computed from it at once, over arrays of cells and
@@ -55,6 +61,8 @@ AMPLITUDES = (1.0,)
 # at a position that far off is a wrong correction with a small variance
 BLUR_CELLS = 1
 _Geometry = tuple[float, float, float, float, float, float]  # (D, z_r, z_b, s_1, s_2, around excess 3-D)
+# one per obstacle crossed, in the order of their first crossings, with `per_obstacle`
+_Geometries = tuple[_Geometry, ...]
 
 
 class DetourMean:
@@ -63,11 +71,14 @@ class DetourMean:
 
     `previous`: the mean of the occupancy map's last version; each path geometry it holds is taken over (its path
     around, the one costly part) where the new version changed no cell the segment samples and no cell of an
-    obstacle the segment crosses (the lead offers its map every 10 s while it maps; most of it stays the same)."""
+    obstacle the segment crosses (the lead offers its map every 10 s while it maps; most of it stays the same).
+    `per_obstacle`: each obstacle crossed passed on its own and the excesses added up (the module's docstring; off:
+    one path for all of them)."""
 
     def __init__(self, occupancy: OccupancyMap, beacons: Mapping[str, Sequence[float]], receiver_z: float,
                  cell: float = 0.2, heights: Sequence[float] = HEIGHTS, blur: int = BLUR_CELLS,
-                 previous: DetourMean | None = None, amplitudes: Sequence[float] = AMPLITUDES) -> None:
+                 previous: DetourMean | None = None, amplitudes: Sequence[float] = AMPLITUDES,
+                 per_obstacle: bool = False) -> None:
         if not (cell > 0 and math.isfinite(receiver_z)):
             raise ValueError(f"cell must be > 0 and receiver_z finite, got {cell}, {receiver_z}")
         self.occupancy = occupancy
@@ -77,6 +88,7 @@ class DetourMean:
         self.heights = tuple(float(h) for h in heights)
         self.amplitudes = tuple(float(a) for a in amplitudes)
         self.blur = int(blur)
+        self.per_obstacle = bool(per_obstacle)
         # beacon -> cell -> (mean, variance) of the averaged excess for every height of `heights`
         self._blurred: dict[str, dict[tuple[int, int], tuple[tuple[float, float], ...]]] = {}
         occupied = occupancy.data == OCCUPIED
@@ -91,7 +103,7 @@ class DetourMean:
             pts = np.concatenate([np.column_stack([ox + (cols + i) * res, oy + (rows + j) * res])
                                   for i in (0, 1) for j in (0, 1)])
             self._corners.append(_hull_points(pts))
-        self._geometry: dict[tuple[str, int, int], _Geometry | None] = {}
+        self._geometry: dict[tuple[str, int, int], _Geometry | _Geometries | None] = {}
         self._inherited = self._changes_since(previous) if previous is not None else None
 
     def clear_caches(self) -> None:
@@ -152,10 +164,12 @@ class DetourMean:
         """(mean, variance) of the excess over the (2 blur + 1)^2 cells around each cell, per height: (n, H, 2)."""
         k = self.blur
         block = [(dx, dy) for dx in range(-k, k + 1) for dy in range(-k, k + 1)]
-        g, valid = self._geometries(beacon, [(ix + dx, iy + dy) for ix, iy in keys for dx, dy in block])
+        cells = [(ix + dx, iy + dy) for ix, iy in keys for dx, dy in block]
+        g, valid, owner = self._geometries(beacon, cells)
         if not valid.any():  # the open floor: nothing in the way of any
             return np.zeros((len(keys), len(heights), 2))
-        v = _excess(g, valid, np.asarray(heights, float)).reshape(len(keys), len(block), len(heights))
+        v = self._summed(_excess(g, valid, np.asarray(heights, float)), owner, len(cells))
+        v = v.reshape(len(keys), len(block), len(heights))
         mean = v.sum(axis=1) / len(block)
         spread = v - mean[:, None, :]
         return np.stack([mean, (spread * spread).sum(axis=1) / len(block)], axis=-1)
@@ -163,24 +177,43 @@ class DetourMean:
     def excess(self, beacon: str, x: float, y: float, height: float) -> float:
         """Shortest path over or around obstacles `height` m high minus the straight path, at (x, y)'s cell."""
         key = (math.floor(x / self.cell), math.floor(y / self.cell))
-        return float(_excess(*self._geometries(beacon, [key]), np.array([float(height)]))[0, 0])
+        g, valid, owner = self._geometries(beacon, [key])
+        return float(self._summed(_excess(g, valid, np.array([float(height)])), owner, 1)[0, 0])
 
-    def geometry(self, beacon: str, x: float, y: float) -> _Geometry | None:
-        """The height-free part of the path at the centre of (x, y)'s cell, cached; None where nothing is in the
-        way."""
+    def _summed(self, v: np.ndarray, owner: np.ndarray, n: int) -> np.ndarray:
+        """The excess (n, H) of each cell from its rows' (`_geometries`): with `per_obstacle` the sum over the
+        obstacles its segment crosses, else its one row."""
+        if not self.per_obstacle:
+            return v
+        out = np.zeros((n, v.shape[1]))
+        np.add.at(out, owner, v)
+        return out
+
+    def geometry(self, beacon: str, x: float, y: float) -> _Geometry | _Geometries | None:
+        """The height-free part of the path at the centre of (x, y)'s cell, cached (with `per_obstacle`, one per
+        obstacle crossed); None where nothing is in the way."""
         key = (math.floor(x / self.cell), math.floor(y / self.cell))
         self._geometries(beacon, [key])
         return self._geometry[(beacon, *key)]
 
-    def _geometries(self, beacon: str, cells: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
-        """The cells' geometries as rows (D, z_r, z_b, s_1, s_2, around) and whether each has one (the others' rows
-        are placeholders), the missing ones computed together."""
+    def _geometries(self, beacon: str, cells: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The cells' geometries as rows (D, z_r, z_b, s_1, s_2, around), whether each row has one (the others are
+        placeholders) and the cell each row is of (with `per_obstacle` a row per obstacle crossed, else one per
+        cell), the missing ones computed together."""
         missing = list(dict.fromkeys(c for c in cells if (beacon, *c) not in self._geometry))
         if missing:
             self._compute(beacon, missing)
         geo = [self._geometry[(beacon, *c)] for c in cells]
-        valid = np.array([g is not None for g in geo], bool)
-        return np.array([_NO_PATH if g is None else g for g in geo], float).reshape(len(cells), 6), valid
+        if self.per_obstacle:
+            parts = [(_NO_PATH,) if g is None else g for g in geo]
+            owner = np.repeat(np.arange(len(cells)), [len(p) for p in parts])
+            geo = [r for p in parts for r in p]
+            valid = np.array([r is not _NO_PATH for r in geo], bool)
+        else:
+            owner = np.arange(len(cells))
+            valid = np.array([g is not None for g in geo], bool)
+            geo = [_NO_PATH if g is None else g for g in geo]
+        return np.array(geo, float).reshape(len(geo), 6), valid, owner
 
     def _compute(self, beacon: str, cells: list[tuple[int, int]]) -> None:
         """The geometries of these cells' centres: the floor segments of all of them sampled at once."""
@@ -212,15 +245,25 @@ class DetourMean:
             r, q = rows[at], cols[at]
             (cx, cy), dist = centres[i], ds[i]
             around = self._taken_over(beacon, ix, iy, rows[lo:hi], cols[lo:hi], inside[lo:hi], r, q)
-            if around is None:
-                around = self._around(cx, cy, bx, by, set(self._labels[r, q].tolist()), dist, bz - zr)
-            self._geometry[(beacon, ix, iy)] = (dist, zr, bz, float(s[at[0]]), float(s[at[-1]]), around)
+            labels = self._labels[r, q]
+            if not self.per_obstacle:
+                if around is None:
+                    around = self._around(cx, cy, bx, by, set(labels.tolist()), dist, bz - zr)
+                self._geometry[(beacon, ix, iy)] = (dist, zr, bz, float(s[at[0]]), float(s[at[-1]]), around)
+                continue
+            parts = []
+            for k, lab in enumerate(dict.fromkeys(labels.tolist())):  # in the order the segment meets them
+                mine = at[labels == lab]
+                own = self._around(cx, cy, bx, by, {lab}, dist, bz - zr) if around is None else around[k]
+                parts.append((dist, zr, bz, float(s[mine[0]]), float(s[mine[-1]]), own))
+            self._geometry[(beacon, ix, iy)] = tuple(parts)
 
     def _changes_since(self, previous: DetourMean) -> tuple | None:
         """What `_taken_over` needs of the previous map: its geometries, its obstacles, the cells that changed and
         the obstacles (old and new) holding one; None if the two cannot be compared (another frame or grid)."""
         om, old = self.occupancy, previous.occupancy
         if (previous.beacons != self.beacons or previous.receiver_z != self.receiver_z or previous.cell != self.cell
+                or previous.per_obstacle != self.per_obstacle
                 or old.resolution != om.resolution or tuple(old.origin) != tuple(om.origin)
                 or old.shape[0] > om.shape[0] or old.shape[1] > om.shape[1]):
             return None
@@ -233,9 +276,10 @@ class DetourMean:
                 set(self._labels[changed & self._occupied].tolist()))
 
     def _taken_over(self, beacon: str, ix: int, iy: int, rows: np.ndarray, cols: np.ndarray, inside: np.ndarray,
-                    hit_rows: np.ndarray, hit_cols: np.ndarray) -> float | None:
+                    hit_rows: np.ndarray, hit_cols: np.ndarray) -> float | tuple[float, ...] | None:
         """The previous map's path around for this cell's segment if it still holds (the same cells sampled, the
-        obstacles crossed the same in both maps); None: compute it."""
+        obstacles crossed the same in both maps: with `per_obstacle` the same ones met in the same order, so their
+        paths around, one each, still hold in order); None: compute it."""
         inherited = self._inherited  # read once: clear_caches may drop it on another thread
         if inherited is None:
             return None
@@ -246,7 +290,7 @@ class DetourMean:
         if not old_tainted.isdisjoint(old_labels[hit_rows, hit_cols].tolist()) \
                 or not new_tainted.isdisjoint(self._labels[hit_rows, hit_cols].tolist()):
             return None
-        return g[5]
+        return tuple(part[5] for part in g) if self.per_obstacle else g[5]
 
     def _around(self, px: float, py: float, bx: float, by: float, labels: set[int], d: float, dz: float) -> float:
         """3-D excess of the shortest floor path around the hull of these obstacles; inf if p or b is inside it."""
