@@ -45,7 +45,9 @@ class FingerprintConfig:
     reference_optimised: bool = False
     # The range map's physical mean (ranging.detour_mean.DetourMean, built by a client's `RobotAgent.use_map` from
     # the lead's occupancy map) passes each obstacle a blocked ray crosses on its own and adds the excesses up
-    # (`per_obstacle`), not one path over or around all of them together. Off: see docs/localization.md.
+    # (`per_obstacle`), not one path over or around all of them together. End to end warehouse-small seeds 1-5 better
+    # on 7 of 10 clients (ws5 `client` 0.603 -> 0.170 m), ws4 `client2` 0.114 -> 0.154 m, warehouse-long seed 2 both
+    # worse (`client2` 0.1515 -> 0.1770 m), thesis-maze equal (docs/localization.md): mixed, so off by default.
     detour_per_obstacle: bool = False
     key_by: str = "reference"      # cells keyed by the reference pose (looked up at a prior) or by the GoT fix
     kernel_sigma: float = 0.2      # interpolation kernel standard deviation

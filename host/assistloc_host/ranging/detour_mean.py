@@ -18,12 +18,13 @@ distance from p along the segment p->b projected on the floor:
   (connected occupied cells), either way round, lifted to 3-D as sqrt(L^2 + (z_b - z_r)^2) (the path climbs evenly
   along the unrolled side of a vertical obstacle); none when p or b lies inside that hull;
 - the mean is min(over, around) - |p b| when blocked, else 0.
-`per_obstacle` (off by default) passes each obstacle the segment crosses on its own, as the simulator does
-(`sim/got.py: nlos_detour`): per obstacle (connected occupied cells) its own s_1, s_2, the test whether it blocks,
-over its top and around its own hull, the shorter of the two, and the excesses of the obstacles added up. The one
-path over the first and last crossings, or around the hull of all of them together, takes a ray that clips one shelf
-row's end and then crosses the next row round both rows at once (warehouse-small: +0.81 m where the simulator has
-+0.03 m, docs/localization.md).
+`per_obstacle` (off by default) passes each obstacle the segment crosses on its own, as multiple-edge diffraction
+is approximated (Epstein-Peterson: each obstacle between its neighbours, the losses added): per obstacle (connected
+occupied cells) its own s_1, s_2, the test whether it blocks, over its top and around its own hull, the shorter of
+the two, each against the straight ray, and the excesses of the obstacles added up. The one path over the first and
+last crossings, or around the hull of all of them together, sends a ray that clips one shelf row's end and then
+crosses the next row over both rows from the first edge (warehouse-small: +0.81 m against the simulator's +0.04 m;
+docs/localization.md, "The detour mean per obstacle crossed").
 Cells off the occupancy grid and unknown cells block nothing. Per (beacon, lookup cell) the geometry is computed once
 at the cell's centre (the GP's own grid), so the mean is piecewise constant like the map's lookups. The geometry does
 not depend on H: the excess for every candidate height is computed from it at once, over arrays of cells and
