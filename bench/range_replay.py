@@ -45,7 +45,8 @@ the exact error, per beacon, line of sight or shadow, distance to the lead's cel
 the stated sigma. `--amplitudes 0.25 0.5 0.75 1 1.25` replays the detour mean with its amplitude fitted
 (ranging.detour_mean.OPEN_AMPLITUDES; measured, not the default). `--per-obstacle` (replay, budget, zone) rebuilds the
 detour mean with each obstacle crossed passed on its own and the excesses added up (`FingerprintConfig.detour_per_obstacle`;
-off by default).
+off by default). `--detour-variance` (replay, budget, zone) adds the detour mean's part the lead's cells do not observe to
+the range map's variance (`FingerprintConfig.detour_variance`, `RangeErrorMapConfig.detour_variance`; off by default).
 
 Run: PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py capture warehouse-long 1 OUT.pkl \
          --max-sim-s 2400 [--no-occupancy]
@@ -804,6 +805,9 @@ def main() -> None:
         p.add_argument("--per-obstacle", action="store_true",
                        help="the detour mean per obstacle crossed, added up (FingerprintConfig.detour_per_obstacle, "
                             "DetourMean's per_obstacle; off by default)")
+        p.add_argument("--detour-variance", action="store_true",
+                       help="the detour mean's part the lead's cells do not observe as the range map's variance "
+                            "(FingerprintConfig.detour_variance, RangeErrorMapConfig's; off by default)")
     args = ap.parse_args()
     if hasattr(args, "filter"):
         args.filter = dict(args.filter)
@@ -823,6 +827,9 @@ def main() -> None:
     with open(args.capture, "rb") as fh:
         data = pickle.load(fh)
     scenario = load_scenario(data["scenario"])
+    if getattr(args, "detour_variance", False):  # every client's range map as its agent configures it with the option
+        for d in data["robots"].values():
+            d["range_config"] = dataclasses.replace(d["range_config"], detour_variance=True)
     out = {}
     if args.cmd == "zone":
         for rid in data["robots"]:

@@ -12,7 +12,7 @@ import pytest
 from assistloc_host.nav.occupancy import OccupancyMap
 from assistloc_host.nav.occupancy_codec import decode_occupancy, encode_occupancy
 from assistloc_host.ranging.detour_mean import OPEN_AMPLITUDES, DetourMean
-from assistloc_host.ranging.error_map import CellSums, RangeErrorMap
+from assistloc_host.ranging.error_map import CellSums, RangeErrorMap, RangeErrorMapConfig
 
 RES = 0.05
 BEACON = (8.1, 2.1, 3.0)  # x, y, height above the floor
@@ -364,7 +364,7 @@ def test_the_fitted_prior_and_every_correction_equal_those_of_the_cell_by_cell_m
     assert {b: h[3] for b, h in fast.hyper.items()} == {b: h[3] for b, h in slow.hyper.items()}
     assert {h[3][0] for h in fast.hyper.values()} == {2.5}
     for b in BEACONS:
-        (tf, vf, lf, _, sf), (ts, vs, ls, _, ss) = fast.hyper[b], slow.hyper[b]
+        (tf, vf, lf, _, sf, _), (ts, vs, ls, _, ss, _) = fast.hyper[b], slow.hyper[b]
         assert (vf, lf) == (vs, ls) and np.abs(np.subtract(tf, ts)).max() < 1e-12
         assert (sf is None) == (ss is None) and (sf is None or abs(sf.delta - ss.delta) < 1e-12)
     pts = [(x, y) for x in np.linspace(0.1, 9.9, 25) for y in np.linspace(0.1, 3.9, 9)]
@@ -404,3 +404,66 @@ def test_a_new_map_version_takes_over_the_paths_it_left_unchanged_and_recomputes
     assert 0 < recomputed < 0.5 * len(calls)  # most taken over, those the change reaches recomputed
     changed = [b for b in BEACONS if np.abs(fresh.values(b, pts, 5.0) - first.values(b, pts, 5.0)).max() > 0.01]
     assert changed  # and the change did move the mean
+
+
+def wall_maps(amplitude: float) -> tuple[DetourMean, dict[bool, RangeErrorMap]]:
+    """A 2.5 m wall over the north half whose detour the sound takes `amplitude` of, the lead's pings west of x =
+    2.3 m only: the maps without and with `RangeErrorMapConfig.detour_variance`."""
+    occ = grid((5.0, 2.0, 5.05, 4.0))
+    m = DetourMean(occ, {"1": BEACON}, RECEIVER_Z)
+    maps = {}
+    for on in (False, True):
+        emap = RangeErrorMap(RangeErrorMapConfig(detour_variance=on), prior_mean=DetourMean(occ, {"1": BEACON},
+                                                                                            RECEIVER_Z))
+        survey(emap, lambda x, y: amplitude * m.excess("1", x, y, 2.5) + 0.02, xs=np.arange(0.3, 2.4, 0.2))
+        emap.fit_prior()
+        maps[on] = emap
+    return m, maps
+
+
+BEHIND = [(x, y) for x in (3.9, 4.3, 4.7) for y in (2.7, 3.1, 3.5)]  # 1.6-2.4 m east of the lead's last cells
+LEAD_LINE = [(x, y) for x in np.arange(0.3, 2.4, 0.2) for y in (0.3, 0.7, 1.1)]  # mapped, in line of sight
+SHADOWED_LEAD_LINE = [(x, y) for x in np.arange(0.7, 2.0, 0.2) for y in (2.7, 3.1)]  # mapped, in the shadow
+
+
+def test_the_detour_variance_covers_the_detour_behind_a_wall_the_lead_did_not_map_behind():
+    """Half the solid wall's detour: the fit takes no height (the solid wall's mean fits worse than none), so the map
+    carries what the lead's cells saw of the detour, 0.1-0.3 m short of it behind the wall at a stated 0.02 m (z
+    1.2-11). With the option the wall's detour for every height the cells leave possible, weighted by its
+    probability, is the variance there: each error within 1.5 sigma, sigma at least 0.3 of the 2.5 m wall's excess.
+    On the lead's line the variance stays about the GP's, and the means do not change anywhere."""
+    m, maps = wall_maps(0.5)
+    off, on = maps[False], maps[True]
+    assert off.hyper["1"][3] is None and off.hyper["1"][5] is None
+    assert on.hyper["1"][3] is None and on.hyper["1"][5]
+    truth = {p: 0.5 * m.excess("1", *p, 2.5) + 0.02 for p in BEHIND}
+    z_off = [abs(truth[p] - off.correction("1", *p)[0]) / math.sqrt(off.correction("1", *p)[1]) for p in BEHIND]
+    assert sum(z > 3.0 for z in z_off) >= 6
+    for p in BEHIND:
+        mean, var, _ = on.correction("1", *p)
+        assert mean == off.correction("1", *p)[0]
+        assert abs(truth[p] - mean) <= 1.5 * math.sqrt(var)
+        assert math.sqrt(var) >= 0.3 * m.excess("1", *p, 2.5)
+    for p in LEAD_LINE:
+        assert on.correction("1", *p)[0] == off.correction("1", *p)[0]
+        assert on.correction("1", *p)[1] <= 1.1 * off.correction("1", *p)[1]
+    # mapped cells in the shadow: the cells observe the detour there, so the variance grows far less than behind
+    # the wall (the part the GP's smoothing of the cells misses of it, not the detour itself)
+    for p in SHADOWED_LEAD_LINE:
+        assert m.excess("1", *p, 2.5) > 0.03
+        assert on.correction("1", *p)[1] <= 2.5 * off.correction("1", *p)[1]
+
+
+def test_the_detour_variance_of_a_fitted_detour_is_the_share_its_error_is_on_the_lead_cells():
+    """The fit takes the wall: the solid wall's own detour in the cells leaves no residual that grows with it, so
+    the option adds nothing; 0.7 of it leaves 0.3 of the detour as the residual, and behind the wall the variance
+    grows by a share of the detour's unobserved part."""
+    _, exact = wall_maps(1.0)
+    assert exact[True].hyper["1"][3] is not None and exact[True].hyper["1"][5][0][1] == 0.0
+    pts = BEHIND + LEAD_LINE
+    assert [exact[True].correction("1", *p) for p in pts] == [exact[False].correction("1", *p) for p in pts]
+    _, open_wall = wall_maps(0.7)
+    (param, share), = open_wall[True].hyper["1"][5]
+    assert param == open_wall[True].hyper["1"][3] and 0.01 < share < 0.3 ** 2 * 1.5
+    assert all(open_wall[True].correction("1", *p)[1] > 1.1 * open_wall[False].correction("1", *p)[1]
+               for p in BEHIND)

@@ -236,6 +236,14 @@ def test_the_fingerprint_switch_makes_the_clients_detour_mean_per_obstacle():
         assert client.range_map.prior_mean.per_obstacle is on
 
 
+def test_the_fingerprint_switch_gives_the_clients_range_map_the_detour_variance():
+    beacons = BeaconTable([Beacon(1, 0.0, 0.0, 2.5), Beacon(2, 6.0, 0.0, 2.5), Beacon(3, 3.0, 4.0, 2.5)])
+    for on in (False, True):
+        client = RobotAgent(AgentConfig(robot_id="c", role="client", beacons=beacons,
+                                        fingerprint=FingerprintConfig(detour_variance=on)))
+        assert client.range_map.config.detour_variance is on
+
+
 def test_plans_keep_the_preferred_margin_on_each_leg_where_the_map_leaves_room():
     """A pillar in open floor, then a 0.8 m door: the first leg keeps the extra 0.3 m from the pillar, the door leg
     (too narrow for it) falls back to the plain inflation; with no preferred margin the first leg hugs the pillar."""

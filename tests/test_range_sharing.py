@@ -148,7 +148,7 @@ def test_background_refit_leaves_the_map_usable_and_puts_in_the_same_prior(tmp_p
     assert replica.flush(background=True) == 0
     lead_map.fit_prior()
     assert replica.map.hyper.keys() == lead_map.hyper.keys()
-    for b, ((c, a, s), var, ell, physical, _) in lead_map.hyper.items():   # equal up to the order cells are summed in
+    for b, ((c, a, s), var, ell, physical, _, _) in lead_map.hyper.items():   # equal up to the order cells are summed in
         assert [*replica.map.hyper[b][0], *replica.map.hyper[b][1:3]] == pytest.approx([c, a, s, var, ell], rel=1e-9)
         assert replica.map.hyper[b][3] is physical is None  # no occupancy map: no physical mean
     assert lookups(replica.map) == pytest.approx(lookups(lead_map), rel=1e-9, abs=1e-12)

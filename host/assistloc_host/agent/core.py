@@ -98,6 +98,8 @@ class RobotAgent:
         if cfg.fingerprint.reference_drift and math.isinf(self.range_map.config.max_pose_share):
             # a reference widened by the drift maps only the pings its slide leaves sure (RangeErrorMapConfig)
             self.range_map.config = replace(self.range_map.config, max_pose_share=1.0)
+        if cfg.fingerprint.detour_variance and not self.range_map.config.detour_variance:
+            self.range_map.config = replace(self.range_map.config, detour_variance=True)
         self.magnetic_map = magnetic_map if magnetic_map is not None else MagneticMap()
         self.role = cfg.role
         self.counters = AgentCounters()

@@ -49,6 +49,13 @@ class FingerprintConfig:
     # on 7 of 10 clients (ws5 `client` 0.603 -> 0.170 m), ws4 `client2` 0.114 -> 0.154 m, warehouse-long seed 2 both
     # worse (`client2` 0.1515 -> 0.1770 m), thesis-maze equal (docs/localization.md): mixed, so off by default.
     detour_per_obstacle: bool = False
+    # The detour mean's part the lead's cells of a beacon do not observe added to the range map's variance
+    # (RangeErrorMapConfig.detour_variance, which RobotAgent sets on its range map; docs/localization.md, "The
+    # range map's variance across obstacles the lead did not map behind"). With detour_per_obstacle, end to end
+    # warehouse-small seeds 1-5 better than main on 9 of 10 clients (median 0.184 -> 0.136 m), ws4 client2 0.114 ->
+    # 0.131 m; replays of warehouse-long seed 2 worse (client 0.127 -> 0.153 m against per obstacle alone): mixed,
+    # so off by default.
+    detour_variance: bool = False
     key_by: str = "reference"      # cells keyed by the reference pose (looked up at a prior) or by the GoT fix
     kernel_sigma: float = 0.2      # interpolation kernel standard deviation
     kernel_radius: float = 0.6     # kernel truncation: no correction further than this from any visited cell

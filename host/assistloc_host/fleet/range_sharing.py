@@ -132,7 +132,8 @@ class RangeErrorReplica:
             self._refit = False
         elif self._refit and self._fitter is None:
             # received cells are never changed in place, only replaced: a shallow copy is a snapshot
-            snapshot = type(self.map)(self.config, self.map.prior_mean)
+            # the map's own config: the agent may have set a switch on it since (`detour_variance`)
+            snapshot = type(self.map)(self.map.config, self.map.prior_mean)
             snapshot.cells = {b: dict(cs) for b, cs in self.map.cells.items()}
             self._fitter = threading.Thread(target=self._fit, args=(snapshot,), name="range-prior-fit", daemon=True)
             self._fitter.start()

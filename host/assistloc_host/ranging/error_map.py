@@ -39,6 +39,8 @@ TileKey = tuple[int, int]
 RangeTileKey = tuple[str, TileKey]  # (beacon, tile)
 MIN_NOISE_CELLS = 30  # cells holding repeat samples below which a channel's stated noise is taken as is
 MIN_FIT_CELLS = 5  # cells below which a channel's prior is not fitted (nor either level of a LevelStep)
+# a share of the detour variance under this is dropped (`CellGPMap._model`): under 1 mm for a detour of 1 m
+MIN_MODEL_SHARE = 1e-6
 
 
 class LevelStep:
@@ -146,6 +148,12 @@ class RangeErrorMapConfig(CellMapConfig):
     # reference is widened by the SLAM's drift (`FingerprintConfig.reference_drift`, which sets 1): measured mixed
     # (docs/localization.md), so not the default.
     max_pose_share: float = math.inf
+    # The detour mean's part the lead's cells do not observe, as variance (`CellGPMap._model`): where the obstacle
+    # model predicts a detour the map's cells of that beacon do not show (behind a shelf row the lead drove the other
+    # side of), the map's error is the detour's change from what they saw, which no GP variance fitted along the
+    # lead's line bounds (docs/localization.md, "The range map's variance across obstacles the lead did not map
+    # behind"). Off: measured mixed.
+    detour_variance: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -216,8 +224,10 @@ class CellGPMap:
         self.last_rejected = ""  # why the last sample was refused
         self._prior_var = config.prior_sigma ** 2
         # beacon -> (trend (c, a, b): mean c + a x + b y, prior variance, length scale, the physical mean's parameter
-        # or None, a LevelStep or None) from fit_prior(); others use the configuration around a zero mean
-        self.hyper: dict[str, tuple[tuple[float, float, float], float, float, object, LevelStep | None]] = {}
+        # or None, a LevelStep or None, the physical model's unobserved variance as (parameter, share) pairs or None)
+        # from fit_prior(); others use the configuration around a zero mean
+        self.hyper: dict[str, tuple[tuple[float, float, float], float, float, object, LevelStep | None,
+                                    tuple[tuple[object, float], ...] | None]] = {}
         self._noise_scales: dict[str, float] = {}  # channel -> noise_scale, until the channel's cells change
         self._uncovered: dict[tuple[str, int, int], tuple[float, float]] = {}  # _prior_lookup's cache
         self._reference_grids: dict[TileKey, np.ndarray | None] = {}  # reference_cov's, per tile, until cells change
@@ -305,9 +315,25 @@ class CellGPMap:
         ell = max([self.config.length_scale] + [h[2] for h in self.hyper.values()])
         return math.ceil(self.config.support * ell / self.config.cell)
 
-    def _prior(self, beacon: str) -> tuple[tuple[float, float, float], float, float, object, LevelStep | None]:
-        """(mean trend, prior variance, length scale, physical mean's parameter, level step) of a beacon's GP."""
-        return self.hyper.get(beacon, ((0.0, 0.0, 0.0), self._prior_var, self.config.length_scale, None, None))
+    def _prior(self, beacon: str) -> tuple[tuple[float, float, float], float, float, object, LevelStep | None,
+                                          tuple[tuple[object, float], ...] | None]:
+        """(mean trend, prior variance, length scale, physical mean's parameter, level step, the physical model's
+        unobserved variance as (parameter, share) pairs) of a beacon's GP."""
+        return self.hyper.get(beacon, ((0.0, 0.0, 0.0), self._prior_var, self.config.length_scale, None, None, None))
+
+    @property
+    def _model_variance(self) -> bool:
+        """Whether the fit gives the physical model's unobserved part as variance (`_model`; the range map's
+        `detour_variance`)."""
+        return False
+
+    def _unobserved(self, beacon: str, pts: np.ndarray) -> list[tuple[float, np.ndarray]]:
+        """The physical model's error at the points for each parameter its variance takes, with that parameter's
+        share (`_model`; none without one)."""
+        model = self._prior(beacon)[5]
+        if self.prior_mean is None or model is None:
+            return []
+        return [(share, self.prior_mean.values(beacon, pts, param)) for param, share in model]
 
     def _physical(self, beacon: str, pts: np.ndarray) -> np.ndarray:
         """The physical model's error at the points with its fitted parameter (0 without a model or a fit)."""
@@ -318,7 +344,7 @@ class CellGPMap:
 
     def _mean_var(self, beacon: str, pts: np.ndarray) -> np.ndarray:
         """The mean's own variance at the points: the physical model's and the level step's (0 without them)."""
-        _, _, _, param, step = self._prior(beacon)
+        _, _, _, param, step, _ = self._prior(beacon)
         out = np.zeros(len(pts))
         if self.prior_mean is not None and param is not None:
             out += self.prior_mean.variances(beacon, pts, param)
@@ -384,9 +410,12 @@ class CellGPMap:
         hit = self._uncovered.get(key)
         if hit is None:
             centre = np.array([[(ix + 0.5) * self.config.cell, (iy + 0.5) * self.config.cell]])
-            hit = self._uncovered[key] = (float(self._mean(beacon, centre)[0]),
-                                          self._prior(beacon)[1] + float(self._mean_var(beacon, centre)[0]),
-                                          bool(self._physical(beacon, centre)[0] != 0.0))
+            var = self._prior(beacon)[1] + float(self._mean_var(beacon, centre)[0])
+            detour = bool(self._physical(beacon, centre)[0] != 0.0)
+            for share, unseen in self._unobserved(beacon, centre):  # no cell observes it here: all of it unobserved
+                var += share * float(unseen[0]) ** 2
+                detour = detour or unseen[0] != 0.0
+            hit = self._uncovered[key] = (float(self._mean(beacon, centre)[0]), var, detour)
         return hit
 
     def clear_caches(self) -> None:
@@ -479,7 +508,22 @@ class CellGPMap:
         alpha_half = solve_triangular(chol, e, lower=True)
         mean = self._mean(beacon, query) + v.T @ alpha_half
         var = np.maximum(prior_var - np.sum(v * v, axis=0), 1e-12) + self._mean_var(beacon, query)
+        for share, unseen in self._unseen(beacon, data, query, chol, v):
+            var += share * unseen * unseen
         self._grids[tile] = (mean.tolist(), var.tolist())
+
+    def _unseen(self, beacon: str, data: np.ndarray, query: np.ndarray, chol: np.ndarray,
+                v: np.ndarray) -> list[tuple[float, np.ndarray]]:
+        """Per parameter of `_unobserved` (with its share), the physical model's error at the query points less
+        what the GP infers of it from its values at the data points, k_qd K^-1 e_d (K's Cholesky factor and v =
+        L^-1 k_dq given): the part of the model's field the cells do not observe (0 on the lead's line, the
+        detour's growth across a row the lead did not drive behind)."""
+        out = []
+        for (share, at_query), (_, at_data) in zip(self._unobserved(beacon, query), self._unobserved(beacon, data)):
+            if at_data.any():
+                at_query = at_query - v.T @ solve_triangular(chol, at_data, lower=True)
+            out.append((share, at_query))
+        return out
 
     def _cell_var(self, c: CellSums, scale: float = 1.0) -> float:
         """Variance of a cell's pooled error: from the stated weights times the channel's noise scale or, if
@@ -545,7 +589,7 @@ class CellGPMap:
                 fits[beacon] = self._fit_channel(beacon, cells, lengths, sigmas, max_cells, params)
             else:
                 out[beacon] = ((sum(c.we for c in cells.values()) / w, 0.0, 0.0), self._prior_var,
-                               self.config.length_scale, None, None)
+                               self.config.length_scale, None, None, None)
         if fits:
             n = sum(f[0] for f in fits.values())
             # the BIC's charge, 1/2 log n per free parameter the value adds
@@ -553,10 +597,44 @@ class CellGPMap:
             totals = [sum(f[1][i][0] for f in fits.values()) - occam[i] for i in range(len(params))]
             which = max(range(len(params)), key=lambda i: (totals[i], -i))  # ties: the simpler (earlier) value
             param = None if which == 0 else params[which]
+            model = (self._model(fits, params, totals, which) or None) \
+                if self._model_variance and len(params) > 1 else None
             for beacon, (_, table) in fits.items():
                 _, trend, var, ell, step = table[which]
-                out[beacon] = (trend, var, ell, param, step)
+                out[beacon] = (trend, var, ell, param, step, model)
         return out
+
+    def _model(self, fits: dict, params: list, totals: list[float], which: int) -> tuple[tuple[object, float], ...]:
+        """The physical model's unobserved variance, as (parameter, share) pairs. Where the fit took a parameter:
+        that one, and the share of the model's squared size its error is, fitted on the lead's cells: the cells'
+        squared residuals from the trend and the model less their own variance, regressed on the model's square
+        with an intercept per channel (the GP's own stationary variance; one slope for the map, as the parameter
+        is, in [0, 1]): how much larger a cell's residual is where the model predicts a larger detour. Where the fit
+        took the null, the map does not correct for a detour, so where its cells do not observe one, the detour of
+        each other parameter is the map's error with that parameter's probability (the BIC's, exp(total) over the
+        sum over every parameter and the null; under MIN_MODEL_SHARE dropped): the variance of the detour
+        averaged over the models the cells allow."""
+        if which == 0:
+            top = max(totals)
+            weights = np.exp(np.array(totals) - top)
+            weights /= weights.sum()
+            return tuple((p, float(w)) for p, w in zip(params[1:], weights[1:]) if w >= MIN_MODEL_SHARE)
+        param, num, den = params[which], 0.0, 0.0
+        for beacon, (_, table) in fits.items():
+            cells = self.cells[beacon]
+            xy = (np.array(list(cells), float) + 0.5) * self.config.cell
+            model = self.prior_mean.values(beacon, xy, param)
+            _, (c, a, b), _, _, step = table[which]
+            r = np.array([s.mean for s in cells.values()]) - c - a * xy[:, 0] - b * xy[:, 1] - model
+            if step is not None:
+                r -= step.values(xy)
+            scale = self.noise_scale(beacon)
+            y = r * r - np.array([self._cell_var(s, scale) for s in cells.values()])
+            x = model * model
+            x, y = x - x.mean(), y - y.mean()
+            num += float(x @ y)
+            den += float(x @ x)
+        return ((param, min(max(num / den, 0.0), 1.0) if den > 0.0 else 1.0),)
 
     def _free_parameters(self, param) -> int:
         count = getattr(self.prior_mean, "free_parameters", None)
@@ -694,6 +772,10 @@ class RangeErrorMap(CellGPMap):
     config: RangeErrorMapConfig
     config_class = RangeErrorMapConfig
 
+    @property
+    def _model_variance(self) -> bool:
+        return self.config.detour_variance
+
     def add(self, beacon: str, t: float, x: float, y: float, bx: float, by: float, measured: float,
             range_var: float, pose_cov: np.ndarray | None = None, dz: float = 0.0,
             reference_cov: np.ndarray | None = None) -> bool:
@@ -721,7 +803,8 @@ class RangeErrorMap(CellGPMap):
         detour there: the map's prior would only claim an error spread the filter's own bias state already carries,
         and weaken every range it is added to; and its fitted trend, carried from where the lead mapped to where it
         never did, is an extrapolation (a lead that refused the samples of half the floor fits it on the other
-        half). Where the physical mean predicts a detour, the prior (that mean, the trend, the prior variance)."""
+        half). Where the physical mean predicts a detour, the prior (that mean, the trend, the prior variance); with
+        `detour_variance` also where a height the fit gives a share predicts one, that share of it squared added."""
         got = self._cell_correction(beacon, math.floor(x / self.config.cell), math.floor(y / self.config.cell))
         return (0.0, 0.0, math.inf) if got is None else (got[0], got[1], self.residual_length(beacon))
 
@@ -735,7 +818,8 @@ class RangeErrorMap(CellGPMap):
         if g is not None:  # a cell of the channel within the prediction's reach (`covers`)
             i = (ix % n) * n + iy % n
             return g[0][i], g[1][i]
-        if self.prior_mean is None or self._prior(beacon)[3] is None:
+        prior = self._prior(beacon)
+        if self.prior_mean is None or (prior[3] is None and prior[5] is None):
             return None
         mean, var, detour = self._prior_lookup(beacon, ix, iy)
         return (mean, var) if detour else None
