@@ -89,6 +89,19 @@ class OccupancyGrid:
         g.l_free, g.l_occ, g.clamp = self.l_free, self.l_occ, self.clamp
         return g
 
+    def buffers(self) -> list[np.ndarray]:
+        """The arrays that own the grid's memory (the bases of its views), to be let go of one at a time."""
+        arrays = [self.logodds, self._known, *(self.sums or []), *(room[1] for room in self._room.values())]
+        for fld in self._fields or []:
+            arrays += [fld.field, fld.vectors]
+        roots = {}
+        for a in arrays:
+            while isinstance(a, np.ndarray) and isinstance(a.base, np.ndarray):
+                a = a.base
+            if isinstance(a, np.ndarray):
+                roots[id(a)] = a
+        return list(roots.values())
+
     @classmethod
     def from_logodds(cls, logodds: np.ndarray, resolution: float, origin) -> "OccupancyGrid":
         g = cls(resolution, size_m=resolution)
@@ -244,11 +257,14 @@ class OccupancyGrid:
                     fld.vectors[r0:r1, c0:c1] = 0.0
                 new = self._fields[k] = LikelihoodField(moved, fld.cell, self.origin, known, f, vectors)
                 if self._content is not None:
-                    occupied = self._occupied_cells() if occupied is None else occupied
+                    if occupied is None:
+                        occupied = self._occupied_cells()
+                        if self.sums is not None:  # with their surface points, once for all levels
+                            occupied = (*occupied, *_surface_points(self.sums, *occupied))
                     if vectors is None:
                         _stamp(new.field, *occupied, f)
                     else:
-                        _stamp_surface(new.field, vectors, *occupied, *_surface_points(self.sums, *occupied), f)
+                        _stamp_surface(new.field, vectors, *occupied, f)
                 continue
             new = self._fields[k] = LikelihoodField(moved, fld.cell, self.origin, known, f, vectors)
             if old is None:
@@ -362,38 +378,38 @@ class OccupancyGrid:
                                 r0 * full_width + c0, value, self.clamp)
                    for mask, value in ((free, self.l_free), (hit, self.l_occ))]
         if within is not None:
-            self._add_sums(hc, within, flipped[0], r0, c0, width)
+            self._add_sums(hit_cells, within, flipped[0], r0, c0, width)
         self.version += 1
         self._seen = _union(self._seen, (r0, c0, r1, c1))
         self._content = _union(self._content, (r0, c0, r1, c1))
         if self._dirty == "all":  # the fields are recomputed in full anyway
             return
         cells = np.concatenate(flipped)
-        if within is not None:  # a hit moves its cell's surface point, occupied or not: the fields change there too
-            cells = np.concatenate([cells, hit_cells])
         if len(cells):
             rows, cols = np.divmod(cells, width)
             self._dirty = _union(self._dirty, (r0 + rows.min(), c0 + cols.min(), r0 + rows.max() + 1,
                                                c0 + cols.max() + 1))
+        if within is not None:  # a hit moves its cell's surface point, occupied or not: the fields change there too
+            self._dirty = _union(self._dirty, (hr0, hc0, hr1 + 1, hc1 + 1))
 
-    def _add_sums(self, hc: np.ndarray, within: np.ndarray, freed: np.ndarray, r0: int, c0: int, width: int) -> None:
-        """Add the hits (cells hc as (col, row), offsets `within`) to their cells' sums; restart the sums of the cells
-        `freed` (window indices, the window's corner (r0, c0), `width` wide): what a cell held before it was seen
-        through was another surface (an obstacle that moved away)."""
-        fr, fc = np.divmod(freed, width)
-        at = (hc[:, 1] - r0) * width + (hc[:, 0] - c0)  # window indices; summed per cell (np.add.at: 3x slower)
-        order = np.argsort(at, kind="stable")
+    def _add_sums(self, at: np.ndarray, within: np.ndarray, freed: np.ndarray, r0: int, c0: int, width: int) -> None:
+        """Add the hits (cells `at`, window indices; offsets `within`) to their cells' sums; restart the sums of the
+        cells `freed` (window indices; the window's corner (r0, c0), `width` wide): what a cell held before it was
+        seen through was another surface (an obstacle that moved away)."""
+        order = np.argsort(at, kind="stable")  # summed per cell (np.add.at: 3x slower)
         at = at[order]
         first = np.flatnonzero(np.r_[True, at[1:] != at[:-1]])
         cells = at[first]
         adds = (np.add.reduceat(within[order, 0], first), np.add.reduceat(within[order, 1], first),
                 np.diff(np.r_[first, len(at)]))
-        freed_rc, cells_rc = (fr + r0, fc + c0), np.divmod(cells, width)
-        cells_rc = (cells_rc[0] + r0, cells_rc[1] + c0)
-        for a, add in zip(self.sums, adds):
-            flat, stride = _flat(a)
-            flat[freed_rc[0] * stride + freed_rc[1]] = 0.0
-            flat[cells_rc[0] * stride + cells_rc[1]] += add
+        flats = [_flat(a) for a in self.sums]
+        index = {}  # per row stride (the three arrays' are alike): the cells' flat indices
+        for (flat, stride), add in zip(flats, adds):
+            if stride not in index:
+                index[stride] = tuple((a // width + r0) * stride + a % width + c0 for a in (freed, cells))
+            freed_at, cells_at = index[stride]
+            flat[freed_at] = 0.0
+            flat[cells_at] += add
 
     def likelihood_fields(self, levels: int = 3) -> list["LikelihoodField"]:
         """Matching maps, finest first: level k has cells 2^k times larger (max-pooled occupancy).
@@ -411,6 +427,8 @@ class OccupancyGrid:
                                             None if self.sums is None else self._roomy(("vectors", k), own[k],
                                                                                        np.complex64))
                             for k in range(levels)]
+            for fld in self._fields:
+                fld.blank = fld.vectors is not None
         if self._fields is None or len(self._fields) != levels or self._dirty == "all":
             self._known = self.known()
             occ = self.occupied()
@@ -432,9 +450,15 @@ class OccupancyGrid:
                 r0, c0, r1, c1 = self._seen
                 self._known[r0:r1, c0:c1] = self.logodds[r0:r1, c0:c1] != 0.0
             if self._dirty is not None:
-                r0, c0, r1, c1 = self._dirty
+                cells = None
+                if self.sums is not None:  # the occupied cells of all levels' contexts at once
+                    reach = None
+                    for k, fld in enumerate(self._fields):
+                        e0, f0, e1, f1 = _refresh_boxes(self._dirty, 1 << k, fld.field.shape)[1]
+                        reach = _union(reach, (e0 << k, f0 << k, e1 << k, f1 << k))
+                    cells = _surface_cells(self.logodds, self.sums, reach)
                 for k, fld in enumerate(self._fields):
-                    fld.refresh(self.logodds, r0, c0, r1, c1, 1 << k, self.sums)
+                    fld.refresh(self.logodds, *self._dirty, 1 << k, self.sums, cells)
         self._dirty = self._seen = None
         return self._fields
 
@@ -584,6 +608,35 @@ def _stamp(field: np.ndarray, i: np.ndarray, j: np.ndarray, factor: int) -> None
 _SUMS = ("sum_x", "sum_y", "hits")  # OccupancyGrid.sums: the keys of their buffers (_roomy)
 
 
+def _refresh_boxes(box: tuple[int, int, int, int], factor: int, shape: tuple[int, int]
+                   ) -> tuple[tuple[int, int, int, int], tuple[int, int, int, int]]:
+    """Of a refresh of the fine-cell box (r0, c0, r1, c1) on a level of `shape` cells `factor` fine cells wide: the
+    level's cells it recomputes (the box's and as far around as the field reaches) and those that reach them, each
+    as (r0, c0, r1, c1) of the level."""
+    reach = _REACH_SIGMAS + 1  # in own cells (sigma = one cell)
+    rows, cols = shape
+    a0, b0 = max(box[0] // factor - reach, 0), max(box[1] // factor - reach, 0)
+    a1, b1 = min((box[2] - 1) // factor + 1 + reach, rows), min((box[3] - 1) // factor + 1 + reach, cols)
+    return (a0, b0, a1, b1), (max(a0 - reach, 0), max(b0 - reach, 0), min(a1 + reach, rows), min(b1 + reach, cols))
+
+
+def _surface_cells(logodds: np.ndarray, sums: list[np.ndarray], box: tuple[int, int, int, int],
+                   cells: tuple[np.ndarray, ...] | None = None) -> tuple[np.ndarray, ...]:
+    """The occupied fine cells (rows i, columns j) within box (r0, c0, r1, c1), in row-major order, and their
+    surface points (_surface_points): i, j, ox, oy, n; taken from `cells`, the same of a box holding this one, where
+    given."""
+    r0, c0, r1, c1 = box
+    if cells is None:
+        occ = logodds[r0:r1, c0:c1] > 0.0
+        i, j = np.divmod(np.flatnonzero(occ), occ.shape[1])
+        i += r0
+        j += c0
+        return i, j, *_surface_points(sums, i, j)
+    i, j = cells[0], cells[1]
+    inside = (i >= r0) & (j >= c0) & (i < r1) & (j < c1)
+    return cells if inside.all() else tuple(a[inside] for a in cells)
+
+
 def _surface_points(sums: list[np.ndarray], i: np.ndarray, j: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Of the cells (rows i, columns j): the mean offset (x, y) of their hits from the cell's lower-left corner, in
@@ -615,37 +668,66 @@ def _tent(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _stamp_surface(field: np.ndarray, vectors: np.ndarray, i: np.ndarray, j: np.ndarray, ox: np.ndarray,
-                   oy: np.ndarray, n: np.ndarray, factor: int) -> None:
+                   oy: np.ndarray, n: np.ndarray, factor: int, box: tuple[int, int, int, int] | None = None) -> None:
     """_stamp with d the distance to the cells' surface points: the fine cells (i, j) whose hits lie at (ox, oy)
     from their lower-left corners (in fine cells; n of them) pool into the level's cells (`factor` fine cells wide)
-    as the count-weighted mean; each of those writes M(d) (_tent) over its disk into `field` (zeros) where no
-    nearer point does, and into `vectors` the offset from the node (cell centre) to the point, x + iy in the level's
-    cells (sampled by LikelihoodField._surface_value)."""
+    as the count-weighted mean; each of those writes M(d) (_tent) over its disk into `field` where no nearer point
+    does, and into `vectors` the offset from the node (cell centre) to the point, x + iy in the level's cells
+    (sampled by LikelihoodField._surface_value). Only the nodes within `box` (r0, c0, r1, c1 of the level; None:
+    all) are written; there both arrays must be zeros.
+
+    Where points tie, the vector of the last in row-major order wins. The field's maxima are taken first over all
+    candidates, then each candidate that holds its node's maximum writes its vector, in order. The candidates are
+    formed in chunks of _CHUNK_SAMPLES (a level stamped anew has millions, whose temporaries then stay in cache)."""
     if len(i) == 0:
         return
     rows, cols = field.shape
     at = (i // factor) * cols + j // factor
-    order = np.argsort(at, kind="stable")
-    at, w = at[order], n[order]
+    if factor > 1 or (at[1:] < at[:-1]).any():  # occupied cells come in row-major order: at level 0 already sorted
+        order = np.argsort(at, kind="stable")
+        at, i, j, ox, oy, n = at[order], i[order], j[order], ox[order], oy[order], n[order]
     first = np.flatnonzero(np.r_[True, at[1:] != at[:-1]])
-    wsum = np.add.reduceat(w, first) * factor
-    # the pooled point from its level cell's centre, in level cells; then the offset from each node of its disk
-    px = np.add.reduceat(w * (j[order] % factor + ox[order]), first) / wsum - 0.5
-    py = np.add.reduceat(w * (i[order] % factor + oy[order]), first) / wsum - 0.5
+    wsum = np.add.reduceat(n, first) * factor
+    # the pooled point from its level cell's centre, in level cells
+    px = np.add.reduceat(n * (j % factor + ox), first) / wsum - 0.5
+    py = np.add.reduceat(n * (i % factor + oy), first) / wsum - 0.5
     oi, oj = np.divmod(at[first], cols)
-    di, dj = _DISK[0], _DISK[1]
-    ti, tj = (oi[:, None] + di).ravel(), (oj[:, None] + dj).ravel()
-    v = ((px[:, None] - dj) + 1j * (py[:, None] - di)).ravel()
-    ok = (ti >= 0) & (tj >= 0) & (ti < rows) & (tj < cols)
-    if not ok.all():
-        ti, tj, v = ti[ok], tj[ok], v[ok]
-    value = _tent(np.abs(v))[0]
     flat, stride = _flat(field)
-    t = ti * stride + tj
-    np.maximum.at(flat, t, value)  # where disks overlap, the nearest point's
-    nearest = (value == flat[t]) & (value > 0.0)
-    flat, stride = _flat(vectors)
-    flat[ti[nearest] * stride + tj[nearest]] = v[nearest]
+    vflat, vstride = _flat(vectors)
+    step = max(1, _CHUNK_SAMPLES // len(_DISK[0]))
+    chunks = [_disk_candidates(oi[a:a + step], oj[a:a + step], px[a:a + step], py[a:a + step],
+                               box or (0, 0, rows, cols), stride) for a in range(0, len(oi), step)]
+    for t, _, value in chunks:  # the maxima
+        np.maximum.at(flat, t, value)
+    for t, v, value in chunks:  # the vectors of the candidates that hold them
+        nearest = (value == flat[t]) & (value > 0.0)
+        t = t[nearest]
+        if vstride != stride:
+            t = (t // stride) * vstride + t % stride
+        vflat[t] = v[nearest]
+
+
+def _disk_candidates(oi: np.ndarray, oj: np.ndarray, px: np.ndarray, py: np.ndarray, box: tuple[int, int, int, int],
+                     stride: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Of points (px, py) from the centres of the level cells (oi, oj), over each one's disk (_DISK, point-major) and
+    within box (r0, c0, r1, c1): the nodes' flat indices (rows `stride` apart), the offsets from the nodes to the
+    point (x + iy, in cells) and M there (_tent)."""
+    di, dj = _DISK[0], _DISK[1]
+    r0, c0, r1, c1 = box
+    r = _REACH_SIGMAS
+    v = np.empty((len(oi), len(di)), complex)
+    np.subtract(px[:, None], dj, out=v.real)
+    np.subtract(py[:, None], di, out=v.imag)
+    t = (oi * stride + oj)[:, None] + (di * stride + dj)
+    edge = (oi < r0 + r) | (oj < c0 + r) | (oi >= r1 - r) | (oj >= c1 - r)  # only their disks can leave the box
+    if edge.any():
+        ti, tj = oi[edge, None] + di, oj[edge, None] + dj
+        ok = np.ones(t.shape, bool)
+        ok[edge] = (ti >= r0) & (tj >= c0) & (ti < r1) & (tj < c1)
+        t, v = t[ok], v[ok]
+    else:
+        t, v = t.ravel(), v.ravel()
+    return t, v, _tent(np.abs(v))[0]
 
 
 def _surface_fill(hits: np.ndarray, counts: np.ndarray, res: float, max_gap: float = 0.25,
@@ -767,6 +849,9 @@ class LikelihoodField:
         # field is sampled from the interpolated offset (_surface_value), so a wall between nodes is found where it is.
         self.vectors = vectors
         self._flat_vectors = None if vectors is None else _flat(vectors)
+        # zeros never stamped (a blank grid's new fields): the first refresh with vectors need not clear its nodes,
+        # so the pages that no surface reaches stay unmapped (a rebuilt map's fields are mostly empty space)
+        self.blank = False
 
     @classmethod
     def from_occupied(cls, occ: np.ndarray, cell: float, origin, factor: int = 1, known: np.ndarray | None = None):
@@ -776,23 +861,20 @@ class LikelihoodField:
         return cls(_field_of(occ, cell), cell, origin, known, fine_factor)
 
     def refresh(self, logodds: np.ndarray, r0: int, c0: int, r1: int, c1: int, factor: int,
-                sums: list[np.ndarray] | None = None) -> None:
+                sums: list[np.ndarray] | None = None, cells: tuple[np.ndarray, ...] | None = None) -> None:
         """Recompute the field over the fine-cell box [r0:r1, c0:c1) and as far around it as the field reaches (with
-        vectors, from the grid's surface sums)."""
-        reach = _REACH_SIGMAS + 1  # in own cells (sigma = one cell)
-        rows, cols = self.field.shape
-        a0, b0 = max(r0 // factor - reach, 0), max(c0 // factor - reach, 0)
-        a1, b1 = min((r1 - 1) // factor + 1 + reach, rows), min((c1 - 1) // factor + 1 + reach, cols)
-        e0, f0 = max(a0 - reach, 0), max(b0 - reach, 0)
-        e1, f1 = min(a1 + reach, rows), min(b1 + reach, cols)
-        occ = logodds[e0 * factor:e1 * factor, f0 * factor:f1 * factor] > 0.0
-        if self.vectors is not None:
-            i, j = np.divmod(np.flatnonzero(occ), occ.shape[1])
-            ctx, vectors = np.zeros((e1 - e0, f1 - f0)), np.zeros((e1 - e0, f1 - f0), np.complex64)
-            _stamp_surface(ctx, vectors, i, j, *_surface_points(sums, i + e0 * factor, j + f0 * factor), factor)
-            self.field[a0:a1, b0:b1] = ctx[a0 - e0:a1 - e0, b0 - f0:b1 - f0]
-            self.vectors[a0:a1, b0:b1] = vectors[a0 - e0:a1 - e0, b0 - f0:b1 - f0]
+        vectors, from the grid's surface sums; `cells`, _surface_cells of a box holding this refresh's context, if the
+        caller has them: one pass over the occupied cells for all levels)."""
+        (a0, b0, a1, b1), (e0, f0, e1, f1) = _refresh_boxes((r0, c0, r1, c1), factor, self.field.shape)
+        if self.vectors is not None:  # stamped in place, its nodes cleared first
+            cells = _surface_cells(logodds, sums, (e0 * factor, f0 * factor, e1 * factor, f1 * factor), cells)
+            if not self.blank:
+                self.field[a0:a1, b0:b1] = 0.0
+                self.vectors[a0:a1, b0:b1] = 0.0
+            self.blank = False
+            _stamp_surface(self.field, self.vectors, *cells, factor, (a0, b0, a1, b1))
             return
+        occ = logodds[e0 * factor:e1 * factor, f0 * factor:f1 * factor] > 0.0
         if factor > 1:
             occ = _pool(occ, factor)
         ctx = _field_of(occ, self.cell)
@@ -853,22 +935,35 @@ class LikelihoodField:
         at += stride
         m10, m11 = f[at], f[at + 1]
         gu, gv = 1 - fu, 1 - fv
-        val = gv * (gu * m00 + fu * m01) + fv * (gu * m10 + fu * m11)
-        np.divide(gv * (m01 - m00) + fv * (m11 - m10), self.cell, out=gx)
-        np.divide(gu * (m10 - m00) + fu * (m11 - m01), self.cell, out=gy)
-        if self.vectors is not None:
-            val = self._surface_value(vi, fu, fv, gu, gv, (m00 > 0) & (m01 > 0) & (m10 > 0) & (m11 > 0), val, gx, gy)
+        if self.vectors is None:
+            val = self._bilinear(fu, fv, gu, gv, m00, m01, m10, m11, gx, gy)
+        else:  # the bilinear value only where a node has no surface in reach (_surface_value)
+            val = self._surface_value(vi, fu, fv, gu, gv, gx, gy)
+            far = np.flatnonzero(~((m00 > 0) & (m01 > 0) & (m10 > 0) & (m11 > 0)))
+            if len(far):
+                fx, fy = np.empty(len(far)), np.empty(len(far))
+                val[far] = self._bilinear(fu[far], fv[far], gu[far], gv[far], m00[far], m01[far], m10[far], m11[far],
+                                          fx, fy)
+                gx[far], gy[far] = fx, fy
         if inside:
             return val
         gx[~ok] = 0.0
         gy[~ok] = 0.0
         return np.where(ok, val, 0.0)
 
+    def _bilinear(self, fu: np.ndarray, fv: np.ndarray, gu: np.ndarray, gv: np.ndarray, m00: np.ndarray,
+                  m01: np.ndarray, m10: np.ndarray, m11: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+        """The bilinear value of the nodes' values m around points at (fu, fv) of their cells (gu = 1 - fu,
+        gv = 1 - fv); its gradient into gx, gy."""
+        np.divide(gv * (m01 - m00) + fv * (m11 - m10), self.cell, out=gx)
+        np.divide(gu * (m10 - m00) + fu * (m11 - m01), self.cell, out=gy)
+        return gv * (gu * m00 + fu * m01) + fv * (gu * m10 + fu * m11)
+
     def _surface_value(self, at: np.ndarray, fu: np.ndarray, fv: np.ndarray, gu: np.ndarray, gv: np.ndarray,
-                       near: np.ndarray, val: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
-        """Where all four nodes around a point have a surface in reach (`near`): exp(-|v|²/2) of the bilinear v of
-        their offsets to it, and its gradient (into gx, gy); elsewhere (the field's fringe, under 0.14) val and the
-        gradient as they are. Interpolating the offset, not the value, is exact for a straight surface: the
+                       gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+        """exp(-|v|²/2) of the bilinear v of the four nodes' offsets to their surfaces, and its gradient (into gx,
+        gy); _sample takes it where all four have a surface in reach (elsewhere, on the field's fringe under 0.14,
+        the bilinear value). Interpolating the offset, not the value, is exact for a straight surface: the
         offsets' bilinear blend is that from the point to its foot on the line, so M peaks on the surface itself,
         not on the node nearest it (where the bilinear value would). M(d) is the tent through exp(-k²/2) at whole
         cells k (_tent): across a surface through nodes, the bilinear field's own profile, so the scan information
@@ -880,6 +975,6 @@ class LikelihoodField:
         m, slope = _tent(d)
         slope /= np.maximum(d, 1e-9) * self.cell  # dM/dd, and d(d)/du = Re(conj(a) da/du) / d
         a = a.conj()
-        np.copyto(gx, slope * (a * (gv * (v01 - v00) + fv * (v11 - v10))).real, where=near)
-        np.copyto(gy, slope * (a * (gu * (v10 - v00) + fu * (v11 - v01))).real, where=near)
-        return np.where(near, m, val)
+        np.multiply(slope, (a * (gv * (v01 - v00) + fv * (v11 - v10))).real, out=gx)
+        np.multiply(slope, (a * (gu * (v10 - v00) + fu * (v11 - v01))).real, out=gy)
+        return m

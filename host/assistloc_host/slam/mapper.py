@@ -312,6 +312,8 @@ class Slam:
         # The map matched in while a rebuilt one is held back (rebuild_check_offset): (grid, keyframe k's pose in
         # its frame, k)
         self._held: tuple[OccupancyGrid, np.ndarray, int] | None = None
+        # The buffers of the matching maps that rebuilds replaced, let go one a scan (_replace_grid)
+        self._retired: list[np.ndarray] = []
         self.rebuilds_held = 0  # rebuilt maps held back (rebuild_check_offset)
         self.rebuild_offsets: list[float] = []  # the check's offsets (m), one a rebuild
         self._resolve = False  # closures were added while a solve ran: solve again once it is applied
@@ -326,6 +328,8 @@ class Slam:
 
     def process(self, t: float, scan, odom_pose) -> SlamResult:
         cfg = self.config
+        if self._retired:
+            self._retired.pop()
         t = scan_time(t)
         odom_pose = np.asarray(odom_pose, float)
         self.odometry.add(t, odom_pose)
@@ -800,7 +804,7 @@ class Slam:
         robot carry whatever error the graph still has there, and matching against them pulls the estimate."""
         self.finish()
         self.rebuilds += 1
-        self._grid = self._grid.empty_like()
+        self._replace_grid(self._grid.empty_like())
         nodes = np.array(self.graph.nodes)
         dist = np.hypot(nodes[:, 0] - self.pose[0], nodes[:, 1] - self.pose[1])
         near = np.flatnonzero(dist <= self.config.rebuild_radius)
@@ -1249,10 +1253,17 @@ class Slam:
         if cfg.rebuild_check_offset is not None:
             self._held = None if self._rebuilt_agrees(grid, last) else held
             self.rebuilds_held += int(self._held is not None)
-        self._grid = grid
+        self._replace_grid(grid)
         self._pending = [k for k in range(len(g.nodes)) if k not in near]
         self._graph_version += 1
         self.rebuilds += 1
+
+    def _replace_grid(self, grid: OccupancyGrid) -> None:
+        """Match in `grid` from now on. The old map's memory is let go one buffer a scan (`_retired`; a buffer
+        someone else still holds, such as a held map's, stays): a large map's pages freed at once took 70-85 ms
+        of one scan (freiburg-campus with SlamConfig.subcell_surfaces, docs/slam.md)."""
+        self._retired += self._grid.buffers()
+        self._grid = grid
 
     def _held_view(self, k: int) -> tuple[OccupancyGrid, np.ndarray, int]:
         """The map matched in now (the held one, else the matching map) and keyframe k's node pose in its frame."""
@@ -1321,7 +1332,7 @@ class Slam:
             self.graph.optimize(10)
             self._solutions += 1
             self._graph_version += 1
-        self._grid = self._grid.empty_like()
+        self._replace_grid(self._grid.empty_like())
         self._pending = list(range(len(self.graph.nodes)))
         return passes
 
