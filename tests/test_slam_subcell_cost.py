@@ -1,5 +1,5 @@
 """The sub-cell surfaces' fields made cheaper without changing them (SlamConfig.subcell_surfaces): the stamp in
-chunks and within a box, the bilinear value only where it is used, a replaced map let go one buffer a scan."""
+chunks and within a box equals its definition, as does the sampling; a replaced map is let go one buffer a scan."""
 
 from __future__ import annotations
 

@@ -655,6 +655,7 @@ def _at(a: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
 
 
 _TENT = np.r_[np.exp(-0.5 * np.arange(4.0) ** 2), 0.0, 0.0]  # at whole cells; 0 from the reach on
+_TENT_SLOPE = _TENT[1:] - _TENT[:-1]  # from k to k + 1
 
 
 def _tent(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -662,9 +663,8 @@ def _tent(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     d (in cells), linear in between, 0 from 4 cells on; and its slope dM/dd."""
     d = np.minimum(d, 4.5)
     k = d.astype(np.int64)
-    t = _TENT
-    slope = t[k + 1] - t[k]
-    return t[k] + slope * (d - k), slope
+    slope = _TENT_SLOPE[k]
+    return _TENT[k] + slope * (d - k), slope
 
 
 def _stamp_surface(field: np.ndarray, vectors: np.ndarray, i: np.ndarray, j: np.ndarray, ox: np.ndarray,
@@ -935,35 +935,22 @@ class LikelihoodField:
         at += stride
         m10, m11 = f[at], f[at + 1]
         gu, gv = 1 - fu, 1 - fv
-        if self.vectors is None:
-            val = self._bilinear(fu, fv, gu, gv, m00, m01, m10, m11, gx, gy)
-        else:  # the bilinear value only where a node has no surface in reach (_surface_value)
-            val = self._surface_value(vi, fu, fv, gu, gv, gx, gy)
-            far = np.flatnonzero(~((m00 > 0) & (m01 > 0) & (m10 > 0) & (m11 > 0)))
-            if len(far):
-                fx, fy = np.empty(len(far)), np.empty(len(far))
-                val[far] = self._bilinear(fu[far], fv[far], gu[far], gv[far], m00[far], m01[far], m10[far], m11[far],
-                                          fx, fy)
-                gx[far], gy[far] = fx, fy
+        val = gv * (gu * m00 + fu * m01) + fv * (gu * m10 + fu * m11)
+        np.divide(gv * (m01 - m00) + fv * (m11 - m10), self.cell, out=gx)
+        np.divide(gu * (m10 - m00) + fu * (m11 - m01), self.cell, out=gy)
+        if self.vectors is not None:
+            val = self._surface_value(vi, fu, fv, gu, gv, (m00 > 0) & (m01 > 0) & (m10 > 0) & (m11 > 0), val, gx, gy)
         if inside:
             return val
         gx[~ok] = 0.0
         gy[~ok] = 0.0
         return np.where(ok, val, 0.0)
 
-    def _bilinear(self, fu: np.ndarray, fv: np.ndarray, gu: np.ndarray, gv: np.ndarray, m00: np.ndarray,
-                  m01: np.ndarray, m10: np.ndarray, m11: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
-        """The bilinear value of the nodes' values m around points at (fu, fv) of their cells (gu = 1 - fu,
-        gv = 1 - fv); its gradient into gx, gy."""
-        np.divide(gv * (m01 - m00) + fv * (m11 - m10), self.cell, out=gx)
-        np.divide(gu * (m10 - m00) + fu * (m11 - m01), self.cell, out=gy)
-        return gv * (gu * m00 + fu * m01) + fv * (gu * m10 + fu * m11)
-
     def _surface_value(self, at: np.ndarray, fu: np.ndarray, fv: np.ndarray, gu: np.ndarray, gv: np.ndarray,
-                       gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
-        """exp(-|v|²/2) of the bilinear v of the four nodes' offsets to their surfaces, and its gradient (into gx,
-        gy); _sample takes it where all four have a surface in reach (elsewhere, on the field's fringe under 0.14,
-        the bilinear value). Interpolating the offset, not the value, is exact for a straight surface: the
+                       near: np.ndarray, val: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+        """Where all four nodes around a point have a surface in reach (`near`): exp(-|v|²/2) of the bilinear v of
+        their offsets to it, and its gradient (into gx, gy); elsewhere (the field's fringe, under 0.14) val and the
+        gradient as they are. Interpolating the offset, not the value, is exact for a straight surface: the
         offsets' bilinear blend is that from the point to its foot on the line, so M peaks on the surface itself,
         not on the node nearest it (where the bilinear value would). M(d) is the tent through exp(-k²/2) at whole
         cells k (_tent): across a surface through nodes, the bilinear field's own profile, so the scan information
@@ -975,6 +962,6 @@ class LikelihoodField:
         m, slope = _tent(d)
         slope /= np.maximum(d, 1e-9) * self.cell  # dM/dd, and d(d)/du = Re(conj(a) da/du) / d
         a = a.conj()
-        np.multiply(slope, (a * (gv * (v01 - v00) + fv * (v11 - v10))).real, out=gx)
-        np.multiply(slope, (a * (gu * (v10 - v00) + fu * (v11 - v01))).real, out=gy)
-        return m
+        np.copyto(gx, slope * (a * (gv * (v01 - v00) + fv * (v11 - v10))).real, where=near)
+        np.copyto(gy, slope * (a * (gu * (v10 - v00) + fu * (v11 - v01))).real, where=near)
+        return np.where(near, m, val)
