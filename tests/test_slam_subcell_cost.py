@@ -90,25 +90,38 @@ def test_sampling_takes_the_surface_value_where_all_four_nodes_have_a_surface_an
         assert np.allclose(got, exp, rtol=1e-12, atol=1e-12)
 
 
-def test_a_replaced_map_is_let_go_one_buffer_a_scan() -> None:
-    """A rebuilt map replaces the matching map: the old map's buffers are not freed with it (that cost one scan
-    70-85 ms on freiburg-campus) but one on each scan after, until none is left."""
-    slam = Slam(SlamConfig(loop_closure=False))
-    for k, pose in enumerate(POSES[:3]):
-        slam.process(float(k), _scan(pose), pose)
+def _rebuild_on_next_scan(slam: Slam) -> None:
+    """A solve that ends where the graph is, its rebuilt map (every keyframe) applied on the next scan."""
     g = slam.graph
     g.start_solve()
     g._x = np.array(g.nodes)
     g._phases = []  # ended
     rebuilt = slam._grid.empty_like()
     slam._integrate_many(rebuilt, g._x, slam.keyframes)
-    slam._update = [rebuilt, [], set(range(3)), [0]]  # applied on the next scan
+    slam._update = [rebuilt, [], set(range(len(g.nodes))), [0]]
+
+
+def test_a_replaced_map_is_let_go_one_buffer_a_scan() -> None:
+    """A rebuilt map replaces the matching map: the old map's buffers are not freed with it (that cost one scan
+    60-90 ms on freiburg-campus) but one on each scan after, until none is left; a map replaced while an older one's
+    buffers still wait lets those go at once (at most one old map waits)."""
+    slam = Slam(SlamConfig(loop_closure=False))
+    for k, pose in enumerate(POSES[:3]):
+        slam.process(float(k), _scan(pose), pose)
+    _rebuild_on_next_scan(slam)
     refs = [weakref.ref(b) for b in slam._grid.buffers()]
     assert len(refs) >= 4  # log-odds, known mask, three levels
     slam.process(3.0, _scan(POSES[3]), POSES[3])
-    assert slam.rebuilds == 1 and slam._grid is rebuilt
+    assert slam.rebuilds == 1
     alive = [sum(r() is not None for r in refs)]
     for k in range(len(refs)):
         slam.process(4.0 + k, _scan(POSES[3]), POSES[3])
         alive.append(sum(r() is not None for r in refs))
     assert alive == list(range(len(refs), -1, -1))
+    _rebuild_on_next_scan(slam)
+    second = [weakref.ref(b) for b in slam._grid.buffers()]
+    slam.process(20.0, _scan(POSES[3]), POSES[3])
+    slam.process(21.0, _scan(POSES[3]), POSES[3])  # one of the second map's let go
+    _rebuild_on_next_scan(slam)
+    slam.process(22.0, _scan(POSES[3]), POSES[3])
+    assert slam.rebuilds == 3 and all(r() is None for r in second)

@@ -1260,9 +1260,10 @@ class Slam:
 
     def _replace_grid(self, grid: OccupancyGrid) -> None:
         """Match in `grid` from now on. The old map's memory is let go one buffer a scan (`_retired`; a buffer
-        someone else still holds, such as a held map's, stays): a large map's pages freed at once took 70-85 ms
-        of one scan (freiburg-campus with SlamConfig.subcell_surfaces, docs/slam.md)."""
-        self._retired += self._grid.buffers()
+        someone else still holds, such as a held map's, stays): a large map's pages freed at once took 60-90 ms
+        of one scan (freiburg-campus with SlamConfig.subcell_surfaces, docs/slam.md). What is left of the map
+        replaced before goes now, so at most one old map waits."""
+        self._retired = self._grid.buffers()
         self._grid = grid
 
     def _held_view(self, k: int) -> tuple[OccupancyGrid, np.ndarray, int]:
