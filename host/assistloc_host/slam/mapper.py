@@ -388,7 +388,8 @@ class Slam:
         c, s = math.cos(node[2] - anchor[2]), math.sin(node[2] - anchor[2])
         rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         return MatchResult(compose(node, relative(anchor, res.pose)), rot @ res.covariance @ rot.T, res.score,
-                           res.fallback, res.overlap, res.rejected, rot @ res.information @ rot.T)
+                           res.fallback, res.overlap, res.rejected, rot @ res.information @ rot.T,
+                           res.prediction_score, res.evidence)
 
     def _rebuilt_agrees(self, grid: OccupancyGrid, k: int) -> bool:
         """Keyframe k's own scan, matched in the rebuilt `grid` from k's node (no prior), lands within

@@ -3,7 +3,9 @@
 A match is judged on the points that land in known map space (its score) and on how many do (its overlap, a separate
 confidence): unseen space is not evidence against a pose. A result far from the odometry prediction must be backed by
 the scan's own information: the innovation is gated with a Mahalanobis test against the odometry increment's covariance
-plus the scan-only covariance (chi-square, 3 degrees of freedom).
+plus the scan-only covariance (chi-square, 3 degrees of freedom). Where the correlative search runs, the result also
+says what its window shows (WindowEvidence): whether one pose stands out there from every other (an option, off,
+keeps a poor match only where one does).
 """
 
 from __future__ import annotations
@@ -18,15 +20,35 @@ from assistloc_host.slam.grid import LikelihoodField
 
 
 @dataclass
+class WindowEvidence:
+    """What the correlative window shows about its best pose, in the window's own score (mean field value per point on
+    the search's field and lattice, points in unseen space counting zero).
+
+    gain: the best pose's score minus the prediction's (the window's centre). spread: the standard deviation of the
+    scores over the window's poses. margin: the best score minus the best score of a pose *elsewhere*, one that moves
+    the scan's points by more than the exclusion distance on average (its translation plus its rotation times the
+    points' mean range): correlative_search's runner-up, with rotations counted too, the aliasing test of the loop
+    closures. Where the window holds no pose elsewhere the margin is the best score (a runner-up of zero, as there).
+    """
+    gain: float
+    spread: float
+    margin: float
+
+
+@dataclass
 class MatchResult:
     pose: np.ndarray  # (x, y, yaw) in the map frame
     covariance: np.ndarray  # 3 x 3
     score: float  # mean field value of the points in known space at the finest level, 0..1
     fallback: bool  # the correlative search was used
     overlap: float = 1.0  # share of the points that land in known space
-    rejected: bool = False  # no candidate passed the gate against the prediction: the prediction is returned
+    # no candidate passed the gate against the prediction (or min_window_margin's test): the prediction is returned
+    rejected: bool = False
     # the scan's own information at the pose (no prior); zero if rejected
     information: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
+    # Where the correlative search ran: the score (as `score`) of the prediction itself, and the window's evidence
+    prediction_score: float | None = None
+    evidence: WindowEvidence | None = None
 
 
 @dataclass
@@ -41,6 +63,15 @@ class MatcherConfig:
     search_points: int = 180  # points used by the correlative search
     # chi-square quantile, 3 dof, p = 0.999: a consistent match fails the gate once in a thousand scans
     gate_chi2: float = 16.27
+    # Optional (None: off, main's): a match whose final score stays under min_score is kept only where the scan shows
+    # it: the correlative window's best pose stands out by at least this (mean field value per point) from every pose
+    # elsewhere in the window (WindowEvidence.margin); else the prediction is kept, as the gate's rejection keeps it.
+    # The gate asks whether a correction fits the odometry, not whether the scan shows it: on an in-place turn the
+    # odometry's yaw sigma (5 % of the turn) lets a poor local optimum through. Measured at 0.03 (the loop closures'
+    # aliasing margin, SlamConfig.loop_min_margin, on the same field): fhw s7 with both normal_gradient and
+    # subcell_surfaces 2.90 -> 0.21 m, but freiburg-campus worse at both seeds (main 0.73 / 0.82 -> 1.22 / 2.51 m,
+    # flagged): mixed, off (docs/slam.md, "Match evidence").
+    min_window_margin: float | None = None
 
 
 _REGULARISE = 1e-9 * np.eye(3)  # keeps a degenerate H (a scan on one wall) solvable
@@ -150,16 +181,9 @@ def _inverse(info: np.ndarray) -> np.ndarray:
         return np.diag([1e3, 1e3, 1e3])
 
 
-def correlative_search(field: LikelihoodField, pts: np.ndarray, center: np.ndarray, half_xy: float,
-                       half_yaw: float, exclusion: float = 0.3) -> tuple[np.ndarray, float, float]:
-    """Exhaustive search over a (x, y, yaw) window on one field: translations on the field's cell lattice,
-    rotations at the step that moves the farthest point by one cell.
-
-    Returns the best pose, its mean score, and the best score found farther than `exclusion` (m) from it (the
-    runner-up: close to the best when the place is ambiguous, e.g. along a featureless corridor).
-    """
-    if len(pts) == 0:
-        return np.array(center, float), 0.0, 0.0
+def _window_volume(field: LikelihoodField, pts: np.ndarray, center: np.ndarray, half_xy: float,
+                   half_yaw: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """correlative_search's scores: (volume[yaw, dy, dx] (mean per point), the cell offsets, the yaws)."""
     cell = field.cell
     rmax = max(float(np.hypot(pts[:, 0], pts[:, 1]).max()), cell)
     dth = math.atan2(cell, rmax)
@@ -191,12 +215,45 @@ def correlative_search(field: LikelihoodField, pts: np.ndarray, center: np.ndarr
             if len(j):
                 volume[n] = flat[((i - r0) * width + (j - c0))[:, None, None] + window[None]].sum(axis=0)
     volume /= len(pts)
+    return volume, offs, thetas
+
+
+def correlative_search(field: LikelihoodField, pts: np.ndarray, center: np.ndarray, half_xy: float,
+                       half_yaw: float, exclusion: float = 0.3) -> tuple[np.ndarray, float, float]:
+    """Exhaustive search over a (x, y, yaw) window on one field: translations on the field's cell lattice,
+    rotations at the step that moves the farthest point by one cell.
+
+    Returns the best pose, its mean score, and the best score found farther than `exclusion` (m) from it (the
+    runner-up: close to the best when the place is ambiguous, e.g. along a featureless corridor).
+    """
+    if len(pts) == 0:
+        return np.array(center, float), 0.0, 0.0
+    volume, offs, thetas = _window_volume(field, pts, center, half_xy, half_yaw)
+    return _peak(volume, offs, thetas, center, field.cell, exclusion)
+
+
+def _peak(volume: np.ndarray, offs: np.ndarray, thetas: np.ndarray, center: np.ndarray, cell: float,
+          exclusion: float) -> tuple[np.ndarray, float, float]:
     b = np.unravel_index(int(np.argmax(volume)), volume.shape)
     best = float(volume[b])
     far = np.hypot(offs[:, None] - offs[b[1]], offs[None, :] - offs[b[2]]) * cell > exclusion
     runner_up = float(volume[:, far].max()) if far.any() else 0.0
     pose = np.array([center[0] + offs[b[2]] * cell, center[1] + offs[b[1]] * cell, wrap(thetas[b[0]])])
     return pose, best, runner_up
+
+
+def window_evidence(volume: np.ndarray, offs: np.ndarray, thetas: np.ndarray, pts: np.ndarray, cell: float,
+                    exclusion: float = 0.3) -> WindowEvidence:
+    """The evidence of a correlative window (`_window_volume`'s volume, offsets and yaws for the points `pts`)."""
+    b = np.unravel_index(int(np.argmax(volume)), volume.shape)
+    best = float(volume[b])
+    mean_range = float(np.hypot(pts[:, 0], pts[:, 1]).mean())
+    moved = (np.hypot(offs[:, None] - offs[b[1]], offs[None, :] - offs[b[2]])[None] * cell
+             + np.abs(thetas - thetas[b[0]])[:, None, None] * mean_range)
+    far = moved > exclusion
+    runner_up = float(volume[far].max()) if far.any() else 0.0
+    centre = float(volume[len(thetas) // 2, len(offs) // 2, len(offs) // 2])
+    return WindowEvidence(best - centre, float(volume.std()), best - runner_up)
 
 
 def _cut(a: np.ndarray, r0: int, c0: int, r1: int, c1: int) -> np.ndarray:
@@ -214,7 +271,8 @@ class ScanMatcher:
 
     With a prior (the odometry prediction and its covariance) every candidate keeps the prior, and a candidate
     is accepted only if it passes the gate against the prediction; if none does, the prediction is returned and the
-    result is marked rejected.
+    result is marked rejected. With min_window_margin set, so is a match under min_score whose search window shows no
+    distinct pose.
     """
 
     def __init__(self, config: MatcherConfig | None = None) -> None:
@@ -245,6 +303,7 @@ class ScanMatcher:
 
         best = candidate(guess, fields)
         fallback = False
+        evidence, pred_score = None, None
         if force_search or best[1] < cfg.min_score or not best[4]:
             stride = max(1, len(pts) // cfg.search_points)
             coarse = fields[min(1, len(fields) - 1)]
@@ -252,15 +311,25 @@ class ScanMatcher:
             if prior_cov is not None:  # the window need not reach beyond the gate
                 half_xy = min(half_xy, math.sqrt(cfg.gate_chi2 * max(prior_cov[0, 0], prior_cov[1, 1])))
                 half_yaw = min(half_yaw, math.sqrt(cfg.gate_chi2 * prior_cov[2, 2]))
-            seed, _, _ = correlative_search(coarse, pts[::stride], guess, half_xy, half_yaw)
+            few = pts[::stride]
+            seed = guess
+            if len(few):
+                volume, offs, thetas = _window_volume(coarse, few, guess, half_xy, half_yaw)
+                seed, _, _ = _peak(volume, offs, thetas, guess, coarse.cell, 0.3)
+                evidence = window_evidence(volume, offs, thetas, few, coarse.cell)
+                pred_score = score_overlap(fields[0], pts, guess)[0]
             alt = candidate(seed, fields[:2])
             # A candidate that passes the gate beats one that does not; among equals the better score wins.
             if (alt[4], alt[1]) > (best[4], best[1]):
                 best, fallback = alt, True
         pose, sc, ov, info, ok = best
+        if ok and cfg.min_window_margin is not None and prior_cov is not None and evidence is not None \
+                and sc < cfg.min_score and evidence.margin < cfg.min_window_margin:
+            ok = False  # a poor match its window does not show: the prediction is kept
         if not ok:
-            return MatchResult(guess.copy(), prior_cov.copy(), sc, fallback, ov, True)
+            return MatchResult(guess.copy(), prior_cov.copy(), sc, fallback, ov, True, prediction_score=pred_score,
+                               evidence=evidence)
         scan_info = info
         if p_info is not None:
             info = info + p_info
-        return MatchResult(pose, _inverse(info), sc, fallback, ov, False, scan_info)
+        return MatchResult(pose, _inverse(info), sc, fallback, ov, False, scan_info, pred_score, evidence)
