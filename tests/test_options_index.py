@@ -19,14 +19,15 @@ from assistloc_host.ranging import error_map
 from assistloc_host.ranging.error_map import CellGPMap, RangeErrorMapConfig
 from assistloc_host.ranging.range_filter import RangeFilterConfig
 from assistloc_host.slam.mapper import SlamConfig
+from assistloc_host.slam.matcher import MatcherConfig
 from assistloc_host.slam.place_recognition import PlaceRecognitionConfig
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
-OWNERS = {cls.__name__: cls for cls in (SlamConfig, RangeFilterConfig, FingerprintConfig, RangeErrorMapConfig,
-                                        PlaceRecognitionConfig, CellGPMap, MagneticMap)}
+OWNERS = {cls.__name__: cls for cls in (SlamConfig, MatcherConfig, RangeFilterConfig, FingerprintConfig,
+                                        RangeErrorMapConfig, PlaceRecognitionConfig, CellGPMap, MagneticMap)}
 MODULES = {"estimators": estimators, "magnetic_map": magnetic_map, "error_map": error_map}
 CLI = {"assistloc slam": slam_command.add_arguments}
-INDEXED = (SlamConfig, RangeFilterConfig, FingerprintConfig)  # their off switches must all be listed
+INDEXED = (SlamConfig, MatcherConfig, RangeFilterConfig, FingerprintConfig)  # their off switches must all be listed
 
 
 def slug(heading: str) -> str:
