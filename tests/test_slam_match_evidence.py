@@ -1,5 +1,6 @@
-"""Match evidence (MatcherConfig.min_window_margin): a poor match is kept only where the correlative window shows it,
-its best pose standing out from every pose elsewhere; otherwise the prediction is kept, as the gate's rejection does.
+"""Match evidence (MatcherConfig.min_window_margin): a poor match whose correction a step without motion would not
+explain is kept only where the correlative window shows it, its best pose standing out from every pose elsewhere;
+otherwise the prediction is kept, as the gate's rejection does.
 
 The scans are noisy enough (0.15-0.2 m range noise) that the right pose scores under min_score, as the turns of the
 Radish logs' sparse scans do (docs/slam.md, "Where the two options together go wrong")."""
@@ -38,10 +39,14 @@ def _fields(world: World):
     return grid.likelihood_fields(3)
 
 
-def _both(fields, pts, guess, sd):
+FLOOR = np.diag([0.01 ** 2, 0.01 ** 2, 0.01 ** 2])  # SlamConfig's odometry floor: a step without motion
+
+
+def _both(fields, pts, guess, sd, floor=FLOOR):
     cov = np.diag(np.square(sd))
-    off = ScanMatcher(MatcherConfig()).match(fields, pts, np.array(guess, float), prior_cov=cov)
-    on = ScanMatcher(MatcherConfig(min_window_margin=0.03)).match(fields, pts, np.array(guess, float), prior_cov=cov)
+    off = ScanMatcher(MatcherConfig()).match(fields, pts, np.array(guess, float), prior_cov=cov, floor_cov=floor)
+    on = ScanMatcher(MatcherConfig(min_window_margin=0.03)).match(fields, pts, np.array(guess, float), prior_cov=cov,
+                                                                   floor_cov=floor)
     return off, on
 
 
@@ -52,6 +57,18 @@ def test_along_a_bare_corridor_a_poor_match_that_slides_is_not_shown_and_the_pre
     assert abs(off.pose[0]) > 0.15  # without the rule the noise's best place along the corridor is taken
     assert off.evidence.margin < 0.03  # poses 0.3 m along it score as well
     assert on.rejected and np.array_equal(on.pose, np.zeros(3))
+
+
+def test_a_poor_match_that_a_step_without_motion_explains_needs_no_evidence() -> None:
+    # The corridor's slide again, with the floor as wide as the prior: the gate would pass it on the floor alone.
+    sd = (0.2, 0.05, 0.05)
+    off, on = _both(_fields(CORRIDOR), _scan(CORRIDOR, (0.0, 0.0, 0.0), 0.2, 10), (0.0, 0.0, 0.0), sd,
+                    floor=np.diag(np.square(sd)))
+    assert on.evidence.margin < 0.03 and on.score < MatcherConfig().min_score
+    assert not on.rejected and np.array_equal(on.pose, off.pose) and abs(on.pose[0]) > 0.15
+    # Without a floor every poor match needs the evidence.
+    _, bare = _both(_fields(CORRIDOR), _scan(CORRIDOR, (0.0, 0.0, 0.0), 0.2, 10), (0.0, 0.0, 0.0), sd, floor=None)
+    assert bare.rejected
 
 
 def test_in_a_room_that_repeats_every_15_degrees_a_poor_turned_match_is_not_shown() -> None:

@@ -378,13 +378,15 @@ class Slam:
         """The scan's match from the prediction `guess` (odometry covariance `prior_cov`; the points' surface
         `normals` where normal_gradient is on) in the matching map, or in the held map where one is (its frame tied
         to keyframe k's node: pose, covariance and information carried back into the map frame)."""
+        floor = self.odometry_covariance(np.zeros(3))  # a step without motion (MatcherConfig.min_window_margin)
         if self._held is None:
             return self.matcher.match(self._grid.likelihood_fields(self.config.levels), pts, guess,
-                                      prior_cov=prior_cov, normals=normals)
+                                      prior_cov=prior_cov, normals=normals, floor_cov=floor)
         grid, anchor, k = self._held
         node = self.graph.nodes[k]
         res = self.matcher.match(grid.likelihood_fields(self.config.levels), pts,
-                                 compose(anchor, relative(node, guess)), prior_cov=prior_cov, normals=normals)
+                                 compose(anchor, relative(node, guess)), prior_cov=prior_cov, normals=normals,
+                                 floor_cov=floor)
         c, s = math.cos(node[2] - anchor[2]), math.sin(node[2] - anchor[2])
         rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         return MatchResult(compose(node, relative(anchor, res.pose)), rot @ res.covariance @ rot.T, res.score,

@@ -63,14 +63,16 @@ class MatcherConfig:
     search_points: int = 180  # points used by the correlative search
     # chi-square quantile, 3 dof, p = 0.999: a consistent match fails the gate once in a thousand scans
     gate_chi2: float = 16.27
-    # Optional (None: off, main's): a match whose final score stays under min_score is kept only where the scan shows
-    # it: the correlative window's best pose stands out by at least this (mean field value per point) from every pose
-    # elsewhere in the window (WindowEvidence.margin); else the prediction is kept, as the gate's rejection keeps it.
-    # The gate asks whether a correction fits the odometry, not whether the scan shows it: on an in-place turn the
-    # odometry's yaw sigma (5 % of the turn) lets a poor local optimum through. Measured at 0.03 (the loop closures'
-    # aliasing margin, SlamConfig.loop_min_margin, on the same field): fhw s7 with both normal_gradient and
-    # subcell_surfaces 2.90 -> 0.21 m, but freiburg-campus worse at both seeds (main 0.73 / 0.82 -> 1.22 / 2.51 m,
-    # flagged): mixed, off (docs/slam.md, "Match evidence").
+    # Optional (None: off, main's): a match whose final score stays under min_score, and whose correction the gate
+    # passes only because the step's motion widened it (it fails the gate against match()'s floor_cov, the covariance
+    # of a step without motion; Slam passes its odometry floor), is kept only where the scan shows it: the correlative
+    # window's best pose stands out by at least this (mean field value per point) from every pose elsewhere in the
+    # window (WindowEvidence.margin). Else the prediction is kept, as the gate's rejection keeps it. The gate asks
+    # whether a correction fits the odometry, not whether the scan shows it: on an in-place turn the odometry's yaw
+    # sigma (5 % of the turn) lets a poor local optimum through. Measured at 0.03 (the loop closures' aliasing margin,
+    # SlamConfig.loop_min_margin, on the same field): fhw s7 with both normal_gradient and subcell_surfaces
+    # 2.90 -> 0.21 m, but on main only worse (freiburg-campus s7 0.73 -> 1.85 m, flagged): mixed, off (docs/slam.md,
+    # "Match evidence").
     min_window_margin: float | None = None
 
 
@@ -271,8 +273,8 @@ class ScanMatcher:
 
     With a prior (the odometry prediction and its covariance) every candidate keeps the prior, and a candidate
     is accepted only if it passes the gate against the prediction; if none does, the prediction is returned and the
-    result is marked rejected. With min_window_margin set, so is a match under min_score whose search window shows no
-    distinct pose.
+    result is marked rejected. With min_window_margin set, so is a match under min_score, beyond what a step without
+    motion explains, whose search window shows no distinct pose.
     """
 
     def __init__(self, config: MatcherConfig | None = None) -> None:
@@ -280,9 +282,11 @@ class ScanMatcher:
 
     def match(self, fields: list[LikelihoodField], pts: np.ndarray, guess, use_prior: bool = True,
               force_search: bool = False, prior_cov: np.ndarray | None = None,
-              normals: np.ndarray | None = None) -> MatchResult:
+              normals: np.ndarray | None = None, floor_cov: np.ndarray | None = None) -> MatchResult:
         """`normals`: the points' surface normals (gauss_newton's), for the Gauss-Newton steps and the information;
-        the correlative search takes the points alone."""
+        the correlative search takes the points alone. `floor_cov`: the covariance of an odometry step without motion
+        (the floor of `prior_cov`); with min_window_margin set, a correction the gate would pass with the floor alone
+        needs no evidence from the window (None: every poor match needs it)."""
         cfg = self.config
         guess = np.asarray(guess, float)
         p_info = None
@@ -324,8 +328,9 @@ class ScanMatcher:
                 best, fallback = alt, True
         pose, sc, ov, info, ok = best
         if ok and cfg.min_window_margin is not None and prior_cov is not None and evidence is not None \
-                and sc < cfg.min_score and evidence.margin < cfg.min_window_margin:
-            ok = False  # a poor match its window does not show: the prediction is kept
+                and sc < cfg.min_score and evidence.margin < cfg.min_window_margin \
+                and (floor_cov is None or mahalanobis2(pose - guess, floor_cov + _inverse(info)) > cfg.gate_chi2):
+            ok = False  # a poor match its window does not show, beyond what a step without motion explains
         if not ok:
             return MatchResult(guess.copy(), prior_cov.copy(), sc, fallback, ov, True, prediction_score=pred_score,
                                evidence=evidence)
