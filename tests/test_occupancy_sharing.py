@@ -21,6 +21,7 @@ from assistloc_host.nav.occupancy import FREE, UNKNOWN, OccupancyMap
 from assistloc_host.nav.occupancy_codec import (FORMAT_VERSION, MAGIC, MAX_CELLS, MAX_PAYLOAD, OccupancyFormatError,
                                                 decode_occupancy, encode_occupancy)
 from assistloc_host.nav.occupancy_store import OccupancyStore
+from assistloc_host.ranging.detour_mean import AMPLITUDES, OPEN_AMPLITUDES
 from assistloc_host.sim.world import Box, Circle, World
 from fleet_fixtures import FLEET, address, mosquitto, wait_until  # noqa: F401
 
@@ -234,6 +235,21 @@ def test_the_fingerprint_switch_makes_the_clients_detour_mean_per_obstacle():
         client.use_map(hall(BOX))
         client.use_map(hall(BOX, Circle(1.0, 1.0, 0.2)))  # a new version, built on the one before
         assert client.range_map.prior_mean.per_obstacle is on
+
+
+def test_the_fingerprint_switch_lets_the_clients_detour_mean_fit_its_amplitude():
+    """On, the client's mean offers the fit every open amplitude at each height (OPEN_AMPLITUDES), also on a new map
+    version built on the one before; off, the solid obstacle only (main's models exactly)."""
+    beacons = BeaconTable([Beacon(1, 0.0, 0.0, 2.5), Beacon(2, 6.0, 0.0, 2.5), Beacon(3, 3.0, 4.0, 2.5)])
+    for on, amplitudes in ((False, AMPLITUDES), (True, OPEN_AMPLITUDES)):
+        client = RobotAgent(AgentConfig(robot_id="c", role="client", beacons=beacons,
+                                        fingerprint=FingerprintConfig(detour_open_amplitudes=on)))
+        client.use_map(hall(BOX))
+        client.use_map(hall(BOX, Circle(1.0, 1.0, 0.2)))
+        mean = client.range_map.prior_mean
+        assert mean.amplitudes == tuple(amplitudes)
+        assert mean.params("1")[1:] == tuple((h, a) for h in mean.heights[1:] for a in amplitudes)
+        assert len(mean.params("1")) == 1 + (len(mean.heights) - 1) * len(amplitudes)
 
 
 def test_the_fingerprint_switch_gives_the_clients_range_map_the_detour_variance():

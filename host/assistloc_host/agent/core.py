@@ -36,7 +36,7 @@ from assistloc_host.nav.diff_drive import DiffDrive
 from assistloc_host.nav.go_to_point import GoToPoint
 from assistloc_host.nav.navigator import NavigatorConfig, Navigator
 from assistloc_host.nav.occupancy import OccupancyMap
-from assistloc_host.ranging.detour_mean import DetourMean
+from assistloc_host.ranging.detour_mean import AMPLITUDES, OPEN_AMPLITUDES, DetourMean
 from assistloc_host.nav.pure_pursuit import PurePursuit, PurePursuitLimits
 from assistloc_host.slam.geometry import compose, inverse, transform_points
 from assistloc_host.slam.mapper import Slam
@@ -570,7 +570,8 @@ class RobotAgent:
         previous = self.range_map.prior_mean  # its paths are taken over where this version left them unchanged
         detour = DetourMean(occupancy, beacons, self.cfg.receiver_z, self.range_map.config.cell,
                             previous=previous if isinstance(previous, DetourMean) else None,
-                            per_obstacle=self.cfg.fingerprint.detour_per_obstacle)
+                            per_obstacle=self.cfg.fingerprint.detour_per_obstacle,
+                            amplitudes=OPEN_AMPLITUDES if self.cfg.fingerprint.detour_open_amplitudes else AMPLITUDES)
         self.range_map.use_physical_mean(detour, refit=refit)
 
     def pose(self, t: float):

@@ -56,6 +56,14 @@ class FingerprintConfig:
     # 0.131 m; replays of warehouse-long seed 2 worse (client 0.127 -> 0.153 m against per obstacle alone): mixed,
     # so off by default.
     detour_variance: bool = False
+    # The share of the solid obstacle's detour the sound takes fitted with the height (ranging.detour_mean.
+    # OPEN_AMPLITUDES, which RobotAgent.use_map gives the client's DetourMean; off: the solid obstacle, AMPLITUDES).
+    # With detour_per_obstacle the 2.5 m mean behind several shelf rows is too long and too steep: a range then shows
+    # half of the position error its geometry would (docs/localization.md, "Why the per-obstacle mean hurts
+    # warehouse-long seed 2"). Replays with detour_per_obstacle: better than it alone on 13 of 14 clients (wl2n
+    # client 0.127 -> 0.106 m), worse on ws5 client (0.237 -> 0.294 m); with detour_variance too, against main 9 of
+    # 14 better, ws3 client 0.210 -> 0.299 m: mixed, so off by default.
+    detour_open_amplitudes: bool = False
     key_by: str = "reference"      # cells keyed by the reference pose (looked up at a prior) or by the GoT fix
     kernel_sigma: float = 0.2      # interpolation kernel standard deviation
     kernel_radius: float = 0.6     # kernel truncation: no correction further than this from any visited cell
