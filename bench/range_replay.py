@@ -43,7 +43,8 @@ exact error only behind an obstacle or in line of sight, or for one beacon (`PAR
 JSON adds `map_error_at_client` (`map_error`): each map's correction at the client's true receiver position against
 the exact error, per beacon, line of sight or shadow, distance to the lead's cells and 1 m square, with z = error over
 the stated sigma. `--amplitudes 0.25 0.5 0.75 1 1.25` replays the detour mean with its amplitude fitted
-(ranging.detour_mean.OPEN_AMPLITUDES; measured, not the default). `--per-obstacle` (replay, budget, zone) rebuilds the
+(ranging.detour_mean.OPEN_AMPLITUDES, the replay of `FingerprintConfig.detour_open_amplitudes`; measured, not
+the default). `--per-obstacle` (replay, budget, zone) rebuilds the
 detour mean with each obstacle crossed passed on its own and the excesses added up (`FingerprintConfig.detour_per_obstacle`;
 off by default). `--detour-variance` (replay, budget, zone) adds the detour mean's part the lead's cells do not observe to
 the range map's variance (`FingerprintConfig.detour_variance`, `RangeErrorMapConfig.detour_variance`; off by default).

@@ -62,7 +62,8 @@ class FingerprintConfig:
     # half of the position error its geometry would (docs/localization.md, "Why the per-obstacle mean hurts
     # warehouse-long seed 2"). Replays with detour_per_obstacle: better than it alone on 13 of 14 clients (wl2n
     # client 0.127 -> 0.106 m), worse on ws5 client (0.237 -> 0.294 m); with detour_variance too, against main 9 of
-    # 14 better, ws3 client 0.210 -> 0.299 m: mixed, so off by default.
+    # 14 better, ws3 client 0.210 -> 0.299 m; end to end wl2 with both, client 0.108 -> 0.112 m, client2 0.152 ->
+    # 0.149 m: mixed, so off by default.
     detour_open_amplitudes: bool = False
     key_by: str = "reference"      # cells keyed by the reference pose (looked up at a prior) or by the GoT fix
     kernel_sigma: float = 0.2      # interpolation kernel standard deviation
