@@ -64,27 +64,3 @@ def test_a_blank_grids_first_fields_equal_the_whole_rasters(seed: int, room: boo
     finally:
         grid.LikelihoodField.refresh = refresh
 
-
-@pytest.mark.parametrize("subcell", [False, True])
-def test_a_grid_with_room_for_its_scans_only_equals_one_without(subcell: bool) -> None:
-    """A submap's grid (scan_room): scans that grow it past _ROOM_MIN_CELLS give the log-odds, the sums and the
-    fields of a grid without room, to the bit; its later growths moved views (the log-odds' buffer holds more than
-    the array), and its fields and known mask own no more memory than their cells."""
-    rng = np.random.default_rng(11)
-    scans = [(s, h * 6.0) for s, h in _scans(rng, 8, 4.0)]  # hits up to ~60 m out: a few growths
-    plain = OccupancyGrid(0.05, subcell=subcell)
-    roomy = OccupancyGrid(0.05, subcell=subcell, scan_room=True)
-    for g in (plain, roomy):
-        for k in range(0, len(scans), 2):  # the growths between batches, as keyframes come
-            g.integrate_many(scans[k:k + 2])
-    assert roomy.logodds.size >= grid._ROOM_MIN_CELLS and roomy.logodds.base.size > roomy.logodds.size
-    assert np.array_equal(plain.origin, roomy.origin) and np.array_equal(plain.logodds, roomy.logodds)
-    for a, b in zip(plain.sums or [], roomy.sums or []):
-        assert np.array_equal(a, b)
-    for a, b in zip(plain.likelihood_fields(3), roomy.likelihood_fields(3)):
-        assert np.array_equal(a.field, b.field) and np.array_equal(a.known, b.known)
-        assert (a.vectors is None) == (b.vectors is None) and (a.vectors is None or np.array_equal(a.vectors, b.vectors))
-        for arr in (b.field, b.known, b.vectors):
-            if arr is not None:
-                root = arr if arr.base is None else arr.base
-                assert root.size == arr.size

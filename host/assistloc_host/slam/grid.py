@@ -39,8 +39,7 @@ class OccupancyGrid:
     def __init__(self, resolution: float = 0.05, size_m: float = 10.0, center: tuple[float, float] = (0.0, 0.0),
                  p_free: float = 0.4, p_occ: float = 0.9, clamp: float = 3.5, room: bool = False,
                  surface_max_gap: float = 0.25, surface_follow_gap: float | None = None,
-                 range_sigma: tuple[float, float] = (0.002, 0.005), subcell: bool = False,
-                 scan_room: bool = False) -> None:
+                 range_sigma: tuple[float, float] = (0.002, 0.005), subcell: bool = False) -> None:
         if resolution <= 0:
             raise ValueError(f"resolution must be > 0, got {resolution}")
         self.resolution = float(resolution)
@@ -72,9 +71,6 @@ class OccupancyGrid:
         # outside it (the fields beyond their reach around it): a growth copies that box, not the grid.
         self._content: tuple[int, int, int, int] | None = None
         self.room = room
-        # With `scan_room`, room for the log-odds and the sums only (a loop-closure submap: its growths as its
-        # keyframes come move views instead of copying, and its fields, kept in the cache, take no room)
-        self.scan_room = scan_room
         # What a growth left: per array ("logodds", "known", the sums, field level k, level k's ("vectors", k)),
         # (the array, its buffer, its first row and column in it); the buffer is zero outside the array.
         self._room: dict[str | int | tuple[str, int], tuple[np.ndarray, np.ndarray, int, int]] = {}
@@ -84,7 +80,7 @@ class OccupancyGrid:
         """An unobserved grid over the same cells (a rebuild that need not grow step by step)."""
         g = OccupancyGrid(self.resolution, size_m=self.resolution, room=self.room, surface_max_gap=self.surface_max_gap,
                           surface_follow_gap=self.surface_follow_gap, range_sigma=self.range_sigma,
-                          subcell=self.sums is not None, scan_room=self.scan_room)
+                          subcell=self.sums is not None)
         g._grown = self._grown  # the map grows on where it grew
         g.logodds = g._roomy("logodds", self.shape, self.logodds.dtype)  # with room: its first growths move a view
         if g.sums is not None:
@@ -202,7 +198,7 @@ class OccupancyGrid:
         level = key if isinstance(key, int) else key[1] if isinstance(key, tuple) else 0  # ("vectors", k): level k's
         cells = shape[0] * shape[1] * (1 << 2 * level)
         share = np.zeros(4)
-        if (self.room or self.scan_room and key in ("logodds", *_SUMS)) and cells >= _ROOM_MIN_CELLS:
+        if self.room and cells >= _ROOM_MIN_CELLS:
             # (1 + x (w_b + w_t)) (1 + x (w_l + w_r)) = MAX_CELLS / cells, for x
             w = np.where(self._grown, 1.0, 0.25)
             a, c = w[0] + w[2], w[1] + w[3]

@@ -846,7 +846,7 @@ class Slam:
     def _build_submap(self, s: int, own: np.ndarray) -> tuple[list, list]:
         """Submap s's likelihood fields and its keyframes' poses in its first one's frame, its keyframes at the
         node poses `own`."""
-        grid = OccupancyGrid(self.config.resolution, surface_max_gap=self.config.surface_max_gap, scan_room=True,
+        grid = OccupancyGrid(self.config.resolution, surface_max_gap=self.config.surface_max_gap,
                              **_surface_follow(self.config))
         poses = [relative(own[0], p) for p in own]
         k0 = s * self.config.submap_keyframes
