@@ -418,7 +418,8 @@ class OccupancyGrid:
         that was blank when made (`empty_like`), only around what it got since, so a rebuilt local map costs what its
         keyframes cover, not the whole building.
         """
-        if self._fields is None and self._dirty != "all":  # blank so far: a fresh grid being rebuilt near the robot
+        blank = self._fields is None and self._dirty != "all"
+        if blank:  # blank so far: a fresh grid being rebuilt near the robot, or a loop-closure submap
             self._known = self._roomy("known", self.shape, bool)
             rows, cols = self.shape
             own = [(-(-rows // (1 << k)), -(-cols // (1 << k))) for k in range(levels)]
@@ -449,7 +450,15 @@ class OccupancyGrid:
             if self._seen is not None:
                 r0, c0, r1, c1 = self._seen
                 self._known[r0:r1, c0:c1] = self.logodds[r0:r1, c0:c1] != 0.0
-            if self._dirty is not None:
+            if blank and self.sums is None and self._dirty is not None:
+                # Every occupied cell flipped since the grid was blank, so lies in the dirty box: each level is the
+                # stamp of those cells into its zeros (_stamp: to the bit what refresh computes over the box from
+                # the pooled occupancy, without the box's rasters and copy), the cells found once for all levels.
+                r0, c0, r1, c1 = self._dirty
+                i, j = np.divmod(np.flatnonzero(self.logodds[r0:r1, c0:c1] > 0.0), c1 - c0)
+                for k, fld in enumerate(self._fields):
+                    _stamp(fld.field, i + r0, j + c0, 1 << k)
+            elif self._dirty is not None:
                 cells = None
                 if self.sums is not None:  # the occupied cells of all levels' contexts at once
                     reach = None
