@@ -277,9 +277,7 @@ class OccupancyGrid:
 
     def _occupied_cells(self) -> tuple[np.ndarray, np.ndarray]:
         """Rows and columns of the occupied cells (all in the content box)."""
-        r0, c0, r1, c1 = self._content
-        i, j = np.divmod(np.flatnonzero(self.logodds[r0:r1, c0:c1] > 0.0), c1 - c0)
-        return i + r0, j + c0
+        return _occupied_in(self.logodds, self._content)
 
     def integrate(self, sensor_xy, endpoints: np.ndarray) -> None:
         """Add one scan: cells along each ray are observed free, end cells occupied (inverse sensor model).
@@ -454,10 +452,9 @@ class OccupancyGrid:
                 # Every occupied cell flipped since the grid was blank, so lies in the dirty box: each level is the
                 # stamp of those cells into its zeros (_stamp: to the bit what refresh computes over the box from
                 # the pooled occupancy, without the box's rasters and copy), the cells found once for all levels.
-                r0, c0, r1, c1 = self._dirty
-                i, j = np.divmod(np.flatnonzero(self.logodds[r0:r1, c0:c1] > 0.0), c1 - c0)
+                i, j = _occupied_in(self.logodds, self._dirty)
                 for k, fld in enumerate(self._fields):
-                    _stamp(fld.field, i + r0, j + c0, 1 << k)
+                    _stamp(fld.field, i, j, 1 << k)
             elif self._dirty is not None:
                 cells = None
                 if self.sums is not None:  # the occupied cells of all levels' contexts at once
@@ -629,18 +626,23 @@ def _refresh_boxes(box: tuple[int, int, int, int], factor: int, shape: tuple[int
     return (a0, b0, a1, b1), (max(a0 - reach, 0), max(b0 - reach, 0), min(a1 + reach, rows), min(b1 + reach, cols))
 
 
+def _occupied_in(logodds: np.ndarray, box: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns of the occupied cells within box (r0, c0, r1, c1; clipped to the grid), in row-major order."""
+    r0, c0, r1, c1 = box
+    occ = logodds[r0:r1, c0:c1] > 0.0
+    i, j = np.divmod(np.flatnonzero(occ), occ.shape[1])
+    return i + r0, j + c0
+
+
 def _surface_cells(logodds: np.ndarray, sums: list[np.ndarray], box: tuple[int, int, int, int],
                    cells: tuple[np.ndarray, ...] | None = None) -> tuple[np.ndarray, ...]:
     """The occupied fine cells (rows i, columns j) within box (r0, c0, r1, c1), in row-major order, and their
     surface points (_surface_points): i, j, ox, oy, n; taken from `cells`, the same of a box holding this one, where
     given."""
-    r0, c0, r1, c1 = box
     if cells is None:
-        occ = logodds[r0:r1, c0:c1] > 0.0
-        i, j = np.divmod(np.flatnonzero(occ), occ.shape[1])
-        i += r0
-        j += c0
+        i, j = _occupied_in(logodds, box)
         return i, j, *_surface_points(sums, i, j)
+    r0, c0, r1, c1 = box
     i, j = cells[0], cells[1]
     inside = (i >= r0) & (j >= c0) & (i < r1) & (j < c1)
     return cells if inside.all() else tuple(a[inside] for a in cells)
