@@ -354,29 +354,24 @@ class OccupancyGrid:
     def _update_cells(self, fx: np.ndarray, fy: np.ndarray, hc: np.ndarray, within: np.ndarray | None = None) -> None:
         """One scan's update: free cells (fx, fy; overwritten), hit cells hc (N, 2) as (col, row), the hits' offsets
         in their cells `within` (N, 2; with sums)."""
-        # Work in the scan's window only; each cell gets at most one update per scan and a hit wins over a pass.
+        # Each cell gets at most one update per scan and a hit wins over a pass; the window (the box of the scan's
+        # cells) is what it has seen.
         (hc0, hr0), (hc1, hr1) = hc.min(axis=0), hc.max(axis=0)
         c0, r0 = fx.min(initial=hc0), fy.min(initial=hr0)
         c1, r1 = fx.max(initial=hc1) + 1, fy.max(initial=hr1) + 1
-        width = c1 - c0
-        flat, full_width = _flat(self.logodds)
-        # Window masks keep one update per cell; the touched cells are then addressed by flat index into the grid.
-        hit_cells = (hc[:, 1] - r0) * width + (hc[:, 0] - c0)
-        hit = np.zeros((r1 - r0) * width, bool)
-        hit[hit_cells] = True
-        free = np.zeros((r1 - r0) * width, bool)
-        fy -= r0
-        fy *= width
+        flat, stride = _flat(self.logodds)
+        # Cells by flat index into the grid. A cell passed by several samples of the scan gets the same update from
+        # each (all read its value before the scan), so it is updated once without the duplicates being found; a
+        # hit's cell is read before the passes are written and written after them, so the hit wins over a pass.
+        hits = hc[:, 1] * stride + hc[:, 0]
+        fy *= stride
         fy += fx
-        fy -= c0
-        free[fy] = True
-        free[hit_cells] = False
-        # Only the touched cells change (the others are within the clamp already), so the window is not swept.
-        flipped = [_add_clamped(flat, np.flatnonzero(mask), width, full_width,
-                                r0 * full_width + c0, value, self.clamp)
-                   for mask, value in ((free, self.l_free), (hit, self.l_occ))]
+        before = flat[hits]
+        passed = _add_clamped(flat, fy, flat[fy], self.l_free, self.clamp)
+        flipped = [_not_in(passed, hits) if len(passed) else passed,  # a hit's cell flips by its hit only
+                   _add_clamped(flat, hits, before, self.l_occ, self.clamp)]
         if within is not None:
-            self._add_sums(hit_cells, within, flipped[0], r0, c0, width)
+            self._add_sums(hits, within, flipped[0], stride)
         self.version += 1
         self._seen = _union(self._seen, (r0, c0, r1, c1))
         self._content = _union(self._content, (r0, c0, r1, c1))
@@ -384,16 +379,15 @@ class OccupancyGrid:
             return
         cells = np.concatenate(flipped)
         if len(cells):
-            rows, cols = np.divmod(cells, width)
-            self._dirty = _union(self._dirty, (r0 + rows.min(), c0 + cols.min(), r0 + rows.max() + 1,
-                                               c0 + cols.max() + 1))
+            rows, cols = np.divmod(cells, stride)
+            self._dirty = _union(self._dirty, (rows.min(), cols.min(), rows.max() + 1, cols.max() + 1))
         if within is not None:  # a hit moves its cell's surface point, occupied or not: the fields change there too
             self._dirty = _union(self._dirty, (hr0, hc0, hr1 + 1, hc1 + 1))
 
-    def _add_sums(self, at: np.ndarray, within: np.ndarray, freed: np.ndarray, r0: int, c0: int, width: int) -> None:
-        """Add the hits (cells `at`, window indices; offsets `within`) to their cells' sums; restart the sums of the
-        cells `freed` (window indices; the window's corner (r0, c0), `width` wide): what a cell held before it was
-        seen through was another surface (an obstacle that moved away)."""
+    def _add_sums(self, at: np.ndarray, within: np.ndarray, freed: np.ndarray, stride: int) -> None:
+        """Add the hits (cells `at`, flat indices into the log-odds, whose rows are `stride` apart; offsets `within`)
+        to their cells' sums; restart the sums of the cells `freed` (likewise): what a cell held before it was seen
+        through was another surface (an obstacle that moved away)."""
         order = np.argsort(at, kind="stable")  # summed per cell (np.add.at: 3x slower)
         at = at[order]
         first = np.flatnonzero(np.r_[True, at[1:] != at[:-1]])
@@ -401,11 +395,11 @@ class OccupancyGrid:
         adds = (np.add.reduceat(within[order, 0], first), np.add.reduceat(within[order, 1], first),
                 np.diff(np.r_[first, len(at)]))
         flats = [_flat(a) for a in self.sums]
-        index = {}  # per row stride (the three arrays' are alike): the cells' flat indices
-        for (flat, stride), add in zip(flats, adds):
-            if stride not in index:
-                index[stride] = tuple((a // width + r0) * stride + a % width + c0 for a in (freed, cells))
-            freed_at, cells_at = index[stride]
+        index = {stride: (freed, cells)}  # per row stride (the three arrays' are alike): the cells' flat indices
+        for (flat, own), add in zip(flats, adds):
+            if own not in index:
+                index[own] = tuple(a // stride * own + a % stride for a in (freed, cells))
+            freed_at, cells_at = index[own]
             flat[freed_at] = 0.0
             flat[cells_at] += add
 
@@ -493,20 +487,19 @@ def _free_cells(d: np.ndarray, n: np.ndarray, length: np.ndarray, sensors: np.nd
     return cells[0], cells[1]
 
 
-def _add_clamped(logodds: np.ndarray, cells: np.ndarray, width: int, full_width: int, base: int, value: float,
-                 clamp: float) -> np.ndarray:
-    """Add value to the log-odds (the grid, flat) of the given cells, flat indices into a window `width` cells wide
-    whose first cell is at `base` in a grid of rows `full_width` apart, clamped to ±clamp; returns the cells (window indices)
-    whose occupancy (log-odds > 0) flipped."""
-    at = cells // width
-    at *= full_width - width
-    at += cells
-    at += base
-    old = logodds[at]
+def _add_clamped(logodds: np.ndarray, at: np.ndarray, old: np.ndarray, value: float, clamp: float) -> np.ndarray:
+    """Set the log-odds (the grid, flat) at the flat indices `at`, whose values are `old`, to old + value clamped to
+    ±clamp; returns the indices whose occupancy (log-odds > 0) flipped."""
     new = old + value
     np.minimum(np.maximum(new, -clamp, out=new), clamp, out=new)  # np.clip, without its overhead
     logodds[at] = new
-    return cells[(old > 0.0) != (new > 0.0)]
+    return at[(old > 0.0) != (new > 0.0)]
+
+
+def _not_in(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a's elements that are not in b (b not empty), by a search in b sorted (np.isin: 30 times slower here)."""
+    b = np.sort(b)
+    return a[b[np.minimum(np.searchsorted(b, a), len(b) - 1)] != a]
 
 
 def _union(box: tuple[int, int, int, int] | None, other: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
