@@ -102,3 +102,61 @@ def test_relative_covariance_is_the_path_covariance_on_a_chain_and_tighter_with_
     closed = g.relative_covariances(sel)
     path = g.path_covariances(40, np.array(edges + [closure]))
     assert np.trace(closed[0, 2][:2, :2]) < 0.9 * np.trace(path[0][:2, :2])
+
+
+def test_pair_the_search_never_reached_is_unverified_where_the_final_graph_is_loose() -> None:
+    """The 100 m loop closed by one loose closure (0.5 m, 1 sigma) of its end onto its start: the keyframes either
+    side of the closure's two submaps are then within the largest window of each other (verified as before), but
+    beyond the first stage's fixed window. Where no loop attempt could search them (`reached` marks only the
+    closure's own submaps) they are unverified and counted as unreached; where every attempt could, verified. The
+    same loop closed tightly (2 cm) leaves them within the fixed window: the closure ties them, nothing is asked."""
+    pts = _rectangle()
+    n = len(pts)
+    s = CFG.submap_keyframes
+    subs = -(-n // s)
+    only_closure = np.zeros((subs, subs), bool)
+    only_closure[0, (n - 1) // s] = only_closure[(n - 1) // s, 0] = True
+    fixed = (CFG.loop_window_xy, CFG.loop_window_yaw)
+
+    def closed_by(sigma: float) -> PoseGraph:
+        g, _ = _chain(pts)
+        g.add_edge(0, n - 1, relative(g.nodes[0], g.nodes[n - 1]), np.linalg.inv(np.diag([sigma, sigma, 0.01]) ** 2))
+        return g
+
+    def check(g: PoseGraph, reached):
+        return unverified_revisits(g, np.full(n, CFG.loop_radius), CFG.loop_min_gap, s, CFG.loop_window_max_xy,
+                                   CFG.loop_window_max_yaw, K2, reached, fixed)
+
+    loose = closed_by(0.5)
+    assert check(loose, None).verified  # within the largest window: main's verdict vouches
+    v = check(loose, only_closure)
+    assert not v.verified and v.unreached_pairs > 0 and v.unverified_pairs == v.unreached_pairs
+    assert v.regions[0][0] <= s and v.regions[-1][1] >= n - 1 - 2 * s  # next to the closure's ends
+    assert "no loop attempt was likely to find them" in v.message()
+    assert check(loose, np.ones((subs, subs), bool)).verified
+    tight = check(closed_by(0.02), only_closure)
+    assert tight.verified and tight.unreached_pairs == 0
+
+
+def test_slam_records_the_submaps_each_attempt_could_search() -> None:
+    """Slam._reachable_submaps: on a 100 m chain (the chain edges above), keyframe 400's uncertainty relative to the
+    first keyframes leaves the largest window more likely to miss its true pose than to hold it
+    (_window_probability under one half), relative to the last submaps not; _reached_pairs marks the submaps where
+    it holds against the attempt's submap, both ways, and a closure's two submaps."""
+    from assistloc_host.slam.mapper import Slam
+
+    slam = Slam(SlamConfig(verify_reached=True))
+    g, edges = _chain(np.c_[np.arange(401) * 0.25, np.zeros(401)])
+    slam.graph, slam._chain_edges = g, edges
+    subs = slam._reachable_submaps(400)
+    far = g.path_covariances(400, np.array(edges))
+    s = CFG.submap_keyframes
+    for k in range(0, 400, s):
+        assert (k // s in subs) == (slam._window_probability(far[k]) >= 0.5)
+    assert 0 not in subs and 39 in subs
+    slam._reached.append((400, subs))
+    slam._loop_edges.append(g.add_edge(5, 120, relative(g.nodes[5], g.nodes[120]), CHAIN))
+    reached = slam._reached_pairs()
+    assert reached.shape == (41, 41) and (reached == reached.T).all()
+    assert reached[0, 12] and reached[12, 0]  # the closure 5 -> 120
+    assert all(reached[k, 40] == (k in subs) for k in range(40))

@@ -12,7 +12,7 @@ from assistloc_host.slam.grid import OccupancyGrid, incidence_sin
 from assistloc_host.slam.loop_search import branch_and_bound_search, window_poses
 from assistloc_host.slam.matcher import (MatchResult, MatcherConfig, ScanMatcher, correlative_search, gauss_newton,
                                          mahalanobis2, scan_information, score_overlap)
-from assistloc_host.slam.place_recognition import PlaceRecognition, PlaceRecognitionConfig
+from assistloc_host.slam.place_recognition import PlaceRecognition, PlaceRecognitionConfig, window_probabilities
 from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
 from assistloc_host.slam.scan import OdometryBuffer, Scan, scan_points, scan_time, surface_normals
 from assistloc_host.slam.scan_icp import IcpConfig, point_to_line_icp
@@ -128,6 +128,14 @@ class SlamConfig:
     # Third stage, where neither finds anything and the uncertainty exceeds that window: global place recognition
     # (place_recognition.py).
     place: PlaceRecognitionConfig = field(default_factory=PlaceRecognitionConfig)
+    # The verification also asks whether the loop search ever was likely to find a pair that may overlap, not only
+    # whether the final graph's uncertainty would let it: where that uncertainty is beyond the fixed window, a pair
+    # counts as checked only where at one of the later keyframe's loop attempts the largest window more likely held
+    # its pose relative to the earlier submap than missed it (_window_probability of the path covariance of that
+    # moment at least one half), or a closure joins the two submaps; else it is unverified (a revisit passed while
+    # the estimate was metres off, made certain later by closures elsewhere: freiburg-campus; docs/slam.md,
+    # "freiburg-campus's wrong map"). Only the verdict changes. Off: its bounds were set after seeing seeds 7 and 3.
+    verify_reached: bool = False
     loop_min_score: float = 0.6
     loop_min_overlap: float = 0.5  # at least half the scan must land in the submap's known space
     loop_min_margin: float = 0.03  # best minus runner-up correlative score (mean per point) below this rejects
@@ -298,6 +306,9 @@ class Slam:
         self.marginal_calls = 0  # marginal covariances computed for first-stage matches (_vouched)
         self.place = PlaceRecognition(cfg.place)  # the third stage (its own counters)
         self._loop_edges: list[int] = []
+        # Per loop attempt (verify_reached): (keyframe, the submaps relative to whose first keyframe the largest window
+        # likely held its pose: the ones the attempt could find a revisit in)
+        self._reached: list[tuple[int, np.ndarray]] = []
         self._chain_edges: list[int] = []  # the graph's chain (match) edges
         self.icp_unpaired = 0  # keyframe steps whose ICP paired too few points (keyframe_icp)
         self.icp_rejected = 0  # ... whose ICP failed the odometry's gate
@@ -598,7 +609,9 @@ class Slam:
             on = float(cfg.loop_closure)
             pairs = unverified_revisits(self.graph, reach, cfg.loop_min_gap, cfg.submap_keyframes,
                                         on * cfg.loop_window_max_xy, on * cfg.loop_window_max_yaw,
-                                        cfg.matcher.gate_chi2)
+                                        cfg.matcher.gate_chi2,
+                                        self._reached_pairs() if cfg.verify_reached and cfg.loop_closure else None,
+                                        (cfg.loop_window_xy, cfg.loop_window_yaw))
             kept = [e for e in self._loop_edges if self.graph.scales[e] >= cfg.loop_reject_scale]
             lone = lone_closures(self.graph, kept, cfg.loop_window_max_xy, cfg.loop_window_max_yaw,
                                  cfg.matcher.gate_chi2)
@@ -948,6 +961,29 @@ class Slam:
         near = ok[order]
         return near, anchors[near], cov[near], windows[order]
 
+    def _reachable_submaps(self, cur: int) -> np.ndarray:
+        """The submaps (indices) relative to whose first keyframe keyframe cur's uncertainty (the path covariance,
+        as the second stage uses it) leaves the largest window more likely to hold its true pose than to miss it
+        (_window_probability at least one half, the bound _vouched holds a first-stage match to): those its loop
+        attempt could find a revisit in."""
+        cfg = self.config
+        cov = self._path_covariances(cur)[:cur:cfg.submap_keyframes]
+        return np.flatnonzero(window_probabilities(cov, cfg.loop_window_max_xy, cfg.loop_window_max_yaw)
+                              >= 0.5).astype(np.int32)
+
+    def _reached_pairs(self) -> np.ndarray:
+        """reached[a, b] over submap pairs: a loop attempt of a keyframe in submap b could find a revisit in submap a
+        (_reached), or a closure joins them (symmetric)."""
+        s = self.config.submap_keyframes
+        n = -(-len(self.graph.nodes) // s)
+        reached = np.zeros((n, n), bool)
+        for cur, subs in self._reached:
+            reached[subs, cur // s] = True
+        for e in self._loop_edges:
+            i, j = self.graph.edges[e][:2]
+            reached[i // s, j // s] = True
+        return reached | reached.T
+
     def _window_covers(self, cov: np.ndarray) -> bool:
         """The largest window (loop_window_max_*) holds the gate's reach of the uncertainty `cov` (sqrt(gate_chi2)
         sigma on the largest axis, and in yaw)."""
@@ -1194,6 +1230,8 @@ class Slam:
             # Third stage, only where both found nothing: global place recognition over the old submaps the path
             # covariance puts beyond the second stage's largest window (none on a certain chain: nothing runs).
             closures = self.place.attempt(self, cur, pts, nodes)
+        if cfg.verify_reached:
+            self._reached.append((cur, self._reachable_submaps(cur)))
         if not closures:
             return False
         floor = np.diag([cfg.edge_sigma_xy ** 2, cfg.edge_sigma_xy ** 2, cfg.edge_sigma_yaw ** 2])

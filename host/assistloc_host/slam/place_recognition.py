@@ -17,6 +17,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.special import erf
 
 from assistloc_host.slam.geometry import compose, relative, wrap
 from assistloc_host.slam.matcher import mahalanobis2
@@ -94,6 +95,18 @@ def windows_cover(covs: np.ndarray, k2: float, max_xy: float, max_yaw: float) ->
         top = 0.5 * (a + c) + np.sqrt(0.25 * (a - c) ** 2 + b ** 2)
         ok = (k2 * top <= max_xy ** 2) & (k2 * covs[:, 2, 2] <= max_yaw ** 2)
     return ok & np.isfinite(covs).all(axis=(1, 2))
+
+
+def window_probabilities(covs: np.ndarray, max_xy: float, max_yaw: float) -> np.ndarray:
+    """Per covariance (n, 3, 3): the lower bound on the probability that the largest window (max_xy, max_yaw)
+    holds the true pose, Slam._window_probability for many at once (the 2 x 2 block's largest eigenvalue in closed
+    form; 0 where not finite)."""
+    finite = np.isfinite(covs).all(axis=(1, 2))
+    c = np.where(finite[:, None, None], covs, 0.0)
+    a, b, d = c[:, 0, 0], c[:, 0, 1], c[:, 1, 1]
+    var_xy = np.maximum(0.5 * (a + d) + np.sqrt(0.25 * (a - d) ** 2 + b ** 2), 1e-18)
+    p = (1.0 - np.exp(-0.5 * max_xy ** 2 / var_xy)) * erf(max_yaw / np.sqrt(2.0 * np.maximum(c[:, 2, 2], 1e-18)))
+    return np.where(finite, p, 0.0)
 
 
 class PlaceRecognition:

@@ -46,9 +46,13 @@ class Verification:
     window: tuple[float, float] = (0.0, 0.0)  # the loop search's largest window (m, rad) the pairs were held to
     lone: list[tuple[int, int]] = field(default_factory=list)  # kept closures (old, new keyframe) alone vouching ...
     unvouched: list[tuple[int, int]] = field(default_factory=list)  # ... of those, the ones not standing out
+    # of the unverified pairs, those within the final graph's reach that no loop attempt was likely to find (a
+    # closure joining them counts as one that did; Slam's verify_reached)
+    unreached_pairs: int = 0
 
     def as_dict(self) -> dict:
         return {"verified": self.verified, "pairs_may_overlap": self.pairs, "pairs_unverified": self.unverified_pairs,
+                "pairs_unreached": self.unreached_pairs,
                 "worst_pair": list(self.worst_pair) if self.worst_pair else None,
                 "worst_sigma_xy_m": round(self.worst_sigma_xy, 3),
                 "worst_sigma_yaw_rad": round(self.worst_sigma_yaw, 4),
@@ -84,9 +88,16 @@ class Verification:
             return f"map unverified: {lone}{worst}"
         shown = ", ".join(f"{s}-{e}" for s, e in self.regions[:6]) + (", ..." if len(self.regions) > 6 else "")
         if window_xy > 0:
-            why = (f"{self.unverified_pairs} of {self.pairs} keyframe pairs that may overlap are more uncertain "
-                   f"relative to each other than the local loop search reaches ({reach} at the gate; only place "
-                   f"recognition looks beyond, and found no closure)")
+            far = self.unverified_pairs - self.unreached_pairs
+            why = (f"{far} of {self.pairs} keyframe pairs that may overlap are more uncertain relative to each other "
+                   f"than the local loop search reaches ({reach} at the gate; only place recognition looks beyond, "
+                   f"and found no closure)")
+            if self.unreached_pairs:
+                never = (f"{self.unreached_pairs} of {self.pairs} keyframe pairs that may overlap are within the "
+                         f"loop search's reach in the final graph ({reach} at the gate) but not its fixed window, "
+                         f"and no loop attempt was likely to find them (its largest window more likely missed the "
+                         f"true pose, the estimate that uncertain when passing; no closure joins them)")
+                why = f"{why}; {never}" if far else never
         else:
             why = f"the loop search is off: nothing checks the {self.pairs} keyframe pairs that may overlap"
         also = f"; and {lone}" if self.unvouched else ""
@@ -149,11 +160,17 @@ def _ranges(flags: np.ndarray, join: int) -> list[tuple[int, int]]:
 
 
 def unverified_revisits(graph: PoseGraph, reach: np.ndarray, min_gap: int, stride: int, window_xy: float,
-                        window_yaw: float, chi2: float) -> Verification:
+                        window_yaw: float, chi2: float, reached: np.ndarray | None = None,
+                        fixed: tuple[float, float] = (0.0, 0.0)) -> Verification:
     """Test every pair of anchors (each stride-th keyframe, as the loop search's submaps begin) at least min_gap
     keyframes apart: may overlap when the distance beyond max(reach) of both is within sqrt(chi2) sigma of C
     (PoseGraph.relative_covariances) along it, and is unverified when chi2 * lambda_max(C_xy) > window_xy^2 or
-    chi2 * C_yaw > window_yaw^2 (a window of 0, the loop search off, verifies nothing)."""
+    chi2 * C_yaw > window_yaw^2 (a window of 0, the loop search off, verifies nothing). With `reached` (anchor x
+    anchor, symmetric: at some loop attempt of the one the largest window likely held its pose relative to the
+    other, or a closure joins them), a pair that may overlap, that C leaves beyond the `fixed` window (xy, yaw: the
+    first stage's) at the gate, and that was never reached is unverified too: within the fixed window the closures
+    that made C so small tie the pair (the consistency verdict tests them); beyond it a revisit is found only by an
+    attempt whose own uncertainty a window held, and the final C says nothing of the attempts'."""
     nodes = np.array(graph.nodes)
     anchors = np.arange(0, len(nodes), stride)
     pair = np.abs(anchors[:, None] - anchors[None, :]) >= min_gap
@@ -170,6 +187,9 @@ def unverified_revisits(graph: PoseGraph, reach: np.ndarray, min_gap: int, strid
     may = pair & (beyond ** 2 <= chi2 * var)
     lam = np.maximum(_largest_eig2(cov), 0.0)
     hit = may & ((chi2 * lam > window_xy ** 2) | (chi2 * cov[..., 2, 2] > window_yaw ** 2))
+    loose = (chi2 * lam > fixed[0] ** 2) | (chi2 * cov[..., 2, 2] > fixed[1] ** 2)
+    unreached = may & ~hit & loose & ~reached if reached is not None else np.zeros_like(may)
+    hit |= unreached
     flagged[anchors[hit.any(axis=1)]] = True
     worst_pair, sig_xy, sig_yaw, far, pos = None, 0.0, 0.0, 0.0, None
     if may.any():
@@ -179,4 +199,5 @@ def unverified_revisits(graph: PoseGraph, reach: np.ndarray, min_gap: int, strid
         far, pos = float(dist[a, b]), (float(nodes[anchors[a], 0]), float(nodes[anchors[a], 1]))
     # each unordered pair is counted once
     return Verification(not hit.any(), int(may.sum()) // 2, int(hit.sum()) // 2, worst_pair, sig_xy, sig_yaw, far,
-                        pos, _ranges(flagged, stride), (window_xy, window_yaw))
+                        pos, _ranges(flagged, stride), (window_xy, window_yaw),
+                        unreached_pairs=int(unreached.sum()) // 2)
