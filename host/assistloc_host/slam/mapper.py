@@ -134,7 +134,8 @@ class SlamConfig:
     # its pose relative to the earlier submap than missed it (_window_probability of the path covariance of that
     # moment at least one half), or a closure joins the two submaps; else it is unverified (a revisit passed while
     # the estimate was metres off, made certain later by closures elsewhere: freiburg-campus; docs/slam.md,
-    # "freiburg-campus's wrong map"). Only the verdict changes. Off: its bounds were set after seeing seeds 7 and 3.
+    # "freiburg-campus's wrong map"). Only the verdict changes. Off: at seed 11, not used for its bounds, it flagged a
+    # right map (freiburg-campus: the pass was unreachable, later closures set it right).
     verify_reached: bool = False
     loop_min_score: float = 0.6
     loop_min_overlap: float = 0.5  # at least half the scan must land in the submap's known space
