@@ -61,8 +61,9 @@ class TallObstacles:
 
 
 class _Faces:
-    """Edge start points, directions and squared lengths as separate columns, each shape's corner points, and per
-    beacon its mirror images in every face's line: what the ping geometry reuses from ping to ping."""
+    """Edge start points, directions and squared lengths as separate columns, each shape's corner points, the
+    groups of touching footprints, and per beacon its mirror images in every face's line: what the ping geometry
+    reuses from ping to ping."""
 
     def __init__(self, obstacles: TallObstacles) -> None:
         e = obstacles.edges
@@ -72,6 +73,10 @@ class _Faces:
         self.heights = obstacles.heights
         self.ids = obstacles.shape_ids()
         self.corners = {int(sid): e[self.ids == sid].reshape(-1, 2) for sid in np.unique(self.ids)}
+        self.group, self.convex = _touching_groups(self.corners)
+        self.edge_group = np.array([self.group[int(sid)] for sid in self.ids], dtype=self.ids.dtype)
+        self.group_corners = {g: np.vstack([self.corners[sid] for sid in sorted(self.corners)
+                                            if self.group[sid] == g]) for g in set(self.group.values())}
         self._images: dict[tuple[float, float], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     def images(self, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -184,13 +189,14 @@ def _crossings(e: np.ndarray, h: np.ndarray, r: np.ndarray, b: np.ndarray) -> tu
     return TallObstacles(e, h).faces.crossings(r, b)
 
 
-def _around(points: np.ndarray, r: np.ndarray, b: np.ndarray) -> float:
+def _around(points: np.ndarray, r: np.ndarray, b: np.ndarray, enclosed: float | None = None) -> float:
     """Horizontal length of the shortest path r -> b around a convex footprint with the given corner points:
-    the shorter of the two chains from r to b along the convex hull of {r, b, corners}."""
+    the shorter of the two chains from r to b along the convex hull of {r, b, corners}; where r or b is not on
+    that hull, `enclosed`, or (None) the straight line."""
     pts = np.vstack([r[:2], b[:2], points])
     hull = _convex_hull(pts)
     if 0 not in hull or 1 not in hull:
-        return float(np.hypot(*(b[:2] - r[:2])))
+        return float(np.hypot(*(b[:2] - r[:2]))) if enclosed is None else enclosed
     n = len(hull)
     i, j = hull.index(0), hull.index(1)
     ring = pts[hull]
@@ -219,11 +225,84 @@ def _convex_hull(pts: np.ndarray) -> list[int]:
     return lower[:-1] + upper[:-1]
 
 
+TOUCH = 1e-6  # m: footprints closer than this touch (no sound passes between them)
+
+
+def _ring(points: np.ndarray) -> np.ndarray | None:
+    """A shape's polygon (its edges' start points in order) when its edges close a ring of at least three, else
+    None (a free wall segment)."""
+    starts, ends = points[0::2], points[1::2]
+    if len(starts) < 3 or not np.allclose(np.roll(ends, 1, axis=0), starts, atol=TOUCH):
+        return None
+    return starts
+
+
+def _polygon_area(ring: np.ndarray) -> float:
+    """Shoelace area of a simple polygon."""
+    x, y = ring[:, 0], ring[:, 1]
+    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+
+
+def _overlap_depth(p: np.ndarray, q: np.ndarray) -> float:
+    """Smallest overlap of two convex polygons' projections over their edge normals (separating axis theorem):
+    negative where a gap separates them, about 0 where they only touch, positive where their interiors meet."""
+    depth = math.inf
+    for ring in (p, q):
+        ex = np.roll(ring, -1, axis=0) - ring
+        for nx, ny in zip(-ex[:, 1], ex[:, 0]):
+            norm = math.hypot(nx, ny)
+            if norm < 1e-12:
+                continue
+            a, b = (p @ (nx, ny)) / norm, (q @ (nx, ny)) / norm
+            depth = min(depth, min(a.max(), b.max()) - max(a.min(), b.min()))
+    return depth
+
+
+def _touching_groups(corners: dict[int, np.ndarray]) -> tuple[dict[int, int], dict[int, bool]]:
+    """Closed footprints (boxes, circles) that touch or overlap, joined transitively: each shape's group (its
+    smallest member's id; a free wall segment is its own) and whether each group's union is convex (its members'
+    interiors are disjoint and their areas add up to their convex hull's)."""
+    rings = {sid: _ring(c) for sid, c in corners.items()}
+    closed = sorted(sid for sid, ring in rings.items() if ring is not None)
+    group = {sid: sid for sid in corners}
+    overlaps: set[int] = set()
+
+    def root(sid: int) -> int:
+        while group[sid] != sid:
+            sid = group[sid]
+        return sid
+    for k, i in enumerate(closed):
+        lo_i, hi_i = rings[i].min(axis=0), rings[i].max(axis=0)
+        for j in closed[k + 1:]:
+            if np.any(rings[j].min(axis=0) > hi_i + TOUCH) or np.any(rings[j].max(axis=0) < lo_i - TOUCH):
+                continue  # bounding boxes apart: the common case, no axis sweep needed
+            depth = _overlap_depth(rings[i], rings[j])
+            if depth >= -TOUCH:
+                a, b = root(i), root(j)
+                group[max(a, b)] = min(a, b)
+                if depth > TOUCH:
+                    overlaps.update((i, j))
+    group = {sid: root(sid) for sid in corners}
+    convex: dict[int, bool] = {}
+    for g in set(group.values()):
+        members = [sid for sid in closed if group[sid] == g]
+        if len(members) < 2:
+            convex[g] = True
+            continue
+        pts = np.vstack([rings[sid] for sid in members])
+        hull = _polygon_area(pts[_convex_hull(pts)])
+        area = sum(_polygon_area(rings[sid]) for sid in members)
+        convex[g] = not overlaps.intersection(members) and hull - area <= TOUCH
+    return group, convex
+
+
 def nlos_detour(obstacles: TallObstacles, r: np.ndarray, b: np.ndarray, side_paths: bool = True) -> float:
     """Extra path (m) when the straight receiver->beacon line passes below obstacles' tops. Without side paths
     the sound diffracts over the top edge at the crossing that needs the longest detour (the model before issue
     11). With side paths, per blocking obstacle the shorter of over its top (its longest crossing) and around its
-    footprint (the horizontal path around it, rising evenly); detours of several obstacles add up."""
+    footprint (the horizontal path around it, rising evenly); detours of several obstacles add up. Footprints
+    that touch or overlap are one obstacle (no sound passes between them, issue 12z): where their union is convex
+    (a shelf row of touching bays) over its longest crossing or round the whole group."""
     if not len(obstacles.edges):
         return 0.0
     faces = obstacles.faces
@@ -239,11 +318,20 @@ def nlos_detour(obstacles: TallObstacles, r: np.ndarray, b: np.ndarray, side_pat
 
     if not side_paths:
         return over(hit)
-    ids = faces.ids
+    ids, groups = faces.ids, faces.edge_group
     total = 0.0
-    for sid in np.unique(ids[hit]):
-        flat = _around(faces.corners[int(sid)], r, b)
-        total += min(over(hit & (ids == sid)), math.hypot(flat, b[2] - r[2]) - direct)
+    for gid in np.unique(groups[hit]):
+        g = int(gid)
+        if faces.convex[g]:  # one shape, or touching shapes whose union is convex: one obstacle
+            flat = _around(faces.group_corners[g], r, b)
+            total += min(over(hit & (groups == gid)), math.hypot(flat, b[2] - r[2]) - direct)
+            continue
+        # A non-convex group: per shape over its top or round the group's convex hull (an over-estimate of the
+        # side path, but never one through a member); none round it when an end is inside the hull.
+        flat = _around(faces.group_corners[g], r, b, enclosed=math.inf)
+        side = math.hypot(flat, b[2] - r[2]) - direct
+        for sid in np.unique(ids[hit & (groups == gid)]):
+            total += min(over(hit & (ids == sid)), side)
     return total
 
 
