@@ -86,6 +86,14 @@ def test_warehouse_small_behind_the_middle_bay_beacons_201_and_203_go_over_the_r
         assert over > 0.28
 
 
+def _pair_beside_the_row(rng: np.random.Generator, north: float, beacon_z: tuple[float, float]):
+    """A receiver (0.2 m up) and a beacon drawn either side of the row at y 2.8-3.8 m, never inside it."""
+    r = np.array([rng.uniform(0.0, 16.0), rng.choice([rng.uniform(0.0, 2.7), rng.uniform(3.9, 6.0)]), 0.2])
+    b = np.array([rng.uniform(0.0, 16.0), rng.choice([rng.uniform(0.0, 2.7), rng.uniform(3.9, north)]),
+                  rng.uniform(*beacon_z)])
+    return r, b
+
+
 def test_separated_boxes_give_the_detour_they_gave_before_the_grouping():
     """Boxes 0.5 m apart are not joined: the detour is each box's own, added up, exactly as before issue 12z
     (side paths through the gap included)."""
@@ -95,9 +103,7 @@ def test_separated_boxes_give_the_detour_they_gave_before_the_grouping():
     rng = np.random.default_rng(3)
     n = 0
     for _ in range(300):
-        r = np.array([rng.uniform(0.0, 16.0), rng.choice([rng.uniform(0.0, 2.7), rng.uniform(3.9, 6.0)]), 0.2])
-        b = np.array([rng.uniform(0.0, 16.0), rng.choice([rng.uniform(0.0, 2.7), rng.uniform(3.9, 10.0)]),
-                      rng.uniform(3.0, 6.0)])
+        r, b = _pair_beside_the_row(rng, 10.0, (3.0, 6.0))
         each = [nlos_detour(s, r, b) for s in singles]
         n += sum(d > 0.0 for d in each) > 1
         assert nlos_detour(apart, r, b) == sum(each, 0.0)
@@ -138,9 +144,7 @@ def test_a_face_two_touching_bays_share_is_no_mirror():
     rng = np.random.default_rng(5)
     n = 0
     for _ in range(300):
-        r = np.array([rng.uniform(0.0, 16.0), rng.choice([rng.uniform(0.0, 2.7), rng.uniform(3.9, 6.0)]), 0.2])
-        b = np.array([rng.uniform(0.0, 16.0), rng.choice([rng.uniform(0.0, 2.7), rng.uniform(3.9, 6.0)]),
-                      rng.uniform(1.0, 4.0)])
+        r, b = _pair_beside_the_row(rng, 6.0, (1.0, 4.0))
         row = reflection_paths(ROW, r, b)
         n += bool(row)
         assert reflection_paths(BAYS, r, b) == pytest.approx(row, abs=1e-9)
