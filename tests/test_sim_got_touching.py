@@ -149,3 +149,17 @@ def test_a_face_two_touching_bays_share_is_no_mirror():
         n += bool(row)
         assert reflection_paths(BAYS, r, b) == pytest.approx(row, abs=1e-9)
     assert n > 100
+
+
+def test_a_ray_through_both_arms_of_a_u_goes_round_it_once():
+    """A U of three touching boxes 10 m tall (open to the north), a ray crossing both arms low: the sound goes over each arm
+    or once round the whole U, never round the hull once per arm crossed."""
+    west, base, east = (0.0, 0.0, 1.0, 4.0), (1.0, 0.0, 5.0, 1.0), (5.0, 0.0, 6.0, 4.0)
+    u = _boxes(west, base, east, height=10.0)
+    r, b = np.array([-1.0, 2.0, 0.2]), np.array([7.0, 3.0, 3.5])
+    assert not u.faces.convex[0]
+    overs = sum(nlos_detour(_boxes(arm, height=10.0), r, b, side_paths=False) for arm in (west, east))
+    flat = math.dist(r[:2], (0.0, 4.0)) + 6.0 + math.dist((6.0, 4.0), b[:2])  # round the north corners
+    side = math.hypot(flat, b[2] - r[2]) - math.dist(r, b)
+    assert min(nlos_detour(_boxes(arm, height=10.0), r, b, side_paths=False) for arm in (west, east)) > side
+    assert nlos_detour(u, r, b) == pytest.approx(min(overs, side), abs=1e-9)

@@ -326,12 +326,11 @@ def nlos_detour(obstacles: TallObstacles, r: np.ndarray, b: np.ndarray, side_pat
             flat = _around(faces.group_corners[g], r, b)
             total += min(over(hit & (groups == gid)), math.hypot(flat, b[2] - r[2]) - direct)
             continue
-        # A non-convex group: per shape over its top or round the group's convex hull (an over-estimate of the
-        # side path, but never one through a member); none round it when an end is inside the hull.
+        # A non-convex group: over each crossed member's top, or once round the group's convex hull (an
+        # over-estimate of the side path, but never one through a member); none round it when an end is inside it.
         flat = _around(faces.group_corners[g], r, b, enclosed=math.inf)
-        side = math.hypot(flat, b[2] - r[2]) - direct
-        for sid in np.unique(ids[hit & (groups == gid)]):
-            total += min(over(hit & (ids == sid)), side)
+        overs = sum(over(hit & (ids == sid)) for sid in np.unique(ids[hit & (groups == gid)]))
+        total += min(overs, math.hypot(flat, b[2] - r[2]) - direct)
     return total
 
 
