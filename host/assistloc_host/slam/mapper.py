@@ -1187,13 +1187,10 @@ class Slam:
     def _window_probability(self, cov: np.ndarray) -> float:
         """A lower bound on the probability that the largest window (loop_window_max_*) around the estimate holds
         the true pose, given its covariance `cov`: the disc inscribed in the window at the largest axis's sigma
-        (chi-square, 2 dof), times the yaw interval's (normal), as if independent."""
+        (chi-square, 2 dof), times the yaw interval's (normal), as if independent (place_recognition's
+        window_probabilities for one)."""
         cfg = self.config
-        if not np.all(np.isfinite(cov)):
-            return 0.0
-        var_xy = max(float(np.linalg.eigvalsh(cov[:2, :2]).max()), 1e-18)
-        p_xy = 1.0 - math.exp(-0.5 * cfg.loop_window_max_xy ** 2 / var_xy)
-        return p_xy * math.erf(cfg.loop_window_max_yaw / math.sqrt(2.0 * max(float(cov[2, 2]), 1e-18)))
+        return float(window_probabilities(cov[None], cfg.loop_window_max_xy, cfg.loop_window_max_yaw)[0])
 
     def _try_loop_closure(self) -> bool:
         cfg = self.config

@@ -99,7 +99,8 @@ def windows_cover(covs: np.ndarray, k2: float, max_xy: float, max_yaw: float) ->
 
 def window_probabilities(covs: np.ndarray, max_xy: float, max_yaw: float) -> np.ndarray:
     """Per covariance (n, 3, 3): the lower bound on the probability that the largest window (max_xy, max_yaw)
-    holds the true pose, Slam._window_probability for many at once (the 2 x 2 block's largest eigenvalue in closed
+    holds the true pose: the disc inscribed in the window at the largest axis's sigma (chi-square, 2
+    dof) times the yaw interval's (normal), as if independent (the 2 x 2 block's largest eigenvalue in closed
     form; 0 where not finite)."""
     finite = np.isfinite(covs).all(axis=(1, 2))
     c = np.where(finite[:, None, None], covs, 0.0)
