@@ -10,14 +10,16 @@ import numpy as np
 from assistloc_host.slam.geometry import compose, relative, transform_points, wrap
 from assistloc_host.slam.grid import OccupancyGrid, incidence_sin
 from assistloc_host.slam.loop_search import branch_and_bound_search, window_poses
-from assistloc_host.slam.matcher import (MatchResult, MatcherConfig, ScanMatcher, correlative_search, gauss_newton,
-                                         mahalanobis2, scan_information, score_overlap)
+from assistloc_host.slam.matcher import (MatchResult, MatcherConfig, ScanMatcher, correlative_search,
+                                         correlative_volume, gauss_newton, mahalanobis2, margin_across,
+                                         scan_information, score_overlap)
 from assistloc_host.slam.place_recognition import PlaceRecognition, PlaceRecognitionConfig, window_probabilities
 from assistloc_host.slam.pose_graph import PoseGraph, edge_covariance
 from assistloc_host.slam.scan import OdometryBuffer, Scan, scan_points, scan_time, surface_normals
 from assistloc_host.slam.scan_icp import IcpConfig, point_to_line_icp
-from assistloc_host.slam.verification import (Verification, lone_closures, standing_rejections, unverified_revisits,
-                                              with_lone_closures)
+from assistloc_host.slam.verification import (Verification, disagreeing_passes, held_disagreement, lone_closures,
+                                              return_pairs, standing_rejections, unverified_revisits,
+                                              with_lone_closures, with_returns)
 
 
 # A far wall seen at grazing incidence: an A1's hits 0.27-0.47 m apart between 4 and 6 m on a wall 1.25 m off
@@ -137,6 +139,15 @@ class SlamConfig:
     # "freiburg-campus's wrong map"). Only the verdict changes. Off: at seed 11, not used for its bounds, it flagged a
     # right map (freiburg-campus: the pass was unreachable, later closures set it right).
     verify_reached: bool = False
+    # The verification also re-matches, once at the end, each keyframe that came back along an earlier pass sooner
+    # than the loop search looks (a submap ending within loop_min_gap keyframes of it, the chain's path from that
+    # submap at least loop_min_gap * update_distance, its centre within the scan's reach: never tried), in the
+    # submap around the final graph's relative pose, and holds the match against the graph across its strong axis
+    # and in yaw (slam/verification.py: return_pairs, held_disagreement); three consecutive keyframes each above
+    # chi2(2)'s 99 % quantile leave the map unverified (aces seed 11: a corridor walked out and back within 40
+    # keyframes, the return 4.3 degrees off; docs/slam.md, "A pass that came back sooner than the loop search
+    # looks"). Only the verdict changes.
+    verify_returns: bool = False
     loop_min_score: float = 0.6
     loop_min_overlap: float = 0.5  # at least half the scan must land in the submap's known space
     loop_min_margin: float = 0.03  # best minus runner-up correlative score (mean per point) below this rejects
@@ -617,9 +628,76 @@ class Slam:
             lone = lone_closures(self.graph, kept, cfg.loop_window_max_xy, cfg.loop_window_max_yaw,
                                  cfg.matcher.gate_chi2)
             ends = [tuple(int(k) for k in self.graph.edges[e][:2]) for e in lone]
-            self._verification = (key, with_lone_closures(pairs, ends, [c for c, e in zip(ends, lone)
-                                                                       if not self._stands_out(e)]))
+            v = with_lone_closures(pairs, ends, [c for c, e in zip(ends, lone) if not self._stands_out(e)])
+            if cfg.verify_returns:
+                v = with_returns(v, *self._disagreeing_returns(reach))
+            self._verification = (key, v)
         return self._verification[1]
+
+    def _disagreeing_returns(self, reach: np.ndarray) -> tuple[int, list[tuple[int, int, int, float]]]:
+        """verify_returns: (keyframes re-matched, the passes of them that disagree with the final graph). Each
+        keyframe that may see a submap the loop search never tried from it (verification.return_pairs; `reach`
+        per node, as the pairs' verdict takes it) matched there (_held_match; the submap built afresh on the final
+        nodes, no cache touched) and held against the graph (held_disagreement under the match's covariance plus
+        the final relative covariance); disagreeing_passes of those."""
+        cfg = self.config
+        s = cfg.submap_keyframes
+        nodes = np.array(self.graph.nodes)
+        n = len(self.keyframes)
+        pairs = return_pairs(nodes[:n], reach[:n], s, cfg.loop_min_gap, cfg.loop_min_gap * cfg.update_distance)
+        if not pairs:
+            return 0, []
+        keys = np.unique([k for b, sub in pairs for k in (b, sub * s)])
+        at = {int(k): i for i, k in enumerate(keys)}
+        cov = self.graph.relative_covariances(keys)
+        fields: dict[int, list] = {}
+        units = []
+        for b, sub in pairs:
+            a = sub * s
+            if sub not in fields:
+                fields[sub] = self._build_submap(sub, nodes[a:a + s])[0]
+            pts = self._match_points(self.keyframes[b].points.astype(float))
+            c = cov[at[a], at[b]]
+            m = self._held_match(fields[sub], pts, relative(nodes[a], nodes[b]), c)
+            if m is not None:
+                units.append((b, a, held_disagreement(nodes[a], nodes[b], m[0], m[1], c)))
+        return len(units), disagreeing_passes(units)
+
+    def _held_match(self, fields: list, pts: np.ndarray, guess: np.ndarray, graph_cov: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """A scan's pose in a submap (`fields`) near `guess` and its covariance, if it holds across its strong axis
+        (verify_returns): the correlative search over the gate's reach of graph_cov (sqrt(gate_chi2) sigma; at
+        least the exclusion radius 0.3 m and the fine search's 0.05 rad, at most the fixed window), then the fine
+        search and Gauss-Newton as _match_submap; the loop checks' score and overlap, the strong axis's sigma within
+        loop_max_sigma, and both searches' margins with rivals counted only across that axis (margin_across: along
+        a corridor every lengthwise pose is a rival). Else None."""
+        cfg = self.config
+        if not len(pts) or not np.all(np.isfinite(graph_cov)):
+            return None
+        k = math.sqrt(cfg.matcher.gate_chi2)
+        window = min(max(k * math.sqrt(max(float(np.linalg.eigvalsh(graph_cov[:2, :2]).max()), 0.0)), 0.3),
+                     cfg.loop_window_xy)
+        window_yaw = min(max(k * math.sqrt(max(float(graph_cov[2, 2]), 0.0)), 0.05), cfg.loop_window_yaw)
+        few = pts[:: max(1, len(pts) // 180)]
+        seed, _, coarse, offs = correlative_volume(fields[-1], few, guess, window, window_yaw)
+        seed2, _, fine, offs2 = correlative_volume(fields[1], few, seed, 0.5, 0.05)
+        rel, _ = gauss_newton(fields, pts, seed2, cfg.matcher)
+        sc, overlap = score_overlap(fields[0], pts, rel)
+        if sc < cfg.loop_min_score or overlap < cfg.loop_min_overlap:
+            return None
+        try:
+            cov = np.linalg.inv(scan_information(fields[1], pts, rel, cfg.matcher))
+        except np.linalg.LinAlgError:
+            return None
+        if not np.all(np.isfinite(cov)):
+            return None
+        w, v = np.linalg.eigh(cov[:2, :2])
+        if math.sqrt(max(float(w[0]), 0.0)) > cfg.loop_max_sigma:
+            return None
+        if (margin_across(coarse, offs, fields[-1].cell, v[:, 0]) < cfg.loop_min_margin
+                or margin_across(fine, offs2, fields[1].cell, v[:, 0]) < cfg.loop_min_margin):
+            return None
+        return rel, cov
 
     def _stands_out(self, edge: int) -> bool:
         """Closure `edge` (old keyframe i -> new j) re-matched at the end: j's scan in the largest window round its

@@ -234,6 +234,27 @@ def correlative_search(field: LikelihoodField, pts: np.ndarray, center: np.ndarr
     return _peak(volume, offs, thetas, center, field.cell, exclusion)
 
 
+def correlative_volume(field: LikelihoodField, pts: np.ndarray, center: np.ndarray, half_xy: float,
+                       half_yaw: float) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+    """correlative_search's best pose and score with its score volume kept: (pose, best, volume[yaw, dy, dx],
+    offsets in cells), for margin_across. At least one point."""
+    volume, offs, thetas = _window_volume(field, pts, center, half_xy, half_yaw)
+    pose, best, _ = _peak(volume, offs, thetas, center, field.cell, 0.0)
+    return pose, best, volume, offs
+
+
+def margin_across(volume: np.ndarray, offs: np.ndarray, cell: float, across: np.ndarray,
+                  exclusion: float = 0.3) -> float:
+    """A correlative window's best score minus its runner-up, the runner-up taken only among the translations more
+    than `exclusion` (m) from the best across the unit direction `across` (x, y; every yaw): along a corridor the
+    poses displaced along it are no rivals of a match that holds only across it. volume[yaw, dy, dx] and offs as
+    correlative_volume's."""
+    b = np.unravel_index(int(np.argmax(volume)), volume.shape)
+    moved = (offs[None, :] - offs[b[2]]) * across[0] + (offs[:, None] - offs[b[1]]) * across[1]
+    far = np.abs(moved) * cell > exclusion
+    return float(volume[b]) - (float(volume[:, far].max()) if far.any() else 0.0)
+
+
 def _peak(volume: np.ndarray, offs: np.ndarray, thetas: np.ndarray, center: np.ndarray, cell: float,
           exclusion: float) -> tuple[np.ndarray, float, float]:
     b = np.unravel_index(int(np.argmax(volume)), volume.shape)

@@ -19,6 +19,15 @@ a twin recess: aces with the grid one cell moved, 4.3 m wrong at full weight, ch
 beyond the largest window, the bound above: without it the place would be unverified. A lone closure is vouched for
 only if its match stands out in the largest window at its pose (Slam.verification: the search's own aliasing test
 there, as for a first-stage match whose window likely misses the truth); else the map is unverified there too.
+
+A pass can also come back along itself sooner than the loop search looks: a corridor walked out and back within
+loop_min_gap keyframes (aces seed 11: 30 m of path, the return 4.3 degrees off the outbound pass). No attempt tried
+it, no pair above is that near on the chain, and the final graph is sure of it. With SlamConfig.verify_returns each
+keyframe whose scan sees such a submap (return_pairs) is matched there at the end, and the match's relative pose is
+held against the graph's in the directions the match holds (held_disagreement: across its strong axis and in yaw;
+along a corridor a scan holds neither its lengthwise place nor a margin against lengthwise rivals). A pass whose
+consecutive keyframes all disagree (disagreeing_passes) leaves the map unverified: the return may have lost its
+heading. One keyframe alone is not a pass: a single scan matched into a wrong local optimum disagrees too.
 """
 
 from __future__ import annotations
@@ -30,6 +39,9 @@ import numpy as np
 from assistloc_host.slam.geometry import compose, wrap
 from assistloc_host.slam.matcher import mahalanobis2
 from assistloc_host.slam.pose_graph import PoseGraph
+
+CHI2_2_99 = 9.210  # the chi-square distribution's 99 % quantile at 2 degrees of freedom (across, yaw)
+RETURN_RUN = 3  # consecutive keyframes that must all disagree to make a disagreeing pass
 
 
 @dataclass
@@ -49,6 +61,11 @@ class Verification:
     # of the unverified pairs, those within the final graph's reach that no loop attempt was likely to find (a
     # closure joining them counts as one that did; Slam's verify_reached)
     unreached_pairs: int = 0
+    # verify_returns: keyframes matched in a submap the loop search never tried from them (return_pairs) ...
+    returns_tested: int = 0
+    # ... and the passes of them that disagree with the final graph: (first, last keyframe, the worst one's submap's
+    # first keyframe, its chi-square)
+    returns_disagreeing: list[tuple[int, int, int, float]] = field(default_factory=list)
 
     def as_dict(self) -> dict:
         return {"verified": self.verified, "pairs_may_overlap": self.pairs, "pairs_unverified": self.unverified_pairs,
@@ -60,7 +77,9 @@ class Verification:
                 "worst_position_m": [round(v, 2) for v in self.worst_position] if self.worst_position else None,
                 "unverified_keyframes": [list(r) for r in self.regions],
                 "closures_lone": [list(c) for c in self.lone],
-                "closures_lone_unvouched": [list(c) for c in self.unvouched]}
+                "closures_lone_unvouched": [list(c) for c in self.unvouched],
+                "returns_tested": self.returns_tested,
+                "returns_disagreeing": [[a, b, k, round(x, 1)] for a, b, k, x in self.returns_disagreeing]}
 
     def message(self) -> str:
         window_xy, window_yaw = self.window
@@ -79,13 +98,27 @@ class Verification:
                     f"place may have been closed")
         elif self.lone:
             lone = f"; {len(self.lone)} loop closure(s) alone vouch for a place, each standing out in that window"
+        back = ""
+        if self.returns_disagreeing:
+            back = ("the pass(es) " + ", ".join(f"keyframes {a}-{b} (in the submap from keyframe {k}, chi2 {x:.1f})"
+                                                for a, b, k, x in self.returns_disagreeing)
+                    + f" came back along an earlier pass within loop_min_gap keyframes on the chain, where the loop "
+                      f"search never tried them, and their scans matched there disagree with the final graph "
+                      f"across and in yaw at {RETURN_RUN} or more consecutive keyframes (chi2 above "
+                      f"{CHI2_2_99}): the return may have lost its heading")
+        elif self.returns_tested:
+            lone += f"; {self.returns_tested} keyframes re-matched where they came back within loop_min_gap, no pass " \
+                    f"disagreeing"
         if self.verified:
             if self.worst_pair is None:
                 return f"map verified: no two keyframes far apart on the chain may overlap{lone}"
             return (f"map verified: the {self.pairs} keyframe pairs that may overlap are within the loop search's "
                     f"reach ({reach}){lone}{worst}")
         if not self.unverified_pairs:
-            return f"map unverified: {lone}{worst}"
+            body = lone if self.unvouched else ""
+            if back:
+                body = f"{body}; and {back}" if body else back
+            return f"map unverified: {body}{worst}"
         shown = ", ".join(f"{s}-{e}" for s, e in self.regions[:6]) + (", ..." if len(self.regions) > 6 else "")
         if window_xy > 0:
             far = self.unverified_pairs - self.unreached_pairs
@@ -100,7 +133,7 @@ class Verification:
                 why = f"{why}; {never}" if far else never
         else:
             why = f"the loop search is off: nothing checks the {self.pairs} keyframe pairs that may overlap"
-        also = f"; and {lone}" if self.unvouched else ""
+        also = (f"; and {lone}" if self.unvouched else "") + (f"; and {back}" if back else "")
         return f"map unverified: {why}; a revisit there may have been missed: keyframes {shown}{also}{worst}"
 
 
@@ -108,6 +141,68 @@ def with_lone_closures(v: Verification, lone: list[tuple[int, int]],
                        unvouched: list[tuple[int, int]]) -> Verification:
     """v with the lone closures and those of them not vouched for (unverified if any)."""
     return replace(v, verified=v.verified and not unvouched, lone=list(lone), unvouched=list(unvouched))
+
+
+def with_returns(v: Verification, tested: int, passes: list[tuple[int, int, int, float]]) -> Verification:
+    """v with the returns re-matched and the passes of them disagreeing (unverified if any)."""
+    return replace(v, verified=v.verified and not passes, returns_tested=tested, returns_disagreeing=list(passes))
+
+
+def return_pairs(nodes: np.ndarray, reach: np.ndarray, stride: int, min_gap: int,
+                 min_path: float) -> list[tuple[int, int]]:
+    """(keyframe b, submap s) for each keyframe b that may see a submap the loop search never tried from it: s ends
+    before b but within min_gap keyframes of it ((s + 1) * stride > b - min_gap, the search's candidate rule failed),
+    the chain's path (the nodes' steps summed) from s's last keyframe to b is at least min_path (the path went away
+    and came back: not b's own pass), and s's centre (its keyframes' mean position) is within b's reach; the
+    nearest such s, if any."""
+    nodes = np.asarray(nodes, float)
+    path = np.r_[0.0, np.cumsum(np.hypot(*np.diff(nodes[:, :2], axis=0).T))]
+    n_sub = len(nodes) // stride
+    centre = nodes[:n_sub * stride, :2].reshape(n_sub, stride, 2).mean(axis=1)
+    last = np.arange(n_sub) * stride + stride - 1
+    out = []
+    for b in range(len(nodes)):
+        s = np.arange(max(0, (b - min_gap) // stride), n_sub)
+        s = s[(last[s] < b) & ((s + 1) * stride > b - min_gap) & (path[b] - path[last[s]] >= min_path)]
+        if not len(s):
+            continue
+        dist = np.hypot(*(centre[s] - nodes[b, :2]).T)
+        if dist.min() <= reach[b]:
+            out.append((b, int(s[np.argmin(dist)])))
+    return out
+
+
+def held_disagreement(anchor: np.ndarray, node: np.ndarray, rel: np.ndarray, match_cov: np.ndarray,
+                      graph_cov: np.ndarray) -> float:
+    """Chi-square of a match's pose `rel` of a keyframe in the frame of `anchor` (covariance match_cov, that frame)
+    against the keyframe's graph pose `node`, under match_cov plus graph_cov (the graph's covariance of the
+    keyframe given the anchor, map frame), in the directions the match holds: across its strong translation axis
+    (the match covariance's smaller eigenvector) and in yaw; the match's weak axis (along a corridor) is left out."""
+    c, s = np.cos(anchor[2]), np.sin(anchor[2])
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    d = compose(anchor, rel) - np.asarray(node, float)
+    d[2] = wrap(d[2])
+    cm = rot @ match_cov @ rot.T
+    strong = np.linalg.eigh(cm[:2, :2])[1][:, 0]
+    p = np.array([[strong[0], strong[1], 0.0], [0.0, 0.0, 1.0]])
+    e = p @ d
+    return float(e @ np.linalg.solve(p @ (cm + graph_cov) @ p.T, e))
+
+
+def disagreeing_passes(units: list[tuple[int, int, float]], run: int = RETURN_RUN,
+                       bound: float = CHI2_2_99) -> list[tuple[int, int, int, float]]:
+    """The runs of at least `run` consecutive keyframes among `units` (keyframe, its submap's first keyframe, its
+    held_disagreement), each above `bound`: (first, last keyframe, the worst one's submap's first keyframe, its
+    chi-square)."""
+    over = sorted((b, a, x) for b, a, x in units if x > bound)
+    passes, start = [], 0
+    for n in range(1, len(over) + 1):
+        if n == len(over) or over[n][0] != over[n - 1][0] + 1:
+            if n - start >= run:
+                b, a, x = max(over[start:n], key=lambda u: u[2])
+                passes.append((over[start][0], over[n - 1][0], a, x))
+            start = n
+    return passes
 
 
 def lone_closures(graph: PoseGraph, edges: list[int], window_xy: float, window_yaw: float,
