@@ -11,8 +11,9 @@ import math
 import numpy as np
 
 from assistloc_host.slam.geometry import compose, relative
+from assistloc_host.slam import mapper
 from assistloc_host.slam.mapper import SlamConfig
-from assistloc_host.slam.verification import CHI2_2_99, disagreeing_passes, return_pairs
+from assistloc_host.slam.verification import CHI2_2_99, RETURN_OFFSET, disagreeing_passes, return_pairs
 from test_slam_core import ring_scan
 from test_slam_loop_search import DOORS, _chain_slam
 
@@ -22,11 +23,25 @@ OUT = [np.array([-9.5 + k, 0.0, 0.0]) for k in range(20)]
 TURN = [np.array([10.5, 0.0, a]) for a in (math.pi / 3, 2 * math.pi / 3, math.pi)]
 BACK = [np.array([10.0 - k, 0.3, math.pi]) for k in range(20)]
 TRUTH = OUT + TURN + BACK
-# A chain that is sure of itself: 0.15 mrad of yaw an edge (the return's yaw, 0.4 degrees from the outbound's).
+# A chain that is sure of itself: 1.5 mrad of yaw an edge (the return's yaw 0.4 degrees from the outbound's at 1
+# sigma); and one twice as loose.
 SURE = np.diag([0.01 ** 2, 0.01 ** 2, 0.0015 ** 2])
+LOOSER = np.diag([0.01 ** 2, 0.01 ** 2, 0.003 ** 2])
 
 
-def _out_and_back(lost_yaw: float, cfg: SlamConfig | None = None):
+def _disagreements(slam) -> list[tuple[int, int, float, float]]:
+    """slam's verdict with the returns, recording each re-matched keyframe's (keyframe, anchor, chi2, offset)."""
+    seen = []
+    orig = mapper.disagreeing_passes
+    mapper.disagreeing_passes = lambda units: (seen.extend(units), orig(units))[1]
+    try:
+        slam.verification()
+    finally:
+        mapper.disagreeing_passes = orig
+    return seen
+
+
+def _out_and_back(lost_yaw: float, cfg: SlamConfig | None = None, chain: np.ndarray = LOOSER):
     """The corridor's keyframes (scans at TRUTH), their estimate the truth but for the return, which is rotated by
     lost_yaw about the true pose of its keyframe 32 (x 1 m): a heading lost on the way back, the return's chain
     then as sure as the rest (chained by the estimate's own increments, no closure)."""
@@ -34,16 +49,16 @@ def _out_and_back(lost_yaw: float, cfg: SlamConfig | None = None):
     est = [p if k < 23 else compose(compose(pivot, [0.0, 0.0, lost_yaw]), relative(pivot, p))
            for k, p in enumerate(TRUTH)]
     scans = [ring_scan(DOORS, p, seed=k) for k, p in enumerate(TRUTH)]
-    slam = _chain_slam(cfg or dataclasses.replace(SlamConfig(), verify_returns=True), est, scans, SURE)
+    slam = _chain_slam(cfg or dataclasses.replace(SlamConfig(), verify_returns=True), est, scans, chain)
     slam.graph.optimize()
     return slam
 
 
 def test_a_return_that_lost_its_heading_is_flagged() -> None:
-    """The return rotated by 3 degrees (7 sigma of the chain's yaw): consistent, every pair's verdict verified, but
-    the return's scans matched in the outbound submaps disagree across and in yaw at consecutive keyframes:
-    unverified, naming the pass."""
-    slam = _out_and_back(math.radians(3.0))
+    """The return rotated by 6 degrees (5 sigma of the chain's yaw; a point 5 m ahead 0.6-1.5 m off): consistent,
+    every pair's verdict verified, but the return's scans matched in the outbound submaps disagree across and in
+    yaw at consecutive keyframes: unverified, naming the pass. The option off: main's verdict."""
+    slam = _out_and_back(math.radians(6.0))
     assert slam.consistency()[0]
     v = slam.verification()
     assert v.unverified_pairs == 0 and not v.unvouched  # the verdict without the returns would vouch for it
@@ -52,8 +67,18 @@ def test_a_return_that_lost_its_heading_is_flagged() -> None:
     assert 23 <= first and last <= 42 and last - first >= 2 and anchor in (0, 10) and chi2 > CHI2_2_99
     assert not v.verified and "lost its heading" in v.message() and f"keyframes {first}-{last}" in v.message()
     assert v.as_dict()["returns_disagreeing"][0][:3] == [first, last, anchor]
-    off = _out_and_back(math.radians(3.0), SlamConfig())  # the option off: main's verdict
+    off = _out_and_back(math.radians(6.0), SlamConfig())
     assert off.verification().verified and off.verification().returns_tested == 0
+
+
+def test_a_disagreement_below_a_wrong_maps_offset_is_not_flagged() -> None:
+    """The return rotated by 3 degrees on the sure chain: every re-matched keyframe disagrees beyond both
+    covariances (chi2 over the bound), but a point 5 m ahead is under 1.0 m off (0.3-0.8 m), which the truth label
+    calls a right map (orebro seed 7: 0.4 m): verified."""
+    slam = _out_and_back(math.radians(3.0), chain=SURE)
+    units = _disagreements(slam)
+    assert len(units) >= 8 and all(x > CHI2_2_99 and o < RETURN_OFFSET for _, _, x, o in units)
+    assert slam.verification().verified and slam.verification().returns_disagreeing == []
 
 
 def test_a_right_return_stays_verified() -> None:
@@ -66,7 +91,7 @@ def test_a_right_return_stays_verified() -> None:
 
 def test_the_verdict_changes_no_state() -> None:
     """Only the verdict: the graph's nodes and edges, the keyframes and the submap caches are as before it."""
-    slam = _out_and_back(math.radians(3.0))
+    slam = _out_and_back(math.radians(6.0))
     nodes, edges = np.array(slam.graph.nodes), len(slam.graph.edges)
     cache, solved = dict(slam._submap_cache), dict(slam._solved_submaps)
     pts = [kf.points.copy() for kf in slam.keyframes]
@@ -91,7 +116,9 @@ def test_return_pairs_are_the_returns_only() -> None:
 
 def test_one_keyframe_alone_is_no_pass() -> None:
     """A single scan matched into a wrong optimum disagrees too (csail seed 11's keyframe 42, 10.6 degrees off): a
-    pass takes three consecutive keyframes over the bound."""
-    over, under = CHI2_2_99 + 1.0, CHI2_2_99 - 1.0
-    assert disagreeing_passes([(5, 0, 250.0), (6, 0, under), (8, 0, over), (9, 0, over)]) == []
-    assert disagreeing_passes([(5, 0, over), (6, 10, 30.0), (7, 10, over), (9, 10, over)]) == [(5, 7, 10, 30.0)]
+    pass takes three consecutive keyframes, each over the chi-square bound and the offset."""
+    over, under, far, near = CHI2_2_99 + 1.0, CHI2_2_99 - 1.0, RETURN_OFFSET, RETURN_OFFSET - 0.1
+    assert disagreeing_passes([(5, 0, 250.0, 3.0), (6, 0, under, far), (8, 0, over, far), (9, 0, over, far)]) == []
+    assert disagreeing_passes([(5, 0, over, far), (6, 10, 30.0, far), (7, 10, over, far), (9, 10, over, far)]) \
+        == [(5, 7, 10, 30.0)]
+    assert disagreeing_passes([(5, 0, over, far), (6, 10, 30.0, near), (7, 10, over, far)]) == []

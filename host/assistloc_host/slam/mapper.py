@@ -143,10 +143,11 @@ class SlamConfig:
     # than the loop search looks (a submap ending within loop_min_gap keyframes of it, the chain's path from that
     # submap at least loop_min_gap * update_distance, its centre within the scan's reach: never tried), in the
     # submap around the final graph's relative pose, and holds the match against the graph across its strong axis
-    # and in yaw (slam/verification.py: return_pairs, held_disagreement); three consecutive keyframes each above
-    # chi2(2)'s 99 % quantile leave the map unverified (aces seed 11: a corridor walked out and back within 40
-    # keyframes, the return 4.3 degrees off; docs/slam.md, "A pass that came back sooner than the loop search
-    # looks"). Only the verdict changes.
+    # and in yaw (slam/verification.py: return_pairs, held_disagreement). Three consecutive keyframes each above
+    # chi2(2)'s 99 % quantile and off by the truth label's 1.0 m (a point 5 m ahead) leave the map unverified
+    # (aces seed 11: a corridor walked out and back within 40 keyframes, the return 4.3 degrees off; docs/slam.md,
+    # "A pass that came back sooner than the loop search looks"). Only the verdict changes. Off: its rule was set
+    # after seeing the runs it was measured on.
     verify_returns: bool = False
     loop_min_score: float = 0.6
     loop_min_overlap: float = 0.5  # at least half the scan must land in the submap's known space
@@ -660,7 +661,7 @@ class Slam:
             c = cov[at[a], at[b]]
             m = self._held_match(fields[sub], pts, relative(nodes[a], nodes[b]), c)
             if m is not None:
-                units.append((b, a, held_disagreement(nodes[a], nodes[b], m[0], m[1], c)))
+                units.append((b, a, *held_disagreement(nodes[a], nodes[b], m[0], m[1], c)))
         return len(units), disagreeing_passes(units)
 
     def _held_match(self, fields: list, pts: np.ndarray, guess: np.ndarray, graph_cov: np.ndarray

@@ -26,8 +26,9 @@ it, no pair above is that near on the chain, and the final graph is sure of it. 
 keyframe whose scan sees such a submap (return_pairs) is matched there at the end, and the match's relative pose is
 held against the graph's in the directions the match holds (held_disagreement: across its strong axis and in yaw;
 along a corridor a scan holds neither its lengthwise place nor a margin against lengthwise rivals). A pass whose
-consecutive keyframes all disagree (disagreeing_passes) leaves the map unverified: the return may have lost its
-heading. One keyframe alone is not a pass: a single scan matched into a wrong local optimum disagrees too.
+consecutive keyframes all disagree (disagreeing_passes: beyond both covariances, and by an offset the truth label
+would call a wrong map) leaves the map unverified: the return may have lost its heading. One keyframe alone is not
+a pass: a single scan matched into a wrong local optimum disagrees too.
 """
 
 from __future__ import annotations
@@ -42,6 +43,12 @@ from assistloc_host.slam.pose_graph import PoseGraph
 
 CHI2_2_99 = 9.210  # the chi-square distribution's 99 % quantile at 2 degrees of freedom (across, yaw)
 RETURN_RUN = 3  # consecutive keyframes that must all disagree to make a disagreeing pass
+# A keyframe disagrees only where the disagreement, in the directions the match holds, moves a point this far ahead
+# of it (m) by at least RETURN_OFFSET: the truth label's measure of a revisit (evaluation.map_error: |dt| + reach
+# 2 sin(|dtheta| / 2), reach 5 m) and the offset at which it calls a map wrong (1.0 m; docs/slam.md). A smaller
+# disagreement the covariances call improbable is real too (orebro seed 7: 0.4 m), but not a wrong map.
+RETURN_REACH = 5.0
+RETURN_OFFSET = 1.0
 
 
 @dataclass
@@ -105,7 +112,8 @@ class Verification:
                     + f" came back along an earlier pass within loop_min_gap keyframes on the chain, where the loop "
                       f"search never tried them, and their scans matched there disagree with the final graph "
                       f"across and in yaw at {RETURN_RUN} or more consecutive keyframes (chi2 above "
-                      f"{CHI2_2_99}): the return may have lost its heading")
+                      f"{CHI2_2_99}, a point {RETURN_REACH:g} m ahead {RETURN_OFFSET:g} m or more off): the return "
+                      f"may have lost its heading")
         elif self.returns_tested:
             lone += f"; {self.returns_tested} keyframes re-matched where they came back within loop_min_gap, no pass " \
                     f"disagreeing"
@@ -173,11 +181,12 @@ def return_pairs(nodes: np.ndarray, reach: np.ndarray, stride: int, min_gap: int
 
 
 def held_disagreement(anchor: np.ndarray, node: np.ndarray, rel: np.ndarray, match_cov: np.ndarray,
-                      graph_cov: np.ndarray) -> float:
-    """Chi-square of a match's pose `rel` of a keyframe in the frame of `anchor` (covariance match_cov, that frame)
-    against the keyframe's graph pose `node`, under match_cov plus graph_cov (the graph's covariance of the
-    keyframe given the anchor, map frame), in the directions the match holds: across its strong translation axis
-    (the match covariance's smaller eigenvector) and in yaw; the match's weak axis (along a corridor) is left out."""
+                      graph_cov: np.ndarray) -> tuple[float, float]:
+    """(chi-square, offset) of a match's pose `rel` of a keyframe in the frame of `anchor` (covariance match_cov,
+    that frame) against the keyframe's graph pose `node`, in the directions the match holds: across its strong
+    translation axis (the match covariance's smaller eigenvector) and in yaw; the match's weak axis (along a
+    corridor) is left out. The chi-square is under match_cov plus graph_cov (the graph's covariance of the keyframe
+    given the anchor, map frame); the offset is the truth label's, |dt across| + RETURN_REACH 2 sin(|dyaw| / 2)."""
     c, s = np.cos(anchor[2]), np.sin(anchor[2])
     rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     d = compose(anchor, rel) - np.asarray(node, float)
@@ -186,15 +195,16 @@ def held_disagreement(anchor: np.ndarray, node: np.ndarray, rel: np.ndarray, mat
     strong = np.linalg.eigh(cm[:2, :2])[1][:, 0]
     p = np.array([[strong[0], strong[1], 0.0], [0.0, 0.0, 1.0]])
     e = p @ d
-    return float(e @ np.linalg.solve(p @ (cm + graph_cov) @ p.T, e))
+    return (float(e @ np.linalg.solve(p @ (cm + graph_cov) @ p.T, e)),
+            float(abs(e[0]) + RETURN_REACH * 2.0 * abs(np.sin(e[1] / 2.0))))
 
 
-def disagreeing_passes(units: list[tuple[int, int, float]], run: int = RETURN_RUN,
-                       bound: float = CHI2_2_99) -> list[tuple[int, int, int, float]]:
+def disagreeing_passes(units: list[tuple[int, int, float, float]], run: int = RETURN_RUN, bound: float = CHI2_2_99,
+                       offset: float = RETURN_OFFSET) -> list[tuple[int, int, int, float]]:
     """The runs of at least `run` consecutive keyframes among `units` (keyframe, its submap's first keyframe, its
-    held_disagreement), each above `bound`: (first, last keyframe, the worst one's submap's first keyframe, its
-    chi-square)."""
-    over = sorted((b, a, x) for b, a, x in units if x > bound)
+    held_disagreement's chi-square and offset), each with the chi-square above `bound` and the offset at least
+    `offset`: (first, last keyframe, the worst one's submap's first keyframe, its chi-square)."""
+    over = sorted((b, a, x) for b, a, x, o in units if x > bound and o >= offset)
     passes, start = [], 0
     for n in range(1, len(over) + 1):
         if n == len(over) or over[n][0] != over[n - 1][0] + 1:
