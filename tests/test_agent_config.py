@@ -71,6 +71,9 @@ def test_a_complete_file_loads_with_its_values(tmp_path):
     assert cfg.broker.username == "client-1"
     assert cfg.fingerprint.resolution == 0.2
     assert math.isclose(cfg.cmd_timeout_s, 0.25)
+    assert not cfg.reference_check.absolute_weak_axis
+    weak = load_agent_config(write(tmp_path, GOOD + "\n[reference_check]\nabsolute_weak_axis = true\n"))
+    assert weak.reference_check.absolute_weak_axis and weak.reference_check.gate_chi2 == 13.82
 
 
 @pytest.mark.parametrize("change, words", [
@@ -118,6 +121,8 @@ def test_missing_and_broken_files_are_reported(tmp_path):
     (("[broker]", "[slam]\nsurface_follow_gap = -1.0\n[broker]"), r"\[slam\]: surface_follow_gap must be > 0"),
     (("[broker]", "[slam]\nrebuild_check_offset = 0.0\n[broker]"), r"\[slam\]: rebuild_check_offset must be > 0"),
     (("[broker]", "[slam]\nrebuild_share_budget_m = -2.0\n[broker]"), "rebuild_share_budget_m must be > 0"),
+    (("[broker]", "[reference_check]\ngate_chi2 = 0.0\n[broker]"), r"\[reference_check\]: gate_chi2 must be > 0"),
+    (("[broker]", "[reference_check]\nabsolute_weak_axis = 1\n[broker]"), "absolute_weak_axis must be true or false"),
 ])
 def test_wrong_types_non_finite_and_out_of_range_values_are_named(tmp_path, change, words):
     """Issue 15: 15.7k wrong-type or out-of-range values were accepted (NaN crashed later, deep inside)."""

@@ -17,17 +17,20 @@ from test_agent_core import BEACONS, _ready, mag_raw
 REF_SIGMA, IND_SIGMA = 0.03, 0.10  # m: stated sigmas of the reference and of the independent estimate
 
 
-def _drive(check: ReferenceCheck, seconds: float, ref_offset, ind_sigma: float = IND_SIGMA, seed: int = 1):
-    """A robot driving +x at 0.25 m/s, checked at 5.5 Hz: odometry exact, the reference truth + its stated noise +
-    ref_offset(t) (m along x), the independent estimate truth + its stated noise. Returns (t, passed, trusted)."""
+def _drive(check: ReferenceCheck, seconds: float, ref_offset, ind_sigma: float = IND_SIGMA, seed: int = 1,
+           ref_sigma=(REF_SIGMA, REF_SIGMA), ind_bias=(0.0, 0.0)):
+    """A robot driving +x at 0.25 m/s, checked at 5.5 Hz: odometry exact, the reference truth + its stated noise
+    (sigmas along x and y) + ref_offset(t) (m along x), the independent estimate truth + ind_bias (x, y; not in its
+    covariance) + its stated noise. Returns (t, passed, trusted)."""
     rng = np.random.default_rng(seed)
+    p_ref = np.diag(np.square(ref_sigma))
     rows = []
     for k in range(int(seconds * 5.5)):
         t = k / 5.5
         x = 0.25 * t
-        ref = (x + ref_offset(t) + rng.normal(0, REF_SIGMA), rng.normal(0, REF_SIGMA), 0.0)
-        ind = (x + rng.normal(0, ind_sigma), rng.normal(0, ind_sigma))
-        ok = check.update(t, ref, np.eye(2) * REF_SIGMA ** 2, [(ind, np.eye(2) * ind_sigma ** 2)], (x, 0.0, 0.0))
+        ref = (x + ref_offset(t) + rng.normal(0, ref_sigma[0]), rng.normal(0, ref_sigma[1]), 0.0)
+        ind = (x + ind_bias[0] + rng.normal(0, ind_sigma), ind_bias[1] + rng.normal(0, ind_sigma))
+        ok = check.update(t, ref, p_ref, [(ind, np.eye(2) * ind_sigma ** 2)], (x, 0.0, 0.0))
         rows.append((t, ok, check.trusted(t)))
     return np.array(rows)
 
@@ -78,6 +81,51 @@ def test_a_reference_is_refused_only_when_every_independent_estimate_disagrees()
     assert bad.failures[ABSOLUTE] >= 590
     with pytest.raises(ValueError):
         good.update(0.0, ref, np.eye(2), [], (0.0, 0.0, 0.0))
+
+
+AISLE_SIGMA = (0.05, 0.02)  # m: a lidar SLAM in an aisle along x, weak along it, sure across it
+WEAK_AXIS = ReferenceCheckConfig(absolute_weak_axis=True)
+
+
+def test_the_weak_axis_test_keeps_the_gates_p_with_one_degree_of_freedom():
+    from scipy.stats import chi2
+
+    p = chi2.cdf(WEAK_AXIS.gate_chi2, 2)
+    assert WEAK_AXIS.absolute_gate == pytest.approx(chi2.ppf(p, 1), rel=1e-6)
+    assert ReferenceCheckConfig().absolute_gate == ReferenceCheckConfig().gate_chi2
+
+
+def test_a_range_filter_biased_across_the_aisle_refuses_a_good_reference_only_with_the_full_test():
+    # the range filter 0.4 m off across the aisle (NLOS ranges it takes uncorrected), stated 0.1 m: 12za's lower aisle
+    full, weak = ReferenceCheck(), ReferenceCheck(WEAK_AXIS)
+    rows_full = _drive(full, 120.0, lambda t: 0.0, ref_sigma=AISLE_SIGMA, ind_bias=(0.0, 0.4))
+    rows_weak = _drive(weak, 120.0, lambda t: 0.0, ref_sigma=AISLE_SIGMA, ind_bias=(0.0, 0.4))
+    assert rows_full[5:, 2].mean() < 0.05
+    assert rows_weak[:, 1].mean() >= 0.99 and rows_weak[5:, 2].mean() >= 0.98
+    # and a consistent one passes as often as the full test lets it (p = 0.999)
+    rows = _drive(ReferenceCheck(WEAK_AXIS), 120.0, lambda t: 0.0, ref_sigma=AISLE_SIGMA, seed=2)
+    assert rows[:, 1].mean() >= 0.99
+
+
+@pytest.mark.parametrize("offset", [0.8, -0.8])
+def test_the_weak_axis_test_refuses_a_reference_off_along_the_aisle_for_the_whole_disagreement(offset):
+    # a scan match that jumped along the aisle and stays there; the range filter biased across it as above
+    check = ReferenceCheck(WEAK_AXIS)
+    rows = _drive(check, 60.0, lambda t: offset if 20.0 <= t < 40.0 else 0.0, ref_sigma=AISLE_SIGMA,
+                  ind_bias=(0.0, 0.4))
+    t, trusted = rows[:, 0], rows[:, 2].astype(bool)
+    assert not trusted[(t >= 20.0) & (t < 40.0)].any()
+    assert trusted[(t > 5.0) & (t < 20.0)].mean() > 0.95
+    assert trusted[t > 40.0 + check.config.hold_s + check.config.window_s].mean() > 0.95
+    assert check.failures[ABSOLUTE] >= 0.9 * 20.0 * 5.5  # the absolute test holds it, not only the jump's window
+
+
+def test_the_weak_axis_test_still_refuses_a_slide_along_the_aisle_the_relative_test_sees():
+    check = ReferenceCheck(WEAK_AXIS)
+    rows = _drive(check, 60.0, lambda t: 0.1 * (min(t, 30.0) - 20.0) if t >= 20.0 else 0.0, ind_sigma=1.0,
+                  ref_sigma=AISLE_SIGMA)
+    t, trusted = rows[:, 0], rows[:, 2].astype(bool)
+    assert trusted[(t >= 20.0 + check.config.window_s) & (t < 30.0)].mean() < 0.05
 
 
 def test_nothing_is_trusted_before_the_first_check_and_the_config_refuses_nonsense():
@@ -132,8 +180,10 @@ def drive_lead(agent, wheels, lidar: RPLidarA1Model, steps: int, receiver, sound
         yield k, t
 
 
-def test_a_lead_whose_slam_jumps_maps_no_ping_during_the_disagreement():
+@pytest.mark.parametrize("config", [ReferenceCheckConfig(), WEAK_AXIS], ids=["full", "weak_axis"])
+def test_a_lead_whose_slam_jumps_maps_no_ping_during_the_disagreement(config):
     agent, wheels = _ready(role="lead", pose=(0.0, 0.0, 0.0))
+    agent.reference_check = ReferenceCheck(config)
     lidar = RPLidarA1Model(ROOM, np.random.default_rng(3))
     real_process = agent.slam.process
     jump = [math.inf]  # when the SLAM's pose begins to slip

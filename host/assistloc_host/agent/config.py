@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from assistloc_host.agent.estimators import ESTIMATOR_SETS
+from assistloc_host.agent.reference import ReferenceCheckConfig
 from assistloc_host.errors import UserInputError
 from assistloc_host.fingerprint.map import FingerprintConfig
 from assistloc_host.localization import BeaconTable, OdometryConfig, load_beacons
@@ -68,6 +69,7 @@ class AgentConfig:
     fingerprint: FingerprintConfig = field(default_factory=FingerprintConfig)
     fingerprint_db: str | None = None  # SQLite file (lead: the map; client: its replica)
     slam: SlamConfig = field(default_factory=SlamConfig)
+    reference_check: ReferenceCheckConfig = field(default_factory=ReferenceCheckConfig)  # lead: before it maps
     nav: NavConfig = field(default_factory=NavConfig)
     broker: BrokerConfig = field(default_factory=BrokerConfig)
     battery_empty_v: float = 6.4  # battery voltage reported as 0 % / 100 % charge (2S Li-ion)
@@ -111,9 +113,11 @@ RANGES: dict[str, dict[str, Range]] = {
              "loop_every": (1.0, None, False), "loop_min_gap": _NN, "loop_radius": _NN, "odom_sigma_along": _P,
              "surface_max_gap": _P, "surface_follow_gap": _P, "rebuild_check_offset": _P,
              "rebuild_share_budget_m": _P},
+    "reference_check": {"gate_chi2": _P, "window_s": _P, "odom_frac": _NN, "odom_floor": _P, "hold_s": _NN},
 }
 LENGTHS = {"": {"initial_pose": 3, "initial_sigma": 3, "range_gate": 2}}
-SECTIONS = {"fingerprint": FingerprintConfig, "nav": NavConfig, "broker": BrokerConfig, "slam": SlamConfig}
+SECTIONS = {"fingerprint": FingerprintConfig, "nav": NavConfig, "broker": BrokerConfig, "slam": SlamConfig,
+            "reference_check": ReferenceCheckConfig}
 # Keys that describe the robot: robot.toml has them (docs/robot.md); here they would be a second copy.
 IN_ROBOT_FILE = {"odometry": "[wheels]", "receiver_z": "[got] receiver", "receiver_xy": "[got] receiver",
                  "magnetometer": "[magnetometer.calibration]", "slam.laser_pose": "[lidar] pose"}

@@ -115,7 +115,7 @@ class RobotAgent:
         self.fingerprints = fingerprints if fingerprints is not None else FingerprintMap(cfg.fingerprint)
         self.slam = Slam(cfg.slam) if cfg.role == "lead" else None
         # lead: its SLAM-fused reference against its GoT filter and its odometry, before a sample is mapped
-        self.reference_check = ReferenceCheck() if cfg.role == "lead" else None
+        self.reference_check = ReferenceCheck(cfg.reference_check) if cfg.role == "lead" else None
         self.mag = MagCalibration.from_dict(cfg.magnetometer) if cfg.magnetometer else None
         self.state = READY if self.mag is not None else STARTING
         self._spin = MagSpinCalibration(cfg.odometry, turn_rate=CAL_TURN_RATE)

@@ -5,7 +5,9 @@ Two tests, each against the stated covariances, so a reference that is as good a
   which never see the SLAM), a chi-square test of d = p_ref - p_ind on S = P_ref + P_ind (2 degrees of freedom)
   against each; it fails only if it fails against every one of them (the smallest statistic is tested): each
   estimate's covariance is honest in some worlds and too small in others, and one that is too sure, or lost, must
-  not refuse a reference another one agrees with;
+  not refuse a reference another one agrees with. With `absolute_weak_axis` only d's component along the major axis
+  of P_ref is tested (1 degree of freedom, at the same p): a lidar SLAM slides where its scans say little (along an
+  aisle), and across that axis it is far surer than a range filter, whose NLOS bias is then all the test would see;
 - relative: the reference's motion over the last `window_s` against the wheel odometry's over the same window, in
   the robot frame (d = translation of relative(ref(t - W), ref(t)) minus that of the odometry's), tested against the
   odometry's error over that distance (`odom_frac` of it, the SLAM's own odometry model, plus `odom_floor`) plus the
@@ -21,6 +23,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from statistics import NormalDist
 
 import numpy as np
 
@@ -38,12 +41,23 @@ class ReferenceCheckConfig:
     odom_frac: float = 0.05
     odom_floor: float = 0.02  # m: odometry quantisation and the time alignment of the two tracks over a window
     hold_s: float = 2.0  # s: refuse mapping this long after a failed test
+    # the absolute test on d's component along the reference's weak direction only (the major axis of P_ref), at
+    # the 1-dof quantile of gate_chi2's p; off: all of d (2 dof)
+    absolute_weak_axis: bool = False
 
     def __post_init__(self) -> None:
         if not (self.gate_chi2 > 0 and self.window_s > 0 and self.odom_frac >= 0 and self.odom_floor > 0
                 and self.hold_s >= 0):
             raise ValueError("reference check: gate_chi2, window_s and odom_floor must be > 0, odom_frac and hold_s "
                              ">= 0")
+
+    @property
+    def absolute_gate(self) -> float:
+        """The absolute test's gate: gate_chi2, or with absolute_weak_axis the 1-dof chi-square quantile at the same p
+        (p = 1 - exp(-g/2) for 2 dof; the 1-dof quantile is the squared normal quantile of (1 + p)/2)."""
+        if not self.absolute_weak_axis:
+            return self.gate_chi2
+        return NormalDist().inv_cdf(1.0 - 0.5 * math.exp(-0.5 * self.gate_chi2)) ** 2
 
 
 class ReferenceCheck:
@@ -68,7 +82,8 @@ class ReferenceCheck:
         odom = np.asarray(odom_pose, float)
         if not independent:
             raise ValueError("reference check: no independent estimate")
-        tests = [(_mahalanobis2(ref[:2] - np.asarray(xy, float), p_ref + np.asarray(cov, float)[:2, :2]),
+        axis = np.linalg.eigh(p_ref)[1][:, -1] if cfg.absolute_weak_axis else None
+        tests = [(_absolute2(ref[:2] - np.asarray(xy, float), p_ref + np.asarray(cov, float)[:2, :2], axis),
                   ref[:2] - np.asarray(xy, float)) for xy, cov in independent]
         absolute, d = min(tests, key=lambda a: a[0])
         relative_m2 = 0.0
@@ -88,8 +103,8 @@ class ReferenceCheck:
         self.checks += 1
         self._checked = True
         ok = True
-        for name, value in ((ABSOLUTE, absolute), (RELATIVE, relative_m2)):
-            if value > cfg.gate_chi2:
+        for name, value, gate in ((ABSOLUTE, absolute, cfg.absolute_gate), (RELATIVE, relative_m2, cfg.gate_chi2)):
+            if value > gate:
                 self.failures[name] += 1
                 ok = False
         if not ok:
@@ -103,6 +118,14 @@ class ReferenceCheck:
 
     def stats(self) -> dict:
         return {"checks": self.checks, "failures": dict(self.failures)}
+
+
+def _absolute2(d: np.ndarray, s: np.ndarray, axis: np.ndarray | None) -> float:
+    """Squared Mahalanobis distance of d on S, or of its component along the unit vector `axis` ((u.d)^2 / u'Su)."""
+    if axis is None:
+        return _mahalanobis2(d, s)
+    var = float(axis @ s @ axis)
+    return float(axis @ d) ** 2 / var if var > 0 else math.inf
 
 
 def _mahalanobis2(d: np.ndarray, s: np.ndarray) -> float:

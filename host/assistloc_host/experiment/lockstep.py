@@ -23,6 +23,7 @@ from pathlib import Path
 
 from assistloc_host.agent.config import AgentConfig, NavConfig
 from assistloc_host.agent.core import RobotAgent
+from assistloc_host.agent.reference import ReferenceCheckConfig
 from assistloc_host.fingerprint.map import FingerprintConfig
 from assistloc_host.fingerprint.store import FingerprintStore
 from assistloc_host.fleet.broker import EmbeddedBroker
@@ -46,6 +47,7 @@ ROLE_NAV = {"lead": NavConfig(controller="go_to_point", max_speed=0.25, max_turn
             "client": NavConfig(controller="go_to_point", max_speed=0.5, max_turn_rate=0.7)}
 # The sim's systematic GoT error varies smoothly (the speed of sound): a wider kernel averages more cells.
 FINGERPRINTS = FingerprintConfig(kernel_sigma=0.3, kernel_radius=0.9)
+REFERENCE_CHECK = ReferenceCheckConfig()  # the lead's check before it maps (the agent's default)
 BLOCKED_GIVE_UP_S = 30.0  # a robot blocked this long (sim time) ends its route as failed
 # A route still not done after this many times its nominal time (legs at full speed, a quarter turn per waypoint)
 # plus ROUTE_SLACK_S ends as failed: a robot lost in the honest worlds must not hold the run up for ever.
@@ -67,7 +69,8 @@ def agent_config(scenario: Scenario, robot: RobotConfig, out_dir: Path) -> Agent
         range_gate=(1.0, scenario.got.range_gate[1] * 1.02),
         odometry=OdometryConfig(wheel_radius_left=d.wheel_radius, wheel_radius_right=d.wheel_radius,
                                 wheel_base=d.wheel_base, counts_per_rev=robot.counts_per_rev),
-        nav=ROLE_NAV[robot.role], fingerprint=FINGERPRINTS, fingerprint_db=str(out_dir / f"fingerprints-{robot.id}.sqlite"))
+        nav=ROLE_NAV[robot.role], fingerprint=FINGERPRINTS, reference_check=REFERENCE_CHECK,
+        fingerprint_db=str(out_dir / f"fingerprints-{robot.id}.sqlite"))
 
 
 @dataclass
