@@ -11,6 +11,7 @@ import re
 from pathlib import Path
 
 from assistloc_host.agent import estimators
+from assistloc_host.agent.reference import ReferenceCheckConfig
 from assistloc_host.commands import slam as slam_command
 from assistloc_host.fingerprint.map import FingerprintConfig
 from assistloc_host.localization import magnetic_map
@@ -24,10 +25,12 @@ from assistloc_host.slam.place_recognition import PlaceRecognitionConfig
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 OWNERS = {cls.__name__: cls for cls in (SlamConfig, MatcherConfig, RangeFilterConfig, FingerprintConfig,
-                                        RangeErrorMapConfig, PlaceRecognitionConfig, CellGPMap, MagneticMap)}
+                                        RangeErrorMapConfig, PlaceRecognitionConfig, CellGPMap, MagneticMap,
+                                        ReferenceCheckConfig)}
 MODULES = {"estimators": estimators, "magnetic_map": magnetic_map, "error_map": error_map}
 CLI = {"assistloc slam": slam_command.add_arguments}
-INDEXED = (SlamConfig, MatcherConfig, RangeFilterConfig, FingerprintConfig)  # their off switches must all be listed
+# their off switches must all be listed
+INDEXED = (SlamConfig, MatcherConfig, RangeFilterConfig, FingerprintConfig, ReferenceCheckConfig)
 
 
 def slug(heading: str) -> str:
