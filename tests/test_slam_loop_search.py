@@ -260,3 +260,41 @@ def test_aliased_corridor_is_rejected_by_the_second_stage() -> None:
     assert slam._try_loop_closure() and slam.loop_closures_wide == 0
     i, _, z, _ = slam.graph.edges[slam._loop_edges[0]]
     assert abs(compose(start[i], z)[0] - here[0]) > 3.0
+
+
+def _nodes(*submaps: list[tuple[float, float]], filler: int = 45) -> np.ndarray:
+    """Node poses: each submap's keyframe positions (submap_keyframes of them, yaw 0), then `filler` nodes 100 m
+    away (the keyframes since, beyond loop_min_gap)."""
+    xy = [p for s in submaps for p in s] + [(100.0, 100.0 + k) for k in range(filler)]
+    return np.array([(x, y, 0.0) for x, y in xy])
+
+
+def test_first_stage_by_the_nearest_keyframe_takes_a_long_submap_whose_centre_is_beyond_reach() -> None:
+    """A straight submap 9 m long (keyframes at x = 0..9 m), the robot 1.5 m before its first keyframe: its centre
+    is 6 m off, beyond the 4 m radius, so the centre's rule never tries it; by its nearest keyframe (1.5 m) it is
+    the candidate, anchored at its first keyframe. Nothing within reach stays nothing, and off is the centre's."""
+    cfg = SlamConfig()
+    line = [(float(x), 0.0) for x in range(10)]
+    nodes = _nodes(line)
+    cur, pose = len(nodes) - 1, np.array([-1.5, 0.0, 0.0])
+    off = Slam(cfg)._loop_candidates(cur, nodes, pose, cfg.loop_radius)
+    assert len(off[0]) == 0
+    on = Slam(dataclasses.replace(cfg, loop_candidate_nearest=True))
+    subs, anchors = on._loop_candidates(cur, nodes, pose, cfg.loop_radius)
+    assert list(subs) == [0] and np.allclose(anchors[0], nodes[0])
+    assert len(on._loop_candidates(cur, nodes, np.array([-4.5, 0.0, 0.0]), cfg.loop_radius)[0]) == 0
+
+
+def test_first_stage_by_the_nearest_keyframe_ranks_and_keeps_two() -> None:
+    """Three submaps within reach: a compact one whose centre is 3 m off (all its keyframes 2.5-3.5 m off), a long
+    one whose centre is 3.5 m off but whose first keyframe is 0.5 m off, and a compact one 1 m off. The centre's
+    rule takes the 1 m and 3 m ones; the nearest keyframe's the long one first, then the 1 m one, at most two."""
+    cfg = SlamConfig()
+    compact = [(3.0 + 0.1 * (k - 4.5), 0.0) for k in range(10)]  # x 2.55..3.45, centre 3.0
+    long = [(0.0, -0.5 - 0.666 * k) for k in range(10)]  # y -0.5..-6.5, centre -3.5
+    near = [(-1.0, 0.01 * k) for k in range(10)]
+    nodes = _nodes(compact, long, near)
+    cur, pose = len(nodes) - 1, np.zeros(3)
+    assert list(Slam(cfg)._loop_candidates(cur, nodes, pose, cfg.loop_radius)[0]) == [2, 0]
+    on = Slam(dataclasses.replace(cfg, loop_candidate_nearest=True))
+    assert list(on._loop_candidates(cur, nodes, pose, cfg.loop_radius)[0]) == [1, 2]

@@ -120,6 +120,11 @@ class SlamConfig:
     # farther ones too where the uncertainty of the estimate relative to the submap (the graph's path covariance,
     # PoseGraph.path_covariances) leaves their centre within that reach (Mahalanobis, the matcher's gate_chi2).
     loop_radius: float = 4.0
+    # The first stage (and the prefetch ahead of it) ranks and gates a submap by its nearest keyframe's position in
+    # place of its centre: a keyframe within that reach was taken where the scan now sees, however far a long or
+    # curved submap's mean lies (orebro seed 1: the return to the start never tried, submap 0's centre 4.6-5.7 m
+    # off, its keyframes nearer; docs/slam.md, "The first stage by a submap's nearest keyframe").
+    loop_candidate_nearest: bool = False
     loop_window_xy: float = 1.5  # correlative search half-width around the estimate (m)
     loop_window_yaw: float = 0.2  # (rad)
     # The second stage's window: as far as that uncertainty reaches (the gate's sqrt(gate_chi2) sigma), where that
@@ -1000,11 +1005,18 @@ class Slam:
     def _loop_candidates(self, cur: int, nodes: np.ndarray, pose: np.ndarray, radius: float
                          ) -> tuple[np.ndarray, np.ndarray]:
         """Submaps place recognition tries first from keyframe cur at `pose` (given the node poses), nearest
-        first: at most two, centres within `radius`; and their anchors."""
+        first: at most two, within `radius`; and their anchors. A submap's distance is its centre's, or with
+        loop_candidate_nearest min_k |p_k - pose| over its keyframe positions p_k (within the radius iff one of its
+        keyframes is)."""
         centre, anchors = self._submap_centres(cur, nodes)
         if not len(centre):
             return np.zeros(0, int), np.zeros((0, 3))
-        dist = np.hypot(centre[:, 0] - pose[0], centre[:, 1] - pose[1])
+        if self.config.loop_candidate_nearest:
+            n = self.config.submap_keyframes
+            xy = nodes[:len(centre) * n, :2].reshape(len(centre), n, 2)
+            dist = np.hypot(xy[..., 0] - pose[0], xy[..., 1] - pose[1]).min(axis=1)
+        else:
+            dist = np.hypot(centre[:, 0] - pose[0], centre[:, 1] - pose[1])
         near = np.argsort(dist)[:2]
         near = near[dist[near] <= radius]
         return near, anchors[near]
