@@ -976,7 +976,8 @@ class Slam:
                 self._solved_submaps[int(s)] = (own, *self._build_submap(int(s), own))
 
     def _loop_radius(self, pts: np.ndarray) -> float:
-        """How far from the estimate a submap's centre may be for the scan (match points `pts`) to see into it."""
+        """How far from the estimate a submap's centre (or nearest keyframe, loop_candidate_nearest) may be for the scan
+        (match points `pts`) to see into it."""
         reach = float(np.median(np.hypot(*(pts - np.asarray(self.config.laser_pose[:2])).T))) if len(pts) else 0.0
         return max(self.config.loop_radius, reach)
 
@@ -1291,8 +1292,9 @@ class Slam:
         pts = self._match_points(self.keyframes[cur].points.astype(float))
         nodes = np.array(self.graph.nodes)
         radius = self._loop_radius(pts)
-        # First stage: the submaps whose centre is within reach, nearest first, in the fixed window (exhaustive
-        # search). Shortly after a closure the estimate is already corrected: a smaller window is searched.
+        # First stage: the submaps whose centre (or nearest keyframe) is within reach, nearest first, in the fixed
+        # window (exhaustive search). Shortly after a closure the estimate is already corrected: a smaller window is
+        # searched.
         recent = cur - self._last_loop_kf <= cfg.loop_recent
         subs, anchors = self._loop_candidates(cur, nodes, self.pose, radius)
         window = cfg.loop_recent_max_correction + 0.2 if recent else cfg.loop_window_xy
