@@ -269,10 +269,11 @@ def _nodes(*submaps: list[tuple[float, float]], filler: int = 45) -> np.ndarray:
     return np.array([(x, y, 0.0) for x, y in xy])
 
 
-def test_first_stage_by_the_nearest_keyframe_takes_a_long_submap_whose_centre_is_beyond_reach() -> None:
+def test_first_stage_by_a_keyframe_within_reach_takes_a_long_submap_whose_centre_is_beyond_it() -> None:
     """A straight submap 9 m long (keyframes at x = 0..9 m), the robot 1.5 m before its first keyframe: its centre
-    is 6 m off, beyond the 4 m radius, so the centre's rule never tries it; by its nearest keyframe (1.5 m) it is
-    the candidate, anchored at its first keyframe. Nothing within reach stays nothing, and off is the centre's."""
+    is 6 m off, beyond the 4 m radius, so the centre's rule never tries it; by a keyframe within reach (1.5 m off)
+    it is the candidate, anchored at its first keyframe. Nothing within reach stays nothing, and off is the
+    centre's."""
     cfg = SlamConfig()
     line = [(float(x), 0.0) for x in range(10)]
     nodes = _nodes(line)
@@ -285,16 +286,22 @@ def test_first_stage_by_the_nearest_keyframe_takes_a_long_submap_whose_centre_is
     assert len(on._loop_candidates(cur, nodes, np.array([-4.5, 0.0, 0.0]), cfg.loop_radius)[0]) == 0
 
 
-def test_first_stage_by_the_nearest_keyframe_ranks_and_keeps_two() -> None:
-    """Three submaps within reach: a compact one whose centre is 3 m off (all its keyframes 2.5-3.5 m off), a long
-    one whose centre is 3.5 m off but whose first keyframe is 0.5 m off, and a compact one 1 m off. The centre's
-    rule takes the 1 m and 3 m ones; the nearest keyframe's the long one first, then the 1 m one, at most two."""
+def test_first_stage_by_a_keyframe_within_reach_ranks_by_centre_and_keeps_two() -> None:
+    """Three submaps: a ring of keyframes 5 m around the robot (its centre on the robot, no keyframe within the 4 m
+    radius), a compact one 3 m off, and a long one whose centre is 6 m off but whose first keyframe is 1.5 m off.
+    The centre's rule takes the ring and the compact one; by a keyframe within reach the ring is out and the long
+    one in, still ranked by centre (compact first), at most two: a near fourth keeps out the long one."""
     cfg = SlamConfig()
+    ring = [(5.0 * math.cos(a), 5.0 * math.sin(a)) for a in np.linspace(0.0, 2 * math.pi, 10, endpoint=False)]
     compact = [(3.0 + 0.1 * (k - 4.5), 0.0) for k in range(10)]  # x 2.55..3.45, centre 3.0
-    long = [(0.0, -0.5 - 0.666 * k) for k in range(10)]  # y -0.5..-6.5, centre -3.5
-    near = [(-1.0, 0.01 * k) for k in range(10)]
-    nodes = _nodes(compact, long, near)
-    cur, pose = len(nodes) - 1, np.zeros(3)
-    assert list(Slam(cfg)._loop_candidates(cur, nodes, pose, cfg.loop_radius)[0]) == [2, 0]
+    long = [(0.0, -1.5 - 1.0 * k) for k in range(10)]  # y -1.5..-10.5, centre -6.0
+    pose = np.zeros(3)
     on = Slam(dataclasses.replace(cfg, loop_candidate_nearest=True))
+    nodes = _nodes(ring, compact, long)
+    cur = len(nodes) - 1
+    assert list(Slam(cfg)._loop_candidates(cur, nodes, pose, cfg.loop_radius)[0]) == [0, 1]
     assert list(on._loop_candidates(cur, nodes, pose, cfg.loop_radius)[0]) == [1, 2]
+    near = [(-1.0, 0.01 * k) for k in range(10)]
+    nodes = _nodes(ring, compact, long, near)
+    cur = len(nodes) - 1
+    assert list(on._loop_candidates(cur, nodes, pose, cfg.loop_radius)[0]) == [3, 1]

@@ -120,10 +120,11 @@ class SlamConfig:
     # farther ones too where the uncertainty of the estimate relative to the submap (the graph's path covariance,
     # PoseGraph.path_covariances) leaves their centre within that reach (Mahalanobis, the matcher's gate_chi2).
     loop_radius: float = 4.0
-    # The first stage (and the prefetch ahead of it) ranks and gates a submap by its nearest keyframe's position in
-    # place of its centre: a keyframe within that reach was taken where the scan now sees, however far a long or
-    # curved submap's mean lies (orebro seed 1: the return to the start never tried, submap 0's centre 4.6-5.7 m
-    # off, its keyframes nearer; docs/slam.md, "The first stage by a submap's nearest keyframe").
+    # The first stage (and the prefetch ahead of it) admits a submap where one of its keyframes is within that reach,
+    # in place of its centre: that keyframe was taken where the scan now sees, however far a long or curved submap's
+    # mean lies (orebro seed 1: the return to the start never tried, submap 0's centre 4.6-5.7 m off, its keyframes
+    # nearer). Still ranked by centre: by nearest keyframe, a long submap's tail took the place of the submap the robot
+    # was in (acapulco seed 11; docs/slam.md, "The first stage by a submap's nearest keyframe").
     loop_candidate_nearest: bool = False
     loop_window_xy: float = 1.5  # correlative search half-width around the estimate (m)
     loop_window_yaw: float = 0.2  # (rad)
@@ -976,7 +977,7 @@ class Slam:
                 self._solved_submaps[int(s)] = (own, *self._build_submap(int(s), own))
 
     def _loop_radius(self, pts: np.ndarray) -> float:
-        """How far from the estimate a submap's centre (or nearest keyframe, loop_candidate_nearest) may be for the scan
+        """How far from the estimate a submap's centre (or, with loop_candidate_nearest, a keyframe) may be for the scan
         (match points `pts`) to see into it."""
         reach = float(np.median(np.hypot(*(pts - np.asarray(self.config.laser_pose[:2])).T))) if len(pts) else 0.0
         return max(self.config.loop_radius, reach)
@@ -1006,20 +1007,21 @@ class Slam:
     def _loop_candidates(self, cur: int, nodes: np.ndarray, pose: np.ndarray, radius: float
                          ) -> tuple[np.ndarray, np.ndarray]:
         """Submaps place recognition tries first from keyframe cur at `pose` (given the node poses), nearest
-        first: at most two, within `radius`; and their anchors. A submap's distance is its centre's, or with
-        loop_candidate_nearest min_k |p_k - pose| over its keyframe positions p_k (within the radius iff one of its
-        keyframes is)."""
+        centre first: at most two, centres within `radius`; and their anchors. With loop_candidate_nearest those
+        with a keyframe within `radius` (min_k |p_k - pose| <= radius over its keyframe positions p_k), still
+        ranked by centre."""
         centre, anchors = self._submap_centres(cur, nodes)
         if not len(centre):
             return np.zeros(0, int), np.zeros((0, 3))
+        dist = np.hypot(centre[:, 0] - pose[0], centre[:, 1] - pose[1])
         if self.config.loop_candidate_nearest:
             n = self.config.submap_keyframes
             xy = nodes[:len(centre) * n, :2].reshape(len(centre), n, 2)
-            dist = np.hypot(xy[..., 0] - pose[0], xy[..., 1] - pose[1]).min(axis=1)
+            seen = np.flatnonzero(np.hypot(xy[..., 0] - pose[0], xy[..., 1] - pose[1]).min(axis=1) <= radius)
+            near = seen[np.argsort(dist[seen], kind="stable")][:2]
         else:
-            dist = np.hypot(centre[:, 0] - pose[0], centre[:, 1] - pose[1])
-        near = np.argsort(dist)[:2]
-        near = near[dist[near] <= radius]
+            near = np.argsort(dist)[:2]
+            near = near[dist[near] <= radius]
         return near, anchors[near]
 
     def _wide_loop_candidates(self, cur: int, nodes: np.ndarray, pose: np.ndarray, radius: float, recent: bool
@@ -1292,7 +1294,7 @@ class Slam:
         pts = self._match_points(self.keyframes[cur].points.astype(float))
         nodes = np.array(self.graph.nodes)
         radius = self._loop_radius(pts)
-        # First stage: the submaps whose centre (or nearest keyframe) is within reach, nearest first, in the fixed
+        # First stage: the submaps whose centre (or a keyframe) is within reach, nearest centre first, in the fixed
         # window (exhaustive search). Shortly after a closure the estimate is already corrected: a smaller window is
         # searched.
         recent = cur - self._last_loop_kf <= cfg.loop_recent
