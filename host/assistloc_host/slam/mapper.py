@@ -124,7 +124,7 @@ class SlamConfig:
     # in place of its centre: that keyframe was taken where the scan now sees, however far a long or curved submap's
     # mean lies (orebro seed 1: the return to the start never tried, submap 0's centre 4.6-5.7 m off, its keyframes
     # nearer). Still ranked by centre: by nearest keyframe, a long submap's tail took the place of the submap the robot
-    # was in (acapulco seed 11; docs/slam.md, "The first stage by a submap's nearest keyframe").
+    # was in (acapulco seed 11; docs/slam.md, "The first stage by a submap's keyframes").
     loop_candidate_nearest: bool = False
     loop_window_xy: float = 1.5  # correlative search half-width around the estimate (m)
     loop_window_yaw: float = 0.2  # (rad)
