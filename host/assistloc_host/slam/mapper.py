@@ -120,6 +120,12 @@ class SlamConfig:
     # farther ones too where the uncertainty of the estimate relative to the submap (the graph's path covariance,
     # PoseGraph.path_covariances) leaves their centre within that reach (Mahalanobis, the matcher's gate_chi2).
     loop_radius: float = 4.0
+    # The first stage (and the prefetch ahead of it) admits a submap where one of its keyframes is within that reach,
+    # in place of its centre: that keyframe was taken where the scan now sees, however far a long or curved submap's
+    # mean lies (orebro seed 1: the return to the start never tried, submap 0's centre 4.6-5.7 m off, its keyframes
+    # nearer). Still ranked by centre: by nearest keyframe, a long submap's tail took the place of the submap the robot
+    # was in (acapulco seed 11; docs/slam.md, "The first stage by a submap's keyframes").
+    loop_candidate_nearest: bool = False
     loop_window_xy: float = 1.5  # correlative search half-width around the estimate (m)
     loop_window_yaw: float = 0.2  # (rad)
     # The second stage's window: as far as that uncertainty reaches (the gate's sqrt(gate_chi2) sigma), where that
@@ -971,7 +977,8 @@ class Slam:
                 self._solved_submaps[int(s)] = (own, *self._build_submap(int(s), own))
 
     def _loop_radius(self, pts: np.ndarray) -> float:
-        """How far from the estimate a submap's centre may be for the scan (match points `pts`) to see into it."""
+        """How far from the estimate a submap's centre (or, with loop_candidate_nearest, a keyframe) may be for the scan
+        (match points `pts`) to see into it."""
         reach = float(np.median(np.hypot(*(pts - np.asarray(self.config.laser_pose[:2])).T))) if len(pts) else 0.0
         return max(self.config.loop_radius, reach)
 
@@ -1000,13 +1007,21 @@ class Slam:
     def _loop_candidates(self, cur: int, nodes: np.ndarray, pose: np.ndarray, radius: float
                          ) -> tuple[np.ndarray, np.ndarray]:
         """Submaps place recognition tries first from keyframe cur at `pose` (given the node poses), nearest
-        first: at most two, centres within `radius`; and their anchors."""
+        centre first: at most two, centres within `radius`; and their anchors. With loop_candidate_nearest those
+        with a keyframe within `radius` (min_k |p_k - pose| <= radius over its keyframe positions p_k), still
+        ranked by centre."""
         centre, anchors = self._submap_centres(cur, nodes)
         if not len(centre):
             return np.zeros(0, int), np.zeros((0, 3))
         dist = np.hypot(centre[:, 0] - pose[0], centre[:, 1] - pose[1])
-        near = np.argsort(dist)[:2]
-        near = near[dist[near] <= radius]
+        if self.config.loop_candidate_nearest:
+            n = self.config.submap_keyframes
+            xy = nodes[:len(centre) * n, :2].reshape(len(centre), n, 2)
+            seen = np.flatnonzero(np.hypot(xy[..., 0] - pose[0], xy[..., 1] - pose[1]).min(axis=1) <= radius)
+            near = seen[np.argsort(dist[seen], kind="stable")][:2]
+        else:
+            near = np.argsort(dist)[:2]
+            near = near[dist[near] <= radius]
         return near, anchors[near]
 
     def _wide_loop_candidates(self, cur: int, nodes: np.ndarray, pose: np.ndarray, radius: float, recent: bool
@@ -1279,8 +1294,9 @@ class Slam:
         pts = self._match_points(self.keyframes[cur].points.astype(float))
         nodes = np.array(self.graph.nodes)
         radius = self._loop_radius(pts)
-        # First stage: the submaps whose centre is within reach, nearest first, in the fixed window (exhaustive
-        # search). Shortly after a closure the estimate is already corrected: a smaller window is searched.
+        # First stage: the submaps whose centre (or a keyframe) is within reach, nearest centre first, in the fixed
+        # window (exhaustive search). Shortly after a closure the estimate is already corrected: a smaller window is
+        # searched.
         recent = cur - self._last_loop_kf <= cfg.loop_recent
         subs, anchors = self._loop_candidates(cur, nodes, self.pose, radius)
         window = cfg.loop_recent_max_correction + 0.2 if recent else cfg.loop_window_xy
