@@ -689,14 +689,8 @@ class Slam:
         seed, _, coarse, offs = correlative_volume(fields[-1], few, guess, window, window_yaw)
         seed2, _, fine, offs2 = correlative_volume(fields[1], few, seed, 0.5, 0.05)
         rel, _ = gauss_newton(fields, pts, seed2, cfg.matcher)
-        sc, overlap = score_overlap(fields[0], pts, rel)
-        if sc < cfg.loop_min_score or overlap < cfg.loop_min_overlap:
-            return None
-        try:
-            cov = np.linalg.inv(scan_information(fields[1], pts, rel, cfg.matcher))
-        except np.linalg.LinAlgError:
-            return None
-        if not np.all(np.isfinite(cov)):
+        cov = self._match_covariance(fields, pts, rel)
+        if cov is None:
             return None
         w, v = np.linalg.eigh(cov[:2, :2])
         if math.sqrt(max(float(w[0]), 0.0)) > cfg.loop_max_sigma:
@@ -1149,8 +1143,16 @@ class Slam:
         return None if cov is None else (rel, cov)
 
     def _loop_covariance(self, fields: list, pts: np.ndarray, rel: np.ndarray) -> np.ndarray | None:
-        """A loop match's covariance (inverse scan information) if the match passes the loop checks: its score and
-        overlap in the map's known space, and a finite translation sigma below loop_max_sigma; else None."""
+        """A loop match's covariance if the match passes the loop checks: _match_covariance's, and a translation
+        sigma below loop_max_sigma on every axis; else None."""
+        cov = self._match_covariance(fields, pts, rel)
+        if cov is None or math.sqrt(max(np.linalg.eigvalsh(cov[:2, :2]))) > self.config.loop_max_sigma:
+            return None
+        return cov
+
+    def _match_covariance(self, fields: list, pts: np.ndarray, rel: np.ndarray) -> np.ndarray | None:
+        """A loop match's covariance (inverse scan information, finite) if its score and overlap in the map's known
+        space pass the loop checks; else None."""
         cfg = self.config
         sc, overlap = score_overlap(fields[0], pts, rel)
         if sc < cfg.loop_min_score or overlap < cfg.loop_min_overlap:
@@ -1159,9 +1161,7 @@ class Slam:
             cov = np.linalg.inv(scan_information(fields[1], pts, rel, cfg.matcher))
         except np.linalg.LinAlgError:
             return None
-        if not np.all(np.isfinite(cov)) or math.sqrt(max(np.linalg.eigvalsh(cov[:2, :2]))) > cfg.loop_max_sigma:
-            return None
-        return cov
+        return cov if np.all(np.isfinite(cov)) else None
 
     def _tie_to_support(self, k0: int, rel: np.ndarray, cov: np.ndarray, cur: int = -1
                         ) -> tuple[int, np.ndarray, np.ndarray]:
