@@ -67,7 +67,7 @@ def test_a_return_that_lost_its_heading_is_flagged() -> None:
     assert 23 <= first and last <= 42 and last - first >= 2 and anchor in (0, 10) and chi2 > CHI2_2_99
     assert not v.verified and "lost its heading" in v.message() and f"keyframes {first}-{last}" in v.message()
     assert v.as_dict()["returns_disagreeing"][0][:3] == [first, last, anchor]
-    off = _out_and_back(math.radians(6.0), SlamConfig())
+    off = _out_and_back(math.radians(6.0), dataclasses.replace(SlamConfig(), verify_returns=False))
     assert off.verification().verified and off.verification().returns_tested == 0
 
 

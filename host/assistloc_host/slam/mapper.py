@@ -152,9 +152,9 @@ class SlamConfig:
     # and in yaw (slam/verification.py: return_pairs, held_disagreement). Three consecutive keyframes each above
     # chi2(2)'s 99 % quantile and off by the truth label's 1.0 m (a point 5 m ahead) leave the map unverified
     # (aces seed 11: a corridor walked out and back within 40 keyframes, the return 4.3 degrees off; docs/slam.md,
-    # "A pass that came back sooner than the loop search looks"). Only the verdict changes. Off: its rule was set
-    # after seeing the runs it was measured on.
-    verify_returns: bool = False
+    # "A pass that came back sooner than the loop search looks"). Only the verdict changes. On: no false alarm on
+    # 78 validation runs, two seeds of them (1, 2) held out after its rule was set; one wrong map more flagged.
+    verify_returns: bool = True
     loop_min_score: float = 0.6
     loop_min_overlap: float = 0.5  # at least half the scan must land in the submap's known space
     loop_min_margin: float = 0.03  # best minus runner-up correlative score (mean per point) below this rejects
