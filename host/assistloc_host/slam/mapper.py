@@ -19,7 +19,7 @@ from assistloc_host.slam.scan import OdometryBuffer, Scan, scan_points, scan_tim
 from assistloc_host.slam.scan_icp import IcpConfig, point_to_line_icp
 from assistloc_host.slam.verification import (Verification, disagreeing_passes, held_disagreement, lone_closures,
                                               return_pairs, standing_rejections, unverified_revisits,
-                                              with_lone_closures, with_returns)
+                                              with_lone_closures, with_reached, with_returns)
 
 
 # A far wall seen at grazing incidence: an A1's hits 0.27-0.47 m apart between 4 and 6 m on a wall 1.25 m off
@@ -155,6 +155,15 @@ class SlamConfig:
     # "A pass that came back sooner than the loop search looks"). Only the verdict changes. On: no false alarm on
     # 78 validation runs, two seeds of them (1, 2) held out after its rule was set; one wrong map more flagged.
     verify_returns: bool = True
+    # verify_reached's pairs judged as verify_returns judges a return, in place of flagged unseen: each keyframe of
+    # an unreached pair's later submap is matched, once at the end, in the earlier submap around the final graph's
+    # relative pose (Slam._held_match) and held against the graph across the match's strong axis and in yaw; the map
+    # is unverified only where three consecutive keyframes disagree (chi2(2) 99 % and the truth label's 1.0 m at a
+    # point 5 m ahead). A pair whose keyframes the match refuses (score, overlap, margins) stays unchecked and does
+    # not flag; verification().unreached names every unreached pair. Records the loop attempts as verify_reached
+    # does; with verify_reached on too, every unreached pair flags as before. Only the verdict changes (docs/slam.md,
+    # "verify_reached's pairs re-matched at the end").
+    verify_reached_rematch: bool = False
     loop_min_score: float = 0.6
     loop_min_overlap: float = 0.5  # at least half the scan must land in the submap's known space
     loop_min_margin: float = 0.03  # best minus runner-up correlative score (mean per point) below this rejects
@@ -325,8 +334,8 @@ class Slam:
         self.marginal_calls = 0  # marginal covariances computed for first-stage matches (_vouched)
         self.place = PlaceRecognition(cfg.place)  # the third stage (its own counters)
         self._loop_edges: list[int] = []
-        # Per loop attempt (verify_reached): (keyframe, the submaps relative to whose first keyframe the largest window
-        # likely held its pose: the ones the attempt could find a revisit in)
+        # Per loop attempt (verify_reached, verify_reached_rematch): (keyframe, the submaps relative to whose first
+        # keyframe the largest window likely held its pose: the ones the attempt could find a revisit in)
         self._reached: list[tuple[int, np.ndarray]] = []
         self._chain_edges: list[int] = []  # the graph's chain (match) edges
         self.icp_unpaired = 0  # keyframe steps whose ICP paired too few points (keyframe_icp)
@@ -626,11 +635,11 @@ class Slam:
             reach[:len(self.keyframes)] = [self._loop_radius(self._match_points(kf.points.astype(float)))
                                            for kf in self.keyframes]
             on = float(cfg.loop_closure)
+            recorded = (cfg.verify_reached or cfg.verify_reached_rematch) and cfg.loop_closure
             pairs = unverified_revisits(self.graph, reach, cfg.loop_min_gap, cfg.submap_keyframes,
                                         on * cfg.loop_window_max_xy, on * cfg.loop_window_max_yaw,
-                                        cfg.matcher.gate_chi2,
-                                        self._reached_pairs() if cfg.verify_reached and cfg.loop_closure else None,
-                                        (cfg.loop_window_xy, cfg.loop_window_yaw))
+                                        cfg.matcher.gate_chi2, self._reached_pairs() if recorded else None,
+                                        (cfg.loop_window_xy, cfg.loop_window_yaw), flag_unreached=cfg.verify_reached)
             kept = [e for e in self._loop_edges if self.graph.scales[e] >= cfg.loop_reject_scale]
             lone = lone_closures(self.graph, kept, cfg.loop_window_max_xy, cfg.loop_window_max_yaw,
                                  cfg.matcher.gate_chi2)
@@ -638,22 +647,44 @@ class Slam:
             v = with_lone_closures(pairs, ends, [c for c, e in zip(ends, lone) if not self._stands_out(e)])
             if cfg.verify_returns:
                 v = with_returns(v, *self._disagreeing_returns(reach))
+            if cfg.verify_reached_rematch and not cfg.verify_reached and v.unreached:
+                v = with_reached(v, *self._disagreeing_reached(v.unreached))
             self._verification = (key, v)
         return self._verification[1]
 
     def _disagreeing_returns(self, reach: np.ndarray) -> tuple[int, list[tuple[int, int, int, float]]]:
         """verify_returns: (keyframes re-matched, the passes of them that disagree with the final graph). Each
         keyframe that may see a submap the loop search never tried from it (verification.return_pairs; `reach`
-        per node, as the pairs' verdict takes it) matched there (_held_match; the submap built afresh on the final
-        nodes, no cache touched) and held against the graph (held_disagreement under the match's covariance plus
-        the final relative covariance); disagreeing_passes of those."""
+        per node, as the pairs' verdict takes it) held against the graph there (_held_units); disagreeing_passes
+        of those."""
         cfg = self.config
-        s = cfg.submap_keyframes
-        nodes = np.array(self.graph.nodes)
         n = len(self.keyframes)
-        pairs = return_pairs(nodes[:n], reach[:n], s, cfg.loop_min_gap, cfg.loop_min_gap * cfg.update_distance)
+        pairs = return_pairs(np.array(self.graph.nodes)[:n], reach[:n], cfg.submap_keyframes, cfg.loop_min_gap,
+                             cfg.loop_min_gap * cfg.update_distance)
+        units = self._held_units(pairs)
+        return len(units), disagreeing_passes(units)
+
+    def _disagreeing_reached(self, unreached: list[tuple[int, int]]) -> tuple[int, list[tuple[int, int, int, float]]]:
+        """verify_reached_rematch: (keyframes re-matched, the passes of them that disagree with the final graph).
+        Each keyframe of an unreached pair's later submap (anchors (a, b): b .. b + submap_keyframes - 1) held
+        against the graph in the submap from a (_held_units); disagreeing_passes per earlier submap, so a run is
+        one pass over one place."""
+        s = self.config.submap_keyframes
+        n = len(self.keyframes)
+        pairs = sorted({(k, a // s) for a, b in unreached for k in range(b, min(b + s, n))})
+        units = self._held_units(pairs)
+        passes = [p for a in sorted({u[1] for u in units}) for p in disagreeing_passes([u for u in units if u[1] == a])]
+        return len(units), passes
+
+    def _held_units(self, pairs: list[tuple[int, int]]) -> list[tuple[int, int, float, float]]:
+        """(keyframe, its submap's first keyframe, chi-square, offset) of each (keyframe b, submap) of `pairs` whose
+        scan matches there (_held_match: around the final graph's relative pose; the submap built afresh on the
+        final nodes, no cache touched), held against the graph (held_disagreement under the match's covariance
+        plus the final relative covariance); the pairs the match refuses left out."""
         if not pairs:
-            return 0, []
+            return []
+        s = self.config.submap_keyframes
+        nodes = np.array(self.graph.nodes)
         keys = np.unique([k for b, sub in pairs for k in (b, sub * s)])
         at = {int(k): i for i, k in enumerate(keys)}
         cov = self.graph.relative_covariances(keys)
@@ -668,7 +699,7 @@ class Slam:
             m = self._held_match(fields[sub], pts, relative(nodes[a], nodes[b]), c)
             if m is not None:
                 units.append((b, a, *held_disagreement(nodes[a], nodes[b], m[0], m[1], c)))
-        return len(units), disagreeing_passes(units)
+        return units
 
     def _held_match(self, fields: list, pts: np.ndarray, guess: np.ndarray, graph_cov: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray] | None:
@@ -1323,7 +1354,7 @@ class Slam:
             # Third stage, only where both found nothing: global place recognition over the old submaps the path
             # covariance puts beyond the second stage's largest window (none on a certain chain: nothing runs).
             closures = self.place.attempt(self, cur, pts, nodes)
-        if cfg.verify_reached:
+        if cfg.verify_reached or cfg.verify_reached_rematch:
             self._reached.append((cur, self._reachable_submaps(cur)))
         if not closures:
             return False

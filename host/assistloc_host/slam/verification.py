@@ -73,6 +73,12 @@ class Verification:
     # ... and the passes of them that disagree with the final graph: (first, last keyframe, the worst one's submap's
     # first keyframe, its chi-square)
     returns_disagreeing: list[tuple[int, int, int, float]] = field(default_factory=list)
+    # every unreached pair (earlier, later anchor), flagged (unreached_pairs) or not (verify_reached_rematch) ...
+    unreached: list[tuple[int, int]] = field(default_factory=list)
+    # ... verify_reached_rematch: their later submaps' keyframes matched in the earlier submap, and the passes of
+    # them that disagree with the final graph (as returns_disagreeing)
+    reached_tested: int = 0
+    reached_disagreeing: list[tuple[int, int, int, float]] = field(default_factory=list)
 
     def as_dict(self) -> dict:
         return {"verified": self.verified, "pairs_may_overlap": self.pairs, "pairs_unverified": self.unverified_pairs,
@@ -86,7 +92,9 @@ class Verification:
                 "closures_lone": [list(c) for c in self.lone],
                 "closures_lone_unvouched": [list(c) for c in self.unvouched],
                 "returns_tested": self.returns_tested,
-                "returns_disagreeing": [[a, b, k, round(x, 1)] for a, b, k, x in self.returns_disagreeing]}
+                "returns_disagreeing": [[a, b, k, round(x, 1)] for a, b, k, x in self.returns_disagreeing],
+                "pairs_unreached_all": len(self.unreached), "reached_tested": self.reached_tested,
+                "reached_disagreeing": [[a, b, k, round(x, 1)] for a, b, k, x in self.reached_disagreeing]}
 
     def message(self) -> str:
         window_xy, window_yaw = self.window
@@ -107,16 +115,21 @@ class Verification:
             lone = f"; {len(self.lone)} loop closure(s) alone vouch for a place, each standing out in that window"
         back = ""
         if self.returns_disagreeing:
-            back = ("the pass(es) " + ", ".join(f"keyframes {a}-{b} (in the submap from keyframe {k}, chi2 {x:.1f})"
-                                                for a, b, k, x in self.returns_disagreeing)
-                    + f" came back along an earlier pass within loop_min_gap keyframes on the chain, where the loop "
-                      f"search never tried them, and their scans matched there disagree with the final graph "
-                      f"across and in yaw at {RETURN_RUN} or more consecutive keyframes (chi2 above "
-                      f"{CHI2_2_99}, a point {RETURN_REACH:g} m ahead {RETURN_OFFSET:g} m or more off): the return "
-                      f"may have lost its heading")
+            back = (_passes(self.returns_disagreeing)
+                    + " came back along an earlier pass within loop_min_gap keyframes on the chain, where the loop "
+                      "search never tried them, and " + _DISAGREE + ": the return may have lost its heading")
         elif self.returns_tested:
             lone += f"; {self.returns_tested} keyframes re-matched where they came back within loop_min_gap, no pass " \
                     f"disagreeing"
+        if self.reached_disagreeing:
+            seen = (_passes(self.reached_disagreeing)
+                    + " may revisit an earlier pass that no loop attempt was likely to find (the estimate that "
+                      "uncertain when passing; no closure joins them), and " + _DISAGREE
+                    + ": the revisit may have been passed metres off")
+            back = f"{back}; and {seen}" if back else seen
+        elif self.reached_tested:
+            lone += f"; {self.reached_tested} keyframes of {len(self.unreached)} pairs no loop attempt was likely " \
+                    f"to find re-matched, no pass disagreeing"
         if self.verified:
             if self.worst_pair is None:
                 return f"map verified: no two keyframes far apart on the chain may overlap{lone}"
@@ -145,6 +158,17 @@ class Verification:
         return f"map unverified: {why}; a revisit there may have been missed: keyframes {shown}{also}{worst}"
 
 
+_DISAGREE = (f"their scans matched there disagree with the final graph across and in yaw at {RETURN_RUN} or more "
+             f"consecutive keyframes (chi2 above {CHI2_2_99}, a point {RETURN_REACH:g} m ahead {RETURN_OFFSET:g} m "
+             f"or more off)")
+
+
+def _passes(passes: list[tuple[int, int, int, float]]) -> str:
+    """The disagreeing passes named for a message."""
+    return "the pass(es) " + ", ".join(f"keyframes {a}-{b} (in the submap from keyframe {k}, chi2 {x:.1f})"
+                                       for a, b, k, x in passes)
+
+
 def with_lone_closures(v: Verification, lone: list[tuple[int, int]],
                        unvouched: list[tuple[int, int]]) -> Verification:
     """v with the lone closures and those of them not vouched for (unverified if any)."""
@@ -154,6 +178,11 @@ def with_lone_closures(v: Verification, lone: list[tuple[int, int]],
 def with_returns(v: Verification, tested: int, passes: list[tuple[int, int, int, float]]) -> Verification:
     """v with the returns re-matched and the passes of them disagreeing (unverified if any)."""
     return replace(v, verified=v.verified and not passes, returns_tested=tested, returns_disagreeing=list(passes))
+
+
+def with_reached(v: Verification, tested: int, passes: list[tuple[int, int, int, float]]) -> Verification:
+    """v with the unreached pairs' keyframes re-matched and the passes of them disagreeing (unverified if any)."""
+    return replace(v, verified=v.verified and not passes, reached_tested=tested, reached_disagreeing=list(passes))
 
 
 def return_pairs(nodes: np.ndarray, reach: np.ndarray, stride: int, min_gap: int,
@@ -266,7 +295,7 @@ def _ranges(flags: np.ndarray, join: int) -> list[tuple[int, int]]:
 
 def unverified_revisits(graph: PoseGraph, reach: np.ndarray, min_gap: int, stride: int, window_xy: float,
                         window_yaw: float, chi2: float, reached: np.ndarray | None = None,
-                        fixed: tuple[float, float] = (0.0, 0.0)) -> Verification:
+                        fixed: tuple[float, float] = (0.0, 0.0), flag_unreached: bool = True) -> Verification:
     """Test every pair of anchors (each stride-th keyframe, as the loop search's submaps begin) at least min_gap
     keyframes apart: may overlap when the distance beyond max(reach) of both is within sqrt(chi2) sigma of C
     (PoseGraph.relative_covariances) along it, and is unverified when chi2 * lambda_max(C_xy) > window_xy^2 or
@@ -275,7 +304,8 @@ def unverified_revisits(graph: PoseGraph, reach: np.ndarray, min_gap: int, strid
     other, or a closure joins them), a pair that may overlap, that C leaves beyond the `fixed` window (xy, yaw: the
     first stage's) at the gate, and that was never reached is unverified too: within the fixed window the closures
     that made C so small tie the pair (the consistency verdict tests them); beyond it a revisit is found only by an
-    attempt whose own uncertainty a window held, and the final C says nothing of the attempts'."""
+    attempt whose own uncertainty a window held, and the final C says nothing of the attempts'. Without
+    flag_unreached such pairs are only listed (Verification.unreached), for a re-match to judge."""
     nodes = np.array(graph.nodes)
     anchors = np.arange(0, len(nodes), stride)
     pair = np.abs(anchors[:, None] - anchors[None, :]) >= min_gap
@@ -294,6 +324,9 @@ def unverified_revisits(graph: PoseGraph, reach: np.ndarray, min_gap: int, strid
     hit = may & ((chi2 * lam > window_xy ** 2) | (chi2 * cov[..., 2, 2] > window_yaw ** 2))
     loose = (chi2 * lam > fixed[0] ** 2) | (chi2 * cov[..., 2, 2] > fixed[1] ** 2)
     unreached = may & ~hit & loose & ~reached if reached is not None else np.zeros_like(may)
+    listed = [(int(anchors[a]), int(anchors[b])) for a, b in zip(*np.nonzero(np.triu(unreached)))]
+    if not flag_unreached:
+        unreached = np.zeros_like(may)
     hit |= unreached
     flagged[anchors[hit.any(axis=1)]] = True
     worst_pair, sig_xy, sig_yaw, far, pos = None, 0.0, 0.0, 0.0, None
@@ -305,4 +338,4 @@ def unverified_revisits(graph: PoseGraph, reach: np.ndarray, min_gap: int, strid
     # each unordered pair is counted once
     return Verification(not hit.any(), int(may.sum()) // 2, int(hit.sum()) // 2, worst_pair, sig_xy, sig_yaw, far,
                         pos, _ranges(flagged, stride), (window_xy, window_yaw),
-                        unreached_pairs=int(unreached.sum()) // 2)
+                        unreached_pairs=int(unreached.sum()) // 2, unreached=listed)
