@@ -161,9 +161,11 @@ class SlamConfig:
     # is unverified only where three consecutive keyframes disagree (chi2(2) 99 % and the truth label's 1.0 m at a
     # point 5 m ahead). A pair whose keyframes the match refuses (score, overlap, margins) stays unchecked and does
     # not flag; verification().unreached names every unreached pair. Records the loop attempts as verify_reached
-    # does; with verify_reached on too, every unreached pair flags as before. Only the verdict changes (docs/slam.md,
-    # "verify_reached's pairs re-matched at the end").
-    verify_reached_rematch: bool = False
+    # does; with verify_reached on too, every unreached pair flags as before. Only the verdict changes. On: over the
+    # validation set at seeds 7, 3, 11, 5, 1 and 2 (78 runs) it flags one wrong map more (freiburg-campus s3) and no
+    # right map; verify_reached alone flagged freiburg-campus s11, a right map (docs/slam.md, "verify_reached's
+    # pairs re-matched at the end").
+    verify_reached_rematch: bool = True
     loop_min_score: float = 0.6
     loop_min_overlap: float = 0.5  # at least half the scan must land in the submap's known space
     loop_min_margin: float = 0.03  # best minus runner-up correlative score (mean per point) below this rejects
