@@ -11,6 +11,7 @@ import re
 from pathlib import Path
 
 from assistloc_host.agent import estimators
+from assistloc_host.agent.config import NavConfig
 from assistloc_host.agent.reference import ReferenceCheckConfig
 from assistloc_host.commands import slam as slam_command
 from assistloc_host.fingerprint.map import FingerprintConfig
@@ -26,7 +27,7 @@ from assistloc_host.slam.place_recognition import PlaceRecognitionConfig
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 OWNERS = {cls.__name__: cls for cls in (SlamConfig, MatcherConfig, RangeFilterConfig, FingerprintConfig,
                                         RangeErrorMapConfig, PlaceRecognitionConfig, CellGPMap, MagneticMap,
-                                        ReferenceCheckConfig)}
+                                        ReferenceCheckConfig, NavConfig)}
 MODULES = {"estimators": estimators, "magnetic_map": magnetic_map, "error_map": error_map}
 CLI = {"assistloc slam": slam_command.add_arguments}
 # their off switches must all be listed

@@ -45,6 +45,10 @@ class NavConfig:
     safety_distance: float = 0.2  # m, lidar robots only
     reach_deviation: float | None = None  # m: a new VDA 5050 order's first node must lie this close to the robot
     # ("trivially reachable"); None: the node's allowedDeviationXy, else 0.2 m
+    # A stall while driving forward (the navigator's watchdog, wheels stalled) is a contact of the footprint with an
+    # obstacle of the lead's shared map in front: the assisted filter the client steers by takes it as a measurement
+    # (`RangeLocalizer.contact`). Measured mixed (docs/localization.md, issue 12ze), off
+    contact_update: bool = False
 
 
 @dataclass(frozen=True)

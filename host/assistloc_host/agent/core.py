@@ -60,6 +60,10 @@ ODOM_FRESH_S = 0.2
 REFERENCE_SCAN_AGE_S = 1.0
 UNMOVED = 1e-9  # m, rad: a scan's optimised pose this close to its online one did not move (optimised_poses)
 PRIOR_WIDEN = np.eye(2) * 0.1**2  # m^2 added to the filter covariance handed to the GoT solver
+# m: a contact (NavConfig.contact_update) is looked for among the map's occupied cells this far from the estimate. The
+# stalls it is for put the estimate 0.82-1.14 m from the truth, the footprint's 0.15 m beyond that (docs/localization.md,
+# issue 12za): 1.5 m holds them with a margin; farther, the obstacle touched is anyone's guess
+CONTACT_REACH = 1.5
 
 STARTING, CALIBRATING, READY = "starting", "calibrating", "ready"
 
@@ -589,7 +593,23 @@ class RobotAgent:
             odom = twist[1:] if twist is not None and t - twist[0] <= ODOM_FRESH_S else None
             left, right = self.drive.wheel_speeds(*self.navigator.update(t, (p.x, p.y, p.yaw), self._scan_points,
                                                                          odom))
+            if self.navigator.stalled_forward and self.cfg.nav.contact_update:
+                self._contact(t)
         return WheelCommand(left, right, self.cfg.cmd_timeout_s)
+
+    def _contact(self, t: float) -> None:
+        """The wheels stalled while driving forward: a contact measurement to the estimate steered by, if it is the
+        filter with the lead's maps and the lead's map is here (the unassisted baselines never see it)."""
+        est = self.bank.ranging.get(self.drive_variant)
+        if est is None or not RANGE_VARIANTS[self.drive_variant] or self.shared_occupancy is None:
+            return
+        got = est.contact(t, self.shared_occupancy, self.cfg.nav.robot_radius, CONTACT_REACH)
+        if got is None:
+            log.info("%s: stalled at %.1f s, no obstacle of the map within %.1f m in front: estimate unchanged",
+                     self.cfg.robot_id, t, CONTACT_REACH)
+            return
+        log.info("%s: stalled at %.1f s against (%.2f, %.2f): estimate (%.2f, %.2f) -> (%.2f, %.2f), variance x%.1f",
+                 self.cfg.robot_id, t, *got.contact.point, *got.before[:2], *got.after[:2], got.scale)
 
     def record(self, t: float) -> None:
         self.bank.record(t)

@@ -12,7 +12,10 @@ import numpy as np
 from assistloc_host.localization import BeaconTable, FusionConfig, FusionEKF, PoseEstimate
 from assistloc_host.localization.magnetic_map import MagneticMap
 from assistloc_host.ranging.error_map import RangeErrorMap
-from assistloc_host.ranging.range_filter import RangeFilterConfig, RangeLocalizer, odometry_error_sigmas, turn_scrub
+from assistloc_host.nav.occupancy import OccupancyMap
+from assistloc_host.ranging.contact import obstacle_points
+from assistloc_host.ranging.range_filter import (ContactUpdate, RangeFilterConfig, RangeLocalizer,
+                                                 odometry_error_sigmas, turn_scrub)
 
 # Fusion variants: which EKF inputs each one takes (names of default_sensors()).
 FUSION_SENSORS = {
@@ -194,10 +197,25 @@ class RangeEstimator:
         self.twin: RangeEstimator | None = None
         self._disagreement: tuple[float, float] | None = None
         self.refused = 0
+        self.contacts: list[tuple[float, ContactUpdate | None]] = []  # every contact given (`contact`)
 
     @property
     def started(self) -> bool:
         return self.filter.pose() is not None
+
+    def contact(self, t: float, occupancy: OccupancyMap, robot_radius: float, reach: float) -> ContactUpdate | None:
+        """The wheels stalled while driving forward: the footprint (a disc of robot_radius) touches an occupied cell
+        of this map in front (`RangeLocalizer.contact`: its centre robot_radius + half a cell from the cell's centre,
+        sigma one cell), among the cells within `reach` (m) of the estimate. None (nothing changed) if there is no
+        such cell or no estimate yet; every contact given is kept in `contacts` as (t, what it did)."""
+        now = self.filter.pose()
+        if now is None:
+            return None
+        (x, y, _), _ = now
+        res = occupancy.resolution
+        got = self.filter.contact(t, obstacle_points(occupancy, x, y, reach), robot_radius + 0.5 * res, res, reach)
+        self.contacts.append((t, got))
+        return got
 
     def start(self, t: float, pose, cov) -> None:
         self.filter.start_at(t, pose, cov)

@@ -12,7 +12,7 @@ import numpy as np
 from .costmap import Costmap
 from .occupancy import OccupancyMap
 from .planner import GlobalPlanner, NoPathError
-from .progress import ProgressConfig, ProgressWatchdog
+from .progress import STALLED, ProgressConfig, ProgressWatchdog
 from .pure_pursuit import PurePursuit
 from .safety import SafetyMonitor
 from .waypoints import Point, Pose, as_points
@@ -99,6 +99,9 @@ class Navigator:
         self._next_replan = -math.inf
         self._pose: Pose | None = None
         self.safety_stopped = False  # the last update's command was overridden by the safety stop
+        # the last update's watchdog found the wheels stalled while driving forward: the footprint touches something
+        # in front (what a contact measurement takes, `RangeLocalizer.contact`)
+        self.stalled_forward = False
         self.watchdog = ProgressWatchdog(self.config.progress)
         self._recovered_at: int | None = None  # node index whose one recovery has been used
         self._stuck_since = -math.inf  # last progress before that recovery
@@ -146,7 +149,7 @@ class Navigator:
         odom: the (v, w) the wheel encoders measure now, None if unknown."""
         prog = self.progress
         self._pose = pose
-        self.safety_stopped = False
+        self.safety_stopped = self.stalled_forward = False
         if prog.state in (IDLE, FAILED):
             return 0.0, 0.0
         if prog.state == NO_PROGRESS:
@@ -185,6 +188,7 @@ class Navigator:
         why = self.watchdog.update(t, pose, target, command, odom)
         if why is None:
             return command
+        self.stalled_forward = why == STALLED and command[0] >= self.config.progress.min_speed
         since = self.watchdog.since if self.watchdog.since is not None else t
         where = f"at ({pose[0]:.2f}, {pose[1]:.2f})"
         self.controller.halt()

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from assistloc_host.ranging.contact import Contact, front_contact
 from assistloc_host.ranging.mixture import SelfTuningMixture
 
 
@@ -166,6 +167,17 @@ class RangeFilterConfig:
                              f" and {self.map_offset_length!r}")
 
 
+@dataclass(frozen=True)
+class ContactUpdate:
+    """What `RangeLocalizer.contact` did to its best hypothesis: the contact it took, the variance scale it applied
+    first (1: none), and the pose (x, y, yaw) before and after."""
+
+    contact: Contact
+    scale: float
+    before: tuple[float, float, float]
+    after: tuple[float, float, float]
+
+
 class _Hypothesis:
     """One EKF of the bank."""
 
@@ -291,6 +303,59 @@ class RangeLocalizer:
             j = h.slot.get(HEADING_BIAS)
             if j is not None and not h.heading_held:
                 h.P[j, j] += var
+
+    def contact(self, t: float, points: np.ndarray, standoff: float, sigma: float, reach: float,
+                inflate_sigmas: float = 2.0) -> ContactUpdate | None:
+        """A stall against an obstacle while driving forward: each hypothesis takes the nearest of the obstacle
+        `points` (n x 2) in front of it (`contact.front_contact`) as touched, its centre `standoff` (m) from it with
+        noise sigma (m). The stall proves the filter too sure: first the position along the contact's normal and the
+        range-error states (beacon biases, map residuals and offset) are stretched by one factor, their
+        correlations kept (the position across the normal is not), so that the offset along the normal is within
+        `inflate_sigmas` of the position's sigma along it; then an EKF
+        update of the distance (Joseph form, no gate: the contact happened). Hypotheses with no point within
+        `reach` are left unchanged. Returns the best hypothesis' update, None if it had no point in reach."""
+        if not self.bank:
+            return None
+        out = None
+        best = max(self.bank, key=lambda b: b.loglik)
+        for h in self.bank:
+            if t > h.t:
+                self._predict(h, t, self._vel, self._vel_var)
+            before = (float(h.x[0]), float(h.x[1]), float(h.x[2]))
+            c = front_contact(points, before[0], before[1], before[2], math.sqrt(max(h.P[2, 2], 0.0)), standoff,
+                              reach)
+            if c is None:
+                continue
+            scale = self._contact_update(h, c, sigma, inflate_sigmas)
+            if h is best:
+                out = ContactUpdate(c, scale, before, (float(h.x[0]), float(h.x[1]), float(h.x[2])))
+        return out
+
+    def _contact_update(self, h: _Hypothesis, c: Contact, sigma: float, inflate_sigmas: float) -> float:
+        """Inflate, then update h with the contact c: h(p) = |p - c| = standoff, H = n on the position. Returns the
+        variance scale applied (1: none needed)."""
+        nx, ny = c.normal
+        P = h.P
+        var_n = nx * nx * P[0, 0] + 2.0 * nx * ny * P[0, 1] + ny * ny * P[1, 1]
+        need = (c.offset / inflate_sigmas) ** 2
+        scale = float(need / var_n) if var_n > 0.0 and need > var_n else 1.0
+        if scale > 1.0:  # P <- T P T^T, T stretching the position along n and the range errors by sqrt(scale)
+            g = math.sqrt(scale)
+            T = np.eye(len(h.x))
+            T[:2, :2] += (g - 1.0) * np.outer(c.normal, c.normal)
+            idx = [i for name, i in h.slot.items() if _range_error_slot(name)]
+            T[idx, idx] = g
+            P = T @ P @ T.T
+        ph = P[:, 0] * nx + P[:, 1] * ny
+        s = ph[0] * nx + ph[1] * ny + sigma * sigma
+        k = ph / s
+        h.x += k * (-c.offset)
+        a = np.eye(len(k))  # I - K H, H nonzero in the position's two columns only
+        a[:, 0] -= k * nx
+        a[:, 1] -= k * ny
+        P = a @ P @ a.T + (sigma * sigma) * np.outer(k, k)
+        h.P = 0.5 * (P + P.T)
+        return scale
 
     def start_at(self, t: float, pose, cov) -> None:
         """Start from a known pose (x, y, yaw) with its 3x3 covariance, instead of from the first ranges."""
@@ -561,6 +626,15 @@ class RangeLocalizer:
                     self._update(h, *e[2:])
                 self.ranges_used += 1
         self._prune()
+
+
+def _range_error_slot(name: str) -> bool:
+    """Whether a state slot is a range's error: a beacon's bias, its map residual, or the map's offset."""
+    if name in MAP_OFFSET:
+        return True
+    if name.startswith(MAP_RESIDUAL):
+        return name != MAP_RESIDUAL + HEADING_BIAS
+    return name not in (HEADING_BIAS, SCRUB, *ODOMETRY_ERRORS)
 
 
 def _same_pose(a: _Hypothesis, b: _Hypothesis) -> bool:
