@@ -166,3 +166,19 @@ def test_a_stall_trip_gives_the_steering_estimate_one_contact_and_the_baselines_
     t, got = steer.contacts[0]
     assert got is not None and got.before[0] < 0.5 and abs(got.after[0] - (1.0 - RADIUS)) < 0.03
     assert state == DONE and abs(agent.pose(20.0).x - wheels.x) < 0.03 and abs(wheels.x - 0.6) < 0.15
+
+
+def test_an_aisle_with_both_shelves_nearly_as_near_is_ambiguous_and_changes_nothing():
+    occ = np.zeros((80, 400), bool)
+    occ[56:, :] = True  # the north shelf's face at y = 2.8
+    occ[:4, :] = True  # the south one's at y = 0.2
+    aisle = OccupancyMap.from_occupied(occ, RES, (0.0, 0.0))
+    for y, taken in ((1.45, False), (1.95, True)):  # 1.35 / 1.25 m to the faces; 0.85 / 1.75 m
+        f = walked_filter(0.0)
+        h = f.bank[0]
+        h.x[1] = y
+        x0, P0 = h.x.copy(), h.P.copy()
+        got = f.contact(0.0, obstacle_points(aisle, 5.0, y, 2.0), STANDOFF, RES, 2.0)
+        assert got is not None and got.ambiguous == (not taken)
+        assert np.array_equal(h.x, x0) == (not taken) and np.array_equal(f.bank[0].P, P0) == (not taken)
+    assert abs(f.pose()[0][1] - 2.65) < 0.03  # the nearer shelf, far the likelier, was taken

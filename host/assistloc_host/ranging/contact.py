@@ -21,12 +21,15 @@ from assistloc_host.nav.occupancy import OCCUPIED, OccupancyMap
 @dataclass(frozen=True)
 class Contact:
     """The obstacle point touched (m, map frame), the unit normal from it toward the estimated centre, the centre's
-    distance to it (m) and how far that is beyond the standoff it must have (m; negative: closer)."""
+    distance to it (m) and how far that is beyond the standoff it must have (m; negative: closer); rival: the same
+    offset of the nearest candidate on the other side (its normal more than 90 degrees from this one's: the far
+    shelf of an aisle), None if there is none."""
 
     point: tuple[float, float]
     normal: tuple[float, float]
     distance: float
     offset: float
+    rival: float | None = None
 
 
 def obstacle_points(occupancy: OccupancyMap, x: float, y: float, reach: float) -> np.ndarray:
@@ -61,5 +64,7 @@ def front_contact(points: np.ndarray, x: float, y: float, yaw: float, yaw_sigma:
         return None
     i = int(np.flatnonzero(ok)[np.argmin(dist[ok])])
     n = -d[i] / dist[i]
+    other = ok & (-(d @ n) < 0.0)  # normals -d/|d| with a negative dot product with n
+    rival = float(np.min(dist[other]) - standoff) if other.any() else None
     return Contact((float(points[i][0]), float(points[i][1])), (float(n[0]), float(n[1])), float(dist[i]),
-                   float(dist[i] - standoff))
+                   float(dist[i] - standoff), rival)

@@ -52,6 +52,9 @@ WHEEL_BASE_SPREAD = 0.015
 TYRE_CONTACT_WIDTH = 0.007
 TYRE_CONTACT_SPREAD = 0.0029
 SCRUB = "odometry:scrub"
+# A contact (`RangeLocalizer.contact`) is refused when an obstacle on the other side is at least this likely relative
+# to the nearest: one in twenty, the 2-sigma rule's odds (a 5 % tail)
+CONTACT_AMBIGUITY = 0.05
 MAP_GRADIENTS = ("off", "jacobian", "input")  # RangeFilterConfig.map_gradient
 MAP_SPREADS = ("cells", "sigma")  # RangeFilterConfig.map_spread
 
@@ -176,6 +179,7 @@ class ContactUpdate:
     scale: float
     before: tuple[float, float, float]
     after: tuple[float, float, float]
+    ambiguous: bool = False  # refused: an obstacle on the other side was nearly as likely (nothing changed)
 
 
 class _Hypothesis:
@@ -313,7 +317,9 @@ class RangeLocalizer:
         correlations kept (the position across the normal is not), so that the offset along the normal is within
         `inflate_sigmas` of the position's sigma along it; then an EKF
         update of the distance (Joseph form, no gate: the contact happened). Hypotheses with no point within
-        `reach` are left unchanged. Returns the best hypothesis' update, None if it had no point in reach."""
+        `reach` are left unchanged, and so are those for which an obstacle on the other side (`Contact.rival`) is
+        at least CONTACT_AMBIGUITY times as likely under that inflated prior (along an aisle both shelves are in
+        front). Returns the best hypothesis' update, None if it had no point in reach."""
         if not self.bank:
             return None
         out = None
@@ -326,9 +332,10 @@ class RangeLocalizer:
                               reach)
             if c is None:
                 continue
-            scale = self._contact_update(h, c, sigma, inflate_sigmas)
+            ambiguous = _ambiguous(c, h.P, inflate_sigmas)
+            scale = 1.0 if ambiguous else self._contact_update(h, c, sigma, inflate_sigmas)
             if h is best:
-                out = ContactUpdate(c, scale, before, (float(h.x[0]), float(h.x[1]), float(h.x[2])))
+                out = ContactUpdate(c, scale, before, (float(h.x[0]), float(h.x[1]), float(h.x[2])), ambiguous)
         return out
 
     def _contact_update(self, h: _Hypothesis, c: Contact, sigma: float, inflate_sigmas: float) -> float:
@@ -626,6 +633,18 @@ class RangeLocalizer:
                     self._update(h, *e[2:])
                 self.ranges_used += 1
         self._prune()
+
+
+def _ambiguous(c: Contact, P: np.ndarray, inflate_sigmas: float) -> bool:
+    """Whether the rival obstacle's likelihood is at least CONTACT_AMBIGUITY of the nearest's: exp(-(o_r^2 -
+    o^2) / (2 s^2)) for offsets o, o_r, with s the position's sigma along the normal after the inflation."""
+    if c.rival is None:
+        return False
+    nx, ny = c.normal
+    var_n = max(nx * nx * P[0, 0] + 2.0 * nx * ny * P[0, 1] + ny * ny * P[1, 1], (c.offset / inflate_sigmas) ** 2)
+    if var_n <= 0.0:
+        return False
+    return (c.rival ** 2 - c.offset ** 2) / (2.0 * var_n) <= -math.log(CONTACT_AMBIGUITY)
 
 
 def _range_error_slot(name: str) -> bool:
