@@ -614,8 +614,6 @@ class RobotAgent:
             return
         log.info("%s: stalled at %.1f s against (%.2f, %.2f): estimate (%.2f, %.2f) -> (%.2f, %.2f), variance x%.1f",
                  self.cfg.robot_id, t, *got.contact.point, *got.before[:2], *got.after[:2], got.scale)
-        if got.scale > 1.0:  # the estimate was off beyond its 2 sigma: the stall is explained, not a blocked way
-            self.navigator.renew_recovery()
 
     def record(self, t: float) -> None:
         self.bank.record(t)

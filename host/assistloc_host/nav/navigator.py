@@ -215,11 +215,6 @@ class Navigator:
         self._replan, self._next_replan = True, -math.inf
         return 0.0, 0.0
 
-    def renew_recovery(self) -> None:
-        """The estimate steered by was corrected after a stall (a contact measurement): the stall is explained, so
-        the next one at this node gets its recovery again instead of failing the route."""
-        self._recovered_at = None
-
     def _forget_stuck(self) -> None:
         self.watchdog.reset()
         self._recovered_at = None
