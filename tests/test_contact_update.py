@@ -182,3 +182,12 @@ def test_an_aisle_with_both_shelves_nearly_as_near_is_ambiguous_and_changes_noth
         assert got is not None and got.ambiguous == (not taken)
         assert np.array_equal(h.x, x0) == (not taken) and np.array_equal(f.bank[0].P, P0) == (not taken)
     assert abs(f.pose()[0][1] - 2.65) < 0.03  # the nearer shelf, far the likelier, was taken
+
+
+def test_the_option_is_a_nav_key_of_the_agents_toml_and_on_by_default():
+    from assistloc_host.agent.config import ConfigError, parse_agent_config
+    base = {"robot_id": "c", "role": "client", "beacons": [{"id": 1, "x": 0.0, "y": 0.0, "z": 2.0}]}
+    assert parse_agent_config(base).nav.contact_update is True
+    assert parse_agent_config({**base, "nav": {"contact_update": False}}).nav.contact_update is False
+    with pytest.raises(ConfigError, match="contact_update"):
+        parse_agent_config({**base, "nav": {"contact_update": "yes"}})

@@ -47,8 +47,10 @@ class NavConfig:
     # ("trivially reachable"); None: the node's allowedDeviationXy, else 0.2 m
     # A stall while driving forward (the navigator's watchdog, wheels stalled) is a contact of the footprint with an
     # obstacle of the lead's shared map in front: the assisted filter the client steers by takes it as a measurement
-    # (`RangeLocalizer.contact`). Measured mixed (docs/localization.md, issue 12ze), off
-    contact_update: bool = False
+    # (`RangeLocalizer.contact`). Measured on every built-in at seeds 1-5 (docs/localization.md, issue 12ze): the four
+    # stalling clients better or equal, every other run equal to the bit; on. A robot whose encoders cannot tell a
+    # stall from slip turns it off
+    contact_update: bool = True
 
 
 @dataclass(frozen=True)

@@ -207,7 +207,8 @@ class RangeEstimator:
         """The wheels stalled while driving forward: the footprint (a disc of robot_radius) touches an occupied cell
         of this map in front (`RangeLocalizer.contact`: its centre robot_radius + half a cell from the cell's centre,
         sigma one cell), among the cells within `reach` (m) of the estimate. None (nothing changed) if there is no
-        such cell or no estimate yet; every contact given is kept in `contacts` as (t, what it did)."""
+        such cell or no estimate yet, `ContactUpdate.ambiguous` (nothing changed either) if the other side's obstacle
+        was nearly as likely; every contact given is kept in `contacts` as (t, what it did)."""
         now = self.filter.pose()
         if now is None:
             return None
