@@ -45,6 +45,12 @@ class NavConfig:
     safety_distance: float = 0.2  # m, lidar robots only
     reach_deviation: float | None = None  # m: a new VDA 5050 order's first node must lie this close to the robot
     # ("trivially reachable"); None: the node's allowedDeviationXy, else 0.2 m
+    # A stall while driving forward (the navigator's watchdog, wheels stalled) is a contact of the footprint with an
+    # obstacle of the lead's shared map in front: the assisted filter the client steers by takes it as a measurement
+    # (`RangeLocalizer.contact`). Measured on every built-in at seeds 1-5 (docs/localization.md, issue 12ze): the four
+    # stalling clients better or equal, every other run equal to the bit; on. A robot whose encoders cannot tell a
+    # stall from slip turns it off
+    contact_update: bool = True
 
 
 @dataclass(frozen=True)
