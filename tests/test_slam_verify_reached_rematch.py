@@ -15,7 +15,7 @@ from assistloc_host.slam.mapper import SlamConfig
 from assistloc_host.slam.verification import CHI2_2_99, RETURN_OFFSET
 from test_slam_core import ROOM, ring_scan
 from test_slam_loop_search import DOORS, _chain_slam
-from test_slam_verify_returns import TRUTH
+from test_slam_verify_returns import TRUTH, assert_verdict_changes_no_state
 
 # The door corridor out (keyframes 0-19) and back 0.3 m to the side (23-42), loop_min_gap 20 so the return's
 # submaps are pairs of the outbound's (the verdict's pairs, not verify_returns' returns, which is off here). The
@@ -88,11 +88,4 @@ def test_a_pair_the_match_refuses_stays_unchecked() -> None:
 
 def test_the_verdict_changes_no_state() -> None:
     """Only the verdict: the graph's nodes and edges, the keyframes and the submap caches are as before it."""
-    slam = _revisit(-1.0, math.radians(2.0))
-    nodes, edges = np.array(slam.graph.nodes), len(slam.graph.edges)
-    cache, solved = dict(slam._submap_cache), dict(slam._solved_submaps)
-    pts = [kf.points.copy() for kf in slam.keyframes]
-    assert not slam.verification().verified
-    np.testing.assert_array_equal(np.array(slam.graph.nodes), nodes)
-    assert len(slam.graph.edges) == edges and slam._submap_cache == cache and slam._solved_submaps == solved
-    assert all(np.array_equal(kf.points, p) for kf, p in zip(slam.keyframes, pts))
+    assert_verdict_changes_no_state(_revisit(-1.0, math.radians(2.0)))

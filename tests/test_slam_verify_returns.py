@@ -12,7 +12,7 @@ import numpy as np
 
 from assistloc_host.slam.geometry import compose, relative
 from assistloc_host.slam import mapper
-from assistloc_host.slam.mapper import SlamConfig
+from assistloc_host.slam.mapper import Slam, SlamConfig
 from assistloc_host.slam.verification import CHI2_2_99, RETURN_OFFSET, disagreeing_passes, return_pairs
 from test_slam_core import ring_scan
 from test_slam_loop_search import DOORS, _chain_slam
@@ -91,7 +91,11 @@ def test_a_right_return_stays_verified() -> None:
 
 def test_the_verdict_changes_no_state() -> None:
     """Only the verdict: the graph's nodes and edges, the keyframes and the submap caches are as before it."""
-    slam = _out_and_back(math.radians(6.0))
+    assert_verdict_changes_no_state(_out_and_back(math.radians(6.0)))
+
+
+def assert_verdict_changes_no_state(slam: Slam) -> None:
+    """An unverified verdict leaves the graph's nodes and edges, the keyframes and the submap caches as they were."""
     nodes, edges = np.array(slam.graph.nodes), len(slam.graph.edges)
     cache, solved = dict(slam._submap_cache), dict(slam._solved_submaps)
     pts = [kf.points.copy() for kf in slam.keyframes]
