@@ -18,7 +18,7 @@ from assistloc_host.nav.go_to_point import GoToPoint
 from assistloc_host.nav.navigator import DONE, FAILED, NO_PROGRESS, Navigator
 from assistloc_host.nav.occupancy import OccupancyMap
 from assistloc_host.ranging.contact import front_contact, obstacle_points
-from assistloc_host.ranging.range_filter import RangeFilterConfig, RangeLocalizer
+from assistloc_host.ranging.range_filter import HEADING_BIAS, RangeFilterConfig, RangeLocalizer
 
 from test_agent_core import BEACONS, Wheels, mag_raw
 from test_nav_progress import DT, Unicycle
@@ -191,3 +191,55 @@ def test_the_option_is_a_nav_key_of_the_agents_toml_and_on_by_default():
     assert parse_agent_config({**base, "nav": {"contact_update": False}}).nav.contact_update is False
     with pytest.raises(ConfigError, match="contact_update"):
         parse_agent_config({**base, "nav": {"contact_update": "yes"}})
+
+
+def _bias_holding_the_yaw_error(true_yaw: float = 0.6) -> RangeLocalizer:
+    """walked_filter's estimate (yaw 0.3, sigma 0.05 rad) given headings of the true yaw 0.6: with the bias's prior
+    (0.2 rad) four times the yaw's, they move the heading-bias state, not the yaw (the 12zd split)."""
+    f = walked_filter(0.3)
+    for k in range(5):
+        assert f.heading(0.0, true_yaw, math.radians(2.0) ** 2)
+    return f
+
+
+def test_reanchoring_the_heading_bias_at_a_contact_gives_the_yaw_what_the_headings_measured():
+    pts = obstacle_points(shelf_map(), 5.0, 1.52, 1.5)
+    off, on = _bias_holding_the_yaw_error(), _bias_holding_the_yaw_error()
+    h = on.bank[0]
+    j = h.slot[HEADING_BIAS]
+    assert abs(h.x[2] - 0.3) < 0.05 and h.x[j] > 0.2  # the bias holds the yaw's error
+    sum_var = h.P[2, 2] + 2.0 * h.P[2, j] + h.P[j, j]
+    off.contact(0.0, pts, STANDOFF, RES, 1.5)
+    got = on.contact(0.0, pts, STANDOFF, RES, 1.5, reanchor_heading=True)
+    assert abs(off.pose()[0][2] - 0.6) > 0.2  # without: the yaw keeps its error
+    assert abs(got.after[2] - 0.6) < 0.02 and abs(on.pose()[0][2] - 0.6) < 0.02  # with: the headings' yaw
+    assert h.x[j] == 0.0 and h.P[j, j] == pytest.approx(on.config.heading_bias_sigma ** 2)
+    assert np.all(h.P[j, :j] == 0.0) and np.all(h.P[j, j + 1:] == 0.0)  # the bias restarts from its prior alone
+    assert h.P[2, 2] == pytest.approx(sum_var, rel=0.2)  # the yaw as sure as the headings made yaw + bias
+    assert abs(on.pose()[0][1] - 2.65) < 0.03  # the contact's position as without
+    assert np.all(np.linalg.eigvalsh(h.P) > 0)
+
+
+def test_reanchoring_without_a_heading_bias_state_or_at_a_refused_contact_changes_nothing_more():
+    pts = obstacle_points(shelf_map(), 5.0, 1.52, 1.5)
+    a, b = walked_filter(), walked_filter()  # no heading yet: no heading-bias state
+    a.contact(0.0, pts, STANDOFF, RES, 1.5)
+    b.contact(0.0, pts, STANDOFF, RES, 1.5, reanchor_heading=True)
+    assert np.array_equal(a.bank[0].x, b.bank[0].x) and np.array_equal(a.bank[0].P, b.bank[0].P)
+    f = _bias_holding_the_yaw_error()
+    f.bank[0].x[1] = 1.45  # the aisle of the test above, where the two shelves are nearly as likely: refused
+    occ = np.zeros((80, 400), bool)
+    occ[56:, :] = occ[:4, :] = True
+    aisle = OccupancyMap.from_occupied(occ, RES, (0.0, 0.0))
+    x0 = f.bank[0].x.copy()
+    got = f.contact(0.0, obstacle_points(aisle, 5.0, 1.45, 2.0), STANDOFF, RES, 2.0, reanchor_heading=True)
+    assert got is not None and got.ambiguous and np.array_equal(f.bank[0].x, x0)
+
+
+def test_the_reanchoring_is_a_nav_key_of_the_agents_toml_and_off_by_default():
+    from assistloc_host.agent.config import ConfigError, parse_agent_config
+    base = {"robot_id": "c", "role": "client", "beacons": [{"id": 1, "x": 0.0, "y": 0.0, "z": 2.0}]}
+    assert parse_agent_config(base).nav.contact_heading_reanchor is False
+    assert parse_agent_config({**base, "nav": {"contact_heading_reanchor": True}}).nav.contact_heading_reanchor
+    with pytest.raises(ConfigError, match="contact_heading_reanchor"):
+        parse_agent_config({**base, "nav": {"contact_heading_reanchor": "yes"}})

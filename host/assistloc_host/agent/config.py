@@ -51,6 +51,11 @@ class NavConfig:
     # stalling clients better or equal, every other run equal to the bit; on. A robot whose encoders cannot tell a
     # stall from slip turns it off
     contact_update: bool = True
+    # At a contact taken, the heading-bias state is re-anchored on its prior (`RangeLocalizer.contact`,
+    # reanchor_heading): the yaw takes yaw + bias, so what the headings measured is kept, and the bias restarts at 0
+    # with its prior variance. Before the contacts the bias held the yaw's error (ws1 `client` yaw -16.9 deg with
+    # bias +13.7; docs/localization.md, issue 12zf). Measured mixed; off
+    contact_heading_reanchor: bool = False
 
 
 @dataclass(frozen=True)

@@ -603,7 +603,8 @@ class RobotAgent:
         est = self.bank.ranging.get(self.drive_variant)
         if est is None or not RANGE_VARIANTS[self.drive_variant] or self.shared_occupancy is None:
             return
-        got = est.contact(t, self.shared_occupancy, self.cfg.nav.robot_radius, CONTACT_REACH)
+        got = est.contact(t, self.shared_occupancy, self.cfg.nav.robot_radius, CONTACT_REACH,
+                          self.cfg.nav.contact_heading_reanchor)
         if got is None:
             log.info("%s: stalled at %.1f s, no obstacle of the map within %.1f m in front: estimate unchanged",
                      self.cfg.robot_id, t, CONTACT_REACH)

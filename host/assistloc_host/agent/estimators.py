@@ -203,18 +203,21 @@ class RangeEstimator:
     def started(self) -> bool:
         return self.filter.pose() is not None
 
-    def contact(self, t: float, occupancy: OccupancyMap, robot_radius: float, reach: float) -> ContactUpdate | None:
+    def contact(self, t: float, occupancy: OccupancyMap, robot_radius: float, reach: float,
+                reanchor_heading: bool = False) -> ContactUpdate | None:
         """The wheels stalled while driving forward: the footprint (a disc of robot_radius) touches an occupied cell
         of this map in front (`RangeLocalizer.contact`: its centre robot_radius + half a cell from the cell's centre,
         sigma one cell), among the cells within `reach` (m) of the estimate. None (nothing changed) if there is no
         such cell or no estimate yet, `ContactUpdate.ambiguous` (nothing changed either) if the other side's obstacle
-        was nearly as likely; every contact given is kept in `contacts` as (t, what it did)."""
+        was nearly as likely; every contact given is kept in `contacts` as (t, what it did). reanchor_heading: see
+        `RangeLocalizer.contact`."""
         now = self.filter.pose()
         if now is None:
             return None
         (x, y, _), _ = now
         res = occupancy.resolution
-        got = self.filter.contact(t, obstacle_points(occupancy, x, y, reach), robot_radius + 0.5 * res, res, reach)
+        got = self.filter.contact(t, obstacle_points(occupancy, x, y, reach), robot_radius + 0.5 * res, res, reach,
+                                  reanchor_heading=reanchor_heading)
         self.contacts.append((t, got))
         return got
 

@@ -309,7 +309,7 @@ class RangeLocalizer:
                 h.P[j, j] += var
 
     def contact(self, t: float, points: np.ndarray, standoff: float, sigma: float, reach: float,
-                inflate_sigmas: float = 2.0) -> ContactUpdate | None:
+                inflate_sigmas: float = 2.0, reanchor_heading: bool = False) -> ContactUpdate | None:
         """A stall against an obstacle while driving forward: each hypothesis takes the nearest of the obstacle
         `points` (n x 2) in front of it (`contact.front_contact`) as touched, its centre `standoff` (m) from it with
         noise sigma (m). The stall proves the filter too sure: first the position along the contact's normal and the
@@ -319,7 +319,8 @@ class RangeLocalizer:
         update of the distance (Joseph form, no gate: the contact happened). Hypotheses with no point within
         `reach` are left unchanged, and so are those for which an obstacle on the other side (`Contact.rival`) is
         at least CONTACT_AMBIGUITY times as likely under that inflated prior (along an aisle both shelves are in
-        front). Returns the best hypothesis' update, None if it had no point in reach."""
+        front). With reanchor_heading, a hypothesis that took the contact then re-anchors its heading-bias state
+        (`_reanchor_heading`). Returns the best hypothesis' update, None if it had no point in reach."""
         if not self.bank:
             return None
         out = None
@@ -334,6 +335,8 @@ class RangeLocalizer:
                 continue
             ambiguous = _ambiguous(c, h.P, inflate_sigmas)
             scale = 1.0 if ambiguous else self._contact_update(h, c, sigma, inflate_sigmas)
+            if reanchor_heading and not ambiguous:
+                self._reanchor_heading(h)
             if h is best:
                 out = ContactUpdate(c, scale, before, (float(h.x[0]), float(h.x[1]), float(h.x[2])), ambiguous)
         return out
@@ -363,6 +366,21 @@ class RangeLocalizer:
         P = a @ P @ a.T + (sigma * sigma) * np.outer(k, k)
         h.P = 0.5 * (P + P.T)
         return scale
+
+    def _reanchor_heading(self, h: _Hypothesis) -> None:
+        """x <- T x, P <- T P T^T + prior at the bias, T: yaw <- yaw + bias, bias <- 0. The headings measure yaw +
+        bias only; the bias's walk takes up a yaw error that the ranges put in (issue 12zd), so after a contact, which
+        shows the estimate wrong, the split goes back to the bias's prior (mean 0, heading_bias_sigma)."""
+        j = h.slot.get(HEADING_BIAS)
+        if j is None or h.heading_held:
+            return
+        T = np.eye(len(h.x))
+        T[2, j] = 1.0
+        T[j, j] = 0.0
+        h.x = T @ h.x
+        P = T @ h.P @ T.T
+        P[j, j] = self.config.heading_bias_sigma ** 2
+        h.P = 0.5 * (P + P.T)
 
     def start_at(self, t: float, pose, cov) -> None:
         """Start from a known pose (x, y, yaw) with its 3x3 covariance, instead of from the first ranges."""
