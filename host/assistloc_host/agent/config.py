@@ -54,7 +54,9 @@ class NavConfig:
     # At a contact taken, the heading-bias state is re-anchored on its prior (`RangeLocalizer.contact`,
     # reanchor_heading): the yaw takes yaw + bias, so what the headings measured is kept, and the bias restarts at 0
     # with its prior variance. Before the contacts the bias held the yaw's error (ws1 `client` yaw -16.9 deg with
-    # bias +13.7; docs/localization.md, issue 12zf). Measured mixed; off
+    # bias +13.7; docs/localization.md, issue 12zf). Measured: wl4 `client` with detour_per_obstacle 0.3222 -> 0.1473 m
+    # (no longer stalls), ws1 `client` 0.3514 -> 0.5035 m and ws4 `client` 0.4519 -> 0.4678 m (the ranges turn the yaw
+    # away again within 12-20 s): mixed, off
     contact_heading_reanchor: bool = False
 
 
