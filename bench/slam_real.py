@@ -99,7 +99,9 @@ def bench_log(gz: Path, work: Path, seed: int, with_judge: bool = False, refine_
         "cpu_ms_per_scan_median": round(float(np.median(cpu_a)), 2),
         "cpu_ms_per_scan_p95": round(float(np.percentile(cpu_a, 95)), 2),
         "cpu_ms_per_scan_max": round(float(cpu_a.max()), 1),
-        "closure_refinement_cpu_s": round(refine_cpu, 2),  # once, after the last scan (Slam.refine_closures)
+        # once, after the last scan (Slam.refine_closures, Slam.refine_final_submaps where the config asks for it)
+        "closure_refinement_cpu_s": round(refine_cpu, 2),
+        "final_map_edges": slam.final_map_edges, "final_map_edges_kept": slam.final_map_edges_kept,
         "loop_closures_accepted": slam.loop_closures_accepted,
         "loop_closures_rejected": slam.loop_closures_rejected,
         "matches_rejected": slam.rejections,

@@ -58,7 +58,8 @@ def run_log(path: Path, resolution: float = 0.05, max_range: float = 20.0, loop_
             refine_closures: bool = False) -> tuple[Slam | None, list[float], list[float], CarmenLog, float]:
     """SLAM over a CARMEN log; returns the Slam (None without laser lines), the wall and CPU milliseconds each
     scan took (on a shared machine the CPU time is the fairer figure), the log as read (its stamp check) and the
-    CPU seconds of the closures' refinement after the last scan (Slam.refine_closures; 0 when not asked for)."""
+    CPU seconds of the refinements after the last scan (Slam.refine_closures, then, where the config asks for it,
+    Slam.refine_final_submaps; 0 when neither runs)."""
     slam: Slam | None = None
     ms: list[float] = []
     cpu: list[float] = []
@@ -75,10 +76,12 @@ def run_log(path: Path, resolution: float = 0.05, max_range: float = 20.0, loop_
         ms.append((time.perf_counter() - t0) * 1e3)
         cpu.append((time.process_time() - c0) * 1e3)
     refine_cpu = 0.0
+    c0 = time.process_time()
     if slam is not None and loop_closure and refine_closures:
-        c0 = time.process_time()
         slam.refine_closures()
-        refine_cpu = time.process_time() - c0
+    if slam is not None and slam.config.final_submap_nodes:
+        slam.refine_final_submaps()
+    refine_cpu = time.process_time() - c0
     return slam, ms, cpu, log, refine_cpu
 
 

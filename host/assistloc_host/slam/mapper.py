@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 
@@ -29,6 +30,14 @@ NORMAL_MAX_GAP = 0.5
 # corner or clutter in the five leaves more.
 NORMAL_TOLERANCE = 2.0
 CHI2_3_999 = 16.266  # the chi-square distribution's 99.9 % quantile at 3 degrees of freedom (x, y, yaw)
+# Keyframes per map of SlamConfig.final_submap_nodes: the count of the final refinement measured before it ((b')
+# of docs/slam.md's "Scan-only chain edges, a final refinement, the recent-keyframe map per scan").
+FINAL_MAP_KEYFRAMES = 40
+# The graph's covariances are tighter than the edges' real errors: against the reference's keyframe poses the
+# closures' and match edges' median chi2 is 2.5-5.6 times chi2(3)'s 2.37 (docs/slam.md, "Closure and chain
+# covariances against their residuals"); a map node's ties take the graph's relative covariance times this
+# (measured x0.25 / x1 / x4 / x9 / x16: docs/slam.md, "A final refinement against map nodes of their own").
+DRAWING_VARIANCE_FACTOR = 4.0
 
 
 @dataclass
@@ -219,6 +228,17 @@ class SlamConfig:
     # no longer pulls it along to the last keyframe's dots. The scan-to-map match and its information only; loop
     # closures match as before (docs/slam.md, "The map's gradient across each point's surface").
     normal_gradient: bool = False
+    # Once, after the last scan (and refine_closures, where asked for; Slam.refine_final_submaps, called by
+    # commands/slam.run_log): the keyframes in groups of submap_keyframes consecutive ones; per group a map of the
+    # FINAL_MAP_KEYFRAMES keyframes of other passes (at least loop_min_gap from every keyframe of the group) nearest
+    # its centre within rebuild_radius, at their solved poses, that is a pose-graph node of its own, tied to each of
+    # its keyframes by an edge as uncertain as the graph places that keyframe relative to the map's others (so the
+    # map's frame is set by all of them, not by one); each group keyframe's scan matched in it (Gauss-Newton from its
+    # solved pose, the loop checks) adds a robust (DCS) edge from the map's node; then one more solve. The map nodes
+    # stay out of the trajectory and the map. Measured mixed: intel and freiburg-079 mean ATE better (0.0742 ->
+    # 0.0734, 0.0663 -> 0.0642 m), seed 11 worse on both, on the validation set 5 of 13 logs worse and a right map
+    # newly flagged (docs/slam.md, "A final refinement against map nodes of their own"): off.
+    final_submap_nodes: bool = False
 
 
 @dataclass
@@ -268,6 +288,16 @@ def supporting_keyframe(scan_xy: np.ndarray, hits: list[np.ndarray], cell: float
     scan = keys(scan_xy)
     pos = np.minimum(np.searchsorted(cells, scan), len(cells) - 1)
     return int(np.argmax(holds[pos[cells[pos] == scan]].sum(axis=0)))
+
+
+def drawing_covariances(pairs: np.ndarray) -> np.ndarray:
+    """Covariance of each of k poses relative to their mean, from the covariance pairs[a, b] of pose b relative to
+    pose a (k x k x 3 x 3): with D_ab = X_b - X_a, X_m - X̄ is the mean over a of D_am, and by polarisation
+    Cov(D_am, D_bm) = (P_am + P_bm - P_ab) / 2, so C_m = mean_a P_am - mean_ab P_ab / 2 (first order; the yaw's lever
+    is in each P); the negative eigenvalues rounding leaves are set to 0."""
+    c = pairs.mean(axis=0) - 0.5 * pairs.mean(axis=(0, 1))
+    val, vec = np.linalg.eigh(0.5 * (c + c.transpose(0, 2, 1)))
+    return (vec * np.maximum(val, 0.0)[:, None, :]) @ vec.transpose(0, 2, 1)
 
 
 def balanced_runs(cost: np.ndarray, parts: int, last: float = 0.0) -> list[int]:
@@ -362,6 +392,11 @@ class Slam:
         self.odom_yaw_bias = 0.0  # estimated heading bias of the odometry per moving step (rad)
         self._odom_acc = np.zeros(3)  # bias-corrected odometry since the last keyframe, in its frame
         self._odom_acc_cov = np.zeros((3, 3))
+        # SlamConfig.final_submap_nodes: the graph of its last solve (the keyframes' nodes first, then one node a
+        # map; None before), and its scan-to-map edges (added; of them kept by the back end)
+        self.final_graph: PoseGraph | None = None
+        self.final_map_edges = 0
+        self.final_map_edges_kept = 0
 
     # ---------------------------------------------------------------- input
     def add_odometry(self, t: float, pose) -> None:
@@ -1550,3 +1585,71 @@ class Slam:
         d = relative(compose(g.nodes[tie], z_new), compose(g.nodes[k], z))
         g.replace_edge(e, tie, z_new, info)
         return tie != k or max(abs(d[0]), abs(d[1]), abs(wrap(d[2]))) > tol
+
+    def refine_final_submaps(self) -> int:
+        """SlamConfig.final_submap_nodes, once after the last scan: returns the scan-to-map edges added.
+
+        The keyframes in groups of submap_keyframes consecutive ones. Per group a map of other passes: the
+        FINAL_MAP_KEYFRAMES keyframes nearest the group's centre (within rebuild_radius), each at least loop_min_gap
+        from every keyframe of the group, drawn at their solved poses in the frame of the group's middle keyframe c.
+        The map is a node M of its own (at first at c's pose), tied to each keyframe m it is drawn from by an edge
+        with the drawn relative pose and, for information, the inverse of the covariance of m's pose relative to the
+        mean of the map's keyframes (drawing_covariances of the graph's PoseGraph.relative_covariances among them,
+        times DRAWING_VARIANCE_FACTOR: how far the solved graph may have drawn m off against the rest of the map; plus
+        the edge floor): the map's frame is their information-weighted mean, not one keyframe's, and a keyframe the
+        graph places loosely against the others is held loosely. Each group keyframe's scan is matched in the map by
+        Gauss-Newton from its solved pose; one that passes the loop checks
+        (score, overlap, sigma: _loop_covariance) adds a robust (DCS) edge M -> keyframe with the scan's covariance.
+        The solve runs on a copy of the graph with these nodes and edges (self.final_graph), and the keyframes' nodes
+        and the edges' DCS scales are taken from it: the map nodes appear in neither the trajectory nor the map,
+        which is rebuilt from the new nodes when next asked for (docs/slam.md, "A final refinement against map
+        nodes of their own")."""
+        self.finish()
+        cfg, g = self.config, self.graph
+        n = len(self.keyframes)
+        nodes = np.array(g.nodes[:n])
+        final = copy.deepcopy(g)
+        floor = np.diag([cfg.edge_sigma_xy ** 2, cfg.edge_sigma_xy ** 2, cfg.edge_sigma_yaw ** 2])
+        added = []
+        for a in range(0, n, cfg.submap_keyframes):
+            b = min(n, a + cfg.submap_keyframes) - 1
+            centre = nodes[a:b + 1, :2].mean(axis=0)
+            far = np.r_[0:max(0, a - cfg.loop_min_gap + 1), b + cfg.loop_min_gap:n].astype(int)
+            dist = np.hypot(*(nodes[far, :2] - centre).T)
+            order = np.argsort(dist, kind="stable")
+            near = np.sort(far[order[dist[order] <= cfg.rebuild_radius][:FINAL_MAP_KEYFRAMES]])
+            if not len(near):
+                continue
+            c = (a + b) // 2
+            rel_cov = DRAWING_VARIANCE_FACTOR * drawing_covariances(g.relative_covariances(near))
+            if not np.all(np.isfinite(rel_cov)):
+                continue
+            poses = [relative(nodes[c], nodes[m]) for m in near]
+            grid = OccupancyGrid(cfg.resolution, surface_max_gap=cfg.surface_max_gap, **_surface_follow(cfg))
+            self._integrate_many(grid, poses, [self.keyframes[m] for m in near])
+            fields = grid.likelihood_fields(cfg.levels)
+            edges = []
+            for k in range(a, b + 1):
+                pts = self._match_points(self.keyframes[k].points.astype(float))
+                rel, _ = gauss_newton(fields, pts, relative(nodes[c], nodes[k]), cfg.matcher)
+                cov = self._loop_covariance(fields, pts, rel)
+                if cov is not None:
+                    edges.append((k, rel, np.linalg.inv(edge_covariance(cov, rel[2]) + floor)))
+            if not edges:
+                continue
+            node = final.add_node(nodes[c])
+            for m, z, cm in zip(near, poses, rel_cov):
+                final.add_edge(node, int(m), z, np.linalg.inv(edge_covariance(cm, nodes[m, 2]) + floor))
+            added += [final.add_edge(node, k, z, info, robust=True) for k, z, info in edges]
+        self.final_graph, self.final_map_edges = final, len(added)
+        if not added:
+            return 0
+        final.optimize(10)
+        self.final_map_edges_kept = int(np.sum(final.scales[added] >= cfg.loop_reject_scale))
+        g.nodes = [p.copy() for p in final.nodes[:len(g.nodes)]]
+        g.scales = final.scales[:len(g.edges)].copy()
+        self._solutions += 1
+        self._graph_version += 1
+        self._replace_grid(self._grid.empty_like())
+        self._pending = list(range(len(g.nodes)))
+        return len(added)
