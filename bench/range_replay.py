@@ -52,7 +52,7 @@ the range map's variance (`FingerprintConfig.detour_variance`, `RangeErrorMapCon
 Run: PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py capture warehouse-long 1 OUT.pkl \
          --max-sim-s 2400 [--no-occupancy]
      PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py replay OUT.pkl [--check] [--json J]
-         [--no-occupancy] [--detour-blur N] [--map-gradient off|jacobian|input] [--map-spread cells|sigma]
+         [--no-occupancy] [--detour-blur N] [--map-gradient off|jacobian|input] [--map-spread cells|sigma|detour]
          [--map-offset SIGMA|SX,SY|measured|measured-xy] [--map-offset-length L] [--variants V ...]
          [--filter FIELD=VALUE ...]
      PYTHONPATH=host:protocol nice -n 10 .venv/bin/python bench/range_replay.py budget OUT.pkl [--json J]

@@ -148,3 +148,68 @@ def test_an_unknown_gradient_mode_is_a_clear_error():
         RangeFilterConfig(map_gradient="exact")
     with pytest.raises(ValueError, match="map_spread"):
         RangeFilterConfig(map_spread="grid")
+    assert RangeFilterConfig(map_gradient="jacobian", map_spread="detour").map_spread == "detour"
+
+
+RAMP = 0.8  # m/m: the physical mean's rise north of y = 2 (a detour growing toward a row)
+TILT = -0.3  # m/m: the cells' part the physical mean does not explain (the GP's trend and residual take it)
+
+
+class Ramp:
+    """A physical mean with one parameter (its amplitude; None the null): RAMP per m north of y = 2, 0 south of it."""
+
+    def params(self, channel: str) -> tuple:
+        return (None, 1.0)
+
+    def values(self, channel: str, pts: np.ndarray, param) -> np.ndarray:
+        return np.zeros(len(pts)) if param is None else param * RAMP * np.maximum(pts[:, 1] - 2.0, 0.0)
+
+    def variances(self, channel: str, pts: np.ndarray, param) -> np.ndarray:
+        return np.zeros(len(pts))
+
+    def clear_caches(self) -> None:
+        pass
+
+    def free_parameters(self, param) -> int:
+        return 0 if param is None else 1
+
+
+def ramp_map() -> RangeErrorMap:
+    """Cells holding the ramp plus a tilt in x exactly: the fit takes the ramp (amplitude 1) and the tilt as trend."""
+    m = RangeErrorMap(prior_mean=Ramp())
+    c = m.config.cell
+    for ix in range(0, 30):
+        for iy in range(0, 30):
+            x, y = (ix + 0.5) * c, (iy + 0.5) * c
+            e = 0.1 + TILT * x + RAMP * max(y - 2.0, 0.0)
+            m.put_cell("1", (ix, iy), CellSums(1e6, 1e6 * e, 1e6 * e * e, 50, 0.0, 1))
+    m.fit_prior()
+    return m
+
+
+def test_the_detour_slope_is_the_physical_means_alone_with_the_residual_held_constant():
+    m = ramp_map()
+    assert m.hyper["1"][3] == 1.0  # the fit took the ramp
+    for x, y in ((1.03, 3.71), (3.3, 4.1), (4.5, 5.5)):
+        # the map's own slope has the tilt the cells hold beside the ramp; the detour slope only the ramp's
+        assert m.correction_gradient("1", x, y) == pytest.approx((TILT, RAMP), abs=0.01)
+        assert m.detour_gradient("1", x, y) == pytest.approx((0.0, RAMP), abs=1e-9)
+    assert m.detour_gradient("1", 3.0, 1.1) == pytest.approx((0.0, 0.0), abs=1e-9)  # south of the ramp: flat
+    assert m.detour_gradient("2", 3.0, 3.0) == (0.0, 0.0)  # a beacon the map does not hold: no slope
+    m.use_prior({"1": (m.hyper["1"][0], *m.hyper["1"][1:3], None, None, None)})  # a fit that took the null
+    assert m.detour_gradient("1", 3.3, 4.1) == (0.0, 0.0)
+    assert m.correction_gradient("1", 3.3, 4.1)[1] == pytest.approx(RAMP, abs=0.05)  # the cells still slope
+
+
+def test_the_assisted_filter_takes_the_detour_slope_with_map_spread_detour(monkeypatch):
+    m = ramp_map()
+    seen = {}
+    for spread in ("cells", "detour"):
+        est = RangeEstimator(BeaconTable([Beacon(1, 0.0, 0.0, 3.0)]), RECEIVER_Z, (0.0, 0.0),
+                             RangeFilterConfig(stated_sigma=0.05, map_gradient="jacobian", map_spread=spread),
+                             0.05 ** 2, m)
+        est.start(0.0, np.array([3.3, 4.1, 0.0]), np.diag([0.01, 0.01, 0.001]))
+        monkeypatch.setattr(est.filter, "range", lambda *a, **k: seen.__setitem__(spread, a[10]))
+        est.range(0.1, 1, 5.0, 0.05 ** 2)
+    assert seen["cells"] == pytest.approx((TILT, RAMP), abs=0.01)
+    assert seen["detour"] == pytest.approx((0.0, RAMP), abs=1e-9)

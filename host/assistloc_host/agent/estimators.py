@@ -46,7 +46,11 @@ RANGE_ODOMETRY_STATES = ("odom_mag_ranges_assisted", "odom_mag_ranges_wheel_erro
 # How the assisted variant's range model takes the map's slope (RangeFilterConfig.map_gradient, .map_spread). Measured
 # on replays (docs/localization.md, "The range-error map in the measurement model"): ("input", "sigma") better on
 # all four warehouse-long clients of seeds 1-2, worse by 0.6-0.9 mm on thesis-maze `client` of seeds 1-2; mixed, so
-# off by default.
+# off by default. End to end in today's world (docs/localization.md, issue 12zg): the map's own slope worse on
+# warehouse-small seed 1 and ("jacobian", "sigma") on every thesis-maze client; ("jacobian", "detour"), the detour
+# mean's slope alone, removes warehouse-small seed 4's stalls but is worse on seed 5 and on 8 of warehouse-long's 10
+# clients (two new stalls); with FingerprintConfig.detour_per_obstacle as well, 15 of 16 warehouse-small clients
+# better over seeds 1-8 but a warehouse-long client stalling at 3 of 7 seeds: mixed, off.
 ASSISTED_MAP_GRADIENT = ("off", "cells")
 # Whether the assisted variant carries the map's reference offset with the variances the map's cells carry
 # (RangeFilterConfig.map_offset_from_map). Measured on replays and end to end (docs/localization.md, "The map's
@@ -301,7 +305,9 @@ class RangeEstimator:
             else:
                 corr, corr_var, length = self.error_map.correction(str(beacon_id), x + rx, y + ry)
                 if corr_var > 0.0 and cfg.map_gradient != "off":
-                    grad = self.error_map.correction_gradient(str(beacon_id), x + rx, y + ry)
+                    slope = (self.error_map.detour_gradient if cfg.map_spread == "detour"
+                             else self.error_map.correction_gradient)
+                    grad = slope(str(beacon_id), x + rx, y + ry)
         offset_var = (0.0, 0.0)
         if corr_var > 0.0 and cfg.map_offset_from_map:
             ref = self.error_map.reference_cov(x + rx, y + ry)

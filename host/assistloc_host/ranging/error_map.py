@@ -230,6 +230,7 @@ class CellGPMap:
                                     tuple[tuple[object, float], ...] | None]] = {}
         self._noise_scales: dict[str, float] = {}  # channel -> noise_scale, until the channel's cells change
         self._uncovered: dict[tuple[str, int, int], tuple[float, float]] = {}  # _prior_lookup's cache
+        self._detour_slopes: dict[tuple, tuple[float, float]] = {}  # detour_gradient's, per cell and parameter
         self._reference_grids: dict[TileKey, np.ndarray | None] = {}  # reference_cov's, per tile, until cells change
 
     # --- building -----------------------------------------------------------------------------------
@@ -357,6 +358,7 @@ class CellGPMap:
         when the map holds cells (else the parameters of the old model's fit stay until the next fit)."""
         self.prior_mean = prior_mean
         self._uncovered.clear()
+        self._detour_slopes.clear()
         if refit and self.cells:
             self.fit_prior()
 
@@ -421,6 +423,7 @@ class CellGPMap:
     def clear_caches(self) -> None:
         """Forget the cached prior of cells no data reaches and the physical model's (for timing a cold lookup)."""
         self._uncovered.clear()
+        self._detour_slopes.clear()
         if self.prior_mean is not None:
             self.prior_mean.clear_caches()
 
@@ -836,6 +839,22 @@ class RangeErrorMap(CellGPMap):
             return 0.0, 0.0
         return (self._slope(beacon, here[0], (ix + 1, iy), (ix - 1, iy)),
                 self._slope(beacon, here[0], (ix, iy + 1), (ix, iy - 1)))
+
+    def detour_gradient(self, beacon: str, x: float, y: float) -> tuple[float, float]:
+        """d(physical mean)/d(x, y) (m/m) at (x, y) with the channel's fitted parameter: central differences of the
+        detour mean over the neighbouring lookup cells' centres, the GP residual, trend and level held constant;
+        (0, 0) where (x, y) gets no correction or the fit took no physical mean. Cached per cell and parameter."""
+        c = self.config.cell
+        ix, iy = math.floor(x / c), math.floor(y / c)
+        if self._cell_correction(beacon, ix, iy) is None:
+            return 0.0, 0.0
+        key = (beacon, ix, iy, self._prior(beacon)[3])
+        hit = self._detour_slopes.get(key)
+        if hit is None:
+            pts = np.array([[ix + 1.5, iy + 0.5], [ix - 0.5, iy + 0.5], [ix + 0.5, iy + 1.5], [ix + 0.5, iy - 0.5]]) * c
+            v = self._physical(beacon, pts)
+            hit = self._detour_slopes[key] = (float(v[0] - v[1]) / (2.0 * c), float(v[2] - v[3]) / (2.0 * c))
+        return hit
 
     def correction_spread(self, beacon: str, x: float, y: float, cov) -> tuple[float, float, float, tuple[float, float],
                                                                               float] | None:

@@ -56,7 +56,7 @@ SCRUB = "odometry:scrub"
 # to the nearest: one in twenty, the 2-sigma rule's odds (a 5 % tail)
 CONTACT_AMBIGUITY = 0.05
 MAP_GRADIENTS = ("off", "jacobian", "input")  # RangeFilterConfig.map_gradient
-MAP_SPREADS = ("cells", "sigma")  # RangeFilterConfig.map_spread
+MAP_SPREADS = ("cells", "sigma", "detour")  # RangeFilterConfig.map_spread
 
 
 def turn_scrub(wheel_base: float, contact_width: float = TYRE_CONTACT_WIDTH,
@@ -132,7 +132,10 @@ class RangeFilterConfig:
     map_gradient: str = "off"
     # where the map's slope and spread come from: "cells", central differences over the lookup cells at the predicted
     # position; "sigma", statistical linear regression of the map over the position's covariance (sigma points:
-    # the mean over the covariance, its slope, and the residual variance added to R)
+    # the mean over the covariance, its slope, and the residual variance added to R); "detour", the slope of the
+    # map's physical mean alone (the detour over or around the lidar map's obstacles, `RangeErrorMap.detour_gradient`),
+    # its GP residual and trend held constant: the obstacles' geometry is what the lead's lidar measured, the
+    # residual's shape is fitted to sparse cells (docs/localization.md, issue 12zg)
     map_spread: str = "cells"
     # The map's reference offset: a lead whose reference was off by d where it mapped stores e - u.d, so every
     # beacon's correction there is wrong as if the client stood at p + d: one error shared by all beacons, which
