@@ -53,6 +53,9 @@ KARTO = {
     "fine_search_angle_offset": math.radians(0.2), "coarse_search_angle_offset": math.radians(20),
     "coarse_angle_resolution": math.radians(2), "minimum_angle_penalty": 0.9, "minimum_distance_penalty": 0.5,
     "use_response_expansion": False, "range_threshold": 12.0, "maximum_range": 80.0,
+    # Not Karto's: one more solve after the last scan, so the links made since the last closure count too (Karto
+    # solves only when it closes a loop)
+    "final_solve": False,
 }
 
 
@@ -371,6 +374,8 @@ def run_peer(path: Path, params: dict = KARTO) -> tuple[np.ndarray, list[float],
         ms.append((time.perf_counter() - t0) * 1e3)
         kf = len(peer.nodes) - 1
         anchor.append((rec.t, kf, between(peer.nodes[kf].odom, odom)))
+    if params["final_solve"] and peer.nodes:
+        peer._correct_poses()
     for t, kf, d in anchor:
         rows.append([t, *compose(peer.nodes[kf].pose, d)])
     counts = {"loop_closures": peer.loop_closures, "loop_chains_tried": peer.loop_chains_tried,
