@@ -80,3 +80,12 @@ def test_weighted_mean_follows_the_tighter_covariance():
     assert equal == pytest.approx([0.5, 1.0, 0.0], abs=1e-12)
     tight = slam_peer.weighted_mean(m, [np.eye(3), np.eye(3) * 1e-4])
     assert tight[:2] == pytest.approx([1.0, 2.0], abs=1e-3)
+
+
+def test_set_rejects_unknown_parameter_and_non_number(capsys):
+    with pytest.raises(SystemExit) as e:
+        slam_peer.main(["--set", "scan_buffer=10"])
+    assert e.value.code == 2 and "scan_buffer_size" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        slam_peer.main(["--set", "range_threshold=far"])
+    assert e.value.code == 2 and "'far' is not a number" in capsys.readouterr().err
