@@ -33,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from assistloc_host.slam.geometry import compose, relative
+
 ROOT = Path(__file__).resolve().parent.parent
 PEER_PACKAGES = {"karto_scanmatcher": "karto-scanmatcher", "gtsam": "gtsam"}
 
@@ -66,20 +68,6 @@ def missing_peer_packages() -> str | None:
         return None
     return (f"slam_peer: {' and '.join(gone)} not importable in {sys.executable}; the peer runs in a venv of its own: "
             f"python3 -m venv /tmp/peervenv && /tmp/peervenv/bin/pip install -e '.[peer]' (not in make setup's venv)")
-
-
-def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a ∘ b of 2-D poses (x, y, yaw)."""
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1],
-                     math.atan2(math.sin(a[2] + b[2]), math.cos(a[2] + b[2]))])
-
-
-def between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a⁻¹ ∘ b: b in a's frame."""
-    c, s = math.cos(a[2]), math.sin(a[2])
-    dx, dy = b[0] - a[0], b[1] - a[1]
-    return np.array([c * dx + s * dy, -s * dx + c * dy, math.atan2(math.sin(b[2] - a[2]), math.cos(b[2] - a[2]))])
 
 
 def karto_ranges(ranges: np.ndarray, maximum_range: float) -> list[float]:
@@ -197,7 +185,7 @@ class KartoPeer:
                                                         p["maximum_range"], p["range_threshold"], "laser")
         if self.nodes:
             last = self.nodes[-1]
-            d = between(last.odom, odom)
+            d = relative(last.odom, odom)
             if abs(d[2]) < p["minimum_travel_heading"] and math.hypot(d[0], d[1]) ** 2 < \
                     p["minimum_travel_distance"] ** 2 - 1e-9:
                 return False
@@ -235,7 +223,7 @@ class KartoPeer:
         rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
         rel = rot @ cov @ rot.T
         rel = 0.5 * (rel + rel.T) + np.diag([1e-9, 1e-9, 1e-12])
-        self.graph.add(self.gtsam.BetweenFactorPose2(a, b, self.gtsam.Pose2(*between(pa, mean)),
+        self.graph.add(self.gtsam.BetweenFactorPose2(a, b, self.gtsam.Pose2(*relative(pa, mean)),
                                                      self.gtsam.noiseModel.Gaussian.Covariance(rel)))
 
     def _closest(self, chain, k: int) -> int:
@@ -373,7 +361,7 @@ def run_peer(path: Path, params: dict = KARTO) -> tuple[np.ndarray, list[float],
         kept.append(peer.process(rec.t, np.asarray(rec.angles), np.asarray(rec.ranges), odom))
         ms.append((time.perf_counter() - t0) * 1e3)
         kf = len(peer.nodes) - 1
-        anchor.append((rec.t, kf, between(peer.nodes[kf].odom, odom)))
+        anchor.append((rec.t, kf, relative(peer.nodes[kf].odom, odom)))
     if params["final_solve"] and peer.nodes:
         peer._correct_poses()
     for t, kf, d in anchor:

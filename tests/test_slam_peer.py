@@ -51,12 +51,6 @@ def test_barycenter_of_kept_points_in_sensor_frame():
     assert slam_peer.local_barycenter(angles, np.zeros(4), 12.0).tolist() == [0.0, 0.0]
 
 
-def test_compose_between_inverse():
-    a, b = np.array([1.0, -2.0, 2.5]), np.array([0.3, 0.4, -3.0])
-    assert slam_peer.between(a, slam_peer.compose(a, b)) == pytest.approx(b)
-    assert slam_peer.compose(a, slam_peer.between(a, b))[:2] == pytest.approx(b[:2])
-
-
 def test_loop_chain_as_karto_finds_it():
     # 40 scans along x, 0.2 m apart; then 20 far away; the current scan at x = 3 m near scans 11..19's stretch
     pos = np.array([[0.2 * i, 0.0] for i in range(40)] + [[100.0, 0.0]] * 20)
