@@ -127,6 +127,26 @@ def test_the_position_uncertainty_enters_the_heading_variance_through_the_maps_s
     assert math.hypot(g[0] - true_g[0], g[1] - true_g[1]) < 0.35 * math.hypot(*true_g)
 
 
+def test_the_sensor_scale_multiplies_the_mapped_headings_white_variance_alone(surveyed):
+    """RangeFilterConfig.heading_sensor_scale: the sensor's part of a mapped heading (the field's variance over its
+    squared horizontal magnitude) is taken k times, the map's part is not, and the heading then pulls the yaw less
+    (issue 12zh: driving, the heading's fast error is about twice the calibration's scatter in sigma)."""
+    spot = (4.5, 0.5)
+    stated, yaw_var = {}, {}
+    for k in (1.0, 4.0):
+        est = _estimator(surveyed, spot, heading_sensor_scale=k)
+        est.filter.bank[0].P[2, 2] = math.radians(5.0) ** 2
+        _field_at(est, *spot, 0.0, 0.04)
+        stated[k] = est.mapped[-1][2]
+        yaw_var[k] = est.filter.bank[0].P[2, 2]
+    bx, by = rot(0.0) @ true_field(*spot)
+    sensor = NOISE ** 2 / (bx * bx + by * by)
+    assert stated[4.0] - stated[1.0] == pytest.approx(3.0 * sensor, rel=1e-9)
+    assert yaw_var[4.0] > yaw_var[1.0]
+    with pytest.raises(ValueError, match="heading_sensor_scale"):
+        RangeFilterConfig(heading_sensor_scale=0.0)
+
+
 def test_the_fine_grid_fits_the_anomalys_correlation_length():
     """The simulator's anomaly (5.5 uT, 1.9 m correlation length, docs/scenarios.md) surveyed over 8 x 8 m: the
     range map's grid (1.5, 2.5 m around it) fits 0.4-0.6 m off; the finer grid closer, for three draws."""
@@ -153,5 +173,5 @@ def test_the_fine_grid_fits_the_anomalys_correlation_length():
 def test_off_for_the_assisted_variant_by_default():
     """Measured mixed on replays and end to end: the assisted client's config and the map's grid are main's."""
     cfg = range_config("odom_mag_ranges_assisted", RangeFilterConfig(), 0.21)
-    assert not cfg.heading_bias_from_map and not cfg.heading_map_spread
+    assert not cfg.heading_bias_from_map and not cfg.heading_map_spread and cfg.heading_sensor_scale == 1.0
     assert MagneticMap.prior_lengths != FINE_PRIOR_LENGTHS

@@ -66,6 +66,10 @@ ASSISTED_HEADING_FROM_START = False
 # the client takes it"): mixed, so off.
 ASSISTED_HEADING_FROM_MAP = False
 ASSISTED_HEADING_SPREAD = False
+# The assisted variant's mapped heading's white variance times this (RangeFilterConfig.heading_sensor_scale: the
+# calibration's scatter misses the motors' field while driving). Measured with the detour-slope pair
+# (docs/localization.md, issue 12zh): see there; 1: off.
+ASSISTED_HEADING_SENSOR_SCALE = 1.0
 # The assisted variant's map refused while it disagrees with its twin (RangeFilterConfig.twin_gate, twin_gate_time):
 # the unassisted filter with the same states, run beside it (TWIN). Measured on replays (docs/localization.md,
 # "thesis-maze seeds 3-5"): at 2, thesis-maze seeds 1-5 better or equal on all ten clients (seed 3 `client` 0.059 ->
@@ -82,6 +86,7 @@ def range_config(variant: str, base: RangeFilterConfig, wheel_base: float) -> Ra
         base = replace(base, map_gradient=ASSISTED_MAP_GRADIENT[0], map_spread=ASSISTED_MAP_GRADIENT[1],
                        map_offset_from_map=ASSISTED_MAP_OFFSET, heading_bias_from_start=ASSISTED_HEADING_FROM_START,
                        heading_bias_from_map=ASSISTED_HEADING_FROM_MAP, heading_map_spread=ASSISTED_HEADING_SPREAD,
+                       heading_sensor_scale=ASSISTED_HEADING_SENSOR_SCALE,
                        twin_gate=ASSISTED_TWIN_GATE[0], twin_gate_time=ASSISTED_TWIN_GATE[1])
     if variant in RANGE_ODOMETRY_STATES:
         base = replace(base, odometry_error_sigmas=odometry_error_sigmas(wheel_base),
@@ -255,7 +260,8 @@ class RangeEstimator:
         h = m.heading_parts(x, y, bx, by, field_var)
         if h is not None:
             offset, offset_var = self._reference_offset()
-            yaw, map_var, sensor_var = math.remainder(h[0] - offset, math.tau), h[1], h[2]
+            yaw, map_var = math.remainder(h[0] - offset, math.tau), h[1]
+            sensor_var = h[2] * self.filter.config.heading_sensor_scale
             if self.filter.config.heading_map_spread:
                 # the position's uncertainty through the map's slope (white: the range map's "input" rule)
                 g = m.angle_gradient(x, y)

@@ -111,6 +111,12 @@ class RangeFilterConfig:
     # g^T P g with g the gradient of the mapped field's angle (`MagneticMap.angle_gradient`), added to the heading's
     # white variance, as the range map's "input" rule (map_gradient) does for a range. Off
     heading_map_spread: bool = False
+    # A mapped heading's white (sensor) variance times this. The agent states the calibration's scatter, taken in a
+    # steady spin where the motors' currents are constant; driving, the currents swing with every weave and so does
+    # the motors' field at the sensor. Measured on warehouse-long's lower aisle (docs/localization.md, issue 12zh):
+    # the heading's error less its 5 s median is 1.14-1.41 deg rms against 0.55-0.66 deg stated, a variance 3.6-5.3
+    # times the stated one, and not white (it oscillates at about 2 Hz). 1: the stated variance (off)
+    heading_sensor_scale: float = 1.0
     # Prior sigmas of the odometry's systematic errors (distance scale, turn scale, curvature in rad/m), constant
     # states of the filter (`odometry_error_sigmas(wheel_base)`: wheel radii and base as measured); 0: not
     # modelled. The odometry's own covariance is white: a wheel 1 % large makes every metre 1 cm long, an error
@@ -164,6 +170,8 @@ class RangeFilterConfig:
             raise ValueError(f"map_gradient must be one of {MAP_GRADIENTS}, got {self.map_gradient!r}")
         if self.map_spread not in MAP_SPREADS:
             raise ValueError(f"map_spread must be one of {MAP_SPREADS}, got {self.map_spread!r}")
+        if not (self.heading_sensor_scale > 0.0 and math.isfinite(self.heading_sensor_scale)):
+            raise ValueError(f"heading_sensor_scale must be a finite number > 0, got {self.heading_sensor_scale!r}")
         if not (self.twin_gate >= 0.0 and self.twin_gate_time > 0.0):
             raise ValueError(f"twin_gate must be >= 0 and twin_gate_time > 0, got {self.twin_gate!r}, "
                              f"{self.twin_gate_time!r}")
