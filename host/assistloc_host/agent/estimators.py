@@ -70,7 +70,7 @@ ASSISTED_HEADING_SPREAD = False
 # calibration's scatter misses the motors' field while driving). With ASSISTED_MAP_GRADIENT ("jacobian", "detour") and
 # FingerprintConfig.detour_per_obstacle, 4.0 removes the pair's three warehouse-long stalls and no client of
 # warehouse-long 1-7 and warehouse-small 1-5 stalls; 21 of 24 clients better than main, 17 of 24 better than the pair
-# (docs/localization.md, issue 12zh): mixed, so 1.0 (off).
+# (docs/localization.md, issue 12zh), but 7 of 10 thesis-maze clients worse by 1.6-4.2 mm: mixed, so 1.0 (off).
 ASSISTED_HEADING_SENSOR_SCALE = 1.0
 # The assisted variant's map refused while it disagrees with its twin (RangeFilterConfig.twin_gate, twin_gate_time):
 # the unassisted filter with the same states, run beside it (TWIN). Measured on replays (docs/localization.md,
