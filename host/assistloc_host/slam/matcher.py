@@ -74,6 +74,24 @@ class MatcherConfig:
     # 2.90 -> 0.21 m, but on main only worse (freiburg-campus s7 0.73 -> 1.85 m, flagged): mixed, off (docs/slam.md,
     # "Match evidence").
     min_window_margin: float | None = None
+    # Optional (None: off, main's: every level): the Gauss-Newton from the prediction runs on only this many of the
+    # finest levels (the correlative fallback and the covariance keep theirs). A coarse level is max-pooled
+    # occupancy, its walls moved onto its own cell lattice (0.2 m at the third level). Started at the true pose in
+    # the reference's map, the pyramid leaves it by 0.1-0.3 m along a corridor, and the finest level, whose basin is a
+    # few cells, does not bring it back; the finest level alone stays. orebro s7, each scan matched in the reference's
+    # map: mean error 30.3 -> 24.3 mm, scans over 80 mm off 15 -> 7 (Karto's correlative matcher 26.5 mm, 2).
+    # Validation set s7: relative translation better on 10 of 13 logs, ATE worse on 9 (closures found differ): off
+    # (docs/slam.md, "Why the Karto-style peer's relative translation beats ours on orebro and seattle").
+    prediction_levels: int | None = None
+    # With prediction_levels: the pyramid's Gauss-Newton from the prediction runs too, and the one with the better
+    # (gate, finest-level score) is kept, so the pyramid's reach stays (a prediction 0.27 m off: the finest level
+    # alone converges 0.17 m off at a score of 0.92). Validation set s7: relative translation better on 11 of 13,
+    # ATE worse on 9; intel 0.0755 -> 0.0576 m: off.
+    prediction_keep_pyramid: bool = False
+
+    def __post_init__(self) -> None:
+        if self.prediction_levels is not None and self.prediction_levels < 1:
+            raise ValueError(f"MatcherConfig.prediction_levels must be None or at least 1, not {self.prediction_levels}")
 
 
 _REGULARISE = 1e-9 * np.eye(3)  # keeps a degenerate H (a scan on one wall) solvable
@@ -326,7 +344,14 @@ class ScanMatcher:
             ok = prior_cov is None or mahalanobis2(pose - guess, prior_cov + _inverse(info)) <= cfg.gate_chi2
             return pose, sc, ov, info, ok
 
-        best = candidate(guess, fields)
+        if cfg.prediction_levels is None:
+            best = candidate(guess, fields)
+        else:
+            best = candidate(guess, fields[:cfg.prediction_levels])
+            if cfg.prediction_keep_pyramid:
+                pyramid = candidate(guess, fields)
+                if (pyramid[4], pyramid[1]) > (best[4], best[1]):  # as the fallback's candidates are ranked
+                    best = pyramid
         fallback = False
         evidence, pred_score = None, None
         if force_search or best[1] < cfg.min_score or not best[4]:
