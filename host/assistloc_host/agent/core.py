@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from assistloc_host.agent.config import AgentConfig
+from assistloc_host.agent import estimators
 from assistloc_host.agent.estimators import (CHECK_VARIANTS, DRIVE_TRACK_ROWS, DRIVE_VARIANT, PATCH_PRIOR_VARIANT,
                                              RANGE_VARIANTS, REFERENCE_VARIANT, EstimatorBank, RangeEstimator, Track,
                                              range_config, role_variants)
@@ -32,6 +33,7 @@ from assistloc_host.localization import (
     default_config,
 )
 from assistloc_host.localization.mag_spin import SPINNING, MagSpinCalibration
+from assistloc_host.localization.motor_field import MotorCurrents
 from assistloc_host.nav.diff_drive import DiffDrive
 from assistloc_host.nav.go_to_point import GoToPoint
 from assistloc_host.nav.navigator import NavigatorConfig, Navigator
@@ -46,6 +48,8 @@ log = logging.getLogger(__name__)
 # Start-up magnetometer calibration: hold still (heading reference at the known start pose), then spin.
 CAL_HOLD_S = 0.6
 CAL_TURN_RATE = 0.5  # rad/s
+# With estimators.MOTOR_FIELD_COMPENSATION: the excitation after the spin that identifies the motors' field (s)
+CAL_EXCITE_S = 6.0
 
 # Odometry (100 Hz) and magnetometer (75 Hz) reach the filters averaged over this period: the thesis ran its
 # EKF at 50 Hz, and fewer, less noisy updates cost the estimator bank a third of the time.
@@ -122,7 +126,11 @@ class RobotAgent:
         self.reference_check = ReferenceCheck(cfg.reference_check) if cfg.role == "lead" else None
         self.mag = MagCalibration.from_dict(cfg.magnetometer) if cfg.magnetometer else None
         self.state = READY if self.mag is not None else STARTING
-        self._spin = MagSpinCalibration(cfg.odometry, turn_rate=CAL_TURN_RATE)
+        # the motors' field: their currents from ODOM and BATTERY, subtracted from every MAG sample once a
+        # calibration holds the coupling (estimators.MOTOR_FIELD_COMPENSATION; None: off)
+        self._currents = MotorCurrents(cfg.odometry.counts_per_rev) if estimators.MOTOR_FIELD_COMPENSATION else None
+        self._spin = MagSpinCalibration(cfg.odometry, turn_rate=CAL_TURN_RATE,
+                                        excite_s=CAL_EXCITE_S if self._currents is not None else 0.0)
         self._cal_hold: list[tuple[int, int, int]] = []
         self._cal_t0: float | None = None
         self._cycle_s = 0.08 * len(cfg.beacons) + 0.04
@@ -223,6 +231,8 @@ class RobotAgent:
         f = msg.fields
         name = msg.name
         if name == "ODOM":
+            if self._currents is not None:
+                self._currents.odometry(t, f["left_counts"], f["right_counts"], (f["left_duty"], f["right_duty"]))
             self.on_odometry(t, f["left_counts"], f["right_counts"])
         elif name == "MAG":
             self.on_magnetometer(t, f["x"], f["y"], f["z"], f["flags"])
@@ -230,12 +240,16 @@ class RobotAgent:
             self.on_got(t, [(b["tx_id"], b["rssi"], b["time_us"]) for b in f["beacons"]])
         elif name == "BATTERY":
             self.battery_v = f["mv"]
+            if self._currents is not None:
+                self._currents.battery(f["mv"])
         elif name == "STATUS":
             self.last_status = f
         elif name == "HELLO":
             self.counters.board_resets += 1
             self.odometry.reset()
             self._spin.on_hello()
+            if self._currents is not None:
+                self._currents.reset()
 
     def on_odometry(self, t: float, left: int, right: int) -> None:
         if self.state == CALIBRATING:
@@ -285,13 +299,14 @@ class RobotAgent:
         if flags:
             return  # overflow or read error: no heading from this sample
         self.counters.mag += 1
+        currents = self._currents.currents if self._currents is not None else None
         if self.state != READY:
-            self._calibration_sample(t, (x, y, z))
+            self._calibration_sample(t, (x, y, z), currents)
             return
-        yaw = self.mag.heading((x, y, z))
+        yaw = self.mag.heading((x, y, z), currents)
         if yaw is not None:
             self._fuse_heading(t, yaw)
-        body = self.mag.body_field((x, y, z))
+        body = self.mag.body_field((x, y, z), currents)
         if body is not None:
             self._fuse_field(t, body)
 
@@ -495,13 +510,14 @@ class RobotAgent:
                                     [((p.x, p.y), p.cov[:2, :2]) for p in independent], self._dr_pose)
 
     # ------------------------------------------------------------------ calibration
-    def _calibration_sample(self, t: float, raw: tuple[int, int, int]) -> None:
+    def _calibration_sample(self, t: float, raw: tuple[int, int, int],
+                            currents: tuple[float, float] | None) -> None:
         if self._cal_t0 is None:
             self._cal_t0 = t
         if self.state == STARTING:
             self._cal_hold.append(raw)
         else:
-            self._spin.add_mag(t, *raw)
+            self._spin.add_mag(t, *raw, currents=currents)
 
     def _calibration_command(self, t: float) -> tuple[float, float]:
         """Hold still (heading reference), then the spin procedure; wheel speed targets (rad/s)."""
@@ -534,6 +550,12 @@ class RobotAgent:
         q = cal.quality
         log.info("%s: magnetometer calibrated: %d samples, radius %.3f G, rms %.4f", self.cfg.robot_id,
                  q.samples_used, q.radius_gauss, q.radius_rms)
+        if self._spin.motor_field_fit is not None:
+            k = self._spin.motor_field_fit
+            log.info("%s: motors' field identified on %d samples: %s G per stall current, residual %.4f G",
+                     self.cfg.robot_id, k.samples, np.round(k.coupling, 4).tolist(), k.residual_rms)
+        elif self._spin.failure:
+            log.warning("%s: %s", self.cfg.robot_id, self._spin.failure)
 
     # ------------------------------------------------------------------ outputs
     @property

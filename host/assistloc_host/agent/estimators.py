@@ -72,6 +72,10 @@ ASSISTED_HEADING_SPREAD = False
 # warehouse-long 1-7 and warehouse-small 1-5 stalls; 21 of 24 clients better than main, 17 of 24 better than the pair
 # (docs/localization.md, issue 12zh), but 7 of 10 thesis-maze clients worse by 1.6-4.2 mm: mixed, so 1.0 (off).
 ASSISTED_HEADING_SENSOR_SCALE = 1.0
+# Every robot's magnetometer samples less its motors' field: the currents from ODOM's duty and counts and the battery
+# voltage, times a coupling per motor identified on an excitation after the calibration spin (agent.core.CAL_EXCITE_S,
+# localization.motor_field; docs/localization.md, issue 12zi). Off: the spin alone, nothing subtracted.
+MOTOR_FIELD_COMPENSATION = False
 # The assisted variant's map refused while it disagrees with its twin (RangeFilterConfig.twin_gate, twin_gate_time):
 # the unassisted filter with the same states, run beside it (TWIN). Measured on replays (docs/localization.md,
 # "thesis-maze seeds 3-5"): at 2, thesis-maze seeds 1-5 better or equal on all ten clients (seed 3 `client` 0.059 ->

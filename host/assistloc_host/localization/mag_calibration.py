@@ -45,6 +45,7 @@ class MagCalibration:
         lsb_per_gauss: float = HMC5883L_LSB_PER_GAUSS,
         magnitude_tolerance: float = 0.15,
         quality: MagFitQuality | None = None,
+        motor_field: np.ndarray | None = None,
     ):
         self.center = (float(center[0]), float(center[1]))
         self.soft_iron = np.eye(2) if soft_iron is None else np.asarray(soft_iron, float).reshape(2, 2)
@@ -55,6 +56,9 @@ class MagCalibration:
         self.lsb_per_gauss = float(lsb_per_gauss)
         self.magnitude_tolerance = float(magnitude_tolerance)
         self.quality = quality
+        # (2, 2) gauss per stall current, left and right motor, raw x and y (localization.motor_field); None: not
+        # identified, nothing subtracted
+        self.motor_field = None if motor_field is None else np.asarray(motor_field, float).reshape(2, 2)
         self.rejected = {"overflow": 0, "magnitude": 0}
         (self._w11, self._w12), (self._w21, self._w22) = self.soft_iron.tolist()
 
@@ -94,19 +98,25 @@ class MagCalibration:
         return cls(tuple(center), soft, radius, quality=quality, **heading_params)
 
     # -- use ----------------------------------------------------------------------------------------------
-    def corrected(self, raw_x: float, raw_y: float) -> tuple[float, float]:
-        """Horizontal field in gauss, sensor axes, hard and soft iron removed."""
+    def corrected(self, raw_x: float, raw_y: float, currents: tuple[float, float] | None = None
+                  ) -> tuple[float, float]:
+        """Horizontal field in gauss, sensor axes, hard and soft iron removed, and with the motors' normalised
+        currents (localization.motor_field) their field too when the coupling is identified."""
         mx = raw_x / self.lsb_per_gauss - self.center[0]
         my = raw_y / self.lsb_per_gauss - self.center[1]
+        k = self.motor_field
+        if k is not None and currents is not None:
+            mx -= currents[0] * k[0, 0] + currents[1] * k[1, 0]
+            my -= currents[0] * k[0, 1] + currents[1] * k[1, 1]
         return self._w11 * mx + self._w12 * my, self._w21 * mx + self._w22 * my
 
-    def body_field(self, raw: tuple) -> tuple[float, float] | None:
+    def body_field(self, raw: tuple, currents: tuple[float, float] | None = None) -> tuple[float, float] | None:
         """Calibrated horizontal field in base_link (gauss): the corrected field rotated by the mounting yaw, so
         that heading = north_yaw - declination - atan2(b_y, b_x). None for overflow. No magnitude gate: a map of
         the field (localization.magnetic_map) knows the disturbed places."""
         if raw[0] == HMC5883L_OVERFLOW or raw[1] == HMC5883L_OVERFLOW:
             return None
-        cx, cy = self.corrected(raw[0], raw[1])
+        cx, cy = self.corrected(raw[0], raw[1], currents)
         c, s = math.cos(self.mounting_yaw), math.sin(self.mounting_yaw)
         return c * cx - s * cy, s * cx + c * cy
 
@@ -116,14 +126,14 @@ class MagCalibration:
         q = self.quality
         return max(floor, q.radius_rms * q.radius_gauss) if q is not None else floor
 
-    def heading(self, raw: tuple) -> float | None:
+    def heading(self, raw: tuple, currents: tuple[float, float] | None = None) -> float | None:
         """Map-frame yaw (rad, wrapped) from one raw sample (x, y[, z]); None for overflow or a disturbed
         field (horizontal magnitude off the calibrated radius by more than magnitude_tolerance)."""
         rx, ry = raw[0], raw[1]
         if rx == HMC5883L_OVERFLOW or ry == HMC5883L_OVERFLOW:
             self.rejected["overflow"] += 1
             return None
-        cx, cy = self.corrected(rx, ry)
+        cx, cy = self.corrected(rx, ry, currents)
         if self.radius_gauss > 0.0:
             ratio = math.hypot(cx, cy) / self.radius_gauss
             if not abs(ratio - 1.0) <= self.magnitude_tolerance:
@@ -134,6 +144,7 @@ class MagCalibration:
 
     # -- storage ------------------------------------------------------------------------------------------
     def to_dict(self) -> dict:
+        extra = {} if self.motor_field is None else {"motor_field_gauss_per_stall": self.motor_field.tolist()}
         return {
             "center_gauss": list(self.center),
             "soft_iron": self.soft_iron.tolist(),
@@ -143,6 +154,7 @@ class MagCalibration:
             "north_yaw": self.north_yaw,
             "lsb_per_gauss": self.lsb_per_gauss,
             "magnitude_tolerance": self.magnitude_tolerance,
+            **extra,
         }
 
     @classmethod
@@ -157,6 +169,9 @@ class MagCalibration:
                 north_yaw=float(data.get("north_yaw", math.pi / 2)),
                 lsb_per_gauss=float(data.get("lsb_per_gauss", HMC5883L_LSB_PER_GAUSS)),
                 magnitude_tolerance=float(data.get("magnitude_tolerance", 0.15)),
+                # absent from calibrations stored before it was identified: nothing subtracted
+                motor_field=(None if data.get("motor_field_gauss_per_stall") is None
+                             else np.asarray(data["motor_field_gauss_per_stall"], float).reshape(2, 2)),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise MagCalibrationError(f"stored magnetometer calibration is incomplete or malformed: {exc}") from None
