@@ -74,7 +74,8 @@ ASSISTED_HEADING_SPREAD = False
 ASSISTED_HEADING_SENSOR_SCALE = 1.0
 # Every robot's magnetometer samples less its motors' field: the currents from ODOM's duty and counts and the battery
 # voltage, times a coupling per motor identified on an excitation after the calibration spin (agent.core.CAL_EXCITE_S,
-# localization.motor_field; docs/localization.md, issue 12zi). Off: the spin alone, nothing subtracted.
+# localization.motor_field; docs/localization.md, issue 12zi). End to end on warehouse-long 3, 4, 7, thesis-maze 1-5 and
+# warehouse-small 1-5: 15 of 26 clients better, 11 worse (the 6 s it adds alone moves clients as much): mixed, so off.
 MOTOR_FIELD_COMPENSATION = False
 # The assisted variant's map refused while it disagrees with its twin (RangeFilterConfig.twin_gate, twin_gate_time):
 # the unassisted filter with the same states, run beside it (TWIN). Measured on replays (docs/localization.md,
