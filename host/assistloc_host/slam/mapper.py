@@ -86,6 +86,11 @@ class SlamConfig:
     # LikelihoodField._surface_value): a wall is placed where it is, not on the 5 cm lattice (docs/slam.md,
     # "Surfaces placed within their cell").
     subcell_surfaces: bool = False
+    # The robot's matching map's coarse levels from the fine cells instead of the max-pooled occupancy, which moves a
+    # wall onto the coarse lattice: "nodes", each node's distance to the nearest occupied fine cell's centre
+    # (grid._stamp_fine); "offsets", the fine cells' centres as sub-cell surface points (grid._stamp_surface). The
+    # finest level and the loop search's submaps as they are (docs/slam.md, "Coarse levels without the lattice bias").
+    coarse_fine_field: str | None = None
     rebuild_radius: float = 5.0  # a rebuilt matching map takes the keyframes within this distance of the robot (m)
     update_distance: float = 0.2  # map update + keyframe after this much motion (m)
     update_yaw: float = 0.15  # (rad)
@@ -240,6 +245,14 @@ class SlamConfig:
     # newly flagged (docs/slam.md, "A final refinement against map nodes of their own"): off.
     final_submap_nodes: bool = False
 
+    def __post_init__(self) -> None:
+        if self.coarse_fine_field not in (None, "nodes", "offsets"):
+            raise ValueError(f"coarse_fine_field must be \"nodes\", \"offsets\" or unset, "
+                             f"not {self.coarse_fine_field!r}")
+        if self.coarse_fine_field and self.subcell_surfaces:
+            raise ValueError("coarse_fine_field and subcell_surfaces: choose one (sub-cell surfaces place every "
+                             "level's walls)")
+
 
 @dataclass
 class SlamResult:
@@ -330,7 +343,7 @@ class Slam:
         self.config = cfg = config or SlamConfig()
         # grows to the building: growths move views
         self._grid = OccupancyGrid(cfg.resolution, room=True, surface_max_gap=cfg.surface_max_gap,
-                                   **_surface_follow(cfg))
+                                   coarse_fine_field=cfg.coarse_fine_field, **_surface_follow(cfg))
         self._pending: list[int] = []  # keyframes not yet in the rebuilt grid, in time order
         # A closure's pose-graph update under way: None, [] while solving, then [new grid, keyframes to go, its set]
         self._update: list | None = None
