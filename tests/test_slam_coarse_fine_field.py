@@ -1,7 +1,7 @@
 """OccupancyGrid(coarse_fine_field=...) / SlamConfig.coarse_fine_field: the coarse levels from the fine cells instead of
-the max-pooled occupancy, so a wall stays where the fine map has it, not on the coarse lattice. "nodes": each node
-holds the Gaussian of its distance to the nearest occupied fine cell's centre; "offsets": the fine cells' centres
-stamped as sub-cell surface points (docs/slam.md, "Coarse levels without the lattice bias")."""
+the max-pooled occupancy, so a wall stays where the fine map has it, not on the coarse lattice. "offsets" (the only
+mode): the fine cells' centres stamped as sub-cell surface points (docs/slam.md, "Coarse levels without the lattice
+bias")."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ import math
 
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 
 from assistloc_host.sim.world import World
 from assistloc_host.slam.grid import LikelihoodField, OccupancyGrid
@@ -18,24 +17,6 @@ from assistloc_host.slam.matcher import MatcherConfig, ScanMatcher
 from assistloc_host.validation import FieldError, build
 from test_slam_core import ROOM, mapped_room, ring_scan
 from test_slam_prediction_levels import PRIOR, STUB, TRUTH, _scan
-
-
-def _expected(occ: np.ndarray, factor: int) -> np.ndarray:
-    """The definition, by a k-d tree: exp(-d²/2) of the distance (in level cells) from each node to the nearest
-    occupied fine cell's centre, 0 beyond 3 level cells."""
-    rows, cols = -(-occ.shape[0] // factor), -(-occ.shape[1] // factor)
-    i, j = np.nonzero(occ)
-    nodes = np.column_stack([a.ravel() for a in np.mgrid[0:rows, 0:cols]]) + 0.5
-    d = cKDTree(np.column_stack([i + 0.5, j + 0.5]) / factor).query(nodes)[0].reshape(rows, cols)
-    return np.where(d <= 3.0, np.exp(-0.5 * d ** 2), 0.0)
-
-
-@pytest.mark.parametrize("factor", [2, 4])
-def test_a_coarse_node_holds_the_gaussian_of_its_distance_to_the_fine_cells(factor) -> None:
-    rng = np.random.default_rng(factor)
-    for occ in (mapped_room().occupied(), rng.random((45, 38)) < 0.01):
-        fld = LikelihoodField.from_occupied(occ, 0.05 * factor, (0.0, 0.0), factor, fine_points=True)
-        np.testing.assert_allclose(fld.field, _expected(occ, factor), rtol=1e-12, atol=1e-15)
 
 
 def _wall_fields(mode: str | None, row: int):
@@ -50,19 +31,17 @@ def _wall_fields(mode: str | None, row: int):
 @pytest.mark.parametrize("row", [32, 33, 34, 35])
 def test_a_wall_between_the_coarse_nodes_stays_where_it_is(row) -> None:
     """Rows 32-35 are the four fine rows of one 0.2 m cell, the wall 7.5, 2.5, -2.5, -7.5 cm from its node at
-    y = 1.7 m. Main's pooled level centres the wall on the node. "nodes": the node values are centred on the wall
-    (within 2 mm, the 3-sigma cut), but sampled bilinearly the field still peaks on a node. "offsets": the sampled
-    field peaks on the wall itself."""
+    y = 1.7 m. Main's pooled level centres the wall on the node; with "offsets" the sampled field peaks on the wall
+    itself."""
     ys = np.arange(1.2, 2.2, 0.001)
     peaks, centroids = {}, {}
-    for mode in (None, "nodes", "offsets"):
+    for mode in (None, "offsets"):
         fld, wall = _wall_fields(mode, row)
         column = fld.field[:, 8]
         centroids[mode] = (column * (np.arange(len(column)) + 0.5) * 0.2).sum() / column.sum() - wall
         peaks[mode] = ys[np.argmax(fld.sample(np.column_stack([np.full(len(ys), 1.6), ys]))[0])] - wall
     node = 1.7 - wall
     assert abs(centroids[None] - node) < 1e-3 and abs(peaks[None] - node) < 2e-3
-    assert abs(centroids["nodes"]) < 3e-3 and abs(peaks["nodes"] - node) < 2e-3
     assert abs(peaks["offsets"]) < 2e-3
 
 
@@ -82,16 +61,14 @@ def _assert_rebuilt(g: OccupancyGrid, fields) -> None:
     full.coarse_fine_field = g.coarse_fine_field
     for k, (f, r) in enumerate(zip(fields, full.likelihood_fields(len(fields)))):
         np.testing.assert_array_equal(f.field, r.field)
-        assert (f.vectors is None) == (r.vectors is None) == (k == 0 or g.coarse_fine_field == "nodes")
+        assert (f.vectors is None) == (r.vectors is None) == (k == 0)
         if f.vectors is not None:
             np.testing.assert_array_equal(f.vectors, r.vectors)
-        assert f.fine_points == (k > 0 and g.coarse_fine_field == "nodes")
 
 
-@pytest.mark.parametrize("mode", ["nodes", "offsets"])
 @pytest.mark.parametrize("room", [False, True])
-def test_refreshed_grown_and_rebuilt_fields_equal_a_full_recompute(mode, room) -> None:
-    g = _grid(mode, room=room)
+def test_refreshed_grown_and_rebuilt_fields_equal_a_full_recompute(room) -> None:
+    g = _grid("offsets", room=room)
     g.likelihood_fields(3)
     g.integrate((1.0, -1.0), ring_scan(ROOM, (1.0, -1.0, 0.0)) + [1.0, -1.0])  # a refresh
     _assert_rebuilt(g, g.likelihood_fields(3))
@@ -107,29 +84,32 @@ def test_refreshed_grown_and_rebuilt_fields_equal_a_full_recompute(mode, room) -
     fresh = g.empty_like()  # a rebuild: stamped from what it got since blank
     fresh.integrate((1.0, -1.0), ring_scan(ROOM, (1.0, -1.0, 0.0)) + [1.0, -1.0])
     _assert_rebuilt(fresh, fresh.likelihood_fields(3))
-    assert fresh.coarse_fine_field == mode
+    assert fresh.coarse_fine_field == "offsets"
 
 
-@pytest.mark.parametrize("mode", ["nodes", "offsets"])
-def test_the_finest_level_is_main_s_and_the_option_off_is_main(mode) -> None:
-    on, off = _grid(mode), mapped_room()
+def test_the_finest_level_is_main_s_and_the_option_off_is_main() -> None:
+    on, off = _grid("offsets"), mapped_room()
     fon, foff = on.likelihood_fields(3), off.likelihood_fields(3)
     np.testing.assert_array_equal(fon[0].field, foff[0].field)
-    assert fon[0].vectors is None and not fon[0].fine_points
+    assert fon[0].vectors is None
     assert not np.array_equal(fon[2].field, foff[2].field)
     for k, f in enumerate(foff):  # off: max-pooled, as main
-        assert not f.fine_points and f.vectors is None
+        assert f.vectors is None
         np.testing.assert_array_equal(f.field, LikelihoodField.from_occupied(off.occupied(), 0.05 * (1 << k),
                                                                              off.origin, 1 << k).field)
 
 
 def test_bad_settings_are_refused_by_name() -> None:
     with pytest.raises(ValueError, match="coarse_fine_field"):
-        OccupancyGrid(0.05, subcell=True, coarse_fine_field="nodes")
+        OccupancyGrid(0.05, subcell=True, coarse_fine_field="offsets")
+    with pytest.raises(ValueError, match="coarse_fine_field"):  # the removed mode
+        OccupancyGrid(0.05, coarse_fine_field="nodes")
     with pytest.raises(ValueError, match="coarse_fine_field"):
         OccupancyGrid(0.05, coarse_fine_field="pooled")
     with pytest.raises(FieldError, match=r"\[slam\].*coarse_fine_field"):
         build(SlamConfig, {"coarse_fine_field": "pooled"}, "[slam]")
+    with pytest.raises(FieldError, match=r"\[slam\].*coarse_fine_field"):
+        build(SlamConfig, {"coarse_fine_field": "nodes"}, "[slam]")
     with pytest.raises(FieldError, match=r"\[slam\].*coarse_fine_field and subcell_surfaces"):
         build(SlamConfig, {"coarse_fine_field": "offsets", "subcell_surfaces": True}, "[slam]")
     assert build(SlamConfig, {"coarse_fine_field": "offsets"}, "[slam]").coarse_fine_field == "offsets"
@@ -147,8 +127,7 @@ def _along(mode: str | None) -> np.ndarray:
 
 def test_from_the_true_pose_the_offsets_pyramid_no_longer_slides_along_the_corridor() -> None:
     """13zc's corridor, whose only lengthwise feature is a stub between the 0.2 m lattice's nodes: main's pyramid
-    slides 4-12 cm in 5 of 30 draws; with "offsets" it stays within about 1 cm. ("nodes" slides further: its
-    bilinear field still peaks on the nodes.)"""
+    slides 4-12 cm in 5 of 30 draws; with "offsets" it stays within about 1 cm."""
     main, offsets = _along(None), _along("offsets")
     assert (main > 0.04).sum() >= 3 and main.max() > 0.1
     assert offsets.max() < 0.02 and offsets.mean() < 0.5 * main.mean()

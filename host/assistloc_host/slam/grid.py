@@ -43,8 +43,8 @@ class OccupancyGrid:
                  coarse_fine_field: str | None = None) -> None:
         if resolution <= 0:
             raise ValueError(f"resolution must be > 0, got {resolution}")
-        if coarse_fine_field not in (None, "nodes", "offsets"):
-            raise ValueError(f"coarse_fine_field must be None, 'nodes' or 'offsets', not {coarse_fine_field!r}")
+        if coarse_fine_field not in (None, "offsets"):
+            raise ValueError(f"coarse_fine_field must be None or 'offsets', not {coarse_fine_field!r}")
         if subcell and coarse_fine_field:
             raise ValueError("coarse_fine_field and subcell: choose one (sub-cell surfaces place every level's walls)")
         self.resolution = float(resolution)
@@ -61,10 +61,9 @@ class OccupancyGrid:
         # then measure d to that mean point instead of the cell's centre (_stamp_surface).
         self.sums: list[np.ndarray] | None = [np.zeros((n, n), np.float32) for _ in _SUMS] if subcell else None
         # The coarse levels from the fine cells, not from the max-pooled occupancy (_stamp), which puts a wall on the
-        # coarse lattice, up to half a coarse cell from where the fine map has it. "nodes": each node holds
-        # exp(-d²/2σ²) of its distance d to the nearest occupied fine cell's centre (σ its own cell; _stamp_fine),
-        # sampled bilinearly; "offsets": the level is stamped as sub-cell surfaces are (_stamp_surface), the points
-        # the fine cells' centres (pooled per level cell), sampled by interpolating the offset to them.
+        # coarse lattice, up to half a coarse cell from where the fine map has it. "offsets": the level is stamped
+        # as sub-cell surfaces are (_stamp_surface), the points the fine cells' centres (pooled per level cell),
+        # sampled by interpolating the offset to them.
         self.coarse_fine_field = coarse_fine_field
         self.l_free = _logit(p_free)
         self.l_occ = _logit(p_occ)
@@ -266,19 +265,18 @@ class OccupancyGrid:
                 elif vectors is not None and old is not None:
                     r0, c0, r1, c1 = _reach_box(old, f, fld.vectors.shape)
                     fld.vectors[r0:r1, c0:c1] = 0.0
-                new = self._fields[k] = LikelihoodField(moved, fld.cell, self.origin, known, f, vectors,
-                                                        fld.fine_points)
+                new = self._fields[k] = LikelihoodField(moved, fld.cell, self.origin, known, f, vectors)
                 if self._content is not None:
                     if occupied is None:
                         occupied = self._occupied_cells()
                     if vectors is None:
-                        (_stamp_fine if new.fine_points else _stamp)(new.field, *occupied[:2], f)
+                        _stamp(new.field, *occupied[:2], f)
                     else:
                         if len(occupied) == 2:  # with their surface points, once for all levels
                             occupied = (*occupied, *_surface_points(self.sums, *occupied))
                         _stamp_surface(new.field, vectors, *occupied, f)
                 continue
-            new = self._fields[k] = LikelihoodField(moved, fld.cell, self.origin, known, f, vectors, fld.fine_points)
+            new = self._fields[k] = LikelihoodField(moved, fld.cell, self.origin, known, f, vectors)
             if old is None:
                 continue
             (r0, c0, r1, c1), b1, a1 = self._content, bottom + rows, left + cols
@@ -421,7 +419,7 @@ class OccupancyGrid:
 
     def likelihood_fields(self, levels: int = 3) -> list["LikelihoodField"]:
         """Matching maps, finest first: level k has cells 2^k times larger (max-pooled occupancy; with
-        coarse_fine_field, the distance to the fine cells themselves).
+        coarse_fine_field "offsets", the coarse levels stamped from the fine cells' centres as surface points).
 
         Kept between calls and recomputed only around the cells changed since (plus the fields' reach); on a grid
         that was blank when made (`empty_like`), only around what it got since, so a rebuilt local map costs what its
@@ -435,8 +433,7 @@ class OccupancyGrid:
             self._fields = [LikelihoodField(self._roomy(k, own[k], float), self.resolution * (1 << k), self.origin,
                                             self._known, 1 << k,
                                             self._roomy(("vectors", k), own[k], np.complex64)
-                                            if self._level_vectors(k) else None,
-                                            self.coarse_fine_field == "nodes" and k > 0)
+                                            if self._level_vectors(k) else None)
                             for k in range(levels)]
             for fld in self._fields:
                 fld.blank = fld.vectors is not None
@@ -450,8 +447,7 @@ class OccupancyGrid:
             for k in range(levels):
                 if not self._level_vectors(k):
                     self._fields.append(LikelihoodField.from_occupied(
-                        occ, self.resolution * (1 << k), self.origin, 1 << k, known=self._known,
-                        fine_points=self.coarse_fine_field == "nodes" and k > 0))
+                        occ, self.resolution * (1 << k), self.origin, 1 << k, known=self._known))
                 else:
                     own = (-(-occ.shape[0] // (1 << k)), -(-occ.shape[1] // (1 << k)))
                     fld = LikelihoodField(np.zeros(own), self.resolution * (1 << k), self.origin, self._known,
@@ -469,7 +465,7 @@ class OccupancyGrid:
                 # the pooled occupancy, without the box's rasters and copy), the cells found once for all levels.
                 i, j = _occupied_in(self.logodds, self._dirty)
                 for k, fld in enumerate(self._fields):
-                    (_stamp_fine if fld.fine_points else _stamp)(fld.field, i, j, 1 << k)
+                    _stamp(fld.field, i, j, 1 << k)
             elif self._dirty is not None:
                 cells = None
                 if with_vectors:  # the occupied cells of all levels' contexts at once
@@ -623,48 +619,6 @@ def _stamp(field: np.ndarray, i: np.ndarray, j: np.ndarray, factor: int) -> None
         ti, tj = ei + di, ej + dj
         ok = (ti >= 0) & (tj >= 0) & (ti < rows) & (tj < cols)
         flat[ti[ok] * stride + tj[ok]] = value
-
-
-def _fine_disks(factor: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Of a level `factor` fine cells wide: the node offsets (di, dj) from a fine cell's block within the field's
-    reach of some fine cell, and per fine cell of a block (row-major, factor² of them) exp(-d²/2) at each, d the
-    distance from the node to the fine cell's centre in level cells (0 beyond _REACH_SIGMAS)."""
-    r = _REACH_SIGMAS
-    di, dj = (a.ravel() for a in np.mgrid[-r:r + 1, -r:r + 1])
-    centre = (np.arange(factor) + 0.5) / factor - 0.5  # the fine cells' centres from their block's centre
-    cy, cx = (a.ravel() for a in np.meshgrid(centre, centre, indexing="ij"))
-    d2 = (cy[:, None] - di) ** 2 + (cx[:, None] - dj) ** 2
-    values = np.where(d2 <= r * r, np.exp(-0.5 * d2), 0.0)
-    used = values.max(axis=0) > 0.0
-    return di[used], dj[used], values[:, used]
-
-
-_FINE_DISKS = {f: _fine_disks(f) for f in (2, 4, 8)}
-
-
-def _stamp_fine(field: np.ndarray, i: np.ndarray, j: np.ndarray, factor: int,
-                box: tuple[int, int, int, int] | None = None) -> None:
-    """The field of the occupied fine cells (i, j) themselves into `field` (a level `factor` fine cells wide): each
-    node gets the max over them of exp(-d²/2), d from the node to the cell's centre in level cells, within the reach
-    (_REACH_SIGMAS), where that exceeds what it holds. Only the nodes within `box` (r0, c0, r1, c1 of the level;
-    None: all) are written. The max over a block's cells is taken first, so each offset writes every node once."""
-    if len(i) == 0:
-        return
-    di, dj, values = _FINE_DISKS[factor] if factor in _FINE_DISKS else _fine_disks(factor)
-    rows, cols = field.shape
-    at = (i // factor) * cols + j // factor
-    order = np.argsort(at, kind="stable")
-    at = at[order]
-    first = np.flatnonzero(np.r_[True, at[1:] != at[:-1]])
-    per_block = np.maximum.reduceat(values[((i % factor) * factor + j % factor)[order]], first, axis=0)
-    oi, oj = np.divmod(at[first], cols)
-    r0, c0, r1, c1 = box or (0, 0, rows, cols)
-    flat, stride = _flat(field)
-    for k in range(len(di)):
-        ti, tj = oi + di[k], oj + dj[k]
-        ok = (ti >= r0) & (tj >= c0) & (ti < r1) & (tj < c1)
-        t = ti[ok] * stride + tj[ok]
-        flat[t] = np.maximum(flat[t], per_block[ok, k])
 
 
 _SUMS = ("sum_x", "sum_y", "hits")  # OccupancyGrid.sums: the keys of their buffers (_roomy)
@@ -906,7 +860,7 @@ class LikelihoodField:
     """
 
     def __init__(self, field: np.ndarray, cell: float, origin, known: np.ndarray | None = None,
-                 factor: int = 1, vectors: np.ndarray | None = None, fine_points: bool = False) -> None:
+                 factor: int = 1, vectors: np.ndarray | None = None) -> None:
         # sample() reads it by flat index: its rows must be contiguous (a view into a grown grid's buffer is)
         self.field = field if field.strides[1] == field.itemsize else np.ascontiguousarray(field)
         self._flat_field = _flat(self.field)
@@ -922,16 +876,9 @@ class LikelihoodField:
         # zeros never stamped (a blank grid's new fields): the first refresh with vectors need not clear its nodes,
         # so the pages that no surface reaches stay unmapped (a rebuilt map's fields are mostly empty space)
         self.blank = False
-        # a coarse level whose nodes measure the distance to the fine cells' centres (_stamp_fine), not pooled
-        self.fine_points = fine_points and factor > 1
 
     @classmethod
-    def from_occupied(cls, occ: np.ndarray, cell: float, origin, factor: int = 1, known: np.ndarray | None = None,
-                      fine_points: bool = False):
-        if fine_points and factor > 1:
-            field = np.zeros((-(-occ.shape[0] // factor), -(-occ.shape[1] // factor)))
-            _stamp_fine(field, *np.divmod(np.flatnonzero(occ), occ.shape[1]), factor)
-            return cls(field, cell, origin, known, factor, fine_points=True)
+    def from_occupied(cls, occ: np.ndarray, cell: float, origin, factor: int = 1, known: np.ndarray | None = None):
         fine_factor = factor
         if factor > 1:
             occ = _pool(occ, factor)
@@ -950,11 +897,6 @@ class LikelihoodField:
                 self.vectors[a0:a1, b0:b1] = 0.0
             self.blank = False
             _stamp_surface(self.field, self.vectors, *cells, factor, (a0, b0, a1, b1))
-            return
-        if self.fine_points:  # its nodes cleared, then stamped from the fine cells that reach them
-            self.field[a0:a1, b0:b1] = 0.0
-            _stamp_fine(self.field, *_occupied_in(logodds, (e0 * factor, f0 * factor, e1 * factor, f1 * factor)),
-                        factor, (a0, b0, a1, b1))
             return
         occ = logodds[e0 * factor:e1 * factor, f0 * factor:f1 * factor] > 0.0
         if factor > 1:

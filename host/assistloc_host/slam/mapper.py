@@ -87,9 +87,9 @@ class SlamConfig:
     # "Surfaces placed within their cell").
     subcell_surfaces: bool = False
     # The robot's matching map's coarse levels from the fine cells instead of the max-pooled occupancy, which moves a
-    # wall onto the coarse lattice: "nodes", each node's distance to the nearest occupied fine cell's centre
-    # (grid._stamp_fine); "offsets", the fine cells' centres as sub-cell surface points (grid._stamp_surface). The
-    # finest level and the loop search's submaps as they are (docs/slam.md, "Coarse levels without the lattice bias").
+    # wall onto the coarse lattice: "offsets" (the only mode), the fine cells' centres as sub-cell surface points
+    # (grid._stamp_surface). The finest level and the loop search's submaps as they are (docs/slam.md, "Coarse levels
+    # without the lattice bias").
     coarse_fine_field: str | None = None
     rebuild_radius: float = 5.0  # a rebuilt matching map takes the keyframes within this distance of the robot (m)
     update_distance: float = 0.2  # map update + keyframe after this much motion (m)
@@ -246,9 +246,8 @@ class SlamConfig:
     final_submap_nodes: bool = False
 
     def __post_init__(self) -> None:
-        if self.coarse_fine_field not in (None, "nodes", "offsets"):
-            raise ValueError(f"coarse_fine_field must be \"nodes\", \"offsets\" or unset, "
-                             f"not {self.coarse_fine_field!r}")
+        if self.coarse_fine_field not in (None, "offsets"):
+            raise ValueError(f"coarse_fine_field must be \"offsets\" or unset, not {self.coarse_fine_field!r}")
         if self.coarse_fine_field and self.subcell_surfaces:
             raise ValueError("coarse_fine_field and subcell_surfaces: choose one (sub-cell surfaces place every "
                              "level's walls)")
