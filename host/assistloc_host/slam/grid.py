@@ -39,9 +39,14 @@ class OccupancyGrid:
     def __init__(self, resolution: float = 0.05, size_m: float = 10.0, center: tuple[float, float] = (0.0, 0.0),
                  p_free: float = 0.4, p_occ: float = 0.9, clamp: float = 3.5, room: bool = False,
                  surface_max_gap: float = 0.25, surface_follow_gap: float | None = None,
-                 range_sigma: tuple[float, float] = (0.002, 0.005), subcell: bool = False) -> None:
+                 range_sigma: tuple[float, float] = (0.002, 0.005), subcell: bool = False,
+                 coarse_fine_field: str | None = None) -> None:
         if resolution <= 0:
             raise ValueError(f"resolution must be > 0, got {resolution}")
+        if coarse_fine_field not in (None, "offsets"):
+            raise ValueError(f"coarse_fine_field must be None or 'offsets', not {coarse_fine_field!r}")
+        if subcell and coarse_fine_field:
+            raise ValueError("coarse_fine_field and subcell: choose one (sub-cell surfaces place every level's walls)")
         self.resolution = float(resolution)
         self.surface_max_gap = surface_max_gap  # consecutive hits closer than this are joined (_surface_fill)
         # ... and, if set, farther ones up to this on one continuous surface (_on_one_surface), judged against the
@@ -55,6 +60,11 @@ class OccupancyGrid:
         # cell's lower-left corner (in cells) and their count (_SUMS), restarted when the cell turns free; the fields
         # then measure d to that mean point instead of the cell's centre (_stamp_surface).
         self.sums: list[np.ndarray] | None = [np.zeros((n, n), np.float32) for _ in _SUMS] if subcell else None
+        # The coarse levels from the fine cells, not from the max-pooled occupancy (_stamp), which puts a wall on the
+        # coarse lattice, up to half a coarse cell from where the fine map has it. "offsets": the level is stamped
+        # as sub-cell surfaces are (_stamp_surface), the points the fine cells' centres (pooled per level cell),
+        # sampled by interpolating the offset to them.
+        self.coarse_fine_field = coarse_fine_field
         self.l_free = _logit(p_free)
         self.l_occ = _logit(p_occ)
         self.clamp = clamp
@@ -80,7 +90,7 @@ class OccupancyGrid:
         """An unobserved grid over the same cells (a rebuild that need not grow step by step)."""
         g = OccupancyGrid(self.resolution, size_m=self.resolution, room=self.room, surface_max_gap=self.surface_max_gap,
                           surface_follow_gap=self.surface_follow_gap, range_sigma=self.range_sigma,
-                          subcell=self.sums is not None)
+                          subcell=self.sums is not None, coarse_fine_field=self.coarse_fine_field)
         g._grown = self._grown  # the map grows on where it grew
         g.logodds = g._roomy("logodds", self.shape, self.logodds.dtype)  # with room: its first growths move a view
         if g.sums is not None:
@@ -259,11 +269,11 @@ class OccupancyGrid:
                 if self._content is not None:
                     if occupied is None:
                         occupied = self._occupied_cells()
-                        if self.sums is not None:  # with their surface points, once for all levels
-                            occupied = (*occupied, *_surface_points(self.sums, *occupied))
                     if vectors is None:
-                        _stamp(new.field, *occupied, f)
+                        _stamp(new.field, *occupied[:2], f)
                     else:
+                        if len(occupied) == 2:  # with their surface points, once for all levels
+                            occupied = (*occupied, *_surface_points(self.sums, *occupied))
                         _stamp_surface(new.field, vectors, *occupied, f)
                 continue
             new = self._fields[k] = LikelihoodField(moved, fld.cell, self.origin, known, f, vectors)
@@ -274,6 +284,10 @@ class OccupancyGrid:
                         (r0, a1 - 1, r1, a1)):  # the old border where the box meets it
                 if box[0] < box[2] and box[1] < box[3]:
                     new.refresh(self.logodds, *box, f, self.sums)
+
+    def _level_vectors(self, k: int) -> bool:
+        """Whether level k keeps offsets to its surface points (sub-cell surfaces, or coarse_fine_field "offsets")."""
+        return self.sums is not None or (self.coarse_fine_field == "offsets" and k > 0)
 
     def _occupied_cells(self) -> tuple[np.ndarray, np.ndarray]:
         """Rows and columns of the occupied cells (all in the content box)."""
@@ -404,7 +418,8 @@ class OccupancyGrid:
             flat[cells_at] += add
 
     def likelihood_fields(self, levels: int = 3) -> list["LikelihoodField"]:
-        """Matching maps, finest first: level k has cells 2^k times larger (max-pooled occupancy).
+        """Matching maps, finest first: level k has cells 2^k times larger (max-pooled occupancy; with
+        coarse_fine_field "offsets", the coarse levels stamped from the fine cells' centres as surface points).
 
         Kept between calls and recomputed only around the cells changed since (plus the fields' reach); on a grid
         that was blank when made (`empty_like`), only around what it got since, so a rebuilt local map costs what its
@@ -417,22 +432,23 @@ class OccupancyGrid:
             own = [(-(-rows // (1 << k)), -(-cols // (1 << k))) for k in range(levels)]
             self._fields = [LikelihoodField(self._roomy(k, own[k], float), self.resolution * (1 << k), self.origin,
                                             self._known, 1 << k,
-                                            None if self.sums is None else self._roomy(("vectors", k), own[k],
-                                                                                       np.complex64))
+                                            self._roomy(("vectors", k), own[k], np.complex64)
+                                            if self._level_vectors(k) else None)
                             for k in range(levels)]
             for fld in self._fields:
                 fld.blank = fld.vectors is not None
         if self._fields is None or len(self._fields) != levels or self._dirty == "all":
             self._known = self.known()
             occ = self.occupied()
-            if self.sums is None:
-                self._fields = [LikelihoodField.from_occupied(occ, self.resolution * (1 << k), self.origin, 1 << k,
-                                                              known=self._known) for k in range(levels)]
-            else:
+            if any(self._level_vectors(k) for k in range(levels)):
                 i, j = np.divmod(np.flatnonzero(occ), occ.shape[1])
                 at = _surface_points(self.sums, i, j)
-                self._fields = []
-                for k in range(levels):
+            self._fields = []
+            for k in range(levels):
+                if not self._level_vectors(k):
+                    self._fields.append(LikelihoodField.from_occupied(
+                        occ, self.resolution * (1 << k), self.origin, 1 << k, known=self._known))
+                else:
                     own = (-(-occ.shape[0] // (1 << k)), -(-occ.shape[1] // (1 << k)))
                     fld = LikelihoodField(np.zeros(own), self.resolution * (1 << k), self.origin, self._known,
                                           1 << k, np.zeros(own, np.complex64))
@@ -442,7 +458,8 @@ class OccupancyGrid:
             if self._seen is not None:
                 r0, c0, r1, c1 = self._seen
                 self._known[r0:r1, c0:c1] = self.logodds[r0:r1, c0:c1] != 0.0
-            if blank and self.sums is None and self._dirty is not None:
+            with_vectors = any(fld.vectors is not None for fld in self._fields)
+            if blank and not with_vectors and self._dirty is not None:
                 # Every occupied cell flipped since the grid was blank, so lies in the dirty box: each level is the
                 # stamp of those cells into its zeros (_stamp: to the bit what refresh computes over the box from
                 # the pooled occupancy, without the box's rasters and copy), the cells found once for all levels.
@@ -451,7 +468,7 @@ class OccupancyGrid:
                     _stamp(fld.field, i, j, 1 << k)
             elif self._dirty is not None:
                 cells = None
-                if self.sums is not None:  # the occupied cells of all levels' contexts at once
+                if with_vectors:  # the occupied cells of all levels' contexts at once
                     reach = None
                     for k, fld in enumerate(self._fields):
                         e0, f0, e1, f1 = _refresh_boxes(self._dirty, 1 << k, fld.field.shape)[1]
@@ -627,7 +644,7 @@ def _occupied_in(logodds: np.ndarray, box: tuple[int, int, int, int]) -> tuple[n
     return i + r0, j + c0
 
 
-def _surface_cells(logodds: np.ndarray, sums: list[np.ndarray], box: tuple[int, int, int, int],
+def _surface_cells(logodds: np.ndarray, sums: list[np.ndarray] | None, box: tuple[int, int, int, int],
                    cells: tuple[np.ndarray, ...] | None = None) -> tuple[np.ndarray, ...]:
     """The occupied fine cells (rows i, columns j) within box (r0, c0, r1, c1), in row-major order, and their
     surface points (_surface_points): i, j, ox, oy, n; taken from `cells`, the same of a box holding this one, where
@@ -641,10 +658,13 @@ def _surface_cells(logodds: np.ndarray, sums: list[np.ndarray], box: tuple[int, 
     return cells if inside.all() else tuple(a[inside] for a in cells)
 
 
-def _surface_points(sums: list[np.ndarray], i: np.ndarray, j: np.ndarray
+def _surface_points(sums: list[np.ndarray] | None, i: np.ndarray, j: np.ndarray
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Of the cells (rows i, columns j): the mean offset (x, y) of their hits from the cell's lower-left corner, in
-    cells, and the hits' count, from the grid's sums (a cell without hits, say from a loaded map: its centre, 1)."""
+    cells, and the hits' count, from the grid's sums (a cell without hits, say from a loaded map: its centre, 1;
+    without sums, every cell's centre)."""
+    if sums is None:
+        return np.full(len(i), 0.5), np.full(len(i), 0.5), np.ones(len(i))
     sx, sy, n = (_at(a, i, j).astype(float) for a in sums)
     none = n == 0.0
     n[none] = 1.0
