@@ -189,6 +189,14 @@ class SlamConfig:
     loop_reject_scale: float = 0.5
     loop_recent: int = 50  # keyframes after a closure during which ...
     loop_recent_max_correction: float = 0.3  # ... the search window reaches only this far beyond 0.2 m (m)
+    # The second stage also searches where the gate's reach exceeds the largest window but that window likely holds
+    # the true pose (_window_probability at least one half, the bound _vouched holds a first-stage match to), not
+    # only where it holds the reach (sigma up to 1.24 m): its best must still stand out by the largest window's
+    # margin and pass the path covariance's gate. Off: on aces and infinite-corridor at seed 7 with
+    # prediction_keep_pyramid the returns came back 3.2-3.5 m off at sigma 2.7-2.9 m (the largest window's
+    # probability 0.77-0.82), outside the fixed window and searched nowhere else, and stayed open (docs/slam.md,
+    # "Why more accurate sequential steps lose closures").
+    loop_likely_windows: bool = False
     # Floor added to measured edge covariances: a tenth of a map cell, and the yaw it makes over 5 m.
     edge_sigma_xy: float = 0.005
     edge_sigma_yaw: float = 0.001
@@ -1123,8 +1131,11 @@ class Slam:
         windows = np.array([self._loop_window(cov[k], recent) for k in ok]).reshape(-1, 2)
         wide = (windows[:, 0] > cfg.loop_window_xy) | (windows[:, 1] > cfg.loop_window_yaw)
         # A window capped below the uncertainty's reach need not hold the true pose: its best is then the best of
-        # wrong places, so the second stage searches only where the window covers the reach.
-        wide &= np.array([self._window_covers(cov[k]) for k in ok], bool).reshape(-1)
+        # wrong places, so the second stage searches only where the window covers the reach (with loop_likely_windows,
+        # or where it likely holds the true pose).
+        covers = [self._window_covers(cov[k]) or (cfg.loop_likely_windows and self._window_probability(cov[k]) >= 0.5)
+                  for k in ok]
+        wide &= np.array(covers, bool).reshape(-1)
         ok, windows = ok[wide], windows[wide]
         order = np.lexsort((dist[ok], m2[ok]))[:2]
         near = ok[order]
