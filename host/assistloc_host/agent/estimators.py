@@ -83,12 +83,21 @@ MOTOR_FIELD_COMPENSATION = False
 # 0.047 m), warehouse-long seeds 1-2 worse on all four (0.088 -> 0.181 m: there the twin is the unreliable one); off.
 ASSISTED_TWIN_GATE = (0.0, 10.0)
 TWIN = {"odom_mag_ranges_assisted": "odom_mag_ranges_wheel_errors"}
+# Every range variant holds a range or heading later than the last odometry until the odometry covering its time has
+# come, and predicts to it with that interval's velocity (RangeFilterConfig.hold_for_odometry): the agent gives the
+# filters one mean twist per FUSION_PERIOD, and a measurement inside an interval was predicted to with the previous
+# one's (docs/localization.md, issue 12zk). The fusion EKFs do not share the defect: their velocity is a state,
+# measured at the interval's middle. Rocking in place, the yaw stays on the odometry's (+1.49 deg off without);
+# end to end thesis-maze 1-5 2 clients better, 7 worse, warehouse-small 1-5 5 / 5 with two more stalls: mixed, off
+RANGE_HOLD_FOR_ODOMETRY = False
 
 
 def range_config(variant: str, base: RangeFilterConfig, wheel_base: float) -> RangeFilterConfig:
     """The RangeFilterConfig of one range variant of a robot with this nominal wheelbase (m)."""
     if variant in RANGE_BIAS_DRIFT_S:
         base = replace(base, bias_drift_time=RANGE_BIAS_DRIFT_S[variant])
+    if RANGE_HOLD_FOR_ODOMETRY:
+        base = replace(base, hold_for_odometry=True)
     if RANGE_VARIANTS[variant]:
         base = replace(base, map_gradient=ASSISTED_MAP_GRADIENT[0], map_spread=ASSISTED_MAP_GRADIENT[1],
                        map_offset_from_map=ASSISTED_MAP_OFFSET, heading_bias_from_start=ASSISTED_HEADING_FROM_START,

@@ -164,6 +164,14 @@ class RangeFilterConfig:
     # can show it. Measured mixed (docs/localization.md, "thesis-maze seeds 3-5"); 0: off
     twin_gate: float = 0.0
     twin_gate_time: float = 10.0
+    # A range or heading later than the last odometry is held until the odometry covering its time has come, then
+    # predicted to with that interval's velocity (the odometry gives the mean velocity over the interval ending at
+    # its time, known only at that end). Without it a measurement inside an interval is predicted to with the
+    # previous interval's velocity, and the next odometry covers only the rest of the interval with its own: while
+    # the velocity changes (rocking at +-2 rad/s, reversing every 0.15 s) the filters turned +10.95 deg where the
+    # odometry turned +6.75 (docs/localization.md, issues 12zj, 12zk). Held measurements lag the pose by at most
+    # one odometry period. Measured mixed end to end, off
+    hold_for_odometry: bool = False
 
     def __post_init__(self) -> None:
         if self.map_gradient not in MAP_GRADIENTS:
@@ -218,7 +226,8 @@ class _Hypothesis:
 class RangeLocalizer:
     """Online client estimator. Feed `odometry(t, vel, var)` (velocity held over the interval ending at t) and
     `range(t, beacon, bx, by, r, var)` in time order; `pose()` gives the best hypothesis' (x, y, yaw) and 3x3
-    covariance, `None` before the first fix."""
+    covariance, `None` before the first fix. With `RangeFilterConfig.hold_for_odometry`, ranges and headings after
+    the last odometry wait for the next one (`held`) and `pose()` does not hold them yet."""
 
     def __init__(self, config: RangeFilterConfig = RangeFilterConfig()):
         self.config = config
@@ -228,6 +237,8 @@ class RangeLocalizer:
         self._vel_var = np.full(3, 1.0)
         self._t_odom: float | None = None
         self.ranges_used = 0
+        # hold_for_odometry: (t, "range" | "heading", arguments) of the measurements after the last odometry
+        self.held: list[tuple] = []
 
     # --- inputs -------------------------------------------------------------------------------------
     def odometry(self, t: float, vel, var) -> None:
@@ -239,9 +250,27 @@ class RangeLocalizer:
             self._pending.append(("odom", t, vel, var))
             self._vel, self._vel_var, self._t_odom = vel, var, t
             return
+        if self.held:
+            self._release(t, vel, var)
         for h in self.bank:
             self._predict(h, t, vel, var)
         self._vel, self._vel_var, self._t_odom = vel, var, t
+
+    def _holds(self, t: float) -> bool:
+        """Whether a measurement at t waits for the odometry covering it (hold_for_odometry): it is later than the
+        last odometry, so the velocity up to it is not known yet."""
+        return self.config.hold_for_odometry and self._t_odom is not None and t > self._t_odom
+
+    def _release(self, t: float | None, vel: np.ndarray, var: np.ndarray) -> None:
+        """Apply the held measurements up to t (None: all) in time order, each predicted to with vel."""
+        self.held.sort(key=lambda e: e[0])  # stable: equal stamps keep their arrival order
+        n = len(self.held) if t is None else sum(1 for e in self.held if e[0] <= t)
+        due, self.held = self.held[:n], self.held[n:]
+        for te, kind, args in due:
+            if kind == "range":
+                self._range(te, vel, var, *args)
+            else:
+                self._heading(te, vel, var, *args)
 
     def range(self, t: float, beacon: str, bx: float, by: float, r: float, var: float,
               correction: float = 0.0, correction_var: float = 0.0, dz: float = 0.0,
@@ -258,29 +287,47 @@ class RangeLocalizer:
             self._pending.append(("range", t, beacon, bx, by, r, var, correction, correction_var, dz,
                                   correction_length, correction_grad, correction_spread, offset_var))
             return
+        args = (beacon, bx, by, r, var, correction, correction_var, dz, correction_length, correction_grad,
+                correction_spread, offset_var)
+        if self._holds(t):
+            self.held.append((t, "range", args))
+            return
+        self._range(t, self._vel, self._vel_var, *args)
+
+    def _range(self, t: float, vel: np.ndarray, vel_var: np.ndarray, *args) -> None:
+        """`range`'s update of every hypothesis, predicted to t with vel."""
         for h in self.bank:
             if t > h.t:
-                self._predict(h, t, self._vel, self._vel_var)
-            self._update(h, beacon, bx, by, r, var, correction, correction_var, dz, correction_length,
-                         correction_grad, correction_spread, offset_var)
+                self._predict(h, t, vel, vel_var)
+            self._update(h, *args)
         self.ranges_used += 1
         self._prune()
 
     def heading(self, t: float, yaw: float, var: float, gate: float = 5.0, correction_var: float = 0.0,
-                correction_length: float = math.inf, bias_var: float | None = None) -> bool:
+                correction_length: float = math.inf, bias_var: float | None = None) -> bool | None:
         """A heading measurement (a calibrated magnetometer), a plain Kalman update on the yaw; refused (False)
         beyond `gate` sigmas, as a disturbed field is no heading. Ignored before the first fix. A heading from a
         map (the magnetic map) carries the map's error as a state of its own (correction_var, decorrelating over
         correction_length of path, as a range map's residual), not as white noise in var; bias_var: the variance
-        of its reference's error, the heading-bias state's prior (`RangeFilterConfig.heading_bias_from_map`)."""
+        of its reference's error, the heading-bias state's prior (`RangeFilterConfig.heading_bias_from_map`).
+        None: held for the next odometry (`RangeFilterConfig.hold_for_odometry`), whether it is used is decided then."""
         if not self.bank:
             return False
+        args = (yaw, var, gate, correction_var, correction_length, bias_var)
+        if self._holds(t):
+            self.held.append((t, "heading", args))
+            return None
+        return self._heading(t, self._vel, self._vel_var, *args)
+
+    def _heading(self, t: float, vel: np.ndarray, vel_var: np.ndarray, yaw: float, var: float, gate: float,
+                 correction_var: float, correction_length: float, bias_var: float | None) -> bool:
+        """`heading`'s update of every hypothesis, predicted to t with vel."""
         used = False
         cfg = self.config
         from_map = cfg.heading_bias_from_map and bias_var is not None
         for h in self.bank:
             if t > h.t:
-                self._predict(h, t, self._vel, self._vel_var)
+                self._predict(h, t, vel, vel_var)
             j = h.slot.get(HEADING_BIAS)
             if j is None:
                 j = self._add_bias(h, HEADING_BIAS, math.sqrt(bias_var) if from_map else cfg.heading_bias_sigma,
@@ -334,6 +381,8 @@ class RangeLocalizer:
         (`_reanchor_heading`). Returns the best hypothesis' update, None if it had no point in reach."""
         if not self.bank:
             return None
+        if self.held:  # a stall is now: what waits goes in first, with the last velocity (the robot has stopped)
+            self._release(None, self._vel, self._vel_var)
         out = None
         best = max(self.bank, key=lambda b: b.loglik)
         for h in self.bank:
@@ -404,6 +453,7 @@ class RangeLocalizer:
             h.heading_held = True
         self.bank = [h]
         self._pending = []
+        self.held = []
 
     # --- outputs ------------------------------------------------------------------------------------
     def pose(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -649,12 +699,18 @@ class RangeLocalizer:
         self._pending = []
         self.bank = bank
         # replay what came since t0 through every hypothesis, each range predicted with the odometry of its time
+        # (hold_for_odometry: the odometry's that covers it, the ranges after the last one held for the next)
+        hold = cfg.hold_for_odometry and self._t_odom is not None
         for e in events:
             if e[0] == "odom":
                 if e[1] > t0:
+                    if self.held:
+                        self._release(e[1], e[2], e[3])
                     for h in self.bank:
                         self._predict(h, e[1], e[2], e[3])
                     vel, var = e[2], e[3]
+            elif hold and e[1] > t0:
+                self.held.append((e[1], "range", e[2:]))
             else:
                 for h in self.bank:
                     if e[1] > h.t:
