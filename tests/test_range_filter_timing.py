@@ -100,3 +100,21 @@ def test_the_option_sets_every_range_variant(monkeypatch) -> None:
     monkeypatch.setattr(estimators, "RANGE_HOLD_FOR_ODOMETRY", True)
     assert all(estimators.range_config(v, base, 0.21).hold_for_odometry for v in estimators.RANGE_VARIANTS)
     assert estimators.range_config("odom_mag_ranges", replace(base, stated_sigma=0.3), 0.21).stated_sigma == 0.3
+
+
+def test_the_first_fix_replay_holds_the_ranges_after_the_last_odometry() -> None:
+    """One beacon per odometry period: the first fix takes three periods, and its replay predicts each later range
+    with the odometry that covers it; the last one, after the last odometry, waits for the next."""
+    f = RangeLocalizer(RangeFilterConfig(hold_for_odometry=True, stated_sigma=0.05))
+    names = list(BEACONS)
+    for k in range(3):
+        f.odometry((k + 1) * PERIOD, (0.0, 0.0, 0.0), VAR)
+        bx, by = BEACONS[names[k]]
+        f.range((k + 1) * PERIOD + RANGE_AT, names[k], bx, by, math.hypot(bx, by), 0.0025)
+    f.start()  # the first fix from what has arrived
+    assert f.pose() is not None
+    assert [(e[0], e[2][0]) for e in f.held] == [(3 * PERIOD + RANGE_AT, names[2])]
+    assert f.ranges_used == 2
+    f.odometry(4 * PERIOD, (0.0, 0.0, 0.0), VAR)
+    assert f.held == [] and f.ranges_used == 3
+    np.testing.assert_allclose(f.pose()[0][:2], (0.0, 0.0), atol=0.05)
