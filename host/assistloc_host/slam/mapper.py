@@ -197,6 +197,14 @@ class SlamConfig:
     # probability 0.77-0.82), outside the fixed window and searched nowhere else, and stayed open (docs/slam.md,
     # "Why more accurate sequential steps lose closures").
     loop_likely_windows: bool = False
+    # With loop_likely_windows: a second-stage match found in a window that does not hold the gate's reach (searched
+    # only because it likely holds the true pose) and in one submap only is held for a second recognition, in
+    # another submap, that agrees (PlaceRecognition.corroborate), as _vouched holds a first-stage match whose window
+    # likely misses the truth: not accepted alone. Matches in two submaps at the attempt agree: kept. Off: with
+    # offsets and prediction_keep_pyramid orebro s3 closed a look-alike 3.8 m off from the +-5 m window (margins
+    # 0.081 / 0.080 against 0.034), a wrong map not flagged (docs/slam.md, "Closures from a window that only likely
+    # holds the truth, held for a second recognition").
+    loop_likely_corroborate: bool = False
     # Floor added to measured edge covariances: a tenth of a map cell, and the yaw it makes over 5 m.
     edge_sigma_xy: float = 0.005
     edge_sigma_yaw: float = 0.001
@@ -256,6 +264,9 @@ class SlamConfig:
     def __post_init__(self) -> None:
         if self.coarse_fine_field not in (None, "offsets"):
             raise ValueError(f"coarse_fine_field must be \"offsets\" or unset, not {self.coarse_fine_field!r}")
+        if self.loop_likely_corroborate and not self.loop_likely_windows:
+            raise ValueError("loop_likely_corroborate holds the matches loop_likely_windows admits: it needs "
+                             "loop_likely_windows = true")
         if self.coarse_fine_field and self.subcell_surfaces:
             raise ValueError("coarse_fine_field and subcell_surfaces: choose one (sub-cell surfaces place every "
                              "level's walls)")
@@ -1361,6 +1372,25 @@ class Slam:
             kept.append(f)
         return kept, held
 
+    def _likely_held(self, found: list, held: list, subs: np.ndarray, covs: np.ndarray) -> tuple[list, list]:
+        """The second stage's verified matches `found` (searched in submaps `subs` under path covariances `covs`)
+        split into those kept and those held for a second recognition (PlaceRecognition.corroborate), added to the
+        first stage's `held`. A wider window holds more look-alikes, and there only the margin stood against them:
+        a lone match whose window does not hold the gate's reach (_window_covers), searched only because it likely
+        holds the true pose (loop_likely_windows), is held. Matches in two submaps at the attempt agree (else
+        _verified_closures dropped them): a second recognition in another submap, kept. A held match that puts the
+        robot elsewhere than the first stage's held ones cannot be right with them: all are dropped
+        (loop_rejected_wide)."""
+        n = self.config.submap_keyframes
+        k0 = found[0][0]
+        if len(found) > 1 or self._window_covers(covs[list(subs).index(k0 // n)]):
+            return found, held
+        lone = (*found[0], k0 // n)
+        if any(math.hypot(*(h[3][:2] - lone[3][:2])) > self.config.loop_agreement for h in held):
+            self.loop_rejected_wide += 1
+            return [], []
+        return [], held + [lone]
+
     def _marginal_covariances(self, cur: int, anchors: list[int]) -> np.ndarray:
         """Covariance (map frame) of keyframe cur's pose given each of the `anchors` keyframes', from the whole
         graph's information (PoseGraph.relative_covariances: the marginal of H⁻¹ at the current nodes, closures
@@ -1407,6 +1437,8 @@ class Slam:
             found = self._verified_closures(cur, pts, [(s, a, w[0], w[1], c)
                                                        for s, a, c, w in zip(subs, anchors, covs, windows)])
             wide = True
+            if found and cfg.loop_likely_corroborate:
+                found, held = self._likely_held(found, held, subs, covs)
         closures = [(cur, k0, rel, cov) for k0, rel, cov, _ in found or []]
         if held and not closures:
             closures = self.place.corroborate(cur, nodes, held)
